@@ -1,0 +1,116 @@
+//! FLOP count of one training step, main model and MCP chain separately.
+//!
+//! Counted: every matmul as `2·m·n·k` (linears, attention scores and
+//! values). Attention is counted dense (`4·L²·D` per self-attention), which
+//! is what the materialised path computes; `mask_density` < 1 counts only
+//! the allowed pairs, for a kernel that skips masked tiles. Norms,
+//! activations and the loss are ignored (<1% at these widths). A training
+//! step is 3× the forward (backward = 2× forward).
+
+use serde::Serialize;
+
+use crate::config::ModelConfig;
+
+/// Token counts of one training sample.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct SampleTokens {
+    /// Video tokens of one copy, F·h·w.
+    pub video: usize,
+    /// Action tokens of one copy, F·A.
+    pub action: usize,
+    /// Text tokens.
+    pub text: usize,
+}
+
+impl SampleTokens {
+    pub fn new(cfg: &ModelConfig, frames: usize, height: usize, width: usize) -> Self {
+        Self {
+            video: frames * (height / cfg.patch[1]) * (width / cfg.patch[2]),
+            action: if cfg.has_actions() { frames * cfg.actions_per_frame } else { 0 },
+            text: if cfg.has_text() { cfg.text_len } else { 0 },
+        }
+    }
+    /// Main-model sequence length 2·(video + action).
+    pub fn seq_len(&self) -> usize {
+        2 * (self.video + self.action)
+    }
+}
+
+/// Forward FLOPs per sample.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct StepFlops {
+    pub main_forward: f64,
+    pub mcp_forward: f64,
+}
+
+impl StepFlops {
+    pub fn main_training(&self) -> f64 {
+        3.0 * self.main_forward
+    }
+    pub fn mcp_training(&self) -> f64 {
+        3.0 * self.mcp_forward
+    }
+    pub fn training(&self) -> f64 {
+        self.main_training() + self.mcp_training()
+    }
+    /// (main + MCP) / main: the FLOP ratio MCP adds.
+    pub fn mcp_ratio(&self) -> f64 {
+        (self.main_forward + self.mcp_forward) / self.main_forward
+    }
+}
+
+/// Forward FLOPs of one Wan block over `l` tokens with `lt` text tokens.
+pub fn block_forward(cfg: &ModelConfig, l: usize, lt: usize, mask_density: f64) -> f64 {
+    let (l, lt, d, ff) = (l as f64, lt as f64, cfg.dim as f64, cfg.ffn_dim as f64);
+    let self_attn = 4.0 * 2.0 * l * d * d + 4.0 * l * l * d * mask_density;
+    let cross = if cfg.has_text() { 2.0 * 2.0 * l * d * d + 2.0 * 2.0 * lt * d * d + 4.0 * l * lt * d } else { 0.0 };
+    let ffn = 2.0 * 2.0 * l * d * ff;
+    self_attn + cross + ffn
+}
+
+/// FLOPs of a training sample of the given token counts.
+pub fn step_flops(cfg: &ModelConfig, t: &SampleTokens, mask_density: f64) -> StepFlops {
+    let d = cfg.dim as f64;
+    let l = t.seq_len();
+    let (nv, na) = (t.video as f64, t.action as f64);
+    let lin = |rows: f64, i: f64, o: f64| 2.0 * rows * i * o;
+    let pd = cfg.patch_dim() as f64;
+    let embed = lin(2.0 * nv, pd, d)
+        + lin(2.0 * na, cfg.action_dim as f64, d)
+        + if cfg.has_text() { lin(t.text as f64, cfg.text_dim as f64, d) + lin(t.text as f64, d, d) } else { 0.0 };
+    let heads = lin(nv, d, pd) + lin(na, d, cfg.action_dim as f64);
+    let blocks = cfg.layers as f64 * block_forward(cfg, l, t.text, mask_density);
+    let main_forward = embed + heads + blocks;
+    let mcp_forward = if cfg.mcp_enabled() {
+        let nf = cfg.mcp.fusion_layers.len() as f64;
+        let fuser = lin(2.0 * nv, nf * d, d) + lin(2.0 * nv, d, d);
+        let per_depth = lin(nv, pd, d)
+            + lin(nv, 2.0 * d, d)
+            + cfg.mcp.blocks_per_depth as f64 * block_forward(cfg, l, t.text, mask_density)
+            + lin(nv, d, pd);
+        fuser + cfg.mcp.depths as f64 * per_depth
+    } else {
+        0.0
+    };
+    StepFlops { main_forward, mcp_forward }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_preset_counts() {
+        let cfg = ModelConfig::small();
+        let t = SampleTokens::new(&cfg, 8, 24, 20);
+        assert_eq!(t.video, 8 * 12 * 10);
+        assert_eq!(t.seq_len(), 2176);
+        let f = step_flops(&cfg, &t, 1.0);
+        // 12 main blocks vs 9 MCP blocks over the same length: ratio a bit under 1.75
+        assert!(f.mcp_ratio() > 1.6 && f.mcp_ratio() < 1.8, "{}", f.mcp_ratio());
+        let mut off = cfg.clone();
+        off.mcp.depths = 0;
+        assert_eq!(step_flops(&off, &t, 1.0).mcp_forward, 0.0);
+        assert_eq!(step_flops(&off, &t, 1.0).main_forward, f.main_forward);
+    }
+}

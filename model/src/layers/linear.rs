@@ -1,0 +1,47 @@
+//! `Linear` with bias, PyTorch layout (`weight: (out, in)`), Xavier-uniform
+//! by default (Wan's init), or N(0, std) where the design asks for it.
+
+use candle_core::{Result as CResult, Tensor};
+
+use crate::error::Result;
+use crate::params::{Init, ParamBuilder};
+
+#[derive(Clone, Debug)]
+pub struct Linear {
+    pub weight: Tensor, // (out, in)
+    pub bias: Tensor,   // (out,)
+}
+
+impl Linear {
+    /// Xavier-uniform weight, zero bias.
+    pub fn new(in_dim: usize, out_dim: usize, vb: &ParamBuilder) -> Result<Self> {
+        Self::with_init(in_dim, out_dim, Init::XavierUniform, vb)
+    }
+
+    /// Weight from `init`, zero bias.
+    pub fn with_init(in_dim: usize, out_dim: usize, init: Init, vb: &ParamBuilder) -> Result<Self> {
+        let weight = vb.get(&[out_dim, in_dim], "weight", init)?;
+        let bias = vb.get(&[out_dim], "bias", Init::Zeros)?;
+        Ok(Self { weight, bias })
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.weight.dims()[1]
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.weight.dims()[0]
+    }
+
+    /// `x·Wᵀ + b` over the last dim of `x` (any leading dims).
+    pub fn forward(&self, x: &Tensor) -> CResult<Tensor> {
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().expect("linear input has a last dim");
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = x.reshape((rows, in_dim))?; // (N, in)
+        let y = x2.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?; // (N, out)
+        let mut out_dims = dims;
+        *out_dims.last_mut().unwrap() = self.out_dim();
+        y.reshape(out_dims)
+    }
+}

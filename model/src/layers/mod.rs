@@ -1,0 +1,22 @@
+//! Layers of the network, one concept per file.
+//!
+//! - `linear`     — Linear with bias, Xavier or normal init
+//! - `embeddings` — patchify, patch/time/text embedders
+//! - `rope3d`     — 3D rotary positions (frame/height/width), fractional action frames
+//! - `attention`  — q/k/v/o with q/k RMSNorm and RoPE; self (masked, cacheable) and cross
+//! - `block`      — the Wan block with per-token adaLN modulation
+//! - `head`       — the shared modulated output heads
+
+pub mod attention;
+pub mod block;
+pub mod embeddings;
+pub mod head;
+pub mod linear;
+pub mod rope3d;
+
+pub use attention::{Attention, KeyValue};
+pub use block::{Modulation, WanBlock};
+pub use embeddings::{patchify, sinusoidal, unpatchify, ConditionEmbedder, TimeCond};
+pub use head::Head;
+pub use linear::Linear;
+pub use rope3d::{Positions, RopeTable};

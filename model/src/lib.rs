@@ -1,0 +1,55 @@
+//! # nf-model — the Next Forcing network and objective
+//!
+//! Pure tensors, no I/O beyond safetensors weights: a Wan2.2-style causal
+//! video diffusion transformer (the "main model"), the chain of multi-chunk
+//! prediction (MCP) modules, and the teacher-forced flow-matching objective
+//! of the Next Forcing paper (`../shared/paper/next-forcing.tex`, §3 and
+//! Appendix A–C), on candle.
+//!
+//! ```no_run
+//! use nf_model::{ModelConfig, ObjectiveConfig, Objective, WanModel};
+//! # fn main() -> nf_model::Result<()> {
+//! let cfg = ModelConfig::tiny();
+//! let model = WanModel::init(&cfg, 0, candle_core::DType::F32, &candle_core::Device::Cpu)?;
+//! let objective = Objective::new(&ObjectiveConfig::default());
+//! # Ok(()) }
+//! ```
+//!
+//! Modules (the table of contents):
+//! - [`config`]    — `ModelConfig` (presets tiny / small / wan5b), `ObjectiveConfig`
+//! - [`error`]     — typed errors with tensor names and shapes
+//! - [`rng`]       — keyed deterministic random numbers
+//! - [`params`]    — name-sorted parameter store, seeded init, strict loading
+//! - [`ops`]       — the hot primitives (one place to fuse), all differentiable
+//! - [`layers`]    — embeddings, 3D RoPE, attention, the Wan block, heads
+//! - [`mask`]      — the teacher-forcing block mask with the attention window
+//! - [`schedule`]  — shifted sigma schedule, timestep sampling, loss weights
+//! - [`mcp`]       — chunk shift, fusion MLP, the causal chain of depths
+//! - [`model`]     — `WanModel`: backbone + heads + MCP chain
+//! - [`draws`]     — `Batch` and `StepDraws`: every random quantity of a step
+//! - [`objective`] — `forward_train` → `Losses {video, action, mcp[k], total}`
+//! - [`explicit`]  — explicit-batch evaluation files (safetensors)
+//! - [`flops`]     — FLOP counts of a training step (main vs MCP)
+
+pub mod config;
+pub mod draws;
+pub mod error;
+pub mod explicit;
+pub mod flops;
+pub mod layers;
+pub mod mask;
+pub mod mcp;
+pub mod model;
+pub mod objective;
+pub mod ops;
+pub mod params;
+pub mod rng;
+pub mod schedule;
+
+pub use config::{McpConfig, ModelConfig, ObjectiveConfig};
+pub use draws::{Batch, BatchDims, NoiseDraw, StepDraws};
+pub use error::{ModelError, Result};
+pub use model::WanModel;
+pub use objective::{LossValues, Losses, Objective};
+pub use params::{Init, ParamBuilder, ParamStore};
+pub use rng::Rng;

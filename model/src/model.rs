@@ -1,0 +1,206 @@
+//! The network: Wan-style DiT backbone, heads and (optionally) the MCP chain.
+//!
+//! Struct fields are checkpoint names (LingBot-VA / Next Forcing's
+//! `WanTransformer3DModel`); see `WEIGHTS.md` for the full tree.
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Result as CResult, Tensor};
+
+use crate::config::ModelConfig;
+use crate::error::{expect_shape, ModelError, Result};
+use crate::layers::{patchify, ConditionEmbedder, Head, KeyValue, Linear, RopeTable, WanBlock};
+use crate::mcp::McpChain;
+use crate::params::{ParamBuilder, ParamStore};
+
+#[derive(Clone, Debug)]
+pub struct WanModel {
+    pub cfg: ModelConfig,
+    /// Video patch embedding, Linear(C·ph·pw → D): the shared "Embed" of Eq. 6.
+    pub patch_embedding_mlp: Linear,
+    /// Action embedding, Linear(action_dim → D), one token per action vector.
+    pub action_embedder: Option<Linear>,
+    /// Video time embedder (+ text projection).
+    pub condition_embedder: ConditionEmbedder,
+    /// Action time embedder.
+    pub condition_embedder_action: Option<ConditionEmbedder>,
+    pub blocks: Vec<WanBlock>,
+    pub head: Head,
+    pub mcp: Option<McpChain>,
+    /// All parameters, by name.
+    pub params: ParamStore,
+}
+
+impl WanModel {
+    /// Builds the network from `vb`. With fresh init and
+    /// `mcp.init_from_backbone`, each depth's blocks are copies of the main
+    /// model's last `blocks_per_depth` blocks.
+    pub fn new(cfg: &ModelConfig, vb: &ParamBuilder, params: &ParamStore) -> Result<Self> {
+        cfg.validate()?;
+        let d = cfg.dim;
+        let text_dim = cfg.has_text().then_some(cfg.text_dim);
+        let patch_embedding_mlp = Linear::new(cfg.patch_dim(), d, &vb.pp("patch_embedding_mlp"))?;
+        let condition_embedder = ConditionEmbedder::new(cfg.freq_dim, d, text_dim, &vb.pp("condition_embedder"))?;
+        let (action_embedder, condition_embedder_action) = if cfg.has_actions() {
+            (
+                Some(Linear::new(cfg.action_dim, d, &vb.pp("action_embedder"))?),
+                Some(ConditionEmbedder::new(cfg.freq_dim, d, None, &vb.pp("condition_embedder_action"))?),
+            )
+        } else {
+            (None, None)
+        };
+        let blocks = (0..cfg.layers)
+            .map(|i| WanBlock::new(d, cfg.ffn_dim, cfg.heads, cfg.eps, cfg.has_text(), &vb.pp("blocks").pp(i)))
+            .collect::<Result<Vec<_>>>()?;
+        let action_dim = cfg.has_actions().then_some(cfg.action_dim);
+        let head = Head::new(d, cfg.patch_dim(), action_dim, cfg.head_init_std, cfg.eps, vb)?;
+        let mcp = if cfg.mcp_enabled() { Some(McpChain::new(cfg, vb)?) } else { None };
+        if mcp.is_some() && cfg.mcp.init_from_backbone && !vb.is_loading() {
+            let nb = cfg.mcp.blocks_per_depth;
+            for k in 0..cfg.mcp.depths {
+                for j in 0..nb {
+                    params.copy_prefix(&format!("blocks.{}", cfg.layers - nb + j), &format!("mcp_blocks.{k}.{j}"))?;
+                }
+            }
+        }
+        Ok(Self {
+            cfg: cfg.clone(),
+            patch_embedding_mlp,
+            action_embedder,
+            condition_embedder,
+            condition_embedder_action,
+            blocks,
+            head,
+            mcp,
+            params: params.clone(),
+        })
+    }
+
+    /// Fresh model with seeded, name-keyed init.
+    pub fn init(cfg: &ModelConfig, seed: u64, dtype: DType, device: &Device) -> Result<Self> {
+        let params = ParamStore::new();
+        let vb = ParamBuilder::init(&params, seed, dtype, device);
+        Self::new(cfg, &vb, &params)
+    }
+
+    /// Model loaded from a safetensors file; every tensor must be present
+    /// with its shape, and none may be left over.
+    pub fn load(cfg: &ModelConfig, path: &Path, dtype: DType, device: &Device) -> Result<Self> {
+        let params = ParamStore::new();
+        let vb = ParamBuilder::load_safetensors(&params, path, dtype, device)?;
+        let model = Self::new(cfg, &vb, &params)?;
+        let unused = vb.unused_tensors();
+        if !unused.is_empty() {
+            return Err(ModelError::UnexpectedTensors(unused));
+        }
+        Ok(model)
+    }
+
+    pub fn device(&self) -> &Device {
+        self.patch_embedding_mlp.weight.device()
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.patch_embedding_mlp.weight.dtype()
+    }
+
+    /// Parameters of the main model (everything outside the MCP modules).
+    pub fn main_param_count(&self) -> usize {
+        self.params.num_elements() - self.mcp_param_count()
+    }
+
+    pub fn mcp_param_count(&self) -> usize {
+        self.params.num_elements_with_prefix("mcp_")
+    }
+
+    /// `(B, C, F, H, W)` latents → `(B, F·h·w, D)` tokens.
+    pub fn embed_video(&self, x: &Tensor) -> CResult<Tensor> {
+        let p = &self.cfg.patch;
+        let tokens = patchify(&x.to_dtype(self.dtype())?, p[1], p[2])?;
+        self.patch_embedding_mlp.forward(&tokens)
+    }
+
+    /// `(B, F, A, action_dim)` actions → `(B, F·A, D)` tokens.
+    pub fn embed_actions(&self, a: &Tensor) -> Result<Tensor> {
+        let emb = self
+            .action_embedder
+            .as_ref()
+            .ok_or_else(|| ModelError::Input("actions given to a video-only model (action_dim = 0)".into()))?;
+        let (b, f, n, ad) = a.dims4()?;
+        Ok(emb.forward(&a.to_dtype(self.dtype())?.reshape((b, f * n, ad))?)?)
+    }
+
+    /// Projected text `(B, L_text, D)`, or None for a model without text.
+    pub fn project_text(&self, text: Option<&Tensor>) -> Result<Option<Tensor>> {
+        match (&self.condition_embedder.text_embedder, text) {
+            (Some(p), Some(t)) => {
+                let (b, l, d) = t.dims3()?;
+                expect_shape("batch.text", t.dims(), &[b, self.cfg.text_len, self.cfg.text_dim])?;
+                let _ = (l, d);
+                Ok(Some(p.forward(&t.to_dtype(self.dtype())?)?))
+            }
+            (Some(_), None) => Err(ModelError::Input(format!(
+                "the model has text conditioning (text_dim = {}) but the batch has no text embedding",
+                self.cfg.text_dim
+            ))),
+            (None, Some(_)) => Err(ModelError::Input(
+                "the batch has a text embedding but the model has no text conditioning (text_dim = 0)".into(),
+            )),
+            (None, None) => Ok(None),
+        }
+    }
+
+    /// Runs `blocks` over `x (B, L, D)` with per-token modulation `m (B, L, 6, D)`;
+    /// returns the final hidden states and, for each index of `collect` (in
+    /// that order), the output of that block.
+    pub fn run_blocks(
+        blocks: &[WanBlock],
+        x: &Tensor,
+        text: Option<&Tensor>,
+        m: &Tensor,
+        rope: &RopeTable,
+        mask: Option<&Tensor>,
+        collect: &[usize],
+    ) -> CResult<(Tensor, Vec<Tensor>)> {
+        let mut h = x.clone();
+        let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
+        for (i, block) in blocks.iter().enumerate() {
+            h = block.forward(&h, text, m, rope, mask, None)?.0;
+            for (slot, &l) in collect.iter().enumerate() {
+                if l == i {
+                    collected[slot] = Some(h.clone());
+                }
+            }
+        }
+        Ok((h, collected.into_iter().map(|c| c.expect("collected layer exists (validated)")).collect()))
+    }
+
+    /// Like [`Self::run_blocks`] over the main blocks, but each block's
+    /// self-attention also sees `past[i]` and the new keys/values are returned
+    /// per block (inference with a KV cache).
+    pub fn run_blocks_cached(
+        &self,
+        x: &Tensor,
+        text: Option<&Tensor>,
+        m: &Tensor,
+        rope: &RopeTable,
+        mask: Option<&Tensor>,
+        past: Option<&[KeyValue]>,
+        collect: &[usize],
+    ) -> CResult<(Tensor, Vec<KeyValue>, Vec<Tensor>)> {
+        let mut h = x.clone();
+        let mut kvs = Vec::with_capacity(self.blocks.len());
+        let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
+        for (i, block) in self.blocks.iter().enumerate() {
+            let (out, kv) = block.forward(&h, text, m, rope, mask, past.map(|p| &p[i]))?;
+            h = out;
+            kvs.push(kv);
+            for (slot, &l) in collect.iter().enumerate() {
+                if l == i {
+                    collected[slot] = Some(h.clone());
+                }
+            }
+        }
+        Ok((h, kvs, collected.into_iter().map(|c| c.expect("collected layer exists")).collect()))
+    }
+}

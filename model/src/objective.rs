@@ -1,0 +1,272 @@
+//! The Next Forcing training objective (paper Eq. 9–12; DESIGN §3 "Loss"):
+//!
+//! `L = L_video + L_action + Σ_k w_k · L_k^MCP`, each term the per-frame
+//! weighted MSE on the flow-matching velocity, averaged over valid elements.
+//!
+//! The main pass runs the teacher-forced sequence
+//! `[noisy video | clean video | noisy action | clean action]` through the
+//! backbone under the block mask; the MCP chain then denoises the video
+//! shifted k·M frames ahead from the backbone's fused features (Eq. 5–6).
+
+use candle_core::{DType, Device, Result as CResult, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::config::ObjectiveConfig;
+use crate::draws::{Batch, BatchDims, NoiseDraw, StepDraws};
+use crate::error::Result;
+use crate::layers::{unpatchify, ConditionEmbedder, Positions, RopeTable};
+use crate::mask::{BlockMask, SequenceLayout};
+use crate::mcp::ChunkShift;
+use crate::model::WanModel;
+use crate::ops;
+use crate::schedule::{Schedule, Schedules};
+
+/// The loss terms of one step, as differentiable scalars.
+#[derive(Clone, Debug)]
+pub struct Losses {
+    pub video: Tensor,
+    pub action: Option<Tensor>,
+    /// `L_k^MCP`, k = 1..K (unweighted).
+    pub mcp: Vec<Tensor>,
+    pub total: Tensor,
+}
+
+/// The loss terms as numbers.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossValues {
+    pub video: f64,
+    pub action: Option<f64>,
+    pub mcp: Vec<f64>,
+    pub total: f64,
+}
+
+fn scalar(t: &Tensor) -> CResult<f64> {
+    t.to_dtype(DType::F64)?.to_scalar::<f64>()
+}
+
+impl Losses {
+    pub fn values(&self) -> CResult<LossValues> {
+        Ok(LossValues {
+            video: scalar(&self.video)?,
+            action: self.action.as_ref().map(scalar).transpose()?,
+            mcp: self.mcp.iter().map(scalar).collect::<CResult<_>>()?,
+            total: scalar(&self.total)?,
+        })
+    }
+}
+
+/// Per-(sample, frame) values as a tensor broadcastable over a stream:
+/// `(B, 1, F, 1, 1)` for video, `(B, F, 1, 1)` for actions.
+fn per_frame(values: Vec<f32>, dims: &BatchDims, video: bool, device: &Device) -> CResult<Tensor> {
+    let (b, f) = (dims.batch, dims.frames);
+    if video {
+        Tensor::from_vec(values, (b, 1, f, 1, 1), device)
+    } else {
+        Tensor::from_vec(values, (b, f, 1, 1), device)
+    }
+}
+
+/// `x_σ = (1−σ̃)·x0 + σ̃·ε` and the target `v = ε − x0`, with σ̃ per frame.
+fn noise(x0: &Tensor, d: &NoiseDraw, sched: &Schedule, dims: &BatchDims, video: bool) -> CResult<(Tensor, Tensor)> {
+    let sig: Vec<f32> = d.ids.iter().map(|&i| sched.sigma(i) as f32).collect();
+    let sigma = per_frame(sig, dims, video, x0.device())?;
+    let eps = d.noise.to_dtype(x0.dtype())?;
+    let xt = (x0.broadcast_mul(&(1.0 - &sigma)?)? + eps.broadcast_mul(&sigma)?)?;
+    let target = (eps - x0)?;
+    Ok((xt, target))
+}
+
+/// Per-frame loss weights of a draw (× the valid mask), as a tensor.
+fn weights(d: &NoiseDraw, sched: &Schedule, dims: &BatchDims, video: bool, valid: Option<&[bool]>, device: &Device) -> CResult<Tensor> {
+    let f = dims.frames;
+    let w: Vec<f32> = d
+        .ids
+        .iter()
+        .enumerate()
+        .map(|(i, &id)| if valid.is_none_or(|v| v[i % f]) { sched.weight(id) as f32 } else { 0.0 })
+        .collect();
+    per_frame(w, dims, video, device)
+}
+
+/// Expands per-frame rows `(B, F, …)` to tokens `(B, F·per_frame, …)`.
+fn expand_frames(x: &Tensor, per_frame: usize) -> CResult<Tensor> {
+    let mut dims = x.dims().to_vec();
+    let (b, f) = (dims[0], dims[1]);
+    let rest = dims.split_off(2);
+    let mut bshape = vec![b, f, per_frame];
+    bshape.extend(&rest);
+    let mut out = vec![b, f * per_frame];
+    out.extend(&rest);
+    x.unsqueeze(2)?.broadcast_as(bshape)?.reshape(out) // (B, F·pf, …)
+}
+
+/// Time conditioning of a stream from per-(sample, frame) timesteps, expanded
+/// to its tokens: `temb (B, F·pf, D)`, `proj (B, F·pf, 6, D)`.
+fn stream_time(emb: &ConditionEmbedder, t: &[f64], dims: &BatchDims, per_frame: usize) -> CResult<(Tensor, Tensor)> {
+    let tc = emb.time(t)?;
+    let (b, f) = (dims.batch, dims.frames);
+    let d = tc.temb.dims()[1];
+    let temb = expand_frames(&tc.temb.reshape((b, f, d))?, per_frame)?;
+    let proj = expand_frames(&tc.proj.reshape((b, f, 6, d))?, per_frame)?;
+    Ok((temb, proj))
+}
+
+/// The objective: its config and schedules.
+#[derive(Clone, Debug)]
+pub struct Objective {
+    pub cfg: ObjectiveConfig,
+    pub schedules: Schedules,
+}
+
+impl Objective {
+    pub fn new(cfg: &ObjectiveConfig) -> Self {
+        Self { cfg: cfg.clone(), schedules: Schedules::new(cfg) }
+    }
+
+    /// Draws for a step (see [`StepDraws::sample`]).
+    pub fn sample_draws(
+        &self,
+        model: &WanModel,
+        dims: &BatchDims,
+        seed: u64,
+        step: u64,
+        first_sample: u64,
+    ) -> Result<StepDraws> {
+        StepDraws::sample(&model.cfg, &self.cfg, &self.schedules, dims, seed, step, first_sample, model.device())
+    }
+
+    /// Every loss term for one batch and its draws.
+    pub fn forward_train(&self, model: &WanModel, batch: &Batch, draws: &StepDraws) -> Result<Losses> {
+        let cfg = &model.cfg;
+        self.cfg.validate(cfg)?;
+        let dims = batch.dims(cfg)?;
+        draws.validate(cfg, &self.cfg, &dims)?;
+        let dev = model.device().clone();
+        let dt = model.dtype();
+        let s = &self.schedules;
+        let (b, f) = (dims.batch, dims.frames);
+        let (ph, pw) = (cfg.patch[1], cfg.patch[2]);
+        let (gh, gw) = (dims.height / ph, dims.width / pw);
+        let hw = gh * gw;
+        let a_pf = if cfg.has_actions() { cfg.actions_per_frame } else { 0 };
+        let layout = SequenceLayout { frames: f, video_per_frame: hw, actions_per_frame: a_pf };
+        let (nv, na) = (layout.video_tokens(), layout.action_tokens());
+        let m = draws.chunk_size;
+
+        // --- video: noisy current copy and (optionally re-noised) clean copy
+        let x0 = batch.latents.to_dtype(dt)?;
+        let (xt, v_target) = noise(&x0, &draws.video, &s.video, &dims, true)?;
+        let t_noisy: Vec<f64> = draws.video.ids.iter().map(|&i| s.video.timestep(i)).collect();
+        let (x_clean, t_clean): (Tensor, Vec<f64>) = match &draws.history {
+            Some(h) => (noise(&x0, h, &s.video, &dims, true)?.0, h.ids.iter().map(|&i| s.video.timestep(i)).collect()),
+            None => (x0.clone(), vec![0.0; b * f]),
+        };
+        let ce = &model.condition_embedder;
+        let (temb_nv, m_nv) = stream_time(ce, &t_noisy, &dims, hw)?;
+        let (_, m_cv) = stream_time(ce, &t_clean, &dims, hw)?;
+        let mut hidden = vec![model.embed_video(&xt)?, model.embed_video(&x_clean)?];
+        let mut mods = vec![m_nv, m_cv];
+        let pos_v = Positions::video(f, gh, gw, 0.0);
+        let mut pos = vec![pos_v.clone(), pos_v.clone()];
+
+        // --- actions: noisy and clean copies (actions get no history augmentation)
+        let mut action_parts = None;
+        if let (Some(a0), Some(ad), Some(ace)) = (&batch.actions, &draws.action, &model.condition_embedder_action) {
+            let a0 = a0.to_dtype(dt)?;
+            let (at, a_target) = noise(&a0, ad, &s.action, &dims, false)?;
+            let t_a: Vec<f64> = ad.ids.iter().map(|&i| s.action.timestep(i)).collect();
+            let (temb_na, m_na) = stream_time(ace, &t_a, &dims, a_pf)?;
+            let (_, m_ca) = stream_time(ace, &vec![0.0; b * f], &dims, a_pf)?;
+            hidden.push(model.embed_actions(&at)?);
+            hidden.push(model.embed_actions(&a0)?);
+            mods.push(m_na);
+            mods.push(m_ca);
+            let pos_a = Positions::actions(f, a_pf, 0.0);
+            pos.push(pos_a.clone());
+            pos.push(pos_a);
+            action_parts = Some((temb_na, a_target, ad));
+        }
+        let x = Tensor::cat(&hidden, 1)?; // (B, L, D)
+        let mods = Tensor::cat(&mods, 1)?; // (B, L, 6, D)
+        let pos = Positions::concat(&pos.iter().collect::<Vec<_>>());
+        let rope = RopeTable::new(&pos, cfg.head_dim(), cfg.rope_theta, &dev)?;
+        let mask = BlockMask::training(&layout, m, draws.window).additive(&dev)?;
+        let text = model.project_text(batch.text.as_ref())?;
+
+        // --- main pass
+        let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
+        let (h, collected) = WanModel::run_blocks(&model.blocks, &x, text.as_ref(), &mods, &rope, Some(&mask), &collect)?;
+
+        let v_pred = model.head.video(&h.narrow(1, 0, nv)?, &temb_nv)?; // (B, Nv, C·ph·pw)
+        let v_pred = unpatchify(&v_pred, dims.channels, f, dims.height, dims.width, ph, pw)?;
+        let w_v = weights(&draws.video, &s.video, &dims, true, None, &dev)?;
+        let video = ops::weighted_mse(&v_pred, &v_target, &w_v, (b * dims.video_elems()) as f64)?;
+
+        let action = match &action_parts {
+            Some((temb_na, a_target, ad)) => {
+                let a_pred = model.head.action(&h.narrow(1, 2 * nv, na)?, temb_na)?; // (B, Na, action_dim)
+                let a_pred = a_pred.reshape(a_target.dims())?;
+                let w_a = weights(ad, &s.action, &dims, false, None, &dev)?;
+                Some(ops::weighted_mse(&a_pred, a_target, &w_a, a_target.elem_count() as f64)?)
+            }
+            None => None,
+        };
+
+        // --- MCP chain
+        let mut mcp_losses = Vec::with_capacity(cfg.mcp.depths);
+        if let Some(chain) = &model.mcp {
+            let video_len = 2 * nv;
+            let fused = chain.fuser.forward(
+                &collected.iter().map(|c| c.narrow(1, 0, video_len)).collect::<CResult<Vec<_>>>()?,
+            )?; // (B, 2Nv, D)
+            let mut h_prev = fused.narrow(1, 0, nv)?;
+            let rest_len = x.dims()[1] - nv;
+            // context after the future tokens: fused clean video, backbone final-layer actions
+            let mut ctx = vec![fused.narrow(1, nv, nv)?];
+            if na > 0 {
+                ctx.push(h.narrow(1, video_len, 2 * na)?);
+            }
+            let m_rest = mods.narrow(1, nv, rest_len)?;
+            let rope_rest = rope.narrow(nv, rest_len)?;
+            for (k, depth) in chain.depths.iter().enumerate() {
+                let shift = ChunkShift { depth: k + 1, chunk_size: m, frames: f };
+                if shift.valid_frames() == 0 {
+                    // every frame is padding: this depth and all later ones contribute 0
+                    for _ in k..chain.depths.len() {
+                        mcp_losses.push(Tensor::zeros((), DType::F32, &dev)?);
+                    }
+                    break;
+                }
+                let d = &draws.mcp[k];
+                let xk0 = shift.apply(&x0)?;
+                let (xkt, k_target) = noise(&xk0, d, &s.mcp, &dims, true)?;
+                let t_k: Vec<f64> = d.ids.iter().map(|&i| s.mcp.timestep(i)).collect();
+                let (temb_k, m_k) = stream_time(ce, &t_k, &dims, hw)?;
+                let z = depth.fuse_input(&h_prev, &model.embed_video(&xkt)?)?; // Eq. 6, (B, Nv, D)
+                let mut seq = vec![z];
+                seq.extend(ctx.iter().cloned());
+                let seq = Tensor::cat(&seq, 1)?; // (B, L, D)
+                let mk = Tensor::cat(&[&m_k, &m_rest], 1)?; // (B, L, 6, D)
+                let rope_future = RopeTable::new(&Positions::video(f, gh, gw, shift.shift() as f64), cfg.head_dim(), cfg.rope_theta, &dev)?;
+                let rope_k = RopeTable::cat(&[&rope_future, &rope_rest])?;
+                let (out, _) = WanModel::run_blocks(&depth.blocks, &seq, text.as_ref(), &mk, &rope_k, Some(&mask), &[])?;
+                h_prev = out.narrow(1, 0, nv)?;
+                let pred = model.head.video(&h_prev, &temb_k)?;
+                let pred = unpatchify(&pred, dims.channels, f, dims.height, dims.width, ph, pw)?;
+                let valid = shift.valid();
+                let w_k = weights(d, &s.mcp, &dims, true, Some(&valid), &dev)?;
+                let count = (b * shift.valid_frames() * dims.channels * dims.height * dims.width) as f64;
+                mcp_losses.push(ops::weighted_mse(&pred, &k_target, &w_k, count)?);
+            }
+        }
+
+        let mut total = video.clone();
+        if let Some(a) = &action {
+            total = (total + a)?;
+        }
+        for (l, w) in mcp_losses.iter().zip(&self.cfg.mcp_loss_weights) {
+            total = (total + (l * *w)?)?;
+        }
+        Ok(Losses { video, action, mcp: mcp_losses, total })
+    }
+}

@@ -1,0 +1,159 @@
+//! Hot primitives, each one function with a differentiable composite
+//! implementation (DESIGN §3, "Hot primitives live in one place").
+//!
+//! Layers call only these, so that a fused CUDA kernel can later replace a
+//! primitive here and nowhere else. None of them uses candle-nn's fused ops
+//! (`softmax_last_dim`, `rms_norm`, `layer_norm`, `rope*`, `sdpa`), which have
+//! no backward and would silently cut gradients.
+
+use candle_core::{DType, Result, Tensor, D};
+
+/// LayerNorm over the last dim without affine, computed in f32 (Wan's
+/// `FP32LayerNorm`). Returns f32.
+pub fn layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let x = x.to_dtype(DType::F32)?;
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    xc.broadcast_mul(&(var + eps)?.sqrt()?.recip()?)
+}
+
+/// Affine LayerNorm (the cross-attention `norm2`), in f32, cast back to x's dtype.
+pub fn layer_norm_affine(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let y = layer_norm(x, eps)?;
+    let y = y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.broadcast_add(&bias.to_dtype(DType::F32)?)?;
+    y.to_dtype(x.dtype())
+}
+
+/// adaLN modulation: `LN(x)·(1+scale)+shift`, LN in f32, result in x's dtype.
+/// `shift`/`scale` broadcast against x (per token: `(B, L, D)`).
+pub fn ln_modulate(x: &Tensor, shift: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
+    let y = layer_norm(x, eps)?;
+    let scale = (scale.to_dtype(DType::F32)? + 1.0)?;
+    let y = y.broadcast_mul(&scale)?.broadcast_add(&shift.to_dtype(DType::F32)?)?;
+    y.to_dtype(x.dtype())
+}
+
+/// Gated residual `x + gate·y`, in f32 as Wan does, result in x's dtype.
+pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    let out = x
+        .to_dtype(DType::F32)?
+        .broadcast_add(&y.to_dtype(DType::F32)?.broadcast_mul(&gate.to_dtype(DType::F32)?)?)?;
+    out.to_dtype(x.dtype())
+}
+
+/// RMSNorm over the last dim with a weight, in f32, result in x's dtype.
+pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
+    let x32 = x.to_dtype(DType::F32)?;
+    let ms = x32.sqr()?.mean_keepdim(D::Minus1)?;
+    let y = x32.broadcast_mul(&(ms + eps)?.sqrt()?.recip()?)?;
+    y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.to_dtype(x.dtype())
+}
+
+/// Rotary embedding on interleaved pairs `(x[2i], x[2i+1])` (Wan's complex
+/// product): `x` is `(B, L, H, Dh)`, `cos`/`sin` are `(L, Dh/2)`.
+pub fn rope_interleaved(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let (b, l, h, dh) = x.dims4()?;
+    let half = dh / 2;
+    let xp = x.reshape((b, l, h, half, 2))?; // (B, L, H, Dh/2, 2)
+    let x0 = xp.narrow(4, 0, 1)?;
+    let x1 = xp.narrow(4, 1, 1)?;
+    let cos = cos.to_dtype(x.dtype())?.reshape((1, l, 1, half, 1))?;
+    let sin = sin.to_dtype(x.dtype())?.reshape((1, l, 1, half, 1))?;
+    let r0 = (x0.broadcast_mul(&cos)? - x1.broadcast_mul(&sin)?)?;
+    let r1 = (x0.broadcast_mul(&sin)? + x1.broadcast_mul(&cos)?)?;
+    Tensor::cat(&[r0, r1], 4)?.reshape((b, l, h, dh)) // (B, L, H, Dh)
+}
+
+/// GELU, tanh approximation (candle's `gelu` is the tanh form and has a backward).
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    x.gelu()
+}
+
+/// Numerically stable softmax over the last dim. The row max is a constant
+/// shift (softmax is invariant to it), so it is detached.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let e = x.broadcast_sub(&max)?.exp()?;
+    let s = e.sum_keepdim(D::Minus1)?;
+    e.broadcast_div(&s)
+}
+
+/// Scaled dot-product attention with an optional additive mask.
+/// `q`: `(B, H, Lq, Dh)`, `k`/`v`: `(B, H, Lk, Dh)`, `mask`: `(Lq, Lk)` with
+/// 0 (allowed) and −∞ (masked). Scores and softmax in f32. Returns `(B, H, Lq, Dh)`.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    let dh = q.dim(D::Minus1)?;
+    let scale = 1.0 / (dh as f64).sqrt();
+    let scores = (q.contiguous()?.matmul(&k.contiguous()?.t()?)? * scale)?; // (B, H, Lq, Lk)
+    let scores = scores.to_dtype(DType::F32)?;
+    let scores = match mask {
+        Some(m) => scores.broadcast_add(m)?,
+        None => scores,
+    };
+    let p = softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
+    p.matmul(&v.contiguous()?)
+}
+
+/// `Σ weight·(pred−target)² / count`: the weighted MSE of the flow-matching
+/// objective. `weight` broadcasts against `pred` (per frame, with padded
+/// frames at 0); `count` is the number of valid elements. Computed in f32.
+pub fn weighted_mse(pred: &Tensor, target: &Tensor, weight: &Tensor, count: f64) -> Result<Tensor> {
+    let d = (pred.to_dtype(DType::F32)? - target.to_dtype(DType::F32)?)?;
+    let s = d.sqr()?.broadcast_mul(&weight.to_dtype(DType::F32)?)?.sum_all()?;
+    s / count
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn t(v: &[f32], shape: &[usize]) -> Tensor {
+        Tensor::from_vec(v.to_vec(), shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn layer_norm_has_zero_mean_unit_var() {
+        let x = t(&[1., 2., 3., 4., 10., 20., 30., 40.], &[2, 4]);
+        let y = layer_norm(&x, 1e-6).unwrap().to_vec2::<f32>().unwrap();
+        for row in y {
+            let m: f32 = row.iter().sum::<f32>() / 4.0;
+            let v: f32 = row.iter().map(|a| (a - m).powi(2)).sum::<f32>() / 4.0;
+            assert!(m.abs() < 1e-5 && (v - 1.0).abs() < 1e-3, "{m} {v}");
+        }
+    }
+
+    #[test]
+    fn rope_rotates_pairs() {
+        // One pair (1, 0) rotated by angle a is (cos a, sin a).
+        let x = t(&[1.0, 0.0], &[1, 1, 1, 2]);
+        let a = 0.3f32;
+        let y = rope_interleaved(&x, &t(&[a.cos()], &[1, 1]), &t(&[a.sin()], &[1, 1])).unwrap();
+        let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!((y[0] - a.cos()).abs() < 1e-6 && (y[1] - a.sin()).abs() < 1e-6, "{y:?}");
+    }
+
+    #[test]
+    fn softmax_and_masked_attention_have_gradients() {
+        let q = Var::from_tensor(&t(&[0.1, 0.2, 0.3, 0.4], &[1, 1, 2, 2])).unwrap();
+        let mask = t(&[0.0, f32::NEG_INFINITY, 0.0, 0.0], &[2, 2]);
+        let out = attention(q.as_tensor(), q.as_tensor(), q.as_tensor(), Some(&mask)).unwrap();
+        // Row 0 may only see key 0, so it equals v[0].
+        let o = out.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!((o[0] - 0.1).abs() < 1e-6 && (o[1] - 0.2).abs() < 1e-6, "{o:?}");
+        let g = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let gq = g.get(q.as_tensor()).expect("gradient reaches q");
+        let gv = gq.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(gv.iter().all(|x| x.is_finite()) && gv.iter().any(|x| *x != 0.0), "{gv:?}");
+    }
+
+    #[test]
+    fn rms_norm_gradient_reaches_weight() {
+        let x = t(&[1., 2., 3., 4.], &[1, 4]);
+        let w = Var::from_tensor(&t(&[1., 1., 1., 1.], &[4])).unwrap();
+        let y = rms_norm(&x, w.as_tensor(), 1e-6).unwrap();
+        let g = (y * t(&[1., 2., 3., 4.], &[1, 4])).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g.get(w.as_tensor()).is_some());
+    }
+}
