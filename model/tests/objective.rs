@@ -1,0 +1,229 @@
+//! The objective end to end on the tiny preset: gradients reach every
+//! parameter, MCP-off equals the baseline, padded frames are excluded,
+//! determinism and sample-split invariance, and a short overfit.
+
+mod common;
+
+use candle_core::Tensor;
+use candle_nn::optim::{AdamW, Optimizer, ParamsAdamW};
+use common::*;
+use nf_model::{ModelConfig, StepDraws};
+
+#[test]
+fn every_parameter_of_main_model_and_every_mcp_depth_gets_a_gradient() {
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 1);
+    let obj = objective(&cfg);
+    // F = 5, M = 1: depth k has 5 − k ≥ 2 valid frames, so each depth is trained.
+    let b = batch(&cfg, 2, 5, 4, 4, 3);
+    let dims = b.dims(&cfg).unwrap();
+    for history in [false, true] {
+        let d = draws(&m, &obj, &dims, 0, 1, history);
+        let losses = obj.forward_train(&m, &b, &d).unwrap();
+        let grads = losses.total.backward().unwrap();
+        let mut missing = vec![];
+        let mut zero = vec![];
+        for (name, var) in m.params.vars() {
+            match grads.get(var.as_tensor()) {
+                None => missing.push(name),
+                Some(g) => {
+                    let v = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                    assert!(v.iter().all(|x| x.is_finite()), "non-finite gradient for {name}");
+                    if v.iter().all(|&x| x == 0.0) {
+                        zero.push(name);
+                    }
+                }
+            }
+        }
+        assert!(missing.is_empty(), "no gradient (history={history}): {missing:?}");
+        assert!(zero.is_empty(), "all-zero gradient (history={history}): {zero:?}");
+        // the MCP parameters are really present
+        assert!(m.params.names().iter().any(|n| n.starts_with("mcp_blocks.2.0.")));
+    }
+}
+
+#[test]
+fn mcp_blocks_start_as_copies_of_the_last_backbone_blocks() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.mcp.blocks_per_depth = 2;
+    let m = model(&cfg, 4);
+    let t = m.params.tensors();
+    for k in 0..3 {
+        for j in 0..2 {
+            let src = &t[&format!("blocks.{}.attn1.to_q.weight", 2 + j)];
+            let dst = &t[&format!("mcp_blocks.{k}.{j}.attn1.to_q.weight")];
+            let d = scalar(&(src - dst).unwrap().abs().unwrap().sum_all().unwrap());
+            assert_eq!(d, 0.0, "mcp_blocks.{k}.{j} differs from blocks.{}", 2 + j);
+        }
+    }
+    let mut fresh = cfg.clone();
+    fresh.mcp.init_from_backbone = false;
+    let t = model(&fresh, 4).params.tensors();
+    let d = scalar(
+        &(&t["blocks.2.attn1.to_q.weight"] - &t["mcp_blocks.0.0.attn1.to_q.weight"]).unwrap().abs().unwrap().sum_all().unwrap(),
+    );
+    assert!(d > 0.0);
+}
+
+#[test]
+fn with_mcp_disabled_the_objective_equals_the_baseline() {
+    let cfg = ModelConfig::tiny();
+    let mut base_cfg = cfg.clone();
+    base_cfg.mcp.depths = 0;
+    // Name-keyed init: the baseline's parameters equal the MCP model's main parameters.
+    let with = model(&cfg, 9);
+    let without = model(&base_cfg, 9);
+    let obj = objective(&cfg);
+    let obj0 = objective(&base_cfg);
+    let b = batch(&cfg, 2, 6, 4, 4, 5);
+    let dims = b.dims(&cfg).unwrap();
+    for history in [false, true] {
+        let d = draws(&with, &obj, &dims, 3, 2, history);
+        let l = obj.forward_train(&with, &b, &d).unwrap().values().unwrap();
+        let d0 = StepDraws { mcp: vec![], ..d.clone() };
+        let l0 = obj0.forward_train(&without, &b, &d0).unwrap().values().unwrap();
+        assert_eq!(l.video, l0.video);
+        assert_eq!(l.action, l0.action);
+        assert!(l0.mcp.is_empty());
+        assert!((l0.total - (l0.video + l0.action.unwrap())).abs() < 1e-6 * l0.total);
+        let weighted: f64 = l.mcp.iter().zip([0.5, 0.2, 0.1]).map(|(x, w)| x * w).sum();
+        assert!((l.total - (l.video + l.action.unwrap() + weighted)).abs() < 1e-6, "{l:?}");
+    }
+}
+
+#[test]
+fn padded_frames_do_not_change_the_mcp_loss() {
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 2);
+    let obj = objective(&cfg);
+    let b = batch(&cfg, 1, 4, 4, 4, 8);
+    let dims = b.dims(&cfg).unwrap();
+    // M = 1: depth k has 4 − k valid frames; the last k are padding.
+    let d = draws(&m, &obj, &dims, 1, 1, false);
+    let base = obj.forward_train(&m, &b, &d).unwrap().values().unwrap();
+    // Change the noise and timestep of every padded frame of every depth.
+    let mut d2 = d.clone();
+    for (k, nd) in d2.mcp.iter_mut().enumerate() {
+        let depth = k + 1;
+        let n = nd.noise.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (c, f, hw) = (4, 4, 16);
+        let mut n2 = n.clone();
+        for ch in 0..c {
+            for fr in (f - depth)..f {
+                for i in 0..hw {
+                    n2[(ch * f + fr) * hw + i] = 3.0 + n[(ch * f + fr) * hw + i];
+                }
+            }
+        }
+        nd.noise = Tensor::from_vec(n2, nd.noise.dims(), &dev()).unwrap();
+        for fr in (f - depth)..f {
+            nd.ids[fr] = (nd.ids[fr] + 377) % 1000;
+        }
+    }
+    let changed = obj.forward_train(&m, &b, &d2).unwrap().values().unwrap();
+    assert_eq!(base.mcp, changed.mcp, "MCP loss must ignore padded frames");
+    assert_eq!(base.video, changed.video);
+    // ...while changing a valid frame does change it.
+    let mut d3 = d.clone();
+    d3.mcp[0].ids[0] = (d3.mcp[0].ids[0] + 500) % 1000;
+    let valid_changed = obj.forward_train(&m, &b, &d3).unwrap().values().unwrap();
+    assert_ne!(base.mcp[0], valid_changed.mcp[0]);
+}
+
+#[test]
+fn a_depth_with_only_padded_frames_contributes_zero() {
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 2);
+    let obj = objective(&cfg);
+    let b = batch(&cfg, 1, 4, 4, 4, 8);
+    let dims = b.dims(&cfg).unwrap();
+    // M = 2, F = 4: depth 1 has 2 valid frames, depths 2 and 3 none.
+    let d = draws(&m, &obj, &dims, 1, 2, false);
+    let l = obj.forward_train(&m, &b, &d).unwrap().values().unwrap();
+    assert!(l.mcp[0] > 0.0 && l.mcp[0].is_finite());
+    assert_eq!(&l.mcp[1..], &[0.0, 0.0]);
+    assert!(l.total.is_finite());
+}
+
+#[test]
+fn same_seed_same_losses_bit_for_bit() {
+    let cfg = ModelConfig::tiny();
+    let b = batch(&cfg, 2, 5, 4, 4, 1);
+    let dims = b.dims(&cfg).unwrap();
+    let run = || {
+        let m = model(&cfg, 5);
+        let obj = objective(&cfg);
+        let d = obj.sample_draws(&m, &dims, 11, 4, 0).unwrap();
+        obj.forward_train(&m, &b, &d).unwrap().values().unwrap()
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn splitting_the_batch_across_ranks_gives_the_same_loss_and_gradients() {
+    // World size 1 with batch 2 vs two "ranks" with batch 1 each: the draws of
+    // a sample depend on its global index, so the mean of the halves equals
+    // the whole (what DDP averaging relies on).
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 6);
+    let obj = objective(&cfg);
+    let b = batch(&cfg, 2, 5, 4, 4, 2);
+    let dims = b.dims(&cfg).unwrap();
+    // M = 1 so that every depth has valid frames (and every parameter a gradient)
+    let mut whole = obj.sample_draws(&m, &dims, 3, 2, 0).unwrap();
+    whole.chunk_size = 1;
+    let lw = obj.forward_train(&m, &b, &whole).unwrap();
+    let gw = lw.total.backward().unwrap();
+    let mut halves = vec![];
+    let mut grads = vec![];
+    for r in 0..2 {
+        let br = b.narrow(r, 1).unwrap();
+        let mut dr = obj.sample_draws(&m, &br.dims(&cfg).unwrap(), 3, 2, r as u64).unwrap();
+        dr.chunk_size = 1;
+        let l = obj.forward_train(&m, &br, &dr).unwrap();
+        grads.push(l.total.backward().unwrap());
+        halves.push(l.values().unwrap());
+    }
+    let lw = lw.values().unwrap();
+    assert!((lw.total - (halves[0].total + halves[1].total) / 2.0).abs() < 1e-5, "{lw:?} {halves:?}");
+    for (k, v) in lw.mcp.iter().enumerate() {
+        assert!((v - (halves[0].mcp[k] + halves[1].mcp[k]) / 2.0).abs() < 1e-5);
+    }
+    let mut worst = 0f32;
+    for (name, var) in m.params.vars() {
+        let g = gw.get(var.as_tensor()).unwrap();
+        let avg = ((grads[0].get(var.as_tensor()).unwrap() + grads[1].get(var.as_tensor()).unwrap()).unwrap() / 2.0).unwrap();
+        let diff = (g - &avg).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let scale = g.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6);
+        worst = worst.max(diff / scale);
+        assert!(diff / scale < 1e-4, "{name}: rel diff {}", diff / scale);
+    }
+    eprintln!("worst relative gradient difference: {worst:e}");
+}
+
+#[test]
+fn overfitting_one_tiny_batch_lowers_every_loss_term() {
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 7);
+    let obj = objective(&cfg);
+    let b = batch(&cfg, 2, 5, 4, 4, 4);
+    let dims = b.dims(&cfg).unwrap();
+    let d = draws(&m, &obj, &dims, 0, 1, false);
+    let vars: Vec<_> = m.params.vars().into_iter().map(|(_, v)| v).collect();
+    let mut opt = AdamW::new(vars, ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
+    let first = obj.forward_train(&m, &b, &d).unwrap().values().unwrap();
+    let mut last = first.clone();
+    for _ in 0..50 {
+        let l = obj.forward_train(&m, &b, &d).unwrap();
+        opt.backward_step(&l.total).unwrap();
+        last = l.values().unwrap();
+    }
+    let last = obj.forward_train(&m, &b, &d).unwrap().values().unwrap_or(last);
+    eprintln!("first {first:?}\nlast  {last:?}");
+    assert!(last.video < 0.7 * first.video, "video {} -> {}", first.video, last.video);
+    assert!(last.action.unwrap() < 0.7 * first.action.unwrap());
+    for k in 0..3 {
+        assert!(last.mcp[k] < 0.7 * first.mcp[k], "mcp {k}: {} -> {}", first.mcp[k], last.mcp[k]);
+    }
+    assert!(last.total < 0.7 * first.total);
+}
