@@ -1,0 +1,128 @@
+//! Collectives behind one trait, three backends:
+//! - [`threads`] — ranks as threads of one process (CPU, `launch --cpu`);
+//! - [`tcp`] — ranks as processes over TCP (CPU, multi-process and multi-node);
+//! - `nccl` — GPUs through cudarc's NCCL (feature `cuda`).
+//!
+//! Gradients travel as flat f32 buffers. The CPU backends sum in rank order
+//! (`((x0 + x1) + x2) + …`) on every element, so both give bit-identical
+//! results, independent of thread timing or arrival order. Every blocking
+//! operation has a deadline: a peer that dies or hangs turns into a
+//! [`CollectiveError`] naming the rank and the operation, never a silent hang.
+
+pub mod tcp;
+pub mod threads;
+
+use std::time::Duration;
+
+use candle_core::{DType, Device, Tensor};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum CollectiveError {
+    #[error("rank {rank}: {op} #{seq} timed out after {waited:?} waiting for {waiting_for}")]
+    Timeout { rank: usize, op: &'static str, seq: u64, waited: Duration, waiting_for: String },
+    #[error("rank {rank}: {op} #{seq} aborted: {reason}")]
+    Aborted { rank: usize, op: &'static str, seq: u64, reason: String },
+    #[error("rank {rank}: peer rank {peer} desynchronised: expected {expected}, got {got}")]
+    Desync { rank: usize, peer: usize, expected: String, got: String },
+    #[error("rank {rank}: {op}: buffer of {len} elements is not divisible by world size {world}")]
+    Indivisible { rank: usize, op: &'static str, len: usize, world: usize },
+    #[error("rank {rank}: connection to rank {peer}: {source}")]
+    Io { rank: usize, peer: usize, source: std::io::Error },
+    #[error("collective bootstrap: {0}")]
+    Bootstrap(String),
+    #[error(transparent)]
+    Tensor(#[from] candle_core::Error),
+}
+
+pub type CResult<T> = Result<T, CollectiveError>;
+
+/// A group of `world` ranks that can reduce and gather.
+pub trait Collective {
+    fn rank(&self) -> usize;
+    fn world(&self) -> usize;
+    /// Backend name for logs and metrics.
+    fn backend(&self) -> &'static str;
+    /// Element-wise sum of a 1-D f32 tensor over all ranks; every rank gets it.
+    fn all_reduce_sum(&mut self, x: &Tensor) -> CResult<Tensor>;
+    /// `x` has `world·k` elements; returns this rank's `k`-element chunk of the sum.
+    fn reduce_scatter_sum(&mut self, x: &Tensor) -> CResult<Tensor>;
+    /// `x` has `k` elements on every rank; returns the `world·k` concatenation in rank order.
+    fn all_gather(&mut self, x: &Tensor) -> CResult<Tensor>;
+    /// Every rank's bytes, in rank order (control plane: data cursors, flags).
+    fn all_gather_bytes(&mut self, bytes: &[u8]) -> CResult<Vec<Vec<u8>>>;
+    /// Blocks until every rank has arrived.
+    fn barrier(&mut self) -> CResult<()> {
+        self.all_gather_bytes(&[]).map(|_| ())
+    }
+    /// Sum of f64 values over ranks (small host-side reductions: loss
+    /// values, norms, flags), in rank order.
+    fn all_reduce_f64(&mut self, xs: &[f64]) -> CResult<Vec<f64>> {
+        let bytes: Vec<u8> = xs.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let all = self.all_gather_bytes(&bytes)?;
+        let mut out = vec![0f64; xs.len()];
+        for (r, b) in all.iter().enumerate() {
+            if b.len() != bytes.len() {
+                return Err(CollectiveError::Desync {
+                    rank: self.rank(),
+                    peer: r,
+                    expected: format!("{} f64 values", xs.len()),
+                    got: format!("{} bytes", b.len()),
+                });
+            }
+            for (o, c) in out.iter_mut().zip(b.chunks_exact(8)) {
+                *o += f64::from_le_bytes(c.try_into().unwrap());
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// A 1-D f32 tensor's values on the host.
+pub(crate) fn host_f32(x: &Tensor) -> CResult<Vec<f32>> {
+    Ok(x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+}
+
+pub(crate) fn to_tensor(v: Vec<f32>, device: &Device) -> CResult<Tensor> {
+    let n = v.len();
+    Ok(Tensor::from_vec(v, n, device)?)
+}
+
+/// Sum in rank order of the `range` of each rank's buffer.
+pub(crate) fn sum_in_rank_order(bufs: &[&[f32]], range: std::ops::Range<usize>) -> Vec<f32> {
+    let mut out = bufs[0][range.clone()].to_vec();
+    for b in &bufs[1..] {
+        for (o, x) in out.iter_mut().zip(&b[range.clone()]) {
+            *o += *x;
+        }
+    }
+    out
+}
+
+/// The single-rank group (world size 1): every operation is the identity.
+#[derive(Debug, Default)]
+pub struct Solo;
+
+impl Collective for Solo {
+    fn rank(&self) -> usize {
+        0
+    }
+    fn world(&self) -> usize {
+        1
+    }
+    fn backend(&self) -> &'static str {
+        "solo"
+    }
+    fn all_reduce_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
+        Ok(x.clone())
+    }
+    fn reduce_scatter_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
+        Ok(x.clone())
+    }
+    fn all_gather(&mut self, x: &Tensor) -> CResult<Tensor> {
+        Ok(x.clone())
+    }
+    fn all_gather_bytes(&mut self, bytes: &[u8]) -> CResult<Vec<Vec<u8>>> {
+        Ok(vec![bytes.to_vec()])
+    }
+}
