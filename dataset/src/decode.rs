@@ -1,0 +1,294 @@
+//! Row validation and raw bytes → f32 conversion.
+//!
+//! [`check_row`] decides whether a row is usable, cheapest checks first, and
+//! says what was expected vs found; a bad row gets a [`Skip`] and is skipped
+//! (deterministically: it is a property of the data). The conversion helpers
+//! turn little-endian f32 / f16 / bf16 bytes into f32, cropping `[C, F, H, W]`
+//! latents to a window of frames on the way.
+
+use crate::error::{Skip, SkipReason};
+use crate::rowgroup::RowRef;
+use crate::schema::LatentDtype;
+
+/// What to require of an optional stream (text or actions).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Want {
+    /// Not read.
+    Ignore,
+    /// Checked for consistency (bytes vs shape, finite) when present.
+    IfPresent,
+    /// Required with these trailing dims: text `[L, D]`; actions `(A, action_dim)`.
+    Exactly(usize, usize),
+}
+
+impl Want {
+    pub fn reads(self) -> bool {
+        self != Want::Ignore
+    }
+}
+
+/// The checks a row must pass.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RowRules {
+    /// Required latent channels C (None = any).
+    pub channels: Option<usize>,
+    /// Required latent (H, W) (None = any).
+    pub hw: Option<(usize, usize)>,
+    /// Minimum latent frames F (the crop length).
+    pub min_frames: usize,
+    pub text: Want,
+    pub actions: Want,
+}
+
+impl RowRules {
+    /// Self-consistency only: any C, H, W, F; text and actions checked when present.
+    pub fn any() -> Self {
+        Self { channels: None, hw: None, min_frames: 1, text: Want::IfPresent, actions: Want::IfPresent }
+    }
+}
+
+/// A usable row's metadata.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RowInfo {
+    pub clip_id: String,
+    pub dtype: LatentDtype,
+    /// `[C, F, H, W]`.
+    pub shape: [usize; 4],
+    /// `[L, D]` when a text embedding was read.
+    pub text: Option<[usize; 2]>,
+    /// `[F, A, action_dim]` when actions were read.
+    pub actions: Option<[usize; 3]>,
+    pub fps: f32,
+}
+
+fn skip(reason: SkipReason, detail: String) -> Skip {
+    Skip::new(reason, detail)
+}
+
+fn dims<const N: usize>(s: &[i64]) -> Option<[usize; N]> {
+    if s.len() != N || s.iter().any(|&d| d <= 0 || d > i32::MAX as i64) {
+        return None;
+    }
+    let mut out = [0; N];
+    for (o, &d) in out.iter_mut().zip(s) {
+        *o = d as usize;
+    }
+    Some(out)
+}
+
+/// Checks one row against `rules`.
+pub fn check_row(row: &RowRef<'_>, rules: &RowRules) -> Result<RowInfo, Skip> {
+    use SkipReason::*;
+    let clip_id = row.clip_id().ok_or_else(|| skip(DecodeError, "clip_id is null".into()))?.to_string();
+    let dtype_s = row.dtype().ok_or_else(|| skip(DecodeError, "latent_dtype is null".into()))?;
+    let dtype = LatentDtype::parse(dtype_s)
+        .ok_or_else(|| skip(UnknownDtype, format!("latent_dtype \"{dtype_s}\"; expected f32, f16 or bf16")))?;
+    let raw_shape = row.shape().ok_or_else(|| skip(DecodeError, "latent_shape is null".into()))?;
+    let shape: [usize; 4] = dims(&raw_shape)
+        .ok_or_else(|| skip(ShapeMismatch, format!("latent_shape {raw_shape:?}; expected 4 positive dims [C, F, H, W]")))?;
+    let latent = row.latent().ok_or_else(|| skip(DecodeError, "latent is null".into()))?;
+    let need = shape.iter().product::<usize>() * dtype.size();
+    if latent.len() != need {
+        return Err(skip(
+            ShapeMismatch,
+            format!("latent has {} bytes; shape {shape:?} {} needs {need}", latent.len(), dtype.as_str()),
+        ));
+    }
+    let [c, f, h, w] = shape;
+    if let Some(want) = rules.channels {
+        if c != want {
+            return Err(skip(WrongChannels, format!("{c} latent channels (shape {shape:?}); the model expects {want}")));
+        }
+    }
+    if let Some((wh, ww)) = rules.hw {
+        if (h, w) != (wh, ww) {
+            return Err(skip(ShapeMismatch, format!("latent H×W {h}×{w}; the dataset's clips are {wh}×{ww}")));
+        }
+    }
+    if f < rules.min_frames {
+        return Err(skip(TooShort, format!("{f} latent frames; the crop needs {}", rules.min_frames)));
+    }
+    let text = check_side(row.text(), rules.text, "text_emb", TextMismatch, |s: &[i64]| {
+        let d: [usize; 2] = dims(s)?;
+        Some((d, d[0] * d[1]))
+    }, |d: &[usize; 2], (l, dd)| d == &[l, dd], |(l, d)| format!("[{l}, {d}]"))?;
+    let actions = check_side(row.actions(), rules.actions, "actions", ActionMismatch, |s: &[i64]| {
+        let d: [usize; 3] = dims(s)?;
+        (d[0] == f).then_some((d, d[0] * d[1] * d[2]))
+    }, |d: &[usize; 3], (a, ad)| d[1] == a && d[2] == ad, |(a, d)| format!("[{f}, {a}, {d}]"))?;
+    if let Some(i) = first_nonfinite(latent, dtype) {
+        let (ci, rest) = (i / (f * h * w), i % (f * h * w));
+        return Err(skip(
+            NonFinite,
+            format!("latent has NaN/Inf at element {i} (c={ci}, f={}, h={}, w={})", rest / (h * w), rest / w % h, rest % w),
+        ));
+    }
+    Ok(RowInfo { clip_id, dtype, shape, text, actions, fps: row.fps() })
+}
+
+/// Checks an optional f32 stream (text or actions) against what is wanted.
+#[allow(clippy::too_many_arguments)]
+fn check_side<D: std::fmt::Debug>(
+    col: Option<(Option<&[u8]>, Option<Vec<i64>>)>,
+    want: Want,
+    name: &str,
+    reason: SkipReason,
+    parse: impl Fn(&[i64]) -> Option<(D, usize)>,
+    matches: impl Fn(&D, (usize, usize)) -> bool,
+    describe: impl Fn((usize, usize)) -> String,
+) -> Result<Option<D>, Skip> {
+    let required = match want {
+        Want::Ignore => return Ok(None),
+        Want::IfPresent => None,
+        Want::Exactly(a, b) => Some((a, b)),
+    };
+    let expected = || required.map(&describe).unwrap_or_else(|| "a shape matching its bytes".into());
+    let (blob, shape) = match col {
+        Some((Some(b), Some(s))) => (b, s),
+        Some((None, None)) | None => {
+            return match required {
+                Some(_) => Err(skip(reason, format!("no {name}; the model expects {}", expected()))),
+                None => Ok(None),
+            }
+        }
+        Some((b, s)) => {
+            return Err(skip(reason, format!("{name} is {} but its shape is {}", some(b.is_some()), some(s.is_some()))))
+        }
+    };
+    let Some((d, n)) = parse(&shape) else {
+        return Err(skip(reason, format!("{name}_shape {shape:?}; expected {}", expected())));
+    };
+    if let Some(r) = required {
+        if !matches(&d, r) {
+            return Err(skip(reason, format!("{name}_shape {shape:?}; expected {}", expected())));
+        }
+    }
+    if blob.len() != n * 4 {
+        return Err(skip(reason, format!("{name} has {} bytes; shape {shape:?} f32 needs {}", blob.len(), n * 4)));
+    }
+    if let Some(i) = first_nonfinite(blob, LatentDtype::F32) {
+        return Err(skip(SkipReason::NonFinite, format!("{name} has NaN/Inf at element {i}")));
+    }
+    Ok(Some(d))
+}
+
+fn some(b: bool) -> &'static str {
+    if b {
+        "present"
+    } else {
+        "null"
+    }
+}
+
+/// Index of the first NaN/Inf element, if any (all-exponent-bits test; a fast
+/// branch-free pass first, the position only on failure).
+pub fn first_nonfinite(bytes: &[u8], dtype: LatentDtype) -> Option<usize> {
+    match dtype {
+        LatentDtype::F32 => {
+            let bad = |b: &[u8]| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & 0x7f80_0000 == 0x7f80_0000;
+            let any = bytes.chunks_exact(4).fold(false, |acc, b| acc | bad(b));
+            any.then(|| bytes.chunks_exact(4).position(bad)).flatten()
+        }
+        LatentDtype::F16 | LatentDtype::Bf16 => {
+            let mask: u16 = if dtype == LatentDtype::F16 { 0x7c00 } else { 0x7f80 };
+            let bad = |b: &[u8]| u16::from_le_bytes([b[0], b[1]]) & mask == mask;
+            let any = bytes.chunks_exact(2).fold(false, |acc, b| acc | bad(b));
+            any.then(|| bytes.chunks_exact(2).position(bad)).flatten()
+        }
+    }
+}
+
+/// Appends `bytes` (little-endian `dtype`) to `out` as f32.
+pub fn extend_f32(out: &mut Vec<f32>, bytes: &[u8], dtype: LatentDtype) {
+    let n = bytes.len() / dtype.size();
+    out.reserve(n);
+    let spare = &mut out.spare_capacity_mut()[..n];
+    match dtype {
+        LatentDtype::F32 => {
+            #[cfg(target_endian = "little")]
+            // SAFETY: `spare` has room for n f32 (reserved above); f32 has no invalid
+            // bit patterns and on a little-endian target the bytes are the values.
+            unsafe {
+                std::ptr::copy_nonoverlapping(bytes.as_ptr(), spare.as_mut_ptr() as *mut u8, n * 4);
+            }
+            #[cfg(not(target_endian = "little"))]
+            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(4)) {
+                o.write(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+            }
+        }
+        LatentDtype::Bf16 => {
+            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(2)) {
+                o.write(f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16));
+            }
+        }
+        LatentDtype::F16 => {
+            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(2)) {
+                o.write(half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32());
+            }
+        }
+    }
+    // SAFETY: the n elements after the old length were all written above.
+    unsafe { out.set_len(out.len() + n) };
+}
+
+/// Appends frames `offset..offset+frames` of `[C, F, H, W]` latents as f32 `(C, frames, H, W)`.
+pub fn extend_latent_crop(out: &mut Vec<f32>, bytes: &[u8], dtype: LatentDtype, shape: [usize; 4], offset: usize, frames: usize) {
+    let [c, f, h, w] = shape;
+    let (plane, es) = (h * w, dtype.size());
+    for ci in 0..c {
+        let start = (ci * f + offset) * plane * es;
+        extend_f32(out, &bytes[start..start + frames * plane * es], dtype);
+    }
+}
+
+/// All of `bytes` (f32 LE) as a vector.
+pub fn f32_vec(bytes: &[u8]) -> Vec<f32> {
+    let mut v = Vec::new();
+    extend_f32(&mut v, bytes, LatentDtype::F32);
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn conversions_round_trip() {
+        let xs = [1.5f32, -2.25, 0.0, 1e-3];
+        let mut out = Vec::new();
+        extend_f32(&mut out, &crate::writer::f32_bytes(&xs), LatentDtype::F32);
+        assert_eq!(out, xs);
+        let bf: Vec<u8> = xs.iter().flat_map(|x| half::bf16::from_f32(*x).to_bits().to_le_bytes()).collect();
+        let f16: Vec<u8> = xs.iter().flat_map(|x| half::f16::from_f32(*x).to_bits().to_le_bytes()).collect();
+        for (b, d) in [(bf, LatentDtype::Bf16), (f16, LatentDtype::F16)] {
+            let mut out = Vec::new();
+            extend_f32(&mut out, &b, d);
+            for (a, e) in out.iter().zip(xs) {
+                assert!((a - e).abs() < 1e-2, "{d:?}: {a} vs {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn crop_takes_the_frame_window_of_every_channel() {
+        // [C=2, F=3, H=1, W=2]: value = 100c + 10f + w
+        let shape = [2, 3, 1, 2];
+        let xs: Vec<f32> = (0..2).flat_map(|c| (0..3).flat_map(move |f| (0..2).map(move |w| (100 * c + 10 * f + w) as f32))).collect();
+        let mut out = Vec::new();
+        extend_latent_crop(&mut out, &crate::writer::f32_bytes(&xs), LatentDtype::F32, shape, 1, 2);
+        assert_eq!(out, [10., 11., 20., 21., 110., 111., 120., 121.]);
+    }
+
+    #[test]
+    fn nonfinite_positions() {
+        let mut xs = vec![0f32; 100];
+        assert_eq!(first_nonfinite(&crate::writer::f32_bytes(&xs), LatentDtype::F32), None);
+        xs[37] = f32::NAN;
+        xs[60] = f32::INFINITY;
+        assert_eq!(first_nonfinite(&crate::writer::f32_bytes(&xs), LatentDtype::F32), Some(37));
+        let bf: Vec<u8> = [0.0f32, 1.0, f32::NEG_INFINITY].iter().flat_map(|x| half::bf16::from_f32(*x).to_bits().to_le_bytes()).collect();
+        assert_eq!(first_nonfinite(&bf, LatentDtype::Bf16), Some(2));
+        let h: Vec<u8> = [1.0f32, f32::NAN].iter().flat_map(|x| half::f16::from_f32(*x).to_bits().to_le_bytes()).collect();
+        assert_eq!(first_nonfinite(&h, LatentDtype::F16), Some(1));
+    }
+}
