@@ -1,12 +1,41 @@
 //! # nf-worker — one rank of a Next Forcing training job
 //!
+//! A worker trains the main model and the MCP chain on its share of the
+//! data, all-reduces gradients with its peers, optionally holds one shard
+//! of the fp32 optimizer state, checkpoints, and serves `/metrics`.
+//!
 //! Modules (the table of contents):
+//! - [`config`]     — the run config (TOML + `--set` overrides), one struct per concern
+//! - [`parallel`]   — world/rank/shard as a validated value; buckets and shards of the flat space
+//! - [`flat`]       — parameters and gradients as one flat f32 space in sorted-name order
+//! - [`collective`] — the `Collective` trait: threads, TCP, NCCL backends
+//! - [`optim`]      — AdamW with fp32 master weights and moments, LR schedule, clipping
+//! - [`data`]       — this rank's data streams, synthetic data on first use, global cursor
+//! - [`checkpoint`] — atomic `step-N/` checkpoints, `latest`, rotation, resharding
+//! - [`trainer`]    — `Trainer::new` (the recipe) and `train_step`
+//! - [`launch`]     — ranks as threads (`launch --cpu`), single-rank runs
+//! - [`metrics`]    — metrics interface, Prometheus registry, `/metrics` server
+//! - [`progress`]   — console progress on rank 0
+//! - [`env`]        — launcher environment detection (torchrun, Slurm, Kubernetes, coordinator)
 //! - [`exit`]       — documented process exit codes (retry vs fatal)
 //! - [`protocol`]   — worker ⇄ coordinator messages and framing
-//! - [`collective`] — the `Collective` trait: threads, TCP, NCCL backends
-//! - [`metrics`]    — metrics interface, Prometheus registry, `/metrics` server
+//! - [`rdzv`]       — rendezvous client: join, bootstrap, heartbeats, done
 
+pub mod checkpoint;
 pub mod collective;
+pub mod config;
+pub mod data;
+pub mod env;
 pub mod exit;
+pub mod flat;
+pub mod launch;
 pub mod metrics;
+pub mod optim;
+pub mod parallel;
+pub mod progress;
 pub mod protocol;
+pub mod rdzv;
+pub mod trainer;
+
+pub use config::RunConfig;
+pub use trainer::{RunSummary, StopFlag, TrainError, Trainer, WorkerContext};

@@ -1,0 +1,349 @@
+//! The run config: one serde struct per concern, TOML on disk, every field
+//! overridable on the command line (`--set section.field=value`).
+//!
+//! Precedence: command line > file > model preset > defaults. A `[model]`
+//! table may name a `preset` (`tiny`, `small`, `wan5b`); its other keys
+//! override the preset's fields. `worker train --print-config` and
+//! `coordinator launch --print-config` show the resolved config.
+
+use std::path::{Path, PathBuf};
+
+use nf_model::{ModelConfig, ObjectiveConfig};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use thiserror::Error;
+
+use crate::checkpoint::CheckpointConfig;
+use crate::optim::OptimizerConfig;
+use crate::parallel::ShardMode;
+
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("reading config {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config {path}: {msg}")]
+    Parse { path: String, msg: String },
+    #[error("override `{0}`: expected section.field=value")]
+    Override(String),
+    #[error("invalid config: {0}")]
+    Invalid(String),
+}
+
+/// Compute device.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DeviceKind {
+    /// CUDA device `local_rank` when built with `cuda` and one is present, else CPU.
+    #[default]
+    Auto,
+    Cpu,
+    Cuda,
+}
+
+/// Compute precision (master weights and optimizer state are always fp32).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ComputeDtype {
+    /// f32 on CPU, bf16 on CUDA.
+    #[default]
+    Auto,
+    F32,
+    Bf16,
+}
+
+/// Collective backend.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// Threads in `launch --cpu`, NCCL on CUDA devices, TCP otherwise.
+    #[default]
+    Auto,
+    Threads,
+    Tcp,
+    Nccl,
+}
+
+/// `[job]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct JobConfig {
+    /// Job name (metrics `job` label, default output directory).
+    pub name: String,
+    /// Seed of everything random: init, data order, noise.
+    pub seed: u64,
+    /// Optimizer steps to train in total (a resumed run continues to this count).
+    pub steps: u64,
+    /// Output directory (checkpoints, logs, metrics log); "" = `runs/<name>`.
+    pub out_dir: String,
+    /// Console line every N steps when not on a terminal.
+    pub log_every: u64,
+    pub device: DeviceKind,
+    pub dtype: ComputeDtype,
+    /// Consecutive non-finite steps (skipped on all ranks) before the job stops.
+    pub max_nonfinite_steps: u64,
+    /// Write `<out_dir>/metrics.jsonl` (one line per step, rank 0).
+    pub metrics_log: bool,
+}
+
+impl Default for JobConfig {
+    fn default() -> Self {
+        Self {
+            name: "nf-train".into(),
+            seed: 0,
+            steps: 100,
+            out_dir: String::new(),
+            log_every: 10,
+            device: DeviceKind::Auto,
+            dtype: ComputeDtype::Auto,
+            max_nonfinite_steps: 3,
+            metrics_log: true,
+        }
+    }
+}
+
+/// `[parallel]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ParallelConfig {
+    /// Samples per rank per step (the global batch is batch_size × world).
+    pub batch_size: usize,
+    pub shard: ShardMode,
+    /// Gradient bucket size in MiB of f32 (PyTorch DDP's default is 25).
+    pub bucket_mb: f64,
+    pub backend: Backend,
+    /// Deadline of every collective operation, ms.
+    pub collective_timeout_ms: u64,
+    /// Heartbeat period to the coordinator, ms.
+    pub heartbeat_interval_ms: u64,
+}
+
+impl Default for ParallelConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 2,
+            shard: ShardMode::None,
+            bucket_mb: 25.0,
+            backend: Backend::Auto,
+            collective_timeout_ms: 120_000,
+            heartbeat_interval_ms: 1000,
+        }
+    }
+}
+
+impl ParallelConfig {
+    /// Values per gradient bucket.
+    pub fn bucket_elems(&self) -> usize {
+        ((self.bucket_mb * 1024.0 * 1024.0 / 4.0) as usize).max(1024)
+    }
+}
+
+/// `[metrics]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// Base port of `/metrics`; rank r of a host serves `port + local_rank`; 0 = off.
+    pub port: u16,
+    /// Address to bind (`0.0.0.0` to be scraped from other hosts).
+    pub bind: String,
+    /// Device peak FLOP/s for MFU; 0 = measure a matmul at start-up.
+    pub peak_flops: f64,
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        Self { port: 9400, bind: "127.0.0.1".into(), peak_flops: 0.0 }
+    }
+}
+
+/// The whole run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    pub job: JobConfig,
+    pub model: ModelConfig,
+    pub objective: ObjectiveConfig,
+    pub data: nf_dataset::DataConfig,
+    /// If set, this synthetic set is generated into `data.urls[0]` when that
+    /// directory is absent or empty (the quickstart's first run).
+    pub synth: Option<crate::data::SynthConfig>,
+    pub optimizer: OptimizerConfig,
+    pub parallel: ParallelConfig,
+    pub checkpoint: CheckpointConfig,
+    pub metrics: MetricsConfig,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            job: JobConfig::default(),
+            model: ModelConfig::tiny(),
+            objective: ObjectiveConfig::default(),
+            data: nf_dataset::DataConfig::default(),
+            synth: None,
+            optimizer: OptimizerConfig::default(),
+            parallel: ParallelConfig::default(),
+            checkpoint: CheckpointConfig::default(),
+            metrics: MetricsConfig::default(),
+        }
+    }
+}
+
+/// Parses `value` as a TOML value; a bare word is a string.
+fn parse_value(value: &str) -> toml::Value {
+    toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()))
+}
+
+fn set_path(root: &mut toml::Table, path: &str, value: toml::Value) -> Result<(), ConfigError> {
+    let parts: Vec<&str> = path.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(ConfigError::Override(path.into()));
+    }
+    let mut t = root;
+    for p in &parts[..parts.len() - 1] {
+        let e = t.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        t = e.as_table_mut().ok_or_else(|| ConfigError::Override(format!("{path}: `{p}` is not a table")))?;
+    }
+    t.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+impl RunConfig {
+    /// Reads `path` (None = defaults only) and applies `overrides`
+    /// (`section.field=value`, value in TOML syntax or a bare string).
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self, ConfigError> {
+        let (text, name) = match path {
+            Some(p) => (
+                std::fs::read_to_string(p).map_err(|e| ConfigError::Read { path: p.to_path_buf(), source: e })?,
+                p.display().to_string(),
+            ),
+            None => (String::new(), "<defaults>".to_string()),
+        };
+        Self::from_toml_str(&text, &name, overrides)
+    }
+
+    pub fn from_toml_str(text: &str, name: &str, overrides: &[String]) -> Result<Self, ConfigError> {
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| ConfigError::Parse { path: name.into(), msg: e.to_string() })?;
+        for o in overrides {
+            let (k, v) = o.split_once('=').ok_or_else(|| ConfigError::Override(o.clone()))?;
+            set_path(&mut table, k.trim(), parse_value(v.trim()))?;
+        }
+        // expand the model preset under the explicit model keys
+        if let Some(toml::Value::Table(model)) = table.get_mut("model") {
+            if let Some(p) = model.remove("preset") {
+                let pname = p.as_str().ok_or_else(|| ConfigError::Parse { path: name.into(), msg: "model.preset must be a string".into() })?;
+                let preset = ModelConfig::preset(pname).map_err(|e| ConfigError::Parse { path: name.into(), msg: e.to_string() })?;
+                let mut base = toml::Table::try_from(&preset).expect("model config serialises");
+                merge(&mut base, std::mem::take(model));
+                *model = base;
+            }
+        }
+        let cfg: RunConfig = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse { path: name.into(), msg: e.to_string() })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let inv = |m: String| Err(ConfigError::Invalid(m));
+        self.model.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        self.objective.validate(&self.model).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        self.optimizer.validate().map_err(ConfigError::Invalid)?;
+        if self.parallel.batch_size == 0 {
+            return inv("parallel.batch_size must be at least 1".into());
+        }
+        if self.data.frames < self.objective.chunk_size_max {
+            return inv(format!(
+                "data.frames = {} is fewer than objective.chunk_size_max = {}: a sample must hold at least one chunk",
+                self.data.frames, self.objective.chunk_size_max
+            ));
+        }
+        if self.checkpoint.keep == 0 {
+            return inv("checkpoint.keep must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// The resolved config as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("run config serialises")
+    }
+
+    pub fn out_dir(&self) -> PathBuf {
+        if self.job.out_dir.is_empty() {
+            PathBuf::from("runs").join(&self.job.name)
+        } else {
+            PathBuf::from(&self.job.out_dir)
+        }
+    }
+
+    pub fn checkpoint_dir(&self) -> PathBuf {
+        if self.checkpoint.dir.is_empty() {
+            self.out_dir().join("checkpoints")
+        } else {
+            PathBuf::from(&self.checkpoint.dir)
+        }
+    }
+
+    /// SHA-256 over what must not change across a resume: model, objective,
+    /// data order and seed.
+    pub fn resume_hash(&self) -> String {
+        let v = serde_json::json!({
+            "model": self.model, "objective": self.objective, "data": self.data, "seed": self.job.seed,
+        });
+        hex::encode(Sha256::digest(serde_json::to_vec(&v).expect("serialises")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn preset_then_file_then_overrides() {
+        let text = r#"
+            [job]
+            steps = 7
+            [model]
+            preset = "small"
+            layers = 2
+            [model.mcp]
+            fusion_layers = [0, 1]
+        "#;
+        let c = RunConfig::from_toml_str(text, "t", &["model.dim=512".into(), "job.name=abc".into()]).unwrap();
+        assert_eq!(c.job.steps, 7);
+        assert_eq!(c.job.name, "abc");
+        assert_eq!(c.model.layers, 2);
+        assert_eq!(c.model.dim, 512);
+        assert_eq!(c.model.ffn_dim, ModelConfig::small().ffn_dim);
+        assert_eq!(c.model.mcp.fusion_layers, vec![0, 1]);
+        let back = RunConfig::from_toml_str(&c.to_toml(), "printed", &[]).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn unknown_fields_and_bad_values_are_refused() {
+        let e = RunConfig::from_toml_str("[job]\nstepz = 3\n", "t", &[]).unwrap_err().to_string();
+        assert!(e.contains("stepz"), "{e}");
+        let e = RunConfig::from_toml_str("[model]\npreset = \"giant\"\n", "t", &[]).unwrap_err().to_string();
+        assert!(e.contains("giant"), "{e}");
+        let e = RunConfig::from_toml_str("", "t", &["parallel.batch_size=0".into()]).unwrap_err().to_string();
+        assert!(e.contains("batch_size"), "{e}");
+        assert!(RunConfig::from_toml_str("", "t", &["novalue".into()]).is_err());
+    }
+}

@@ -1,0 +1,142 @@
+//! The trainer's view of its data: this rank's share of the virtual data
+//! streams of nf-dataset, the synthetic set generated on first use, and
+//! the merge of every rank's cursor into one global cursor.
+//!
+//! Streams, not ranks, define the data order: `V` virtual streams each
+//! contribute `batch_size / (V / world)` samples per step, and rank r serves
+//! streams `r·V/W .. (r+1)·V/W`. So the global batch of a step does not
+//! depend on the world size (W must divide V), and a cursor saved at one
+//! world size resumes at another.
+
+use std::path::Path;
+
+use nf_dataset::{DataConfig, DataCursor, Expect, LoadedBatch, Loader};
+use nf_model::ModelConfig;
+
+use crate::collective::Collective;
+use crate::trainer::TrainError;
+
+// TEMPORARY until nf_dataset::synth lands (helper in progress).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SynthConfig {
+    pub clips: usize,
+    pub fps: f32,
+}
+fn write_synth(_dir: &Path, _c: &SynthConfig) -> Result<(), String> {
+    Err("synthetic generation not available yet".into())
+}
+
+/// How this rank's loader is cut.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StreamShare {
+    pub num_streams: usize,
+    pub streams: std::ops::Range<usize>,
+    pub per_stream_batch: usize,
+}
+
+/// Streams of rank `rank` and samples per stream, or an error with the arithmetic.
+pub fn stream_share(num_streams: usize, world: usize, rank: usize, batch_size: usize) -> Result<StreamShare, String> {
+    if num_streams == 0 || num_streams % world != 0 {
+        return Err(format!(
+            "data.streams = {num_streams} virtual streams cannot be split over world size {world} (it must be a positive multiple of it)"
+        ));
+    }
+    let per_rank = num_streams / world;
+    if batch_size % per_rank != 0 {
+        return Err(format!(
+            "parallel.batch_size = {batch_size} samples per rank cannot be split over its {per_rank} data streams \
+             ({num_streams} streams / world {world}); use a multiple of {per_rank}"
+        ));
+    }
+    Ok(StreamShare { num_streams, streams: rank * per_rank..(rank + 1) * per_rank, per_stream_batch: batch_size / per_rank })
+}
+
+/// Generates the configured synthetic set into the first data URL when it
+/// is a local directory that is absent or holds no Parquet file. Rank 0
+/// writes (into a temporary directory, renamed when complete); every rank
+/// waits at a barrier.
+pub fn ensure_synthetic(data: &DataConfig, synth: Option<&SynthConfig>, coll: &mut dyn Collective) -> Result<(), TrainError> {
+    let (Some(synth), Some(url)) = (synth, data.urls.first()) else {
+        return Ok(());
+    };
+    if url.contains("://") && !url.starts_with("file://") {
+        return Ok(());
+    }
+    let dir = Path::new(url.trim_start_matches("file://"));
+    let has_parquet = |d: &Path| {
+        std::fs::read_dir(d)
+            .map(|rd| rd.flatten().any(|e| e.path().extension().is_some_and(|x| x == "parquet")))
+            .unwrap_or(false)
+    };
+    if coll.rank() == 0 && !has_parquet(dir) {
+        let tmp = dir.with_extension("generating");
+        let _ = std::fs::remove_dir_all(&tmp);
+        tracing::info!("generating synthetic data ({} clips at {} fps) into {}", synth.clips, synth.fps, dir.display());
+        write_synth(&tmp, synth).map_err(|e| TrainError::Data(format!("generating {}: {e}", dir.display())))?;
+        if dir.exists() {
+            std::fs::remove_dir_all(dir).map_err(|e| TrainError::Data(format!("replacing empty {}: {e}", dir.display())))?;
+        }
+        if let Some(parent) = dir.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| TrainError::Data(format!("{}: {e}", parent.display())))?;
+        }
+        std::fs::rename(&tmp, dir).map_err(|e| TrainError::Data(format!("moving synthetic data into {}: {e}", dir.display())))?;
+    }
+    coll.barrier()?;
+    Ok(())
+}
+
+/// This rank's loader.
+pub struct RankData {
+    pub loader: Loader,
+    pub share: StreamShare,
+}
+
+impl RankData {
+    pub fn open(data: &DataConfig, model: &ModelConfig, seed: u64, share: StreamShare, cursor: Option<&DataCursor>) -> Result<Self, TrainError> {
+        let loader = Loader::open(
+            data,
+            &Expect::from_model(model),
+            seed,
+            share.num_streams,
+            share.streams.clone(),
+            share.per_stream_batch,
+            cursor,
+        )
+        .map_err(|e| TrainError::Data(e.to_string()))?;
+        Ok(Self { loader, share })
+    }
+
+    pub fn next(&mut self) -> Result<LoadedBatch, TrainError> {
+        self.loader.next_batch().map_err(|e| TrainError::Data(e.to_string()))
+    }
+
+    /// The global cursor: every rank's streams, gathered (collective call).
+    pub fn global_cursor(&self, coll: &mut dyn Collective) -> Result<DataCursor, TrainError> {
+        let mine = serde_json::to_vec(&self.loader.cursor()).expect("cursor serialises");
+        let all = coll.all_gather_bytes(&mine)?;
+        let parts = all
+            .iter()
+            .enumerate()
+            .map(|(r, b)| serde_json::from_slice::<DataCursor>(b).map_err(|e| TrainError::Data(format!("cursor of rank {r}: {e}"))))
+            .collect::<Result<Vec<_>, _>>()?;
+        DataCursor::merge(&parts).map_err(|e| TrainError::Data(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shares_keep_the_global_batch() {
+        let s = stream_share(4, 2, 1, 4).unwrap();
+        assert_eq!(s.streams, 2..4);
+        assert_eq!(s.per_stream_batch, 2);
+        let s1 = stream_share(4, 1, 0, 8).unwrap();
+        assert_eq!((s1.streams, s1.per_stream_batch), (0..4, 2));
+        let e = stream_share(3, 2, 0, 2).unwrap_err();
+        assert!(e.contains("3 virtual streams") && e.contains("world size 2"), "{e}");
+        let e = stream_share(4, 2, 0, 3).unwrap_err();
+        assert!(e.contains("batch_size = 3") && e.contains("multiple of 2"), "{e}");
+    }
+}

@@ -1,0 +1,175 @@
+//! AdamW with fp32 master weights and fp32 moments over a flat buffer (the
+//! full parameter space, or this rank's shard of it), its learning-rate
+//! schedule, and gradient clipping.
+//!
+//! Update (PyTorch `AdamW`, decoupled weight decay), per element:
+//! ```text
+//! p ← p − lr·wd·p
+//! m ← β1·m + (1−β1)·g          v ← β2·v + (1−β2)·g²
+//! p ← p − lr · (m / (1−β1^t)) / (sqrt(v / (1−β2^t)) + eps)
+//! ```
+//! Weight decay applies to every parameter, as LingBot-VA / Next Forcing's
+//! `train.py` does.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// `[optimizer]` of the run config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimizerConfig {
+    /// Peak learning rate (after warmup).
+    pub lr: f64,
+    /// Steps of linear warmup from lr/warmup_steps to lr; 0 = none.
+    pub warmup_steps: u64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+    /// Clip the global gradient L2 norm to this value; 0 = no clipping.
+    pub grad_clip: f64,
+}
+
+impl Default for OptimizerConfig {
+    /// LingBot-VA / Next Forcing: AdamW(0.9, 0.95, eps 1e-8, wd 0.1), clip 2.0;
+    /// NF's lr 2e-5 with warmup 100 is for a pretrained 5B model, the tiny
+    /// default trains from scratch and uses a larger lr.
+    fn default() -> Self {
+        Self { lr: 2e-4, warmup_steps: 20, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1, grad_clip: 2.0 }
+    }
+}
+
+impl OptimizerConfig {
+    /// Learning rate of (0-based) step `step`: `lr · min(1, (step+1)/warmup)`.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        if self.warmup_steps == 0 {
+            self.lr
+        } else {
+            self.lr * ((step + 1) as f64 / self.warmup_steps as f64).min(1.0)
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let ok = |x: f64| x.is_finite() && x >= 0.0;
+        if !(ok(self.lr) && ok(self.eps) && ok(self.weight_decay) && ok(self.grad_clip)) {
+            return Err(format!("optimizer values must be finite and non-negative: {self:?}"));
+        }
+        if !(0.0..1.0).contains(&self.beta1) || !(0.0..1.0).contains(&self.beta2) {
+            return Err(format!("betas ({}, {}) must be in [0, 1)", self.beta1, self.beta2));
+        }
+        Ok(())
+    }
+}
+
+/// Scale that clips a gradient of norm `norm` to `max_norm` (1 if no clip).
+pub fn clip_scale(norm: f64, max_norm: f64) -> f64 {
+    if max_norm > 0.0 && norm > max_norm {
+        max_norm / (norm + 1e-6)
+    } else {
+        1.0
+    }
+}
+
+/// AdamW state over a flat f32 buffer.
+#[derive(Debug)]
+pub struct AdamW {
+    pub cfg: OptimizerConfig,
+    /// Optimizer steps taken (bias-correction exponent t).
+    pub t: u64,
+    pub master: Tensor,
+    pub m: Tensor,
+    pub v: Tensor,
+}
+
+impl AdamW {
+    /// Fresh state over `master` (fp32 master weights, flat).
+    pub fn new(cfg: &OptimizerConfig, master: Tensor) -> candle_core::Result<Self> {
+        let master = master.to_dtype(DType::F32)?;
+        let m = master.zeros_like()?;
+        let v = master.zeros_like()?;
+        Ok(Self { cfg: cfg.clone(), t: 0, master, m, v })
+    }
+
+    /// One update with gradient `g` (same length as the master), already
+    /// averaged over ranks, scaled by `grad_scale` (clipping), at rate `lr`.
+    pub fn step(&mut self, g: &Tensor, grad_scale: f64, lr: f64) -> candle_core::Result<()> {
+        let c = &self.cfg;
+        self.t += 1;
+        let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g.clone() };
+        self.m = ((&self.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
+        self.v = ((&self.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+        let bc1 = 1.0 - c.beta1.powi(self.t as i32);
+        let bc2 = 1.0 - c.beta2.powi(self.t as i32);
+        let denom = ((&self.v / bc2)?.sqrt()? + c.eps)?;
+        let update = ((&self.m / bc1)? / denom)?;
+        let decayed = (&self.master * (1.0 - lr * c.weight_decay))?;
+        self.master = (decayed - (update * lr)?)?;
+        Ok(())
+    }
+
+    /// The state as named tensors (for a safetensors shard file).
+    pub fn state_tensors(&self) -> candle_core::Result<HashMap<String, Tensor>> {
+        let cpu = Device::Cpu;
+        let mut m = HashMap::new();
+        m.insert("master".to_string(), self.master.to_device(&cpu)?);
+        m.insert("exp_avg".to_string(), self.m.to_device(&cpu)?);
+        m.insert("exp_avg_sq".to_string(), self.v.to_device(&cpu)?);
+        m.insert("step".to_string(), Tensor::new(&[self.t as i64], &cpu)?);
+        Ok(m)
+    }
+
+    /// Restores from [`Self::state_tensors`] output, onto `device`.
+    pub fn from_state(cfg: &OptimizerConfig, t: &HashMap<String, Tensor>, device: &Device) -> Result<Self, String> {
+        let get = |k: &str| t.get(k).ok_or_else(|| format!("optimizer state has no `{k}` tensor"));
+        let f = |k: &str| -> Result<Tensor, String> {
+            get(k)?.to_dtype(DType::F32).and_then(|x| x.to_device(device)).map_err(|e| e.to_string())
+        };
+        let (master, m, v) = (f("master")?, f("exp_avg")?, f("exp_avg_sq")?);
+        if m.dims() != master.dims() || v.dims() != master.dims() {
+            return Err(format!(
+                "optimizer state shapes disagree: master {:?}, exp_avg {:?}, exp_avg_sq {:?}",
+                master.dims(),
+                m.dims(),
+                v.dims()
+            ));
+        }
+        let step = get("step")?.flatten_all().and_then(|s| s.to_vec1::<i64>()).map_err(|e| e.to_string())?;
+        let t = *step.first().ok_or("optimizer `step` is empty")? as u64;
+        Ok(Self { cfg: cfg.clone(), t, master, m, v })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matches_a_hand_computed_adamw_step() {
+        let cfg = OptimizerConfig { lr: 0.1, warmup_steps: 0, weight_decay: 0.1, grad_clip: 0.0, ..Default::default() };
+        let mut o = AdamW::new(&cfg, Tensor::new(&[1.0f32, -2.0], &Device::Cpu).unwrap()).unwrap();
+        let g = Tensor::new(&[0.5f32, -0.25], &Device::Cpu).unwrap();
+        o.step(&g, 1.0, 0.1).unwrap();
+        // t=1: m̂ = g, v̂ = g², update = g/(|g|+eps) = sign(g)
+        let p = o.master.to_vec1::<f32>().unwrap();
+        let expect = [1.0 * (1.0 - 0.01) - 0.1, -2.0 * (1.0 - 0.01) + 0.1];
+        for (a, b) in p.iter().zip(expect) {
+            assert!((*a as f64 - b).abs() < 1e-6, "{p:?}");
+        }
+        let st = o.state_tensors().unwrap();
+        let back = AdamW::from_state(&cfg, &st, &Device::Cpu).unwrap();
+        assert_eq!(back.t, 1);
+        assert_eq!(back.m.to_vec1::<f32>().unwrap(), o.m.to_vec1::<f32>().unwrap());
+    }
+
+    #[test]
+    fn warmup_then_constant() {
+        let c = OptimizerConfig { lr: 1.0, warmup_steps: 4, ..Default::default() };
+        let lrs: Vec<f64> = (0..6).map(|s| c.lr_at(s)).collect();
+        assert_eq!(lrs, vec![0.25, 0.5, 0.75, 1.0, 1.0, 1.0]);
+        assert_eq!(clip_scale(1.0, 2.0), 1.0);
+        assert!((clip_scale(4.0, 2.0) - 0.5).abs() < 1e-6);
+    }
+}

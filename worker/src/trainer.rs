@@ -1,0 +1,650 @@
+//! The training loop of one rank: `Trainer::new` is the recipe, `train_step`
+//! one step.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use candle_core::{DType, Device, Tensor};
+use nf_model::flops::{step_flops, SampleTokens};
+use nf_model::{LossValues, ModelError, Objective, WanModel};
+use thiserror::Error;
+
+use crate::checkpoint::{self, CheckpointError, Resume, TrainState, TRAIN_STATE_VERSION};
+use crate::collective::{Collective, CollectiveError};
+use crate::config::{ComputeDtype, RunConfig};
+use crate::data::{ensure_synthetic, stream_share, RankData};
+use crate::exit::Exit;
+use crate::flat::{join_buckets, ParamIndex};
+use crate::metrics::http::MetricsServer;
+use crate::metrics::prom::PromMetrics;
+use crate::metrics::{Metrics, NoMetrics, StepReport};
+use crate::optim::{clip_scale, AdamW};
+use crate::parallel::{FlatLayout, Parallelism, ShardMode};
+use crate::progress::Progress;
+
+#[derive(Debug, Error)]
+pub enum TrainError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error("data: {0}")]
+    Data(String),
+    #[error(transparent)]
+    Collective(#[from] CollectiveError),
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error("tensor: {0}")]
+    Tensor(#[from] candle_core::Error),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("{count} consecutive non-finite steps (last at step {step}); stopping (job.max_nonfinite_steps = {limit})")]
+    NonFinite { count: u64, step: u64, limit: u64 },
+    #[error("preempted at step {step}: {reason}")]
+    Preempted { step: u64, reason: String },
+    #[error("stopped at step {step}: {reason}")]
+    Stopped { step: u64, reason: String },
+    #[error("resume: {0}")]
+    Resume(String),
+}
+
+impl TrainError {
+    /// The documented exit code of this failure.
+    pub fn exit(&self) -> Exit {
+        match self {
+            TrainError::Config(_) => Exit::Usage,
+            TrainError::Data(_) => Exit::Data,
+            TrainError::Collective(_) => Exit::Peer,
+            TrainError::Model(ModelError::Config(_)) => Exit::Usage,
+            TrainError::Model(_) | TrainError::Tensor(_) | TrainError::Checkpoint(_) => Exit::Failure,
+            TrainError::NonFinite { .. } => Exit::NonFinite,
+            TrainError::Preempted { .. } => Exit::Preempted,
+            TrainError::Stopped { .. } => Exit::Stopped,
+            TrainError::Resume(_) => Exit::Resume,
+        }
+    }
+}
+
+/// Why the job should stop at the next step boundary.
+#[derive(Debug, Default)]
+pub struct StopFlag {
+    /// 0 = run, 1 = preempted (SIGTERM: checkpoint, then exit), 2 = stopped (coordinator).
+    kind: AtomicU8,
+    reason: Mutex<String>,
+}
+
+impl StopFlag {
+    pub fn preempt(&self, reason: &str) {
+        self.set(1, reason)
+    }
+    pub fn stop(&self, reason: &str) {
+        self.set(2, reason)
+    }
+    fn set(&self, k: u8, reason: &str) {
+        if self.kind.compare_exchange(0, k, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
+            *self.reason.lock().unwrap_or_else(|p| p.into_inner()) = reason.to_string();
+        }
+    }
+    pub fn kind(&self) -> u8 {
+        self.kind.load(Ordering::SeqCst)
+    }
+    pub fn reason(&self) -> String {
+        self.reason.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+}
+
+/// What a rank is given by its launcher.
+pub struct WorkerContext {
+    pub parallel: Parallelism,
+    pub collective: Box<dyn Collective>,
+    pub device: Device,
+    /// Steps completed, read by the heartbeat thread.
+    pub step_counter: Arc<AtomicU64>,
+    pub stop: Arc<StopFlag>,
+}
+
+/// The end of a run.
+#[derive(Clone, Debug)]
+pub struct RunSummary {
+    pub rank: usize,
+    pub steps: u64,
+    pub last_losses: Option<LossValues>,
+    pub last_checkpoint: Option<PathBuf>,
+    pub nonfinite_steps: u64,
+}
+
+/// One step's result.
+#[derive(Clone, Debug)]
+pub enum StepOutcome {
+    Trained(Box<StepReport>),
+    /// Skipped on every rank: a loss or gradient was not finite.
+    SkippedNonFinite,
+}
+
+fn unix_now() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+/// Measured dense matmul rate of `device` (FLOP/s), the MFU denominator
+/// when `metrics.peak_flops` is 0.
+pub fn measure_peak_flops(device: &Device, dtype: DType) -> candle_core::Result<f64> {
+    let n = if device.is_cpu() { 512 } else { 8192 };
+    let a = Tensor::ones((n, n), dtype, device)?;
+    let _ = a.matmul(&a)?; // warm-up
+    device.synchronize()?;
+    let reps = if device.is_cpu() { 3 } else { 10 };
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        let _ = a.matmul(&a)?;
+    }
+    device.synchronize()?;
+    Ok(2.0 * (n as f64).powi(3) * reps as f64 / t0.elapsed().as_secs_f64())
+}
+
+pub struct Trainer {
+    cfg: RunConfig,
+    par: Parallelism,
+    coll: Box<dyn Collective>,
+    device: Device,
+    model: WanModel,
+    objective: Objective,
+    index: ParamIndex,
+    layout: FlatLayout,
+    opt: AdamW,
+    /// Full fp32 parameters after the last update (what `model.safetensors` holds).
+    full_params: Tensor,
+    data: RankData,
+    step: u64,
+    samples_seen: u64,
+    tokens_seen: u64,
+    nonfinite_total: u64,
+    nonfinite_run: u64,
+    last_losses: Option<LossValues>,
+    last_checkpoint: Option<PathBuf>,
+    metrics: Arc<dyn Metrics>,
+    _metrics_server: Option<MetricsServer>,
+    progress: Progress,
+    metrics_log: Option<std::fs::File>,
+    train_flops_per_sample: f64,
+    peak_flops: f64,
+    step_counter: Arc<AtomicU64>,
+    stop: Arc<StopFlag>,
+}
+
+impl Trainer {
+    /// The recipe: rendezvous (done by the launcher) → data → model →
+    /// parallelize → optimizer → resume.
+    pub fn new(cfg: &RunConfig, ctx: WorkerContext) -> Result<Self, TrainError> {
+        let WorkerContext { parallel: par, collective: mut coll, device, step_counter, stop } = ctx;
+        cfg.validate().map_err(|e| TrainError::Config(e.to_string()))?;
+        let dtype = match (cfg.job.dtype, device.is_cpu()) {
+            (ComputeDtype::F32, _) | (ComputeDtype::Auto, true) => DType::F32,
+            (ComputeDtype::Bf16, _) | (ComputeDtype::Auto, false) => DType::BF16,
+        };
+        let ckpt_root = cfg.checkpoint_dir();
+
+        // Which checkpoint we resume from decides the data cursor and state.
+        if par.is_primary() {
+            for p in checkpoint::clean_partials(&ckpt_root) {
+                tracing::warn!("removed incomplete checkpoint {}", p.display());
+            }
+        }
+        let resume_dir = match &cfg.checkpoint.resume {
+            Resume::None => None,
+            Resume::Latest => checkpoint::latest(&ckpt_root),
+            Resume::Path(p) => Some(p.clone()),
+        };
+        let resumed: Option<TrainState> = resume_dir.as_deref().map(checkpoint::read_train_state).transpose()?;
+        if let Some(s) = &resumed {
+            if s.config_hash != cfg.resume_hash() {
+                return Err(TrainError::Resume(format!(
+                    "checkpoint {} was written with another model/objective/data/seed config (hash {} vs {}); \
+                     point checkpoint.dir elsewhere or set checkpoint.resume = \"none\"",
+                    resume_dir.as_ref().unwrap().display(),
+                    &s.config_hash[..12],
+                    &cfg.resume_hash()[..12]
+                )));
+            }
+        }
+
+        // Data: this rank's streams (the synthetic set is made on first use).
+        ensure_synthetic(&cfg.data, cfg.synth.as_ref(), coll.as_mut())?;
+        let cursor: Option<nf_dataset::DataCursor> = resumed
+            .as_ref()
+            .map(|s| serde_json::from_value(s.data_cursor.clone()))
+            .transpose()
+            .map_err(|e| TrainError::Resume(format!("data cursor: {e}")))?;
+        let num_streams = match (&cursor, cfg.data.streams) {
+            (Some(c), _) => c.num_streams,
+            (None, 0) => par.world,
+            (None, v) => v,
+        };
+        let share = stream_share(num_streams, par.world, par.rank, cfg.parallel.batch_size).map_err(TrainError::Config)?;
+        let data = RankData::open(&cfg.data, &cfg.model, cfg.job.seed, share, cursor.as_ref())?;
+
+        // Model: the same seeded init on every rank (or the checkpoint's weights).
+        let model = WanModel::init(&cfg.model, cfg.job.seed, dtype, &device)?;
+        let objective = Objective::new(&cfg.objective);
+
+        // Parallelize: the flat parameter space in buckets (sorted names).
+        let index = ParamIndex::new(&model.params);
+        let layout = FlatLayout::new(index.numel, cfg.parallel.bucket_elems(), par.world)
+            .map_err(|e| TrainError::Config(e.to_string()))?;
+
+        // Optimizer: fp32 master weights and moments, full or this rank's shard.
+        let full = index.values(&device)?;
+        let master = match par.shard {
+            ShardMode::None => full.clone(),
+            ShardMode::Optimizer => crate::flat::shard_of(&full, &layout, par.rank)?,
+        };
+        let mut opt = AdamW::new(&cfg.optimizer, master)?;
+        let mut full_params = full;
+
+        // Resume: weights, optimizer state, step, counters.
+        let mut step = 0;
+        let (mut samples_seen, mut tokens_seen, mut nonfinite_total) = (0, 0, 0);
+        if let (Some(dir), Some(s)) = (&resume_dir, &resumed) {
+            if s.param_fingerprint != index.fingerprint() {
+                return Err(TrainError::Resume(format!("{}: parameter names/shapes differ from this model", dir.display())));
+            }
+            let (weights, _) = checkpoint::read_tensors(&dir.join("model.safetensors"))?;
+            model.params.assign_all(&weights)?;
+            full_params = index.values(&device)?;
+            let (m, a, v, t) = checkpoint::load_optimizer(dir, s, &layout, par.shard, par.rank)?;
+            opt.master = m.to_device(&device)?;
+            opt.m = a.to_device(&device)?;
+            opt.v = v.to_device(&device)?;
+            opt.t = t;
+            step = s.step;
+            samples_seen = s.samples_seen;
+            tokens_seen = s.tokens_seen;
+            nonfinite_total = s.nonfinite_steps;
+            if par.is_primary() {
+                tracing::info!("resumed from {} at step {step}", dir.display());
+            }
+        }
+        step_counter.store(step, Ordering::SeqCst);
+
+        // Metrics and console.
+        let backend = coll.backend();
+        let dev_name = if device.is_cpu() { "cpu".to_string() } else { format!("cuda:{}", par.local_rank) };
+        let (metrics, server): (Arc<dyn Metrics>, Option<MetricsServer>) = if cfg.metrics.port > 0 {
+            let pm = Arc::new(
+                PromMetrics::new(par.rank, cfg.model.mcp.depths, cfg.model.has_actions(), backend, &dev_name)
+                    .map_err(|e| TrainError::Config(format!("metrics: {e}")))?,
+            );
+            let addr = format!("{}:{}", cfg.metrics.bind, cfg.metrics.port as usize + par.local_rank);
+            let render = pm.clone();
+            let srv = MetricsServer::start(&addr, Arc::new(move || render.render()))
+                .map_err(|e| TrainError::Config(format!("metrics endpoint {addr}: {e}")))?;
+            tracing::info!("rank {} serves metrics at http://{}/metrics", par.rank, srv.addr());
+            (pm, Some(srv))
+        } else {
+            (Arc::new(NoMetrics), None)
+        };
+        let out_dir = cfg.out_dir();
+        let metrics_log = if par.is_primary() && cfg.job.metrics_log {
+            std::fs::create_dir_all(&out_dir).map_err(|e| TrainError::Config(format!("{}: {e}", out_dir.display())))?;
+            Some(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(out_dir.join("metrics.jsonl"))
+                    .map_err(|e| TrainError::Config(format!("metrics log: {e}")))?,
+            )
+        } else {
+            None
+        };
+        let peak_flops = if cfg.metrics.peak_flops > 0.0 { cfg.metrics.peak_flops } else { measure_peak_flops(&device, dtype)? };
+        let progress = Progress::new(par.is_primary(), step, cfg.job.steps, cfg.job.log_every);
+        if par.is_primary() {
+            progress.note(&format!(
+                "nf-train: world {} ({backend}), {} main + {} MCP parameters, {} per rank x {} ranks = global batch {}, {} streams, device {dev_name} {:?}",
+                par.world,
+                model.main_param_count(),
+                model.mcp_param_count(),
+                cfg.parallel.batch_size,
+                par.world,
+                cfg.parallel.batch_size * par.world,
+                num_streams,
+                dtype
+            ));
+        }
+        Ok(Self {
+            cfg: cfg.clone(),
+            par,
+            coll,
+            device,
+            model,
+            objective,
+            index,
+            layout,
+            opt,
+            full_params,
+            data,
+            step,
+            samples_seen,
+            tokens_seen,
+            nonfinite_total,
+            nonfinite_run: 0,
+            last_losses: None,
+            last_checkpoint: resume_dir,
+            metrics,
+            _metrics_server: server,
+            progress,
+            metrics_log,
+            train_flops_per_sample: 0.0,
+            peak_flops,
+            step_counter,
+            stop,
+        })
+    }
+
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    pub fn model(&self) -> &WanModel {
+        &self.model
+    }
+
+    /// One training step (see the module docs of `optim` and `parallel`).
+    pub fn train_step(&mut self) -> Result<(StepOutcome, bool), TrainError> {
+        let t0 = Instant::now();
+        let dev = self.device.clone();
+        let (rank, world) = (self.par.rank, self.par.world);
+
+        // 1. this rank's batch
+        let lb = self.data.next()?;
+        let b = nf_model::Batch {
+            latents: lb.batch.latents.to_device(&dev)?,
+            text: lb.batch.text.map(|t| t.to_device(&dev)).transpose()?,
+            actions: lb.batch.actions.map(|t| t.to_device(&dev)).transpose()?,
+        };
+        let t_data = t0.elapsed().as_secs_f64();
+
+        // 2. forward and backward
+        let dims = b.dims(&self.model.cfg)?;
+        if self.train_flops_per_sample == 0.0 {
+            let tok = SampleTokens::new(&self.model.cfg, dims.frames, dims.height, dims.width);
+            self.train_flops_per_sample = step_flops(&self.model.cfg, &tok, 1.0).training();
+        }
+        let tokens_per_sample = SampleTokens::new(&self.model.cfg, dims.frames, dims.height, dims.width).seq_len() as u64;
+        let draws = self.objective.sample_draws(&self.model, &dims, self.cfg.job.seed, self.step, (rank * dims.batch) as u64)?;
+        let t1 = Instant::now();
+        let losses = self.objective.forward_train(&self.model, &b, &draws)?;
+        dev.synchronize()?;
+        let t_fwd = t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let grads = losses.total.backward()?;
+        let buckets = self.index.gradient_buckets(&grads, &self.layout, &dev)?;
+        drop(grads);
+        let local = losses.values()?;
+        drop(losses);
+        let mut local_sumsq = 0f64;
+        for bk in &buckets {
+            local_sumsq += bk.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        }
+        let t_bwd = t2.elapsed().as_secs_f64();
+
+        // 3. agree on skipping / stopping, and average the loss values (one small reduction)
+        let t3 = Instant::now();
+        let bad = !(local.total.is_finite() && local_sumsq.is_finite());
+        let mut v = vec![bad as u8 as f64, (self.stop.kind() > 0) as u8 as f64, local.video, local.action.unwrap_or(0.0), local.total];
+        v.extend(&local.mcp);
+        let agg = self.coll.all_reduce_f64(&v)?;
+        let stop = agg[1] > 0.0;
+        if agg[0] > 0.0 {
+            self.nonfinite_total += 1;
+            self.nonfinite_run += 1;
+            self.metrics.nonfinite_step();
+            tracing::warn!(
+                "step {}: non-finite loss or gradient on {} rank(s) (this rank: loss {}, grad sumsq {}); skipped on every rank",
+                self.step,
+                agg[0],
+                local.total,
+                local_sumsq
+            );
+            if self.nonfinite_run >= self.cfg.job.max_nonfinite_steps {
+                return Err(TrainError::NonFinite { count: self.nonfinite_run, step: self.step, limit: self.cfg.job.max_nonfinite_steps });
+            }
+            return Ok((StepOutcome::SkippedNonFinite, stop));
+        }
+        self.nonfinite_run = 0;
+        let wf = world as f64;
+        let losses = LossValues {
+            video: agg[2] / wf,
+            action: local.action.map(|_| agg[3] / wf),
+            total: agg[4] / wf,
+            mcp: agg[5..].iter().map(|x| x / wf).collect(),
+        };
+
+        // 4. gradients: mean over ranks (full, or this rank's shard)
+        let grad = match self.par.shard {
+            ShardMode::None => {
+                let reduced = buckets.iter().map(|bk| self.coll.all_reduce_sum(bk)).collect::<Result<Vec<_>, _>>()?;
+                (join_buckets(&reduced, &self.layout)? / wf)?
+            }
+            ShardMode::Optimizer => {
+                let chunks = buckets.iter().map(|bk| self.coll.reduce_scatter_sum(bk)).collect::<Result<Vec<_>, _>>()?;
+                (Tensor::cat(&chunks, 0)? / wf)?
+            }
+        };
+        drop(buckets);
+        // The norm is summed shard by shard in rank order in both modes, so
+        // shard = none and shard = optimizer clip identically, bit for bit.
+        let sq = |t: &Tensor| -> candle_core::Result<f64> { t.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>() };
+        let sumsq = match self.par.shard {
+            ShardMode::None => {
+                let mut s = 0.0;
+                for r in 0..world {
+                    s += sq(&crate::flat::shard_of(&grad, &self.layout, r)?)?;
+                }
+                s
+            }
+            ShardMode::Optimizer => self.coll.all_reduce_f64(&[sq(&grad)?])?[0],
+        };
+        let mut t_comm = t3.elapsed().as_secs_f64();
+
+        // 5. clip, AdamW on fp32 master, parameters back into the model
+        let t4 = Instant::now();
+        let grad_norm = sumsq.sqrt();
+        let scale = clip_scale(grad_norm, self.cfg.optimizer.grad_clip);
+        let lr = self.cfg.optimizer.lr_at(self.step);
+        self.opt.step(&grad, scale, lr)?;
+        drop(grad);
+        let full = match self.par.shard {
+            ShardMode::None => self.opt.master.clone(),
+            ShardMode::Optimizer => {
+                let tg = Instant::now();
+                let mut off = 0;
+                let mut gathered = Vec::with_capacity(self.layout.buckets.len());
+                for bk in 0..self.layout.buckets.len() {
+                    let k = self.layout.chunk(bk);
+                    gathered.push(self.coll.all_gather(&self.opt.master.narrow(0, off, k)?)?);
+                    off += k;
+                }
+                t_comm += tg.elapsed().as_secs_f64();
+                join_buckets(&gathered, &self.layout)?
+            }
+        };
+        self.index.assign(&full)?;
+        self.full_params = full;
+        dev.synchronize()?;
+        let t_opt = t4.elapsed().as_secs_f64();
+
+        // 6. bookkeeping
+        self.step += 1;
+        self.step_counter.store(self.step, Ordering::SeqCst);
+        let global_samples = (dims.batch * world) as u64;
+        self.samples_seen += global_samples;
+        self.tokens_seen += global_samples * tokens_per_sample;
+        let step_seconds = t0.elapsed().as_secs_f64();
+        let mfu = (self.peak_flops > 0.0).then(|| self.train_flops_per_sample * dims.batch as f64 / step_seconds / self.peak_flops);
+        let report = StepReport {
+            step: self.step,
+            losses: Some(losses.clone()),
+            samples: global_samples,
+            tokens: global_samples * tokens_per_sample,
+            step_seconds,
+            data_wait_seconds: t_data,
+            forward_seconds: t_fwd,
+            backward_seconds: t_bwd,
+            allreduce_seconds: t_comm,
+            optimizer_seconds: t_opt,
+            grad_norm,
+            learning_rate: lr,
+            mfu,
+            chunk_size: draws.chunk_size,
+        };
+        self.metrics.step(&report);
+        self.metrics.data_skipped(&self.data.loader.stats().skipped_rows);
+        self.progress.update(self.step, &losses, report.tokens as f64 / step_seconds, draws.chunk_size);
+        if let Some(f) = &mut self.metrics_log {
+            let line = serde_json::json!({
+                "step": self.step, "losses": losses, "lr": lr, "grad_norm": grad_norm,
+                "chunk_size": draws.chunk_size, "window": draws.window, "samples": self.samples_seen,
+                "tokens": self.tokens_seen, "step_seconds": step_seconds, "data_wait_seconds": t_data,
+                "forward_seconds": t_fwd, "backward_seconds": t_bwd, "allreduce_seconds": t_comm,
+                "optimizer_seconds": t_opt, "mfu": mfu, "unix": unix_now(),
+            });
+            let _ = writeln!(f, "{line}");
+        }
+        self.last_losses = Some(losses);
+        Ok((StepOutcome::Trained(Box::new(report)), stop))
+    }
+
+    /// Trains to `job.steps`, checkpointing every `checkpoint.every` steps.
+    pub fn run(mut self) -> Result<RunSummary, TrainError> {
+        let every = self.cfg.checkpoint.every;
+        let mut last_saved = self.step;
+        while self.step < self.cfg.job.steps {
+            let (_, stop) = self.train_step()?;
+            if every > 0 && self.step % every == 0 && self.step != last_saved {
+                self.save_checkpoint()?;
+                last_saved = self.step;
+            }
+            if stop {
+                let kind = self.coll.all_reduce_f64(&[(self.stop.kind() == 1) as u8 as f64])?[0];
+                let reason = self.stop.reason();
+                if kind > 0.0 {
+                    if self.step != last_saved {
+                        self.save_checkpoint()?;
+                    }
+                    self.progress.finish();
+                    return Err(TrainError::Preempted { step: self.step, reason });
+                }
+                return Err(TrainError::Stopped { step: self.step, reason });
+            }
+        }
+        if self.cfg.checkpoint.save_final && self.step != last_saved {
+            self.save_checkpoint()?;
+        }
+        self.progress.finish();
+        Ok(RunSummary {
+            rank: self.par.rank,
+            steps: self.step,
+            last_losses: self.last_losses.clone(),
+            last_checkpoint: self.last_checkpoint.clone(),
+            nonfinite_steps: self.nonfinite_total,
+        })
+    }
+
+    /// Writes a checkpoint of the current step (a collective call: every
+    /// rank must make it). An I/O failure is logged and counted, and
+    /// training continues; a collective failure is an error.
+    pub fn save_checkpoint(&mut self) -> Result<Option<PathBuf>, TrainError> {
+        let root = self.cfg.checkpoint_dir();
+        let cursor = self.data.global_cursor(self.coll.as_mut())?;
+        let primary = self.par.is_primary();
+        // rank 0 makes the partial directory
+        let begun = if primary { checkpoint::begin(&root, self.step).map_err(|e| e.to_string()) } else { Ok(checkpoint::partial_dir(&root, self.step)) };
+        let fail0 = self.coll.all_reduce_f64(&[begun.is_err() as u8 as f64])?[0];
+        if fail0 > 0.0 {
+            return self.checkpoint_failed(begun.err().unwrap_or_else(|| "rank 0 could not create the checkpoint directory".into()));
+        }
+        let partial = begun.expect("checked above");
+        // every rank writes its files
+        let mine = self.write_shard_files(&partial);
+        let fails = self.coll.all_reduce_f64(&[mine.is_err() as u8 as f64])?[0];
+        if let Err(e) = &mine {
+            tracing::error!("rank {}: writing checkpoint files into {}: {e}", self.par.rank, partial.display());
+        }
+        if fails > 0.0 {
+            if primary {
+                let _ = std::fs::remove_dir_all(&partial);
+            }
+            return self.checkpoint_failed(format!("{fails} rank(s) failed to write their checkpoint files"));
+        }
+        if let Ok(step) = std::env::var("NF_FAULT_CRASH_BEFORE_COMMIT") {
+            if step.parse::<u64>().ok() == Some(self.step) && primary {
+                eprintln!("NF_FAULT_CRASH_BEFORE_COMMIT: aborting at step {} after the data files, before the pointer", self.step);
+                std::process::abort();
+            }
+        }
+        let committed = if primary {
+            let state = TrainState {
+                version: TRAIN_STATE_VERSION,
+                step: self.step,
+                seed: self.cfg.job.seed,
+                world: self.par.world,
+                shard: self.par.shard,
+                bucket_elems: self.layout.bucket_elems,
+                data_cursor: serde_json::to_value(&cursor).expect("cursor serialises"),
+                config_hash: self.cfg.resume_hash(),
+                param_fingerprint: self.index.fingerprint(),
+                samples_seen: self.samples_seen,
+                tokens_seen: self.tokens_seen,
+                nonfinite_steps: self.nonfinite_total,
+                saved_at_unix: unix_now(),
+            };
+            checkpoint::commit(&root, &partial, &state, self.cfg.checkpoint.keep).map_err(|e| e.to_string())
+        } else {
+            Ok(root.join(checkpoint::step_name(self.step)))
+        };
+        let fail = self.coll.all_reduce_f64(&[committed.is_err() as u8 as f64])?[0];
+        match committed {
+            Ok(dir) if fail == 0.0 => {
+                self.metrics.checkpoint_saved(unix_now());
+                if primary {
+                    self.progress.note(&format!("checkpoint {}", dir.display()));
+                }
+                self.last_checkpoint = Some(dir.clone());
+                Ok(Some(dir))
+            }
+            Ok(_) => self.checkpoint_failed("rank 0 failed to commit the checkpoint".into()),
+            Err(e) => self.checkpoint_failed(e),
+        }
+    }
+
+    fn write_shard_files(&self, partial: &std::path::Path) -> Result<(), CheckpointError> {
+        if self.par.is_primary() {
+            let named = self.index.named(&self.full_params)?;
+            checkpoint::write_tensors(&partial.join("model.safetensors"), &named, Default::default())?;
+        }
+        let (write, file_rank, file_world) = match self.par.shard {
+            ShardMode::None => (self.par.is_primary(), 0, 1),
+            ShardMode::Optimizer => (true, self.par.rank, self.par.world),
+        };
+        if write {
+            let layout = match self.par.shard {
+                ShardMode::None => FlatLayout::new(self.layout.numel, self.layout.bucket_elems, 1).expect("world 1 layout"),
+                ShardMode::Optimizer => self.layout.clone(),
+            };
+            let meta = checkpoint::optimizer_meta(file_rank, &layout, self.par.shard);
+            let t = self.opt.state_tensors()?;
+            checkpoint::write_tensors(&partial.join(checkpoint::optimizer_file(file_rank, file_world)), &t, meta)?;
+        }
+        Ok(())
+    }
+
+    fn checkpoint_failed(&self, why: String) -> Result<Option<PathBuf>, TrainError> {
+        tracing::error!("checkpoint at step {} failed: {why}; training continues", self.step);
+        if self.par.is_primary() {
+            self.progress.note(&format!("checkpoint at step {} FAILED: {why}", self.step));
+        }
+        self.metrics.checkpoint_failed();
+        Ok(None)
+    }
+}
