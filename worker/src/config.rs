@@ -324,6 +324,7 @@ mod tests {
             layers = 2
             [model.mcp]
             fusion_layers = [0, 1]
+            blocks_per_depth = 1
         "#;
         let c = RunConfig::from_toml_str(text, "t", &["model.dim=512".into(), "job.name=abc".into()]).unwrap();
         assert_eq!(c.job.steps, 7);

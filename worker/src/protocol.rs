@@ -15,6 +15,8 @@
 //! rank 0 → Bootstrap{data}   (TCP collective address or NCCL unique id, hex)
 //! coord  → Start{bootstrap}                                  (to every rank)
 //! worker → Heartbeat{rank, step}   every heartbeat interval
+//! coord  → Ack{step}               answers each heartbeat (a worker that hears
+//!                                   nothing for a while has lost its coordinator)
 //! worker → Done{rank, exit_code, message}
 //! coord  → Stop{reason}            (a peer failed, the job is restarting or cancelled)
 //! coord  → Refused{reason}         (bad token, version, duplicate rank...) then close
@@ -70,6 +72,9 @@ pub enum WorkerMsg {
 pub enum CoordMsg {
     Assign { rank: usize, world: usize, generation: u64, job_id: String },
     Start { bootstrap: String },
+    /// Answer to a `Heartbeat`, so a worker notices a coordinator that is
+    /// alive to TCP but frozen (SIGSTOP, a hung host) and stops on its own.
+    Ack { step: u64 },
     Stop { reason: String },
     Refused { reason: String },
 }
