@@ -1,0 +1,766 @@
+//! The worker's side of rendezvous and supervision: join the coordinator,
+//! learn this rank, exchange the collective bootstrap, heartbeat, report done.
+//!
+//! ```text
+//! let s = Session::join_env(&env, rdzv_timeout)?;   // Join → Assign{rank, world, generation}
+//! let bootstrap = if s.rank() == 0 {
+//!     let root = TcpRoot::bind(..)?;                 // or the NCCL unique id
+//!     s.send_bootstrap(root_addr.as_bytes())?;       // Bootstrap → Start to every rank
+//!     s.wait_start(t)?                               // rank 0 gets its own bytes back
+//! } else { s.wait_start(t)? };
+//! let hb = s.heartbeats(step.clone(), interval)?;    // start right after Start: the
+//! ... train, checking hb.is_stopped() each step      // coordinator's clock runs from there
+//! drop(hb);
+//! s.done(exit_code, "message")?;
+//! ```
+//!
+//! Blocking std sockets with a timeout on every read and write; message
+//! sizes are bounded by the protocol ([`MAX_MESSAGE_BYTES`]). The heartbeat
+//! thread also watches the connection: a `Stop`, a closed connection, or no
+//! word from the coordinator for [`LOST_AFTER_INTERVALS`] heartbeat intervals
+//! (each heartbeat is answered with `Ack`) sets the stop flag, so the training
+//! loop exits with [`Exit::Stopped`] instead of hanging on a dead job.
+
+use std::io::{Read, Write};
+use std::net::{Shutdown, SocketAddr, TcpStream, ToSocketAddrs};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use thiserror::Error;
+
+use crate::env::LaunchEnv;
+use crate::exit::Exit;
+use crate::protocol::{decode_payload, encode, write_message, CoordMsg, ProtocolError, WorkerMsg, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+
+/// Deadline of one socket write: a coordinator that cannot take a few bytes
+/// in this long is gone.
+pub const WRITE_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// A worker that hears nothing from the coordinator (no `Ack`, no other
+/// message) for this many heartbeat intervals considers it lost. torchrun's
+/// c10d rendezvous declares a node dead after 3 missed keep-alives; we are
+/// more patient because a stop costs a restart from the last checkpoint.
+pub const LOST_AFTER_INTERVALS: u32 = 10;
+
+/// Longest connect attempt before retrying (a SYN to a host that is not up yet).
+const CONNECT_ATTEMPT: Duration = Duration::from_secs(2);
+/// Back-off between connection attempts, doubling up to the maximum.
+const RETRY_FIRST: Duration = Duration::from_millis(50);
+const RETRY_MAX: Duration = Duration::from_secs(1);
+/// Longest `Done` message text we send (the frame limit bounds it anyway).
+const MAX_DONE_MESSAGE: usize = 4096;
+
+#[derive(Debug, Error)]
+pub enum RdzvError {
+    #[error("no rendezvous endpoint: set NF_RDZV_ENDPOINT=host:port")]
+    NoEndpoint,
+    #[error("no job token: set NF_JOB_TOKEN to the token the coordinator printed")]
+    NoToken,
+    #[error("could not reach the coordinator at {endpoint} within {waited:?}: {last}")]
+    Connect { endpoint: String, waited: Duration, last: String },
+    #[error("the coordinator at {endpoint} refused this worker: {reason}")]
+    Refused { endpoint: String, reason: String },
+    #[error("the coordinator stopped the job: {reason}")]
+    Stopped { reason: String },
+    #[error("timed out after {waited:?} waiting for {what} from the coordinator at {endpoint}")]
+    Timeout { what: &'static str, endpoint: String, waited: Duration },
+    #[error("coordinator at {endpoint}: {source}")]
+    Protocol { endpoint: String, source: ProtocolError },
+    #[error("coordinator at {endpoint} sent {got} while this worker waited for {expected}")]
+    Unexpected { endpoint: String, expected: &'static str, got: String },
+    #[error("only rank 0 sends the bootstrap; this is rank {rank}")]
+    NotRoot { rank: usize },
+    #[error("a bootstrap of {len} bytes does not fit a {MAX_MESSAGE_BYTES}-byte message")]
+    BootstrapTooLarge { len: usize },
+    #[error("the heartbeat thread owns the connection's reading side; call wait_start before heartbeats")]
+    ReaderTaken,
+}
+
+impl RdzvError {
+    /// The worker's exit code for this error: a refusal (wrong token or
+    /// version, rank taken) is a setup error that recurs; a lost or stopping
+    /// coordinator is [`Exit::Stopped`]; an unreachable or misbehaving one is
+    /// a peer failure.
+    pub fn exit(&self) -> Exit {
+        match self {
+            RdzvError::NoEndpoint | RdzvError::NoToken | RdzvError::Refused { .. } => Exit::Usage,
+            RdzvError::Stopped { .. } => Exit::Stopped,
+            RdzvError::Connect { .. } | RdzvError::Timeout { .. } | RdzvError::Protocol { .. } | RdzvError::Unexpected { .. } => Exit::Peer,
+            RdzvError::NotRoot { .. } | RdzvError::BootstrapTooLarge { .. } | RdzvError::ReaderTaken => Exit::Failure,
+        }
+    }
+}
+
+/// Reads whole frames from a stream with deadlines. Bytes are buffered
+/// until a frame is complete, so a read that times out mid-frame loses
+/// nothing; the length is checked before the payload is buffered.
+struct FrameReader {
+    stream: TcpStream,
+    buf: Vec<u8>,
+}
+
+impl FrameReader {
+    fn new(stream: TcpStream) -> Self {
+        Self { stream, buf: Vec::new() }
+    }
+
+    fn parse(&mut self) -> Result<Option<CoordMsg>, ProtocolError> {
+        if self.buf.len() < 4 {
+            return Ok(None);
+        }
+        let len = u32::from_be_bytes([self.buf[0], self.buf[1], self.buf[2], self.buf[3]]) as usize;
+        if len > MAX_MESSAGE_BYTES {
+            return Err(ProtocolError::TooLarge(len));
+        }
+        if self.buf.len() < 4 + len {
+            return Ok(None);
+        }
+        let msg = decode_payload(&self.buf[4..4 + len]);
+        self.buf.drain(..4 + len);
+        msg.map(Some)
+    }
+
+    /// The next message, or `None` once `deadline` passes.
+    fn next(&mut self, deadline: Instant) -> Result<Option<CoordMsg>, ProtocolError> {
+        let mut chunk = [0u8; 4096];
+        loop {
+            if let Some(m) = self.parse()? {
+                return Ok(Some(m));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            self.stream.set_read_timeout(Some((deadline - now).max(Duration::from_millis(1))))?;
+            match self.stream.read(&mut chunk) {
+                Ok(0) => return Err(ProtocolError::Closed),
+                Ok(n) => self.buf.extend_from_slice(&chunk[..n]),
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut | std::io::ErrorKind::Interrupted) => {}
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::ConnectionAborted) => {
+                    return Err(ProtocolError::Closed)
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+    }
+}
+
+/// What the session and its heartbeat thread share.
+struct Shared {
+    endpoint: String,
+    rank: usize,
+    writer: Mutex<TcpStream>,
+    /// Set by `done`: the connection closing after it is expected.
+    closing: AtomicBool,
+}
+
+impl Shared {
+    fn send(&self, msg: &WorkerMsg) -> Result<(), RdzvError> {
+        let frame = encode(msg);
+        let mut w = self.writer.lock().unwrap_or_else(|p| p.into_inner());
+        w.write_all(&frame).and_then(|_| w.flush()).map_err(|e| RdzvError::Protocol { endpoint: self.endpoint.clone(), source: e.into() })
+    }
+}
+
+/// A worker's membership in one generation of the job.
+pub struct Session {
+    shared: Arc<Shared>,
+    reader: Mutex<Option<FrameReader>>,
+    world: usize,
+    generation: u64,
+    job_id: String,
+}
+
+impl std::fmt::Debug for Session {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Session")
+            .field("endpoint", &self.shared.endpoint)
+            .field("rank", &self.shared.rank)
+            .field("world", &self.world)
+            .field("generation", &self.generation)
+            .field("job_id", &self.job_id)
+            .finish()
+    }
+}
+
+/// Connects to `endpoint`, retrying refused connections and unresolvable
+/// names (the coordinator or its DNS record may not be up yet) until `deadline`.
+fn connect(endpoint: &str, deadline: Instant, started: Instant) -> Result<TcpStream, RdzvError> {
+    let mut backoff = RETRY_FIRST;
+    let mut last = String::from("no attempt");
+    loop {
+        let addrs: Vec<SocketAddr> = match endpoint.to_socket_addrs() {
+            Ok(a) => a.collect(),
+            Err(e) => {
+                last = format!("resolving {endpoint}: {e}");
+                Vec::new()
+            }
+        };
+        for addr in addrs {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            match TcpStream::connect_timeout(&addr, left.min(CONNECT_ATTEMPT)) {
+                Ok(s) => return Ok(s),
+                Err(e) => last = format!("{addr}: {e}"),
+            }
+        }
+        let now = Instant::now();
+        if now + backoff >= deadline {
+            return Err(RdzvError::Connect { endpoint: endpoint.to_string(), waited: now - started, last });
+        }
+        std::thread::sleep(backoff);
+        backoff = (backoff * 2).min(RETRY_MAX);
+    }
+}
+
+impl Session {
+    /// Joins the coordinator at `endpoint` (`host:port`) with the job token,
+    /// then waits for this worker's `Assign` (sent once the whole world has
+    /// joined). Connecting is retried until `timeout`; the whole call,
+    /// including waiting for the other ranks, ends by `timeout`.
+    pub fn join(
+        endpoint: &str,
+        token: &str,
+        local_rank: usize,
+        rank_hint: Option<usize>,
+        world_hint: Option<usize>,
+        timeout: Duration,
+    ) -> Result<Session, RdzvError> {
+        let host = crate::env::local_hostname().unwrap_or_else(|| "localhost".into());
+        Self::join_as(endpoint, token, &host, local_rank, rank_hint, world_hint, timeout)
+    }
+
+    /// [`join`](Self::join) with everything taken from the detected launch
+    /// environment (endpoint, token, host, local rank, rank and world hints).
+    pub fn join_env(env: &LaunchEnv, timeout: Duration) -> Result<Session, RdzvError> {
+        let endpoint = env.rdzv_endpoint.as_deref().ok_or(RdzvError::NoEndpoint)?;
+        let token = env.job_token.as_deref().ok_or(RdzvError::NoToken)?;
+        Self::join_as(endpoint, token, &env.host, env.local_rank, env.rank, env.world, timeout)
+    }
+
+    fn join_as(
+        endpoint: &str,
+        token: &str,
+        host: &str,
+        local_rank: usize,
+        rank_hint: Option<usize>,
+        world_hint: Option<usize>,
+        timeout: Duration,
+    ) -> Result<Session, RdzvError> {
+        let started = Instant::now();
+        let deadline = started + timeout;
+        let stream = connect(endpoint, deadline, started)?;
+        let proto = |source: ProtocolError| RdzvError::Protocol { endpoint: endpoint.to_string(), source };
+        let io = |e: std::io::Error| proto(e.into());
+        stream.set_nodelay(true).map_err(io)?;
+        stream.set_write_timeout(Some(WRITE_TIMEOUT)).map_err(io)?;
+        let mut writer = stream.try_clone().map_err(io)?;
+        write_message(
+            &mut writer,
+            &WorkerMsg::Join {
+                version: PROTOCOL_VERSION,
+                token: token.to_string(),
+                host: host.to_string(),
+                pid: std::process::id(),
+                local_rank,
+                rank: rank_hint,
+                world: world_hint,
+            },
+        )
+        .map_err(proto)?;
+        let mut reader = FrameReader::new(stream);
+        let msg = reader.next(deadline).map_err(|e| match e {
+            ProtocolError::Closed => RdzvError::Unexpected { endpoint: endpoint.into(), expected: "Assign", got: "a closed connection".into() },
+            e => proto(e),
+        })?;
+        let (rank, world, generation, job_id) = match msg {
+            None => return Err(RdzvError::Timeout { what: "a rank assignment (are all workers up?)", endpoint: endpoint.into(), waited: started.elapsed() }),
+            Some(CoordMsg::Assign { rank, world, generation, job_id }) => (rank, world, generation, job_id),
+            Some(CoordMsg::Refused { reason }) => return Err(RdzvError::Refused { endpoint: endpoint.into(), reason }),
+            Some(CoordMsg::Stop { reason }) => return Err(RdzvError::Stopped { reason }),
+            Some(other) => return Err(RdzvError::Unexpected { endpoint: endpoint.into(), expected: "Assign", got: format!("{other:?}") }),
+        };
+        let bad_assign = |why: String| RdzvError::Unexpected { endpoint: endpoint.into(), expected: "a consistent Assign", got: why };
+        if world == 0 || rank >= world {
+            return Err(bad_assign(format!("rank {rank} of world {world}")));
+        }
+        if rank_hint.is_some_and(|r| r != rank) || world_hint.is_some_and(|w| w != world) {
+            return Err(bad_assign(format!("rank {rank} of {world}, but this worker's environment says rank {rank_hint:?} of {world_hint:?}")));
+        }
+        let shared = Arc::new(Shared { endpoint: endpoint.to_string(), rank, writer: Mutex::new(writer), closing: AtomicBool::new(false) });
+        Ok(Session { shared, reader: Mutex::new(Some(reader)), world, generation, job_id })
+    }
+
+    /// This worker's global rank in the current generation.
+    pub fn rank(&self) -> usize {
+        self.shared.rank
+    }
+
+    pub fn world(&self) -> usize {
+        self.world
+    }
+
+    /// The job's generation: 0 at first, +1 on every restart.
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+
+    /// The coordinator's job id (metrics label, log headers).
+    pub fn job_id(&self) -> &str {
+        &self.job_id
+    }
+
+    pub fn endpoint(&self) -> &str {
+        &self.shared.endpoint
+    }
+
+    /// Rank 0 only: hands the collective's bootstrap (the TCP root's
+    /// `host:port`, or the NCCL unique id) to the coordinator, which relays
+    /// it to every rank as `Start`.
+    pub fn send_bootstrap(&self, bytes: &[u8]) -> Result<(), RdzvError> {
+        if self.rank() != 0 {
+            return Err(RdzvError::NotRoot { rank: self.rank() });
+        }
+        // hex doubles the size; leave room for the JSON around it
+        if bytes.len() * 2 + 64 > MAX_MESSAGE_BYTES {
+            return Err(RdzvError::BootstrapTooLarge { len: bytes.len() });
+        }
+        self.shared.send(&WorkerMsg::Bootstrap { data: hex::encode(bytes) })
+    }
+
+    /// Waits for `Start` and returns the bootstrap bytes (rank 0 gets its
+    /// own back). A `Stop` here means another worker failed during setup.
+    pub fn wait_start(&self, timeout: Duration) -> Result<Vec<u8>, RdzvError> {
+        let started = Instant::now();
+        let deadline = started + timeout;
+        let endpoint = &self.shared.endpoint;
+        let mut guard = self.reader.lock().unwrap_or_else(|p| p.into_inner());
+        let reader = guard.as_mut().ok_or(RdzvError::ReaderTaken)?;
+        loop {
+            match reader.next(deadline).map_err(|source| RdzvError::Protocol { endpoint: endpoint.clone(), source })? {
+                None => return Err(RdzvError::Timeout { what: "Start (rank 0's bootstrap)", endpoint: endpoint.clone(), waited: started.elapsed() }),
+                Some(CoordMsg::Start { bootstrap }) => {
+                    return hex::decode(&bootstrap).map_err(|e| RdzvError::Unexpected {
+                        endpoint: endpoint.clone(),
+                        expected: "a hex bootstrap",
+                        got: format!("{bootstrap:?} ({e})"),
+                    })
+                }
+                Some(CoordMsg::Stop { reason }) => return Err(RdzvError::Stopped { reason }),
+                Some(CoordMsg::Ack { .. }) => {}
+                Some(other) => return Err(RdzvError::Unexpected { endpoint: endpoint.clone(), expected: "Start", got: format!("{other:?}") }),
+            }
+        }
+    }
+
+    /// Starts the heartbeat thread: `Heartbeat{rank, step}` every `interval`
+    /// (`step` is the trainer's step counter), and watching the connection
+    /// for `Stop`, closure, or silence. Start it right after [`wait_start`]:
+    /// the coordinator's heartbeat timeout runs from `Start`.
+    ///
+    /// [`wait_start`]: Self::wait_start
+    pub fn heartbeats(&self, step: Arc<AtomicU64>, interval: Duration) -> Result<Heartbeats, RdzvError> {
+        self.heartbeats_with(step, interval, |_| {})
+    }
+
+    /// [`heartbeats`](Self::heartbeats), calling `on_stop(reason)` once from
+    /// the heartbeat thread when the job must stop (e.g. to set the
+    /// trainer's stop flag).
+    pub fn heartbeats_with(
+        &self,
+        step: Arc<AtomicU64>,
+        interval: Duration,
+        on_stop: impl Fn(&str) + Send + 'static,
+    ) -> Result<Heartbeats, RdzvError> {
+        let reader = self.reader.lock().unwrap_or_else(|p| p.into_inner()).take().ok_or(RdzvError::ReaderTaken)?;
+        let interval = interval.max(Duration::from_millis(1));
+        let flag = Arc::new(StopState { stopped: AtomicBool::new(false), reason: Mutex::new(None) });
+        let quit = Arc::new(AtomicBool::new(false));
+        let (shared, f, q) = (self.shared.clone(), flag.clone(), quit.clone());
+        let handle = std::thread::Builder::new()
+            .name(format!("heartbeat-r{}", self.rank()))
+            .spawn(move || heartbeat_loop(shared, reader, step, interval, f, q, on_stop))
+            .map_err(|e| RdzvError::Protocol { endpoint: self.shared.endpoint.clone(), source: e.into() })?;
+        Ok(Heartbeats { flag, quit, handle: Some(handle) })
+    }
+
+    /// Reports the end of this worker's run (`exit_code` as in [`Exit`]) and
+    /// closes the connection. The coordinator finishes the job when every
+    /// rank is done with 0.
+    pub fn done(&self, exit_code: i32, message: &str) -> Result<(), RdzvError> {
+        self.shared.closing.store(true, Ordering::SeqCst);
+        let mut message = message.to_string();
+        if message.len() > MAX_DONE_MESSAGE {
+            let mut cut = MAX_DONE_MESSAGE;
+            while !message.is_char_boundary(cut) {
+                cut -= 1;
+            }
+            message.truncate(cut);
+        }
+        let r = self.shared.send(&WorkerMsg::Done { rank: self.rank(), exit_code, message });
+        let _ = self.shared.writer.lock().unwrap_or_else(|p| p.into_inner()).shutdown(Shutdown::Write);
+        r
+    }
+}
+
+struct StopState {
+    stopped: AtomicBool,
+    reason: Mutex<Option<String>>,
+}
+
+impl StopState {
+    /// Records the first reason only; returns whether this call set it.
+    fn set(&self, reason: String) -> bool {
+        let mut r = self.reason.lock().unwrap_or_else(|p| p.into_inner());
+        if r.is_some() {
+            return false;
+        }
+        *r = Some(reason);
+        self.stopped.store(true, Ordering::SeqCst);
+        true
+    }
+}
+
+/// The running heartbeat thread; stops (and joins it) when dropped.
+pub struct Heartbeats {
+    flag: Arc<StopState>,
+    quit: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Heartbeats {
+    /// Why the job must stop (the coordinator said so, or it is gone);
+    /// `None` while all is well. The training loop then exits with
+    /// [`Exit::Stopped`].
+    pub fn stopped(&self) -> Option<String> {
+        self.flag.reason.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// A cheap check for every step.
+    pub fn is_stopped(&self) -> bool {
+        self.flag.stopped.load(Ordering::SeqCst)
+    }
+}
+
+impl Drop for Heartbeats {
+    fn drop(&mut self) {
+        self.quit.store(true, Ordering::SeqCst);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// How long the thread sleeps at most before looking at `quit` again.
+const QUIT_POLL: Duration = Duration::from_millis(50);
+
+fn heartbeat_loop(
+    shared: Arc<Shared>,
+    mut reader: FrameReader,
+    step: Arc<AtomicU64>,
+    interval: Duration,
+    flag: Arc<StopState>,
+    quit: Arc<AtomicBool>,
+    on_stop: impl Fn(&str),
+) {
+    let lost_after = interval * LOST_AFTER_INTERVALS;
+    let mut last_heard = Instant::now();
+    let stop = |reason: String| {
+        if flag.set(reason.clone()) {
+            on_stop(&reason);
+        }
+    };
+    let quitting = || quit.load(Ordering::SeqCst) || shared.closing.load(Ordering::SeqCst);
+    while !quitting() {
+        if let Err(e) = shared.send(&WorkerMsg::Heartbeat { rank: shared.rank, step: step.load(Ordering::Relaxed) }) {
+            if !quitting() {
+                stop(format!("lost the coordinator: {e}"));
+            }
+            return;
+        }
+        let next_beat = Instant::now() + interval;
+        loop {
+            if quitting() {
+                return;
+            }
+            let now = Instant::now();
+            if now >= next_beat {
+                break;
+            }
+            match reader.next(next_beat.min(now + QUIT_POLL)) {
+                Ok(None) => {}
+                Ok(Some(msg)) => {
+                    last_heard = Instant::now();
+                    match msg {
+                        CoordMsg::Stop { reason } => {
+                            stop(format!("the coordinator stopped the job: {reason}"));
+                            return;
+                        }
+                        CoordMsg::Ack { .. } => {}
+                        other => tracing::warn!(rank = shared.rank, "ignoring unexpected message from the coordinator: {other:?}"),
+                    }
+                }
+                Err(ProtocolError::Closed) => {
+                    if !quitting() {
+                        stop(format!("lost the coordinator at {}: connection closed", shared.endpoint));
+                    }
+                    return;
+                }
+                Err(e) => {
+                    if !quitting() {
+                        stop(format!("lost the coordinator at {}: {e}", shared.endpoint));
+                    }
+                    return;
+                }
+            }
+        }
+        if last_heard.elapsed() > lost_after {
+            stop(format!(
+                "lost the coordinator at {}: no answer for {:?} ({LOST_AFTER_INTERVALS} heartbeat intervals)",
+                shared.endpoint,
+                last_heard.elapsed()
+            ));
+            return;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! A scripted coordinator on a loopback socket plays each scenario.
+    use super::*;
+    use crate::protocol::read_message;
+    use std::net::TcpListener;
+
+    /// A fake coordinator: runs `script` on the first accepted connection.
+    fn coordinator<F>(script: F) -> (String, std::thread::JoinHandle<()>)
+    where
+        F: FnOnce(TcpStream) + Send + 'static,
+    {
+        let l = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = l.local_addr().unwrap().to_string();
+        let h = std::thread::spawn(move || {
+            let (s, _) = l.accept().unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+            script(s)
+        });
+        (addr, h)
+    }
+
+    fn expect_join(s: &mut TcpStream) -> WorkerMsg {
+        let m: WorkerMsg = read_message(s).unwrap();
+        assert!(matches!(m, WorkerMsg::Join { version: PROTOCOL_VERSION, .. }), "{m:?}");
+        m
+    }
+
+    fn assign(s: &mut TcpStream, rank: usize, world: usize) {
+        write_message(s, &CoordMsg::Assign { rank, world, generation: 3, job_id: "job".into() }).unwrap();
+    }
+
+    #[test]
+    fn join_bootstrap_start_heartbeat_done() {
+        let (addr, h) = coordinator(|mut s| {
+            let WorkerMsg::Join { token, local_rank, rank, world, .. } = expect_join(&mut s) else { unreachable!() };
+            assert_eq!((token.as_str(), local_rank, rank, world), ("tok", 1, Some(0), Some(2)));
+            assign(&mut s, 0, 2);
+            let m: WorkerMsg = read_message(&mut s).unwrap();
+            assert_eq!(m, WorkerMsg::Bootstrap { data: hex::encode(b"127.0.0.1:5555") });
+            write_message(&mut s, &CoordMsg::Start { bootstrap: hex::encode(b"127.0.0.1:5555") }).unwrap();
+            let mut steps = vec![];
+            loop {
+                match read_message::<_, WorkerMsg>(&mut s).unwrap() {
+                    WorkerMsg::Heartbeat { rank: 0, step } => {
+                        steps.push(step);
+                        write_message(&mut s, &CoordMsg::Ack { step }).unwrap();
+                    }
+                    WorkerMsg::Done { rank: 0, exit_code: 0, message } => {
+                        assert_eq!(message, "ok");
+                        break;
+                    }
+                    m => panic!("{m:?}"),
+                }
+            }
+            assert!(steps.len() >= 2 && steps.contains(&7), "{steps:?}");
+        });
+        let s = Session::join(&addr, "tok", 1, Some(0), Some(2), Duration::from_secs(5)).unwrap();
+        assert_eq!((s.rank(), s.world(), s.generation(), s.job_id()), (0, 2, 3, "job"));
+        s.send_bootstrap(b"127.0.0.1:5555").unwrap();
+        assert_eq!(s.wait_start(Duration::from_secs(5)).unwrap(), b"127.0.0.1:5555");
+        let step = Arc::new(AtomicU64::new(7));
+        let hb = s.heartbeats(step, Duration::from_millis(20)).unwrap();
+        std::thread::sleep(Duration::from_millis(150));
+        assert_eq!(hb.stopped(), None);
+        assert!(matches!(s.wait_start(Duration::from_millis(1)), Err(RdzvError::ReaderTaken)));
+        drop(hb);
+        s.done(0, "ok").unwrap();
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn connecting_is_retried_until_the_coordinator_is_up() {
+        // Reserve a port, free it, and bind it again a little later.
+        let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let addr = format!("127.0.0.1:{port}");
+        let h = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            let l = TcpListener::bind(("127.0.0.1", port)).unwrap();
+            let (mut s, _) = l.accept().unwrap();
+            expect_join(&mut s);
+            assign(&mut s, 1, 2);
+            std::thread::sleep(Duration::from_millis(100));
+        });
+        let s = Session::join(&addr, "t", 0, None, None, Duration::from_secs(5)).unwrap();
+        assert_eq!(s.rank(), 1);
+        assert!(matches!(s.send_bootstrap(b"x"), Err(RdzvError::NotRoot { rank: 1 })));
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn unreachable_coordinator_times_out_with_the_endpoint() {
+        let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let e = Session::join(&format!("127.0.0.1:{port}"), "t", 0, None, None, Duration::from_millis(300)).unwrap_err();
+        assert!(matches!(e, RdzvError::Connect { .. }), "{e}");
+        assert!(e.to_string().contains(&port.to_string()));
+        assert_eq!(e.exit(), Exit::Peer);
+    }
+
+    #[test]
+    fn refusal_is_reported_and_fatal() {
+        let (addr, h) = coordinator(|mut s| {
+            expect_join(&mut s);
+            write_message(&mut s, &CoordMsg::Refused { reason: "wrong job token".into() }).unwrap();
+        });
+        let e = Session::join(&addr, "bad", 0, None, None, Duration::from_secs(5)).unwrap_err();
+        assert!(e.to_string().contains("wrong job token"), "{e}");
+        assert_eq!(e.exit(), Exit::Usage);
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn no_assignment_within_the_timeout() {
+        let (addr, h) = coordinator(|mut s| {
+            expect_join(&mut s);
+            std::thread::sleep(Duration::from_millis(500));
+        });
+        let e = Session::join(&addr, "t", 0, None, None, Duration::from_millis(200)).unwrap_err();
+        assert!(matches!(e, RdzvError::Timeout { .. }), "{e}");
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn assignment_contradicting_the_environment_is_refused() {
+        let (addr, h) = coordinator(|mut s| {
+            expect_join(&mut s);
+            assign(&mut s, 1, 4);
+        });
+        let e = Session::join(&addr, "t", 0, Some(2), Some(4), Duration::from_secs(5)).unwrap_err();
+        assert!(e.to_string().contains("rank 1 of 4"), "{e}");
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn stop_during_setup_and_oversized_frames() {
+        let (addr, h) = coordinator(|mut s| {
+            expect_join(&mut s);
+            assign(&mut s, 1, 2);
+            write_message(&mut s, &CoordMsg::Stop { reason: "rank 0 failed".into() }).unwrap();
+        });
+        let s = Session::join(&addr, "t", 0, None, None, Duration::from_secs(5)).unwrap();
+        let e = s.wait_start(Duration::from_secs(5)).unwrap_err();
+        assert!(matches!(&e, RdzvError::Stopped { reason } if reason == "rank 0 failed"), "{e}");
+        assert_eq!(e.exit(), Exit::Stopped);
+        h.join().unwrap();
+
+        let (addr, h) = coordinator(|mut s| {
+            expect_join(&mut s);
+            s.write_all(&u32::MAX.to_be_bytes()).unwrap();
+        });
+        let e = Session::join(&addr, "t", 0, None, None, Duration::from_secs(5)).unwrap_err();
+        assert!(matches!(e, RdzvError::Protocol { source: ProtocolError::TooLarge(_), .. }), "{e}");
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn a_frame_split_across_reads_is_reassembled() {
+        let (addr, h) = coordinator(|mut s| {
+            expect_join(&mut s);
+            let frame = encode(&CoordMsg::Assign { rank: 0, world: 1, generation: 0, job_id: "j".into() });
+            for b in frame {
+                s.write_all(&[b]).unwrap();
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        });
+        assert_eq!(Session::join(&addr, "t", 0, None, None, Duration::from_secs(5)).unwrap().world(), 1);
+        h.join().unwrap();
+    }
+
+    fn running_session(script: impl FnOnce(TcpStream) + Send + 'static) -> (Session, std::thread::JoinHandle<()>) {
+        let (addr, h) = coordinator(move |mut s| {
+            expect_join(&mut s);
+            assign(&mut s, 0, 1);
+            let _: WorkerMsg = read_message(&mut s).unwrap(); // Bootstrap
+            write_message(&mut s, &CoordMsg::Start { bootstrap: String::new() }).unwrap();
+            script(s)
+        });
+        let s = Session::join(&addr, "t", 0, None, None, Duration::from_secs(5)).unwrap();
+        s.send_bootstrap(b"").unwrap();
+        s.wait_start(Duration::from_secs(5)).unwrap();
+        (s, h)
+    }
+
+    fn wait_stopped(hb: &Heartbeats, within: Duration) -> String {
+        let t = Instant::now();
+        while t.elapsed() < within {
+            if let Some(r) = hb.stopped() {
+                return r;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        panic!("heartbeats not stopped within {within:?}");
+    }
+
+    #[test]
+    fn stop_message_sets_the_flag_and_calls_back() {
+        let (s, h) = running_session(|mut s| {
+            let _: WorkerMsg = read_message(&mut s).unwrap();
+            write_message(&mut s, &CoordMsg::Stop { reason: "rank 1 exited with 4".into() }).unwrap();
+            std::thread::sleep(Duration::from_millis(200));
+        });
+        let called = Arc::new(Mutex::new(None));
+        let c = called.clone();
+        let hb = s.heartbeats_with(Arc::new(AtomicU64::new(0)), Duration::from_millis(20), move |r| *c.lock().unwrap() = Some(r.to_string())).unwrap();
+        let r = wait_stopped(&hb, Duration::from_secs(5));
+        assert!(r.contains("rank 1 exited with 4"), "{r}");
+        assert!(hb.is_stopped());
+        assert_eq!(called.lock().unwrap().as_deref(), Some(r.as_str()));
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn closed_connection_sets_the_flag() {
+        let (s, h) = running_session(drop);
+        let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(20)).unwrap();
+        let r = wait_stopped(&hb, Duration::from_secs(5));
+        assert!(r.contains("lost the coordinator"), "{r}");
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn silent_coordinator_is_lost_after_the_ack_timeout() {
+        // Alive to TCP but never answering (a SIGSTOPped coordinator).
+        let (s, h) = running_session(|s| {
+            std::thread::sleep(Duration::from_millis(1500));
+            drop(s)
+        });
+        let t = Instant::now();
+        let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(30)).unwrap();
+        let r = wait_stopped(&hb, Duration::from_secs(5));
+        assert!(r.contains("no answer"), "{r}");
+        assert!(t.elapsed() < Duration::from_millis(1400), "{:?}", t.elapsed());
+        drop(hb);
+        h.join().unwrap();
+    }
+}
