@@ -37,10 +37,13 @@ pub mod error;
 pub mod index;
 pub mod loader;
 pub mod order;
+pub mod physics;
 pub mod rowgroup;
 pub mod schema;
+pub mod sim;
 pub mod store;
 pub mod stream;
+pub mod synth;
 pub mod writer;
 
 pub use clips::{read_clips, read_clips_with, Clip};
