@@ -16,15 +16,8 @@ use nf_model::ModelConfig;
 use crate::collective::Collective;
 use crate::trainer::TrainError;
 
-// TEMPORARY until nf_dataset::synth lands (helper in progress).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct SynthConfig {
-    pub clips: usize,
-    pub fps: f32,
-}
-fn write_synth(_dir: &Path, _c: &SynthConfig) -> Result<(), String> {
-    Err("synthetic generation not available yet".into())
-}
+pub use nf_dataset::synth::SynthConfig;
+use nf_dataset::synth::write_synth;
 
 /// How this rank's loader is cut.
 #[derive(Clone, Debug, PartialEq, Eq)]

@@ -99,6 +99,19 @@ pub(crate) fn sum_in_rank_order(bufs: &[&[f32]], range: std::ops::Range<usize>) 
     out
 }
 
+/// The NCCL collective of this rank (feature `cuda`): rank 0 creates the
+/// unique id and publishes it through the rendezvous.
+#[cfg(not(feature = "cuda"))]
+pub fn nccl_collective(
+    _session: &crate::rdzv::Session,
+    _device: &Device,
+    _timeout: Duration,
+) -> Result<Box<dyn Collective>, crate::trainer::TrainError> {
+    Err(crate::trainer::TrainError::Config(
+        "parallel.backend = \"nccl\" needs a build with `--features cuda`".into(),
+    ))
+}
+
 /// The single-rank group (world size 1): every operation is the identity.
 #[derive(Debug, Default)]
 pub struct Solo;
