@@ -29,12 +29,21 @@
 //! - [`stream`]   — one stream at run time: read-ahead task and sample assembly
 //! - [`loader`]   — `DataConfig`, `Loader::open/next_batch/cursor/stats`
 //! - [`clips`]    — `read_clips`: whole clips, sequentially, for evaluation
+//! - [`sim`]      — a tiny rigid-body world on the latent grid, and its renderer
+//! - [`synth`]    — `SynthConfig`, scenarios, `write_synth` (the quickstart data)
+//! - [`physics`]  — blob positions from latents, law fits (rollout plausibility)
+//! - [`convert`]  — LingBot-VA `.pth` latents → shards
+//! - [`inspect`]  — dataset report: shapes, dtypes, bytes, channel stats, invalid rows
+//! - [`bench`]    — loader throughput vs raw read speed
 //! - [`error`]    — `DataError` (fatal) and `SkipReason` (skipped, counted, logged)
 
+pub mod bench;
 pub mod clips;
+pub mod convert;
 pub mod decode;
 pub mod error;
 pub mod index;
+pub mod inspect;
 pub mod loader;
 pub mod order;
 pub mod physics;
@@ -52,4 +61,5 @@ pub use loader::{DataConfig, DataStats, Expect, LoadedBatch, Loader, SampleOrigi
 pub use order::{rank_streams, DataCursor, StreamCursor};
 pub use schema::LatentDtype;
 pub use store::{memory_store, StoreOptions};
+pub use synth::{write_synth, Scenario, SynthConfig};
 pub use writer::{ClipRecord, Compression, ShardWriter, WriterOptions};
