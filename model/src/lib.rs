@@ -28,6 +28,7 @@
 //! - [`model`]     — `WanModel`: backbone + heads + MCP chain
 //! - [`draws`]     — `Batch` and `StepDraws`: every random quantity of a step
 //! - [`objective`] — `forward_train` → `Losses {video, action, mcp[k], total}`
+//! - [`sample`]    — inference: KV cache, zero-overhead (standard) and parallel-chunk modes
 //! - [`explicit`]  — explicit-batch evaluation files (safetensors)
 //! - [`flops`]     — FLOP counts of a training step (main vs MCP)
 
@@ -44,6 +45,7 @@ pub mod objective;
 pub mod ops;
 pub mod params;
 pub mod rng;
+pub mod sample;
 pub mod schedule;
 
 pub use config::{McpConfig, ModelConfig, ObjectiveConfig};
