@@ -39,11 +39,23 @@ pub struct BenchConfig {
     pub prefetch: usize,
     pub shuffle_buffer: usize,
     pub repeats: usize,
+    /// Reuse a set already in `dir` (written by an earlier run with the same size and dtype).
+    pub reuse: bool,
 }
 
 impl Default for BenchConfig {
     fn default() -> Self {
-        Self { dir: None, megabytes: 320, dtype: LatentDtype::F32, streams: 2, per_stream_batch: 8, prefetch: 4, shuffle_buffer: 16, repeats: 3 }
+        Self {
+            dir: None,
+            megabytes: 320,
+            dtype: LatentDtype::F32,
+            streams: 2,
+            per_stream_batch: 8,
+            prefetch: 4,
+            shuffle_buffer: 16,
+            repeats: 3,
+            reuse: false,
+        }
     }
 }
 
@@ -77,6 +89,10 @@ fn cpu_model() -> String {
 fn write_set(dir: &Path, cfg: &BenchConfig) -> Result<Vec<PathBuf>> {
     let clips = cfg.megabytes.max(1);
     let files = 8.min(clips);
+    let names: Vec<PathBuf> = (0..files).map(|fi| dir.join(format!("bench-{fi:03}.parquet"))).collect();
+    if cfg.reuse && names.iter().all(|p| p.exists()) {
+        return Ok(names);
+    }
     let n: usize = DIMS.iter().product();
     let base = nf_model::rng::Rng::new(7).normals_f32(n);
     let opts = WriterOptions { row_group_bytes: 16 << 20, ..Default::default() };
@@ -148,6 +164,7 @@ pub fn run(cfg: &BenchConfig) -> Result<BenchReport> {
         }
     };
     let paths = write_set(&dir, cfg)?;
+    tracing::info!("bench set ready in {}", dir.display());
     let rows = cfg.megabytes.max(1) as u64;
     let mut buf = Vec::new();
     let (file_bytes, _) = raw_read(&paths, &mut buf)?; // warm the page cache

@@ -38,13 +38,26 @@ pub struct RowRules {
     pub min_frames: usize,
     pub text: Want,
     pub actions: Want,
+    /// Scan the latents for NaN/Inf here. The loader turns this off and
+    /// checks while it copies the crop ([`extend_latent_crop_checked`]):
+    /// one pass over the bytes instead of two.
+    pub scan_latent: bool,
 }
 
 impl RowRules {
     /// Self-consistency only: any C, H, W, F; text and actions checked when present.
     pub fn any() -> Self {
-        Self { channels: None, hw: None, min_frames: 1, text: Want::IfPresent, actions: Want::IfPresent }
+        Self { channels: None, hw: None, min_frames: 1, text: Want::IfPresent, actions: Want::IfPresent, scan_latent: true }
     }
+}
+
+/// The skip for a latent with a NaN/Inf at element `i` of `[C, F, H, W]`.
+pub fn nonfinite_latent(i: usize, [_, f, h, w]: [usize; 4]) -> Skip {
+    let (ci, rest) = (i / (f * h * w), i % (f * h * w));
+    skip(
+        SkipReason::NonFinite,
+        format!("latent has NaN/Inf at element {i} (c={ci}, f={}, h={}, w={})", rest / (h * w), rest / w % h, rest % w),
+    )
 }
 
 /// A usable row's metadata.
@@ -116,12 +129,10 @@ pub fn check_row(row: &RowRef<'_>, rules: &RowRules) -> Result<RowInfo, Skip> {
         let d: [usize; 3] = dims(s)?;
         (d[0] == f).then_some((d, d[0] * d[1] * d[2]))
     }, |d: &[usize; 3], (a, ad)| d[1] == a && d[2] == ad, |(a, d)| format!("[{f}, {a}, {d}]"))?;
-    if let Some(i) = first_nonfinite(latent, dtype) {
-        let (ci, rest) = (i / (f * h * w), i % (f * h * w));
-        return Err(skip(
-            NonFinite,
-            format!("latent has NaN/Inf at element {i} (c={ci}, f={}, h={}, w={})", rest / (h * w), rest / w % h, rest % w),
-        ));
+    if rules.scan_latent {
+        if let Some(i) = first_nonfinite(latent, dtype) {
+            return Err(nonfinite_latent(i, shape));
+        }
     }
     Ok(RowInfo { clip_id, dtype, shape, text, actions, fps: row.fps() })
 }
@@ -180,22 +191,100 @@ fn some(b: bool) -> &'static str {
     }
 }
 
-/// Index of the first NaN/Inf element, if any (all-exponent-bits test; a fast
-/// branch-free pass first, the position only on failure).
-pub fn first_nonfinite(bytes: &[u8], dtype: LatentDtype) -> Option<usize> {
+/// Exponent mask of `dtype`: all bits set = NaN or ±Inf.
+fn exp_mask(dtype: LatentDtype) -> u32 {
+    match dtype {
+        LatentDtype::F32 => 0x7f80_0000,
+        LatentDtype::F16 => 0x7c00,
+        LatentDtype::Bf16 => 0x7f80,
+    }
+}
+
+/// Whether any element is NaN/Inf (branch-free, vectorisable pass).
+pub fn any_nonfinite(bytes: &[u8], dtype: LatentDtype) -> bool {
+    let m = exp_mask(dtype);
     match dtype {
         LatentDtype::F32 => {
-            let bad = |b: &[u8]| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & 0x7f80_0000 == 0x7f80_0000;
-            let any = bytes.chunks_exact(4).fold(false, |acc, b| acc | bad(b));
-            any.then(|| bytes.chunks_exact(4).position(bad)).flatten()
+            bytes.chunks_exact(4).fold(0u32, |acc, b| acc | (u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & m == m) as u32) != 0
         }
-        LatentDtype::F16 | LatentDtype::Bf16 => {
-            let mask: u16 = if dtype == LatentDtype::F16 { 0x7c00 } else { 0x7f80 };
-            let bad = |b: &[u8]| u16::from_le_bytes([b[0], b[1]]) & mask == mask;
-            let any = bytes.chunks_exact(2).fold(false, |acc, b| acc | bad(b));
-            any.then(|| bytes.chunks_exact(2).position(bad)).flatten()
+        _ => bytes.chunks_exact(2).fold(0u32, |acc, b| acc | (u16::from_le_bytes([b[0], b[1]]) as u32 & m == m) as u32) != 0,
+    }
+}
+
+/// Index of the first NaN/Inf element, if any (the fast pass first, the position only on failure).
+pub fn first_nonfinite(bytes: &[u8], dtype: LatentDtype) -> Option<usize> {
+    if !any_nonfinite(bytes, dtype) {
+        return None;
+    }
+    let m = exp_mask(dtype);
+    match dtype {
+        LatentDtype::F32 => bytes.chunks_exact(4).position(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & m == m),
+        _ => bytes.chunks_exact(2).position(|b| u16::from_le_bytes([b[0], b[1]]) as u32 & m == m),
+    }
+}
+
+/// [`extend_f32`] that also reports whether any element was NaN/Inf (one pass).
+pub fn extend_f32_checked(out: &mut Vec<f32>, bytes: &[u8], dtype: LatentDtype) -> bool {
+    let n = bytes.len() / dtype.size();
+    out.reserve(n);
+    let spare = &mut out.spare_capacity_mut()[..n];
+    let m = exp_mask(dtype);
+    let mut bad = 0u32;
+    match dtype {
+        LatentDtype::F32 => {
+            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(4)) {
+                let bits = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                bad |= (bits & m == m) as u32;
+                o.write(f32::from_bits(bits));
+            }
+        }
+        LatentDtype::Bf16 => {
+            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(2)) {
+                let bits = u16::from_le_bytes([b[0], b[1]]) as u32;
+                bad |= (bits & m == m) as u32;
+                o.write(f32::from_bits(bits << 16));
+            }
+        }
+        LatentDtype::F16 => {
+            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(2)) {
+                let bits = u16::from_le_bytes([b[0], b[1]]);
+                bad |= (bits as u32 & m == m) as u32;
+                o.write(half::f16::from_bits(bits).to_f32());
+            }
         }
     }
+    // SAFETY: the n elements after the old length were all written above.
+    unsafe { out.set_len(out.len() + n) };
+    bad != 0
+}
+
+/// [`extend_latent_crop`] that checks the whole clip for NaN/Inf in the same
+/// pass (the frames outside the crop are only scanned). On a bad element
+/// nothing is appended and its index in `[C, F, H, W]` is returned.
+pub fn extend_latent_crop_checked(
+    out: &mut Vec<f32>,
+    bytes: &[u8],
+    dtype: LatentDtype,
+    shape: [usize; 4],
+    offset: usize,
+    frames: usize,
+) -> Result<(), usize> {
+    let [c, f, h, w] = shape;
+    let plane = h * w * dtype.size();
+    let start = out.len();
+    let mut bad = false;
+    for ci in 0..c {
+        let ch = &bytes[ci * f * plane..(ci + 1) * f * plane];
+        let (pre, rest) = ch.split_at(offset * plane);
+        let (crop, post) = rest.split_at(frames * plane);
+        bad |= any_nonfinite(pre, dtype) | any_nonfinite(post, dtype);
+        bad |= extend_f32_checked(out, crop, dtype);
+    }
+    if bad {
+        out.truncate(start);
+        return Err(first_nonfinite(bytes, dtype).unwrap_or(0));
+    }
+    Ok(())
 }
 
 /// Appends `bytes` (little-endian `dtype`) to `out` as f32.
@@ -277,6 +366,15 @@ mod tests {
         let mut out = Vec::new();
         extend_latent_crop(&mut out, &crate::writer::f32_bytes(&xs), LatentDtype::F32, shape, 1, 2);
         assert_eq!(out, [10., 11., 20., 21., 110., 111., 120., 121.]);
+        let mut checked = vec![7.0];
+        extend_latent_crop_checked(&mut checked, &crate::writer::f32_bytes(&xs), LatentDtype::F32, shape, 1, 2).unwrap();
+        assert_eq!(checked[1..], out);
+        // A NaN outside the crop window still rejects the clip, and nothing is appended.
+        let mut ys = xs.clone();
+        ys[6] = f32::NAN; // c=1, f=0
+        let mut checked = vec![7.0];
+        let e = extend_latent_crop_checked(&mut checked, &crate::writer::f32_bytes(&ys), LatentDtype::F32, shape, 1, 2);
+        assert_eq!((e, checked), (Err(6), vec![7.0]));
     }
 
     #[test]

@@ -33,6 +33,8 @@ pub struct ShardFile {
     pub store: Arc<dyn ObjectStore>,
     pub path: Path,
     pub size: u64,
+    /// File system path of a local shard.
+    pub local: Option<std::path::PathBuf>,
     /// Footer metadata, with the read hints of [`schema::read_hints`] applied.
     pub meta: ArrowReaderMetadata,
     pub cols: Columns,
@@ -153,7 +155,7 @@ async fn read_footer(o: store::Object) -> Footer {
             })
         }
     };
-    Footer::Ok(ShardFile { url: o.url, store: o.store, path: o.path, size: o.size, meta, cols })
+    Footer::Ok(ShardFile { url: o.url, store: o.store, path: o.path, size: o.size, local: o.local, meta, cols })
 }
 
 impl DatasetIndex {

@@ -25,7 +25,7 @@ use crate::decode::{RowRules, Want};
 use crate::error::{DataError, Result};
 use crate::index::DatasetIndex;
 use crate::order::{DataCursor, StreamCursor};
-use crate::rowgroup::{read_unit, Projection};
+use crate::rowgroup::{read_unit, BufferPool, Projection};
 use crate::store::StoreOptions;
 use crate::stream::{BatchBuf, Shared, StreamState};
 
@@ -260,6 +260,7 @@ impl Loader {
             min_frames: cfg.frames,
             text: want(expect.text),
             actions: want(expect.actions),
+            scan_latent: false, // checked while copying the crop
         };
         let proj = Projection { text: expect.text.is_some(), actions: expect.actions.is_some() };
         let hw = if cfg.height > 0 && cfg.width > 0 {
@@ -281,6 +282,7 @@ impl Loader {
             frames: cfg.frames,
             proj,
             rules: Arc::new(rules),
+            pool: BufferPool::new(my_streams.len() * (cfg.prefetch.max(1) + 2)),
         });
         let mut streams = Vec::new();
         for v in my_streams.clone() {
@@ -366,7 +368,7 @@ async fn first_hw(
     rules: Arc<RowRules>,
 ) -> Result<Option<(usize, usize)>> {
     for (file, row_group) in units {
-        match read_unit(file, row_group, proj, rules.clone()).await {
+        match read_unit(file, row_group, proj, rules.clone(), None).await {
             Ok(data) => {
                 if let Some(info) = data.checks.iter().flatten().next() {
                     return Ok(Some((info.shape[2], info.shape[3])));

@@ -156,6 +156,9 @@ enum Cmd {
         shuffle_buffer: usize,
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        /// Reuse the set already in --dir (same --mb and --dtype).
+        #[arg(long, requires = "dir")]
+        reuse: bool,
         #[arg(long)]
         json: bool,
     },
@@ -209,8 +212,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(if s.skipped.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(EXIT_PROBLEMS) })
         }
-        Cmd::Bench { dir, mb, dtype, streams, batch, prefetch, shuffle_buffer, repeats, json } => {
-            let cfg = BenchConfig { dir, megabytes: mb, dtype, streams, per_stream_batch: batch, prefetch, shuffle_buffer, repeats };
+        Cmd::Bench { dir, mb, dtype, streams, batch, prefetch, shuffle_buffer, repeats, reuse, json } => {
+            let cfg = BenchConfig { dir, megabytes: mb, dtype, streams, per_stream_batch: batch, prefetch, shuffle_buffer, repeats, reuse };
             let r = bench::run(&cfg)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);

@@ -12,7 +12,8 @@
 //! then fatal, because a transient network failure must not silently change
 //! which rows a run reads.
 
-use std::sync::Arc;
+use std::ops::Range;
+use std::sync::{Arc, Mutex};
 
 use arrow::array::{ArrayRef, RecordBatch};
 use bytes::Bytes;
@@ -25,6 +26,8 @@ use crate::error::{DataError, Skip, SkipReason};
 use crate::index::ShardFile;
 use crate::schema;
 
+/// Column chunks closer than this are read with one call (local files).
+const COALESCE_GAP: u64 = 1 << 20;
 /// Keep one read batch's blob bytes under 1 GiB (half the i32-offset limit of
 /// a Binary batch; BinaryView has no such limit, but stay safe for fallbacks).
 const MAX_BATCH_BLOB_BYTES: u64 = 1 << 30;
@@ -157,6 +160,94 @@ impl ChunkReader for FetchedChunks {
     }
 }
 
+/// Recycled read buffers for local files. A fresh multi-MiB buffer costs
+/// page faults and kernel zeroing on first touch (about one extra pass over
+/// the bytes); buffers come back here when the last view into them drops.
+#[derive(Debug)]
+pub struct BufferPool {
+    free: Mutex<Vec<Vec<u8>>>,
+    /// Idle buffers kept at most (the pipeline's depth; more would only hold memory).
+    keep: usize,
+}
+
+impl BufferPool {
+    pub fn new(keep: usize) -> Arc<Self> {
+        Arc::new(Self { free: Mutex::new(Vec::new()), keep })
+    }
+
+    fn take(&self, len: usize) -> Vec<u8> {
+        let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+        // The smallest buffer that fits, else the largest (grown below).
+        let pick = free
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| b.len() >= len)
+            .min_by_key(|(_, b)| b.len())
+            .or_else(|| free.iter().enumerate().max_by_key(|(_, b)| b.len()))
+            .map(|(i, _)| i);
+        let mut buf = pick.map(|i| free.swap_remove(i)).unwrap_or_default();
+        drop(free);
+        if buf.len() < len {
+            buf.resize(len, 0);
+        }
+        buf
+    }
+
+    fn give(&self, buf: Vec<u8>) {
+        let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+        if free.len() < self.keep {
+            free.push(buf);
+        }
+    }
+}
+
+/// A pooled buffer as the owner of a [`Bytes`].
+struct Pooled {
+    buf: Vec<u8>,
+    len: usize,
+    pool: Arc<BufferPool>,
+}
+
+impl AsRef<[u8]> for Pooled {
+    fn as_ref(&self) -> &[u8] {
+        &self.buf[..self.len]
+    }
+}
+
+impl Drop for Pooled {
+    fn drop(&mut self) {
+        self.pool.give(std::mem::take(&mut self.buf));
+    }
+}
+
+/// Reads `ranges` of a local file with `pread` into pooled buffers (ranges
+/// closer than [`COALESCE_GAP`] share one read), returned as (file offset, bytes).
+fn read_local(path: &std::path::Path, ranges: &[Range<u64>], pool: &Arc<BufferPool>) -> std::io::Result<Vec<(u64, Bytes)>> {
+    use std::os::unix::fs::FileExt;
+    let file = std::fs::File::open(path)?;
+    let mut order: Vec<usize> = (0..ranges.len()).collect();
+    order.sort_by_key(|&i| ranges[i].start);
+    let mut parts = vec![(0u64, Bytes::new()); ranges.len()];
+    let mut k = 0;
+    while k < order.len() {
+        let (start, mut end, mut last) = (ranges[order[k]].start, ranges[order[k]].end, k);
+        while last + 1 < order.len() && ranges[order[last + 1]].start <= end + COALESCE_GAP {
+            last += 1;
+            end = end.max(ranges[order[last]].end);
+        }
+        let len = (end - start) as usize;
+        let mut buf = pool.take(len);
+        file.read_exact_at(&mut buf[..len], start)?;
+        let span = Bytes::from_owner(Pooled { buf, len, pool: pool.clone() });
+        for &i in &order[k..=last] {
+            let r = &ranges[i];
+            parts[i] = (r.start, span.slice((r.start - start) as usize..(r.end - start) as usize));
+        }
+        k = last + 1;
+    }
+    Ok(parts)
+}
+
 fn root_indices(file: &ShardFile, proj: Projection) -> Vec<usize> {
     let c = &file.cols;
     let mut roots = vec![c.clip_id, c.latent, c.latent_dtype, c.latent_shape, c.fps];
@@ -169,12 +260,14 @@ fn root_indices(file: &ShardFile, proj: Projection) -> Vec<usize> {
     roots
 }
 
-/// Fetches, decodes and checks one row group.
+/// Fetches, decodes and checks one row group. Local files are read with
+/// `pread` into buffers from `pool` (when given), other stores through object_store.
 pub async fn read_unit(
     file: Arc<ShardFile>,
     row_group: usize,
     proj: Projection,
     rules: Arc<RowRules>,
+    pool: Option<Arc<BufferPool>>,
 ) -> Result<UnitData, UnitFailure> {
     let roots = root_indices(&file, proj);
     let mask = ProjectionMask::roots(file.meta.parquet_schema(), roots);
@@ -185,6 +278,17 @@ pub async fn read_unit(
             let (start, len) = col.byte_range();
             ranges.push(start..start + len);
         }
+    }
+    if let (Some(path), Some(pool)) = (file.local.clone(), pool) {
+        return tokio::task::spawn_blocking(move || {
+            let parts = read_local(&path, &ranges, &pool)
+                .map_err(|e| UnitFailure::Skip(Skip::new(SkipReason::UnreadableFile, e.to_string())))?;
+            let bytes_fetched = parts.iter().map(|p| p.1.len() as u64).sum();
+            let chunks = FetchedChunks { file_len: file.size, parts };
+            decode_unit(&file, row_group, chunks, mask, &rules, bytes_fetched)
+        })
+        .await
+        .map_err(|e| UnitFailure::Fatal(DataError::Stopped(format!("read task failed: {e}"))))?;
     }
     let parts = crate::store::get_ranges(&file.store, &file.path, &file.url, &ranges).await.map_err(|e| match e {
         crate::store::ReadError::Gone(e) => UnitFailure::Skip(Skip::new(SkipReason::UnreadableFile, e.to_string())),

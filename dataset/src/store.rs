@@ -54,6 +54,10 @@ pub async fn get_ranges(
             Err(e @ (object_store::Error::NotFound { .. } | object_store::Error::PermissionDenied { .. })) => {
                 return Err(ReadError::Gone(e))
             }
+            // The runtime is shutting down (the loader was dropped): no retry, no noise.
+            Err(source @ object_store::Error::JoinError { .. }) => {
+                return Err(ReadError::Failed(DataError::Store { url: url.to_string(), source }))
+            }
             Err(e) if attempt < READ_ATTEMPTS => {
                 tracing::warn!(file = %url, attempt, "read failed, retrying: {e}");
                 tokio::time::sleep(std::time::Duration::from_millis(200 * 4u64.pow(attempt - 1))).await;
@@ -76,6 +80,8 @@ pub struct Object {
     pub path: Path,
     /// Object size in bytes.
     pub size: u64,
+    /// The file system path, for local files (read with `pread` into pooled buffers).
+    pub local: Option<std::path::PathBuf>,
 }
 
 /// A URL that named nothing readable: `(url, reason)`.
@@ -239,8 +245,13 @@ async fn list(store: &Arc<dyn ObjectStore>, prefix: &str, url: &str) -> Result<V
 }
 
 fn object(parsed: &Parsed, meta: object_store::ObjectMeta) -> Object {
-    let url = if parsed.local { format!("/{}", meta.location) } else { format!("{}{}", parsed.prefix, meta.location) };
-    Object { url, store: parsed.store.clone(), path: meta.location, size: meta.size }
+    if parsed.local {
+        let fs = LocalFileSystem::new().path_to_filesystem(&meta.location).ok();
+        let url = fs.as_ref().map_or_else(|| format!("/{}", meta.location), |p| p.to_string_lossy().into_owned());
+        return Object { url, store: parsed.store.clone(), path: meta.location, size: meta.size, local: fs };
+    }
+    let url = format!("{}{}", parsed.prefix, meta.location);
+    Object { url, store: parsed.store.clone(), path: meta.location, size: meta.size, local: None }
 }
 
 /// Expands URLs into shard objects (sorted by URL, deduplicated) and the URLs
@@ -279,7 +290,13 @@ pub async fn expand(urls: &[String], opts: &StoreOptions) -> Result<(Vec<Object>
             match canonical {
                 Ok((md, p)) if md.is_file() => {
                     let path = Path::from_absolute_path(&p).map_err(|e| url_err(url, e.to_string()))?;
-                    let o = Object { url: p.to_string_lossy().into_owned(), store: parsed.store.clone(), path, size: md.len() };
+                    let o = Object {
+                        url: p.to_string_lossy().into_owned(),
+                        store: parsed.store.clone(),
+                        path,
+                        size: md.len(),
+                        local: Some(p.clone()),
+                    };
                     found.insert(o.url.clone(), o);
                 }
                 Ok((_, p)) => {

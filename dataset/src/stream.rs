@@ -16,11 +16,11 @@ use std::sync::Arc;
 use futures::StreamExt;
 use tokio::sync::mpsc;
 
-use crate::decode::{extend_f32, extend_latent_crop, RowRules};
+use crate::decode::{extend_f32, extend_latent_crop_checked, nonfinite_latent, RowRules};
 use crate::error::{DataError, Skip, SkipReason};
 use crate::index::DatasetIndex;
 use crate::order::{crop_offset, epoch_units, RowShuffle, StreamCursor};
-use crate::rowgroup::{read_unit, Projection, UnitData, UnitFailure};
+use crate::rowgroup::{read_unit, BufferPool, Projection, UnitData, UnitFailure};
 
 /// Everything the streams of one loader share.
 pub(crate) struct Shared {
@@ -32,6 +32,7 @@ pub(crate) struct Shared {
     pub frames: usize,
     pub proj: Projection,
     pub rules: Arc<RowRules>,
+    pub pool: Arc<BufferPool>,
 }
 
 /// One fetched unit on its way to the stream state.
@@ -221,7 +222,18 @@ fn append_sample(
     let [c, f, h, w] = info.shape;
     let offset = crop_offset(sh.seed, epoch, v, position, f, sh.frames);
     let latent = r.latent().ok_or_else(|| Skip::new(SkipReason::DecodeError, "latent vanished after its check"))?;
-    extend_latent_crop(&mut buf.latents, latent, info.dtype, info.shape, offset, sh.frames);
+    if let Err(i) = extend_latent_crop_checked(&mut buf.latents, latent, info.dtype, info.shape, offset, sh.frames) {
+        let skip = nonfinite_latent(i, info.shape);
+        tracing::warn!(
+            file = %sh.index.files[u.file].url,
+            row_group = u.row_group,
+            row,
+            reason = %skip.reason,
+            "skipping row: {}",
+            skip.detail
+        );
+        return Err(skip);
+    }
     if sh.proj.text {
         let t = r.text().and_then(|t| t.0).ok_or_else(|| Skip::new(SkipReason::TextMismatch, "text vanished"))?;
         extend_f32(&mut buf.text, t, crate::schema::LatentDtype::F32);
@@ -284,7 +296,7 @@ async fn fetch_stream(sh: Arc<Shared>, v: usize, start: u64, done: Vec<bool>, tx
             tokio::spawn(async move {
                 let u = sh.index.units[unit];
                 let file = sh.index.files[u.file].clone();
-                let result = read_unit(file, u.row_group, sh.proj, sh.rules.clone()).await;
+                let result = read_unit(file, u.row_group, sh.proj, sh.rules.clone(), Some(sh.pool.clone())).await;
                 Fetched { epoch, slot, unit, result }
             })
         })

@@ -66,3 +66,128 @@ pub fn config(dir: &Path) -> DataConfig {
 pub fn number(id: &str) -> usize {
     id.trim_start_matches("clip-").parse().unwrap()
 }
+
+/// A row written field by field, bypassing the writer's checks (for bad-input fixtures).
+#[derive(Clone, Debug)]
+pub struct RawRow {
+    pub clip_id: String,
+    pub latent: Option<Vec<u8>>,
+    pub dtype: String,
+    pub shape: Vec<i32>,
+    pub text: Option<(Vec<u8>, Vec<i32>)>,
+    pub actions: Option<(Vec<u8>, Vec<i32>)>,
+    pub fps: f32,
+}
+
+impl RawRow {
+    /// The row of a good tiny clip `n`.
+    pub fn good(n: usize) -> Self {
+        let c = clip(n);
+        let bytes = |v: &[f32]| nf_dataset::writer::f32_bytes(v);
+        RawRow {
+            clip_id: c.clip_id.clone(),
+            latent: Some(c.latent.clone()),
+            dtype: "f32".into(),
+            shape: c.shape.iter().map(|&d| d as i32).collect(),
+            text: c.text.as_ref().map(|(t, s)| (bytes(t), s.iter().map(|&d| d as i32).collect())),
+            actions: c.actions.as_ref().map(|(a, s)| (bytes(a), s.iter().map(|&d| d as i32).collect())),
+            fps: 12.0,
+        }
+    }
+}
+
+/// Writes raw rows as one shard with our schema (text and actions columns
+/// always present), `rows_per_group` rows per row group.
+pub fn write_raw(path: &Path, rows: &[RawRow], rows_per_group: usize) {
+    use arrow::array::{ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int32Array, RecordBatch, StringArray};
+    use arrow::buffer::NullBuffer;
+    use arrow::datatypes::{DataType, Field};
+    use std::sync::Arc;
+    // Our schema, every column nullable (so fixtures can hold nulls).
+    let ours = nf_dataset::schema::arrow_schema(true, true);
+    let schema = Arc::new(arrow::datatypes::Schema::new(
+        ours.fields().iter().map(|f| f.as_ref().clone().with_nullable(true)).collect::<Vec<_>>(),
+    ));
+    let shape_col = |vals: Vec<Option<Vec<i32>>>, n: usize| -> ArrayRef {
+        let valid: Vec<bool> = vals.iter().map(|v| v.is_some()).collect();
+        let flat: Vec<i32> = vals.into_iter().flat_map(|v| v.unwrap_or_else(|| vec![0; n])).collect();
+        let field = Arc::new(Field::new_list_field(DataType::Int32, false));
+        Arc::new(FixedSizeListArray::new(field, n as i32, Arc::new(Int32Array::from(flat)), Some(NullBuffer::from(valid))))
+    };
+    let props = parquet::file::properties::WriterProperties::builder()
+        .set_key_value_metadata(Some(vec![parquet::file::metadata::KeyValue::new("nf.schema_version".into(), "1".to_string())]))
+        .set_dictionary_enabled(false)
+        .build();
+    let file = std::fs::File::create(path).unwrap();
+    let mut w = parquet::arrow::ArrowWriter::try_new(file, schema.clone(), Some(props)).unwrap();
+    for group in rows.chunks(rows_per_group) {
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(group.iter().map(|r| r.clip_id.as_str()))),
+            Arc::new(BinaryArray::from_iter(group.iter().map(|r| r.latent.as_deref()))),
+            Arc::new(StringArray::from_iter_values(group.iter().map(|r| r.dtype.as_str()))),
+            shape_col(group.iter().map(|r| Some(r.shape.clone())).collect(), 4),
+            Arc::new(BinaryArray::from_iter(group.iter().map(|r| r.text.as_ref().map(|t| t.0.as_slice())))),
+            shape_col(group.iter().map(|r| r.text.as_ref().map(|t| t.1.clone())).collect(), 2),
+            Arc::new(BinaryArray::from_iter(group.iter().map(|r| r.actions.as_ref().map(|a| a.0.as_slice())))),
+            shape_col(group.iter().map(|r| r.actions.as_ref().map(|a| a.1.clone())).collect(), 3),
+            Arc::new(Float32Array::from_iter_values(group.iter().map(|r| r.fps))),
+        ];
+        w.write(&RecordBatch::try_new(schema.clone(), cols).unwrap()).unwrap();
+        w.flush().unwrap();
+    }
+    w.close().unwrap();
+}
+
+/// Captured log output of every thread (the loader logs skips from its own threads).
+static LOGS: std::sync::OnceLock<std::sync::Arc<std::sync::Mutex<Vec<u8>>>> = std::sync::OnceLock::new();
+
+struct LogWriter(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for LogWriter {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(b);
+        std::io::stderr().write(b)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// Installs the capturing subscriber (once per test binary).
+pub fn init_logs() {
+    let buf = LOGS.get_or_init(|| {
+        let buf = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let b = buf.clone();
+        let _ = tracing_subscriber::fmt()
+            .with_ansi(false)
+            .with_writer(move || LogWriter(b.clone()))
+            .with_max_level(tracing::Level::WARN)
+            .try_init();
+        buf
+    });
+    let _ = buf;
+}
+
+/// Every log line so far.
+pub fn logs() -> String {
+    LOGS.get().map(|b| String::from_utf8_lossy(&b.lock().unwrap()).into_owned()).unwrap_or_default()
+}
+
+/// Runs the `dataset` binary; on failure of `check`, prints command, stdout and stderr.
+pub fn run_dataset(args: &[&str]) -> std::process::Output {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dataset")).args(args).output().expect("spawn dataset");
+    out
+}
+
+/// Asserts the exit code and prints everything when it differs.
+pub fn expect_code(args: &[&str], out: &std::process::Output, code: i32) {
+    if out.status.code() != Some(code) {
+        panic!(
+            "`dataset {}` exited with {:?}, expected {code}\n--- stdout\n{}\n--- stderr\n{}",
+            args.join(" "),
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
