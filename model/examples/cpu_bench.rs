@@ -85,7 +85,8 @@ fn main() -> nf_model::Result<()> {
     println!("machine: {cpus} CPUs, {model_name}");
     if preset == "tiny" || preset == "all" {
         let f = arg(&args, "--frames").and_then(|s| s.parse().ok()).unwrap_or(8);
-        bench("tiny", &ModelConfig::tiny(), batch, f, 16, 16, iters)?;
+        let hw: usize = arg(&args, "--hw").and_then(|s| s.parse().ok()).unwrap_or(16);
+        bench("tiny", &ModelConfig::tiny(), batch, f, hw, hw, iters)?;
     }
     if preset == "small" || preset == "all" {
         let f = arg(&args, "--frames").and_then(|s| s.parse().ok()).unwrap_or(2);

@@ -17,9 +17,12 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 
-use crate::config::ModelConfig;
+use crate::config::{ModelConfig, ObjectiveConfig};
 use crate::draws::{Batch, StepDraws};
 use crate::error::{ModelError, Result};
+use crate::model::WanModel;
+use crate::objective::Objective;
+use crate::rng::Rng;
 
 /// Writes `batch` and `draws` to `path`.
 pub fn save(path: &Path, batch: &Batch, draws: &StepDraws) -> Result<()> {
@@ -49,4 +52,40 @@ pub fn load(path: &Path, cfg: &ModelConfig, device: &Device) -> Result<(Batch, S
     let batch = Batch { latents, text: f32_of("text")?, actions: f32_of("actions")? };
     let draws = StepDraws::from_tensors(&m, cfg.mcp.depths, device)?;
     Ok((batch, draws))
+}
+
+/// The fixed cross-implementation case: the tiny model (init seed 3), a
+/// batch of 2 samples of `frames` × 4 × 4 latents with text and actions
+/// (RNG seed 17), and the draws of the first step (draw seed 5) whose
+/// noisy-history coin equals `history`, with the chunk size forced to
+/// `chunk_size`. `model/tests/golden/` holds the losses the PyTorch
+/// reference (`bench/torch_ref.py eval`) computes for these cases.
+pub fn reference_case(chunk_size: usize, history: bool, frames: usize) -> Result<(WanModel, Batch, StepDraws)> {
+    let cfg = ModelConfig::tiny();
+    let dev = Device::Cpu;
+    let model = WanModel::init(&cfg, 3, DType::F32, &dev)?;
+    let (b, c, h, w) = (2, cfg.latent_channels, 4, 4);
+    let f = frames;
+    let mut rng = Rng::new(17);
+    let batch = Batch {
+        latents: Tensor::from_vec(rng.normals_f32(b * c * f * h * w), (b, c, f, h, w), &dev)?,
+        text: Some(Tensor::from_vec(rng.normals_f32(b * cfg.text_len * cfg.text_dim), (b, cfg.text_len, cfg.text_dim), &dev)?),
+        actions: Some(Tensor::from_vec(
+            rng.normals_f32(b * f * cfg.actions_per_frame * cfg.action_dim),
+            (b, f, cfg.actions_per_frame, cfg.action_dim),
+            &dev,
+        )?),
+    };
+    let obj = Objective::new(&ObjectiveConfig::default());
+    let dims = batch.dims(&cfg)?;
+    let mut step = 0;
+    let mut d = loop {
+        let d = obj.sample_draws(&model, &dims, 5, step, 0)?;
+        if d.history.is_some() == history {
+            break d;
+        }
+        step += 1;
+    };
+    d.chunk_size = chunk_size;
+    Ok((model, batch, d))
 }
