@@ -1,1 +1,378 @@
-fn main() {}
+//! `coordinator` — launches, rendezvous-es, supervises and restarts the
+//! workers of a Next Forcing training job.
+//!
+//! ```text
+//! # N worker processes on this host (GPU i -> worker i), restarted on failure:
+//! coordinator launch --workers N --config run.toml [--cpu] [--set k=v ...]
+//!     [--max-restarts R] [--rdzv-host 127.0.0.1] [--rdzv-port 29400]
+//!     [--heartbeat-timeout-ms 10000] [--tee rank0|all|none] [--log-dir D]
+//!     [--metrics-port 9399] [--worker-bin PATH] [--print-config]
+//!
+//! # the whole job in this process, ranks as threads (CPU):
+//! coordinator launch --cpu --world-size N --config run.toml [--set k=v ...]
+//!
+//! # multi-node: rendezvous + supervision only; srun / a Kubernetes Indexed
+//! # Job starts the workers, which join with their launcher's variables:
+//! coordinator serve --world-size N [--rdzv-host 0.0.0.0] [--rdzv-port 29400]
+//!     [--token T | NF_JOB_TOKEN=T] [--max-restarts R] [--config run.toml] [--out-dir D]
+//! ```
+//!
+//! `launch` generates a random job token, serves rendezvous on
+//! `--rdzv-host:--rdzv-port` (loopback by default; port 0 picks one), and
+//! starts `worker train --config C [--set ...]` N times (the `worker` binary
+//! next to this one, or `--worker-bin`) with `NF_RDZV_ENDPOINT`,
+//! `NF_JOB_TOKEN`, `NF_RANK`, `LOCAL_RANK`, `NF_LOCAL_WORLD_SIZE`,
+//! `NF_RESTART_COUNT`... Each worker's output goes to
+//! `<log-dir>/rank-<r>.log` (default `<job.out_dir>/logs`) and, for the ranks
+//! `--tee` picks, to the console prefixed `[rank r]`. `serve` prints the
+//! exact variables workers need at start.
+//!
+//! On a worker failure (non-zero exit, lost connection, or no heartbeat for
+//! `--heartbeat-timeout-ms`) every worker is stopped (`Stop`, SIGTERM after
+//! `--stop-grace-ms`, SIGKILL after `--kill-grace-ms`; a silent worker gets
+//! SIGKILL at once) and, if the failure is retryable and restarts remain, a
+//! new generation starts and resumes from the latest checkpoint.
+//!
+//! Exit codes:
+//! - 0 — every worker finished;
+//! - the first failing worker's exit code when the job fails for good
+//!   (1 failure, 2 usage, 3 data, 4 peer, 5 non-finite, 7 stopped, 8 resume;
+//!   see `nf_worker::exit::Exit`), `128 + n` when signal n killed it; a
+//!   worker silent past the heartbeat timeout, or a rendezvous that timed
+//!   out, counts as 4;
+//! - 2 — bad command line or config (nothing started);
+//! - 6 — the coordinator got SIGTERM/SIGINT: workers were told to checkpoint
+//!   and stop (requeue to resume);
+//! - 1 — the coordinator itself failed (e.g. the rendezvous port is taken).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context};
+use clap::{Args, Parser, Subcommand};
+use nf_coordinator::job::{self, Plan};
+use nf_coordinator::metrics::{JobMetrics, DEFAULT_METRICS_PORT};
+use nf_coordinator::spawn::{default_worker_bin, Tee, WorkerCommand};
+use nf_coordinator::supervise::SupervisorConfig;
+use nf_coordinator::{server, threads, token};
+use nf_worker::env::DEFAULT_RDZV_PORT;
+use nf_worker::exit::Exit;
+use nf_worker::RunConfig;
+
+#[derive(Parser)]
+#[command(name = "coordinator", version, about = "Launch, rendezvous, supervise and restart Next Forcing workers")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Start the workers on this host (or, with --cpu --world-size, ranks as threads).
+    Launch(LaunchArgs),
+    /// Rendezvous and supervision for workers started by a scheduler (srun, Kubernetes).
+    Serve(ServeArgs),
+}
+
+/// Supervision options shared by `launch` and `serve`.
+#[derive(Args, Clone)]
+struct SuperviseArgs {
+    /// Restarts after retryable failures (torchrun's default: 0).
+    #[arg(long, default_value_t = 0)]
+    max_restarts: u32,
+    /// Address the rendezvous server binds.
+    #[arg(long)]
+    rdzv_host: Option<String>,
+    /// Rendezvous port (torchrun's c10d default; 0 = pick a free one).
+    #[arg(long, default_value_t = DEFAULT_RDZV_PORT)]
+    rdzv_port: u16,
+    /// A running worker silent for longer than this is failed.
+    #[arg(long, default_value_t = 10_000)]
+    heartbeat_timeout_ms: u64,
+    /// All workers must have joined and started within this long (0 = forever;
+    /// torchrun's join timeout is 600 s).
+    #[arg(long, default_value_t = 600_000)]
+    rdzv_timeout_ms: u64,
+    /// From Stop to SIGTERM for workers that have not exited.
+    #[arg(long, default_value_t = 5_000)]
+    stop_grace_ms: u64,
+    /// From SIGTERM to SIGKILL; also what preempted workers get to checkpoint
+    /// (Slurm's KillWait default is 30 s).
+    #[arg(long, default_value_t = 30_000)]
+    kill_grace_ms: u64,
+    /// Port of the coordinator's job-level /metrics (0 = off).
+    #[arg(long, default_value_t = DEFAULT_METRICS_PORT)]
+    metrics_port: u16,
+}
+
+#[derive(Args)]
+struct LaunchArgs {
+    /// Worker processes to start on this host.
+    #[arg(long, conflicts_with = "world_size")]
+    workers: Option<usize>,
+    /// With --cpu: ranks as threads of this process.
+    #[arg(long, requires = "cpu")]
+    world_size: Option<usize>,
+    /// CPU tensors (`job.device = "cpu"`).
+    #[arg(long)]
+    cpu: bool,
+    /// Run config (TOML); defaults only when absent.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a config field: `--set job.steps=10` (TOML value syntax).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Print the resolved config and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Which ranks' output is also shown on the console.
+    #[arg(long, value_enum, default_value_t = Tee::Rank0)]
+    tee: Tee,
+    /// Directory of the per-rank logs (default `<job.out_dir>/logs`).
+    #[arg(long)]
+    log_dir: Option<PathBuf>,
+    /// The worker binary (default: `worker` next to this executable).
+    #[arg(long)]
+    worker_bin: Option<PathBuf>,
+    #[command(flatten)]
+    sup: SuperviseArgs,
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Workers the job has.
+    #[arg(long)]
+    world_size: usize,
+    /// The job token workers present (default: a fresh random one, printed).
+    /// Prefer the environment variable: arguments are visible in `ps`.
+    #[arg(long, env = "NF_JOB_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Run config, for the output directory, job name and workers' metrics port.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Config overrides, as the workers get them.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Where `prometheus-targets.json` goes (default `<job.out_dir>` with --config).
+    #[arg(long)]
+    out_dir: Option<PathBuf>,
+    #[command(flatten)]
+    sup: SuperviseArgs,
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_target(false).with_ansi(ansi).with_writer(std::io::stderr).try_init();
+}
+
+/// A failure before anything started: a bad command line or config.
+#[derive(Debug)]
+struct Usage(String);
+
+impl std::fmt::Display for Usage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Usage {}
+
+fn usage(msg: impl Into<String>) -> anyhow::Error {
+    Usage(msg.into()).into()
+}
+
+fn main() -> ExitCode {
+    init_tracing();
+    let cli = Cli::parse();
+    let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("coordinator: starting the async runtime: {e}");
+            return ExitCode::from(Exit::Failure.code() as u8);
+        }
+    };
+    let result = rt.block_on(async {
+        match cli.cmd {
+            Cmd::Launch(a) => launch(a).await,
+            Cmd::Serve(a) => serve(a).await,
+        }
+    });
+    let code = match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("coordinator: {e:#}");
+            if e.downcast_ref::<Usage>().is_some() {
+                Exit::Usage.code()
+            } else {
+                Exit::Failure.code()
+            }
+        }
+    };
+    // Workers may hold blocking tasks; do not wait for them.
+    rt.shutdown_timeout(std::time::Duration::from_millis(100));
+    ExitCode::from(code.clamp(0, 255) as u8)
+}
+
+fn supervisor_config(a: &SuperviseArgs, world: usize, owns_processes: bool) -> anyhow::Result<SupervisorConfig> {
+    if world == 0 {
+        return Err(usage("the world size must be at least 1"));
+    }
+    Ok(SupervisorConfig {
+        world,
+        heartbeat_timeout_ms: a.heartbeat_timeout_ms,
+        rdzv_timeout_ms: a.rdzv_timeout_ms,
+        max_restarts: a.max_restarts,
+        stop_grace_ms: a.stop_grace_ms,
+        kill_grace_ms: a.kill_grace_ms,
+        owns_processes,
+    })
+}
+
+fn load_config(path: Option<&std::path::Path>, set: &[String]) -> anyhow::Result<RunConfig> {
+    RunConfig::load(path, set).map_err(|e| usage(format!("config: {e}")))
+}
+
+/// Heartbeats every `interval_ms` must fit several times in the timeout.
+fn check_heartbeats(cfg: &RunConfig, timeout_ms: u64) -> anyhow::Result<()> {
+    let interval = cfg.parallel.heartbeat_interval_ms;
+    if interval > 0 && timeout_ms < 2 * interval {
+        return Err(usage(format!(
+            "--heartbeat-timeout-ms {timeout_ms} is less than twice parallel.heartbeat_interval_ms = {interval}: every worker would look silent"
+        )));
+    }
+    Ok(())
+}
+
+fn start_metrics(a: &SuperviseArgs, host: &str) -> anyhow::Result<(JobMetrics, Option<nf_worker::metrics::http::MetricsServer>)> {
+    let metrics = JobMetrics::new().context("creating the metrics registry")?;
+    let server = if a.metrics_port == 0 {
+        None
+    } else {
+        let bind = format!("{}:{}", bracket(host), a.metrics_port);
+        let s = metrics.serve(&bind).with_context(|| format!("serving /metrics on {bind}"))?;
+        tracing::info!("job metrics on http://{}/metrics", s.addr());
+        Some(s)
+    };
+    Ok((metrics, server))
+}
+
+fn bracket(host: &str) -> String {
+    if host.contains(':') && !host.starts_with('[') {
+        format!("[{host}]")
+    } else {
+        host.to_string()
+    }
+}
+
+async fn launch(a: LaunchArgs) -> anyhow::Result<i32> {
+    let mut set = a.set.clone();
+    if a.cpu {
+        set.push("job.device=cpu".into());
+    }
+    let cfg = load_config(a.config.as_deref(), &set)?;
+    if a.print_config {
+        print!("{}", cfg.to_toml());
+        return Ok(0);
+    }
+    if let Some(world) = a.world_size {
+        if world == 0 {
+            return Err(usage("--world-size must be at least 1"));
+        }
+        return Ok(threads::run(cfg, world).await);
+    }
+    let Some(workers) = a.workers else {
+        return Err(usage("launch needs --workers N (processes) or --cpu --world-size N (threads)"));
+    };
+    let sup = supervisor_config(&a.sup, workers, true)?;
+    check_heartbeats(&cfg, sup.heartbeat_timeout_ms)?;
+    let bin = match a.worker_bin.clone().or_else(default_worker_bin) {
+        Some(b) => b,
+        None => return Err(usage("cannot find the `worker` binary next to this one or on PATH; pass --worker-bin")),
+    };
+    if !bin.is_file() {
+        return Err(usage(format!("--worker-bin {}: no such file", bin.display())));
+    }
+    let out_dir = cfg.out_dir();
+    let log_dir = a.log_dir.clone().unwrap_or_else(|| out_dir.join("logs"));
+    let mut args = vec!["train".to_string()];
+    if let Some(c) = &a.config {
+        args.push("--config".into());
+        args.push(c.display().to_string());
+    }
+    for s in &set {
+        args.push("--set".into());
+        args.push(s.clone());
+    }
+
+    let host = a.sup.rdzv_host.clone().unwrap_or_else(|| "127.0.0.1".into());
+    let bind = format!("{}:{}", bracket(&host), a.sup.rdzv_port);
+    let listener = server::bind(&bind).await.with_context(|| format!("binding the rendezvous server on {bind}"))?;
+    let local = listener.local_addr()?;
+    let endpoint = match local.ip() {
+        ip if ip.is_unspecified() && ip.is_ipv4() => format!("127.0.0.1:{}", local.port()),
+        ip if ip.is_unspecified() => format!("[::1]:{}", local.port()),
+        _ => local.to_string(),
+    };
+    let token = token::generate().context("reading /dev/urandom for the job token")?;
+    let job_id = token::job_id()?;
+    let (metrics, _metrics_server) = start_metrics(&a.sup, &host)?;
+    tracing::info!("job {job_id}: rendezvous on {local}; {workers} workers; max {} restarts", sup.max_restarts);
+    let plan = Plan {
+        sup,
+        token,
+        job_id,
+        launch: Some((WorkerCommand { bin, args, log_dir, tee: a.tee }, endpoint)),
+        targets: Some((out_dir.join("prometheus-targets.json"), cfg.metrics.port, cfg.job.name.clone())),
+        metrics,
+    };
+    Ok(job::run(listener, plan).await)
+}
+
+async fn serve(a: ServeArgs) -> anyhow::Result<i32> {
+    let sup = supervisor_config(&a.sup, a.world_size, false)?;
+    let cfg = match &a.config {
+        Some(p) => {
+            let c = load_config(Some(p), &a.set)?;
+            check_heartbeats(&c, sup.heartbeat_timeout_ms)?;
+            Some(c)
+        }
+        None => None,
+    };
+    let (token, generated) = match a.token.clone().filter(|t| !t.is_empty()) {
+        Some(t) => (t, false),
+        None => (token::generate().context("reading /dev/urandom for the job token")?, true),
+    };
+    if token.len() < 16 {
+        bail!(usage("the job token must be at least 16 characters (use the generated one: omit --token)"));
+    }
+    let host = a.sup.rdzv_host.clone().unwrap_or_else(|| "0.0.0.0".into());
+    let bind = format!("{}:{}", bracket(&host), a.sup.rdzv_port);
+    let listener = server::bind(&bind).await.with_context(|| format!("binding the rendezvous server on {bind}"))?;
+    let local = listener.local_addr()?;
+    let public = if local.ip().is_unspecified() {
+        format!("{}:{}", nf_worker::env::local_hostname().unwrap_or_else(|| "localhost".into()), local.port())
+    } else {
+        local.to_string()
+    };
+    let job_id = token::job_id()?;
+    let (metrics, _metrics_server) = start_metrics(&a.sup, &host)?;
+    let out_dir = a.out_dir.clone().or_else(|| cfg.as_ref().map(|c| c.out_dir()));
+    let targets = out_dir.map(|d| {
+        let (port, name) = cfg.as_ref().map_or((9400, "nf-train".to_string()), |c| (c.metrics.port, c.job.name.clone()));
+        (d.join("prometheus-targets.json"), port, name)
+    });
+    println!("coordinator serve: job {job_id}, waiting for {} workers (rendezvous bound on {local})", a.world_size);
+    println!("join with, on every worker:");
+    println!("  export NF_RDZV_ENDPOINT={public}");
+    if generated {
+        println!("  export NF_JOB_TOKEN={token}");
+    } else {
+        println!("  export NF_JOB_TOKEN=<the token given to this coordinator>");
+    }
+    println!("  worker train --config <run.toml>   # ranks from RANK/WORLD_SIZE, SLURM_PROCID/SLURM_NTASKS, or JOB_COMPLETION_INDEX");
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    let plan = Plan { sup, token, job_id, launch: None, targets, metrics };
+    Ok(job::run(listener, plan).await)
+}

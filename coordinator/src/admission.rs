@@ -1,0 +1,294 @@
+//! Rendezvous admission: who may join a generation of the job, and which
+//! rank each member gets. Pure functions of the request, the rendezvous
+//! state and the config; the server only applies their answers.
+//!
+//! A `Join` is admitted when, in this order: its protocol version is ours,
+//! its token matches the job's (constant-time), the world size it expects
+//! (if any) is the job's, the rank it asks for (if any) is in range and free,
+//! in `launch` mode its pid is the worker we spawned for that rank, and the
+//! world is not complete yet. Ranks not asked for are dealt out when the
+//! world is complete, in (host, local rank, pid) order, so the same hosts get
+//! the same ranks on every restart.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use nf_worker::protocol::{tokens_match, WorkerMsg, PROTOCOL_VERSION};
+
+/// Identifies one TCP connection to the rendezvous server.
+pub type ConnId = u64;
+
+/// The fields of a `Join` message.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct JoinRequest {
+    pub version: u32,
+    pub token: String,
+    pub host: String,
+    pub pid: u32,
+    pub local_rank: usize,
+    /// Rank the worker's launcher gave it; `None` = assign one.
+    pub rank: Option<usize>,
+    /// World size the worker's launcher expects; `None` = unknown.
+    pub world: Option<usize>,
+}
+
+impl JoinRequest {
+    /// The request carried by a `Join`; `None` for any other message.
+    pub fn from_msg(msg: WorkerMsg) -> Option<Self> {
+        match msg {
+            WorkerMsg::Join { version, token, host, pid, local_rank, rank, world } => {
+                Some(Self { version, token, host, pid, local_rank, rank, world })
+            }
+            _ => None,
+        }
+    }
+}
+
+/// What admission needs to know about the job.
+#[derive(Clone, Debug)]
+pub struct RdzvConfig {
+    pub token: String,
+    pub world: usize,
+}
+
+/// A worker admitted to the current generation, waiting for the world to
+/// complete.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Seat {
+    pub conn: ConnId,
+    pub host: String,
+    pub pid: u32,
+    pub local_rank: usize,
+    /// The rank it asked for (or was given by its pid in `launch` mode).
+    pub rank: Option<usize>,
+}
+
+/// The rendezvous of one generation.
+#[derive(Clone, Debug, Default)]
+pub struct RdzvState {
+    pub generation: u64,
+    pub seats: Vec<Seat>,
+    /// `launch` mode: the pid spawned for each rank; a Join from any other
+    /// process (a stale worker of an earlier generation) is refused.
+    pub expected_pids: Option<BTreeMap<usize, u32>>,
+}
+
+/// An admitted join: the rank it will have, if already known.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Assignment {
+    pub rank: Option<usize>,
+}
+
+/// Why a Join was refused (sent to the peer as `Refused{reason}` and logged).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum Refusal {
+    #[error("protocol version {got}, this coordinator speaks {want}")]
+    Version { got: u32, want: u32 },
+    #[error("wrong job token")]
+    Token,
+    #[error("the worker expects a world of {got}, the job has {want}")]
+    WorldMismatch { got: usize, want: usize },
+    #[error("rank {rank} is out of range for a world of {world}")]
+    RankOutOfRange { rank: usize, world: usize },
+    #[error("rank {rank} is already taken by {by}")]
+    RankTaken { rank: usize, by: String },
+    #[error("pid {pid} is not a worker this coordinator spawned for generation {generation}")]
+    UnknownPid { pid: u32, generation: u64 },
+    #[error("all {world} ranks of generation {generation} have joined")]
+    Full { world: usize, generation: u64 },
+}
+
+impl Refusal {
+    /// A short label for the `nf_rdzv_refused_total{reason}` metric.
+    pub fn label(&self) -> &'static str {
+        match self {
+            Refusal::Version { .. } => "version",
+            Refusal::Token => "token",
+            Refusal::WorldMismatch { .. } => "world",
+            Refusal::RankOutOfRange { .. } => "rank_range",
+            Refusal::RankTaken { .. } => "rank_taken",
+            Refusal::UnknownPid { .. } => "pid",
+            Refusal::Full { .. } => "full",
+        }
+    }
+}
+
+/// Decides whether `req` may join the generation in `state`.
+pub fn admit(req: &JoinRequest, state: &RdzvState, cfg: &RdzvConfig) -> Result<Assignment, Refusal> {
+    if req.version != PROTOCOL_VERSION {
+        return Err(Refusal::Version { got: req.version, want: PROTOCOL_VERSION });
+    }
+    if !tokens_match(&req.token, &cfg.token) {
+        return Err(Refusal::Token);
+    }
+    if let Some(w) = req.world {
+        if w != cfg.world {
+            return Err(Refusal::WorldMismatch { got: w, want: cfg.world });
+        }
+    }
+    let mut rank = req.rank;
+    if let Some(pids) = &state.expected_pids {
+        // launch mode: the pid decides the rank, and must be ours.
+        let by_pid = pids.iter().find(|(_, &p)| p == req.pid).map(|(&r, _)| r);
+        match (rank, by_pid) {
+            (_, None) => return Err(Refusal::UnknownPid { pid: req.pid, generation: state.generation }),
+            (Some(r), Some(p)) if r != p => return Err(Refusal::UnknownPid { pid: req.pid, generation: state.generation }),
+            (_, Some(p)) => rank = Some(p),
+        }
+    }
+    if let Some(r) = rank {
+        if r >= cfg.world {
+            return Err(Refusal::RankOutOfRange { rank: r, world: cfg.world });
+        }
+        if let Some(s) = state.seats.iter().find(|s| s.rank == Some(r)) {
+            return Err(Refusal::RankTaken { rank: r, by: format!("{} pid {}", s.host, s.pid) });
+        }
+    }
+    if state.seats.len() >= cfg.world {
+        return Err(Refusal::Full { world: cfg.world, generation: state.generation });
+    }
+    Ok(Assignment { rank })
+}
+
+impl RdzvState {
+    pub fn new(generation: u64, expected_pids: Option<BTreeMap<usize, u32>>) -> Self {
+        Self { generation, seats: Vec::new(), expected_pids }
+    }
+
+    /// Seats an admitted worker.
+    pub fn seat(&mut self, conn: ConnId, req: &JoinRequest, a: Assignment) {
+        self.seats.push(Seat { conn, host: req.host.clone(), pid: req.pid, local_rank: req.local_rank, rank: a.rank });
+    }
+
+    /// Frees the seat of a connection that closed before the world completed.
+    pub fn unseat(&mut self, conn: ConnId) -> Option<Seat> {
+        let i = self.seats.iter().position(|s| s.conn == conn)?;
+        Some(self.seats.remove(i))
+    }
+
+    pub fn is_complete(&self, world: usize) -> bool {
+        self.seats.len() == world
+    }
+}
+
+/// The rank of every seat of a complete world (same order as `seats`):
+/// requested ranks are kept, the others get the free ranks in ascending
+/// order, sorted by (host, local rank, pid).
+pub fn assign_ranks(seats: &[Seat], world: usize) -> Vec<usize> {
+    debug_assert_eq!(seats.len(), world);
+    let taken: BTreeSet<usize> = seats.iter().filter_map(|s| s.rank).collect();
+    let mut free = (0..world).filter(|r| !taken.contains(r));
+    let mut unranked: Vec<usize> = (0..seats.len()).filter(|&i| seats[i].rank.is_none()).collect();
+    unranked.sort_by(|&a, &b| (&seats[a].host, seats[a].local_rank, seats[a].pid).cmp(&(&seats[b].host, seats[b].local_rank, seats[b].pid)));
+    let mut ranks: Vec<usize> = seats.iter().map(|s| s.rank.unwrap_or(usize::MAX)).collect();
+    for i in unranked {
+        ranks[i] = free.next().expect("a complete world has a free rank for every unranked seat");
+    }
+    ranks
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> RdzvConfig {
+        RdzvConfig { token: "s3cret".into(), world: 2 }
+    }
+
+    /// A valid request; tests change one field at a time.
+    fn req() -> JoinRequest {
+        JoinRequest { version: PROTOCOL_VERSION, token: "s3cret".into(), host: "n1".into(), pid: 100, local_rank: 0, rank: None, world: None }
+    }
+
+    fn with(f: impl FnOnce(&mut JoinRequest)) -> JoinRequest {
+        let mut r = req();
+        f(&mut r);
+        r
+    }
+
+    fn seated(reqs: &[JoinRequest]) -> RdzvState {
+        let mut s = RdzvState::new(0, None);
+        for (i, r) in reqs.iter().enumerate() {
+            let a = admit(r, &s, &cfg()).unwrap();
+            s.seat(i as ConnId, r, a);
+        }
+        s
+    }
+
+    #[test]
+    fn a_valid_join_is_admitted() {
+        assert_eq!(admit(&req(), &RdzvState::default(), &cfg()), Ok(Assignment { rank: None }));
+        assert_eq!(admit(&with(|r| r.rank = Some(1)), &RdzvState::default(), &cfg()), Ok(Assignment { rank: Some(1) }));
+        assert_eq!(admit(&with(|r| r.world = Some(2)), &RdzvState::default(), &cfg()), Ok(Assignment { rank: None }));
+    }
+
+    #[test]
+    fn wrong_token() {
+        for t in ["", "s3cre", "s3cret!", "S3CRET"] {
+            assert_eq!(admit(&with(|r| r.token = t.into()), &RdzvState::default(), &cfg()), Err(Refusal::Token), "{t:?}");
+        }
+    }
+
+    #[test]
+    fn wrong_version_is_checked_before_the_token() {
+        let r = with(|r| {
+            r.version = PROTOCOL_VERSION + 1;
+            r.token = "nope".into()
+        });
+        assert_eq!(admit(&r, &RdzvState::default(), &cfg()), Err(Refusal::Version { got: PROTOCOL_VERSION + 1, want: PROTOCOL_VERSION }));
+    }
+
+    #[test]
+    fn world_mismatch_and_rank_out_of_range() {
+        assert_eq!(admit(&with(|r| r.world = Some(4)), &RdzvState::default(), &cfg()), Err(Refusal::WorldMismatch { got: 4, want: 2 }));
+        assert_eq!(admit(&with(|r| r.rank = Some(2)), &RdzvState::default(), &cfg()), Err(Refusal::RankOutOfRange { rank: 2, world: 2 }));
+    }
+
+    #[test]
+    fn duplicate_rank() {
+        let s = seated(&[with(|r| r.rank = Some(1))]);
+        let e = admit(&with(|r| {
+            r.rank = Some(1);
+            r.pid = 7
+        }), &s, &cfg())
+        .unwrap_err();
+        assert_eq!(e, Refusal::RankTaken { rank: 1, by: "n1 pid 100".into() });
+        assert!(e.to_string().contains("rank 1 is already taken by n1 pid 100"));
+    }
+
+    #[test]
+    fn a_complete_world_is_full() {
+        let s = seated(&[req(), with(|r| r.pid = 101)]);
+        assert!(s.is_complete(2));
+        assert_eq!(admit(&with(|r| r.pid = 102), &s, &cfg()), Err(Refusal::Full { world: 2, generation: 0 }));
+    }
+
+    #[test]
+    fn launch_mode_accepts_only_our_pids() {
+        let s = RdzvState::new(3, Some([(0, 500), (1, 501)].into()));
+        // The pid decides the rank, even without a hint...
+        assert_eq!(admit(&with(|r| r.pid = 501), &s, &cfg()), Ok(Assignment { rank: Some(1) }));
+        // ...must agree with a hint...
+        assert_eq!(admit(&with(|r| {
+            r.pid = 501;
+            r.rank = Some(0)
+        }), &s, &cfg()), Err(Refusal::UnknownPid { pid: 501, generation: 3 }));
+        // ...and a stale worker of an earlier generation is refused.
+        assert_eq!(admit(&with(|r| r.pid = 400), &s, &cfg()), Err(Refusal::UnknownPid { pid: 400, generation: 3 }));
+    }
+
+    #[test]
+    fn unseat_frees_the_rank() {
+        let mut s = seated(&[with(|r| r.rank = Some(0))]);
+        assert!(admit(&with(|r| r.rank = Some(0)), &s, &cfg()).is_err());
+        assert_eq!(s.unseat(0).map(|x| x.rank), Some(Some(0)));
+        assert!(admit(&with(|r| r.rank = Some(0)), &s, &cfg()).is_ok());
+        assert_eq!(s.unseat(9), None);
+    }
+
+    #[test]
+    fn ranks_keep_hints_and_fill_the_rest_in_host_order() {
+        let seat = |conn, host: &str, local_rank, rank| Seat { conn, host: host.into(), pid: conn as u32, local_rank, rank };
+        let seats = vec![seat(0, "b", 0, None), seat(1, "a", 1, None), seat(2, "z", 0, Some(0)), seat(3, "a", 0, None)];
+        assert_eq!(assign_ranks(&seats, 4), vec![3, 2, 0, 1]);
+    }
+}

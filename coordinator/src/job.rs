@@ -1,0 +1,543 @@
+//! The job driver: the one async loop that receives events (joins and
+//! messages from the rendezvous server, child exits, signals, a 100 ms
+//! tick), records them in [`JobState`] / [`RdzvState`], asks the pure
+//! [`decide`] / [`admit`] what to do, and applies the answer (send
+//! `Assign`/`Start`/`Stop`, spawn, signal). No policy lives here.
+//!
+//! `launch` mode owns the worker processes (spawned per generation);
+//! `serve` mode only sees connections and waits for the scheduler to
+//! restart workers after a `Stop`.
+
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use nf_worker::protocol::{CoordMsg, WorkerMsg};
+use tokio::net::TcpListener;
+use tokio::sync::mpsc;
+
+use crate::admission::{admit, assign_ranks, ConnId, JoinRequest, RdzvConfig, RdzvState};
+use crate::metrics::{targets_json, write_atomic, JobMetrics, Target};
+use crate::server::{spawn_acceptor, ConnEvent, Outgoing};
+use crate::spawn::{spawn_worker, ChildExit, ChildHandle, SpawnSpec, WorkerCommand};
+use crate::supervise::{decide, describe_code, Cancel, Cause, Decision, JobState, Phase, SupervisorConfig, WorkerState};
+
+/// How often the driver looks at the clock without an event
+/// (torchrun's `--monitor-interval` default is 0.1 s).
+pub const TICK: Duration = Duration::from_millis(100);
+
+/// Everything the driver receives.
+#[derive(Debug)]
+pub enum Event {
+    Conn(ConnEvent),
+    Exit(ChildExit),
+    Signal(&'static str),
+}
+
+impl From<ConnEvent> for Event {
+    fn from(e: ConnEvent) -> Self {
+        Event::Conn(e)
+    }
+}
+
+impl From<ChildExit> for Event {
+    fn from(e: ChildExit) -> Self {
+        Event::Exit(e)
+    }
+}
+
+/// What the driver is to run.
+pub struct Plan {
+    pub sup: SupervisorConfig,
+    pub token: String,
+    pub job_id: String,
+    /// `launch` mode: how to start workers, and the endpoint they dial.
+    /// `None` = `serve` mode.
+    pub launch: Option<(WorkerCommand, String)>,
+    /// Prometheus file_sd targets: (path, workers' base metrics port, job label).
+    pub targets: Option<(PathBuf, u16, String)>,
+    pub metrics: JobMetrics,
+}
+
+/// A connection that has sent a well-formed `Join`.
+struct Conn {
+    tx: mpsc::UnboundedSender<Outgoing>,
+    peer: SocketAddr,
+    req: JoinRequest,
+    generation: u64,
+    /// Assigned rank (after the world completed).
+    rank: Option<usize>,
+}
+
+struct Driver {
+    plan: Plan,
+    rdzv_cfg: RdzvConfig,
+    state: JobState,
+    rdzv: RdzvState,
+    conns: BTreeMap<ConnId, Conn>,
+    /// Joins that arrived while the previous generation was stopping.
+    deferred: Vec<ConnId>,
+    /// `launch` mode: the current generation's processes, by rank.
+    children: Vec<Option<ChildHandle>>,
+    started: Instant,
+    events: mpsc::UnboundedSender<Event>,
+}
+
+/// Runs the job on `listener` until it finishes; returns the exit code.
+pub async fn run(listener: TcpListener, plan: Plan) -> i32 {
+    let (tx, mut rx) = mpsc::unbounded_channel::<Event>();
+    spawn_acceptor(listener, tx.clone());
+    spawn_signal_listener(tx.clone());
+    let world = plan.sup.world;
+    let mut d = Driver {
+        rdzv_cfg: RdzvConfig { token: plan.token.clone(), world },
+        state: JobState::new(0),
+        rdzv: RdzvState::new(0, None),
+        conns: BTreeMap::new(),
+        deferred: Vec::new(),
+        children: Vec::new(),
+        started: Instant::now(),
+        events: tx,
+        plan,
+    };
+    d.begin_generation();
+    let mut tick = tokio::time::interval(TICK);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tokio::select! {
+            ev = rx.recv() => match ev {
+                Some(ev) => d.on_event(ev),
+                None => unreachable!("the driver holds a sender"),
+            },
+            _ = tick.tick() => {}
+        }
+        if let Some(code) = d.step() {
+            // Let the writer tasks flush their last messages.
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            return code;
+        }
+    }
+}
+
+fn spawn_signal_listener(tx: mpsc::UnboundedSender<Event>) {
+    use tokio::signal::unix::{signal, SignalKind};
+    for (kind, name) in [(SignalKind::terminate(), "SIGTERM"), (SignalKind::interrupt(), "SIGINT")] {
+        let tx = tx.clone();
+        match signal(kind) {
+            Ok(mut s) => {
+                tokio::spawn(async move {
+                    while s.recv().await.is_some() {
+                        if tx.send(Event::Signal(name)).is_err() {
+                            return;
+                        }
+                    }
+                });
+            }
+            Err(e) => tracing::warn!("cannot listen for {name}: {e}"),
+        }
+    }
+}
+
+impl Driver {
+    fn now_ms(&self) -> u64 {
+        self.started.elapsed().as_millis() as u64
+    }
+
+    fn world(&self) -> usize {
+        self.plan.sup.world
+    }
+
+    // ---------------------------------------------------------------- events
+
+    fn on_event(&mut self, ev: Event) {
+        let now = self.now_ms();
+        match ev {
+            Event::Conn(ConnEvent::Joined { conn, peer, req, tx }) => {
+                let generation = self.state.generation;
+                self.conns.insert(conn, Conn { tx, peer, req, generation, rank: None });
+                match self.state.phase {
+                    Phase::Stopping { .. } => {
+                        tracing::info!(%peer, "join held until the next generation starts");
+                        self.deferred.push(conn);
+                    }
+                    Phase::Finished { .. } => self.refuse(conn, "the job has finished", "finished"),
+                    _ => self.try_admit(conn),
+                }
+            }
+            Event::Conn(ConnEvent::Message { conn, msg }) => self.on_message(now, conn, msg),
+            Event::Conn(ConnEvent::Disconnected { conn, reason }) => self.on_disconnect(now, conn, &reason),
+            Event::Exit(x) => self.on_exit(now, x),
+            Event::Signal(name) => {
+                let count = self.state.cancel.as_ref().map_or(0, |c| c.count) + 1;
+                tracing::warn!("received {name} ({count}): stopping the job");
+                self.state.cancel = Some(Cancel { at_ms: now, signal: name.to_string(), count });
+            }
+        }
+    }
+
+    fn try_admit(&mut self, conn: ConnId) {
+        let Some(c) = self.conns.get(&conn) else { return };
+        match admit(&c.req, &self.rdzv, &self.rdzv_cfg) {
+            Ok(a) => {
+                let (peer, host, pid) = (c.peer, c.req.host.clone(), c.req.pid);
+                let req = c.req.clone();
+                self.rdzv.seat(conn, &req, a);
+                self.state.joined = self.rdzv.seats.len();
+                tracing::info!(
+                    %peer,
+                    "generation {}: {host} pid {pid} (local rank {}, rank {}) joined, {} of {}",
+                    self.rdzv.generation,
+                    req.local_rank,
+                    a.rank.map_or("to be assigned".to_string(), |r| r.to_string()),
+                    self.rdzv.seats.len(),
+                    self.world()
+                );
+                if self.rdzv.is_complete(self.world()) {
+                    self.assign_all();
+                }
+            }
+            Err(refusal) => {
+                let label = refusal.label();
+                self.refuse(conn, &refusal.to_string(), label);
+            }
+        }
+    }
+
+    fn refuse(&mut self, conn: ConnId, reason: &str, label: &str) {
+        if let Some(c) = self.conns.remove(&conn) {
+            tracing::warn!(peer = %c.peer, "refused join from {} pid {}: {reason}", c.req.host, c.req.pid);
+            self.plan.metrics.refused.with_label_values(&[label]).inc();
+            let _ = c.tx.send(Outgoing::Msg(CoordMsg::Refused { reason: reason.to_string() }));
+            let _ = c.tx.send(Outgoing::Close);
+        }
+    }
+
+    /// The world is complete: deal out ranks and send `Assign`.
+    fn assign_all(&mut self) {
+        let now = self.now_ms();
+        let ranks = assign_ranks(&self.rdzv.seats, self.world());
+        let generation = self.rdzv.generation;
+        let mut targets = Vec::new();
+        for (seat, &rank) in self.rdzv.seats.iter().zip(&ranks) {
+            if let Some(c) = self.conns.get_mut(&seat.conn) {
+                c.rank = Some(rank);
+                let _ = c.tx.send(Outgoing::Msg(CoordMsg::Assign { rank, world: ranks.len(), generation, job_id: self.plan.job_id.clone() }));
+                targets.push(Target { rank, host: seat.host.clone(), local_rank: seat.local_rank });
+            }
+        }
+        if self.plan.launch.is_none() {
+            self.state.workers = vec![WorkerState::started(now); self.world()];
+        }
+        tracing::info!("generation {generation}: all {} workers joined; ranks assigned", ranks.len());
+        if let Some((path, port, job)) = &self.plan.targets {
+            if *port > 0 {
+                if let Err(e) = write_atomic(path, &targets_json(&targets, *port, job)) {
+                    tracing::warn!("writing Prometheus targets {}: {e}", path.display());
+                }
+            }
+        }
+    }
+
+    fn rank_of(&self, conn: ConnId) -> Option<usize> {
+        self.conns.get(&conn).filter(|c| c.generation == self.state.generation).and_then(|c| c.rank)
+    }
+
+    fn send_to_rank(&self, rank: usize, msg: CoordMsg) {
+        for c in self.conns.values() {
+            if c.generation == self.state.generation && c.rank == Some(rank) {
+                let _ = c.tx.send(Outgoing::Msg(msg.clone()));
+            }
+        }
+    }
+
+    fn on_message(&mut self, now: u64, conn: ConnId, msg: WorkerMsg) {
+        let Some(rank) = self.rank_of(conn) else {
+            if self.conns.contains_key(&conn) {
+                tracing::debug!("ignoring {msg:?} from a connection without a rank in this generation");
+            }
+            return;
+        };
+        match msg {
+            WorkerMsg::Bootstrap { data } => {
+                if rank != 0 || !matches!(self.state.phase, Phase::Rendezvous { .. }) || self.state.workers.is_empty() {
+                    tracing::warn!("ignoring Bootstrap from rank {rank} in phase {:?}", self.state.phase);
+                    return;
+                }
+                for r in 0..self.world() {
+                    self.send_to_rank(r, CoordMsg::Start { bootstrap: data.clone() });
+                }
+                self.state.phase = Phase::Running { since_ms: now };
+                for w in &mut self.state.workers {
+                    w.last_seen_ms = now;
+                }
+                tracing::info!("generation {}: started {} workers", self.state.generation, self.world());
+            }
+            WorkerMsg::Heartbeat { rank: claimed, step } => {
+                if claimed != rank {
+                    tracing::warn!("rank {rank} sent a heartbeat claiming rank {claimed}; counted for rank {rank}");
+                }
+                if let Some(w) = self.state.workers.get_mut(rank) {
+                    w.last_seen_ms = now;
+                    w.step = step;
+                }
+                self.send_to_rank(rank, CoordMsg::Ack { step });
+            }
+            WorkerMsg::Done { exit_code, message, .. } => {
+                if exit_code == 0 {
+                    tracing::info!("rank {rank} done: {message}");
+                } else {
+                    tracing::warn!("rank {rank} done with exit code {exit_code} ({}): {message}", describe_code(exit_code));
+                }
+                if let Some(w) = self.state.workers.get_mut(rank) {
+                    w.done = Some(exit_code);
+                    if exit_code != 0 && w.ended_ms.is_none() {
+                        w.ended_ms = Some(now);
+                    }
+                }
+            }
+            WorkerMsg::Join { .. } => tracing::warn!("ignoring a second Join from rank {rank}"),
+        }
+    }
+
+    fn on_disconnect(&mut self, now: u64, conn: ConnId, reason: &str) {
+        let Some(c) = self.conns.remove(&conn) else { return };
+        self.deferred.retain(|&d| d != conn);
+        if c.generation != self.state.generation {
+            return;
+        }
+        match c.rank {
+            None => {
+                if self.rdzv.unseat(conn).is_some() {
+                    self.state.joined = self.rdzv.seats.len();
+                    tracing::info!(peer = %c.peer, "{} pid {} left before the world was complete ({reason})", c.req.host, c.req.pid);
+                }
+            }
+            Some(rank) => {
+                if self.plan.launch.is_some() {
+                    // The process's exit (or its silence) tells.
+                    tracing::debug!("rank {rank} closed its connection: {reason}");
+                } else if let Some(w) = self.state.workers.get_mut(rank) {
+                    w.alive = false;
+                    if w.done.is_none() && w.ended_ms.is_none() {
+                        w.ended_ms = Some(now);
+                    }
+                    if w.done.is_none() && !matches!(self.state.phase, Phase::Stopping { .. }) {
+                        tracing::warn!(peer = %c.peer, "rank {rank} lost its connection without reporting done: {reason}");
+                    }
+                }
+            }
+        }
+    }
+
+    fn on_exit(&mut self, now: u64, x: ChildExit) {
+        if x.generation != self.state.generation {
+            return;
+        }
+        let stopping = matches!(self.state.phase, Phase::Stopping { .. });
+        if x.code == 0 {
+            tracing::info!("rank {} (pid {}) exited with 0", x.rank, x.pid);
+        } else if stopping {
+            tracing::info!("rank {} (pid {}) exited with {} ({})", x.rank, x.pid, x.code, describe_code(x.code));
+        } else {
+            tracing::error!("rank {} (pid {}) exited with {} ({})", x.rank, x.pid, x.code, describe_code(x.code));
+        }
+        if let Some(w) = self.state.workers.get_mut(x.rank) {
+            w.alive = false;
+            w.exit = Some(x.code);
+            if w.ended_ms.is_none() {
+                w.ended_ms = Some(now);
+            }
+        }
+        if let Some(slot) = self.children.get_mut(x.rank) {
+            *slot = None;
+        }
+    }
+
+    // ------------------------------------------------------------- decisions
+
+    /// Applies decisions until there is nothing to do; `Some(code)` = exit.
+    fn step(&mut self) -> Option<i32> {
+        for _ in 0..16 {
+            let now = self.now_ms();
+            let (decision, why) = decide(now, &self.state, &self.plan.sup);
+            match decision {
+                Decision::Wait => break,
+                Decision::StartGeneration => {
+                    tracing::warn!("{why}");
+                    self.state.restarts += 1;
+                    self.state.generation += 1;
+                    self.plan.metrics.restarts.inc();
+                    self.begin_generation();
+                }
+                Decision::StopAll { restart, cause } => {
+                    tracing::error!("{why}");
+                    self.stop_all(now, restart, cause);
+                }
+                Decision::Preempt => {
+                    tracing::warn!("{why}");
+                    self.state.cause = Some(Cause { rank: None, exit_code: nf_worker::exit::Exit::Preempted.code(), what: why.clone(), silent: false });
+                    self.state.phase = Phase::Stopping { since_ms: now, restart: false, terminated_ms: Some(now), killed_ms: None };
+                    self.signal_all(libc::SIGTERM);
+                    self.stop_connections("the coordinator was signalled; checkpoint and exit", false);
+                }
+                Decision::Terminate => {
+                    tracing::warn!("{why}");
+                    if let Phase::Stopping { terminated_ms, .. } = &mut self.state.phase {
+                        *terminated_ms = Some(now);
+                    }
+                    self.signal_all(libc::SIGTERM);
+                    self.abandon_connections();
+                }
+                Decision::Kill => {
+                    tracing::warn!("{why}");
+                    if let Phase::Stopping { killed_ms, terminated_ms, .. } = &mut self.state.phase {
+                        *killed_ms = Some(now);
+                        terminated_ms.get_or_insert(now);
+                    }
+                    self.signal_all(libc::SIGKILL);
+                    self.abandon_connections();
+                }
+                Decision::Finish { exit_code } => {
+                    if exit_code == 0 {
+                        tracing::info!("{why}");
+                    } else {
+                        tracing::error!("{why}; exit code {exit_code}");
+                    }
+                    self.state.phase = Phase::Finished { exit_code };
+                    for c in self.conns.values() {
+                        let _ = c.tx.send(Outgoing::Close);
+                    }
+                    self.update_metrics();
+                    return Some(exit_code);
+                }
+            }
+        }
+        self.update_metrics();
+        None
+    }
+
+    fn update_metrics(&self) {
+        let alive = if self.plan.launch.is_none() && self.state.workers.is_empty() { self.rdzv.seats.len() } else { self.state.alive() };
+        self.plan.metrics.workers_alive.set(alive as i64);
+        self.plan.metrics.generation.set(self.state.generation as i64);
+    }
+
+    /// Opens the rendezvous of `state.generation` and, in `launch` mode,
+    /// spawns its workers; then admits the joins held while stopping.
+    fn begin_generation(&mut self) {
+        let now = self.now_ms();
+        let generation = self.state.generation;
+        self.state.phase = Phase::Rendezvous { since_ms: now };
+        self.state.cause = None;
+        self.state.joined = 0;
+        self.state.workers.clear();
+        self.rdzv = RdzvState::new(generation, None);
+        // Old connections that are still open belong to a finished generation.
+        for c in self.conns.values().filter(|c| c.generation < generation && c.rank.is_some()) {
+            let _ = c.tx.send(Outgoing::Close);
+        }
+        if let Some((cmd, endpoint)) = self.plan.launch.clone() {
+            let mut pids = BTreeMap::new();
+            self.children.clear();
+            for rank in 0..self.world() {
+                let spec = SpawnSpec {
+                    rank,
+                    world: self.world(),
+                    generation,
+                    restarts: self.state.restarts,
+                    endpoint: endpoint.clone(),
+                    token: self.plan.token.clone(),
+                };
+                let mut w = WorkerState::started(now);
+                match spawn_worker(&cmd, &spec, self.events.clone()) {
+                    Ok(h) => {
+                        pids.insert(rank, h.pid);
+                        self.children.push(Some(h));
+                    }
+                    Err(e) => {
+                        tracing::error!("generation {generation}: cannot start rank {rank}: {e}");
+                        w.alive = false;
+                        w.exit = Some(nf_worker::exit::Exit::Usage.code());
+                        w.ended_ms = Some(now);
+                        self.children.push(None);
+                    }
+                }
+                self.state.workers.push(w);
+            }
+            tracing::info!(
+                "generation {generation}: started {} workers (pids {:?}), logs in {}",
+                self.world(),
+                pids.values().collect::<Vec<_>>(),
+                cmd.log_dir.display()
+            );
+            self.rdzv.expected_pids = Some(pids);
+        }
+        for conn in std::mem::take(&mut self.deferred) {
+            if let Some(c) = self.conns.get_mut(&conn) {
+                c.generation = generation;
+                self.try_admit(conn);
+            }
+        }
+    }
+
+    fn stop_all(&mut self, now: u64, restart: bool, cause: Cause) {
+        let reason = cause.what.clone();
+        if cause.silent {
+            if let Some(rank) = cause.rank {
+                // A stopped or hung process ignores SIGTERM: SIGKILL at once.
+                if let Some(Some(h)) = self.children.get(rank) {
+                    tracing::warn!("SIGKILL to silent rank {rank} (pid {})", h.pid);
+                    h.signal(libc::SIGKILL);
+                }
+                if self.plan.launch.is_none() {
+                    self.close_rank(rank);
+                }
+            }
+        }
+        self.state.cause = Some(cause);
+        self.state.phase = Phase::Stopping { since_ms: now, restart, terminated_ms: None, killed_ms: None };
+        self.stop_connections(&reason, true);
+    }
+
+    /// Sends `Stop{reason}` to every connection of this generation; workers
+    /// not yet assigned are also closed (`close_unassigned`).
+    fn stop_connections(&mut self, reason: &str, close_unassigned: bool) {
+        let generation = self.state.generation;
+        for c in self.conns.values().filter(|c| c.generation == generation) {
+            let _ = c.tx.send(Outgoing::Msg(CoordMsg::Stop { reason: reason.to_string() }));
+            if c.rank.is_none() && close_unassigned {
+                let _ = c.tx.send(Outgoing::Close);
+            }
+        }
+    }
+
+    fn close_rank(&mut self, rank: usize) {
+        let generation = self.state.generation;
+        for c in self.conns.values().filter(|c| c.generation == generation && c.rank == Some(rank)) {
+            let _ = c.tx.send(Outgoing::Close);
+        }
+        if let Some(w) = self.state.workers.get_mut(rank) {
+            w.alive = false;
+        }
+    }
+
+    /// `serve` mode's SIGTERM/SIGKILL: close the connections and stop
+    /// waiting for them (the scheduler owns the processes).
+    fn abandon_connections(&mut self) {
+        if self.plan.launch.is_some() {
+            return;
+        }
+        for rank in 0..self.state.workers.len() {
+            if self.state.workers[rank].alive {
+                self.close_rank(rank);
+            }
+        }
+    }
+
+    fn signal_all(&self, sig: i32) {
+        for h in self.children.iter().flatten() {
+            h.signal(sig);
+        }
+    }
+}

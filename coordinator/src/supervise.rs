@@ -1,0 +1,540 @@
+//! Supervision: what the coordinator does next, as a pure function of
+//! `(now, &JobState, &SupervisorConfig)` returning `(Decision, reason)`.
+//! The async driver ([`crate::job`]) records facts in [`JobState`] (a
+//! heartbeat, an exit code, a closed connection), asks [`decide`], and
+//! applies the answer; tests drive `decide` with synthetic times.
+//!
+//! Policy (torchrun's, see ops-conventions §1): if any worker fails — a
+//! non-zero exit or `Done`, a lost connection, heartbeat silence longer than
+//! `heartbeat_timeout_ms` (a SIGSTOPped worker is alive but silent) — all
+//! workers are stopped (`Stop`, then SIGTERM after `stop_grace_ms`, then
+//! SIGKILL after `kill_grace_ms`; a silent worker gets SIGKILL at once,
+//! since SIGTERM does not reach a stopped process). If the failure is
+//! retryable ([`retryable`]) and fewer than `max_restarts` restarts were
+//! used, a new generation starts (workers resume from their latest
+//! checkpoint); otherwise the job finishes with the first failing worker's
+//! exit code. A signal to the coordinator forwards SIGTERM (workers
+//! checkpoint and exit with `Preempted`), and the job exits 6.
+
+use nf_worker::exit::Exit;
+
+/// Tunables of supervision; every duration carries its unit.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SupervisorConfig {
+    pub world: usize,
+    /// A running worker silent for longer than this is failed.
+    pub heartbeat_timeout_ms: u64,
+    /// A generation whose workers have not all joined and started within
+    /// this long fails; 0 = wait forever.
+    pub rdzv_timeout_ms: u64,
+    /// Restarts allowed after failures (torchrun's default is 0).
+    pub max_restarts: u32,
+    /// From `Stop` to SIGTERM for workers that have not exited.
+    pub stop_grace_ms: u64,
+    /// From SIGTERM to SIGKILL (also the time preempted workers get to checkpoint).
+    pub kill_grace_ms: u64,
+    /// `launch` mode: the coordinator owns the worker processes and sees
+    /// their exit codes. `serve` mode: it only sees connections.
+    pub owns_processes: bool,
+}
+
+/// How long after SIGKILL we stop waiting for a process that will not die
+/// (uninterruptible sleep on a dead NFS mount, say) and move on without it.
+pub const KILL_ABANDON_MS: u64 = 10_000;
+
+/// What one worker of the current generation is known to have done.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct WorkerState {
+    /// Process running (`launch`) / connection open (`serve`).
+    pub alive: bool,
+    /// Last heartbeat, or when the generation started (`Start`).
+    pub last_seen_ms: u64,
+    /// The step of the last heartbeat.
+    pub step: u64,
+    /// The exit code the worker reported in `Done`.
+    pub done: Option<i32>,
+    /// The process's exit code (`launch` mode; `128 + signal` for a signal death).
+    pub exit: Option<i32>,
+    /// When the worker ended or failed (orders failures: the first is the cause).
+    pub ended_ms: Option<u64>,
+}
+
+impl WorkerState {
+    pub fn started(now_ms: u64) -> Self {
+        Self { alive: true, last_seen_ms: now_ms, step: 0, done: None, exit: None, ended_ms: None }
+    }
+}
+
+/// How a worker's run turned out so far.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Outcome {
+    Running,
+    Succeeded,
+    Failed { exit_code: i32, what: String },
+}
+
+/// A worker's outcome from its facts.
+pub fn outcome(w: &WorkerState, cfg: &SupervisorConfig) -> Outcome {
+    if let Some(c) = w.done.filter(|&c| c != 0) {
+        return Outcome::Failed { exit_code: c, what: format!("reported failure with exit code {c} ({})", describe_code(c)) };
+    }
+    if let Some(c) = w.exit {
+        return if c == 0 {
+            Outcome::Succeeded
+        } else {
+            Outcome::Failed { exit_code: c, what: format!("exited with {c} ({})", describe_code(c)) }
+        };
+    }
+    if cfg.owns_processes {
+        // Done{0} with the process still up: it is finishing.
+        return Outcome::Running;
+    }
+    match (w.done, w.alive) {
+        (Some(0), _) => Outcome::Succeeded,
+        (_, false) => Outcome::Failed { exit_code: Exit::Peer.code(), what: "lost its connection without reporting done".into() },
+        _ => Outcome::Running,
+    }
+}
+
+/// Whether restarting from the last checkpoint may help after `code`: our
+/// fatal codes (bad config, no data, non-finite loss, checkpoint mismatch)
+/// are not; everything else is, including signal deaths (`128 + n`, an OOM
+/// kill or `kill -9`) and codes we do not know (a panic exits 101).
+pub fn retryable(code: i32) -> bool {
+    Exit::from_code(code).is_none_or(Exit::retryable)
+}
+
+/// Words for an exit code, for logs and reasons.
+pub fn describe_code(code: i32) -> String {
+    match Exit::from_code(code) {
+        Some(e) => e.describe().to_string(),
+        None if code > 128 && code < 128 + 65 => format!("killed by signal {}", code - 128),
+        None => "unknown exit code".to_string(),
+    }
+}
+
+/// Where the current generation is.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Phase {
+    /// Workers are being started and joining, until `Start` is sent.
+    Rendezvous { since_ms: u64 },
+    /// `Start` was sent; heartbeats are watched.
+    Running { since_ms: u64 },
+    /// All workers are being stopped. `terminated_ms`/`killed_ms`: when
+    /// SIGTERM/SIGKILL went out.
+    Stopping { since_ms: u64, restart: bool, terminated_ms: Option<u64>, killed_ms: Option<u64> },
+    Finished { exit_code: i32 },
+}
+
+/// Why the generation is being stopped.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Cause {
+    /// The failing rank, if one rank failed.
+    pub rank: Option<usize>,
+    /// The exit code the job reports if it does not restart.
+    pub exit_code: i32,
+    pub what: String,
+    /// The rank went silent: it gets SIGKILL at once.
+    pub silent: bool,
+}
+
+/// A signal to the coordinator itself.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Cancel {
+    pub at_ms: u64,
+    pub signal: String,
+    /// Signals received (a second one escalates to SIGKILL).
+    pub count: u32,
+}
+
+/// What the coordinator knows about the job.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct JobState {
+    pub generation: u64,
+    /// Restarts used so far.
+    pub restarts: u32,
+    pub phase: Phase,
+    /// The current generation's workers by rank (`launch`: from spawn;
+    /// `serve`: from `Assign`).
+    pub workers: Vec<WorkerState>,
+    /// Workers that have joined the current generation so far.
+    pub joined: usize,
+    /// The first failure of the current generation.
+    pub cause: Option<Cause>,
+    pub cancel: Option<Cancel>,
+}
+
+impl JobState {
+    pub fn new(now_ms: u64) -> Self {
+        Self { generation: 0, restarts: 0, phase: Phase::Rendezvous { since_ms: now_ms }, workers: Vec::new(), joined: 0, cause: None, cancel: None }
+    }
+
+    pub fn alive(&self) -> usize {
+        self.workers.iter().filter(|w| w.alive).count()
+    }
+}
+
+/// The next step.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Decision {
+    Wait,
+    /// Start generation `generation + 1` (spawn / reopen rendezvous).
+    StartGeneration,
+    /// Send `Stop` to every worker; `restart` says what follows.
+    StopAll { restart: bool, cause: Cause },
+    /// The coordinator was signalled: SIGTERM to every worker (they
+    /// checkpoint and exit with `Preempted`).
+    Preempt,
+    /// SIGTERM to the workers still running.
+    Terminate,
+    /// SIGKILL to the workers still running.
+    Kill,
+    /// Exit the coordinator with this code.
+    Finish { exit_code: i32 },
+}
+
+/// The next step at `now_ms`, and why.
+pub fn decide(now_ms: u64, s: &JobState, cfg: &SupervisorConfig) -> (Decision, String) {
+    let since = |t: u64| now_ms.saturating_sub(t);
+    match &s.phase {
+        Phase::Finished { exit_code } => (Decision::Wait, format!("finished with {exit_code}")),
+        Phase::Stopping { since_ms, restart, terminated_ms, killed_ms } => {
+            let left = s.alive();
+            let abandoned = killed_ms.is_some_and(|k| since(k) >= KILL_ABANDON_MS);
+            if left == 0 || abandoned {
+                let note = if left > 0 { format!(" ({left} workers survived SIGKILL for {KILL_ABANDON_MS} ms; abandoned)") } else { String::new() };
+                if let Some(c) = &s.cancel {
+                    return (Decision::Finish { exit_code: Exit::Preempted.code() }, format!("stopped by {}: all workers exited{note}", c.signal));
+                }
+                let cause = s.cause.as_ref().map_or_else(|| "no recorded cause".to_string(), |c| c.what.clone());
+                if *restart {
+                    return (
+                        Decision::StartGeneration,
+                        format!("restart {} of {} after: {cause}{note}", s.restarts + 1, cfg.max_restarts),
+                    );
+                }
+                let code = s.cause.as_ref().map_or(Exit::Failure.code(), |c| c.exit_code);
+                return (Decision::Finish { exit_code: code }, format!("job failed: {cause}{note}"));
+            }
+            if killed_ms.is_none() && s.cancel.as_ref().is_some_and(|c| c.count >= 2) {
+                return (Decision::Kill, format!("second signal: SIGKILL to {left} workers"));
+            }
+            match (terminated_ms, killed_ms) {
+                (None, _) if since(*since_ms) >= cfg.stop_grace_ms => {
+                    (Decision::Terminate, format!("{left} workers still running {} ms after Stop: SIGTERM", cfg.stop_grace_ms))
+                }
+                (Some(t), None) if since(*t) >= cfg.kill_grace_ms => {
+                    (Decision::Kill, format!("{left} workers still running {} ms after SIGTERM: SIGKILL", cfg.kill_grace_ms))
+                }
+                _ => (Decision::Wait, format!("waiting for {left} workers to exit")),
+            }
+        }
+        _ if s.cancel.is_some() => {
+            let c = s.cancel.as_ref().expect("checked");
+            (Decision::Preempt, format!("received {}: SIGTERM to all workers so they checkpoint and exit", c.signal))
+        }
+        Phase::Rendezvous { since_ms } => {
+            if let Some(c) = first_failure(s, cfg) {
+                return stop_all(s, cfg, c);
+            }
+            if !s.workers.is_empty() && s.workers.iter().all(|w| outcome(w, cfg) == Outcome::Succeeded) {
+                return (Decision::Finish { exit_code: 0 }, format!("all {} workers exited with 0 before the job started", s.workers.len()));
+            }
+            if cfg.rdzv_timeout_ms > 0 && since(*since_ms) > cfg.rdzv_timeout_ms {
+                let c = Cause {
+                    rank: None,
+                    exit_code: Exit::Peer.code(),
+                    what: format!(
+                        "rendezvous timed out: {} of {} workers joined and started within {} ms",
+                        s.joined, cfg.world, cfg.rdzv_timeout_ms
+                    ),
+                    silent: false,
+                };
+                return stop_all(s, cfg, c);
+            }
+            (Decision::Wait, format!("rendezvous: {} of {} joined", s.joined, cfg.world))
+        }
+        Phase::Running { .. } => {
+            if let Some(c) = first_failure(s, cfg) {
+                return stop_all(s, cfg, c);
+            }
+            let silent = s
+                .workers
+                .iter()
+                .enumerate()
+                .filter(|(_, w)| w.alive && w.done.is_none() && since(w.last_seen_ms) > cfg.heartbeat_timeout_ms)
+                .max_by_key(|(r, w)| (since(w.last_seen_ms), std::cmp::Reverse(*r)));
+            if let Some((rank, w)) = silent {
+                let c = Cause {
+                    rank: Some(rank),
+                    exit_code: Exit::Peer.code(),
+                    what: format!(
+                        "rank {rank} sent no heartbeat for {} ms (heartbeat_timeout_ms = {}; last step {}): hung or stopped",
+                        since(w.last_seen_ms),
+                        cfg.heartbeat_timeout_ms,
+                        w.step
+                    ),
+                    silent: true,
+                };
+                return stop_all(s, cfg, c);
+            }
+            if !s.workers.is_empty() && s.workers.iter().all(|w| outcome(w, cfg) == Outcome::Succeeded) {
+                return (Decision::Finish { exit_code: 0 }, format!("all {} workers finished", s.workers.len()));
+            }
+            (Decision::Wait, "running".into())
+        }
+    }
+}
+
+/// The earliest failed worker (ties: lowest rank).
+fn first_failure(s: &JobState, cfg: &SupervisorConfig) -> Option<Cause> {
+    s.workers
+        .iter()
+        .enumerate()
+        .filter_map(|(r, w)| match outcome(w, cfg) {
+            Outcome::Failed { exit_code, what } => Some((w.ended_ms.unwrap_or(u64::MAX), r, exit_code, what)),
+            _ => None,
+        })
+        .min_by_key(|(t, r, _, _)| (*t, *r))
+        .map(|(_, r, exit_code, what)| Cause { rank: Some(r), exit_code, what: format!("rank {r} {what}"), silent: false })
+}
+
+fn stop_all(s: &JobState, cfg: &SupervisorConfig, cause: Cause) -> (Decision, String) {
+    let (restart, why) = if !retryable(cause.exit_code) {
+        (false, format!("exit code {} is not retryable: the job fails with it", cause.exit_code))
+    } else if s.restarts >= cfg.max_restarts {
+        (false, format!("no restarts left ({} of {} used): the job fails with {}", s.restarts, cfg.max_restarts, cause.exit_code))
+    } else {
+        (true, format!("restarting ({} of {} restarts used)", s.restarts, cfg.max_restarts))
+    };
+    let reason = format!("{}; stopping all workers; {why}", cause.what);
+    (Decision::StopAll { restart, cause }, reason)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> SupervisorConfig {
+        SupervisorConfig {
+            world: 2,
+            heartbeat_timeout_ms: 10_000,
+            rdzv_timeout_ms: 60_000,
+            max_restarts: 1,
+            stop_grace_ms: 5_000,
+            kill_grace_ms: 30_000,
+            owns_processes: true,
+        }
+    }
+
+    fn serve_cfg() -> SupervisorConfig {
+        SupervisorConfig { owns_processes: false, ..cfg() }
+    }
+
+    /// Generation 0 running since t=1000 with two workers.
+    fn running() -> JobState {
+        JobState {
+            phase: Phase::Running { since_ms: 1_000 },
+            workers: vec![WorkerState::started(1_000), WorkerState::started(1_000)],
+            joined: 2,
+            ..JobState::new(0)
+        }
+    }
+
+    fn exited(s: &mut JobState, rank: usize, code: i32, at: u64) {
+        let w = &mut s.workers[rank];
+        w.alive = false;
+        w.exit = Some(code);
+        w.ended_ms = Some(at);
+    }
+
+    fn stopping(mut s: JobState, restart: bool) -> JobState {
+        s.phase = Phase::Stopping { since_ms: 20_000, restart, terminated_ms: None, killed_ms: None };
+        s
+    }
+
+    #[test]
+    fn healthy_workers_wait() {
+        let mut s = running();
+        s.workers[0].last_seen_ms = 9_000;
+        s.workers[1].last_seen_ms = 9_500;
+        assert_eq!(decide(10_000, &s, &cfg()).0, Decision::Wait);
+    }
+
+    #[test]
+    fn heartbeat_silence_fails_the_silent_rank() {
+        let mut s = running();
+        s.workers[0].last_seen_ms = 10_500;
+        s.workers[1].last_seen_ms = 500; // SIGSTOPped at ~500
+        s.workers[1].step = 41;
+        assert_eq!(decide(10_500, &s, &cfg()).0, Decision::Wait, "exactly at the timeout is not yet silent");
+        let (d, why) = decide(10_501, &s, &cfg());
+        let Decision::StopAll { restart: true, cause } = d else { panic!("{d:?}") };
+        assert_eq!((cause.rank, cause.exit_code, cause.silent), (Some(1), Exit::Peer.code(), true));
+        assert!(why.contains("rank 1 sent no heartbeat for 10001 ms") && why.contains("last step 41"), "{why}");
+    }
+
+    #[test]
+    fn finished_workers_need_no_heartbeat() {
+        let mut s = running();
+        s.workers[0].done = Some(0);
+        s.workers[1].last_seen_ms = 50_000;
+        assert_eq!(decide(60_000, &s, &cfg()).0, Decision::Wait);
+    }
+
+    #[test]
+    fn retryable_exit_restarts_fatal_exit_finishes() {
+        let mut s = running();
+        exited(&mut s, 1, 137, 5_000); // kill -9
+        let (d, why) = decide(5_001, &s, &cfg());
+        assert!(matches!(d, Decision::StopAll { restart: true, cause: Cause { rank: Some(1), exit_code: 137, .. } }), "{d:?}");
+        assert!(why.contains("killed by signal 9"), "{why}");
+
+        let mut s = running();
+        exited(&mut s, 0, Exit::Data.code(), 5_000);
+        let (d, why) = decide(5_001, &s, &cfg());
+        assert!(matches!(d, Decision::StopAll { restart: false, cause: Cause { exit_code: 3, .. } }), "{d:?}");
+        assert!(why.contains("not retryable"), "{why}");
+    }
+
+    #[test]
+    fn done_with_a_failure_code_fails_before_the_process_exits() {
+        let mut s = running();
+        s.workers[0].done = Some(Exit::NonFinite.code());
+        s.workers[0].ended_ms = Some(3_000);
+        let (d, _) = decide(3_001, &s, &cfg());
+        assert!(matches!(d, Decision::StopAll { restart: false, cause: Cause { rank: Some(0), exit_code: 5, .. } }), "{d:?}");
+    }
+
+    #[test]
+    fn the_first_failure_is_the_cause() {
+        let mut s = running();
+        exited(&mut s, 0, Exit::Peer.code(), 6_000); // collateral: its peer died
+        exited(&mut s, 1, Exit::Failure.code(), 5_000); // root cause
+        let (d, _) = decide(6_001, &s, &cfg());
+        assert!(matches!(d, Decision::StopAll { cause: Cause { rank: Some(1), exit_code: 1, .. }, .. }), "{d:?}");
+    }
+
+    #[test]
+    fn restarts_exhausted() {
+        let mut s = running();
+        s.restarts = 1;
+        exited(&mut s, 0, Exit::Peer.code(), 5_000);
+        let (d, why) = decide(5_001, &s, &cfg());
+        assert!(matches!(d, Decision::StopAll { restart: false, .. }), "{d:?}");
+        assert!(why.contains("no restarts left (1 of 1 used)"), "{why}");
+        // ...and once everyone is gone the job exits with the cause's code.
+        let mut st = stopping(s, false);
+        st.cause = Some(Cause { rank: Some(0), exit_code: 4, what: "rank 0 exited with 4".into(), silent: false });
+        exited(&mut st, 1, Exit::Stopped.code(), 5_100);
+        assert_eq!(decide(5_200, &st, &cfg()).0, Decision::Finish { exit_code: 4 });
+    }
+
+    #[test]
+    fn all_done_finishes_with_zero() {
+        let mut s = running();
+        s.workers[0].done = Some(0);
+        exited(&mut s, 0, 0, 7_000);
+        assert_eq!(decide(7_000, &s, &cfg()).0, Decision::Wait, "rank 1 still running");
+        s.workers[1].done = Some(0);
+        assert_eq!(decide(7_000, &s, &cfg()).0, Decision::Wait, "rank 1 reported done but has not exited");
+        exited(&mut s, 1, 0, 7_100);
+        assert_eq!(decide(7_100, &s, &cfg()).0, Decision::Finish { exit_code: 0 });
+    }
+
+    #[test]
+    fn serve_mode_done_is_enough_and_a_lost_connection_fails() {
+        let mut s = running();
+        s.workers[0].done = Some(0);
+        s.workers[1].done = Some(0);
+        s.workers[1].alive = false;
+        assert_eq!(decide(2_000, &s, &serve_cfg()).0, Decision::Finish { exit_code: 0 });
+        let mut s = running();
+        s.workers[1].alive = false;
+        s.workers[1].ended_ms = Some(1_500);
+        let (d, why) = decide(2_000, &s, &serve_cfg());
+        assert!(matches!(d, Decision::StopAll { restart: true, cause: Cause { rank: Some(1), exit_code: 4, .. } }), "{d:?}");
+        assert!(why.contains("lost its connection"), "{why}");
+    }
+
+    #[test]
+    fn escalation_stop_then_term_then_kill() {
+        let mut s = stopping(running(), true);
+        assert_eq!(decide(24_999, &s, &cfg()).0, Decision::Wait);
+        assert_eq!(decide(25_000, &s, &cfg()).0, Decision::Terminate);
+        s.phase = Phase::Stopping { since_ms: 20_000, restart: true, terminated_ms: Some(25_000), killed_ms: None };
+        assert_eq!(decide(54_999, &s, &cfg()).0, Decision::Wait);
+        assert_eq!(decide(55_000, &s, &cfg()).0, Decision::Kill);
+        s.phase = Phase::Stopping { since_ms: 20_000, restart: true, terminated_ms: Some(25_000), killed_ms: Some(55_000) };
+        assert_eq!(decide(60_000, &s, &cfg()).0, Decision::Wait);
+        // A process that survives SIGKILL is abandoned eventually.
+        assert_eq!(decide(55_000 + KILL_ABANDON_MS, &s, &cfg()).0, Decision::StartGeneration);
+    }
+
+    #[test]
+    fn restart_once_everyone_has_exited() {
+        let mut s = stopping(running(), true);
+        exited(&mut s, 0, 137, 20_100);
+        assert_eq!(decide(20_200, &s, &cfg()).0, Decision::Wait);
+        exited(&mut s, 1, Exit::Stopped.code(), 20_300);
+        let (d, why) = decide(20_300, &s, &cfg());
+        assert_eq!(d, Decision::StartGeneration);
+        assert!(why.contains("restart 1 of 1"), "{why}");
+    }
+
+    #[test]
+    fn rendezvous_failure_and_timeout() {
+        let mut s = JobState { workers: vec![WorkerState::started(0), WorkerState::started(0)], ..JobState::new(0) };
+        assert_eq!(decide(1_000, &s, &cfg()).0, Decision::Wait);
+        // a worker with a bad config dies before joining
+        exited(&mut s, 1, Exit::Usage.code(), 1_000);
+        assert!(matches!(decide(1_001, &s, &cfg()).0, Decision::StopAll { restart: false, cause: Cause { exit_code: 2, .. } }));
+
+        // workers that all finish without joining (e.g. nothing left to train)
+        let mut s = JobState { workers: vec![WorkerState::started(0), WorkerState::started(0)], ..JobState::new(0) };
+        exited(&mut s, 0, 0, 500);
+        assert_eq!(decide(1_000, &s, &cfg()).0, Decision::Wait);
+        exited(&mut s, 1, 0, 600);
+        assert_eq!(decide(1_000, &s, &cfg()).0, Decision::Finish { exit_code: 0 });
+
+        let s = JobState { joined: 1, ..JobState::new(0) };
+        assert_eq!(decide(60_000, &s, &serve_cfg()).0, Decision::Wait);
+        let (d, why) = decide(60_001, &s, &serve_cfg());
+        assert!(matches!(d, Decision::StopAll { restart: true, cause: Cause { exit_code: 4, .. } }), "{d:?}");
+        assert!(why.contains("1 of 2 workers joined"), "{why}");
+        let forever = SupervisorConfig { rdzv_timeout_ms: 0, ..serve_cfg() };
+        assert_eq!(decide(u64::MAX, &s, &forever).0, Decision::Wait);
+    }
+
+    #[test]
+    fn a_signal_preempts_then_exits_6() {
+        let mut s = running();
+        s.cancel = Some(Cancel { at_ms: 3_000, signal: "SIGTERM".into(), count: 1 });
+        assert_eq!(decide(3_000, &s, &cfg()).0, Decision::Preempt);
+        s.phase = Phase::Stopping { since_ms: 3_000, restart: false, terminated_ms: Some(3_000), killed_ms: None };
+        assert_eq!(decide(3_100, &s, &cfg()).0, Decision::Wait, "preempted workers get kill_grace_ms to checkpoint");
+        exited(&mut s, 0, Exit::Preempted.code(), 3_200);
+        exited(&mut s, 1, Exit::Preempted.code(), 3_300);
+        assert_eq!(decide(3_300, &s, &cfg()).0, Decision::Finish { exit_code: 6 });
+    }
+
+    #[test]
+    fn a_second_signal_kills() {
+        let mut s = stopping(running(), false);
+        s.phase = Phase::Stopping { since_ms: 3_000, restart: false, terminated_ms: Some(3_000), killed_ms: None };
+        s.cancel = Some(Cancel { at_ms: 3_000, signal: "SIGINT".into(), count: 2 });
+        assert_eq!(decide(3_001, &s, &cfg()).0, Decision::Kill);
+    }
+
+    #[test]
+    fn exit_code_classes() {
+        for c in [1, 4, 6, 7, 101, 137, 143] {
+            assert!(retryable(c), "{c}");
+        }
+        for c in [2, 3, 5, 8] {
+            assert!(!retryable(c), "{c}");
+        }
+        assert_eq!(describe_code(143), "killed by signal 15");
+        assert_eq!(describe_code(4), Exit::Peer.describe());
+    }
+}

@@ -1,0 +1,284 @@
+//! The rendezvous server of the real `coordinator` binary (in `serve`
+//! mode, no workers spawned) against real TCP clients on loopback: bad
+//! peers are refused or dropped and logged while good workers are assigned,
+//! the job completes, fails, restarts and stops as documented.
+
+mod common;
+
+use std::io::Write;
+use std::sync::atomic::AtomicU64;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use common::*;
+use nf_worker::exit::Exit;
+use nf_worker::protocol::{encode, read_message, write_message, CoordMsg, WorkerMsg, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use nf_worker::rdzv::{RdzvError, Session};
+
+const T: Duration = Duration::from_secs(20);
+
+/// A worker that joins, bootstraps (rank 0), heartbeats for `run`, and reports done.
+fn good_worker(endpoint: &str, rank: Option<usize>, world: usize, run: Duration) -> std::thread::JoinHandle<Session> {
+    let endpoint = endpoint.to_string();
+    std::thread::spawn(move || {
+        let s = Session::join(&endpoint, TOKEN, rank.unwrap_or(0), rank, Some(world), T).expect("join");
+        if s.rank() == 0 {
+            s.send_bootstrap(b"127.0.0.1:1").unwrap();
+        }
+        assert_eq!(s.wait_start(T).unwrap(), b"127.0.0.1:1");
+        let hb = s.heartbeats(Arc::new(AtomicU64::new(1)), Duration::from_millis(50)).unwrap();
+        std::thread::sleep(run);
+        assert_eq!(hb.stopped(), None);
+        drop(hb);
+        s.done(0, "finished").unwrap();
+        s
+    })
+}
+
+#[test]
+fn bad_peers_are_refused_and_logged_while_a_good_worker_is_assigned() {
+    let (mut c, ep) = Coord::serve(1, &[]);
+
+    // wrong token: refused with a reason
+    let r = send_first(&ep, &join_msg("not-the-token", Some(0)));
+    assert_eq!(r, Some(CoordMsg::Refused { reason: "wrong job token".into() }), "{}", c.dump());
+    // wrong protocol version: refused
+    let mut j = join_msg(TOKEN, Some(0));
+    if let WorkerMsg::Join { version, .. } = &mut j {
+        *version = PROTOCOL_VERSION + 7;
+    }
+    let r = send_first(&ep, &j);
+    assert!(matches!(&r, Some(CoordMsg::Refused { reason }) if reason.contains("protocol version")), "{r:?}\n{}", c.dump());
+    // rank out of range, world mismatch
+    assert!(matches!(send_first(&ep, &join_msg(TOKEN, Some(5))), Some(CoordMsg::Refused { .. })));
+    let mut j = join_msg(TOKEN, None);
+    if let WorkerMsg::Join { world, .. } = &mut j {
+        *world = Some(8);
+    }
+    assert!(matches!(send_first(&ep, &j), Some(CoordMsg::Refused { reason }) if reason.contains("world of 8")));
+    // oversized frame: dropped without an answer
+    let mut big = ((MAX_MESSAGE_BYTES + 1) as u32).to_be_bytes().to_vec();
+    big.extend_from_slice(&[b'{'; 64]);
+    assert_eq!(send_raw(&ep, &big), None);
+    // garbage with a plausible length, and raw noise
+    let mut garbage = 9u32.to_be_bytes().to_vec();
+    garbage.extend_from_slice(b"\x00\xffnot json");
+    assert_eq!(send_raw(&ep, &garbage), None);
+    assert_eq!(send_raw(&ep, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n"), None);
+    // a valid frame that is not a Join
+    assert_eq!(send_first(&ep, &WorkerMsg::Heartbeat { rank: 0, step: 1 }), None);
+
+    // ...and the job is unaffected: a correct worker is assigned and finishes it.
+    let s = good_worker(&ep, Some(0), 1, Duration::from_millis(200)).join().unwrap();
+    assert_eq!((s.rank(), s.world(), s.generation()), (0, 1, 0));
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+
+    let log = c.stderr_text();
+    for needle in ["wrong job token", "protocol version", "out of range", "world of 8", "exceeds", "malformed", "not a Join", "all 1 workers finished"] {
+        assert!(log.contains(needle), "no log line with {needle:?}\n{}", c.dump());
+    }
+}
+
+#[test]
+fn duplicate_rank_is_refused() {
+    let (mut c, ep) = Coord::serve(2, &[]);
+    let w1 = good_worker(&ep, Some(1), 2, Duration::from_millis(200));
+    c.wait_stderr("1 of 2", T);
+    // A second claimant of rank 1 is refused, the first keeps its seat.
+    let e = Session::join(&ep, TOKEN, 1, Some(1), Some(2), T).unwrap_err();
+    assert!(matches!(&e, RdzvError::Refused { reason, .. } if reason.contains("rank 1 is already taken")), "{e}\n{}", c.dump());
+    assert_eq!(e.exit(), Exit::Usage);
+    let w0 = good_worker(&ep, None, 2, Duration::from_millis(200));
+    assert_eq!(w0.join().unwrap().rank(), 0);
+    assert_eq!(w1.join().unwrap().rank(), 1);
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+    assert!(c.stderr_text().contains("already taken"), "{}", c.dump());
+}
+
+#[test]
+fn unranked_workers_get_ranks_while_an_idle_peer_waits() {
+    let (mut c, ep) = Coord::serve(2, &[]);
+    // A peer that connects and says nothing does not hold up the job.
+    let mut idle = connect(&ep);
+    let a = good_worker(&ep, None, 2, Duration::from_millis(100));
+    let b = good_worker(&ep, None, 2, Duration::from_millis(100));
+    let mut ranks = vec![a.join().unwrap().rank(), b.join().unwrap().rank()];
+    ranks.sort();
+    assert_eq!(ranks, vec![0, 1]);
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+    let _ = idle.write_all(b"");
+}
+
+#[test]
+fn heartbeat_silence_fails_the_job_with_4_and_stops_the_others() {
+    let (mut c, ep) = Coord::serve(2, &["--heartbeat-timeout-ms", "600"]);
+    let silent = {
+        let ep = ep.clone();
+        std::thread::spawn(move || {
+            let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
+            s.send_bootstrap(b"x").unwrap();
+            s.wait_start(T).unwrap();
+            // No heartbeats: hung, or SIGSTOPped.
+            std::thread::sleep(Duration::from_secs(3));
+            s
+        })
+    };
+    let healthy = std::thread::spawn(move || {
+        let s = Session::join(&ep, TOKEN, 1, Some(1), None, T).unwrap();
+        s.wait_start(T).unwrap();
+        let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(50)).unwrap();
+        let t = Instant::now();
+        while hb.stopped().is_none() && t.elapsed() < T {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        hb.stopped()
+    });
+    let t = Instant::now();
+    assert_eq!(c.wait_exit(T), Exit::Peer.code(), "{}", c.dump());
+    assert!(t.elapsed() < Duration::from_secs(10), "took {:?}", t.elapsed());
+    let reason = healthy.join().unwrap().expect("the healthy worker was told to stop");
+    assert!(reason.contains("rank 0 sent no heartbeat"), "{reason}");
+    assert!(c.stderr_text().contains("rank 0 sent no heartbeat"), "{}", c.dump());
+    drop(silent.join());
+}
+
+#[test]
+fn serve_restarts_when_a_worker_is_lost_and_workers_rejoin() {
+    let mport = free_port().to_string();
+    let w = 2.to_string();
+    let mut c = Coord::start(
+        &["serve", "--world-size", &w, "--rdzv-host", "127.0.0.1", "--rdzv-port", "0", "--metrics-port", &mport, "--max-restarts", "1"],
+        &[("NF_JOB_TOKEN", TOKEN)],
+    );
+    let line = c.wait_stdout("NF_RDZV_ENDPOINT=", T);
+    let ep = line.split("NF_RDZV_ENDPOINT=").nth(1).unwrap().trim().to_string();
+
+    // Generation 0: rank 1 vanishes (its process died) after Start.
+    let ep0 = ep.clone();
+    let survivor = std::thread::spawn(move || {
+        let s = Session::join(&ep0, TOKEN, 0, Some(0), None, T).unwrap();
+        s.send_bootstrap(b"b").unwrap();
+        s.wait_start(T).unwrap();
+        let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(50)).unwrap();
+        let t = Instant::now();
+        while hb.stopped().is_none() && t.elapsed() < T {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        (s.generation(), hb.stopped())
+    });
+    {
+        let s = Session::join(&ep, TOKEN, 1, Some(1), None, T).unwrap();
+        s.wait_start(T).unwrap();
+        drop(s); // connection lost without Done
+    }
+    let (generation, stopped) = survivor.join().unwrap();
+    assert_eq!(generation, 0);
+    assert!(stopped.unwrap().contains("rank 1 lost its connection"), "{}", c.dump());
+
+    // Generation 1: the scheduler restarted both; they rejoin and finish.
+    let a = good_worker(&ep, Some(0), 2, Duration::from_millis(200));
+    let b = good_worker(&ep, Some(1), 2, Duration::from_millis(200));
+    assert_eq!(a.join().unwrap().generation(), 1);
+    assert_eq!(b.join().unwrap().generation(), 1);
+
+    let (code, body) = nf_worker::metrics::http::http_get(&format!("127.0.0.1:{mport}"), "/metrics").unwrap();
+    assert_eq!(code, 200);
+    assert!(body.contains("nf_restarts_total 1"), "{body}");
+    assert!(body.contains("# HELP nf_workers_alive"), "{body}");
+    assert!(body.contains("nf_build_info{version="), "{body}");
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+    assert!(c.stderr_text().contains("restart 1 of 1"), "{}", c.dump());
+}
+
+#[test]
+fn a_fatal_worker_exit_code_is_the_jobs_exit_code() {
+    let (mut c, ep) = Coord::serve(1, &["--max-restarts", "3"]);
+    let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
+    s.send_bootstrap(b"").unwrap();
+    s.wait_start(T).unwrap();
+    s.done(Exit::Data.code(), "no usable data").unwrap();
+    assert_eq!(c.wait_exit(T), Exit::Data.code(), "{}", c.dump());
+    assert!(c.stderr_text().contains("not retryable"), "{}", c.dump());
+}
+
+#[test]
+fn rendezvous_timeout_fails_with_4() {
+    let (mut c, ep) = Coord::serve(2, &["--rdzv-timeout-ms", "400"]);
+    let lonely = std::thread::spawn(move || Session::join(&ep, TOKEN, 0, None, None, T));
+    assert_eq!(c.wait_exit(T), Exit::Peer.code(), "{}", c.dump());
+    let e = lonely.join().unwrap().unwrap_err();
+    assert!(matches!(&e, RdzvError::Stopped { reason } if reason.contains("rendezvous timed out")), "{e}");
+}
+
+#[test]
+fn sigterm_stops_workers_and_exits_6() {
+    let (mut c, ep) = Coord::serve(1, &[]);
+    let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
+    s.send_bootstrap(b"").unwrap();
+    s.wait_start(T).unwrap();
+    let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(50)).unwrap();
+    c.wait_stderr("started 1 workers", T);
+    c.signal(libc::SIGTERM);
+    let t = Instant::now();
+    while hb.stopped().is_none() && t.elapsed() < T {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(hb.stopped().is_some(), "{}", c.dump());
+    drop(hb);
+    s.done(Exit::Preempted.code(), "checkpointed").unwrap();
+    assert_eq!(c.wait_exit(T), Exit::Preempted.code(), "{}", c.dump());
+}
+
+#[test]
+fn a_killed_coordinator_is_noticed_by_its_workers() {
+    let (mut c, ep) = Coord::serve(1, &[]);
+    let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
+    s.send_bootstrap(b"").unwrap();
+    s.wait_start(T).unwrap();
+    let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(50)).unwrap();
+    c.signal(libc::SIGKILL);
+    c.wait_exit(T);
+    let t = Instant::now();
+    while hb.stopped().is_none() && t.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let r = hb.stopped().expect("the worker noticed");
+    assert!(r.contains("lost the coordinator"), "{r}");
+}
+
+#[test]
+fn a_frozen_coordinator_is_noticed_by_its_workers() {
+    let (c, ep) = Coord::serve(1, &[]);
+    let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
+    s.send_bootstrap(b"").unwrap();
+    s.wait_start(T).unwrap();
+    let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(30)).unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(hb.stopped(), None, "acks keep it alive");
+    c.signal(libc::SIGSTOP);
+    let t = Instant::now();
+    while hb.stopped().is_none() && t.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    c.signal(libc::SIGCONT);
+    let r = hb.stopped().expect("the worker noticed the silence");
+    assert!(r.contains("no answer"), "{r}");
+}
+
+/// Join frames sent byte by byte still parse (the server buffers partial frames).
+#[test]
+fn a_join_split_across_packets_is_assembled() {
+    let (mut c, ep) = Coord::serve(1, &[]);
+    let mut s = connect(&ep);
+    s.set_nodelay(true).unwrap();
+    for b in encode(&join_msg(TOKEN, Some(0))) {
+        s.write_all(&[b]).unwrap();
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let m: CoordMsg = read_message(&mut s).unwrap();
+    assert!(matches!(m, CoordMsg::Assign { rank: 0, world: 1, generation: 0, .. }), "{m:?}");
+    write_message(&mut s, &WorkerMsg::Bootstrap { data: String::new() }).unwrap();
+    assert!(matches!(read_message::<_, CoordMsg>(&mut s).unwrap(), CoordMsg::Start { .. }));
+    write_message(&mut s, &WorkerMsg::Done { rank: 0, exit_code: 0, message: "ok".into() }).unwrap();
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+}
