@@ -208,7 +208,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let s = convert::convert(&inputs, &out, &opts)?;
             println!("converted {} clips into {} shards in {}", s.clips, s.shards.len(), out.display());
             for (f, why) in &s.skipped {
-                println!("skipped {f}: {why}");
+                let _ = f;
+                println!("skipped: {why}");
             }
             Ok(if s.skipped.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(EXIT_PROBLEMS) })
         }
