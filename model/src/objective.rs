@@ -142,7 +142,6 @@ impl Objective {
         let dims = batch.dims(cfg)?;
         draws.validate(cfg, &self.cfg, &dims)?;
         let dev = model.device().clone();
-        let dt = model.dtype();
         let s = &self.schedules;
         let (b, f) = (dims.batch, dims.frames);
         let (ph, pw) = (cfg.patch[1], cfg.patch[2]);
@@ -154,7 +153,9 @@ impl Objective {
         let m = draws.chunk_size;
 
         // --- video: noisy current copy and (optionally re-noised) clean copy
-        let x0 = batch.latents.to_dtype(dt)?;
+        // Noising, targets and losses stay in f32 whatever the compute dtype;
+        // the embedders cast their inputs to the model's dtype.
+        let x0 = batch.latents.to_dtype(DType::F32)?;
         let (xt, v_target) = noise(&x0, &draws.video, &s.video, &dims, true)?;
         let t_noisy: Vec<f64> = draws.video.ids.iter().map(|&i| s.video.timestep(i)).collect();
         let (x_clean, t_clean): (Tensor, Vec<f64>) = match &draws.history {
@@ -172,7 +173,7 @@ impl Objective {
         // --- actions: noisy and clean copies (actions get no history augmentation)
         let mut action_parts = None;
         if let (Some(a0), Some(ad), Some(ace)) = (&batch.actions, &draws.action, &model.condition_embedder_action) {
-            let a0 = a0.to_dtype(dt)?;
+            let a0 = a0.to_dtype(DType::F32)?;
             let (at, a_target) = noise(&a0, ad, &s.action, &dims, false)?;
             let t_a: Vec<f64> = ad.ids.iter().map(|&i| s.action.timestep(i)).collect();
             let (temb_na, m_na) = stream_time(ace, &t_a, &dims, a_pf)?;

@@ -9,6 +9,8 @@
 //! operation has a deadline: a peer that dies or hangs turns into a
 //! [`CollectiveError`] naming the rank and the operation, never a silent hang.
 
+#[cfg(feature = "cuda")]
+pub mod nccl;
 pub mod tcp;
 pub mod threads;
 
@@ -110,6 +112,26 @@ pub fn nccl_collective(
     Err(crate::trainer::TrainError::Config(
         "parallel.backend = \"nccl\" needs a build with `--features cuda`".into(),
     ))
+}
+
+/// The NCCL collective of this rank: rank 0 creates the unique id and
+/// publishes it through the rendezvous; every rank joins the communicator.
+#[cfg(feature = "cuda")]
+pub fn nccl_collective(
+    session: &crate::rdzv::Session,
+    device: &Device,
+    timeout: Duration,
+) -> Result<Box<dyn Collective>, crate::trainer::TrainError> {
+    let boot = |e: crate::rdzv::RdzvError| crate::trainer::TrainError::Collective(CollectiveError::Bootstrap(e.to_string()));
+    let id = if session.rank() == 0 {
+        let (id, bytes) = nccl::new_id()?;
+        session.send_bootstrap(&bytes).map_err(boot)?;
+        let _ = session.wait_start(timeout).map_err(boot)?;
+        id
+    } else {
+        nccl::id_from_bytes(&session.wait_start(timeout).map_err(boot)?)?
+    };
+    Ok(Box::new(nccl::NcclCollective::new(device, session.rank(), session.world(), id, timeout)?))
 }
 
 /// The single-rank group (world size 1): every operation is the identity.

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The test command (README quickstart, .ci/run): installs what the tests
+# need when it is missing, then runs the whole suite with cargo-nextest.
+#
+#   scripts/test.sh [nextest args...]
+#
+# - Python packages: pyarrow (a pyarrow-written shard is read back by our
+#   reader), safetensors (checkpoints load in Python), moto[server] (a real
+#   S3-compatible server on loopback), numpy.
+# - Debian's prometheus package: promtool and a real Prometheus server
+#   (observability tests); yamllint for deploy/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_py=0
+python3 -c "import pyarrow, numpy, safetensors, moto" 2>/dev/null || need_py=1
+if [ $need_py = 1 ]; then
+  echo "scripts/test.sh: installing Python test dependencies" >&2
+  python3 -m pip install --quiet --disable-pip-version-check pyarrow numpy safetensors 'moto[server]'
+fi
+
+missing=""
+command -v promtool >/dev/null || missing="$missing prometheus"
+command -v yamllint >/dev/null || missing="$missing yamllint"
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "scripts/test.sh: installing Debian packages:$missing" >&2
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq
+    # policy-rc.d keeps the prometheus package from starting its service
+    printf '#!/bin/sh\nexit 101\n' > /usr/sbin/policy-rc.d && chmod +x /usr/sbin/policy-rc.d
+    apt-get install -y -qq --no-install-recommends $missing >/dev/null
+    rm -f /usr/sbin/policy-rc.d
+  else
+    echo "scripts/test.sh: missing$missing (install Debian's prometheus and yamllint packages)" >&2
+    exit 1
+  fi
+fi
+
+exec cargo nextest run --workspace --no-fail-fast "$@"

@@ -1,0 +1,254 @@
+//! `worker bench` and `worker check-device`: the training-step benchmark
+//! of one device (no data loader, no collectives), and the device-vs-CPU
+//! correctness check of loss terms and gradients.
+//!
+//! The benchmark runs the full step the trainer runs on one rank:
+//! forward_train → backward → flat f32 gradient buckets → fp32 AdamW →
+//! parameters back into the model, with a device synchronisation around
+//! each phase; it reports the median over the measured steps, tokens/s, MFU
+//! against the bf16 (or f32) matmul rate measured in the same process, peak
+//! device memory, and — with `--compare-mcp` — the MCP overhead next to its
+//! FLOP share.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use nf_model::flops::{step_flops, SampleTokens};
+use nf_model::{Batch, ModelConfig, Objective, ObjectiveConfig, Rng, WanModel};
+use serde::Serialize;
+
+use crate::flat::{join_buckets, ParamIndex};
+use crate::optim::{clip_scale, AdamW, OptimizerConfig};
+use crate::parallel::FlatLayout;
+use crate::trainer::measure_peak_flops;
+
+/// Shapes and options of a benchmark run.
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    pub model: ModelConfig,
+    pub batch: usize,
+    pub frames: usize,
+    pub height: usize,
+    pub width: usize,
+    pub chunk_size: usize,
+    pub warmup: usize,
+    pub steps: usize,
+    pub dtype: DType,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchResult {
+    pub preset_layers: usize,
+    pub mcp: bool,
+    pub batch: usize,
+    pub seq_len: usize,
+    pub params: usize,
+    pub median_step_s: f64,
+    pub median_forward_s: f64,
+    pub median_backward_s: f64,
+    pub median_optimizer_s: f64,
+    pub tokens_per_s: f64,
+    pub train_flops_per_step: f64,
+    pub matmul_peak_flops: f64,
+    pub mfu: f64,
+    pub peak_memory_gib: Option<f64>,
+    pub all_step_s: Vec<f64>,
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[s.len() / 2]
+}
+
+/// Device memory in use (bytes), from the driver: what candle's pools hold
+/// plus the context, the analogue of PyTorch's "reserved".
+pub fn device_memory_used(device: &Device) -> Option<u64> {
+    #[cfg(feature = "cuda")]
+    if let Device::Cuda(_) = device {
+        return cudarc::driver::result::mem_get_info().ok().map(|(free, total)| (total - free) as u64);
+    }
+    let _ = device;
+    None
+}
+
+/// A synthetic batch of the benchmark shapes on `device`.
+pub fn synthetic_batch(cfg: &ModelConfig, b: usize, f: usize, h: usize, w: usize, device: &Device) -> candle_core::Result<Batch> {
+    let mut rng = Rng::new(0);
+    let c = cfg.latent_channels;
+    Ok(Batch {
+        latents: Tensor::from_vec(rng.normals_f32(b * c * f * h * w), (b, c, f, h, w), device)?,
+        text: cfg
+            .has_text()
+            .then(|| Tensor::from_vec(rng.normals_f32(b * cfg.text_len * cfg.text_dim), (b, cfg.text_len, cfg.text_dim), device))
+            .transpose()?,
+        actions: cfg
+            .has_actions()
+            .then(|| {
+                let n = b * f * cfg.actions_per_frame * cfg.action_dim;
+                Tensor::from_vec(rng.normals_f32(n), (b, f, cfg.actions_per_frame, cfg.action_dim), device)
+            })
+            .transpose()?,
+    })
+}
+
+/// Runs the benchmark on `device`.
+pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchResult> {
+    let cfg = &o.model;
+    let model = WanModel::init(cfg, 0, o.dtype, device)?;
+    let mut oc = ObjectiveConfig::default();
+    oc.mcp_loss_weights.truncate(cfg.mcp.depths);
+    let obj = Objective::new(&oc);
+    let batch = synthetic_batch(cfg, o.batch, o.frames, o.height, o.width, device)?;
+    let dims = batch.dims(cfg)?;
+    let index = ParamIndex::new(&model.params);
+    let layout = FlatLayout::new(index.numel, 25 * 1024 * 1024 / 4, 1).expect("world 1");
+    let mut opt = AdamW::new(&OptimizerConfig::default(), index.values(device)?)?;
+    let tok = SampleTokens::new(cfg, o.frames, o.height, o.width);
+    let flops = step_flops(cfg, &tok, 1.0).training() * o.batch as f64;
+    let peak = measure_peak_flops(device, o.dtype)?;
+    let (mut ts, mut tf, mut tb, mut to) = (vec![], vec![], vec![], vec![]);
+    let mut peak_mem: Option<u64> = None;
+    let mut note_mem = |d: &Device| {
+        if let Some(m) = device_memory_used(d) {
+            peak_mem = Some(peak_mem.map_or(m, |p| p.max(m)));
+        }
+    };
+    for i in 0..o.warmup + o.steps {
+        let mut d = obj.sample_draws(&model, &dims, 0, i as u64, 0)?;
+        d.chunk_size = o.chunk_size;
+        d.window = 64;
+        device.synchronize()?;
+        let t0 = Instant::now();
+        let l = obj.forward_train(&model, &batch, &d)?;
+        device.synchronize()?;
+        note_mem(device);
+        let t1 = Instant::now();
+        let g = l.total.backward()?;
+        let buckets = index.gradient_buckets(&g, &layout, device)?;
+        drop(g);
+        drop(l);
+        device.synchronize()?;
+        note_mem(device);
+        let t2 = Instant::now();
+        let grad = join_buckets(&buckets, &layout)?;
+        let norm = grad.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?.sqrt();
+        opt.step(&grad, clip_scale(norm, 2.0), 1e-5)?;
+        index.assign(&opt.master)?;
+        device.synchronize()?;
+        let t3 = Instant::now();
+        if i >= o.warmup {
+            ts.push((t3 - t0).as_secs_f64());
+            tf.push((t1 - t0).as_secs_f64());
+            tb.push((t2 - t1).as_secs_f64());
+            to.push((t3 - t2).as_secs_f64());
+        }
+    }
+    let med = median(&ts);
+    Ok(BenchResult {
+        preset_layers: cfg.layers,
+        mcp: cfg.mcp_enabled(),
+        batch: o.batch,
+        seq_len: tok.seq_len(),
+        params: model.params.num_elements(),
+        median_step_s: med,
+        median_forward_s: median(&tf),
+        median_backward_s: median(&tb),
+        median_optimizer_s: median(&to),
+        tokens_per_s: (o.batch * tok.seq_len()) as f64 / med,
+        train_flops_per_step: flops,
+        matmul_peak_flops: peak,
+        mfu: flops / med / peak,
+        peak_memory_gib: peak_mem.map(|b| b as f64 / (1u64 << 30) as f64),
+        all_step_s: ts,
+    })
+}
+
+/// One row of the device check.
+#[derive(Clone, Debug, Serialize)]
+pub struct CheckRow {
+    pub what: String,
+    pub rel_err: f64,
+    pub tol: f64,
+    pub ok: bool,
+}
+
+/// Loss terms and every parameter's gradient on `device` (in `dtype`)
+/// against the CPU f32 path, for the reference case of
+/// `nf_model::explicit`; relative errors `‖a − b‖ / ‖b‖`.
+pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result<Vec<CheckRow>> {
+    let obj = Objective::new(&ObjectiveConfig::default());
+    let (cpu_model, batch, draws) = nf_model::explicit::reference_case(1, true, 5)?;
+    let cfg = cpu_model.cfg.clone();
+    let dev_model = WanModel::init(&cfg, 3, dtype, device)?;
+    let to_dev = |t: &Tensor| t.to_device(device);
+    let dbatch = Batch {
+        latents: to_dev(&batch.latents)?,
+        text: batch.text.as_ref().map(to_dev).transpose()?,
+        actions: batch.actions.as_ref().map(to_dev).transpose()?,
+    };
+    let mut ddraws = draws.clone();
+    let mv = |d: &mut nf_model::NoiseDraw| -> candle_core::Result<()> {
+        d.noise = d.noise.to_device(device)?;
+        Ok(())
+    };
+    mv(&mut ddraws.video)?;
+    if let Some(h) = ddraws.history.as_mut() {
+        mv(h)?;
+    }
+    if let Some(a) = ddraws.action.as_mut() {
+        mv(a)?;
+    }
+    for m in ddraws.mcp.iter_mut() {
+        mv(m)?;
+    }
+    let lc = obj.forward_train(&cpu_model, &batch, &draws)?;
+    let ld = obj.forward_train(&dev_model, &dbatch, &ddraws)?;
+    let (vc, vd) = (lc.values()?, ld.values()?);
+    let mut rows = vec![];
+    let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-12);
+    rows.push(("loss.video".to_string(), rel(vd.video, vc.video)));
+    rows.push(("loss.action".to_string(), rel(vd.action.unwrap_or(0.0), vc.action.unwrap_or(0.0))));
+    for (k, (a, b)) in vd.mcp.iter().zip(&vc.mcp).enumerate() {
+        rows.push((format!("loss.mcp{}", k + 1), rel(*a, *b)));
+    }
+    rows.push(("loss.total".to_string(), rel(vd.total, vc.total)));
+    let gc = lc.total.backward()?;
+    let gd = ld.total.backward()?;
+    // Pass/fail on the relative error of all gradients together; the worst
+    // single tensor is reported too, among tensors whose gradient is not
+    // negligible (a key bias has a ~zero true gradient, so its relative error
+    // is noise).
+    let mut worst = ("".to_string(), 0.0f64);
+    let mut missing = vec![];
+    let (mut num_all, mut den_all) = (0f64, 0f64);
+    let mut per: Vec<(String, f64, f64)> = vec![];
+    for ((name, vcpu), (_, vdev)) in cpu_model.params.vars().iter().zip(dev_model.params.vars().iter()) {
+        let (Some(a), Some(b)) = (gd.get(vdev.as_tensor()), gc.get(vcpu.as_tensor())) else {
+            missing.push(name.clone());
+            continue;
+        };
+        let a = a.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+        let num = (&a - b)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        let den = b.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        num_all += num;
+        den_all += den;
+        per.push((name.clone(), num, den));
+    }
+    let biggest = per.iter().map(|p| p.2).fold(0f64, f64::max);
+    for (name, num, den) in &per {
+        if *den >= 1e-4 * biggest {
+            let e = (num / den).sqrt();
+            if e > worst.1 {
+                worst = (name.clone(), e);
+            }
+        }
+    }
+    rows.push(("grad (all parameters)".to_string(), (num_all / den_all.max(1e-30)).sqrt()));
+    let mut out: Vec<CheckRow> = rows.into_iter().map(|(what, e)| CheckRow { what, rel_err: e, tol, ok: e <= tol }).collect();
+    out.push(CheckRow { what: format!("grad, worst non-negligible tensor ({}) — informational", worst.0), rel_err: worst.1, tol, ok: true });
+    if !missing.is_empty() {
+        out.push(CheckRow { what: format!("gradients missing on the device: {missing:?}"), rel_err: f64::INFINITY, tol, ok: false });
+    }
+    Ok(out)
+}
