@@ -8,66 +8,135 @@
 
 use candle_core::{DType, Result, Tensor, D};
 
+/// Forward-time accounting per primitive: when enabled (benchmarks only),
+/// each primitive synchronises the device around itself and adds its wall
+/// time under its name. Off by default, and then free (one atomic load).
+pub mod profile {
+    use std::collections::BTreeMap;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Mutex;
+    use std::time::Instant;
+
+    use candle_core::{Device, Result};
+
+    static ENABLED: AtomicBool = AtomicBool::new(false);
+    thread_local! {
+        /// Nesting depth: a primitive called inside another is counted in the outer one only.
+        static DEPTH: std::cell::Cell<u32> = const { std::cell::Cell::new(0) };
+    }
+    static TABLE: Mutex<BTreeMap<&'static str, (u64, f64)>> = Mutex::new(BTreeMap::new());
+
+    pub fn enable(on: bool) {
+        ENABLED.store(on, Ordering::SeqCst);
+    }
+
+    pub fn enabled() -> bool {
+        ENABLED.load(Ordering::Relaxed)
+    }
+
+    /// Runs `f` as primitive `name`, timed when profiling is on.
+    pub fn scope<T>(name: &'static str, dev: &Device, f: impl FnOnce() -> Result<T>) -> Result<T> {
+        if !enabled() || DEPTH.with(|d| d.get()) > 0 {
+            return f();
+        }
+        dev.synchronize()?;
+        let t0 = Instant::now();
+        DEPTH.with(|d| d.set(1));
+        let r = f();
+        DEPTH.with(|d| d.set(0));
+        let r = r?;
+        dev.synchronize()?;
+        let dt = t0.elapsed().as_secs_f64();
+        let mut t = TABLE.lock().unwrap_or_else(|p| p.into_inner());
+        let e = t.entry(name).or_insert((0, 0.0));
+        e.0 += 1;
+        e.1 += dt;
+        Ok(r)
+    }
+
+    /// (name, calls, seconds) since the last `take`, and reset.
+    pub fn take() -> Vec<(&'static str, u64, f64)> {
+        let mut t = TABLE.lock().unwrap_or_else(|p| p.into_inner());
+        let out = t.iter().map(|(k, (n, s))| (*k, *n, *s)).collect();
+        t.clear();
+        out
+    }
+}
+
 /// LayerNorm over the last dim without affine, computed in f32 (Wan's
 /// `FP32LayerNorm`). Returns f32.
 pub fn layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
-    let x = x.to_dtype(DType::F32)?;
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let xc = x.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    xc.broadcast_mul(&(var + eps)?.sqrt()?.recip()?)
+    profile::scope("layer_norm", x.device(), || {
+        let x = x.to_dtype(DType::F32)?;
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        xc.broadcast_mul(&(var + eps)?.sqrt()?.recip()?)
+    })
 }
 
 /// Affine LayerNorm (the cross-attention `norm2`), in f32, cast back to x's dtype.
 pub fn layer_norm_affine(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    let y = layer_norm(x, eps)?;
-    let y = y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.broadcast_add(&bias.to_dtype(DType::F32)?)?;
-    y.to_dtype(x.dtype())
+    profile::scope("layer_norm_affine", x.device(), || {
+        let y = layer_norm(x, eps)?;
+        let y = y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.broadcast_add(&bias.to_dtype(DType::F32)?)?;
+        y.to_dtype(x.dtype())
+    })
 }
 
 /// adaLN modulation: `LN(x)·(1+scale)+shift`, LN in f32, result in x's dtype.
 /// `shift`/`scale` broadcast against x (per token: `(B, L, D)`).
 pub fn ln_modulate(x: &Tensor, shift: &Tensor, scale: &Tensor, eps: f64) -> Result<Tensor> {
-    let y = layer_norm(x, eps)?;
-    let scale = (scale.to_dtype(DType::F32)? + 1.0)?;
-    let y = y.broadcast_mul(&scale)?.broadcast_add(&shift.to_dtype(DType::F32)?)?;
-    y.to_dtype(x.dtype())
+    profile::scope("ln_modulate", x.device(), || {
+        let y = layer_norm(x, eps)?;
+        let scale = (scale.to_dtype(DType::F32)? + 1.0)?;
+        let y = y.broadcast_mul(&scale)?.broadcast_add(&shift.to_dtype(DType::F32)?)?;
+        y.to_dtype(x.dtype())
+    })
 }
 
 /// Gated residual `x + gate·y`, in f32 as Wan does, result in x's dtype.
 pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
-    let out = x
-        .to_dtype(DType::F32)?
-        .broadcast_add(&y.to_dtype(DType::F32)?.broadcast_mul(&gate.to_dtype(DType::F32)?)?)?;
-    out.to_dtype(x.dtype())
+    profile::scope("gated_residual", x.device(), || {
+        let out = x
+            .to_dtype(DType::F32)?
+            .broadcast_add(&y.to_dtype(DType::F32)?.broadcast_mul(&gate.to_dtype(DType::F32)?)?)?;
+        out.to_dtype(x.dtype())
+    })
 }
 
 /// RMSNorm over the last dim with a weight, in f32, result in x's dtype.
 pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
-    let x32 = x.to_dtype(DType::F32)?;
-    let ms = x32.sqr()?.mean_keepdim(D::Minus1)?;
-    let y = x32.broadcast_mul(&(ms + eps)?.sqrt()?.recip()?)?;
-    y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.to_dtype(x.dtype())
+    profile::scope("rms_norm", x.device(), || {
+        let x32 = x.to_dtype(DType::F32)?;
+        let ms = x32.sqr()?.mean_keepdim(D::Minus1)?;
+        let y = x32.broadcast_mul(&(ms + eps)?.sqrt()?.recip()?)?;
+        y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.to_dtype(x.dtype())
+    })
 }
 
 /// Rotary embedding on interleaved pairs `(x[2i], x[2i+1])` (Wan's complex
 /// product): `x` is `(B, L, H, Dh)`, `cos`/`sin` are `(L, Dh/2)`.
 pub fn rope_interleaved(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-    let (b, l, h, dh) = x.dims4()?;
-    let half = dh / 2;
-    let xp = x.reshape((b, l, h, half, 2))?; // (B, L, H, Dh/2, 2)
-    let x0 = xp.narrow(4, 0, 1)?;
-    let x1 = xp.narrow(4, 1, 1)?;
-    let cos = cos.to_dtype(x.dtype())?.reshape((1, l, 1, half, 1))?;
-    let sin = sin.to_dtype(x.dtype())?.reshape((1, l, 1, half, 1))?;
-    let r0 = (x0.broadcast_mul(&cos)? - x1.broadcast_mul(&sin)?)?;
-    let r1 = (x0.broadcast_mul(&sin)? + x1.broadcast_mul(&cos)?)?;
-    Tensor::cat(&[r0, r1], 4)?.reshape((b, l, h, dh)) // (B, L, H, Dh)
+    profile::scope("rope", x.device(), || {
+        let (b, l, h, dh) = x.dims4()?;
+        let half = dh / 2;
+        let xp = x.reshape((b, l, h, half, 2))?; // (B, L, H, Dh/2, 2)
+        let x0 = xp.narrow(4, 0, 1)?;
+        let x1 = xp.narrow(4, 1, 1)?;
+        let cos = cos.to_dtype(x.dtype())?.reshape((1, l, 1, half, 1))?;
+        let sin = sin.to_dtype(x.dtype())?.reshape((1, l, 1, half, 1))?;
+        let r0 = (x0.broadcast_mul(&cos)? - x1.broadcast_mul(&sin)?)?;
+        let r1 = (x0.broadcast_mul(&sin)? + x1.broadcast_mul(&cos)?)?;
+        Tensor::cat(&[r0, r1], 4)?.reshape((b, l, h, dh)) // (B, L, H, Dh)
+    })
 }
 
 /// GELU, tanh approximation (candle's `gelu` is the tanh form and has a backward).
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    x.gelu()
+    profile::scope("gelu_tanh", x.device(), || {
+        x.gelu()
+    })
 }
 
 /// Numerically stable softmax over the last dim. The row max is a constant
@@ -83,25 +152,29 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 /// `q`: `(B, H, Lq, Dh)`, `k`/`v`: `(B, H, Lk, Dh)`, `mask`: `(Lq, Lk)` with
 /// 0 (allowed) and −∞ (masked). Scores and softmax in f32. Returns `(B, H, Lq, Dh)`.
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
-    let dh = q.dim(D::Minus1)?;
-    let scale = 1.0 / (dh as f64).sqrt();
-    let scores = (q.contiguous()?.matmul(&k.contiguous()?.t()?)? * scale)?; // (B, H, Lq, Lk)
-    let scores = scores.to_dtype(DType::F32)?;
-    let scores = match mask {
-        Some(m) => scores.broadcast_add(m)?,
-        None => scores,
-    };
-    let p = softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
-    p.matmul(&v.contiguous()?)
+    profile::scope("attention", q.device(), || {
+        let dh = q.dim(D::Minus1)?;
+        let scale = 1.0 / (dh as f64).sqrt();
+        let scores = (q.contiguous()?.matmul(&k.contiguous()?.t()?)? * scale)?; // (B, H, Lq, Lk)
+        let scores = scores.to_dtype(DType::F32)?;
+        let scores = match mask {
+            Some(m) => scores.broadcast_add(m)?,
+            None => scores,
+        };
+        let p = softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
+        p.matmul(&v.contiguous()?)
+    })
 }
 
 /// `Σ weight·(pred−target)² / count`: the weighted MSE of the flow-matching
 /// objective. `weight` broadcasts against `pred` (per frame, with padded
 /// frames at 0); `count` is the number of valid elements. Computed in f32.
 pub fn weighted_mse(pred: &Tensor, target: &Tensor, weight: &Tensor, count: f64) -> Result<Tensor> {
-    let d = (pred.to_dtype(DType::F32)? - target.to_dtype(DType::F32)?)?;
-    let s = d.sqr()?.broadcast_mul(&weight.to_dtype(DType::F32)?)?.sum_all()?;
-    s / count
+    profile::scope("weighted_mse", pred.device(), || {
+        let d = (pred.to_dtype(DType::F32)? - target.to_dtype(DType::F32)?)?;
+        let s = d.sqr()?.broadcast_mul(&weight.to_dtype(DType::F32)?)?.sum_all()?;
+        s / count
+    })
 }
 
 #[cfg(test)]

@@ -34,6 +34,8 @@ pub struct BenchOptions {
     pub warmup: usize,
     pub steps: usize,
     pub dtype: DType,
+    /// After the timed steps, one more step with per-primitive forward timing.
+    pub profile_ops: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -53,6 +55,8 @@ pub struct BenchResult {
     pub mfu: f64,
     pub peak_memory_gib: Option<f64>,
     pub all_step_s: Vec<f64>,
+    /// Forward time per primitive of one profiled step: (name, calls, seconds).
+    pub forward_profile: Vec<(String, u64, f64)>,
 }
 
 fn median(v: &[f64]) -> f64 {
@@ -144,8 +148,21 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
             to.push((t3 - t2).as_secs_f64());
         }
     }
+    let mut forward_profile = vec![];
+    if o.profile_ops {
+        let mut d = obj.sample_draws(&model, &dims, 0, 999, 0)?;
+        d.chunk_size = o.chunk_size;
+        d.window = 64;
+        nf_model::ops::profile::enable(true);
+        let _ = nf_model::ops::profile::take();
+        let l = obj.forward_train(&model, &batch, &d)?;
+        nf_model::ops::profile::enable(false);
+        drop(l);
+        forward_profile = nf_model::ops::profile::take().into_iter().map(|(n, c, s)| (n.to_string(), c, s)).collect();
+    }
     let med = median(&ts);
     Ok(BenchResult {
+        forward_profile,
         preset_layers: cfg.layers,
         mcp: cfg.mcp_enabled(),
         batch: o.batch,

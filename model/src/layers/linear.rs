@@ -35,6 +35,10 @@ impl Linear {
 
     /// `x·Wᵀ + b` over the last dim of `x` (any leading dims).
     pub fn forward(&self, x: &Tensor) -> CResult<Tensor> {
+        crate::ops::profile::scope("linear", x.device(), || self.forward_inner(x))
+    }
+
+    fn forward_inner(&self, x: &Tensor) -> CResult<Tensor> {
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().expect("linear input has a last dim");
         let rows: usize = dims[..dims.len() - 1].iter().product();
