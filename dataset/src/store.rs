@@ -163,10 +163,10 @@ fn cloud(url: &str, scheme: &str, bucket: &str, opts: &StoreOptions) -> Result<A
     match scheme {
         #[cfg(feature = "aws")]
         "s3" => {
-            use object_store::aws::{AmazonConfigKey, AmazonS3Builder};
+            use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
             let mut b = AmazonS3Builder::from_env().with_bucket_name(bucket);
             for (k, v) in opts {
-                if let Ok(key) = k.parse::<AmazonConfigKey>() {
+                if let Ok(key) = k.parse::<AmazonS3ConfigKey>() {
                     b = b.with_config(key, v);
                 }
             }
