@@ -13,6 +13,8 @@
 //! - [`data`]       — this rank's data streams, synthetic data on first use, global cursor
 //! - [`checkpoint`] — atomic `step-N/` checkpoints, `latest`, rotation, resharding
 //! - [`trainer`]    — `Trainer::new` (the recipe) and `train_step`
+//! - [`generate`]   — `worker generate`: checkpoint → autoregressive rollouts (standard / parallel) → Parquet or safetensors
+//! - [`eval`]       — rollout evaluation: per-chunk MSE, physics abnormal ratio, PNG figure
 //! - [`launch`]     — ranks as threads (`launch --cpu`), single-rank runs
 //! - [`metrics`]    — metrics interface, Prometheus registry, `/metrics` server
 //! - [`progress`]   — console progress on rank 0
@@ -26,8 +28,10 @@ pub mod collective;
 pub mod config;
 pub mod data;
 pub mod env;
+pub mod eval;
 pub mod exit;
 pub mod flat;
+pub mod generate;
 pub mod launch;
 pub mod metrics;
 pub mod optim;

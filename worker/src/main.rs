@@ -3,6 +3,8 @@
 //! ```text
 //! worker train --config configs/tiny-cpu.toml [--set section.field=value ...] [--print-config]
 //! worker eval-loss --config C --weights model.safetensors --batch batch.safetensors
+//! worker generate --config C --checkpoint DIR|step-N --data URL --clip-index 0 --chunks 6 --mode parallel --out gen.parquet
+//! worker rollout-eval --config C --checkpoint DIR|step-N --data URL --clips 16 --mode both --json eval.json --png eval.png
 //! ```
 //!
 //! `worker train` runs standalone (world size 1) unless its environment
@@ -67,6 +69,63 @@ enum Cmd {
         /// Explicit batch (safetensors; see `nf_model::explicit`).
         #[arg(long)]
         batch: PathBuf,
+    },
+    /// Generate K chunks after the first chunks of clips (KV-cached
+    /// autoregressive rollout, `nf_worker::generate`), written as Parquet or safetensors.
+    Generate {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Checkpoint: a step-N/ directory, a checkpoint root (its latest), step-N, or a .safetensors file.
+        #[arg(long)]
+        checkpoint: String,
+        /// Clips to take the context (and text, actions) from; default: the config's data.urls.
+        #[arg(long)]
+        data: Vec<String>,
+        /// Which clip (0-based, dataset order).
+        #[arg(long, conflicts_with = "all", required_unless_present = "all")]
+        clip_index: Option<usize>,
+        /// Every clip of the data.
+        #[arg(long)]
+        all: bool,
+        #[command(flatten)]
+        rollout: nf_worker::generate::RolloutArgs,
+        /// Chunks K to generate per clip.
+        #[arg(long)]
+        chunks: usize,
+        /// standard (MCP unused) or parallel (depth-1 MCP denoises the next chunk).
+        #[arg(long, default_value = "standard")]
+        mode: nf_model::sample::Mode,
+        /// Output file: .parquet (dataset schema) or .safetensors.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Roll out held-out clips and report per-chunk MSE and the physics
+    /// abnormal ratio as JSON, plus a PNG of one rollout beside its ground truth.
+    RolloutEval {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        #[arg(long)]
+        checkpoint: String,
+        /// Held-out clips (e.g. `dataset synth --seed 7`); default: the config's data.urls.
+        #[arg(long)]
+        data: Vec<String>,
+        /// Clips to evaluate (the first n, dataset order).
+        #[arg(long, default_value_t = 16)]
+        clips: usize,
+        #[command(flatten)]
+        rollout: nf_worker::generate::RolloutArgs,
+        /// Chunks per clip (default: every whole chunk after the context).
+        #[arg(long)]
+        chunks: Option<usize>,
+        #[arg(long, value_enum, default_value = "standard")]
+        mode: nf_worker::eval::EvalMode,
+        /// Abnormal when the rollout's law-fit RMS exceeds the ground truth's by more than this, cells.
+        #[arg(long, default_value_t = nf_worker::eval::DEFAULT_TOLERANCE_CELLS)]
+        tolerance: f64,
+        #[arg(long)]
+        json: PathBuf,
+        #[arg(long)]
+        png: Option<PathBuf>,
     },
 }
 
@@ -149,6 +208,39 @@ fn main() -> ExitCode {
                 ExitCode::from(Exit::Usage.code() as u8)
             }
         },
+        Cmd::Generate { cfg, checkpoint, data, clip_index, all, rollout, chunks, mode, out } => {
+            let result = nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set).and_then(|run| {
+                let urls = if data.is_empty() { run.data.urls.clone() } else { data };
+                let index = if all { None } else { clip_index };
+                nf_worker::generate::run(&run, &checkpoint, &urls, index, &rollout, chunks, mode, &out)
+            });
+            match result {
+                Ok(summary) => {
+                    println!("{}", serde_json::to_string_pretty(&summary).expect("summary serialises"));
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("worker generate: {e}");
+                    ExitCode::from(e.exit().code() as u8)
+                }
+            }
+        }
+        Cmd::RolloutEval { cfg, checkpoint, data, clips, rollout, chunks, mode, tolerance, json, png } => {
+            let result = nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set).and_then(|run| {
+                let urls = if data.is_empty() { run.data.urls.clone() } else { data };
+                nf_worker::eval::run(&run, &checkpoint, &urls, clips, &rollout, chunks, mode, tolerance, &json, png.as_deref())
+            });
+            match result {
+                Ok(text) => {
+                    println!("{text}");
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("worker rollout-eval: {e}");
+                    ExitCode::from(e.exit().code() as u8)
+                }
+            }
+        }
     }
 }
 
