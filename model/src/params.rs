@@ -13,7 +13,12 @@ use std::sync::{Arc, Mutex};
 use candle_core::{DType, Device, Tensor, Var};
 
 use crate::error::{ModelError, Result};
+use rayon::prelude::*;
+
 use crate::rng::{hash_str, stream, Rng};
+
+/// Values per independently keyed init stream (see `ParamBuilder::get`).
+const INIT_CHUNK: usize = 1 << 16;
 
 /// How a fresh parameter is initialised.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -242,24 +247,29 @@ impl ParamBuilder {
         let value = match &self.source {
             Source::Init { seed } => {
                 let n: usize = shape.iter().product();
-                let mut rng = Rng::keyed(*seed, &[stream::INIT, hash_str(&full)]);
-                let vals: Vec<f32> = match init {
-                    Init::Zeros => vec![0.0; n],
-                    Init::Ones => vec![1.0; n],
-                    Init::Normal(std) => (0..n).map(|_| (rng.normal() * std) as f32).collect(),
-                    Init::XavierUniform => {
-                        let (fan_out, fan_in) = match shape {
-                            [o, i] => (*o, *i),
-                            _ => {
-                                return Err(ModelError::Config(format!(
-                                    "xavier init of `{full}` needs a 2-D (out, in) shape, got {shape:?}"
-                                )))
-                            }
-                        };
-                        let bound = (6.0 / (fan_in + fan_out) as f64).sqrt();
-                        (0..n).map(|_| ((rng.uniform() * 2.0 - 1.0) * bound) as f32).collect()
+                let bound = match (init, shape) {
+                    (Init::XavierUniform, [o, i]) => (6.0 / (i + o) as f64).sqrt(),
+                    (Init::XavierUniform, _) => {
+                        return Err(ModelError::Config(format!(
+                            "xavier init of `{full}` needs a 2-D (out, in) shape, got {shape:?}"
+                        )))
                     }
+                    _ => 0.0,
                 };
+                // Values come in chunks of INIT_CHUNK, each from its own keyed
+                // stream: initialisation is parallel, and still independent
+                // of the thread count and of the order parameters are made.
+                let key = hash_str(&full);
+                let mut vals = vec![0f32; n];
+                vals.par_chunks_mut(INIT_CHUNK).enumerate().for_each(|(c, out)| {
+                    let mut rng = Rng::keyed(*seed, &[stream::INIT, key, c as u64]);
+                    match init {
+                        Init::Zeros => {}
+                        Init::Ones => out.fill(1.0),
+                        Init::Normal(std) => out.iter_mut().for_each(|v| *v = (rng.normal() * std) as f32),
+                        Init::XavierUniform => out.iter_mut().for_each(|v| *v = ((rng.uniform() * 2.0 - 1.0) * bound) as f32),
+                    }
+                });
                 Tensor::from_vec(vals, shape, &Device::Cpu)?
             }
             Source::Load(tensors) => {
