@@ -271,7 +271,7 @@ impl Driver {
                 for w in &mut self.state.workers {
                     w.last_seen_ms = now;
                 }
-                tracing::info!("generation {}: started {} workers", self.state.generation, self.world());
+                tracing::info!("generation {}: Start sent to all {} workers", self.state.generation, self.world());
             }
             WorkerMsg::Heartbeat { rank: claimed, step } => {
                 if claimed != rank {

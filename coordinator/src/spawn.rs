@@ -1,8 +1,13 @@
 //! Worker processes of `coordinator launch`: the command line and
 //! environment each one gets, a task per child that reaps it and delivers
-//! signals to it, and its output forwarded line by line to
-//! `<log-dir>/rank-<r>.log` and (for the ranks `--tee` selects) the console
-//! with a `[rank r]` prefix.
+//! signals to it, and its output.
+//!
+//! A worker's stdout and stderr are its log file, `<log-dir>/rank-<r>.log`
+//! (appended to, one header line per generation), not a pipe: a worker
+//! outlives a coordinator that was killed, keeps logging, and notices the
+//! lost connection instead of dying on a broken pipe. The ranks `--tee`
+//! selects are followed (like `tail -f`) onto the coordinator's stdout,
+//! line by line with a `[rank r]` prefix.
 //!
 //! Environment of worker i of N (torchrun's names verbatim, plus ours,
 //! which take precedence in the worker, see `nf_worker::env`):
@@ -17,15 +22,13 @@
 //! terminal reaches only the coordinator, which forwards one SIGTERM;
 //! SIGKILL goes to the whole group, so helpers a worker started die with it.
 
-use std::io::Write;
+use std::io::{Read, Seek, SeekFrom, Write};
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
-use std::sync::{Arc, Mutex};
 
-use tokio::io::{AsyncBufRead, AsyncBufReadExt, BufReader};
 use tokio::process::Command;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 
 /// Inherited launcher variables removed from a worker's environment.
 pub const STRIPPED_ENV: &[&str] = &[
@@ -51,8 +54,8 @@ pub const STRIPPED_ENV: &[&str] = &[
 /// Longest line forwarded as one; longer output is split.
 pub const MAX_LINE_BYTES: usize = 64 * 1024;
 
-/// How long a worker's output may keep flowing after it exited (a
-/// process it started may hold the pipes) before its exit is reported.
+/// How long the console may keep following a worker's log after it exited
+/// before its exit is reported.
 pub const OUTPUT_DRAIN: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Which ranks' output also goes to the console.
@@ -152,17 +155,9 @@ pub fn spawn_worker<E: From<ChildExit> + Send + 'static>(
     std::fs::create_dir_all(&cmd.log_dir)?;
     let log_path = cmd.log_dir.join(format!("rank-{}.log", spec.rank));
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path)?;
-    let mut c = Command::new(&cmd.bin);
-    c.args(&cmd.args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).process_group(0).kill_on_drop(false);
-    for k in STRIPPED_ENV {
-        c.env_remove(k);
-    }
-    c.envs(worker_env(spec));
-    let mut child = c.spawn().map_err(|e| std::io::Error::new(e.kind(), format!("starting {}: {e}", cmd.bin.display())))?;
-    let pid = child.id().unwrap_or(0);
     writeln!(
         log,
-        "=== generation {} (restart {}), rank {} of {}, pid {pid}: {} {} ===",
+        "=== generation {} (restart {}), rank {} of {}: {} {} ===",
         spec.generation,
         spec.restarts,
         spec.rank,
@@ -170,13 +165,23 @@ pub fn spawn_worker<E: From<ChildExit> + Send + 'static>(
         cmd.bin.display(),
         cmd.args.join(" ")
     )?;
-    let log = Arc::new(Mutex::new(log));
-    let show = cmd.tee.shows(spec.rank);
+    let offset = log.metadata()?.len();
+    let mut c = Command::new(&cmd.bin);
+    c.args(&cmd.args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::from(log.try_clone()?))
+        .stderr(Stdio::from(log))
+        .process_group(0)
+        .kill_on_drop(false);
+    for k in STRIPPED_ENV {
+        c.env_remove(k);
+    }
+    c.envs(worker_env(spec));
+    let mut child = c.spawn().map_err(|e| std::io::Error::new(e.kind(), format!("starting {}: {e}", cmd.bin.display())))?;
+    let pid = child.id().unwrap_or(0);
     let rank = spec.rank;
-    let stdout = child.stdout.take().expect("piped");
-    let stderr = child.stderr.take().expect("piped");
-    let out_task = tokio::spawn(forward(BufReader::new(stdout), rank, log.clone(), show.then_some(Console::Stdout)));
-    let err_task = tokio::spawn(forward(BufReader::new(stderr), rank, log, show.then_some(Console::Stderr)));
+    let (exited_tx, exited_rx) = watch::channel(false);
+    let tail = cmd.tee.shows(rank).then(|| tokio::spawn(tail(log_path, offset, rank, exited_rx)));
 
     let (sig_tx, mut sig_rx) = mpsc::unbounded_channel::<i32>();
     let generation = spec.generation;
@@ -205,82 +210,84 @@ pub fn spawn_worker<E: From<ChildExit> + Send + 'static>(
                 1
             }
         };
-        // Let the output drain first, so a crash's last lines precede the
-        // verdict; but a grandchild holding the pipes open must not hide the exit.
-        let _ = tokio::time::timeout(OUTPUT_DRAIN, async {
-            let _ = out_task.await;
-            let _ = err_task.await;
-        })
-        .await;
+        // The console gets the last lines before the verdict.
+        let _ = exited_tx.send(true);
+        if let Some(t) = tail {
+            let _ = tokio::time::timeout(OUTPUT_DRAIN, t).await;
+        }
         let _ = exits.send(ChildExit { generation, rank, pid, code }.into());
     });
     Ok(ChildHandle { pid, signals: sig_tx })
 }
 
-#[derive(Clone, Copy, Debug)]
-enum Console {
-    Stdout,
-    Stderr,
-}
+/// How often a teed log file is polled for new output.
+pub const TAIL_POLL: std::time::Duration = std::time::Duration::from_millis(100);
 
-/// Copies lines from a child's pipe to its log file and, if asked, to the console.
-async fn forward<R: AsyncBufRead + Unpin>(mut r: R, rank: usize, log: Arc<Mutex<std::fs::File>>, console: Option<Console>) {
-    let mut line = Vec::with_capacity(256);
+/// Follows `path` from `offset` onto stdout with a `[rank r]` prefix until
+/// `exited` turns true and the file is drained.
+async fn tail(path: PathBuf, offset: u64, rank: usize, mut exited: watch::Receiver<bool>) {
+    let mut f = match std::fs::File::open(&path) {
+        Ok(f) => f,
+        Err(e) => {
+            tracing::warn!(rank, "following {}: {e}", path.display());
+            return;
+        }
+    };
+    if f.seek(SeekFrom::Start(offset)).is_err() {
+        return;
+    }
+    let mut pending = Vec::new();
+    let mut chunk = vec![0u8; 64 * 1024];
     loop {
-        match next_line(&mut r, &mut line).await {
-            Ok(false) => return,
-            Ok(true) => {}
-            Err(e) => {
-                tracing::warn!(rank, "reading worker output: {e}");
-                return;
+        let finished = *exited.borrow_and_update();
+        loop {
+            match f.read(&mut chunk) {
+                Ok(0) | Err(_) => break,
+                Ok(n) => pending.extend_from_slice(&chunk[..n]),
             }
         }
-        if let Ok(mut f) = log.lock() {
-            let _ = f.write_all(&line);
+        let lines = split_lines(&mut pending, finished);
+        if !lines.is_empty() {
+            let mut out = std::io::stdout().lock();
+            for l in lines {
+                let _ = write!(out, "[rank {rank}] ");
+                let _ = out.write_all(&l);
+            }
+            let _ = out.flush();
         }
-        let prefixed = |w: &mut dyn Write| {
-            let _ = w.write_all(format!("[rank {rank}] ").as_bytes());
-            let _ = w.write_all(&line);
-            let _ = w.flush();
+        if finished {
+            return;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(TAIL_POLL) => {}
+            _ = exited.changed() => {}
+        }
+    }
+}
+
+/// Takes the complete lines (each ending in `\n`) off the front of
+/// `pending`; a line longer than [`MAX_LINE_BYTES`] is cut, and with `all`
+/// the unterminated rest is returned too (with a `\n` added).
+fn split_lines(pending: &mut Vec<u8>, all: bool) -> Vec<Vec<u8>> {
+    let mut lines = Vec::new();
+    let mut start = 0;
+    while start < pending.len() {
+        let rest = &pending[start..];
+        let end = match rest.iter().take(MAX_LINE_BYTES).position(|&b| b == b'\n') {
+            Some(i) => i + 1,
+            None if rest.len() >= MAX_LINE_BYTES => MAX_LINE_BYTES,
+            None if all => rest.len(),
+            None => break,
         };
-        match console {
-            Some(Console::Stdout) => prefixed(&mut std::io::stdout().lock()),
-            Some(Console::Stderr) => prefixed(&mut std::io::stderr().lock()),
-            None => {}
-        }
-    }
-}
-
-/// Reads one line (with its `\n`, added if missing) of at most
-/// [`MAX_LINE_BYTES`]; false at end of input.
-async fn next_line<R: AsyncBufRead + Unpin>(r: &mut R, line: &mut Vec<u8>) -> std::io::Result<bool> {
-    line.clear();
-    loop {
-        let buf = r.fill_buf().await?;
-        if buf.is_empty() {
-            if line.is_empty() {
-                return Ok(false);
-            }
+        let mut line = rest[..end].to_vec();
+        if line.last() != Some(&b'\n') {
             line.push(b'\n');
-            return Ok(true);
         }
-        if let Some(i) = buf.iter().position(|&b| b == b'\n') {
-            let take = (i + 1).min(MAX_LINE_BYTES - line.len());
-            line.extend_from_slice(&buf[..take]);
-            r.consume(take);
-        } else {
-            let take = buf.len().min(MAX_LINE_BYTES - line.len());
-            line.extend_from_slice(&buf[..take]);
-            r.consume(take);
-        }
-        if line.last() == Some(&b'\n') {
-            return Ok(true);
-        }
-        if line.len() >= MAX_LINE_BYTES {
-            line.push(b'\n');
-            return Ok(true);
-        }
+        lines.push(line);
+        start += end;
     }
+    pending.drain(..start);
+    lines
 }
 
 /// The `worker` binary next to this executable (`target/debug/coordinator`
@@ -304,23 +311,20 @@ fn which(name: &Path) -> Option<PathBuf> {
 mod tests {
     use super::*;
 
-    #[tokio::test]
-    async fn lines_are_split_and_bounded() {
-        let mut input = b"one\ntwo".to_vec();
-        input.extend(std::iter::repeat_n(b'x', MAX_LINE_BYTES + 10));
-        input.extend_from_slice(b"\nlast");
-        let mut r = BufReader::new(&input[..]);
-        let mut line = Vec::new();
-        let mut lines = Vec::new();
-        while next_line(&mut r, &mut line).await.unwrap() {
-            assert!(line.len() <= MAX_LINE_BYTES + 1);
-            assert_eq!(line.last(), Some(&b'\n'));
-            lines.push(line.clone());
-        }
-        assert_eq!(lines[0], b"one\n");
-        assert!(lines[1].starts_with(b"two"));
-        assert_eq!(lines.last().unwrap(), b"last\n");
-        assert_eq!(lines.iter().map(|l| l.len() - 1).sum::<usize>(), input.len() - 2);
+    #[test]
+    fn lines_are_split_and_bounded() {
+        let mut pending = b"one\ntwo".to_vec();
+        assert_eq!(split_lines(&mut pending, false), vec![b"one\n".to_vec()]);
+        assert_eq!(pending, b"two");
+        pending.extend(std::iter::repeat_n(b'x', MAX_LINE_BYTES + 10));
+        pending.extend_from_slice(b"\nlast");
+        let lines = split_lines(&mut pending, false);
+        assert_eq!(lines.len(), 2);
+        assert!(lines.iter().all(|l| l.len() <= MAX_LINE_BYTES + 1 && l.ends_with(b"\n")));
+        assert!(lines[0].starts_with(b"twox"));
+        assert_eq!(pending, b"last");
+        assert_eq!(split_lines(&mut pending, true), vec![b"last\n".to_vec()]);
+        assert!(pending.is_empty());
     }
 
     #[test]

@@ -88,7 +88,7 @@ exit 0"#,
     let out = c.stdout_text();
     assert!(out.contains("[rank 0] env rank=0"), "{}", c.dump());
     assert!(!out.contains("[rank 1]"), "only rank 0 is teed by default\n{}", c.dump());
-    assert!(c.stderr_text().contains("[rank 0] to stderr"), "{}", c.dump());
+    assert!(out.contains("[rank 0] to stderr"), "a worker's stderr shares its log and the console stream\n{}", c.dump());
 }
 
 #[test]

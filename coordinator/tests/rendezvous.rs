@@ -217,7 +217,7 @@ fn sigterm_stops_workers_and_exits_6() {
     s.send_bootstrap(b"").unwrap();
     s.wait_start(T).unwrap();
     let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(50)).unwrap();
-    c.wait_stderr("started 1 workers", T);
+    c.wait_stderr("Start sent to all 1 workers", T);
     c.signal(libc::SIGTERM);
     let t = Instant::now();
     while hb.stopped().is_none() && t.elapsed() < T {

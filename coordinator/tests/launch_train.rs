@@ -1,0 +1,198 @@
+//! `coordinator launch --workers 2` with the real `worker train` on the
+//! tiny CPU config: a job end to end, and the failures the coordinator is
+//! for — a worker killed with SIGKILL mid-run (restart from the latest
+//! checkpoint, the run completes), a SIGSTOPped worker (alive but silent:
+//! caught by the heartbeat timeout, killed, restarted), and a killed
+//! coordinator (workers notice and exit cleanly on their own).
+//!
+//! Needs the `worker` binary next to `coordinator` (`cargo nextest run
+//! --workspace` and `cargo build` build it; `cargo test -p nf-coordinator`
+//! alone does not).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use common::*;
+use nf_worker::exit::Exit;
+
+/// Generous: two workers share two cores, ~1.5 s per step, and tests may run in parallel.
+const T: Duration = Duration::from_secs(240);
+
+const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tiny-cpu.toml");
+
+fn worker_bin() -> PathBuf {
+    let bin = Path::new(env!("CARGO_BIN_EXE_coordinator")).with_file_name("worker");
+    assert!(bin.is_file(), "{} is missing: build it first (cargo build -p nf-worker)", bin.display());
+    bin
+}
+
+/// A training job in a temp dir: its own data, outputs and logs.
+struct TrainJob {
+    dir: tempfile::TempDir,
+}
+
+impl TrainJob {
+    fn new() -> Self {
+        Self { dir: tempfile::tempdir().unwrap() }
+    }
+
+    fn out(&self) -> PathBuf {
+        self.dir.path().join("out")
+    }
+
+    fn log(&self, rank: usize) -> String {
+        std::fs::read_to_string(self.out().join(format!("logs/rank-{rank}.log"))).unwrap_or_default()
+    }
+
+    fn checkpoint(&self, step: u64) -> PathBuf {
+        self.out().join(format!("checkpoints/step-{step:08}"))
+    }
+
+    /// `coordinator launch --workers 2 --cpu` on the tiny config for `steps`
+    /// steps, a checkpoint every `every`, plus `extra`.
+    fn launch(&self, steps: u64, every: u64, extra: &[&str]) -> Coord {
+        let bin = worker_bin();
+        let sets = [
+            format!("job.out_dir={}", self.out().display()),
+            format!("data.urls=[\"{}\"]", self.dir.path().join("data").display()),
+            format!("job.steps={steps}"),
+            format!("checkpoint.every={every}"),
+            "metrics.port=0".to_string(),
+            "parallel.heartbeat_interval_ms=200".to_string(),
+            "parallel.collective_timeout_ms=30000".to_string(),
+        ];
+        let mut args: Vec<&str> = vec!["launch", "--workers", "2", "--cpu", "--config", CONFIG, "--worker-bin", bin.to_str().unwrap()];
+        args.extend(["--rdzv-port", "0", "--metrics-port", "0", "--stop-grace-ms", "2000", "--kill-grace-ms", "5000"]);
+        for s in &sets {
+            args.extend(["--set", s.as_str()]);
+        }
+        args.extend_from_slice(extra);
+        Coord::start(&args, &[])
+    }
+
+    fn wait_for(&self, what: &str, c: &Coord, cond: impl Fn() -> bool) {
+        let t = Instant::now();
+        while !cond() {
+            assert!(t.elapsed() < T, "waited {T:?} for {what}\n{}", c.dump());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+/// The worker pids of `generation`, from the coordinator's log.
+fn worker_pids(c: &Coord, generation: u64) -> Vec<u32> {
+    let line = c.wait_stderr(&format!("generation {generation}: started 2 workers (pids ["), T);
+    let list = line.split("pids [").nth(1).unwrap().split(']').next().unwrap();
+    list.split(',').map(|p| p.trim().parse().unwrap()).collect()
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) on a worker of this test's coordinator.
+    assert_eq!(unsafe { libc::kill(pid as i32, sig) }, 0, "kill({pid}, {sig})");
+}
+
+#[test]
+fn launch_two_workers_end_to_end() {
+    let job = TrainJob::new();
+    let mport = free_port();
+    let mset = format!("metrics.port={mport}");
+    let mut c = job.launch(4, 2, &["--set", &mset, "--tee", "all"]);
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+    assert!(job.checkpoint(4).is_dir(), "{}", c.dump());
+    for r in 0..2 {
+        assert!(job.log(r).contains("=== generation 0 (restart 0), rank"), "{}", job.log(r));
+    }
+    let out = c.stdout_text();
+    assert!(out.contains("[rank 0] ") && out.contains("[rank 1] "), "{}", c.dump());
+    assert!(c.stderr_text().contains("all 2 workers finished"), "{}", c.dump());
+    let targets: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(job.out().join("prometheus-targets.json")).unwrap()).unwrap();
+    let groups = targets.as_array().unwrap();
+    assert_eq!(groups.len(), 2);
+    for (r, g) in groups.iter().enumerate() {
+        assert_eq!(g["labels"]["rank"], r.to_string());
+        assert!(g["targets"][0].as_str().unwrap().ends_with(&format!(":{}", mport as usize + r)), "{targets}");
+    }
+}
+
+#[test]
+fn kill_9_of_a_worker_restarts_from_the_checkpoint_and_the_run_completes() {
+    let job = TrainJob::new();
+    let mut c = job.launch(8, 2, &["--max-restarts", "1"]);
+    let pids = worker_pids(&c, 0);
+    job.wait_for("the first checkpoint", &c, || job.checkpoint(2).is_dir());
+    signal(pids[1], libc::SIGKILL);
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+    let err = c.stderr_text();
+    assert!(err.contains(&format!("rank 1 (pid {}) exited with 137 (killed by signal 9)", pids[1])), "{}", c.dump());
+    assert!(err.contains("restart 1 of 1"), "{}", c.dump());
+    let log = job.log(0);
+    let gen1 = log.split("=== generation 1 (restart 1)").nth(1).unwrap_or_else(|| panic!("no generation 1 in\n{log}"));
+    assert!(gen1.contains("resumed from"), "generation 1 did not resume:\n{log}");
+    assert!(job.checkpoint(8).is_dir(), "{}", c.dump());
+}
+
+#[test]
+fn a_sigstopped_worker_is_caught_by_the_heartbeat_timeout_and_the_job_restarts() {
+    let job = TrainJob::new();
+    let timeout_ms = 2_000u64;
+    let mut c = job.launch(8, 2, &["--max-restarts", "1", "--heartbeat-timeout-ms", &timeout_ms.to_string()]);
+    let pids = worker_pids(&c, 0);
+    job.wait_for("the first checkpoint", &c, || job.checkpoint(2).is_dir());
+    signal(pids[1], libc::SIGSTOP);
+    let stopped_at = Instant::now();
+    let line = c.wait_stderr("rank 1 sent no heartbeat", T);
+    let detected = stopped_at.elapsed();
+    assert!(detected < Duration::from_millis(timeout_ms + 3_000), "detected after {detected:?}: {line}\n{}", c.dump());
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+    let err = c.stderr_text();
+    assert!(err.contains(&format!("SIGKILL to silent rank 1 (pid {})", pids[1])), "{}", c.dump());
+    assert!(err.contains("restart 1 of 1"), "{}", c.dump());
+    assert!(job.checkpoint(8).is_dir(), "{}", c.dump());
+}
+
+/// Becomes the reaper of orphaned descendants, so the workers of a killed
+/// coordinator can be waited for here.
+fn become_subreaper() {
+    // SAFETY: prctl(PR_SET_CHILD_SUBREAPER, 1) only changes who reaps our orphans.
+    assert_eq!(unsafe { libc::prctl(libc::PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) }, 0);
+}
+
+/// Waits for the exit code of an adopted process.
+fn wait_pid(pid: u32, within: Duration) -> Option<i32> {
+    let t = Instant::now();
+    while t.elapsed() < within {
+        let mut status = 0;
+        // SAFETY: waitpid on a process reparented to us (see become_subreaper).
+        let r = unsafe { libc::waitpid(pid as i32, &mut status, libc::WNOHANG) };
+        if r == pid as i32 {
+            return Some(if libc::WIFEXITED(status) { libc::WEXITSTATUS(status) } else { 128 + libc::WTERMSIG(status) });
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    None
+}
+
+#[test]
+fn workers_of_a_killed_coordinator_exit_cleanly_on_their_own() {
+    become_subreaper();
+    let job = TrainJob::new();
+    let mut c = job.launch(1_000, 1_000, &[]);
+    let pids = worker_pids(&c, 0);
+    c.wait_stderr("Start sent to all 2 workers", T);
+    job.wait_for("training to start", &c, || job.log(0).contains("nf-train: world 2"));
+    std::thread::sleep(Duration::from_secs(2));
+    c.signal(libc::SIGKILL);
+    c.wait_exit(T);
+    let killed_at = Instant::now();
+    for (r, pid) in pids.into_iter().enumerate() {
+        let code = wait_pid(pid, Duration::from_secs(60)).unwrap_or_else(|| {
+            signal(pid, libc::SIGKILL);
+            panic!("rank {r} (pid {pid}) still running 60 s after its coordinator died\n{}", job.log(r))
+        });
+        assert_eq!(code, Exit::Stopped.code(), "rank {r} exited with {code}:\n{}", job.log(r));
+        assert!(job.log(r).contains("lost the coordinator"), "{}", job.log(r));
+    }
+    assert!(killed_at.elapsed() < Duration::from_secs(60));
+}
