@@ -240,7 +240,11 @@ impl Cache {
         (!self.tags.is_empty()).then_some(self.kv.as_slice())
     }
 
+    /// Appends new keys/values, detached: the parameters are `Var`s, so
+    /// every output records its graph, and a cache holding that graph would
+    /// keep every intermediate of every pass alive.
     fn append(&mut self, kv: Vec<KeyValue>, tags: Vec<TokenTag>) -> CResult<()> {
+        let kv: Vec<KeyValue> = kv.into_iter().map(|p| KeyValue { k: p.k.detach(), v: p.v.detach() }).collect();
         if self.tags.is_empty() {
             self.kv = kv;
         } else {
@@ -343,7 +347,8 @@ impl<'a> Rollout<'a> {
                 Some(Tensor::cat(&[c, u], 0)?) // (2B, L_text, D)
             }
             (p, _) => p,
-        };
+        }
+        .map(|t| t.detach());
         let actions = match (&cond.actions, mc.has_actions()) {
             (Some(a), true) => {
                 let d = a.dims();
@@ -365,8 +370,9 @@ impl<'a> Rollout<'a> {
             (Some(_), false) => return Err(ModelError::Input("actions given but the model is video-only (action_dim = 0)".into())),
             (None, false) => None,
         };
-        let clean_video = model.condition_embedder.time(&[0.0])?;
-        let clean_action = model.condition_embedder_action.as_ref().map(|e| e.time(&[0.0])).transpose()?;
+        let detach = |t: TimeCond| TimeCond { temb: t.temb.detach(), proj: t.proj.detach() };
+        let clean_video = detach(model.condition_embedder.time(&[0.0])?);
+        let clean_action = model.condition_embedder_action.as_ref().map(|e| e.time(&[0.0])).transpose()?.map(detach);
         Ok(Self {
             model,
             cfg: cfg.clone(),
@@ -565,7 +571,7 @@ impl<'a> Rollout<'a> {
         let (hid, _, collected) =
             model.run_blocks_cached(&tokens, self.text.as_ref(), &mods, &rope, Some(&mask_for(&self.main)?), self.main.past(), &collect)?;
         self.counts.main_denoise += 1;
-        let v = unpatchify(&model.head.video(&hid, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?;
+        let v = unpatchify(&model.head.video(&hid, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
         let v = self.guide(v)?;
 
         // --- depth-1 MCP on chunk i+1, from the fused features of chunk i (Eq. 5–6)
@@ -577,7 +583,7 @@ impl<'a> Rollout<'a> {
                 let rope_z = RopeTable::new(&Positions::video(m, gh, gw, ((i + 1) * m) as f64), mc.head_dim(), mc.rope_theta, &dev)?;
                 let (out, _) = run_blocks_past(&depth.blocks, &z, self.text.as_ref(), &mods, &rope_z, &mask_for(cache)?, cache.past())?;
                 self.counts.mcp_denoise += 1;
-                let vn = unpatchify(&model.head.video(&out, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?;
+                let vn = unpatchify(&model.head.video(&out, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
                 Some(self.guide(vn)?)
             }
             _ => None,
@@ -718,6 +724,29 @@ mod tests {
         assert_eq!(c.plan(4), vec![2, 2]);
         assert_eq!(c.plan(5), vec![2, 2, 1]);
         assert_eq!(c.plan(1), vec![1]);
+    }
+
+    #[test]
+    fn cache_and_velocities_hold_no_graph() {
+        // Regression: the cache kept each pass's autograd graph alive (the
+        // weights are Vars), so memory grew by every intermediate of every pass.
+        let cfg = ModelConfig::tiny();
+        let model = WanModel::init(&cfg, 0, DType::F32, &Device::Cpu).unwrap();
+        let dev = Device::Cpu;
+        let cond = Conditioning {
+            text: Some(Tensor::zeros((1, cfg.text_len, cfg.text_dim), DType::F32, &dev).unwrap()),
+            actions: Some(Tensor::zeros((1, 8, cfg.actions_per_frame, cfg.action_dim), DType::F32, &dev).unwrap()),
+        };
+        let sc = SampleConfig { mode: Mode::Parallel, cfg_scale: Some(2.0), ..SampleConfig::default() };
+        let mut r = Rollout::new(&model, &sc, &cond, 1, 4, 4).unwrap();
+        r.commit(&Tensor::zeros((1, 4, 2, 4, 4), DType::F32, &dev).unwrap()).unwrap();
+        let x = r.initial_noise(1).unwrap();
+        let (v, vn) = r.velocity(&x, Some(&x), 0.5).unwrap();
+        assert!(!v.track_op() && !vn.unwrap().track_op());
+        for c in [&r.main, r.mcp.as_ref().unwrap()] {
+            assert!(c.kv.iter().all(|kv| !kv.k.track_op() && !kv.v.track_op()));
+        }
+        assert!(!r.text.as_ref().unwrap().track_op());
     }
 
     #[test]
