@@ -48,7 +48,7 @@ impl PromMetrics {
         let r = Registry::new();
         let reg = |c: Box<dyn prometheus::core::Collector>| r.register(c);
         let loss = GaugeVec::new(
-            Opts::new("nf_train_loss", "Training loss of the last step, averaged over ranks (depth 0 = main model, 1..K = MCP depths)."),
+            Opts::new("nf_train_loss", "Training loss of the last step, averaged over ranks (depth 0 = main model, 1..K = MCP depths; an MCP depth reads 0 in a step whose chunk size leaves it no frames)."),
             &["stream", "depth"],
         )?;
         let steps = Counter::new("nf_train_steps_total", "Optimizer steps completed.")?;
@@ -112,6 +112,11 @@ impl PromMetrics {
         }
         for p in ["data", "forward", "backward", "allreduce", "optimizer"] {
             phase_duration.with_label_values(&[p]);
+        }
+        // every skip reason at 0, so `increase()` sees the first skipped row
+        // and dashboards show 0 rather than "no data"
+        for r in nf_dataset::SkipReason::ALL {
+            skipped.with_label_values(&[r.label()]);
         }
         Ok(Self {
             registry: r,
@@ -229,6 +234,7 @@ mod tests {
             assert!(t.contains(&format!("nf_train_loss{{depth=\"{d}\",stream=\"video\"}}")), "{t}");
         }
         assert!(t.contains("nf_data_skipped_rows_total{reason=\"nonfinite\"} 2"), "{t}");
+        assert!(t.contains("nf_data_skipped_rows_total{reason=\"decode_error\"} 0"), "{t}");
         assert!(t.contains("# HELP nf_train_steps_total"));
         assert!(t.contains("nf_train_tokens_total 100"));
     }
