@@ -338,7 +338,7 @@ impl<'a> Rollout<'a> {
         }
         let cfg_on = cfg.cfg_scale.is_some();
         let bx = batch * if cfg_on { 2 } else { 1 };
-        if let Some(t) = &cond.text {
+        if let (Some(t), true) = (&cond.text, mc.has_text()) {
             expect_shape("text", t.dims(), &[batch, mc.text_len, mc.text_dim])?;
         }
         let text = match (model.project_text(cond.text.as_ref())?, &cond.text) {

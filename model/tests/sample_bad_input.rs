@@ -148,3 +148,15 @@ fn checkpoint_that_does_not_match_the_config() {
     let e = load_for_inference(&cfg, &dir.path().join("nope.safetensors"), Mode::Standard, DType::F32, &dev()).map(|_| ()).unwrap_err().to_string();
     assert!(e.contains("nope.safetensors"), "{e}");
 }
+
+#[test]
+fn conditioning_the_model_does_not_take() {
+    let mut c = Case::good();
+    c.cfg.text_dim = 0;
+    let e = c.err();
+    assert!(e.contains("has no text conditioning"), "{e}");
+    let mut c = Case::good();
+    c.cfg.action_dim = 0;
+    let e = c.err();
+    assert!(e.contains("video-only"), "{e}");
+}
