@@ -15,6 +15,7 @@
 //! - [`trainer`]    — `Trainer::new` (the recipe) and `train_step`
 //! - [`generate`]   — `worker generate`: checkpoint → autoregressive rollouts (standard / parallel) → Parquet or safetensors
 //! - [`eval`]       — rollout evaluation: per-chunk MSE, physics abnormal ratio, PNG figure
+//! - [`plot`]       — `worker plot`: a run's per-depth loss curves (metrics.jsonl) as a PNG
 //! - [`launch`]     — ranks as threads (`launch --cpu`), single-rank runs
 //! - [`metrics`]    — metrics interface, Prometheus registry, `/metrics` server
 //! - [`progress`]   — console progress on rank 0
@@ -36,6 +37,7 @@ pub mod launch;
 pub mod metrics;
 pub mod optim;
 pub mod parallel;
+pub mod plot;
 pub mod progress;
 pub mod protocol;
 pub mod rdzv;

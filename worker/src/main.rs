@@ -127,6 +127,24 @@ enum Cmd {
         #[arg(long)]
         png: Option<PathBuf>,
     },
+    /// Per-depth loss curves of a run (`<run>/metrics.jsonl`) as a PNG, without Grafana.
+    Plot {
+        /// Run directory (its `job.out_dir`) or a `metrics.jsonl` file.
+        #[arg(long)]
+        run: PathBuf,
+        /// Output PNG (default `<run>/loss.png`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// EMA smoothing factor in [0, 1); 0 draws the raw points.
+        #[arg(long, default_value_t = 0.0)]
+        smooth: f64,
+        /// Picture size, WIDTHxHEIGHT pixels.
+        #[arg(long, default_value = "1200x800", value_parser = nf_worker::plot::parse_size)]
+        size: (u32, u32),
+        /// Title (default: the run directory's name and step count).
+        #[arg(long)]
+        title: Option<String>,
+    },
 }
 
 fn init_tracing() {
@@ -195,6 +213,19 @@ fn main() -> ExitCode {
                 Err(e) => {
                     eprintln!("worker: {e}");
                     exit_for(&e)
+                }
+            }
+        }
+        Cmd::Plot { run, out, smooth, size, title } => {
+            let opts = nf_worker::plot::PlotOptions { size, smooth, title };
+            match nf_worker::plot::run(&run, out.as_deref(), &opts) {
+                Ok(png) => {
+                    println!("{}", png.display());
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("worker plot: {e}");
+                    ExitCode::from(e.exit().code() as u8)
                 }
             }
         }
