@@ -21,6 +21,7 @@
 //! - [`rng`]       — keyed deterministic random numbers
 //! - [`params`]    — name-sorted parameter store, seeded init, strict loading
 //! - [`ops`]       — the hot primitives (one place to fuse), all differentiable
+//! - `cuda`        — (feature `cuda`) fused CUDA kernels behind `ops`: flash attention, LN-modulate, RMSNorm+RoPE, GELU, AdamW
 //! - [`layers`]    — embeddings, 3D RoPE, attention, the Wan block, heads
 //! - [`mask`]      — the teacher-forcing block mask with the attention window
 //! - [`schedule`]  — shifted sigma schedule, timestep sampling, loss weights
@@ -33,6 +34,8 @@
 //! - [`flops`]     — FLOP counts of a training step (main vs MCP)
 
 pub mod config;
+#[cfg(feature = "cuda")]
+pub mod cuda;
 pub mod draws;
 pub mod error;
 pub mod explicit;

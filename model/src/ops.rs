@@ -135,6 +135,10 @@ pub fn rope_interleaved(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor
 /// GELU, tanh approximation (candle's `gelu` is the tanh form and has a backward).
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     profile::scope("gelu_tanh", x.device(), || {
+        #[cfg(feature = "cuda")]
+        if crate::cuda::enabled_for(x) {
+            return x.contiguous()?.apply_op1(crate::cuda::fused::Gelu);
+        }
         x.gelu()
     })
 }

@@ -1,0 +1,35 @@
+//! With feature `cuda`: compiles `kernels/*.cu` to PTX with nvcc (found as
+//! `$NVCC`, on `PATH`, or under `$CUDA_HOME/bin`) for `CUDA_COMPUTE_CAP`
+//! (default 90, H100/H200); the PTX is embedded and JIT-loaded by the driver.
+//! Without the feature nothing is built, so CPU builds need no CUDA toolchain.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+const KERNELS: &[&str] = &["flash_attn", "fused"];
+
+fn main() {
+    println!("cargo:rerun-if-changed=build.rs");
+    for k in KERNELS {
+        println!("cargo:rerun-if-changed=kernels/{k}.cu");
+    }
+    println!("cargo:rerun-if-env-changed=CUDA_COMPUTE_CAP");
+    println!("cargo:rerun-if-env-changed=NVCC");
+    if std::env::var_os("CARGO_FEATURE_CUDA").is_none() {
+        return;
+    }
+    let out = PathBuf::from(std::env::var("OUT_DIR").unwrap());
+    let nvcc = std::env::var("NVCC").ok().or_else(|| std::env::var("CUDA_HOME").ok().map(|h| format!("{h}/bin/nvcc"))).unwrap_or_else(|| "nvcc".into());
+    let cap = std::env::var("CUDA_COMPUTE_CAP").unwrap_or_else(|_| "90".into());
+    let cap = cap.trim_end_matches('a');
+    for k in KERNELS {
+        let src = format!("kernels/{k}.cu");
+        let dst = out.join(format!("{k}.ptx"));
+        let status = Command::new(&nvcc)
+            .args(["-ptx", "-O3", "-std=c++17", "--use_fast_math", &format!("-arch=sm_{cap}"), &src, "-o"])
+            .arg(&dst)
+            .status()
+            .unwrap_or_else(|e| panic!("running {nvcc} for {src}: {e} (set NVCC or CUDA_HOME; see scripts/cuda-toolchain.sh)"));
+        assert!(status.success(), "nvcc failed on {src}");
+    }
+}

@@ -1,0 +1,271 @@
+// Fused elementwise / normalisation kernels of the Wan block, forward and
+// backward. T is the activation dtype (bf16 or f32); statistics and
+// accumulation in f32.
+//
+// Modulation is compact: e (B, G, 6, D) f32 holds the adaLN vectors of G
+// groups of consecutive tokens that share a timestep (a latent frame's
+// tokens); row_group (L) maps a token to its group, group_start (G + 1) gives
+// each group's token range. Gradients with respect to e are reduced per group
+// (one thread per (b, g, d) loops over the group's tokens: no atomics).
+#include <cuda_bf16.h>
+#include <stdint.h>
+typedef __nv_bfloat16 bf16;
+
+__device__ __forceinline__ float tof(float x) { return x; }
+__device__ __forceinline__ float tof(bf16 x) { return __bfloat162float(x); }
+template <typename T> __device__ __forceinline__ T fromf(float x);
+template <> __device__ __forceinline__ float fromf<float>(float x) { return x; }
+template <> __device__ __forceinline__ bf16 fromf<bf16>(float x) { return __float2bfloat16(x); }
+
+__device__ __forceinline__ float warp_sum(float v) {
+  for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffff, v, o);
+  return v;
+}
+
+// ---------------------------------------------------------------- LN + modulate
+// y[r, :] = LN(x[r, :]) * (1 + e[b, g, isc, :]) + e[b, g, ish, :], r = b*L + l, g = row_group[l].
+// One warp per row; saves mean and rstd per row.
+template <typename T>
+__device__ void ln_mod_fwd(const T* x, const float* e, const uint32_t* row_group, T* y, float* mean_out, float* rstd_out,
+                           int N, int L, int G, int D, int ish, int isc, float eps) {
+  int r = blockIdx.x * 4 + threadIdx.x / 32, lane = threadIdx.x % 32;
+  if (r >= N) return;
+  const T* xr = x + (size_t)r * D;
+  float s = 0.f, s2 = 0.f;
+  for (int d = lane; d < D; d += 32) { float v = tof(xr[d]); s += v; s2 += v * v; }
+  s = warp_sum(s); s2 = warp_sum(s2);
+  float mean = s / D, var = fmaxf(s2 / D - mean * mean, 0.f), rstd = rsqrtf(var + eps);
+  int b = r / L, l = r % L, g = row_group[l];
+  const float* es = e + ((size_t)(b * G + g) * 6 + ish) * D;
+  const float* ec = e + ((size_t)(b * G + g) * 6 + isc) * D;
+  T* yr = y + (size_t)r * D;
+  for (int d = lane; d < D; d += 32) yr[d] = fromf<T>((tof(xr[d]) - mean) * rstd * (1.f + ec[d]) + es[d]);
+  if (lane == 0) { mean_out[r] = mean; rstd_out[r] = rstd; }
+}
+
+template <typename T>
+__device__ void ln_mod_bwd_dx(const T* x, const float* e, const uint32_t* row_group, const T* dy, const float* mean_in,
+                              const float* rstd_in, T* dx, int N, int L, int G, int D, int isc) {
+  int r = blockIdx.x * 4 + threadIdx.x / 32, lane = threadIdx.x % 32;
+  if (r >= N) return;
+  int b = r / L, l = r % L, g = row_group[l];
+  const float* ec = e + ((size_t)(b * G + g) * 6 + isc) * D;
+  const T* xr = x + (size_t)r * D;
+  const T* dyr = dy + (size_t)r * D;
+  float mean = mean_in[r], rstd = rstd_in[r];
+  float a = 0.f, bsum = 0.f;  // sum(dxhat), sum(dxhat * xhat)
+  for (int d = lane; d < D; d += 32) {
+    float xh = (tof(xr[d]) - mean) * rstd, dxh = tof(dyr[d]) * (1.f + ec[d]);
+    a += dxh; bsum += dxh * xh;
+  }
+  a = warp_sum(a) / D; bsum = warp_sum(bsum) / D;
+  T* dxr = dx + (size_t)r * D;
+  for (int d = lane; d < D; d += 32) {
+    float xh = (tof(xr[d]) - mean) * rstd, dxh = tof(dyr[d]) * (1.f + ec[d]);
+    dxr[d] = fromf<T>(rstd * (dxh - a - xh * bsum));
+  }
+}
+
+// de[b, g, ish, d] = sum_{l in g} dy; de[b, g, isc, d] = sum_{l in g} dy * xhat. de is zero-initialised.
+template <typename T>
+__device__ void ln_mod_bwd_de(const T* x, const T* dy, const float* mean_in, const float* rstd_in, const uint32_t* group_start,
+                              float* de, int L, int G, int D, int ish, int isc) {
+  int d = blockIdx.x * blockDim.x + threadIdx.x, g = blockIdx.y, b = blockIdx.z;
+  if (d >= D) return;
+  float s0 = 0.f, s1 = 0.f;
+  for (uint32_t l = group_start[g]; l < group_start[g + 1]; l++) {
+    size_t r = (size_t)b * L + l;
+    float xh = (tof(x[r * D + d]) - mean_in[r]) * rstd_in[r], g_ = tof(dy[r * D + d]);
+    s0 += g_; s1 += g_ * xh;
+  }
+  de[((size_t)(b * G + g) * 6 + ish) * D + d] = s0;
+  de[((size_t)(b * G + g) * 6 + isc) * D + d] = s1;
+}
+
+// ---------------------------------------------------------------- gated residual
+// out = x + y * e[b, g, ig, :]  (f32 arithmetic)
+template <typename T>
+__device__ void gated_fwd(const T* x, const T* y, const float* e, const uint32_t* row_group, T* out, int N, int L, int G, int D, int ig) {
+  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (i >= (size_t)N * D) return;
+  size_t r = i / D; int d = i % D;
+  int b = r / L, l = r % L, g = row_group[l];
+  out[i] = fromf<T>(tof(x[i]) + tof(y[i]) * e[((size_t)(b * G + g) * 6 + ig) * D + d]);
+}
+
+template <typename T>
+__device__ void gated_bwd_dy(const T* dout, const float* e, const uint32_t* row_group, T* dy, int N, int L, int G, int D, int ig) {
+  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (i >= (size_t)N * D) return;
+  size_t r = i / D; int d = i % D;
+  int b = r / L, l = r % L, g = row_group[l];
+  dy[i] = fromf<T>(tof(dout[i]) * e[((size_t)(b * G + g) * 6 + ig) * D + d]);
+}
+
+template <typename T>
+__device__ void gated_bwd_de(const T* dout, const T* y, const uint32_t* group_start, float* de, int L, int G, int D, int ig) {
+  int d = blockIdx.x * blockDim.x + threadIdx.x, g = blockIdx.y, b = blockIdx.z;
+  if (d >= D) return;
+  float s = 0.f;
+  for (uint32_t l = group_start[g]; l < group_start[g + 1]; l++) {
+    size_t r = (size_t)b * L + l;
+    s += tof(dout[r * D + d]) * tof(y[r * D + d]);
+  }
+  de[((size_t)(b * G + g) * 6 + ig) * D + d] = s;
+}
+
+// ---------------------------------------------------------------- RMSNorm (+ RoPE)
+// y = rope(x * rsqrt(mean(x^2) + eps) * w), x (N, D) with D = H * Dh, RoPE on interleaved
+// pairs of each head with cos/sin (L, Dh/2) (skipped when use_rope = 0). y has x's layout,
+// which is (B, L, H, Dh). One warp per row; saves rstd.
+template <typename T>
+__device__ void rms_rope_fwd(const T* x, const T* w, const float* cs, const float* sn, T* y, float* rstd_out,
+                             int N, int L, int D, int Dh, int use_rope, float eps) {
+  int r = blockIdx.x * 4 + threadIdx.x / 32, lane = threadIdx.x % 32;
+  if (r >= N) return;
+  const T* xr = x + (size_t)r * D;
+  float s2 = 0.f;
+  for (int d = lane; d < D; d += 32) { float v = tof(xr[d]); s2 += v * v; }
+  float rstd = rsqrtf(warp_sum(s2) / D + eps);
+  int l = r % L, half = Dh / 2;
+  T* yr = y + (size_t)r * D;
+  for (int p = lane; p < D / 2; p += 32) {  // pair p = (2p, 2p+1)
+    int d0 = 2 * p;
+    float u0 = tof(xr[d0]) * rstd * tof(w[d0]), u1 = tof(xr[d0 + 1]) * rstd * tof(w[d0 + 1]);
+    if (use_rope) {
+      int i = p % half;
+      float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
+      yr[d0] = fromf<T>(u0 * c - u1 * s);
+      yr[d0 + 1] = fromf<T>(u0 * s + u1 * c);
+    } else {
+      yr[d0] = fromf<T>(u0); yr[d0 + 1] = fromf<T>(u1);
+    }
+  }
+  if (lane == 0) rstd_out[r] = rstd;
+}
+
+// dx per row, and dw accumulated per block over its rows then one atomicAdd per element.
+// Block = 4 warps, each warp walks rows r = blockIdx.x * ROWS + warp, + 4, ...; dw partial in smem (D floats).
+template <typename T>
+__device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const float* sn, const T* dy, const float* rstd_in,
+                             T* dx, float* dw, int N, int L, int D, int Dh, int use_rope, int rows_per_block) {
+  extern __shared__ float sdw[];
+  for (int d = threadIdx.x; d < D; d += blockDim.x) sdw[d] = 0.f;
+  __syncthreads();
+  int warp = threadIdx.x / 32, lane = threadIdx.x % 32, half = Dh / 2;
+  int r0 = blockIdx.x * rows_per_block;
+  for (int r = r0 + warp; r < min(N, r0 + rows_per_block); r += 4) {
+    const T* xr = x + (size_t)r * D;
+    const T* dyr = dy + (size_t)r * D;
+    float rstd = rstd_in[r];
+    int l = r % L;
+    // du = rope^-1(dy); n = x * rstd; dn = du * w; dot = sum(dn * n)
+    float dot = 0.f;
+    for (int p = lane; p < D / 2; p += 32) {
+      int d0 = 2 * p;
+      float g0 = tof(dyr[d0]), g1 = tof(dyr[d0 + 1]), du0 = g0, du1 = g1;
+      if (use_rope) {
+        int i = p % half;
+        float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
+        du0 = g0 * c + g1 * s; du1 = -g0 * s + g1 * c;
+      }
+      float n0 = tof(xr[d0]) * rstd, n1 = tof(xr[d0 + 1]) * rstd;
+      dot += du0 * tof(w[d0]) * n0 + du1 * tof(w[d0 + 1]) * n1;
+      atomicAdd(&sdw[d0], du0 * n0);
+      atomicAdd(&sdw[d0 + 1], du1 * n1);
+    }
+    dot = warp_sum(dot) / D;
+    T* dxr = dx + (size_t)r * D;
+    for (int p = lane; p < D / 2; p += 32) {
+      int d0 = 2 * p;
+      float g0 = tof(dyr[d0]), g1 = tof(dyr[d0 + 1]), du0 = g0, du1 = g1;
+      if (use_rope) {
+        int i = p % half;
+        float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
+        du0 = g0 * c + g1 * s; du1 = -g0 * s + g1 * c;
+      }
+      float n0 = tof(xr[d0]) * rstd, n1 = tof(xr[d0 + 1]) * rstd;
+      dxr[d0] = fromf<T>(rstd * (du0 * tof(w[d0]) - n0 * dot));
+      dxr[d0 + 1] = fromf<T>(rstd * (du1 * tof(w[d0 + 1]) - n1 * dot));
+    }
+  }
+  __syncthreads();
+  for (int d = threadIdx.x; d < D; d += blockDim.x) atomicAdd(&dw[d], sdw[d]);
+}
+
+// ---------------------------------------------------------------- GELU (tanh)
+__device__ __forceinline__ float gelu_f(float x) {
+  const float k = 0.7978845608028654f;  // sqrt(2/pi)
+  return 0.5f * x * (1.f + tanhf(k * (x + 0.044715f * x * x * x)));
+}
+__device__ __forceinline__ float gelu_grad(float x) {
+  const float k = 0.7978845608028654f;
+  float u = k * (x + 0.044715f * x * x * x), t = tanhf(u);
+  return 0.5f * (1.f + t) + 0.5f * x * (1.f - t * t) * k * (1.f + 3.f * 0.044715f * x * x);
+}
+template <typename T>
+__device__ void gelu_fwd(const T* x, T* y, size_t n) {
+  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (i < n) y[i] = fromf<T>(gelu_f(tof(x[i])));
+}
+template <typename T>
+__device__ void gelu_bwd(const T* x, const T* dy, T* dx, size_t n) {
+  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (i < n) dx[i] = fromf<T>(tof(dy[i]) * gelu_grad(tof(x[i])));
+}
+
+// ---------------------------------------------------------------- AdamW (in place, flat fp32)
+// state = [master | exp_avg | exp_avg_sq], each n values; g the gradient (f32).
+extern "C" __global__ void nf_adamw_f32(float* state, const float* g, size_t n, float lr, float b1, float b2, float eps,
+                                        float wd, float bc1, float bc2, float gscale) {
+  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (i >= n) return;
+  float* p = state; float* m = state + n; float* v = state + 2 * n;
+  float gi = g[i] * gscale;
+  float mi = b1 * m[i] + (1.f - b1) * gi;
+  float vi = b2 * v[i] + (1.f - b2) * gi * gi;
+  m[i] = mi; v[i] = vi;
+  float upd = (mi / bc1) / (sqrtf(vi / bc2) + eps);
+  p[i] = p[i] * (1.f - lr * wd) - lr * upd;
+}
+
+// ---------------------------------------------------------------- entry points
+#define LN_ENTRIES(T, S)                                                                                              \
+  extern "C" __global__ void nf_ln_mod_fwd_##S(const T* x, const float* e, const uint32_t* rg, T* y, float* mu, float* rs, \
+                                               int N, int L, int G, int D, int ish, int isc, float eps) {            \
+    ln_mod_fwd<T>(x, e, rg, y, mu, rs, N, L, G, D, ish, isc, eps);                                                    \
+  }                                                                                                                   \
+  extern "C" __global__ void nf_ln_mod_bwd_dx_##S(const T* x, const float* e, const uint32_t* rg, const T* dy,        \
+                                                  const float* mu, const float* rs, T* dx, int N, int L, int G, int D, int isc) { \
+    ln_mod_bwd_dx<T>(x, e, rg, dy, mu, rs, dx, N, L, G, D, isc);                                                      \
+  }                                                                                                                   \
+  extern "C" __global__ void nf_ln_mod_bwd_de_##S(const T* x, const T* dy, const float* mu, const float* rs,          \
+                                                  const uint32_t* gs, float* de, int L, int G, int D, int ish, int isc) { \
+    ln_mod_bwd_de<T>(x, dy, mu, rs, gs, de, L, G, D, ish, isc);                                                       \
+  }                                                                                                                   \
+  extern "C" __global__ void nf_gated_fwd_##S(const T* x, const T* y, const float* e, const uint32_t* rg, T* out,     \
+                                              int N, int L, int G, int D, int ig) {                                    \
+    gated_fwd<T>(x, y, e, rg, out, N, L, G, D, ig);                                                                   \
+  }                                                                                                                   \
+  extern "C" __global__ void nf_gated_bwd_dy_##S(const T* dout, const float* e, const uint32_t* rg, T* dy, int N,     \
+                                                 int L, int G, int D, int ig) {                                       \
+    gated_bwd_dy<T>(dout, e, rg, dy, N, L, G, D, ig);                                                                 \
+  }                                                                                                                   \
+  extern "C" __global__ void nf_gated_bwd_de_##S(const T* dout, const T* y, const uint32_t* gs, float* de, int L,     \
+                                                 int G, int D, int ig) {                                              \
+    gated_bwd_de<T>(dout, y, gs, de, L, G, D, ig);                                                                    \
+  }                                                                                                                   \
+  extern "C" __global__ void nf_rms_rope_fwd_##S(const T* x, const T* w, const float* cs, const float* sn, T* y,      \
+                                                 float* rs, int N, int L, int D, int Dh, int use_rope, float eps) {   \
+    rms_rope_fwd<T>(x, w, cs, sn, y, rs, N, L, D, Dh, use_rope, eps);                                                 \
+  }                                                                                                                   \
+  extern "C" __global__ void nf_rms_rope_bwd_##S(const T* x, const T* w, const float* cs, const float* sn, const T* dy, \
+                                                 const float* rs, T* dx, float* dw, int N, int L, int D, int Dh,      \
+                                                 int use_rope, int rows_per_block) {                                  \
+    rms_rope_bwd<T>(x, w, cs, sn, dy, rs, dx, dw, N, L, D, Dh, use_rope, rows_per_block);                            \
+  }                                                                                                                   \
+  extern "C" __global__ void nf_gelu_fwd_##S(const T* x, T* y, size_t n) { gelu_fwd<T>(x, y, n); }                    \
+  extern "C" __global__ void nf_gelu_bwd_##S(const T* x, const T* dy, T* dx, size_t n) { gelu_bwd<T>(x, dy, dx, n); }
+
+LN_ENTRIES(float, f32)
+LN_ENTRIES(bf16, bf16)

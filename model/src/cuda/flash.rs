@@ -1,0 +1,233 @@
+//! Flash attention as a candle `CustomOp3` (q, k, v) with a backward.
+//!
+//! Inputs `(B, L, H, D)` bf16 contiguous, D ∈ {16, 32, 64, 128}; the mask is
+//! given as one u32 tag per query and key token (`block·2 + noisy`, see
+//! `mask::TokenTag::code`) plus the window, or absent (cross-attention).
+
+use std::sync::Mutex;
+
+use candle_core::backend::BackendStorage;
+use candle_core::cuda_backend::cudarc::driver::sys::CUfunction_attribute;
+use candle_core::cuda_backend::cudarc::driver::{LaunchConfig, PushKernelArg};
+use candle_core::cuda_backend::{CudaStorage, WrapErr};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
+use half::bf16;
+
+use super::{cuda_device, wrap, FLASH_PTX, THREADS};
+
+/// Query and key tags of a masked attention, on the device (u32), and the window.
+#[derive(Clone, Debug)]
+pub struct FlashMask {
+    pub q_tags: Tensor,
+    pub k_tags: Tensor,
+    pub window: usize,
+}
+
+const BQ: usize = 64;
+const BK: usize = 64;
+
+fn align128(x: usize) -> usize {
+    (x + 127) & !127
+}
+
+/// Dynamic shared memory of the forward kernel (mirrors flash_attn.cu).
+fn fwd_smem(d: usize) -> usize {
+    let mut o = 0;
+    o = align128(o + BQ * d * 2); // sQ
+    o = align128(o + BK * d * 2); // sK
+    o = align128(o + BK * d * 2); // sV
+    o = align128(o + BQ * BK.max(d) * 4); // sS / O staging
+    o = align128(o + BQ * BK * 2); // sP
+    o = align128(o + BQ * 4); // q tags
+    o = align128(o + BK * 4); // k tags
+    o = align128(o + BQ * 4); // lse
+    o = align128(o + 16); // q tile summary
+    o + 16 // k tile summary
+}
+
+fn bwd_smem(d: usize) -> usize {
+    let mut o = 0;
+    o = align128(o + BK * d * 2); // sK
+    o = align128(o + BK * d * 2); // sV
+    o = align128(o + BQ * d * 2); // sQ
+    o = align128(o + BQ * d * 2); // sdO
+    o = align128(o + BQ * BK * 4); // sS
+    o = align128(o + BQ * BK * 4); // sdP
+    o = align128(o + BQ * BK * 2); // sPb
+    o = align128(o + BQ * BK * 2); // sdS
+    o = align128(o + BQ.max(BK) * d * 4); // sT
+    o = align128(o + BQ * 4);
+    o = align128(o + BK * 4);
+    o = align128(o + BQ * 4);
+    o = align128(o + BQ * 4);
+    o = align128(o + 16);
+    o + 16
+}
+
+fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usize)> {
+    if dt != DType::BF16 {
+        candle_core::bail!("flash attention: {name} must be bf16, got {dt:?}");
+    }
+    if !l.is_contiguous() {
+        candle_core::bail!("flash attention: {name} must be contiguous (B, L, H, D)");
+    }
+    let d = l.shape().dims4()?;
+    if ![16, 32, 64, 128].contains(&d.3) {
+        candle_core::bail!("flash attention: head width {} is not one of 16, 32, 64, 128", d.3);
+    }
+    Ok(d)
+}
+
+pub struct FlashAttn {
+    scale: f32,
+    mask: Option<FlashMask>,
+    /// Log-sum-exp of the forward, (B, H, Lq) f32, kept for the backward.
+    lse: Mutex<Option<Tensor>>,
+}
+
+impl FlashAttn {
+    pub fn new(scale: f32, mask: Option<FlashMask>) -> Self {
+        Self { scale, mask, lse: Mutex::new(None) }
+    }
+}
+
+/// Tag buffers (or a 1-element dummy when unmasked), and `has_mask`.
+fn tag_views(mask: &Option<FlashMask>, dev: &candle_core::cuda_backend::CudaDevice) -> Result<(Tensor, Tensor, i32, i32)> {
+    match mask {
+        Some(m) => Ok((m.q_tags.to_dtype(DType::U32)?, m.k_tags.to_dtype(DType::U32)?, 1, m.window.min(i32::MAX as usize) as i32)),
+        None => {
+            let z = Tensor::zeros(1, DType::U32, &candle_core::Device::Cuda(dev.clone()))?;
+            Ok((z.clone(), z, 0, 0))
+        }
+    }
+}
+
+macro_rules! slice_of {
+    ($t:expr, $ty:ty) => {{
+        let (st, l) = $t.storage_and_layout();
+        let Storage::Cuda(cs) = &*st else { candle_core::bail!("expected a CUDA tensor") };
+        let s = cs.as_cuda_slice::<$ty>()?.clone();
+        let off = l.start_offset();
+        (s, off)
+    }};
+}
+
+impl CustomOp3 for FlashAttn {
+    fn name(&self) -> &'static str {
+        "nf-flash-attention"
+    }
+
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        candle_core::bail!("flash attention runs on CUDA only; the CPU uses the composite path")
+    }
+
+    fn cuda_fwd(
+        &self,
+        q: &CudaStorage,
+        ql: &Layout,
+        k: &CudaStorage,
+        kl: &Layout,
+        v: &CudaStorage,
+        vl: &Layout,
+    ) -> Result<(CudaStorage, Shape)> {
+        let (b, lq, h, d) = check("q", ql, q.dtype())?;
+        let (b2, lk, h2, d2) = check("k", kl, k.dtype())?;
+        let vd = check("v", vl, v.dtype())?;
+        if (b2, h2, d2) != (b, h, d) || vd != (b2, lk, h2, d2) {
+            candle_core::bail!("flash attention: q {:?}, k {:?}, v {:?} do not agree", ql.dims(), kl.dims(), vl.dims());
+        }
+        let dev = q.device().clone();
+        let qs = q.as_cuda_slice::<bf16>()?.slice(ql.start_offset()..);
+        let ks = k.as_cuda_slice::<bf16>()?.slice(kl.start_offset()..);
+        let vs = v.as_cuda_slice::<bf16>()?.slice(vl.start_offset()..);
+        let out = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
+        let lse = unsafe { dev.alloc::<f32>(b * h * lq) }?;
+        let (qt, kt, has_mask, window) = tag_views(&self.mask, &dev)?;
+        let (qts, qto) = slice_of!(qt, u32);
+        let (kts, kto) = slice_of!(kt, u32);
+        let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
+        let func = dev.get_or_load_custom_func(&format!("nf_flash_fwd_d{d}"), "nf_flash", FLASH_PTX)?;
+        let smem = fwd_smem(d);
+        func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
+        let cfg = LaunchConfig {
+            grid_dim: (lq.div_ceil(BQ) as u32, h as u32, b as u32),
+            block_dim: (THREADS, 1, 1),
+            shared_mem_bytes: smem as u32,
+        };
+        let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
+        let mut out = out;
+        let mut lse = lse;
+        let mut bld = func.builder();
+        bld.arg(&qs).arg(&ks).arg(&vs).arg(&mut out).arg(&mut lse).arg(&qts).arg(&kts);
+        bld.arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
+        unsafe { bld.launch(cfg) }.w()?;
+        *self.lse.lock().unwrap_or_else(|p| p.into_inner()) = Some(wrap(lse, &dev, (b, h, lq)));
+        Ok((CudaStorage::wrap_cuda_slice(out, dev), Shape::from((b, lq, h, d))))
+    }
+
+    fn bwd(&self, q: &Tensor, k: &Tensor, v: &Tensor, o: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let lse = self.lse.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let Some(lse) = lse else { candle_core::bail!("flash attention backward without its forward") };
+        let dev = cuda_device(q)?;
+        let (b, lq, h, d) = q.dims4()?;
+        let lk = k.dims()[1];
+        let dout = grad.to_dtype(DType::BF16)?.contiguous()?;
+        let (q, k, v, o) = (q.contiguous()?, k.contiguous()?, v.contiguous()?, o.contiguous()?);
+        // D_i = rowsum(dO ∘ O)
+        let dvec = dev.alloc_zeros::<f32>(b * h * lq)?;
+        let mut dvec = dvec;
+        {
+            let (dos, doo) = slice_of!(dout, bf16);
+            let (os, oo) = slice_of!(o, bf16);
+            let (dos, os) = (dos.slice(doo..), os.slice(oo..));
+            let func = dev.get_or_load_custom_func("nf_flash_bwd_dot", "nf_flash", FLASH_PTX)?;
+            let rows = b * lq * h;
+            let cfg = LaunchConfig { grid_dim: (rows.div_ceil(4) as u32, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 };
+            let (bi, hi, li, di) = (b as i32, h as i32, lq as i32, d as i32);
+            let mut bld = func.builder();
+            bld.arg(&dos).arg(&os).arg(&mut dvec).arg(&bi).arg(&hi).arg(&li).arg(&di);
+            unsafe { bld.launch(cfg) }.w()?;
+        }
+        let mut dq = dev.alloc_zeros::<f32>(b * lq * h * d)?;
+        let mut dk = dev.alloc_zeros::<f32>(b * lk * h * d)?;
+        let mut dv = dev.alloc_zeros::<f32>(b * lk * h * d)?;
+        {
+            let (qs, qo) = slice_of!(q, bf16);
+            let (ks, ko) = slice_of!(k, bf16);
+            let (vs, vo) = slice_of!(v, bf16);
+            let (dos, doo) = slice_of!(dout, bf16);
+            let (ls, lo) = slice_of!(lse, f32);
+            let (qt, kt, has_mask, window) = tag_views(&self.mask, &dev)?;
+            let (qts, qto) = slice_of!(qt, u32);
+            let (kts, kto) = slice_of!(kt, u32);
+            let (qs, ks, vs, dos, ls) = (qs.slice(qo..), ks.slice(ko..), vs.slice(vo..), dos.slice(doo..), ls.slice(lo..));
+            let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
+            let func = dev.get_or_load_custom_func(&format!("nf_flash_bwd_d{d}"), "nf_flash", FLASH_PTX)?;
+            let smem = bwd_smem(d);
+            func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
+            let cfg = LaunchConfig {
+                grid_dim: (lk.div_ceil(BK) as u32, h as u32, b as u32),
+                block_dim: (THREADS, 1, 1),
+                shared_mem_bytes: smem as u32,
+            };
+            let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
+            let mut bld = func.builder();
+            bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq).arg(&mut dk).arg(&mut dv);
+            bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
+            unsafe { bld.launch(cfg) }.w()?;
+        }
+        let dt = q.dtype();
+        Ok((
+            Some(wrap(dq, &dev, (b, lq, h, d)).to_dtype(dt)?),
+            Some(wrap(dk, &dev, (b, lk, h, d)).to_dtype(dt)?),
+            Some(wrap(dv, &dev, (b, lk, h, d)).to_dtype(dt)?),
+        ))
+    }
+}
+
+/// `softmax(q·kᵀ/√D + mask)·v` for `(B, L, H, D)` bf16 tensors on CUDA.
+pub fn flash_attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&FlashMask>) -> Result<Tensor> {
+    let d = q.dims4()?.3;
+    let op = FlashAttn::new(1.0 / (d as f32).sqrt(), mask.cloned());
+    q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
+}

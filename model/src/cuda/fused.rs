@@ -1,0 +1,418 @@
+//! Fused LayerNorm + adaLN modulate, gated residual, RMSNorm (+ RoPE) and
+//! GELU(tanh) as candle custom ops with backward, and the fused AdamW step.
+//!
+//! Modulation is the compact `e (B, G, 6, D)` f32 of `layers::TokenMod`
+//! with the token → group map `row_group (L)` and the group ranges
+//! `group_start (G + 1)` (u32 on the device).
+
+use std::sync::Mutex;
+
+use candle_core::backend::BackendStorage;
+use candle_core::cuda_backend::cudarc::driver::{LaunchConfig, PushKernelArg};
+use candle_core::cuda_backend::{CudaStorage, WrapErr};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, InplaceOp2, Layout, Result, Shape, Storage, Tensor};
+use half::bf16;
+
+use super::{cuda_device, wrap, FUSED_PTX, THREADS};
+
+/// Token → group map of a sequence, on the device.
+#[derive(Clone, Debug)]
+pub struct GroupIndex {
+    /// `(L,)` u32: group of each token.
+    pub row_group: Tensor,
+    /// `(G + 1,)` u32: first token of each group, then L.
+    pub group_start: Tensor,
+    pub groups: usize,
+}
+
+fn suffix(dt: DType) -> Result<&'static str> {
+    match dt {
+        DType::F32 => Ok("f32"),
+        DType::BF16 => Ok("bf16"),
+        other => candle_core::bail!("fused kernels support f32 and bf16, not {other:?}"),
+    }
+}
+
+fn cfg1(n: usize) -> LaunchConfig {
+    LaunchConfig { grid_dim: (n.div_ceil(THREADS as usize) as u32, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 }
+}
+
+fn rows_cfg(rows: usize) -> LaunchConfig {
+    LaunchConfig { grid_dim: (rows.div_ceil(4) as u32, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 }
+}
+
+/// (b, g, d) grid for the per-group reductions.
+fn group_cfg(b: usize, g: usize, d: usize) -> LaunchConfig {
+    LaunchConfig { grid_dim: (d.div_ceil(THREADS as usize) as u32, g as u32, b as u32), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 }
+}
+
+/// Device slice of a contiguous tensor, from its start offset.
+macro_rules! view {
+    ($t:expr, $ty:ty, $guard:ident) => {
+        let $guard = $t.storage_and_layout();
+        let Storage::Cuda(cs) = &*$guard.0 else { candle_core::bail!("expected a CUDA tensor") };
+        let off = $guard.1.start_offset();
+        let $guard = (cs.as_cuda_slice::<$ty>()?.slice(off..), ());
+    };
+}
+
+macro_rules! with_dtype {
+    ($dt:expr, $T:ident, $body:block) => {
+        match $dt {
+            DType::F32 => {
+                type $T = f32;
+                $body
+            }
+            DType::BF16 => {
+                type $T = bf16;
+                $body
+            }
+            other => candle_core::bail!("fused kernels support f32 and bf16, not {other:?}"),
+        }
+    };
+}
+
+fn dims_rows_d(t: &Tensor) -> Result<(usize, usize)> {
+    let d = *t.dims().last().unwrap_or(&0);
+    Ok((t.elem_count() / d.max(1), d))
+}
+
+// ---------------------------------------------------------------- LN + modulate
+
+pub struct LnMod {
+    pub ish: i32,
+    pub isc: i32,
+    pub eps: f32,
+    pub seq: usize,
+    pub idx: GroupIndex,
+    stats: Mutex<Option<(Tensor, Tensor)>>,
+}
+
+impl LnMod {
+    pub fn new(ish: usize, isc: usize, eps: f64, seq: usize, idx: GroupIndex) -> Self {
+        Self { ish: ish as i32, isc: isc as i32, eps: eps as f32, seq, idx, stats: Mutex::new(None) }
+    }
+}
+
+impl CustomOp2 for LnMod {
+    fn name(&self) -> &'static str {
+        "nf-ln-modulate"
+    }
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        candle_core::bail!("fused LN-modulate runs on CUDA only")
+    }
+    fn cuda_fwd(&self, x: &CudaStorage, xl: &Layout, e: &CudaStorage, el: &Layout) -> Result<(CudaStorage, Shape)> {
+        if !xl.is_contiguous() || !el.is_contiguous() || e.dtype() != DType::F32 {
+            candle_core::bail!("fused LN-modulate wants contiguous x and f32 e");
+        }
+        let dev = x.device().clone();
+        let dims = xl.dims();
+        let d = *dims.last().unwrap();
+        let n = xl.shape().elem_count() / d;
+        let es = e.as_cuda_slice::<f32>()?.slice(el.start_offset()..);
+        let rg = self.idx.row_group.clone();
+        view!(rg, u32, rgv);
+        let mut mean = unsafe { dev.alloc::<f32>(n) }?;
+        let mut rstd = unsafe { dev.alloc::<f32>(n) }?;
+        let (ni, li, gi, di) = (n as i32, self.seq as i32, self.idx.groups as i32, d as i32);
+        let out = with_dtype!(x.dtype(), T, {
+            let xs = x.as_cuda_slice::<T>()?.slice(xl.start_offset()..);
+            let mut y = unsafe { dev.alloc::<T>(n * d) }?;
+            let f = dev.get_or_load_custom_func(&format!("nf_ln_mod_fwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&xs).arg(&es).arg(&rgv.0).arg(&mut y).arg(&mut mean).arg(&mut rstd);
+            b.arg(&ni).arg(&li).arg(&gi).arg(&di).arg(&self.ish).arg(&self.isc).arg(&self.eps);
+            unsafe { b.launch(rows_cfg(n)) }.w()?;
+            CudaStorage::wrap_cuda_slice(y, dev.clone())
+        });
+        *self.stats.lock().unwrap_or_else(|p| p.into_inner()) = Some((wrap(mean, &dev, n), wrap(rstd, &dev, n)));
+        Ok((out, xl.shape().clone()))
+    }
+    fn bwd(&self, x: &Tensor, e: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let Some((mean, rstd)) = self.stats.lock().unwrap_or_else(|p| p.into_inner()).clone() else {
+            candle_core::bail!("LN-modulate backward without its forward")
+        };
+        let dev = cuda_device(x)?;
+        let (x, e, dy) = (x.contiguous()?, e.contiguous()?, dy.to_dtype(x.dtype())?.contiguous()?);
+        let (n, d) = dims_rows_d(&x)?;
+        let bsz = n / self.seq;
+        let (ni, li, gi, di) = (n as i32, self.seq as i32, self.idx.groups as i32, d as i32);
+        view!(e, f32, ev);
+        view!(mean, f32, mv);
+        view!(rstd, f32, rv);
+        let rg = self.idx.row_group.clone();
+        let gs = self.idx.group_start.clone();
+        view!(rg, u32, rgv);
+        view!(gs, u32, gsv);
+        let mut de = dev.alloc_zeros::<f32>(e.elem_count())?;
+        let dx = with_dtype!(x.dtype(), T, {
+            view!(x, T, xv);
+            view!(dy, T, dyv);
+            let mut dx = unsafe { dev.alloc::<T>(n * d) }?;
+            let sfx = suffix(x.dtype())?;
+            let f = dev.get_or_load_custom_func(&format!("nf_ln_mod_bwd_dx_{sfx}"), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&xv.0).arg(&ev.0).arg(&rgv.0).arg(&dyv.0).arg(&mv.0).arg(&rv.0).arg(&mut dx);
+            b.arg(&ni).arg(&li).arg(&gi).arg(&di).arg(&self.isc);
+            unsafe { b.launch(rows_cfg(n)) }.w()?;
+            let f = dev.get_or_load_custom_func(&format!("nf_ln_mod_bwd_de_{sfx}"), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&xv.0).arg(&dyv.0).arg(&mv.0).arg(&rv.0).arg(&gsv.0).arg(&mut de);
+            b.arg(&li).arg(&gi).arg(&di).arg(&self.ish).arg(&self.isc);
+            unsafe { b.launch(group_cfg(bsz, self.idx.groups, d)) }.w()?;
+            wrap(dx, &dev, x.shape().clone())
+        });
+        Ok((Some(dx), Some(wrap(de, &dev, e.shape().clone()))))
+    }
+}
+
+// ---------------------------------------------------------------- gated residual
+
+pub struct Gated {
+    pub ig: i32,
+    pub seq: usize,
+    pub idx: GroupIndex,
+}
+
+impl CustomOp3 for Gated {
+    fn name(&self) -> &'static str {
+        "nf-gated-residual"
+    }
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        candle_core::bail!("fused gated residual runs on CUDA only")
+    }
+    fn cuda_fwd(&self, x: &CudaStorage, xl: &Layout, y: &CudaStorage, yl: &Layout, e: &CudaStorage, el: &Layout) -> Result<(CudaStorage, Shape)> {
+        if !xl.is_contiguous() || !yl.is_contiguous() || !el.is_contiguous() || x.dtype() != y.dtype() {
+            candle_core::bail!("fused gated residual wants contiguous x, y of one dtype");
+        }
+        let dev = x.device().clone();
+        let d = *xl.dims().last().unwrap();
+        let n = xl.shape().elem_count() / d;
+        let es = e.as_cuda_slice::<f32>()?.slice(el.start_offset()..);
+        let rg = self.idx.row_group.clone();
+        view!(rg, u32, rgv);
+        let (ni, li, gi, di) = (n as i32, self.seq as i32, self.idx.groups as i32, d as i32);
+        let out = with_dtype!(x.dtype(), T, {
+            let xs = x.as_cuda_slice::<T>()?.slice(xl.start_offset()..);
+            let ys = y.as_cuda_slice::<T>()?.slice(yl.start_offset()..);
+            let mut o = unsafe { dev.alloc::<T>(n * d) }?;
+            let f = dev.get_or_load_custom_func(&format!("nf_gated_fwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&xs).arg(&ys).arg(&es).arg(&rgv.0).arg(&mut o).arg(&ni).arg(&li).arg(&gi).arg(&di).arg(&self.ig);
+            unsafe { b.launch(cfg1(n * d)) }.w()?;
+            CudaStorage::wrap_cuda_slice(o, dev.clone())
+        });
+        Ok((out, xl.shape().clone()))
+    }
+    fn bwd(&self, x: &Tensor, y: &Tensor, e: &Tensor, _out: &Tensor, dout: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dev = cuda_device(x)?;
+        let (y, e, dout) = (y.contiguous()?, e.contiguous()?, dout.to_dtype(x.dtype())?.contiguous()?);
+        let (n, d) = dims_rows_d(&y)?;
+        let bsz = n / self.seq;
+        let (ni, li, gi, di) = (n as i32, self.seq as i32, self.idx.groups as i32, d as i32);
+        view!(e, f32, ev);
+        let rg = self.idx.row_group.clone();
+        let gs = self.idx.group_start.clone();
+        view!(rg, u32, rgv);
+        view!(gs, u32, gsv);
+        let mut de = dev.alloc_zeros::<f32>(e.elem_count())?;
+        let dy = with_dtype!(x.dtype(), T, {
+            view!(dout, T, dv);
+            view!(y, T, yv);
+            let sfx = suffix(x.dtype())?;
+            let mut dy = unsafe { dev.alloc::<T>(n * d) }?;
+            let f = dev.get_or_load_custom_func(&format!("nf_gated_bwd_dy_{sfx}"), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&dv.0).arg(&ev.0).arg(&rgv.0).arg(&mut dy).arg(&ni).arg(&li).arg(&gi).arg(&di).arg(&self.ig);
+            unsafe { b.launch(cfg1(n * d)) }.w()?;
+            let f = dev.get_or_load_custom_func(&format!("nf_gated_bwd_de_{sfx}"), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&dv.0).arg(&yv.0).arg(&gsv.0).arg(&mut de).arg(&li).arg(&gi).arg(&di).arg(&self.ig);
+            unsafe { b.launch(group_cfg(bsz, self.idx.groups, d)) }.w()?;
+            wrap(dy, &dev, y.shape().clone())
+        });
+        Ok((Some(dout.clone()), Some(dy), Some(wrap(de, &dev, e.shape().clone()))))
+    }
+}
+
+// ---------------------------------------------------------------- RMSNorm (+ RoPE)
+
+pub struct RmsRope {
+    pub eps: f32,
+    pub head_dim: usize,
+    pub seq: usize,
+    /// cos, sin `(L, Dh/2)` f32 contiguous, or None (no rotation).
+    pub rope: Option<(Tensor, Tensor)>,
+    stats: Mutex<Option<Tensor>>,
+}
+
+impl RmsRope {
+    pub fn new(eps: f64, head_dim: usize, seq: usize, rope: Option<(Tensor, Tensor)>) -> Self {
+        Self { eps: eps as f32, head_dim, seq, rope, stats: Mutex::new(None) }
+    }
+    fn tables(&self, dev: &candle_core::cuda_backend::CudaDevice) -> Result<(Tensor, Tensor, i32)> {
+        match &self.rope {
+            Some((c, s)) => Ok((c.to_dtype(DType::F32)?.contiguous()?, s.to_dtype(DType::F32)?.contiguous()?, 1)),
+            None => {
+                let z = Tensor::zeros(1, DType::F32, &candle_core::Device::Cuda(dev.clone()))?;
+                Ok((z.clone(), z, 0))
+            }
+        }
+    }
+}
+
+/// Rows per block of the RMSNorm backward (one dw partial per block).
+const RMS_BWD_ROWS: usize = 64;
+
+impl CustomOp2 for RmsRope {
+    fn name(&self) -> &'static str {
+        "nf-rmsnorm-rope"
+    }
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        candle_core::bail!("fused RMSNorm + RoPE runs on CUDA only")
+    }
+    fn cuda_fwd(&self, x: &CudaStorage, xl: &Layout, w: &CudaStorage, wl: &Layout) -> Result<(CudaStorage, Shape)> {
+        if !xl.is_contiguous() || x.dtype() != w.dtype() {
+            candle_core::bail!("fused RMSNorm wants contiguous x with w of the same dtype");
+        }
+        let dev = x.device().clone();
+        let d = *xl.dims().last().unwrap();
+        let n = xl.shape().elem_count() / d;
+        let (cs, sn, use_rope) = self.tables(&dev)?;
+        view!(cs, f32, csv);
+        view!(sn, f32, snv);
+        let mut rstd = unsafe { dev.alloc::<f32>(n) }?;
+        let (ni, li, di, dhi) = (n as i32, self.seq as i32, d as i32, self.head_dim as i32);
+        let out = with_dtype!(x.dtype(), T, {
+            let xs = x.as_cuda_slice::<T>()?.slice(xl.start_offset()..);
+            let ws = w.as_cuda_slice::<T>()?.slice(wl.start_offset()..);
+            let mut y = unsafe { dev.alloc::<T>(n * d) }?;
+            let f = dev.get_or_load_custom_func(&format!("nf_rms_rope_fwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&xs).arg(&ws).arg(&csv.0).arg(&snv.0).arg(&mut y).arg(&mut rstd);
+            b.arg(&ni).arg(&li).arg(&di).arg(&dhi).arg(&use_rope).arg(&self.eps);
+            unsafe { b.launch(rows_cfg(n)) }.w()?;
+            CudaStorage::wrap_cuda_slice(y, dev.clone())
+        });
+        *self.stats.lock().unwrap_or_else(|p| p.into_inner()) = Some(wrap(rstd, &dev, n));
+        Ok((out, xl.shape().clone()))
+    }
+    fn bwd(&self, x: &Tensor, w: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let Some(rstd) = self.stats.lock().unwrap_or_else(|p| p.into_inner()).clone() else {
+            candle_core::bail!("RMSNorm backward without its forward")
+        };
+        let dev = cuda_device(x)?;
+        let (x, w, dy) = (x.contiguous()?, w.contiguous()?, dy.to_dtype(x.dtype())?.contiguous()?);
+        let (n, d) = dims_rows_d(&x)?;
+        let (cs, sn, use_rope) = self.tables(&dev)?;
+        view!(cs, f32, csv);
+        view!(sn, f32, snv);
+        view!(rstd, f32, rv);
+        let mut dw = dev.alloc_zeros::<f32>(d)?;
+        let (ni, li, di, dhi, rpb) = (n as i32, self.seq as i32, d as i32, self.head_dim as i32, RMS_BWD_ROWS as i32);
+        let dx = with_dtype!(x.dtype(), T, {
+            view!(x, T, xv);
+            view!(w, T, wv);
+            view!(dy, T, dyv);
+            let mut dx = unsafe { dev.alloc::<T>(n * d) }?;
+            let f = dev.get_or_load_custom_func(&format!("nf_rms_rope_bwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+            let cfg = LaunchConfig {
+                grid_dim: (n.div_ceil(RMS_BWD_ROWS) as u32, 1, 1),
+                block_dim: (THREADS, 1, 1),
+                shared_mem_bytes: (d * 4) as u32,
+            };
+            let mut b = f.builder();
+            b.arg(&xv.0).arg(&wv.0).arg(&csv.0).arg(&snv.0).arg(&dyv.0).arg(&rv.0).arg(&mut dx).arg(&mut dw);
+            b.arg(&ni).arg(&li).arg(&di).arg(&dhi).arg(&use_rope).arg(&rpb);
+            unsafe { b.launch(cfg) }.w()?;
+            wrap(dx, &dev, x.shape().clone())
+        });
+        Ok((Some(dx), Some(wrap(dw, &dev, d).to_dtype(w.dtype())?)))
+    }
+}
+
+// ---------------------------------------------------------------- GELU
+
+pub struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "nf-gelu-tanh"
+    }
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        candle_core::bail!("fused GELU runs on CUDA only")
+    }
+    fn cuda_fwd(&self, x: &CudaStorage, xl: &Layout) -> Result<(CudaStorage, Shape)> {
+        if !xl.is_contiguous() {
+            candle_core::bail!("fused GELU wants a contiguous input");
+        }
+        let dev = x.device().clone();
+        let n = xl.shape().elem_count();
+        let out = with_dtype!(x.dtype(), T, {
+            let xs = x.as_cuda_slice::<T>()?.slice(xl.start_offset()..);
+            let mut y = unsafe { dev.alloc::<T>(n) }?;
+            let f = dev.get_or_load_custom_func(&format!("nf_gelu_fwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&xs).arg(&mut y).arg(&n);
+            unsafe { b.launch(cfg1(n)) }.w()?;
+            CudaStorage::wrap_cuda_slice(y, dev.clone())
+        });
+        Ok((out, xl.shape().clone()))
+    }
+    fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        let dev = cuda_device(x)?;
+        let (x, dy) = (x.contiguous()?, dy.to_dtype(x.dtype())?.contiguous()?);
+        let n = x.elem_count();
+        let dx = with_dtype!(x.dtype(), T, {
+            view!(x, T, xv);
+            view!(dy, T, dyv);
+            let mut dx = unsafe { dev.alloc::<T>(n) }?;
+            let f = dev.get_or_load_custom_func(&format!("nf_gelu_bwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+            let mut b = f.builder();
+            b.arg(&xv.0).arg(&dyv.0).arg(&mut dx).arg(&n);
+            unsafe { b.launch(cfg1(n)) }.w()?;
+            wrap(dx, &dev, x.shape().clone())
+        });
+        Ok(Some(dx))
+    }
+}
+
+// ---------------------------------------------------------------- AdamW
+
+/// One fused AdamW update of `state = [master | exp_avg | exp_avg_sq]` (3n f32, in place) with gradient `g` (n f32).
+pub struct AdamWStep {
+    pub lr: f32,
+    pub b1: f32,
+    pub b2: f32,
+    pub eps: f32,
+    pub wd: f32,
+    pub bc1: f32,
+    pub bc2: f32,
+    pub gscale: f32,
+}
+
+impl InplaceOp2 for AdamWStep {
+    fn name(&self) -> &'static str {
+        "nf-adamw"
+    }
+    fn cpu_fwd(&self, _: &mut CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<()> {
+        candle_core::bail!("fused AdamW runs on CUDA only")
+    }
+    fn cuda_fwd(&self, s: &mut CudaStorage, sl: &Layout, g: &CudaStorage, gl: &Layout) -> Result<()> {
+        let n = gl.shape().elem_count();
+        if sl.shape().elem_count() != 3 * n || !sl.is_contiguous() || !gl.is_contiguous() || s.dtype() != DType::F32 || g.dtype() != DType::F32 {
+            candle_core::bail!("fused AdamW wants contiguous f32 state (3n) and gradient (n)");
+        }
+        let dev = s.device().clone();
+        let gs = g.as_cuda_slice::<f32>()?.slice(gl.start_offset()..);
+        let off = sl.start_offset();
+        let st = s.as_cuda_slice_mut::<f32>()?;
+        let mut st = st.slice_mut(off..);
+        let f = dev.get_or_load_custom_func("nf_adamw_f32", "nf_fused", FUSED_PTX)?;
+        let mut b = f.builder();
+        b.arg(&mut st).arg(&gs).arg(&n).arg(&self.lr).arg(&self.b1).arg(&self.b2).arg(&self.eps).arg(&self.wd);
+        b.arg(&self.bc1).arg(&self.bc2).arg(&self.gscale);
+        unsafe { b.launch(cfg1(n)) }.w()?;
+        Ok(())
+    }
+}
