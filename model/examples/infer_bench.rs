@@ -71,6 +71,21 @@ fn reset_peak() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
+/// Forward FLOPs of one denoising pass over `n` noisy tokens attending `past`
+/// cached tokens: (main model, depth-1 MCP). Matmuls as 2·m·n·k; text
+/// cross-attention projects the text's keys/values in every pass.
+fn pass_flops(cfg: &ModelConfig, n: usize, past: usize) -> (f64, f64) {
+    let (d, f) = (cfg.dim as f64, cfg.ffn_dim as f64);
+    let (n, lk) = (n as f64, (past + n) as f64);
+    let lt = if cfg.has_text() { cfg.text_len as f64 } else { 0.0 };
+    let block = 2.0 * (4.0 * n * d * d + 2.0 * n * d * f + 2.0 * n * lk * d)
+        + if cfg.has_text() { 2.0 * (2.0 * n * d * d + 2.0 * lt * d * d + 2.0 * n * lt * d) } else { 0.0 };
+    let main = cfg.layers as f64 * block;
+    let fusion = 2.0 * n * d * d * (cfg.mcp.fusion_layers.len() as f64 + 1.0); // fuser: n·D → D → D
+    let w1 = 2.0 * n * 2.0 * d * d;
+    (main, cfg.mcp.blocks_per_depth as f64 * block + fusion + w1)
+}
+
 struct Speed {
     standard_s: f64,
     parallel_s: f64,
@@ -328,16 +343,20 @@ fn main() {
     };
 
     println!("\n## Chunks per second, standard vs parallel");
-    println!("| preset | latents | N, K, I | standard chunks/s | parallel chunks/s | speedup | r = MCP pass / main pass | bound 2(N+1)/(N(1+r)+2) | pass-count model |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("| preset | latents | N, K, I | standard chunks/s | parallel chunks/s | speedup | r measured (MCP / main pass) | bound 2(N+1)/(N(1+r)+2) | pass-count model | r by FLOPs | bound at FLOP r |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for p in &presets {
         let (cfg, h, w) = preset(p);
         let (steps, chunks, iters) = shape(p);
         let s = speed(&cfg, h, w, steps, chunks, iters);
         let r = s.mcp_pass_s / s.main_pass_s;
         let n = steps as f64;
+        // at the cache of the r measurement: (K/2 + 1)·M frames of video and actions
+        let (nq, per_frame) = (2 * (h / 2) * (w / 2), (h / 2) * (w / 2) + cfg.actions_per_frame);
+        let (fm, fc) = pass_flops(&cfg, nq, 2 * (chunks / 2).max(1) * per_frame);
+        let rf = fc / fm;
         println!(
-            "| {p} | {}×{h}×{w} | {steps}, {chunks}, {iters} | {:.2} | {:.2} | {:.2}× | {:.3} ({:.2} / {:.2} ms) | {:.2}× | {:.2}× |",
+            "| {p} | {}×{h}×{w} | {steps}, {chunks}, {iters} | {:.2} | {:.2} | {:.2}× | {:.3} ({:.2} / {:.2} ms) | {:.2}× | {:.2}× | {:.3} | {:.2}× |",
             cfg.latent_channels,
             chunks as f64 / s.standard_s,
             chunks as f64 / s.parallel_s,
@@ -347,7 +366,9 @@ fn main() {
             1e3 * s.main_pass_s,
             2.0 * (n + 1.0) / (n * (1.0 + r) + 2.0),
             // every main pass (denoise or commit, of one or two chunks) one unit, every MCP pass r
-            s.counts[0].main_forward() as f64 / (s.counts[1].main_forward() as f64 + r * (s.counts[1].mcp_denoise + s.counts[1].mcp_commit) as f64)
+            s.counts[0].main_forward() as f64 / (s.counts[1].main_forward() as f64 + r * (s.counts[1].mcp_denoise + s.counts[1].mcp_commit) as f64),
+            rf,
+            2.0 * (n + 1.0) / (n * (1.0 + rf) + 2.0)
         );
     }
 
