@@ -2,7 +2,9 @@
 //! rank each member gets. Pure functions of the request, the rendezvous
 //! state and the config; the server only applies their answers.
 //!
-//! A `Join` is admitted when, in this order: its protocol version is ours,
+//! A `Join` is authenticated ([`authenticate`]) when its protocol version is
+//! ours and its token matches; only then may it wait for a later generation.
+//! It is admitted ([`admit`]) when, in this order: its protocol version is ours,
 //! its token matches the job's (constant-time), the world size it expects
 //! (if any) is the job's, the rank it asks for (if any) is in range and free,
 //! in `launch` mode its pid is the worker we spawned for that rank, and the
@@ -112,14 +114,21 @@ impl Refusal {
     }
 }
 
-/// Decides whether `req` may join the generation in `state`.
-pub fn admit(req: &JoinRequest, state: &RdzvState, cfg: &RdzvConfig) -> Result<Assignment, Refusal> {
+/// Whether `req` speaks our protocol and knows the job token: the check
+/// before a join may even wait for a later generation.
+pub fn authenticate(req: &JoinRequest, cfg: &RdzvConfig) -> Result<(), Refusal> {
     if req.version != PROTOCOL_VERSION {
         return Err(Refusal::Version { got: req.version, want: PROTOCOL_VERSION });
     }
     if !tokens_match(&req.token, &cfg.token) {
         return Err(Refusal::Token);
     }
+    Ok(())
+}
+
+/// Decides whether `req` may join the generation in `state`.
+pub fn admit(req: &JoinRequest, state: &RdzvState, cfg: &RdzvConfig) -> Result<Assignment, Refusal> {
+    authenticate(req, cfg)?;
     if let Some(w) = req.world {
         if w != cfg.world {
             return Err(Refusal::WorldMismatch { got: w, want: cfg.world });
@@ -226,6 +235,12 @@ mod tests {
         for t in ["", "s3cre", "s3cret!", "S3CRET"] {
             assert_eq!(admit(&with(|r| r.token = t.into()), &RdzvState::default(), &cfg()), Err(Refusal::Token), "{t:?}");
         }
+    }
+
+    #[test]
+    fn authentication_is_version_and_token_only() {
+        assert_eq!(authenticate(&with(|r| r.rank = Some(99)), &cfg()), Ok(()));
+        assert_eq!(authenticate(&with(|r| r.token = "x".into()), &cfg()), Err(Refusal::Token));
     }
 
     #[test]

@@ -10,15 +10,14 @@
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use nf_worker::protocol::{CoordMsg, WorkerMsg};
 use tokio::net::TcpListener;
 use tokio::sync::mpsc;
 
-use crate::admission::{admit, assign_ranks, ConnId, JoinRequest, RdzvConfig, RdzvState};
-use crate::metrics::{targets_json, write_atomic, JobMetrics, Target};
+use crate::admission::{admit, assign_ranks, authenticate, ConnId, JoinRequest, RdzvConfig, RdzvState};
+use crate::metrics::{target_host, targets_json, write_atomic, JobMetrics, Target, TargetsPlan};
 use crate::server::{spawn_acceptor, ConnEvent, Outgoing};
 use crate::spawn::{spawn_worker, ChildExit, ChildHandle, SpawnSpec, WorkerCommand};
 use crate::supervise::{decide, describe_code, Cancel, Cause, Decision, JobState, Phase, SupervisorConfig, WorkerState};
@@ -26,6 +25,10 @@ use crate::supervise::{decide, describe_code, Cancel, Cause, Decision, JobState,
 /// How often the driver looks at the clock without an event
 /// (torchrun's `--monitor-interval` default is 0.1 s).
 pub const TICK: Duration = Duration::from_millis(100);
+
+/// Authenticated joins that may wait for the next generation, per rank of
+/// the world (a restarted worker, plus slack); more are refused.
+pub const MAX_HELD_JOINS_PER_RANK: usize = 2;
 
 /// Everything the driver receives.
 #[derive(Debug)]
@@ -55,8 +58,8 @@ pub struct Plan {
     /// `launch` mode: how to start workers, and the endpoint they dial.
     /// `None` = `serve` mode.
     pub launch: Option<(WorkerCommand, String)>,
-    /// Prometheus file_sd targets: (path, workers' base metrics port, job label).
-    pub targets: Option<(PathBuf, u16, String)>,
+    /// The Prometheus file_sd targets file, if one is written.
+    pub targets: Option<TargetsPlan>,
     pub metrics: JobMetrics,
 }
 
@@ -155,14 +158,31 @@ impl Driver {
         match ev {
             Event::Conn(ConnEvent::Joined { conn, peer, req, tx }) => {
                 let generation = self.state.generation;
+                let auth = authenticate(&req, &self.rdzv_cfg);
                 self.conns.insert(conn, Conn { tx, peer, req, generation, rank: None });
-                match self.state.phase {
-                    Phase::Stopping { .. } => {
-                        tracing::info!(%peer, "join held until the next generation starts");
+                // Joins that cannot enter this generation but may enter the next
+                // wait for it: while it stops, and (serve) while it runs complete —
+                // a scheduler restarted a worker whose failure we have not seen yet.
+                let hold = match self.state.phase {
+                    Phase::Stopping { .. } => true,
+                    Phase::Rendezvous { .. } | Phase::Running { .. } => self.plan.launch.is_none() && self.rdzv.is_complete(self.world()),
+                    Phase::Finished { .. } => false,
+                };
+                match auth {
+                    Err(refusal) => self.refuse(conn, &refusal.to_string(), refusal.label()),
+                    Ok(()) if matches!(self.state.phase, Phase::Finished { .. }) => self.refuse(conn, "the job has finished", "finished"),
+                    Ok(()) if hold && self.deferred.len() >= MAX_HELD_JOINS_PER_RANK * self.world() => {
+                        self.refuse(conn, "too many joins are already waiting for the next generation", "full")
+                    }
+                    Ok(()) if hold => {
+                        tracing::info!(%peer, "join held until generation {} starts", generation + 1);
+                        // It belongs to the next generation: no Stop for it.
+                        if let Some(c) = self.conns.get_mut(&conn) {
+                            c.generation = generation + 1;
+                        }
                         self.deferred.push(conn);
                     }
-                    Phase::Finished { .. } => self.refuse(conn, "the job has finished", "finished"),
-                    _ => self.try_admit(conn),
+                    Ok(()) => self.try_admit(conn),
                 }
             }
             Event::Conn(ConnEvent::Message { conn, msg }) => self.on_message(now, conn, msg),
@@ -223,17 +243,18 @@ impl Driver {
             if let Some(c) = self.conns.get_mut(&seat.conn) {
                 c.rank = Some(rank);
                 let _ = c.tx.send(Outgoing::Msg(CoordMsg::Assign { rank, world: ranks.len(), generation, job_id: self.plan.job_id.clone() }));
-                targets.push(Target { rank, host: seat.host.clone(), local_rank: seat.local_rank });
+                let bind = self.plan.targets.as_ref().map_or("", |t| t.bind.as_str());
+                targets.push(Target { rank, host: target_host(bind, &seat.host), local_rank: seat.local_rank });
             }
         }
         if self.plan.launch.is_none() {
             self.state.workers = vec![WorkerState::started(now); self.world()];
         }
         tracing::info!("generation {generation}: all {} workers joined; ranks assigned", ranks.len());
-        if let Some((path, port, job)) = &self.plan.targets {
-            if *port > 0 {
-                if let Err(e) = write_atomic(path, &targets_json(&targets, *port, job)) {
-                    tracing::warn!("writing Prometheus targets {}: {e}", path.display());
+        if let Some(t) = &self.plan.targets {
+            if t.port > 0 {
+                if let Err(e) = write_atomic(&t.path, &targets_json(&targets, t.port, &t.job)) {
+                    tracing::warn!("writing Prometheus targets {}: {e}", t.path.display());
                 }
             }
         }

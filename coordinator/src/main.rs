@@ -51,7 +51,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand};
 use nf_coordinator::job::{self, Plan};
-use nf_coordinator::metrics::{JobMetrics, DEFAULT_METRICS_PORT};
+use nf_coordinator::metrics::{JobMetrics, TargetsPlan, DEFAULT_METRICS_PORT};
 use nf_coordinator::spawn::{default_worker_bin, Tee, WorkerCommand};
 use nf_coordinator::supervise::SupervisorConfig;
 use nf_coordinator::{server, threads, token};
@@ -250,9 +250,17 @@ fn start_metrics(a: &SuperviseArgs, host: &str) -> anyhow::Result<(JobMetrics, O
         None
     } else {
         let bind = format!("{}:{}", bracket(host), a.metrics_port);
-        let s = metrics.serve(&bind).with_context(|| format!("serving /metrics on {bind}"))?;
-        tracing::info!("job metrics on http://{}/metrics", s.addr());
-        Some(s)
+        match metrics.serve(&bind) {
+            Ok(s) => {
+                tracing::info!("job metrics on http://{}/metrics", s.addr());
+                Some(s)
+            }
+            // Training matters more than its job-level metrics: say so and go on.
+            Err(e) => {
+                tracing::warn!("cannot serve job metrics on {bind}: {e}; continuing without them (--metrics-port 0 turns them off)");
+                None
+            }
+        }
     };
     Ok((metrics, server))
 }
@@ -323,7 +331,12 @@ async fn launch(a: LaunchArgs) -> anyhow::Result<i32> {
         token,
         job_id,
         launch: Some((WorkerCommand { bin, args, log_dir, tee: a.tee }, endpoint)),
-        targets: Some((out_dir.join("prometheus-targets.json"), cfg.metrics.port, cfg.job.name.clone())),
+        targets: Some(TargetsPlan {
+            path: out_dir.join("prometheus-targets.json"),
+            port: cfg.metrics.port,
+            job: cfg.job.name.clone(),
+            bind: cfg.metrics.bind.clone(),
+        }),
         metrics,
     };
     Ok(job::run(listener, plan).await)
@@ -358,10 +371,16 @@ async fn serve(a: ServeArgs) -> anyhow::Result<i32> {
     let job_id = token::job_id()?;
     let (metrics, _metrics_server) = start_metrics(&a.sup, &host)?;
     let out_dir = a.out_dir.clone().or_else(|| cfg.as_ref().map(|c| c.out_dir()));
-    let targets = out_dir.map(|d| {
-        let (port, name) = cfg.as_ref().map_or((9400, "nf-train".to_string()), |c| (c.metrics.port, c.job.name.clone()));
-        (d.join("prometheus-targets.json"), port, name)
-    });
+    // Without a config, assume what multi-node workers need: /metrics on all
+    // interfaces at the default port, scraped by host name.
+    let (port, job, bind) = match &cfg {
+        Some(c) => (c.metrics.port, c.job.name.clone(), c.metrics.bind.clone()),
+        None => (9400, "nf-train".to_string(), "0.0.0.0".to_string()),
+    };
+    if port > 0 && bind.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback()) {
+        tracing::warn!("workers bind /metrics on {bind} (metrics.bind): Prometheus on another host cannot scrape them; set metrics.bind = \"0.0.0.0\"");
+    }
+    let targets = out_dir.map(|d| TargetsPlan { path: d.join("prometheus-targets.json"), port, job, bind });
     println!("coordinator serve: job {job_id}, waiting for {} workers (rendezvous bound on {local})", a.world_size);
     println!("join with, on every worker:");
     println!("  export NF_RDZV_ENDPOINT={public}");

@@ -66,6 +66,32 @@ impl JobMetrics {
     }
 }
 
+/// Where the targets file goes and what it says.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TargetsPlan {
+    pub path: std::path::PathBuf,
+    /// The workers' base metrics port (`metrics.port`); 0 = they serve none, no file.
+    pub port: u16,
+    /// The `job` label (`job.name`).
+    pub job: String,
+    /// The address workers bind `/metrics` on (`metrics.bind`).
+    pub bind: String,
+}
+
+/// The host Prometheus should scrape for a worker that joined from
+/// `join_host` and binds `bind`: its host name when it binds all
+/// interfaces, else the address it binds (loopback for local launches).
+pub fn target_host(bind: &str, join_host: &str) -> String {
+    let b = bind.trim().trim_start_matches('[').trim_end_matches(']');
+    match b.parse::<std::net::IpAddr>() {
+        Ok(ip) if ip.is_unspecified() => join_host.to_string(),
+        Ok(std::net::IpAddr::V6(ip)) => format!("[{ip}]"),
+        Ok(ip) => ip.to_string(),
+        Err(_) if b.is_empty() => join_host.to_string(),
+        Err(_) => b.to_string(),
+    }
+}
+
 /// One worker's scrape target.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Target {
@@ -118,6 +144,16 @@ mod tests {
         assert!(text.contains("nf_workers_alive 2"));
         assert!(text.contains("nf_restarts_total 1"));
         assert!(text.contains(&format!("nf_build_info{{version=\"{}\"}} 1", env!("CARGO_PKG_VERSION"))));
+    }
+
+    #[test]
+    fn target_hosts_follow_the_bind_address() {
+        assert_eq!(target_host("127.0.0.1", "node07"), "127.0.0.1");
+        assert_eq!(target_host("0.0.0.0", "node07"), "node07");
+        assert_eq!(target_host("::", "node07"), "node07");
+        assert_eq!(target_host("::1", "node07"), "[::1]");
+        assert_eq!(target_host("", "node07"), "node07");
+        assert_eq!(target_host("10.1.2.3", "node07"), "10.1.2.3");
     }
 
     #[test]

@@ -196,3 +196,23 @@ fn workers_of_a_killed_coordinator_exit_cleanly_on_their_own() {
     }
     assert!(killed_at.elapsed() < Duration::from_secs(60));
 }
+
+#[test]
+fn threads_mode_runs_the_whole_job_in_one_process() {
+    let job = TrainJob::new();
+    let sets = [
+        format!("job.out_dir={}", job.out().display()),
+        format!("data.urls=[\"{}\"]", job.dir.path().join("data").display()),
+        "job.steps=2".to_string(),
+        "checkpoint.every=2".to_string(),
+        "metrics.port=0".to_string(),
+    ];
+    let mut args = vec!["launch", "--cpu", "--world-size", "2", "--config", CONFIG];
+    for s in &sets {
+        args.extend(["--set", s.as_str()]);
+    }
+    let mut c = Coord::start(&args, &[]);
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+    assert!(job.checkpoint(2).is_dir(), "{}", c.dump());
+    assert!(c.stderr_text().contains("running 2 ranks as threads"), "{}", c.dump());
+}

@@ -282,3 +282,72 @@ fn a_join_split_across_packets_is_assembled() {
     write_message(&mut s, &WorkerMsg::Done { rank: 0, exit_code: 0, message: "ok".into() }).unwrap();
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
 }
+
+/// `promtool` from PATH (Debian's prometheus package; scripts/test.sh installs it).
+fn promtool() -> std::path::PathBuf {
+    std::env::var_os("PATH")
+        .and_then(|p| std::env::split_paths(&p).map(|d| d.join("promtool")).find(|p| p.is_file()))
+        .expect("promtool is not on PATH: install Debian's prometheus package (scripts/test.sh does)")
+}
+
+#[test]
+fn job_metrics_pass_promtool_check_metrics() {
+    let mport = free_port().to_string();
+    let c = Coord::start(
+        &["serve", "--world-size", "1", "--rdzv-host", "127.0.0.1", "--rdzv-port", "0", "--metrics-port", &mport],
+        &[("NF_JOB_TOKEN", TOKEN)],
+    );
+    let line = c.wait_stdout("NF_RDZV_ENDPOINT=", T);
+    let ep = line.split("NF_RDZV_ENDPOINT=").nth(1).unwrap().trim().to_string();
+    assert!(matches!(send_first(&ep, &join_msg("wrong", Some(0))), Some(CoordMsg::Refused { .. })));
+    let (code, body) = nf_worker::metrics::http::http_get(&format!("127.0.0.1:{mport}"), "/metrics").unwrap();
+    assert_eq!(code, 200);
+    assert!(body.contains("nf_rdzv_refused_total{reason=\"token\"} 1"), "{body}");
+    let mut check = std::process::Command::new(promtool())
+        .args(["check", "metrics"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    check.stdin.take().unwrap().write_all(body.as_bytes()).unwrap();
+    let out = check.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "promtool check metrics failed:\n{}{}\n--- metrics ---\n{body}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn a_restarted_worker_joining_a_running_job_waits_for_the_next_generation() {
+    let (mut c, ep) = Coord::serve(2, &["--heartbeat-timeout-ms", "800", "--max-restarts", "1"]);
+    // Generation 0: rank 0 healthy; rank 1's node froze (connection open, no heartbeats).
+    let ep0 = ep.clone();
+    let survivor = std::thread::spawn(move || {
+        let s = Session::join(&ep0, TOKEN, 0, Some(0), None, T).unwrap();
+        s.send_bootstrap(b"g0").unwrap();
+        s.wait_start(T).unwrap();
+        let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(50)).unwrap();
+        let t = Instant::now();
+        while hb.stopped().is_none() && t.elapsed() < T {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        hb.stopped()
+    });
+    let frozen = Session::join(&ep, TOKEN, 1, Some(1), None, T).unwrap();
+    frozen.wait_start(T).unwrap();
+    // The scheduler already restarted rank 1 elsewhere: its join is held, not refused...
+    let restarted = good_worker(&ep, Some(1), 2, Duration::from_millis(200));
+    c.wait_stderr("join held until generation 1 starts", T);
+    // ...the frozen rank is caught by the heartbeat timeout, the survivor is stopped...
+    let reason = survivor.join().unwrap().expect("rank 0 was stopped");
+    assert!(reason.contains("rank 1 sent no heartbeat"), "{reason}");
+    // ...and generation 1 starts with the held worker and a restarted rank 0.
+    let rank0 = good_worker(&ep, Some(0), 2, Duration::from_millis(200));
+    assert_eq!(restarted.join().unwrap().generation(), 1);
+    assert_eq!(rank0.join().unwrap().generation(), 1);
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
+    drop(frozen);
+}
