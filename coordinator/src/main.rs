@@ -22,10 +22,17 @@
 //! starts `worker train --config C [--set ...]` N times (the `worker` binary
 //! next to this one, or `--worker-bin`) with `NF_RDZV_ENDPOINT`,
 //! `NF_JOB_TOKEN`, `NF_RANK`, `LOCAL_RANK`, `NF_LOCAL_WORLD_SIZE`,
-//! `NF_RESTART_COUNT`... Each worker's output goes to
-//! `<log-dir>/rank-<r>.log` (default `<job.out_dir>/logs`) and, for the ranks
-//! `--tee` picks, to the console prefixed `[rank r]`. `serve` prints the
-//! exact variables workers need at start.
+//! `NF_RESTART_COUNT`... Each worker's stdout and stderr go to
+//! `<log-dir>/rank-<r>.log` (default `<job.out_dir>/logs`; appended, a
+//! header per generation), and the ranks `--tee` picks are followed on this
+//! process's stdout, prefixed `[rank r]`. `serve` prints the exact
+//! variables workers need at start. Job-level metrics are served on
+//! `--metrics-port` and the workers' scrape targets are written to
+//! `<job.out_dir>/prometheus-targets.json`.
+//!
+//! A signal to the coordinator in `launch` forwards SIGTERM to the workers
+//! (they checkpoint and exit 6), waits up to `--kill-grace-ms`, then
+//! SIGKILLs; a second signal SIGKILLs at once.
 //!
 //! On a worker failure (non-zero exit, lost connection, or no heartbeat for
 //! `--heartbeat-timeout-ms`) every worker is stopped (`Stop`, SIGTERM after
@@ -100,7 +107,8 @@ struct SuperviseArgs {
     /// (Slurm's KillWait default is 30 s).
     #[arg(long, default_value_t = 30_000)]
     kill_grace_ms: u64,
-    /// Port of the coordinator's job-level /metrics (0 = off).
+    /// Port of the coordinator's job-level /metrics, bound on the rendezvous
+    /// host (0 = off).
     #[arg(long, default_value_t = DEFAULT_METRICS_PORT)]
     metrics_port: u16,
 }

@@ -216,3 +216,21 @@ fn threads_mode_runs_the_whole_job_in_one_process() {
     assert!(job.checkpoint(2).is_dir(), "{}", c.dump());
     assert!(c.stderr_text().contains("running 2 ranks as threads"), "{}", c.dump());
 }
+
+#[test]
+fn sigterm_to_the_coordinator_makes_workers_checkpoint_and_the_job_exit_6() {
+    let job = TrainJob::new();
+    let mut c = job.launch(1_000, 1_000, &[]);
+    c.wait_stderr("Start sent to all 2 workers", T);
+    job.wait_for("training to start", &c, || job.log(0).contains("nf-train: world 2"));
+    std::thread::sleep(Duration::from_secs(2));
+    c.signal(libc::SIGTERM);
+    assert_eq!(c.wait_exit(T), Exit::Preempted.code(), "{}", c.dump());
+    let ckpts: Vec<_> = std::fs::read_dir(job.out().join("checkpoints"))
+        .map(|d| d.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with("step-") && !n.contains("partial")).collect())
+        .unwrap_or_default();
+    assert!(!ckpts.is_empty(), "no checkpoint written on preemption\n{}\n{}", job.log(0), c.dump());
+    for r in 0..2 {
+        assert!(c.stderr_text().contains(&format!("rank {r} done with exit code 6")), "{}", c.dump());
+    }
+}
