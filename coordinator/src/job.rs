@@ -399,13 +399,11 @@ impl Driver {
                     tracing::warn!("{why}");
                     self.state.cause = Some(Cause { rank: None, exit_code: nf_worker::exit::Exit::Preempted.code(), what: why.clone(), silent: false });
                     self.state.phase = Phase::Stopping { since_ms: now, restart: false, terminated_ms: Some(now), killed_ms: None };
-                    if self.plan.launch.is_some() {
-                        // SIGTERM alone: a Stop racing it would make workers skip the checkpoint.
-                        self.signal_all(libc::SIGTERM);
-                    } else {
-                        // serve: the scheduler signals its workers itself; ours can only ask.
-                        self.stop_connections("the coordinator was signalled", false);
-                    }
+                    // SIGTERM alone: a Stop racing it would make workers skip their
+                    // checkpoint. In `serve` the scheduler signals its workers itself
+                    // (scancel, preemption, pod deletion); after kill_grace_ms the
+                    // connections of those still running are closed.
+                    self.signal_all(libc::SIGTERM);
                 }
                 Decision::Terminate => {
                     tracing::warn!("{why}");

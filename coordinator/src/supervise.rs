@@ -14,7 +14,8 @@
 //! used, a new generation starts (workers resume from their latest
 //! checkpoint); otherwise the job finishes with the first failing worker's
 //! exit code. A signal to the coordinator forwards SIGTERM (workers
-//! checkpoint and exit with `Preempted`), and the job exits 6.
+//! checkpoint and exit with `Preempted`; in `serve` mode the scheduler
+//! signals them), waits up to `kill_grace_ms`, and the job exits 6.
 
 use nf_worker::exit::Exit;
 

@@ -211,22 +211,37 @@ fn rendezvous_timeout_fails_with_4() {
 }
 
 #[test]
-fn sigterm_stops_workers_and_exits_6() {
-    let (mut c, ep) = Coord::serve(1, &[]);
+fn sigterm_waits_for_the_schedulers_workers_then_closes_and_exits_6() {
+    // serve: the scheduler signals the workers itself; the coordinator sends
+    // no Stop (it would race their checkpoint), waits kill_grace_ms, then closes.
+    let (mut c, ep) = Coord::serve(2, &["--kill-grace-ms", "800"]);
+    let ep1 = ep.clone();
+    let lingering = std::thread::spawn(move || {
+        let s = Session::join(&ep1, TOKEN, 1, Some(1), None, T).unwrap();
+        s.wait_start(T).unwrap();
+        let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(50)).unwrap();
+        let t = Instant::now();
+        while hb.stopped().is_none() && t.elapsed() < T {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        (t.elapsed(), hb.stopped())
+    });
     let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
     s.send_bootstrap(b"").unwrap();
     s.wait_start(T).unwrap();
     let hb = s.heartbeats(Arc::new(AtomicU64::new(0)), Duration::from_millis(50)).unwrap();
-    c.wait_stderr("Start sent to all 1 workers", T);
-    c.signal(libc::SIGTERM);
+    c.wait_stderr("Start sent to all 2 workers", T);
     let t = Instant::now();
-    while hb.stopped().is_none() && t.elapsed() < T {
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    assert!(hb.stopped().is_some(), "{}", c.dump());
+    c.signal(libc::SIGTERM);
+    c.wait_stderr("received SIGTERM", T);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(hb.stopped(), None, "no Stop to a worker that is checkpointing");
     drop(hb);
-    s.done(Exit::Preempted.code(), "checkpointed").unwrap();
+    s.done(Exit::Preempted.code(), "checkpointed").unwrap(); // rank 0 got the scheduler's SIGTERM
     assert_eq!(c.wait_exit(T), Exit::Preempted.code(), "{}", c.dump());
+    let (_, stopped) = lingering.join().unwrap();
+    assert!(stopped.expect("rank 1's connection was closed").contains("lost the coordinator"));
+    assert!(t.elapsed() >= Duration::from_millis(800), "{:?}", t.elapsed());
 }
 
 #[test]
