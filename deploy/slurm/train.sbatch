@@ -51,6 +51,8 @@ NF_BIN_DIR=${NF_BIN_DIR:-$PWD/target/release}
 # on a filesystem every node sees; stable across requeues (same job id)
 NF_OUT_DIR=${NF_OUT_DIR:-$PWD/runs/${SLURM_JOB_NAME:-nf-train}-${SLURM_JOB_ID:-0}}
 NF_RDZV_PORT=${NF_RDZV_PORT:-29400}
+# the address the coordinator binds (all interfaces: the workers are on other nodes)
+NF_RDZV_HOST=${NF_RDZV_HOST:-0.0.0.0}
 NF_METRICS_PORT=${NF_METRICS_PORT:-9400}
 NF_COORD_METRICS_PORT=${NF_COORD_METRICS_PORT:-9399}
 NF_PROM_TARGETS_DIR=${NF_PROM_TARGETS_DIR:-}
@@ -70,7 +72,7 @@ export NF_JOB_TOKEN
 export NCCL_DEBUG=${NCCL_DEBUG:-WARN}
 export RUST_LOG=${RUST_LOG:-info}
 
-sets=(--set "job.out_dir=$NF_OUT_DIR" --set "metrics.port=$NF_METRICS_PORT" --set metrics.bind=0.0.0.0)
+sets=(--set "job.out_dir=$NF_OUT_DIR" --set "metrics.port=$NF_METRICS_PORT" --set "metrics.bind=${NF_METRICS_BIND:-0.0.0.0}")
 for kv in $NF_SET; do
   sets+=(--set "$kv")
 done
@@ -83,8 +85,9 @@ echo "nf-train: job ${SLURM_JOB_ID:-?} (restart ${SLURM_RESTART_COUNT:-0}), ${SL
 publish_targets() {
   [ -n "$NF_PROM_TARGETS_DIR" ] || return 0
   mkdir -p "$NF_PROM_TARGETS_DIR"
-  local name
-  name=$(sed -n 's/^name *= *"\(.*\)".*/\1/p' "$NF_CONFIG" | head -n1)
+  # the metrics' `job` label: job.name of the config (NF_JOB_NAME if NF_SET overrides it)
+  local name=${NF_JOB_NAME:-}
+  [ -n "$name" ] || name=$(sed -n 's/^name *= *"\(.*\)".*/\1/p' "$NF_CONFIG" | head -n1)
   printf '[{"targets": ["%s:%s"], "labels": {"job": "%s", "role": "coordinator"}}]\n' \
     "$head_node" "$NF_COORD_METRICS_PORT" "${name:-nf-train}" >"$NF_PROM_TARGETS_DIR/nf-$SLURM_JOB_ID-coordinator.json"
   ln -sfn "$NF_OUT_DIR/prometheus-targets.json" "$NF_PROM_TARGETS_DIR/nf-$SLURM_JOB_ID-workers.json"
@@ -97,7 +100,7 @@ unpublish_targets() {
 # --- coordinator (first node, no GPU) -----------------------------------------
 srun --overlap --nodes=1 --ntasks=1 --nodelist="$head_node" --gpus=0 --kill-on-bad-exit=0 \
   "$NF_BIN_DIR/coordinator" serve --world-size "$SLURM_NTASKS" \
-  --rdzv-host 0.0.0.0 --rdzv-port "$NF_RDZV_PORT" --metrics-port "$NF_COORD_METRICS_PORT" \
+  --rdzv-host "$NF_RDZV_HOST" --rdzv-port "$NF_RDZV_PORT" --metrics-port "$NF_COORD_METRICS_PORT" \
   --config "$NF_CONFIG" "${sets[@]}" >>"$NF_OUT_DIR/logs/coordinator.log" 2>&1 &
 coord_pid=$!
 publish_targets
