@@ -40,6 +40,13 @@ groups:
       - record: job:nf_step_duration_seconds:p99_5m
         expr: histogram_quantile(0.99, sum by (job, le) (rate(nf_step_duration_seconds_bucket[5m])))
 
+      - record: job:nf_model_flops_utilization:avg
+        expr: avg by (job) (nf_model_flops_utilization_ratio)
+
+  # The series the alerts read are recorded in the alerts' own group:
+  # rules of one group run in order, groups run concurrently.
+  - name: nf-training-alerts
+    rules:
       # Seconds per step a rank is busy on its own work: the step minus the
       # time it waited in collectives. In a synchronous step every rank's
       # step time is the same (the fast ones wait in the all-reduce), so
@@ -53,16 +60,11 @@ groups:
       - record: job:nf_busy_seconds_per_step:median5m
         expr: quantile by (job) (0.5, rank:nf_busy_seconds_per_step:rate5m)
 
-      - record: job:nf_model_flops_utilization:avg
-        expr: avg by (job) (nf_model_flops_utilization_ratio)
-
       # Age of the job's last checkpoint; the gauge is 0 until a rank has
       # saved once in this process.
       - record: job:nf_checkpoint_age_seconds
         expr: time() - max by (job) (nf_checkpoint_last_success_timestamp_seconds > 0)
 
-  - name: nf-training-alerts
-    rules:
       - alert: NfTrainingStalled
         # No optimizer step on any rank for 10 minutes while the workers are
         # still scraped (a finished job's targets go away, so it does not fire).
