@@ -4,7 +4,7 @@
 # Build here, carry, run there:
 #   source /opt/nf-cuda/env.sh      # scripts/cuda-toolchain.sh /opt/nf-cuda
 #   CARGO_TARGET_DIR=target-cuda cargo build --release --features cuda -p nf-worker
-#   cargo build --release -p nf-coordinator
+#   cargo build -p nf-coordinator
 #   bench/pack-gpu.sh               # strips + gzips both into .gpu/
 #   device run (carry .gpu):  bash bench/gpu.sh [sections...]
 #
@@ -21,7 +21,7 @@ for b in worker coordinator; do
 done
 W=$PWD/.gpu/worker
 C=$PWD/.gpu/coordinator
-sections=${*:-check nccl bench torch profile}
+sections=${*:-check kernels nccl bench torch profile}
 has() { case " $sections " in *" $1 "*) return 0;; esac; return 1; }
 log() { echo "== $*" | tee -a "$OUT/summary.txt"; }
 
@@ -33,6 +33,11 @@ if has check; then
   $W check-device --dtype f32 2>&1 | tee "$OUT/check-f32.txt" | tail -12 | tee -a "$OUT/summary.txt"
   log "check-device bf16 (tolerance 2e-2)"
   $W check-device --dtype bf16 2>&1 | tee "$OUT/check-bf16.txt" | tail -12 | tee -a "$OUT/summary.txt"
+fi
+
+if has kernels; then
+  log "check-kernels: fused CUDA kernels vs composite ops"
+  $W check-kernels 2>&1 | tee "$OUT/check-kernels.txt" | tail -40 | tee -a "$OUT/summary.txt"
 fi
 
 if has nccl; then

@@ -6,6 +6,7 @@ cd "$(dirname "$0")/.."
 mkdir -p .gpu
 grep -qx '/.gpu/' .git/info/exclude 2>/dev/null || echo /.gpu/ >> .git/info/exclude
 strip -o .gpu/worker target-cuda/release/worker
-strip -o .gpu/coordinator target/release/coordinator
+# the coordinator does no tensor work: the dev-profile build (dependencies optimised) serves
+strip -o .gpu/coordinator target/debug/coordinator
 gzip -f .gpu/worker .gpu/coordinator
 ls -la .gpu

@@ -117,7 +117,15 @@ fn tcp_root_addr(env: &LaunchEnv) -> (String, String) {
 
 /// Builds this rank's collective from the rendezvous: rank 0 publishes its
 /// bootstrap (TCP address or NCCL id), every rank receives it with `Start`.
-fn job_collective(run: &RunConfig, env: &LaunchEnv, session: &Session, device: &Device) -> Result<Box<dyn Collective>, TrainError> {
+/// `started` runs right after `Start` arrives (the coordinator's heartbeat
+/// clock starts then), before the collective connects.
+fn job_collective(
+    run: &RunConfig,
+    env: &LaunchEnv,
+    session: &Session,
+    device: &Device,
+    started: &mut dyn FnMut() -> Result<(), TrainError>,
+) -> Result<Box<dyn Collective>, TrainError> {
     let timeout = Duration::from_millis(run.parallel.collective_timeout_ms);
     let (rank, world) = (session.rank(), session.world());
     let token = env.job_token.clone().unwrap_or_default();
@@ -139,6 +147,7 @@ fn job_collective(run: &RunConfig, env: &LaunchEnv, session: &Session, device: &
                 None
             };
             let boot = session.wait_start(timeout).map_err(boot_err)?;
+            started()?;
             let addr = String::from_utf8(boot).map_err(|_| TrainError::Collective(CollectiveError::Bootstrap("bootstrap is not UTF-8".into())))?;
             let c = match root {
                 Some(root) => TcpCollective::accept(root, world, &token, timeout)?,
@@ -146,7 +155,7 @@ fn job_collective(run: &RunConfig, env: &LaunchEnv, session: &Session, device: &
             };
             Ok(Box::new(c))
         }
-        Backend::Nccl => crate::collective::nccl_collective(session, device, timeout),
+        Backend::Nccl => crate::collective::nccl_collective(session, device, timeout, started),
         Backend::Threads | Backend::Auto => unreachable!("resolved above"),
     }
 }
@@ -154,12 +163,19 @@ fn job_collective(run: &RunConfig, env: &LaunchEnv, session: &Session, device: &
 /// One rank of a multi-process job (after `Session::join`).
 pub fn run_in_job(run: &RunConfig, env: &LaunchEnv, session: &Session, stop: Arc<StopFlag>) -> Result<RunSummary, TrainError> {
     let device = device_for(run.job.device, env.local_rank)?;
-    let collective = job_collective(run, env, session, &device)?;
     let step_counter = Arc::new(AtomicU64::new(0));
-    let s2 = stop.clone();
-    let _heartbeats = session
-        .heartbeats_with(step_counter.clone(), Duration::from_millis(run.parallel.heartbeat_interval_ms), move |why| s2.stop(why))
-        .map_err(|e| TrainError::Collective(CollectiveError::Bootstrap(e.to_string())))?;
+    let mut heartbeats = None;
+    let mut start_heartbeats = || -> Result<(), TrainError> {
+        let s2 = stop.clone();
+        heartbeats = Some(
+            session
+                .heartbeats_with(step_counter.clone(), Duration::from_millis(run.parallel.heartbeat_interval_ms), move |why| s2.stop(why))
+                .map_err(|e| TrainError::Collective(CollectiveError::Bootstrap(e.to_string())))?,
+        );
+        Ok(())
+    };
+    let collective = job_collective(run, env, session, &device, &mut start_heartbeats)?;
+    let _heartbeats = heartbeats;
     let parallel = Parallelism::new(session.rank(), session.world(), env.local_rank, run.parallel.shard)
         .map_err(|e| TrainError::Config(e.to_string()))?;
     let ctx = WorkerContext { parallel, collective, device, step_counter, stop };

@@ -5,6 +5,7 @@
 //! of the fp32 optimizer state, checkpoints, and serves `/metrics`.
 //!
 //! Modules (the table of contents):
+//! - [`bench`]      — one-device training-step benchmark and device-vs-CPU check
 //! - [`config`]     — the run config (TOML + `--set` overrides), one struct per concern
 //! - [`parallel`]   — world/rank/shard as a validated value; buckets and shards of the flat space
 //! - [`flat`]       — parameters and gradients as one flat f32 space in sorted-name order
@@ -16,6 +17,7 @@
 //! - [`generate`]   — `worker generate`: checkpoint → autoregressive rollouts (standard / parallel) → Parquet or safetensors
 //! - [`eval`]       — rollout evaluation: per-chunk MSE, physics abnormal ratio, PNG figure
 //! - [`plot`]       — `worker plot`: a run's per-depth loss curves (metrics.jsonl) as a PNG
+//! - `kernels_check` — (feature `cuda`) fused kernels vs composite ops: errors and times
 //! - [`launch`]     — ranks as threads (`launch --cpu`), single-rank runs
 //! - [`metrics`]    — metrics interface, Prometheus registry, `/metrics` server
 //! - [`progress`]   — console progress on rank 0
@@ -24,6 +26,7 @@
 //! - [`protocol`]   — worker ⇄ coordinator messages and framing
 //! - [`rdzv`]       — rendezvous client: join, bootstrap, heartbeats, done
 
+pub mod bench;
 pub mod checkpoint;
 pub mod collective;
 pub mod config;
@@ -33,6 +36,8 @@ pub mod eval;
 pub mod exit;
 pub mod flat;
 pub mod generate;
+#[cfg(feature = "cuda")]
+pub mod kernels_check;
 pub mod launch;
 pub mod metrics;
 pub mod optim;

@@ -145,6 +145,61 @@ enum Cmd {
         #[arg(long)]
         title: Option<String>,
     },
+    /// Training-step benchmark of one device (no data loader, no collectives).
+    Bench(BenchArgs),
+    /// Each fused CUDA kernel vs the composite ops (errors, fwd+bwd times); needs `--features cuda`.
+    CheckKernels,
+    /// Loss terms and gradients on the device vs the CPU f32 path (tiny preset).
+    CheckDevice {
+        /// f32 or bf16 on the device.
+        #[arg(long, default_value = "f32")]
+        dtype: String,
+        /// Largest relative error accepted (default: 1e-4 for f32, 2e-2 for bf16).
+        #[arg(long)]
+        tol: Option<f64>,
+    },
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// Model preset: tiny, small, wan5b.
+    #[arg(long, default_value = "small")]
+    preset: String,
+    /// Override the number of main-model layers (fusion layers are clipped to it).
+    #[arg(long)]
+    layers: Option<usize>,
+    /// Disable the MCP chain.
+    #[arg(long)]
+    no_mcp: bool,
+    /// Run with and without MCP and report the overhead next to the FLOP share.
+    #[arg(long)]
+    compare_mcp: bool,
+    #[arg(long, default_value_t = 2)]
+    batch: usize,
+    #[arg(long, default_value_t = 8)]
+    frames: usize,
+    #[arg(long, default_value_t = 24)]
+    height: usize,
+    #[arg(long, default_value_t = 20)]
+    width: usize,
+    #[arg(long, default_value_t = 2)]
+    chunk_size: usize,
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    #[arg(long, default_value_t = 10)]
+    steps: usize,
+    /// bf16 or f32 compute.
+    #[arg(long, default_value = "bf16")]
+    dtype: String,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cuda")]
+    device: String,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Also time each primitive of one forward pass (device-synchronised).
+    #[arg(long)]
+    profile_ops: bool,
 }
 
 fn init_tracing() {
@@ -216,6 +271,29 @@ fn main() -> ExitCode {
                 }
             }
         }
+        Cmd::Bench(a) => match bench(&a) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("worker bench: {e:#}");
+                ExitCode::from(Exit::Failure.code() as u8)
+            }
+        },
+        Cmd::CheckKernels => match check_kernels() {
+            Ok(true) => ExitCode::SUCCESS,
+            Ok(false) => ExitCode::from(Exit::Failure.code() as u8),
+            Err(e) => {
+                eprintln!("worker check-kernels: {e:#}");
+                ExitCode::from(Exit::Failure.code() as u8)
+            }
+        },
+        Cmd::CheckDevice { dtype, tol } => match check_device(&dtype, tol) {
+            Ok(true) => ExitCode::SUCCESS,
+            Ok(false) => ExitCode::from(Exit::Failure.code() as u8),
+            Err(e) => {
+                eprintln!("worker check-device: {e:#}");
+                ExitCode::from(Exit::Failure.code() as u8)
+            }
+        },
         Cmd::Plot { run, out, smooth, size, title } => {
             let opts = nf_worker::plot::PlotOptions { size, smooth, title };
             match nf_worker::plot::run(&run, out.as_deref(), &opts) {
@@ -310,4 +388,135 @@ fn train_in_job(run: &RunConfig, env: &LaunchEnv, stop: Arc<StopFlag>) -> ExitCo
         tracing::warn!("reporting the end of the run to the coordinator: {e}");
     }
     ExitCode::from(code.code() as u8)
+}
+
+fn parse_dtype(s: &str) -> anyhow::Result<candle_core::DType> {
+    match s {
+        "f32" => Ok(candle_core::DType::F32),
+        "bf16" => Ok(candle_core::DType::BF16),
+        other => anyhow::bail!("dtype {other:?}: expected f32 or bf16"),
+    }
+}
+
+fn bench_device(s: &str) -> anyhow::Result<candle_core::Device> {
+    Ok(match s {
+        "cpu" => candle_core::Device::Cpu,
+        "cuda" => candle_core::Device::new_cuda(0)?,
+        other => anyhow::bail!("device {other:?}: expected cpu or cuda"),
+    })
+}
+
+fn bench(a: &BenchArgs) -> anyhow::Result<()> {
+    use nf_worker::bench::{run_bench, BenchOptions};
+    let mut model = nf_model::ModelConfig::preset(&a.preset)?;
+    if let Some(l) = a.layers {
+        model.layers = l;
+        model.mcp.fusion_layers.retain(|&x| x < l);
+        if model.mcp.fusion_layers.is_empty() {
+            model.mcp.fusion_layers = vec![l - 1];
+        }
+        model.mcp.blocks_per_depth = model.mcp.blocks_per_depth.min(l);
+    }
+    if a.no_mcp {
+        model.mcp.depths = 0;
+    }
+    let device = bench_device(&a.device)?;
+    let opts = BenchOptions {
+        model,
+        batch: a.batch,
+        frames: a.frames,
+        height: a.height,
+        width: a.width,
+        chunk_size: a.chunk_size,
+        warmup: a.warmup,
+        steps: a.steps.max(1),
+        dtype: parse_dtype(&a.dtype)?,
+        profile_ops: a.profile_ops,
+    };
+    let mut results = vec![run_bench(&opts, &device)?];
+    if a.compare_mcp && opts.model.mcp_enabled() {
+        let mut base = opts.clone();
+        base.model.mcp.depths = 0;
+        results.push(run_bench(&base, &device)?);
+    }
+    println!("| preset | layers | MCP | batch | L | params | step (ms) | fwd | bwd | opt | tokens/s | MFU | peak mem (GiB) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for r in &results {
+        println!(
+            "| {} | {} | {} | {} | {} | {:.1}M | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.1}% | {} |",
+            a.preset,
+            r.preset_layers,
+            if r.mcp { "on" } else { "off" },
+            r.batch,
+            r.seq_len,
+            r.params as f64 / 1e6,
+            r.median_step_s * 1e3,
+            r.median_forward_s * 1e3,
+            r.median_backward_s * 1e3,
+            r.median_optimizer_s * 1e3,
+            r.tokens_per_s,
+            r.mfu * 100.0,
+            r.peak_memory_gib.map(|g| format!("{g:.1}")).unwrap_or_else(|| "-".into())
+        );
+    }
+    println!("matmul peak measured in this run: {:.1} TFLOP/s ({})", results[0].matmul_peak_flops / 1e12, a.dtype);
+    for r in &results {
+        if !r.forward_profile.is_empty() {
+            let total: f64 = r.forward_profile.iter().map(|p| p.2).sum();
+            println!("forward by primitive (MCP {}; device-synchronised, so launch gaps are included):", if r.mcp { "on" } else { "off" });
+            println!("| primitive | calls | ms | share |");
+            println!("|---|---|---|---|");
+            for (n, c, s) in &r.forward_profile {
+                println!("| {n} | {c} | {:.2} | {:.1}% |", s * 1e3, 100.0 * s / total);
+            }
+        }
+    }
+    if results.len() == 2 {
+        let time_ratio = results[0].median_step_s / results[1].median_step_s;
+        let flop_ratio = results[0].train_flops_per_step / results[1].train_flops_per_step;
+        println!(
+            "MCP overhead: step time x{time_ratio:.3} vs FLOPs x{flop_ratio:.3}; overhead / FLOP share = {:.3}",
+            (time_ratio - 1.0) / (flop_ratio - 1.0)
+        );
+    }
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&results)?)?;
+    }
+    Ok(())
+}
+
+fn check_device(dtype: &str, tol: Option<f64>) -> anyhow::Result<bool> {
+    let dt = parse_dtype(dtype)?;
+    let tol = tol.unwrap_or(if dt == candle_core::DType::F32 { 1e-4 } else { 2e-2 });
+    let device = if candle_core::utils::cuda_is_available() { candle_core::Device::new_cuda(0)? } else { candle_core::Device::Cpu };
+    let rows = nf_worker::bench::check_device(&device, dt, tol)?;
+    println!("device {device:?}, dtype {dtype}, tolerance {tol:e} (relative)");
+    println!("| quantity | relative error | ok |");
+    println!("|---|---|---|");
+    for r in &rows {
+        println!("| {} | {:.3e} | {} |", r.what, r.rel_err, if r.ok { "yes" } else { "NO" });
+    }
+    Ok(rows.iter().all(|r| r.ok))
+}
+
+#[cfg(feature = "cuda")]
+fn check_kernels() -> anyhow::Result<bool> {
+    let dev = candle_core::Device::new_cuda(0)?;
+    let rows = nf_worker::kernels_check::run(&dev)?;
+    println!("| kernel check | rel. error | tol | ok | fused ms | composite ms | speed-up |");
+    println!("|---|---|---|---|---|---|---|");
+    let mut ok = true;
+    for r in &rows {
+        let pass = r.err <= r.tol && r.err.is_finite();
+        ok &= pass;
+        let speed = if r.fused_ms > 0.0 { format!("{:.1}x", r.composite_ms / r.fused_ms) } else { String::new() };
+        let t = |v: f64| if v > 0.0 { format!("{v:.3}") } else { String::new() };
+        println!("| {} | {:.2e} | {:.0e} | {} | {} | {} | {} |", r.what, r.err, r.tol, if pass { "yes" } else { "NO" }, t(r.fused_ms), t(r.composite_ms), speed);
+    }
+    Ok(ok)
+}
+
+#[cfg(not(feature = "cuda"))]
+fn check_kernels() -> anyhow::Result<bool> {
+    anyhow::bail!("the fused kernels exist only in a build with --features cuda")
 }

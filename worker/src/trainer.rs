@@ -130,7 +130,8 @@ fn unix_now() -> f64 {
 /// when `metrics.peak_flops` is 0.
 pub fn measure_peak_flops(device: &Device, dtype: DType) -> candle_core::Result<f64> {
     let n = if device.is_cpu() { 512 } else { 8192 };
-    let a = Tensor::ones((n, n), dtype, device)?;
+    // random operands: zeros (and to a lesser degree constants) can run faster than real data
+    let a = Tensor::randn(0f32, 1.0, (n, n), device)?.to_dtype(dtype)?;
     let _ = a.matmul(&a)?; // warm-up
     device.synchronize()?;
     let reps = if device.is_cpu() { 3 } else { 10 };

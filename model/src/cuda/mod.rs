@@ -27,7 +27,7 @@ pub(crate) fn cuda_device(t: &Tensor) -> Result<CudaDevice> {
 
 /// Wraps a device buffer as a tensor (no autograd history).
 pub(crate) fn wrap<T: candle_core::cuda_backend::CudaDType>(
-    slice: cudarc::driver::CudaSlice<T>,
+    slice: candle_core::cuda_backend::cudarc::driver::CudaSlice<T>,
     dev: &CudaDevice,
     shape: impl Into<Shape>,
 ) -> Tensor {

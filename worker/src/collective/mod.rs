@@ -108,6 +108,7 @@ pub fn nccl_collective(
     _session: &crate::rdzv::Session,
     _device: &Device,
     _timeout: Duration,
+    _started: &mut dyn FnMut() -> Result<(), crate::trainer::TrainError>,
 ) -> Result<Box<dyn Collective>, crate::trainer::TrainError> {
     Err(crate::trainer::TrainError::Config(
         "parallel.backend = \"nccl\" needs a build with `--features cuda`".into(),
@@ -121,15 +122,19 @@ pub fn nccl_collective(
     session: &crate::rdzv::Session,
     device: &Device,
     timeout: Duration,
+    started: &mut dyn FnMut() -> Result<(), crate::trainer::TrainError>,
 ) -> Result<Box<dyn Collective>, crate::trainer::TrainError> {
     let boot = |e: crate::rdzv::RdzvError| crate::trainer::TrainError::Collective(CollectiveError::Bootstrap(e.to_string()));
     let id = if session.rank() == 0 {
         let (id, bytes) = nccl::new_id()?;
         session.send_bootstrap(&bytes).map_err(boot)?;
         let _ = session.wait_start(timeout).map_err(boot)?;
+        started()?;
         id
     } else {
-        nccl::id_from_bytes(&session.wait_start(timeout).map_err(boot)?)?
+        let b = session.wait_start(timeout).map_err(boot)?;
+        started()?;
+        nccl::id_from_bytes(&b)?
     };
     Ok(Box::new(nccl::NcclCollective::new(device, session.rank(), session.world(), id, timeout)?))
 }

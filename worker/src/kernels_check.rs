@@ -1,0 +1,241 @@
+//! `worker check-kernels` (feature `cuda`): each fused CUDA kernel against
+//! the composite candle implementation of the same function, forward and
+//! backward, on fresh random inputs — relative errors ‖a − b‖/‖b‖ — and
+//! the time of both (fwd+bwd, median of 10 after warm-up) at the small
+//! preset's shapes.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var, D};
+use nf_model::cuda::flash::{flash_attention, FlashMask};
+use nf_model::cuda::fused::{GroupIndex, Gated, Gelu, LnMod, RmsRope};
+use nf_model::mask::{BlockMask, SequenceLayout};
+use nf_model::ops;
+use nf_model::Rng;
+
+fn randn(rng: &mut Rng, shape: &[usize], dev: &Device, dt: DType) -> candle_core::Result<Tensor> {
+    let n: usize = shape.iter().product();
+    Tensor::from_vec(rng.normals_f32(n), shape, dev)?.to_dtype(dt)
+}
+
+fn rel(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
+    let a = a.to_dtype(DType::F64)?;
+    let b = b.to_dtype(DType::F64)?;
+    let num = (&a - &b)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+    let den = b.sqr()?.sum_all()?.to_scalar::<f64>()?;
+    Ok((num / den.max(1e-300)).sqrt())
+}
+
+fn time_it(dev: &Device, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<f64> {
+    for _ in 0..3 {
+        f()?;
+    }
+    dev.synchronize()?;
+    let mut ts = vec![];
+    for _ in 0..10 {
+        let t0 = Instant::now();
+        f()?;
+        dev.synchronize()?;
+        ts.push(t0.elapsed().as_secs_f64());
+    }
+    ts.sort_by(f64::total_cmp);
+    Ok(ts[ts.len() / 2])
+}
+
+/// A row of the report.
+pub struct Row {
+    pub what: String,
+    pub err: f64,
+    pub tol: f64,
+    pub fused_ms: f64,
+    pub composite_ms: f64,
+}
+
+/// Token → group map for `runs` consecutive groups of `run` tokens.
+fn groups(runs: &[usize], dev: &Device) -> candle_core::Result<(GroupIndex, Tensor)> {
+    let mut rg = vec![];
+    let mut gs = vec![0u32];
+    for (g, &r) in runs.iter().enumerate() {
+        rg.extend(std::iter::repeat_n(g as u32, r));
+        gs.push(rg.len() as u32);
+    }
+    let l = rg.len();
+    let row_group = Tensor::from_vec(rg, l, dev)?;
+    let group_start = Tensor::from_vec(gs, runs.len() + 1, dev)?;
+    Ok((GroupIndex { row_group: row_group.clone(), group_start, groups: runs.len() }, row_group))
+}
+
+pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
+    let mut rng = Rng::new(2026);
+    let mut rows = vec![];
+    let bf = DType::BF16;
+
+    // ---- flash attention: masked self-attention (training layout) and unmasked cross-attention
+    for (d, heads, frames, hw, apf, m, window) in [(16usize, 4usize, 4usize, 16usize, 2usize, 2usize, 64usize), (64, 4, 8, 30, 4, 2, 3), (128, 2, 5, 24, 0, 1, 64)] {
+        let layout = SequenceLayout { frames, video_per_frame: hw, actions_per_frame: apf };
+        let l = layout.len();
+        let tags = layout.tags(m);
+        let codes: Vec<u32> = tags.iter().map(|t| (t.block as u32) * 2 + t.noisy as u32).collect();
+        let tq = Tensor::from_vec(codes.clone(), l, dev)?;
+        let mask = FlashMask { q_tags: tq.clone(), k_tags: tq, window };
+        let additive = BlockMask::from_tags(&tags, &tags, window).additive(dev)?;
+        let b = 2;
+        let q = Var::from_tensor(&randn(&mut rng, &[b, l, heads, d], dev, bf)?)?;
+        let k = Var::from_tensor(&randn(&mut rng, &[b, l, heads, d], dev, bf)?)?;
+        let v = Var::from_tensor(&randn(&mut rng, &[b, l, heads, d], dev, bf)?)?;
+        let r = randn(&mut rng, &[b, l, heads, d], dev, DType::F32)?;
+        let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&mask))?;
+        let g = (out.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
+        // reference in f32 from the same bf16 inputs
+        let (qf, kf, vf) = (q.as_tensor().to_dtype(DType::F32)?, k.as_tensor().to_dtype(DType::F32)?, v.as_tensor().to_dtype(DType::F32)?);
+        let (qv, kv, vv) = (Var::from_tensor(&qf)?, Var::from_tensor(&kf)?, Var::from_tensor(&vf)?);
+        let tr = |x: &Tensor| x.transpose(1, 2);
+        let reff = ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, Some(&additive))?.transpose(1, 2)?;
+        let gr = (&reff * &r)?.sum_all()?.backward()?;
+        let e_out = rel(&out, &reff)?;
+        let e_dq = rel(g.get(q.as_tensor()).unwrap(), gr.get(qv.as_tensor()).unwrap())?;
+        let e_dk = rel(g.get(k.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap())?;
+        let e_dv = rel(g.get(v.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap())?;
+        for (what, e) in [("out", e_out), ("dq", e_dq), ("dk", e_dk), ("dv", e_dv)] {
+            rows.push(Row { what: format!("flash self-attn D={d} L={l} M={m} w={window}: {what}"), err: e, tol: 2e-2, fused_ms: 0.0, composite_ms: 0.0 });
+        }
+    }
+    {
+        let (b, lq, lk, h, d) = (2, 150, 77, 4, 64);
+        let q = Var::from_tensor(&randn(&mut rng, &[b, lq, h, d], dev, bf)?)?;
+        let k = Var::from_tensor(&randn(&mut rng, &[b, lk, h, d], dev, bf)?)?;
+        let v = Var::from_tensor(&randn(&mut rng, &[b, lk, h, d], dev, bf)?)?;
+        let r = randn(&mut rng, &[b, lq, h, d], dev, DType::F32)?;
+        let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), None)?;
+        let g = (out.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
+        let (qv, kv, vv) = (
+            Var::from_tensor(&q.as_tensor().to_dtype(DType::F32)?)?,
+            Var::from_tensor(&k.as_tensor().to_dtype(DType::F32)?)?,
+            Var::from_tensor(&v.as_tensor().to_dtype(DType::F32)?)?,
+        );
+        let tr = |x: &Tensor| x.transpose(1, 2);
+        let reff = ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, None)?.transpose(1, 2)?;
+        let gr = (&reff * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: "flash cross-attn Lq=150 Lk=77: out".into(), err: rel(&out, &reff)?, tol: 2e-2, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row {
+            what: "flash cross-attn: dk".into(),
+            err: rel(g.get(k.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap())?,
+            tol: 2e-2,
+            fused_ms: 0.0,
+            composite_ms: 0.0,
+        });
+    }
+
+    // ---- fused norms in f32 (exactness) on a small case
+    let (b, f, run, dm) = (2usize, 3usize, 5usize, 96usize);
+    let runs = vec![run; 2 * f];
+    let l: usize = runs.iter().sum();
+    let (idx, rg) = groups(&runs, dev)?;
+    let x = Var::from_tensor(&randn(&mut rng, &[b, l, dm], dev, DType::F32)?)?;
+    let e = Var::from_tensor(&(randn(&mut rng, &[b, runs.len(), 6, dm], dev, DType::F32)? * 0.3)?)?;
+    let r = randn(&mut rng, &[b, l, dm], dev, DType::F32)?;
+    let etok = |e: &Tensor| e.index_select(&rg, 1); // (B, L, 6, D)
+    {
+        let y = x.as_tensor().apply_op2(e.as_tensor(), LnMod::new(0, 1, 1e-6, l, idx.clone()))?;
+        let g = (&y * &r)?.sum_all()?.backward()?;
+        let et = etok(e.as_tensor())?;
+        let yr = ops::ln_modulate(x.as_tensor(), &et.narrow(2, 0, 1)?.squeeze(2)?, &et.narrow(2, 1, 1)?.squeeze(2)?, 1e-6)?;
+        let gr = (&yr * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: "LN-modulate f32: out".into(), err: rel(&y, &yr)?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "LN-modulate f32: dx".into(), err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "LN-modulate f32: de".into(), err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    {
+        let yv = Var::from_tensor(&randn(&mut rng, &[b, l, dm], dev, DType::F32)?)?;
+        let o = x.as_tensor().apply_op3(yv.as_tensor(), e.as_tensor(), Gated { ig: 2, seq: l, idx: idx.clone() })?;
+        let g = (&o * &r)?.sum_all()?.backward()?;
+        let et = etok(e.as_tensor())?;
+        let or = ops::gated_residual(x.as_tensor(), yv.as_tensor(), &et.narrow(2, 2, 1)?.squeeze(2)?)?;
+        let gr = (&or * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: "gated residual f32: out".into(), err: rel(&o, &or)?, tol: 1e-6, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "gated residual f32: dy".into(), err: rel(g.get(yv.as_tensor()).unwrap(), gr.get(yv.as_tensor()).unwrap())?, tol: 1e-6, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "gated residual f32: de".into(), err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    {
+        let (heads, dh) = (4usize, dm / 4);
+        let w = Var::from_tensor(&randn(&mut rng, &[dm], dev, DType::F32)?.affine(0.2, 1.0)?)?;
+        let pos = nf_model::layers::Positions::video(f * 2, run, 1, 0.0);
+        let rope = nf_model::layers::RopeTable::new(&pos, dh, 1e4, dev)?;
+        for use_rope in [true, false] {
+            let op = RmsRope::new(1e-6, dh, l, use_rope.then(|| (rope.cos.clone(), rope.sin.clone())));
+            let y = x.as_tensor().apply_op2(w.as_tensor(), op)?;
+            let g = (&y * &r)?.sum_all()?.backward()?;
+            let n = ops::rms_norm(x.as_tensor(), w.as_tensor(), 1e-6)?.reshape((b, l, heads, dh))?;
+            let yr = if use_rope { ops::rope_interleaved(&n, &rope.cos, &rope.sin)? } else { n }.reshape((b, l, dm))?;
+            let gr = (&yr * &r)?.sum_all()?.backward()?;
+            let tag = if use_rope { "RMSNorm+RoPE" } else { "RMSNorm" };
+            rows.push(Row { what: format!("{tag} f32: out"), err: rel(&y, &yr)?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
+            rows.push(Row { what: format!("{tag} f32: dx"), err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+            rows.push(Row { what: format!("{tag} f32: dw"), err: rel(g.get(w.as_tensor()).unwrap(), gr.get(w.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+        }
+    }
+    {
+        let y = x.as_tensor().apply_op1(Gelu)?;
+        let g = (&y * &r)?.sum_all()?.backward()?;
+        let yr = x.as_tensor().gelu()?;
+        let gr = (&yr * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: "GELU f32: out".into(), err: rel(&y, &yr)?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "GELU f32: dx".into(), err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+
+    // ---- timings at the small preset's shapes: B=2, L=2176, D=1024, H=16 (fwd+bwd)
+    let (b, fr, hw, apf, dmod, h) = (2usize, 8usize, 120usize, 16usize, 1024usize, 16usize);
+    let layout = SequenceLayout { frames: fr, video_per_frame: hw, actions_per_frame: apf };
+    let l = layout.len();
+    let tags = layout.tags(2);
+    let codes: Vec<u32> = tags.iter().map(|t| (t.block as u32) * 2 + t.noisy as u32).collect();
+    let tq = Tensor::from_vec(codes, l, dev)?;
+    let fmask = FlashMask { q_tags: tq.clone(), k_tags: tq, window: 64 };
+    let additive = BlockMask::from_tags(&tags, &tags, 64).additive(dev)?;
+    let q = Var::from_tensor(&randn(&mut rng, &[b, l, h, dmod / h], dev, bf)?)?;
+    let k = Var::from_tensor(&randn(&mut rng, &[b, l, h, dmod / h], dev, bf)?)?;
+    let v = Var::from_tensor(&randn(&mut rng, &[b, l, h, dmod / h], dev, bf)?)?;
+    let fused_attn = time_it(dev, || {
+        let o = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&fmask))?;
+        o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+    })?;
+    let comp_attn = time_it(dev, || {
+        let tr = |x: &Tensor| x.transpose(1, 2);
+        let o = ops::attention(&tr(q.as_tensor())?, &tr(k.as_tensor())?, &tr(v.as_tensor())?, Some(&additive))?;
+        o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+    })?;
+    rows.push(Row { what: format!("time: masked attention B=2 L={l} H=16 Dh=64 bf16 (fwd+bwd)"), err: 0.0, tol: 1.0, fused_ms: fused_attn * 1e3, composite_ms: comp_attn * 1e3 });
+    let runs: Vec<usize> = (0..2 * fr).map(|_| hw).chain((0..2 * fr).map(|_| apf)).collect();
+    let (idx, rg) = groups(&runs, dev)?;
+    let x = Var::from_tensor(&randn(&mut rng, &[b, l, dmod], dev, bf)?)?;
+    let e = Var::from_tensor(&randn(&mut rng, &[b, runs.len(), 6, dmod], dev, DType::F32)?)?;
+    let fused_ln = time_it(dev, || {
+        let y = x.as_tensor().apply_op2(e.as_tensor(), LnMod::new(0, 1, 1e-6, l, idx.clone()))?;
+        y.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+    })?;
+    let comp_ln = time_it(dev, || {
+        let et = e.as_tensor().index_select(&rg, 1)?;
+        let y = ops::ln_modulate(x.as_tensor(), &et.narrow(2, 0, 1)?.squeeze(2)?, &et.narrow(2, 1, 1)?.squeeze(2)?, 1e-6)?;
+        y.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+    })?;
+    rows.push(Row { what: "time: LN + modulate bf16 (fwd+bwd)".into(), err: 0.0, tol: 1.0, fused_ms: fused_ln * 1e3, composite_ms: comp_ln * 1e3 });
+    let w = Var::from_tensor(&Tensor::ones(dmod, bf, dev)?)?;
+    let pos = nf_model::layers::Positions::video(l, 1, 1, 0.0);
+    let rope = nf_model::layers::RopeTable::new(&pos, dmod / h, 1e4, dev)?;
+    let fused_rms = time_it(dev, || {
+        let y = x.as_tensor().apply_op2(w.as_tensor(), RmsRope::new(1e-6, dmod / h, l, Some((rope.cos.clone(), rope.sin.clone()))))?;
+        y.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+    })?;
+    let comp_rms = time_it(dev, || {
+        let n = ops::rms_norm(x.as_tensor(), w.as_tensor(), 1e-6)?.reshape((b, l, h, dmod / h))?;
+        let y = ops::rope_interleaved(&n, &rope.cos, &rope.sin)?;
+        y.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+    })?;
+    rows.push(Row { what: "time: RMSNorm + RoPE bf16 (fwd+bwd)".into(), err: 0.0, tol: 1.0, fused_ms: fused_rms * 1e3, composite_ms: comp_rms * 1e3 });
+    let xf = Var::from_tensor(&randn(&mut rng, &[b, l, 4 * dmod], dev, bf)?)?;
+    let fused_gelu = time_it(dev, || xf.as_tensor().apply_op1(Gelu)?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
+    let comp_gelu = time_it(dev, || xf.as_tensor().gelu()?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
+    rows.push(Row { what: "time: GELU(tanh) (B, L, 4096) bf16 (fwd+bwd)".into(), err: 0.0, tol: 1.0, fused_ms: fused_gelu * 1e3, composite_ms: comp_gelu * 1e3 });
+    let _ = D::Minus1;
+    Ok(rows)
+}
