@@ -26,8 +26,8 @@
 #   requeues the job (`scontrol requeue`); the requeued run has the same job
 #   id, hence the same NF_OUT_DIR, and resumes from its `latest` checkpoint
 #   (checkpoint.resume = "latest", the default). The workers are signalled
-#   rather than the coordinator: `serve` does not own the processes, and its
-#   Stop ends workers without a checkpoint (exit 7).
+#   directly: a `serve` coordinator does not own their processes and cannot
+#   signal them; it is stopped after they have exited.
 # - Any other failure ends the job with the workers' exit code (see
 #   nf_worker::exit::Exit: 4 and 7 are retryable, so they are requeued too
 #   while NF_MAX_REQUEUES allows).
