@@ -22,6 +22,12 @@ done
 W=$PWD/.gpu/worker
 C=$PWD/.gpu/coordinator
 sections=${*:-check kernels nccl bench torch profile}
+# BENCH=small|wan5b|all picks the worker benchmarks of the bench section
+case "${BENCH:-all}" in
+  small) BENCH_ARGS=("--preset small --compare-mcp --profile-ops");;
+  wan5b) BENCH_ARGS=("--preset wan5b --layers 4 --batch 1 --compare-mcp");;
+  *) BENCH_ARGS=("--preset small --compare-mcp --profile-ops" "--preset wan5b --layers 4 --batch 1 --compare-mcp");;
+esac
 has() { case " $sections " in *" $1 "*) return 0;; esac; return 1; }
 log() { echo "== $*" | tee -a "$OUT/summary.txt"; }
 
@@ -52,10 +58,13 @@ if has nccl; then
 fi
 
 if has bench; then
-  for args in "--preset small --compare-mcp --profile-ops" "--preset wan5b --layers 4 --batch 1 --compare-mcp"; do
-    name=$(echo "$args" | tr -cd 'a-z0-9' | head -c 40)
-    log "worker bench $args"
-    timeout 540 $W bench $args --json "$OUT/bench-$name.json" 2>&1 | tee "$OUT/bench-$name.txt" | tail -25 | tee -a "$OUT/summary.txt"
+  # NF_FUSED=0: stock candle composite ops (the GPU-path baseline); default: the fused kernels
+  for fused in 0 1; do
+    for args in "${BENCH_ARGS[@]}"; do
+      name=$(echo "f$fused $args" | tr -cd 'a-z0-9' | head -c 40)
+      log "NF_FUSED=$fused worker bench $args"
+      NF_FUSED=$fused timeout 300 $W bench $args --json "$OUT/bench-$name.json" 2>&1 | tee "$OUT/bench-$name.txt" | tail -25 | tee -a "$OUT/summary.txt"
+    done
   done
 fi
 

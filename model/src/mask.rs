@@ -9,6 +9,8 @@
 //!
 //! Built once per step and shared by the main model and every MCP depth.
 
+use std::sync::OnceLock;
+
 use candle_core::{Device, Result as CResult, Tensor};
 
 /// Block id and noise flag of one token.
@@ -16,6 +18,13 @@ use candle_core::{Device, Result as CResult, Tensor};
 pub struct TokenTag {
     pub block: i64,
     pub noisy: bool,
+}
+
+impl TokenTag {
+    /// One u32 per token for the fused attention kernel: `block·2 + noisy`.
+    pub fn code(&self) -> u32 {
+        (self.block as u32) * 2 + self.noisy as u32
+    }
 }
 
 /// The mask rule for one (query, key) pair.
@@ -115,6 +124,52 @@ impl BlockMask {
     /// Fraction of (query, key) pairs allowed (for FLOP accounting).
     pub fn density(&self) -> f64 {
         self.allowed.iter().filter(|&&a| a).count() as f64 / self.allowed.len().max(1) as f64
+    }
+}
+
+/// An attention mask as the model passes it around: the tags it is made of,
+/// with the additive `(Lq, Lk)` tensor (composite attention) and the device
+/// tag vectors (fused attention) each built on first use, once per step.
+#[derive(Debug)]
+pub struct AttnMask {
+    pub q: Vec<TokenTag>,
+    pub k: Vec<TokenTag>,
+    pub window: usize,
+    device: Device,
+    additive: OnceLock<Tensor>,
+    codes: OnceLock<(Tensor, Tensor)>,
+}
+
+impl AttnMask {
+    pub fn new(q: Vec<TokenTag>, k: Vec<TokenTag>, window: usize, device: &Device) -> Self {
+        Self { q, k, window, device: device.clone(), additive: OnceLock::new(), codes: OnceLock::new() }
+    }
+
+    /// The training mask of `layout` at chunk size `m` (queries = keys).
+    pub fn training(layout: &SequenceLayout, m: usize, window: usize, device: &Device) -> Self {
+        let t = layout.tags(m);
+        Self::new(t.clone(), t, window, device)
+    }
+
+    /// Additive `(Lq, Lk)` f32: 0 allowed, −∞ masked.
+    pub fn additive(&self) -> CResult<&Tensor> {
+        if let Some(t) = self.additive.get() {
+            return Ok(t);
+        }
+        let t = BlockMask::from_tags(&self.q, &self.k, self.window).additive(&self.device)?;
+        Ok(self.additive.get_or_init(|| t))
+    }
+
+    /// `(q codes (Lq,), k codes (Lk,))` u32 on the device.
+    pub fn codes(&self) -> CResult<&(Tensor, Tensor)> {
+        if let Some(t) = self.codes.get() {
+            return Ok(t);
+        }
+        let q: Vec<u32> = self.q.iter().map(|t| t.code()).collect();
+        let k: Vec<u32> = self.k.iter().map(|t| t.code()).collect();
+        let (nq, nk) = (q.len(), k.len());
+        let t = (Tensor::from_vec(q, nq, &self.device)?, Tensor::from_vec(k, nk, &self.device)?);
+        Ok(self.codes.get_or_init(|| t))
     }
 }
 

@@ -9,7 +9,8 @@ use candle_core::{DType, Device, Result as CResult, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{patchify, ConditionEmbedder, Head, KeyValue, Linear, RopeTable, WanBlock};
+use crate::layers::{patchify, ConditionEmbedder, Head, KeyValue, Linear, RopeTable, TokenMod, WanBlock};
+use crate::mask::AttnMask;
 use crate::mcp::McpChain;
 use crate::params::{ParamBuilder, ParamStore};
 
@@ -150,10 +151,35 @@ impl WanModel {
         }
     }
 
-    /// Runs `blocks` over `x (B, L, D)` with per-token modulation `m (B, L, 6, D)`;
+    /// Runs `blocks` over `x (B, L, D)` with the compact modulation `m` (the training path);
     /// returns the final hidden states and, for each index of `collect` (in
     /// that order), the output of that block.
     pub fn run_blocks(
+        blocks: &[WanBlock],
+        x: &Tensor,
+        text: Option<&Tensor>,
+        m: &TokenMod,
+        rope: &RopeTable,
+        mask: Option<&AttnMask>,
+        collect: &[usize],
+    ) -> CResult<(Tensor, Vec<Tensor>)> {
+        let mut h = x.clone();
+        let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
+        for (i, block) in blocks.iter().enumerate() {
+            h = block.forward_fused(&h, text, m, rope, mask)?;
+            for (slot, &l) in collect.iter().enumerate() {
+                if l == i {
+                    collected[slot] = Some(h.clone());
+                }
+            }
+        }
+        Ok((h, collected.into_iter().map(|c| c.expect("collected layer exists (validated)")).collect()))
+    }
+
+    /// [`Self::run_blocks`] with per-token modulation `m (B, L, 6, D)` and an
+    /// additive mask (the composite reference path; inference builds its
+    /// sequences this way).
+    pub fn run_blocks_per_token(
         blocks: &[WanBlock],
         x: &Tensor,
         text: Option<&Tensor>,

@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 use crate::config::ObjectiveConfig;
 use crate::draws::{Batch, BatchDims, NoiseDraw, StepDraws};
 use crate::error::Result;
-use crate::layers::{unpatchify, ConditionEmbedder, Positions, RopeTable};
-use crate::mask::{BlockMask, SequenceLayout};
+use crate::layers::{unpatchify, ConditionEmbedder, Positions, RopeTable, TokenMod};
+use crate::mask::{AttnMask, SequenceLayout};
 use crate::mcp::ChunkShift;
 use crate::model::WanModel;
 use crate::ops;
@@ -100,14 +100,15 @@ fn expand_frames(x: &Tensor, per_frame: usize) -> CResult<Tensor> {
     x.unsqueeze(2)?.broadcast_as(bshape)?.reshape(out) // (B, F·pf, …)
 }
 
-/// Time conditioning of a stream from per-(sample, frame) timesteps, expanded
-/// to its tokens: `temb (B, F·pf, D)`, `proj (B, F·pf, 6, D)`.
-fn stream_time(emb: &ConditionEmbedder, t: &[f64], dims: &BatchDims, per_frame: usize) -> CResult<(Tensor, Tensor)> {
+/// Time conditioning of a stream from per-(sample, frame) timesteps:
+/// `temb` expanded to its tokens `(B, F·pf, D)` (for the head), and the
+/// block modulation per frame (`(B, F, 6, D)`, groups of `pf` tokens).
+fn stream_time(emb: &ConditionEmbedder, t: &[f64], dims: &BatchDims, per_frame: usize) -> CResult<(Tensor, TokenMod)> {
     let tc = emb.time(t)?;
     let (b, f) = (dims.batch, dims.frames);
     let d = tc.temb.dims()[1];
     let temb = expand_frames(&tc.temb.reshape((b, f, d))?, per_frame)?;
-    let proj = expand_frames(&tc.proj.reshape((b, f, 6, d))?, per_frame)?;
+    let proj = TokenMod::uniform(tc.proj.reshape((b, f, 6, d))?, per_frame)?;
     Ok((temb, proj))
 }
 
@@ -188,10 +189,10 @@ impl Objective {
             action_parts = Some((temb_na, a_target, ad));
         }
         let x = Tensor::cat(&hidden, 1)?; // (B, L, D)
-        let mods = Tensor::cat(&mods, 1)?; // (B, L, 6, D)
+        let mods = TokenMod::cat(&mods.iter().collect::<Vec<_>>())?; // (B, G, 6, D), G = 2F (+ 2F with actions)
         let pos = Positions::concat(&pos.iter().collect::<Vec<_>>());
         let rope = RopeTable::new(&pos, cfg.head_dim(), cfg.rope_theta, &dev)?;
-        let mask = BlockMask::training(&layout, m, draws.window).additive(&dev)?;
+        let mask = AttnMask::training(&layout, m, draws.window, &dev);
         let text = model.project_text(batch.text.as_ref())?;
 
         // --- main pass
@@ -227,7 +228,7 @@ impl Objective {
             if na > 0 {
                 ctx.push(h.narrow(1, video_len, 2 * na)?);
             }
-            let m_rest = mods.narrow(1, nv, rest_len)?;
+            let m_rest = mods.narrow_groups(f, mods.groups.groups() - f)?; // clean video + actions
             let rope_rest = rope.narrow(nv, rest_len)?;
             for (k, depth) in chain.depths.iter().enumerate() {
                 let shift = ChunkShift { depth: k + 1, chunk_size: m, frames: f };
@@ -247,7 +248,7 @@ impl Objective {
                 let mut seq = vec![z];
                 seq.extend(ctx.iter().cloned());
                 let seq = Tensor::cat(&seq, 1)?; // (B, L, D)
-                let mk = Tensor::cat(&[&m_k, &m_rest], 1)?; // (B, L, 6, D)
+                let mk = TokenMod::cat(&[&m_k, &m_rest])?;
                 let rope_future = RopeTable::new(&Positions::video(f, gh, gw, shift.shift() as f64), cfg.head_dim(), cfg.rope_theta, &dev)?;
                 let rope_k = RopeTable::cat(&[&rope_future, &rope_rest])?;
                 let (out, _) = WanModel::run_blocks(&depth.blocks, &seq, text.as_ref(), &mk, &rope_k, Some(&mask), &[])?;

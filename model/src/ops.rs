@@ -234,3 +234,82 @@ mod tests {
         assert!(g.get(w.as_tensor()).is_some());
     }
 }
+
+// ---------------------------------------------------------------- fused-first primitives
+// The training path calls these: on CUDA they run the fused kernels of
+// `crate::cuda` (unless NF_FUSED=0), elsewhere the composites above.
+
+use crate::layers::{BlockMod, RopeTable};
+use crate::mask::AttnMask;
+
+#[cfg(feature = "cuda")]
+fn group_index(e: &BlockMod) -> Result<crate::cuda::fused::GroupIndex> {
+    Ok(crate::cuda::fused::GroupIndex {
+        row_group: e.groups.row_group()?.clone(),
+        group_start: e.groups.group_start()?.clone(),
+        groups: e.groups.groups(),
+    })
+}
+
+/// adaLN with a block's compact modulation: `LN(x)·(1+e[isc])+e[ish]`, x `(B, L, D)`.
+pub fn ln_modulate_mod(x: &Tensor, e: &BlockMod, ish: usize, isc: usize, eps: f64) -> Result<Tensor> {
+    #[cfg(feature = "cuda")]
+    if crate::cuda::enabled_for(x) {
+        return profile::scope("ln_modulate", x.device(), || {
+            let op = crate::cuda::fused::LnMod::new(ish, isc, eps, x.dims()[1], group_index(e)?);
+            x.contiguous()?.apply_op2(&e.e, op)
+        });
+    }
+    ln_modulate(x, &e.slot(ish)?, &e.slot(isc)?, eps)
+}
+
+/// `x + y·e[ig]` with a block's compact modulation.
+pub fn gated_residual_mod(x: &Tensor, y: &Tensor, e: &BlockMod, ig: usize) -> Result<Tensor> {
+    #[cfg(feature = "cuda")]
+    if crate::cuda::enabled_for(x) {
+        return profile::scope("gated_residual", x.device(), || {
+            let op = crate::cuda::fused::Gated { ig: ig as i32, seq: x.dims()[1], idx: group_index(e)? };
+            x.contiguous()?.apply_op3(&y.to_dtype(x.dtype())?.contiguous()?, &e.e, op)
+        });
+    }
+    gated_residual(x, y, &e.slot(ig)?)
+}
+
+/// RMSNorm over the full width, split into heads, and RoPE when given:
+/// `(B, L, D)` → `(B, L, H, Dh)`.
+pub fn rms_norm_heads(x: &Tensor, w: &Tensor, eps: f64, heads: usize, rope: Option<&RopeTable>) -> Result<Tensor> {
+    let (b, l, d) = x.dims3()?;
+    #[cfg(feature = "cuda")]
+    if crate::cuda::enabled_for(x) {
+        return profile::scope("rms_norm_rope", x.device(), || {
+            let op = crate::cuda::fused::RmsRope::new(eps, d / heads, l, rope.map(|r| (r.cos.clone(), r.sin.clone())));
+            x.contiguous()?.apply_op2(&w.to_dtype(x.dtype())?, op)?.reshape((b, l, heads, d / heads))
+        });
+    }
+    let n = rms_norm(x, w, eps)?.reshape((b, l, heads, d / heads))?; // (B, L, H, Dh)
+    match rope {
+        Some(r) => rope_interleaved(&n, &r.cos, &r.sin),
+        None => Ok(n),
+    }
+}
+
+/// Masked attention over `(B, L, H, Dh)` tensors, returning `(B, Lq, H, Dh)`:
+/// the flash kernel on CUDA (bf16), the materialised composite elsewhere.
+pub fn attention_blhd(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&AttnMask>) -> Result<Tensor> {
+    #[cfg(feature = "cuda")]
+    if crate::cuda::enabled_for(q) && q.dtype() == DType::BF16 && [16, 32, 64, 128].contains(&q.dim(3)?) {
+        return profile::scope("attention", q.device(), || {
+            let fm = match mask {
+                Some(m) => {
+                    let (qc, kc) = m.codes()?;
+                    Some(crate::cuda::flash::FlashMask { q_tags: qc.clone(), k_tags: kc.clone(), window: m.window })
+                }
+                None => None,
+            };
+            crate::cuda::flash::flash_attention(q, k, &v.to_dtype(q.dtype())?, fm.as_ref())
+        });
+    }
+    let add = mask.map(|m| m.additive()).transpose()?;
+    let o = attention(&q.transpose(1, 2)?, &k.transpose(1, 2)?, &v.transpose(1, 2)?, add)?; // (B, H, Lq, Dh)
+    o.transpose(1, 2) // (B, Lq, H, Dh)
+}

@@ -93,7 +93,7 @@ fn reference_branch(
     let mask = BlockMask::training(&layout, m, window).additive(&dev()).unwrap();
     let text = model.project_text(text).unwrap();
     let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
-    let (hid, collected) = WanModel::run_blocks(&model.blocks, &xs, text.as_ref(), &mods, &rope, Some(&mask), &collect).unwrap();
+    let (hid, collected) = WanModel::run_blocks_per_token(&model.blocks, &xs, text.as_ref(), &mods, &rope, Some(&mask), &collect).unwrap();
     let at = i * m * hw;
     let n = m * hw;
     let v = model.head.video(&hid.narrow(1, at, n).unwrap(), &expand(&tn.temb, b, n)).unwrap();
@@ -117,7 +117,7 @@ fn reference_branch(
         let mk = Tensor::cat(&[&expand(&tn.proj, b, nv), &mods.narrow(1, nv, rest).unwrap()], 1).unwrap();
         let rope_future = RopeTable::new(&Positions::video(f, gh, gw, m as f64), cfg.head_dim(), cfg.rope_theta, &dev()).unwrap();
         let rope_k = RopeTable::cat(&[&rope_future, &rope.narrow(nv, rest).unwrap()]).unwrap();
-        let (out, _) = WanModel::run_blocks(&depth.blocks, &seq, text.as_ref(), &mk, &rope_k, Some(&mask), &[]).unwrap();
+        let (out, _) = WanModel::run_blocks_per_token(&depth.blocks, &seq, text.as_ref(), &mk, &rope_k, Some(&mask), &[]).unwrap();
         let vn = model.head.video(&out.narrow(1, at, n).unwrap(), &expand(&tn.temb, b, n)).unwrap();
         unpatchify(&vn, c, m, h, w, 2, 2).unwrap()
     });

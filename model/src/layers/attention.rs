@@ -118,6 +118,28 @@ impl Attention {
         Ok((self.merge_out(&o)?, kv))
     }
 
+    /// Masked self-attention of the training path: fused-first primitives,
+    /// `(B, L, H, Dh)` throughout (no layout copies), no cache.
+    pub fn self_attention_fused(&self, x: &Tensor, rope: &RopeTable, mask: Option<&crate::mask::AttnMask>) -> CResult<Tensor> {
+        let (b, l, d) = x.dims3()?;
+        let q = ops::rms_norm_heads(&self.to_q.forward(x)?, &self.norm_q, self.eps, self.heads, Some(rope))?;
+        let k = ops::rms_norm_heads(&self.to_k.forward(x)?, &self.norm_k, self.eps, self.heads, Some(rope))?;
+        let v = self.to_v.forward(x)?.reshape((b, l, self.heads, d / self.heads))?; // (B, L, H, Dh)
+        let o = ops::attention_blhd(&q, &k, &v, mask)?.reshape((b, l, d))?; // (B, L, D)
+        self.to_out.forward(&o)
+    }
+
+    /// Cross-attention of the training path (see [`Self::self_attention_fused`]).
+    pub fn cross_attention_fused(&self, x: &Tensor, ctx: &Tensor) -> CResult<Tensor> {
+        let (b, l, d) = x.dims3()?;
+        let lt = ctx.dims()[1];
+        let q = ops::rms_norm_heads(&self.to_q.forward(x)?, &self.norm_q, self.eps, self.heads, None)?;
+        let k = ops::rms_norm_heads(&self.to_k.forward(ctx)?, &self.norm_k, self.eps, self.heads, None)?;
+        let v = self.to_v.forward(ctx)?.reshape((b, lt, self.heads, d / self.heads))?;
+        let o = ops::attention_blhd(&q, &k, &v, None)?.reshape((b, l, d))?;
+        self.to_out.forward(&o)
+    }
+
     /// Unmasked cross-attention of `x (B, L, D)` to `ctx (B, L_text, D)`, no RoPE.
     pub fn cross_attention(&self, x: &Tensor, ctx: &Tensor) -> CResult<Tensor> {
         let q = self.queries(x, None)?;

@@ -92,6 +92,32 @@ impl WanBlock {
         })
     }
 
+    /// The training-path block: compact per-group modulation, fused-first
+    /// primitives, no cache. Same function as [`Self::forward`].
+    pub fn forward_fused(
+        &self,
+        x: &Tensor,
+        text: Option<&Tensor>,
+        m: &super::TokenMod,
+        rope: &RopeTable,
+        mask: Option<&crate::mask::AttnMask>,
+    ) -> CResult<Tensor> {
+        let e = super::BlockMod::new(m, &self.scale_shift_table)?;
+        // 1. self-attention
+        let h = ops::ln_modulate_mod(x, &e, 0, 1, self.eps)?;
+        let a = self.attn1.self_attention_fused(&h, rope, mask)?;
+        let mut x = ops::gated_residual_mod(x, &a, &e, 2)?;
+        // 2. cross-attention (ungated)
+        if let (Some(attn2), Some(n), Some(text)) = (&self.attn2, &self.norm2, text) {
+            let h = ops::layer_norm_affine(&x, &n.weight, &n.bias, self.eps)?;
+            x = (x + attn2.cross_attention_fused(&h, text)?)?;
+        }
+        // 3. feed-forward
+        let h = ops::ln_modulate_mod(&x, &e, 3, 4, self.eps)?;
+        let y = self.ffn.forward(&h)?;
+        ops::gated_residual_mod(&x, &y, &e, 5)
+    }
+
     /// `e = table + m`, split into the six vectors. `m`: `(B, L, 6, D)`.
     pub fn modulation(&self, m: &Tensor) -> CResult<Modulation> {
         let (_, _, six, d) = m.dims4()?;

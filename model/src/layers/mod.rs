@@ -4,6 +4,7 @@
 //! - `embeddings` — patchify, patch/time/text embedders
 //! - `rope3d`     — 3D rotary positions (frame/height/width), fractional action frames
 //! - `attention`  — q/k/v/o with q/k RMSNorm and RoPE; self (masked, cacheable) and cross
+//! - `modulation` — compact per-group adaLN modulation and the token → group map
 //! - `block`      — the Wan block with per-token adaLN modulation
 //! - `head`       — the shared modulated output heads
 
@@ -12,6 +13,7 @@ pub mod block;
 pub mod embeddings;
 pub mod head;
 pub mod linear;
+pub mod modulation;
 pub mod rope3d;
 
 pub use attention::{Attention, KeyValue};
@@ -19,4 +21,5 @@ pub use block::{Modulation, WanBlock};
 pub use embeddings::{patchify, sinusoidal, unpatchify, ConditionEmbedder, TimeCond};
 pub use head::Head;
 pub use linear::Linear;
+pub use modulation::{BlockMod, GroupMap, TokenMod};
 pub use rope3d::{Positions, RopeTable};
