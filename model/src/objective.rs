@@ -26,8 +26,11 @@ use crate::schedule::{Schedule, Schedules};
 pub struct Losses {
     pub video: Tensor,
     pub action: Option<Tensor>,
-    /// `L_k^MCP`, k = 1..K (unweighted).
+    /// `L_k^MCP`, k = 1..K (unweighted); 0 for a depth with no valid frame.
     pub mcp: Vec<Tensor>,
+    /// Whether depth k had valid frames this step (k·M < F); an inactive
+    /// depth's 0 is "not measured", not a loss of 0.
+    pub mcp_active: Vec<bool>,
     pub total: Tensor,
 }
 
@@ -38,6 +41,9 @@ pub struct LossValues {
     pub action: Option<f64>,
     pub mcp: Vec<f64>,
     pub total: f64,
+    /// See [`Losses::mcp_active`] (empty = all active, for older records).
+    #[serde(default)]
+    pub mcp_active: Vec<bool>,
 }
 
 fn scalar(t: &Tensor) -> CResult<f64> {
@@ -51,6 +57,7 @@ impl Losses {
             action: self.action.as_ref().map(scalar).transpose()?,
             mcp: self.mcp.iter().map(scalar).collect::<CResult<_>>()?,
             total: scalar(&self.total)?,
+            mcp_active: self.mcp_active.clone(),
         })
     }
 }
@@ -269,6 +276,7 @@ impl Objective {
         for (l, w) in mcp_losses.iter().zip(&self.cfg.mcp_loss_weights) {
             total = (total + (l * *w)?)?;
         }
-        Ok(Losses { video, action, mcp: mcp_losses, total })
+        let mcp_active = (1..=mcp_losses.len()).map(|k| k * m < f).collect();
+        Ok(Losses { video, action, mcp: mcp_losses, mcp_active, total })
     }
 }

@@ -24,7 +24,11 @@ pub fn format_losses(l: &LossValues) -> String {
         s += &format!(" action {a:.4}");
     }
     for (k, v) in l.mcp.iter().enumerate() {
-        s += &format!(" mcp{} {v:.4}", k + 1);
+        if l.mcp_active.get(k).copied().unwrap_or(true) {
+            s += &format!(" mcp{} {v:.4}", k + 1);
+        } else {
+            s += &format!(" mcp{} -", k + 1);
+        }
     }
     s + &format!(" total {:.4}", l.total)
 }

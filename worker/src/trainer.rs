@@ -419,6 +419,7 @@ impl Trainer {
             action: local.action.map(|_| agg[3] / wf),
             total: agg[4] / wf,
             mcp: agg[5..].iter().map(|x| x / wf).collect(),
+            mcp_active: local.mcp_active.clone(),
         };
 
         // 4. gradients: mean over ranks (full, or this rank's shard)

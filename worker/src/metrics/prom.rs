@@ -158,7 +158,10 @@ impl Metrics for PromMetrics {
                 self.loss.with_label_values(&["action", "0"]).set(a);
             }
             for (k, v) in l.mcp.iter().enumerate().take(self.mcp_depths) {
-                self.loss.with_label_values(&["video", &(k + 1).to_string()]).set(*v);
+                // a depth with no valid frame this step (k·M ≥ F) keeps its last measured value
+                if l.mcp_active.get(k).copied().unwrap_or(true) {
+                    self.loss.with_label_values(&["video", &(k + 1).to_string()]).set(*v);
+                }
             }
         }
         self.steps.inc();
@@ -219,7 +222,7 @@ mod tests {
         let m = PromMetrics::new(0, 3, true, "threads", "cpu").unwrap();
         m.step(&StepReport {
             step: 1,
-            losses: Some(LossValues { video: 1.0, action: Some(0.5), mcp: vec![1.1, 1.2, 1.3], total: 3.0 }),
+            losses: Some(LossValues { video: 1.0, action: Some(0.5), mcp: vec![1.1, 1.2, 1.3], total: 3.0, mcp_active: vec![] }),
             samples: 4,
             tokens: 100,
             chunk_size: 2,
