@@ -5,8 +5,9 @@
 //! 2. Raw floor: reads every file start to end with plain `read` calls into
 //!    one reused buffer, single-threaded, page cache warm (best of `repeats`).
 //! 3. Loader: opens a [`Loader`] over the directory (all frames, so every
-//!    latent byte is decoded) and pulls one epoch of batches; timed from
-//!    before `open` to the last batch (best of `repeats`).
+//!    latent byte is decoded) and pulls two epochs of batches; timed from
+//!    before `open` to the last batch, and the second epoch alone (steady
+//!    state: read buffers recycled), best of `repeats`.
 //!
 //! Reports GB/s of latent bytes decoded into tensors vs GB/s of raw file
 //! bytes, their ratio (goal ≥ 0.7 on 2 cores) and the machine.
@@ -70,12 +71,15 @@ pub struct BenchReport {
     pub latent_bytes: u64,
     /// Raw sequential read, GB/s of file bytes (best run).
     pub raw_gbps: f64,
-    /// Loader, GB/s of latent bytes decoded into tensors (best run).
+    /// Loader over open + two epochs, GB/s of latent bytes decoded into tensors (best run).
     pub loader_gbps: f64,
+    /// Loader in the second epoch alone (best run).
+    pub steady_gbps: f64,
     /// loader_gbps / raw_gbps.
     pub ratio: f64,
-    /// Every run: (raw GB/s, loader GB/s).
-    pub runs: Vec<(f64, f64)>,
+    /// steady_gbps / raw_gbps.
+    pub steady_ratio: f64,
+    pub runs: Vec<Run>,
     pub config: BenchConfig,
 }
 
@@ -129,7 +133,9 @@ fn raw_read(paths: &[PathBuf], buf: &mut Vec<u8>) -> Result<(u64, f64)> {
     Ok((total, t0.elapsed().as_secs_f64()))
 }
 
-fn loader_epoch(dir: &Path, cfg: &BenchConfig, rows: u64) -> Result<(u64, f64)> {
+/// One loader run: open, then two epochs. Returns (latent bytes, seconds) for
+/// the whole run and for the second epoch alone, and [open s, stall s, busy s].
+fn loader_run(dir: &Path, cfg: &BenchConfig, rows: u64) -> Result<Run> {
     let t0 = Instant::now();
     let data = DataConfig {
         urls: vec![dir.display().to_string()],
@@ -141,12 +147,55 @@ fn loader_epoch(dir: &Path, cfg: &BenchConfig, rows: u64) -> Result<(u64, f64)> 
     };
     let expect = Expect { channels: DIMS[0], text: None, actions: None };
     let mut l = Loader::open(&data, &expect, 1, cfg.streams, 0..cfg.streams, cfg.per_stream_batch, None)?;
-    let batches = rows / (cfg.streams * cfg.per_stream_batch) as u64;
-    for _ in 0..batches {
-        let b = l.next_batch()?;
-        std::hint::black_box(&b.batch.latents);
+    let open = t0.elapsed().as_secs_f64();
+    let per_epoch = rows / (cfg.streams * cfg.per_stream_batch) as u64;
+    let mut mid = (0, 0.0);
+    for epoch in 0..2 {
+        for _ in 0..per_epoch {
+            let b = l.next_batch()?;
+            std::hint::black_box(&b.batch.latents);
+        }
+        if epoch == 0 {
+            mid = (l.stats().bytes_decoded, t0.elapsed().as_secs_f64());
+        }
     }
-    Ok((l.stats().bytes_decoded, t0.elapsed().as_secs_f64()))
+    let (st, total) = (l.stats(), t0.elapsed().as_secs_f64());
+    Ok(Run {
+        raw_gbps: 0.0,
+        bytes: st.bytes_decoded,
+        seconds: total,
+        steady_bytes: st.bytes_decoded - mid.0,
+        steady_seconds: total - mid.1,
+        open,
+        stall: st.stall_seconds,
+        busy: st.assemble_seconds,
+    })
+}
+
+/// One loader run's numbers.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Run {
+    /// Raw read of the files just before, GB/s.
+    pub raw_gbps: f64,
+    pub bytes: u64,
+    pub seconds: f64,
+    /// The second epoch alone (read buffers recycled, no `open`).
+    pub steady_bytes: u64,
+    pub steady_seconds: f64,
+    pub open: f64,
+    /// Assembler thread-seconds waiting for row groups.
+    pub stall: f64,
+    /// Wall seconds assembling batches (waits included).
+    pub busy: f64,
+}
+
+impl Run {
+    fn gbps(&self) -> f64 {
+        self.bytes as f64 / self.seconds / 1e9
+    }
+    fn steady_gbps(&self) -> f64 {
+        self.steady_bytes as f64 / self.steady_seconds / 1e9
+    }
 }
 
 /// Runs the benchmark.
@@ -172,15 +221,15 @@ pub fn run(cfg: &BenchConfig) -> Result<BenchReport> {
     let mut latent_bytes = 0;
     for _ in 0..cfg.repeats.max(1) {
         let (b, t) = raw_read(&paths, &mut buf)?;
-        let (lb, lt) = loader_epoch(&dir, cfg, rows)?;
-        latent_bytes = lb;
-        runs.push((b as f64 / t / 1e9, lb as f64 / lt / 1e9));
+        let run = Run { raw_gbps: b as f64 / t / 1e9, ..loader_run(&dir, cfg, rows)? };
+        latent_bytes = run.bytes / 2;
+        runs.push(run);
     }
     if cfg.dir.is_none() {
         let _ = std::fs::remove_dir_all(&dir);
     }
-    let raw_gbps = runs.iter().map(|r| r.0).fold(0.0, f64::max);
-    let loader_gbps = runs.iter().map(|r| r.1).fold(0.0, f64::max);
+    let best = |f: &dyn Fn(&Run) -> f64| runs.iter().map(f).fold(0.0, f64::max);
+    let (raw_gbps, loader_gbps, steady_gbps) = (best(&|r| r.raw_gbps), best(&|r| r.gbps()), best(&|r| r.steady_gbps()));
     Ok(BenchReport {
         cpu: cpu_model(),
         nproc: std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -190,7 +239,9 @@ pub fn run(cfg: &BenchConfig) -> Result<BenchReport> {
         latent_bytes,
         raw_gbps,
         loader_gbps,
+        steady_gbps,
         ratio: loader_gbps / raw_gbps,
+        steady_ratio: steady_gbps / raw_gbps,
         runs,
         config: cfg.clone(),
     })
@@ -205,11 +256,25 @@ impl std::fmt::Display for BenchReport {
             "loader    {} streams × {} per stream, prefetch {}, shuffle buffer {}",
             self.config.streams, self.config.per_stream_batch, self.config.prefetch, self.config.shuffle_buffer
         )?;
-        for (i, (r, l)) in self.runs.iter().enumerate() {
-            writeln!(f, "run {i}     raw read {r:.2} GB/s   loader {l:.2} GB/s   ({:.0}%)", 100.0 * l / r)?;
+        for (i, r) in self.runs.iter().enumerate() {
+            writeln!(
+                f,
+                "run {i}     raw read {:.2} GB/s   loader {:.2} GB/s ({:.0}%), 2nd epoch {:.2} GB/s ({:.0}%)   \
+                 [{:.0} ms: open {:.0}, assembling {:.0}, of which threads waited {:.0}]",
+                r.raw_gbps,
+                r.gbps(),
+                100.0 * r.gbps() / r.raw_gbps,
+                r.steady_gbps(),
+                100.0 * r.steady_gbps() / r.raw_gbps,
+                r.seconds * 1e3,
+                r.open * 1e3,
+                r.busy * 1e3,
+                r.stall * 1e3
+            )?;
         }
         writeln!(f, "best      raw read {:.2} GB/s (file bytes, 1 thread, page cache warm)", self.raw_gbps)?;
-        writeln!(f, "best      loader   {:.2} GB/s (latent bytes decoded into f32 tensors)", self.loader_gbps)?;
-        write!(f, "ratio     {:.2} (goal ≥ 0.70)", self.ratio)
+        writeln!(f, "best      loader   {:.2} GB/s (latent bytes decoded into f32 tensors; open + 2 epochs)", self.loader_gbps)?;
+        writeln!(f, "best      loader   {:.2} GB/s (2nd epoch alone: steady state)", self.steady_gbps)?;
+        write!(f, "ratio     {:.2} whole run, {:.2} steady state (goal ≥ 0.70)", self.ratio, self.steady_ratio)
     }
 }

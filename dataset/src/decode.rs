@@ -6,6 +6,8 @@
 //! turn little-endian f32 / f16 / bf16 bytes into f32, cropping `[C, F, H, W]`
 //! latents to a window of frames on the way.
 
+use std::mem::MaybeUninit;
+
 use crate::error::{Skip, SkipReason};
 use crate::rowgroup::RowRef;
 use crate::schema::LatentDtype;
@@ -203,12 +205,15 @@ fn exp_mask(dtype: LatentDtype) -> u32 {
 /// Whether any element is NaN/Inf (branch-free, vectorisable pass).
 pub fn any_nonfinite(bytes: &[u8], dtype: LatentDtype) -> bool {
     let m = exp_mask(dtype);
-    match dtype {
-        LatentDtype::F32 => {
-            bytes.chunks_exact(4).fold(0u32, |acc, b| acc | (u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & m == m) as u32) != 0
-        }
-        _ => bytes.chunks_exact(2).fold(0u32, |acc, b| acc | (u16::from_le_bytes([b[0], b[1]]) as u32 & m == m) as u32) != 0,
-    }
+    let bad = match dtype {
+        LatentDtype::F32 => bytes
+            .chunks_exact(4)
+            .fold(0u32, |acc, b| acc | (u32::from_le_bytes(b.try_into().expect("4 bytes")) & m == m) as u32),
+        _ => bytes
+            .chunks_exact(2)
+            .fold(0u32, |acc, b| acc | (u16::from_le_bytes(b.try_into().expect("2 bytes")) as u32 & m == m) as u32),
+    };
+    bad != 0
 }
 
 /// Index of the first NaN/Inf element, if any (the fast pass first, the position only on failure).
@@ -223,46 +228,62 @@ pub fn first_nonfinite(bytes: &[u8], dtype: LatentDtype) -> Option<usize> {
     }
 }
 
-/// [`extend_f32`] that also reports whether any element was NaN/Inf (one pass).
-pub fn extend_f32_checked(out: &mut Vec<f32>, bytes: &[u8], dtype: LatentDtype) -> bool {
-    let n = bytes.len() / dtype.size();
-    out.reserve(n);
-    let spare = &mut out.spare_capacity_mut()[..n];
+/// Elements copied per block before they are scanned, while still in L1.
+const CHECK_BLOCK: usize = 4096;
+
+/// Writes `bytes` (little-endian `dtype`) into `dst` (exactly as many
+/// elements) as f32 and reports whether any was NaN/Inf — one pass over the
+/// source: f32 is copied block by block and each block scanned while in cache.
+pub fn write_f32_checked(dst: &mut [MaybeUninit<f32>], bytes: &[u8], dtype: LatentDtype) -> bool {
     let m = exp_mask(dtype);
+    assert_eq!(dst.len() * dtype.size(), bytes.len(), "destination and source sizes differ");
     let mut bad = 0u32;
-    match dtype {
-        LatentDtype::F32 => {
-            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(4)) {
-                let bits = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                bad |= (bits & m == m) as u32;
-                o.write(f32::from_bits(bits));
+    if dtype == LatentDtype::F32 {
+        for (d, s) in dst.chunks_mut(CHECK_BLOCK).zip(bytes.chunks(CHECK_BLOCK * 4)) {
+            #[cfg(target_endian = "little")]
+            // SAFETY: `d` has room for exactly s.len() / 4 f32 (asserted above);
+            // any bit pattern is a valid f32, and on little-endian the bytes are the values.
+            unsafe {
+                std::ptr::copy_nonoverlapping(s.as_ptr(), d.as_mut_ptr() as *mut u8, s.len());
             }
-        }
-        LatentDtype::Bf16 => {
-            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(2)) {
-                let bits = u16::from_le_bytes([b[0], b[1]]) as u32;
-                bad |= (bits & m == m) as u32;
-                o.write(f32::from_bits(bits << 16));
+            #[cfg(not(target_endian = "little"))]
+            for (o, b) in d.iter_mut().zip(s.chunks_exact(4)) {
+                o.write(f32::from_le_bytes(b.try_into().expect("4 bytes")));
             }
+            // SAFETY: every element of `d` was written just above.
+            let d: &[f32] = unsafe { &*(d as *const [MaybeUninit<f32>] as *const [f32]) };
+            bad |= d.iter().fold(0u32, |acc, x| acc | (x.to_bits() & m == m) as u32);
         }
-        LatentDtype::F16 => {
-            for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(2)) {
-                let bits = u16::from_le_bytes([b[0], b[1]]);
-                bad |= (bits as u32 & m == m) as u32;
-                o.write(half::f16::from_bits(bits).to_f32());
-            }
-        }
+        return bad != 0;
     }
-    // SAFETY: the n elements after the old length were all written above.
-    unsafe { out.set_len(out.len() + n) };
+    for (o, b) in dst.iter_mut().zip(bytes.chunks_exact(2)) {
+        let bits = u16::from_le_bytes(b.try_into().expect("2 bytes"));
+        bad |= (bits as u32 & m == m) as u32;
+        o.write(match dtype {
+            LatentDtype::Bf16 => f32::from_bits((bits as u32) << 16),
+            _ => half::f16::from_bits(bits).to_f32(),
+        });
+    }
     bad != 0
 }
 
-/// [`extend_latent_crop`] that checks the whole clip for NaN/Inf in the same
-/// pass (the frames outside the crop are only scanned). On a bad element
-/// nothing is appended and its index in `[C, F, H, W]` is returned.
-pub fn extend_latent_crop_checked(
-    out: &mut Vec<f32>,
+/// [`extend_f32`] that also reports whether any element was NaN/Inf.
+pub fn extend_f32_checked(out: &mut Vec<f32>, bytes: &[u8], dtype: LatentDtype) -> bool {
+    let n = bytes.len() / dtype.size();
+    out.reserve(n);
+    let bad = write_f32_checked(&mut out.spare_capacity_mut()[..n], bytes, dtype);
+    // SAFETY: `write_f32_checked` wrote all n elements after the old length.
+    unsafe { out.set_len(out.len() + n) };
+    bad
+}
+
+/// Writes frames `offset..offset+frames` of `[C, F, H, W]` latents into `dst`
+/// (exactly `C·frames·H·W` elements) as f32 `(C, frames, H, W)`, checking the
+/// whole clip for NaN/Inf in the same pass (frames outside the crop are only
+/// scanned). On a bad element returns its index in `[C, F, H, W]`; `dst` is
+/// then partly written and must be treated as uninitialised.
+pub fn fill_latent_crop_checked(
+    dst: &mut [MaybeUninit<f32>],
     bytes: &[u8],
     dtype: LatentDtype,
     shape: [usize; 4],
@@ -271,19 +292,34 @@ pub fn extend_latent_crop_checked(
 ) -> Result<(), usize> {
     let [c, f, h, w] = shape;
     let plane = h * w * dtype.size();
-    let start = out.len();
     let mut bad = false;
-    for ci in 0..c {
+    for (ci, d) in (0..c).zip(dst.chunks_mut(frames * h * w)) {
         let ch = &bytes[ci * f * plane..(ci + 1) * f * plane];
         let (pre, rest) = ch.split_at(offset * plane);
         let (crop, post) = rest.split_at(frames * plane);
         bad |= any_nonfinite(pre, dtype) | any_nonfinite(post, dtype);
-        bad |= extend_f32_checked(out, crop, dtype);
+        bad |= write_f32_checked(d, crop, dtype);
     }
     if bad {
-        out.truncate(start);
         return Err(first_nonfinite(bytes, dtype).unwrap_or(0));
     }
+    Ok(())
+}
+
+/// [`fill_latent_crop_checked`] appending to a vector; on a bad element nothing is appended.
+pub fn extend_latent_crop_checked(
+    out: &mut Vec<f32>,
+    bytes: &[u8],
+    dtype: LatentDtype,
+    shape: [usize; 4],
+    offset: usize,
+    frames: usize,
+) -> Result<(), usize> {
+    let n = shape[0] * frames * shape[2] * shape[3];
+    out.reserve(n);
+    fill_latent_crop_checked(&mut out.spare_capacity_mut()[..n], bytes, dtype, shape, offset, frames)?;
+    // SAFETY: on success all n elements after the old length were written.
+    unsafe { out.set_len(out.len() + n) };
     Ok(())
 }
 
@@ -307,12 +343,12 @@ pub fn extend_f32(out: &mut Vec<f32>, bytes: &[u8], dtype: LatentDtype) {
         }
         LatentDtype::Bf16 => {
             for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(2)) {
-                o.write(f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16));
+                o.write(f32::from_bits((u16::from_le_bytes(b.try_into().expect("2 bytes")) as u32) << 16));
             }
         }
         LatentDtype::F16 => {
             for (o, b) in spare.iter_mut().zip(bytes.chunks_exact(2)) {
-                o.write(half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32());
+                o.write(half::f16::from_bits(u16::from_le_bytes(b.try_into().expect("2 bytes"))).to_f32());
             }
         }
     }
@@ -388,5 +424,51 @@ mod tests {
         assert_eq!(first_nonfinite(&bf, LatentDtype::Bf16), Some(2));
         let h: Vec<u8> = [1.0f32, f32::NAN].iter().flat_map(|x| half::f16::from_f32(*x).to_bits().to_le_bytes()).collect();
         assert_eq!(first_nonfinite(&h, LatentDtype::F16), Some(1));
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    /// `cargo test --release -p nf-dataset --lib copy_speed -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn copy_speed() {
+        let shape = [16, 16, 32, 32];
+        let src: Vec<u8> = (0..16 * 16 * 32 * 32 * 4).map(|i| (i % 251) as u8 & 0x3f).collect();
+        let samples = 16;
+        let t = std::time::Instant::now();
+        let mut fresh_total = 0;
+        for _ in 0..20 {
+            let mut out = Vec::with_capacity(samples * src.len() / 4);
+            for _ in 0..samples {
+                extend_latent_crop_checked(&mut out, &src, LatentDtype::F32, shape, 0, 16).unwrap();
+            }
+            fresh_total += out.len();
+            std::hint::black_box(&out);
+        }
+        let fresh = t.elapsed().as_secs_f64();
+        let mut out = Vec::with_capacity(samples * src.len() / 4);
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            out.clear();
+            for _ in 0..samples {
+                extend_latent_crop_checked(&mut out, &src, LatentDtype::F32, shape, 0, 16).unwrap();
+            }
+            std::hint::black_box(&out);
+        }
+        let reused = t.elapsed().as_secs_f64();
+        let mut out2 = vec![0u8; samples * src.len()];
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            for s in 0..samples {
+                out2[s * src.len()..(s + 1) * src.len()].copy_from_slice(&src);
+            }
+            std::hint::black_box(&out2);
+        }
+        let memcpy = t.elapsed().as_secs_f64();
+        let gb = (fresh_total * 4) as f64 / 1e9;
+        println!("fresh buffers {:.2} GB/s, reused {:.2} GB/s, plain memcpy {:.2} GB/s", gb / fresh, gb / reused, gb / memcpy);
     }
 }

@@ -3,7 +3,7 @@
 //! The data side of DESIGN §4: the shard format and its writer, a synthetic
 //! physics generator in latent space (the quickstart's embedded data), a
 //! converter from LingBot-VA `.pth` latents, and the streaming, sharded,
-//! resumable reader the worker trains from.
+//! resumable reader the worker trains from. `README.md` has the commands.
 //!
 //! ```no_run
 //! use nf_dataset::{DataConfig, Expect, Loader};
@@ -17,6 +17,24 @@
 //! let cursor = loader.cursor(); // save with the checkpoint
 //! # Ok(()) }
 //! ```
+//!
+//! The API the trainer uses:
+//! - [`DataConfig`] (serde): `urls`, `frames`, `streams` (V; 0 = world size),
+//!   `shuffle_buffer`, `prefetch`, `height`/`width` (0 = from the data), `store_options`;
+//!   [`DataConfig::num_streams`]`(world)`.
+//! - [`Expect`] `{channels, text: Option<(L, D)>, actions: Option<(A, action_dim)>}`,
+//!   [`Expect::from_model`]`(&ModelConfig)`.
+//! - [`rank_streams`]`(V, world, rank) -> Range<usize>` (errors with the arithmetic when W ∤ V).
+//! - [`Loader::open`]`(&cfg, &expect, seed, V, my_streams, per_stream_batch, Option<&DataCursor>)`;
+//!   [`Loader::next_batch`]` -> `[`LoadedBatch`]` {batch: nf_model::Batch, clip_ids, fps, origins, wait}`
+//!   (blocking); [`Loader::cursor`]` -> `[`DataCursor`]; [`Loader::stats`]` -> `[`DataStats`]
+//!   `{rows_ok, bytes_decoded, bytes_fetched, skipped_rows: {reason: n}, skipped_files}`.
+//! - [`DataCursor`] `{num_streams, seed, dataset, streams: {v: {epoch, consumed}}}` (serde JSON),
+//!   [`DataCursor::merge`] of the ranks' cursors.
+//! - [`read_clips`]`(urls, limit) -> Vec<`[`Clip`]`>` whole clips in dataset order, for evaluation.
+//! - [`write_synth`]`(dir, &`[`SynthConfig`]`)`: the quickstart data; [`physics`] for rollout checks.
+//! - [`SkipReason::ALL`] / [`SkipReason::label`]: the `reason` label values of
+//!   `nf_data_skipped_rows_total{reason}`.
 //!
 //! Modules (the table of contents):
 //! - [`schema`]   — the columns, dtypes and schema version; schema checks

@@ -143,6 +143,10 @@ pub struct DataStats {
     pub skipped_rows: BTreeMap<String, u64>,
     /// Files skipped when the dataset was opened.
     pub skipped_files: u64,
+    /// Assembler thread-seconds spent waiting for row groups (read-bound when large).
+    pub stall_seconds: f64,
+    /// Wall seconds spent assembling batches (waits for row groups included).
+    pub assemble_seconds: f64,
 }
 
 struct Produced {
@@ -282,7 +286,8 @@ impl Loader {
             frames: cfg.frames,
             proj,
             rules: Arc::new(rules),
-            pool: BufferPool::new(my_streams.len() * (cfg.prefetch.max(1) + 2)),
+            // Per stream: the units in flight, in the channel and held by the shuffle buffer.
+            pool: BufferPool::new(2 * my_streams.len() * (cfg.prefetch.max(1) + 2)),
         });
         let mut streams = Vec::new();
         for v in my_streams.clone() {
@@ -381,6 +386,28 @@ async fn first_hw(
     Ok(None)
 }
 
+/// Threads that assemble one batch: the loader's streams are split into this
+/// many contiguous groups, each copying into its own region of the batch (2:
+/// one more core's worth of copy bandwidth; reads run on the tokio threads).
+const ASSEMBLY_THREADS: usize = 2;
+
+/// The samples of one group of streams, into its region of the batch.
+fn assemble_group<'a>(
+    sh: &Shared,
+    group: &mut [StreamState],
+    region: &'a mut [std::mem::MaybeUninit<f32>],
+    per_stream_batch: usize,
+) -> Result<(BatchBuf<'a>, DataStats)> {
+    let mut buf = BatchBuf::new(region);
+    let mut st = DataStats::default();
+    for s in group.iter_mut() {
+        for _ in 0..per_stream_batch {
+            s.next_sample(sh, &mut buf, &mut st)?;
+        }
+    }
+    Ok((buf, st))
+}
+
 /// One batch: `per_stream_batch` samples from each stream, in stream order.
 fn assemble(
     sh: &Shared,
@@ -391,33 +418,71 @@ fn assemble(
     base: &DataCursor,
     stats: &mut DataStats,
 ) -> Result<Produced> {
+    let t0 = Instant::now();
+    let sample = c * frames * h * w;
     let n = streams.len() * per_stream_batch;
-    let mut buf = BatchBuf { latents: Vec::with_capacity(n * c * frames * h * w), ..Default::default() };
-    for s in streams.iter_mut() {
-        for _ in 0..per_stream_batch {
-            s.next_sample(sh, &mut buf, stats)?;
+    let mut latents: Vec<f32> = Vec::with_capacity(n * sample);
+    let groups = ASSEMBLY_THREADS.min(streams.len());
+    let per_group = streams.len().div_ceil(groups);
+    // Each group: its streams and its region of the latents, in stream order.
+    let regions = latents.spare_capacity_mut()[..n * sample].chunks_mut(per_group * per_stream_batch * sample);
+    let parts: Vec<Result<(BatchBuf<'_>, DataStats)>> = std::thread::scope(|scope| {
+        let mut jobs = streams
+            .chunks_mut(per_group)
+            .zip(regions)
+            .map(|(group, region)| {
+                move || {
+                    let (g, r) = (group, region); // moved, not reborrowed: the closure is FnOnce
+                    assemble_group(sh, g, r, per_stream_batch)
+                }
+            });
+        let first = jobs.next().expect("at least one stream");
+        let others: Vec<_> = jobs.map(|job| scope.spawn(job)).collect();
+        let mut parts = vec![first()];
+        parts.extend(others.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(DataError::Stopped("assembler thread panicked".into())))));
+        parts
+    });
+    let mut batch = BatchBuf::new(&mut []);
+    for part in parts {
+        let (p, st) = part?;
+        debug_assert_eq!(p.filled, p.latents.len());
+        batch.text.extend(p.text);
+        batch.actions.extend(p.actions);
+        batch.clip_ids.extend(p.clip_ids);
+        batch.fps.extend(p.fps);
+        batch.origins.extend(p.origins);
+        stats.rows_ok += st.rows_ok;
+        stats.bytes_decoded += st.bytes_decoded;
+        stats.bytes_fetched += st.bytes_fetched;
+        stats.stall_seconds += st.stall_seconds;
+        for (k, v) in st.skipped_rows {
+            *stats.skipped_rows.entry(k).or_insert(0) += v;
         }
     }
+    // SAFETY: every group filled its whole region: per_stream_batch samples of
+    // `sample` elements for each of its streams, and the regions tile n·sample.
+    unsafe { latents.set_len(n * sample) };
     let dev = Device::Cpu;
-    let latents = Tensor::from_vec(buf.latents, (n, c, frames, h, w), &dev)?; // (B, C, F, H, W)
+    let latents = Tensor::from_vec(latents, (n, c, frames, h, w), &dev)?; // (B, C, F, H, W)
     let text = match expect.text {
-        Some((l, d)) => Some(Tensor::from_vec(buf.text, (n, l, d), &dev)?), // (B, L, D)
+        Some((l, d)) => Some(Tensor::from_vec(batch.text, (n, l, d), &dev)?), // (B, L, D)
         None => None,
     };
     let actions = match expect.actions {
-        Some((a, d)) => Some(Tensor::from_vec(buf.actions, (n, frames, a, d), &dev)?), // (B, F, A, action_dim)
+        Some((a, d)) => Some(Tensor::from_vec(batch.actions, (n, frames, a, d), &dev)?), // (B, F, A, action_dim)
         None => None,
     };
     let cursor = DataCursor {
         streams: streams.iter().map(|s| (s.v, s.cursor())).collect::<BTreeMap<usize, StreamCursor>>(),
         ..base.clone()
     };
+    stats.assemble_seconds += t0.elapsed().as_secs_f64();
     Ok(Produced {
         batch: LoadedBatch {
             batch: Batch { latents, text, actions },
-            clip_ids: buf.clip_ids,
-            fps: buf.fps,
-            origins: buf.origins,
+            clip_ids: batch.clip_ids,
+            fps: batch.fps,
+            origins: batch.origins,
             wait: Duration::ZERO,
         },
         cursor,

@@ -185,12 +185,19 @@ impl BufferPool {
             .min_by_key(|(_, b)| b.len())
             .or_else(|| free.iter().enumerate().max_by_key(|(_, b)| b.len()))
             .map(|(i, _)| i);
-        let mut buf = pick.map(|i| free.swap_remove(i)).unwrap_or_default();
+        let buf = pick.map(|i| free.swap_remove(i));
         drop(free);
-        if buf.len() < len {
-            buf.resize(len, 0);
+        match buf {
+            Some(mut b) => {
+                if b.len() < len {
+                    b.resize(len, 0); // zeroes only the new tail
+                }
+                b
+            }
+            // Zeroed allocation: fresh pages from the OS are zero already, so
+            // this skips the memset a `resize` would do.
+            None => vec![0u8; len],
         }
-        buf
     }
 
     fn give(&self, buf: Vec<u8>) {

@@ -16,7 +16,7 @@ use std::sync::Arc;
 use futures::StreamExt;
 use tokio::sync::mpsc;
 
-use crate::decode::{extend_f32, extend_latent_crop_checked, nonfinite_latent, RowRules};
+use crate::decode::{extend_f32, fill_latent_crop_checked, nonfinite_latent, RowRules};
 use crate::error::{DataError, Skip, SkipReason};
 use crate::index::DatasetIndex;
 use crate::order::{crop_offset, epoch_units, RowShuffle, StreamCursor};
@@ -43,11 +43,12 @@ pub(crate) struct Fetched {
     result: Result<UnitData, UnitFailure>,
 }
 
-/// Samples of the batch being assembled (flat, in batch order).
-#[derive(Default)]
-pub(crate) struct BatchBuf {
-    /// `(n, C, frames, H, W)` flattened.
-    pub latents: Vec<f32>,
+/// Samples of one part of the batch being assembled (flat, in batch order).
+pub(crate) struct BatchBuf<'a> {
+    /// This part's region of the batch latents `(n, C, frames, H, W)`; the
+    /// first `filled` elements are written.
+    pub latents: &'a mut [std::mem::MaybeUninit<f32>],
+    pub filled: usize,
     /// `(n, L, D)` flattened.
     pub text: Vec<f32>,
     /// `(n, frames, A, action_dim)` flattened.
@@ -55,6 +56,12 @@ pub(crate) struct BatchBuf {
     pub clip_ids: Vec<String>,
     pub fps: Vec<f32>,
     pub origins: Vec<crate::loader::SampleOrigin>,
+}
+
+impl<'a> BatchBuf<'a> {
+    pub fn new(latents: &'a mut [std::mem::MaybeUninit<f32>]) -> Self {
+        Self { latents, filled: 0, text: Vec::new(), actions: Vec::new(), clip_ids: Vec::new(), fps: Vec::new(), origins: Vec::new() }
+    }
 }
 
 /// Counters the assembler keeps (snapshotted into every batch).
@@ -114,7 +121,7 @@ impl StreamState {
     }
 
     /// Appends this stream's next usable sample to `buf`, skipping (and counting) bad rows.
-    pub fn next_sample(&mut self, sh: &Shared, buf: &mut BatchBuf, stats: &mut DataStats) -> Result<(), DataError> {
+    pub fn next_sample(&mut self, sh: &Shared, buf: &mut BatchBuf<'_>, stats: &mut DataStats) -> Result<(), DataError> {
         loop {
             let Some(id) = self.shuffle.next() else {
                 self.epoch += 1;
@@ -158,10 +165,10 @@ impl StreamState {
     }
 
     fn receive(&mut self, sh: &Shared, stats: &mut DataStats) -> Result<(), DataError> {
-        let f = self
-            .rx
-            .blocking_recv()
-            .ok_or_else(|| DataError::Stopped(format!("stream {} fetch task ended", self.v)))?;
+        let t0 = std::time::Instant::now();
+        let f = self.rx.blocking_recv();
+        stats.stall_seconds += t0.elapsed().as_secs_f64();
+        let f = f.ok_or_else(|| DataError::Stopped(format!("stream {} fetch task ended", self.v)))?;
         if f.epoch != self.epoch {
             return Err(DataError::Stopped(format!(
                 "stream {}: fetched epoch {} slot {} while in epoch {} (internal order error)",
@@ -199,7 +206,7 @@ fn append_sample(
     unit: usize,
     row: usize,
     at: (u64, usize, u64),
-    buf: &mut BatchBuf,
+    buf: &mut BatchBuf<'_>,
     stats: &mut DataStats,
 ) -> Result<(), Skip> {
     let u = &sh.index.units[unit];
@@ -222,7 +229,9 @@ fn append_sample(
     let [c, f, h, w] = info.shape;
     let offset = crop_offset(sh.seed, epoch, v, position, f, sh.frames);
     let latent = r.latent().ok_or_else(|| Skip::new(SkipReason::DecodeError, "latent vanished after its check"))?;
-    if let Err(i) = extend_latent_crop_checked(&mut buf.latents, latent, info.dtype, info.shape, offset, sh.frames) {
+    let n = c * sh.frames * h * w;
+    let dst = &mut buf.latents[buf.filled..buf.filled + n];
+    if let Err(i) = fill_latent_crop_checked(dst, latent, info.dtype, info.shape, offset, sh.frames) {
         let skip = nonfinite_latent(i, info.shape);
         tracing::warn!(
             file = %sh.index.files[u.file].url,
@@ -243,6 +252,7 @@ fn append_sample(
         let per_frame = a.len() / f;
         extend_f32(&mut buf.actions, &a[offset * per_frame..(offset + sh.frames) * per_frame], crate::schema::LatentDtype::F32);
     }
+    buf.filled += n;
     buf.clip_ids.push(info.clip_id.clone());
     buf.fps.push(info.fps);
     buf.origins.push(crate::loader::SampleOrigin { stream: v, epoch, position, frame_offset: offset });

@@ -342,3 +342,41 @@ pub fn write_shard(path: &Path, clips: Vec<ClipRecord>, opts: &WriterOptions) ->
     }
     Ok(w.finish()?.0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn clip(n: usize) -> ClipRecord {
+        ClipRecord::from_f32(format!("c{n}"), &vec![n as f32; 4 * 6 * 8 * 8], [4, 6, 8, 8], 12.0) // 6144 B
+    }
+
+    #[test]
+    fn row_groups_are_cut_by_bytes() {
+        let opts = WriterOptions { row_group_bytes: 3 * 6144, ..Default::default() };
+        let mut w = ShardWriter::new(Vec::new(), "mem", false, false, &opts).unwrap();
+        for n in 0..10 {
+            w.write(clip(n)).unwrap();
+        }
+        let (summary, bytes) = w.finish().unwrap();
+        assert_eq!((summary.rows, summary.row_groups, summary.blob_bytes), (10, 4, 10 * 6144));
+        let meta = parquet::file::metadata::ParquetMetaDataReader::new().parse_and_finish(&bytes::Bytes::from(bytes)).unwrap();
+        let rows: Vec<i64> = meta.row_groups().iter().map(|g| g.num_rows()).collect();
+        assert_eq!(rows, [3, 3, 3, 1]);
+        let kv = meta.file_metadata().key_value_metadata().unwrap();
+        assert!(kv.iter().any(|k| k.key == "nf.schema_version" && k.value.as_deref() == Some("1")));
+    }
+
+    #[test]
+    fn inconsistent_clips_are_refused() {
+        let mut w = ShardWriter::new(Vec::new(), "mem", false, false, &WriterOptions::default()).unwrap();
+        let mut bad = clip(0);
+        bad.latent.pop();
+        let e = w.write(bad).unwrap_err().to_string();
+        assert!(e.contains("6143 bytes") && e.contains("needs 6144"), "{e}");
+        let e = w.write(clip(1).with_text(vec![0.0; 8], [2, 4])).unwrap_err().to_string();
+        assert!(e.contains("without text columns"), "{e}");
+        let e = w.write(clip(2).with_actions(vec![0.0; 10], [5, 1, 2])).unwrap_err().to_string();
+        assert!(e.contains("expected [6, A, dim]"), "{e}");
+    }
+}
