@@ -52,7 +52,7 @@ impl Default for BenchConfig {
             dtype: LatentDtype::F32,
             streams: 2,
             per_stream_batch: 8,
-            prefetch: 4,
+            prefetch: DataConfig::default().prefetch,
             shuffle_buffer: 16,
             repeats: 3,
             reuse: false,

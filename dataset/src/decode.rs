@@ -142,7 +142,7 @@ pub fn check_row(row: &RowRef<'_>, rules: &RowRules) -> Result<RowInfo, Skip> {
 /// Checks an optional f32 stream (text or actions) against what is wanted.
 #[allow(clippy::too_many_arguments)]
 fn check_side<D: std::fmt::Debug>(
-    col: Option<(Option<&[u8]>, Option<Vec<i64>>)>,
+    col: crate::rowgroup::SideCol<'_>,
     want: Want,
     name: &str,
     reason: SkipReason,

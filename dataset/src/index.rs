@@ -92,7 +92,7 @@ async fn fetch_metadata(o: &store::Object) -> Result<ParquetMetaData, Result<Str
     }
     let mut want = FOOTER_GUESS.min(o.size);
     loop {
-        let suffix = match store::get_ranges(&o.store, &o.path, &o.url, &[o.size - want..o.size]).await {
+        let suffix = match store::get_ranges(&o.store, &o.path, &o.url, std::slice::from_ref(&(o.size - want..o.size))).await {
             Ok(mut b) => b.remove(0),
             Err(store::ReadError::Gone(e)) => return Err(Ok(e.to_string())),
             Err(store::ReadError::Failed(e)) => return Err(Err(e)),

@@ -387,9 +387,14 @@ async fn first_hw(
 }
 
 /// Threads that assemble one batch: the loader's streams are split into this
-/// many contiguous groups, each copying into its own region of the batch (2:
-/// one more core's worth of copy bandwidth; reads run on the tokio threads).
-const ASSEMBLY_THREADS: usize = 2;
+/// many contiguous groups, each copying into its own region of the batch.
+/// Two where the host has cores to spare (one more core's worth of copy
+/// bandwidth); one on small hosts, where the reads already need the second
+/// core (measured on 2 cores: 1 thread is faster).
+fn assembly_threads() -> usize {
+    static N: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *N.get_or_init(|| if std::thread::available_parallelism().map_or(1, |n| n.get()) >= 4 { 2 } else { 1 })
+}
 
 /// The samples of one group of streams, into its region of the batch.
 fn assemble_group<'a>(
@@ -422,7 +427,7 @@ fn assemble(
     let sample = c * frames * h * w;
     let n = streams.len() * per_stream_batch;
     let mut latents: Vec<f32> = Vec::with_capacity(n * sample);
-    let groups = ASSEMBLY_THREADS.min(streams.len());
+    let groups = assembly_threads().min(streams.len());
     let per_group = streams.len().div_ceil(groups);
     // Each group: its streams and its region of the latents, in stream order.
     let regions = latents.spare_capacity_mut()[..n * sample].chunks_mut(per_group * per_stream_batch * sample);

@@ -150,7 +150,8 @@ enum Cmd {
         /// Samples per stream per batch.
         #[arg(long, default_value_t = 8)]
         batch: usize,
-        #[arg(long, default_value_t = 4)]
+        /// Row groups read ahead per stream (default: the loader's default).
+        #[arg(long, default_value_t = nf_dataset::DataConfig::default().prefetch)]
         prefetch: usize,
         #[arg(long, default_value_t = 16)]
         shuffle_buffer: usize,

@@ -138,7 +138,7 @@ pub fn rank_streams(num_streams: usize, world: usize, rank: usize) -> Result<Ran
     if world == 0 || rank >= world {
         return Err(DataError::Config(format!("rank {rank} is not in a world of {world}")));
     }
-    if num_streams == 0 || num_streams % world != 0 {
+    if num_streams == 0 || !num_streams.is_multiple_of(world) {
         return Err(DataError::Config(format!(
             "data.streams = {num_streams} is not divisible by the world size {world} \
              ({num_streams} = {} × {world} + {}); every rank must serve the same number of streams: \
@@ -239,7 +239,7 @@ mod tests {
             // An identity at input position i is emitted no earlier than i-(k-1).
             for (pos, id) in ids.iter().enumerate() {
                 let i = expect.iter().position(|e| e == id).unwrap();
-                assert!(i <= pos + k.max(1) - 1, "k={k}: input {i} emitted at {pos}");
+                assert!(i < pos + k.max(1), "k={k}: input {i} emitted at {pos}");
             }
         }
     }

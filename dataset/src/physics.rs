@@ -181,6 +181,7 @@ pub fn fit_law(scenario: Scenario, positions: &Positions, fps: f32, params: &Law
 /// over `max_speed` (as distance per frame) count as residual. Returns
 /// (squared residuals, max residual, breaks). Dynamic programming over
 /// (start, end) of the last piece, O(n³).
+#[allow(clippy::needless_range_loop)] // (i, j) index a triangular table: clearer as loops
 fn piecewise(t: &[f64], xy: &[[f64; 2]], break_cost: f64, max_speed: f64) -> (f64, f64, usize) {
     let n = t.len();
     let min_piece = 2;

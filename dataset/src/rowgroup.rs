@@ -65,6 +65,10 @@ pub struct UnitData {
     pub bytes_fetched: u64,
 }
 
+/// An optional f32 column pair of one row: `None` if the column was not read,
+/// else (blob, shape) with nulls as `None`.
+pub type SideCol<'a> = Option<(Option<&'a [u8]>, Option<Vec<i64>>)>;
+
 /// A row's columns as arrays and the index inside them.
 pub struct RowRef<'a> {
     batch: &'a RecordBatch,
@@ -88,11 +92,12 @@ impl<'a> RowRef<'a> {
     pub fn shape(&self) -> Option<Vec<i64>> {
         schema::shape_at(self.col(self.cols.shape), self.i)
     }
-    /// `None` if the column was not read; `Some((blob, shape))` with nulls as `None`.
-    pub fn text(&self) -> Option<(Option<&'a [u8]>, Option<Vec<i64>>)> {
+    /// Text embedding blob and shape (see [`SideCol`]).
+    pub fn text(&self) -> SideCol<'a> {
         self.cols.text.map(|(b, s)| (schema::blob_at(self.col(b), self.i), schema::shape_at(self.col(s), self.i)))
     }
-    pub fn actions(&self) -> Option<(Option<&'a [u8]>, Option<Vec<i64>>)> {
+    /// Actions blob and shape (see [`SideCol`]).
+    pub fn actions(&self) -> SideCol<'a> {
         self.cols.actions.map(|(b, s)| (schema::blob_at(self.col(b), self.i), schema::shape_at(self.col(s), self.i)))
     }
     pub fn fps(&self) -> f32 {

@@ -48,6 +48,7 @@ pub struct World {
 impl World {
     /// Advances by `dt` seconds: exact kinematics, then wall reflections and
     /// pairwise elastic collisions (equal restitution 1, masses ∝ radius²).
+    #[allow(clippy::needless_range_loop)] // axis a indexes pos, vel and size together
     pub fn step(&mut self, dt: f64) {
         let g = self.gravity;
         for b in &mut self.bodies {
@@ -97,6 +98,7 @@ impl World {
     }
 }
 
+#[allow(clippy::needless_range_loop)] // k indexes both bodies' vectors and the normal
 fn collide(a: &mut Body, b: &mut Body) {
     let d = [b.pos[0] - a.pos[0], b.pos[1] - a.pos[1]];
     let dist = (d[0] * d[0] + d[1] * d[1]).sqrt();

@@ -193,7 +193,7 @@ impl SynthConfig {
 
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(DataError::Config(format!("synth: {m}")));
-        if !(self.fps > 0.0) || !(self.duration_s > 0.0) {
+        if self.fps.is_nan() || self.fps <= 0.0 || self.duration_s.is_nan() || self.duration_s <= 0.0 {
             return bad(format!("fps ({}) and duration_s ({}) must be positive", self.fps, self.duration_s));
         }
         if self.channels == 0 || self.height < 6 || self.width < 6 {

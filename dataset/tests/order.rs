@@ -31,8 +31,10 @@ fn values(t: &Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1().unwrap()
 }
 
-/// Everything a batch holds, comparable.
-fn content(b: &LoadedBatch) -> (Vec<String>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<usize>) {
+/// Everything a batch holds, comparable: ids, latents, text, actions, crop offsets.
+type Content = (Vec<String>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<usize>);
+
+fn content(b: &LoadedBatch) -> Content {
     (
         b.clip_ids.clone(),
         values(&b.batch.latents),

@@ -71,13 +71,12 @@ fn pyarrow_reads_our_shards_including_large_blobs() {
     let big = [4, 36, 128, 128]; // 4·36·128·128·4 B = 9.4 MB
     let clips = vec![clip(0), clip_shaped(1, big), clip(2)];
     nf_dataset::writer::write_shard(&path, clips, &Default::default()).unwrap();
-    let code = format!(
-        r#"
+    let code = r#"
 import json, sys
 import numpy as np, pyarrow.parquet as pq
 f = pq.ParquetFile(sys.argv[1])
 t = f.read()
-meta = f.metadata.metadata or {{}}
+meta = f.metadata.metadata or {}
 out = dict(rows=t.num_rows, groups=f.num_row_groups, version=meta.get(b"nf.schema_version", b"").decode(),
            shapes=[list(s) for s in t.column("latent_shape").to_pylist()],
            dtypes=t.column("latent_dtype").to_pylist(),
@@ -85,9 +84,8 @@ out = dict(rows=t.num_rows, groups=f.num_row_groups, version=meta.get(b"nf.schem
            sizes=[len(b) for b in t.column("latent").to_pylist()],
            text=float(np.frombuffer(t.column("text_emb")[2].as_py(), dtype="<f4")[5]))
 print(json.dumps(out))
-"#
-    );
-    let out = python(&["-c", &code, &path.display().to_string()]);
+"#;
+    let out = python(&["-c", code, &path.display().to_string()]);
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["rows"], 3);
     assert_eq!(v["version"], "1");
