@@ -160,31 +160,52 @@ pub struct Loader {
     rx: Option<Receiver<Result<Produced>>>,
     cursor: DataCursor,
     stats: DataStats,
-    runtime: Option<tokio::runtime::Runtime>,
+    /// Dropped after `rx` (field order): the assembler sees the closed channel first.
+    _runtime: OwnedRuntime,
     sample_dims: [usize; 4],
 }
 
-/// Runs `fut` on `rt` and waits for it from this (non-async) thread.
-pub(crate) fn run_on<F>(rt: &tokio::runtime::Runtime, fut: F) -> F::Output
-where
-    F: std::future::Future + Send + 'static,
-    F::Output: Send + 'static,
-{
-    let (tx, rx) = std::sync::mpsc::channel();
-    rt.spawn(async move {
-        let _ = tx.send(fut.await);
-    });
-    rx.recv().expect("runtime task dropped")
+/// A tokio runtime that shuts down in the background when dropped (a plain
+/// drop blocks, and panics when it happens inside async code).
+pub(crate) struct OwnedRuntime(Option<tokio::runtime::Runtime>);
+
+impl OwnedRuntime {
+    pub fn handle(&self) -> &tokio::runtime::Handle {
+        self.0.as_ref().expect("runtime present until drop").handle()
+    }
 }
 
-pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread()
+impl Drop for OwnedRuntime {
+    fn drop(&mut self) {
+        if let Some(rt) = self.0.take() {
+            rt.shutdown_background();
+        }
+    }
+}
+
+/// Runs `fut` on `rt` and waits for it from this thread (works from plain
+/// threads, and from async code at the price of blocking its thread).
+pub(crate) fn run_on<T, F>(rt: &OwnedRuntime, fut: F) -> Result<T>
+where
+    F: std::future::Future<Output = Result<T>> + Send + 'static,
+    T: Send + 'static,
+{
+    let (tx, rx) = std::sync::mpsc::channel();
+    rt.handle().spawn(async move {
+        let _ = tx.send(fut.await);
+    });
+    rx.recv().unwrap_or_else(|_| Err(DataError::Stopped("a data task failed before finishing".into())))
+}
+
+pub(crate) fn runtime() -> Result<OwnedRuntime> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .max_blocking_threads(4)
         .thread_name("nf-data")
         .enable_all()
         .build()
-        .map_err(|e| DataError::io("tokio runtime", e))
+        .map_err(|e| DataError::io("tokio runtime", e))?;
+    Ok(OwnedRuntime(Some(rt)))
 }
 
 impl Loader {
@@ -315,7 +336,7 @@ impl Loader {
                 }
             })
             .map_err(|e| DataError::io("assembler thread", e))?;
-        Ok(Loader { rx: Some(rx), cursor, stats, runtime: Some(rt), sample_dims })
+        Ok(Loader { rx: Some(rx), cursor, stats, _runtime: rt, sample_dims })
     }
 
     /// The next batch (blocking). After an error the loader stays stopped.
@@ -358,11 +379,9 @@ impl Loader {
 impl Drop for Loader {
     fn drop(&mut self) {
         // Closing the batch channel ends the assembler at its next send;
-        // dropping the runtime's tasks closes the unit channels it may wait on.
+        // then the runtime shuts down (field drop), dropping the fetch tasks
+        // and so closing the unit channels the assembler may wait on.
         self.rx = None;
-        if let Some(rt) = self.runtime.take() {
-            rt.shutdown_background();
-        }
     }
 }
 

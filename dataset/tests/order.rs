@@ -196,3 +196,13 @@ fn too_few_row_groups_for_the_streams() {
     let e = Loader::open(&config(dir.path()), &expect(), 1, 4, 0..4, 1, None).err().unwrap().to_string();
     assert!(e.contains("2 row groups, fewer than the 4 data streams"), "{e}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn usable_and_droppable_from_async_code() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dataset(dir.path());
+    let mut l = open(&cfg, 1, 0..V, 1, None);
+    assert_eq!(l.next_batch().unwrap().clip_ids.len(), V);
+    drop(l); // must not panic inside a runtime
+    assert_eq!(nf_dataset::read_clips(&[dir.path().display().to_string()], Some(3)).unwrap().len(), 3);
+}
