@@ -81,8 +81,16 @@ fn world_one_equals_the_concatenation_of_the_ranks() {
     let steps = 8; // crosses epoch boundaries (3 batches per epoch)
     let whole = take(&mut open(&cfg, 5, 0..V, 2, None), steps);
     for world in [2, 4] {
-        let ranks: Vec<Vec<LoadedBatch>> =
-            (0..world).map(|r| take(&mut open(&cfg, 5, rank_streams(V, world, r).unwrap(), 2, None), steps)).collect();
+        // Ranks as threads, their loaders running at the same time in one process.
+        let ranks: Vec<Vec<LoadedBatch>> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..world)
+                .map(|r| {
+                    let cfg = &cfg;
+                    s.spawn(move || take(&mut open(cfg, 5, rank_streams(V, world, r).unwrap(), 2, None), steps))
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
         for s in 0..steps {
             let parts: Vec<_> = ranks.iter().map(|r| content(&r[s])).collect();
             let mut cat = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
