@@ -16,12 +16,14 @@
 //! - [`metrics`]   — job-level `/metrics` and the Prometheus targets file
 //! - [`threads`]   — `launch --cpu --world-size N`: ranks as threads
 //! - [`token`]     — the random job token
+//! - [`study`]     — `coordinator study`: MCP vs baseline convergence across frame rates
 
 pub mod admission;
 pub mod job;
 pub mod metrics;
 pub mod server;
 pub mod spawn;
+pub mod study;
 pub mod supervise;
 pub mod threads;
 pub mod token;

@@ -11,6 +11,9 @@
 //! # the whole job in this process, ranks as threads (CPU):
 //! coordinator launch --cpu --world-size N --config run.toml [--set k=v ...]
 //!
+//! # MCP vs teacher forcing at several frame rates (results in the study's out_dir):
+//! coordinator study --config configs/study.toml [--summarize]
+//!
 //! # multi-node: rendezvous + supervision only; srun / a Kubernetes Indexed
 //! # Job starts the workers, which join with their launcher's variables:
 //! coordinator serve --world-size N [--rdzv-host 0.0.0.0] [--rdzv-port 29400]
@@ -79,6 +82,15 @@ enum Cmd {
     Launch(LaunchArgs),
     /// Rendezvous and supervision for workers started by a scheduler (srun, Kubernetes).
     Serve(ServeArgs),
+    /// MCP vs teacher-forcing convergence across frame rates (see configs/study.toml).
+    Study {
+        /// Study config (TOML).
+        #[arg(long)]
+        config: PathBuf,
+        /// Only rewrite the summary and plots from the recorded results.
+        #[arg(long)]
+        summarize: bool,
+    },
 }
 
 /// Supervision options shared by `launch` and `serve`.
@@ -204,6 +216,18 @@ fn main() -> ExitCode {
         match cli.cmd {
             Cmd::Launch(a) => launch(a).await,
             Cmd::Serve(a) => serve(a).await,
+            Cmd::Study { config, summarize } => tokio::task::spawn_blocking(move || -> anyhow::Result<i32> {
+                let c = nf_coordinator::study::StudyConfig::load(&config)?;
+                if summarize {
+                    nf_coordinator::study::summarize(&c)?;
+                } else {
+                    nf_coordinator::study::run(&c)?;
+                }
+                Ok(0)
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("study thread: {e}"))
+            .and_then(|r| r),
         }
     });
     let code = match result {

@@ -324,6 +324,29 @@ pub fn run(run_dir: &Path, out: Option<&Path>, opts: &PlotOptions) -> Result<Pat
     Ok(out)
 }
 
+/// One panel of [`render_panels`]: caption, y-axis label, and named series
+/// of (x, y) points.
+pub type Panel = (String, String, Vec<(String, Vec<(f64, f64)>)>);
+
+/// Renders panels stacked vertically, sharing the x range `0..x_max` (e.g.
+/// the convergence study's curves per fps).
+pub fn render_panels(out: &Path, title: &str, size: (u32, u32), x_max: f64, panels: &[Panel]) -> Result<(), PlotError> {
+    let err = |msg: String| PlotError::Draw { path: out.to_path_buf(), msg };
+    register_font().map_err(err)?;
+    if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
+    }
+    let root = BitMapBackend::new(out, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let root = root.titled(title, (FAMILY, 26)).map_err(|e| err(e.to_string()))?;
+    let areas = root.split_evenly((panels.len().max(1), 1));
+    for (area, (caption, y_label, series)) in areas.iter().zip(panels) {
+        panel(area, caption, y_label, series, 0, x_max.max(1.0), 0.0).map_err(err)?;
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
 /// Parses `WIDTHxHEIGHT`.
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("{s:?}: expected WIDTHxHEIGHT, e.g. 1200x800"))?;

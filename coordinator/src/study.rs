@@ -1,0 +1,390 @@
+//! `coordinator study --config configs/study.toml`: the paper's central
+//! claim measured with this system — Next Forcing (MCP on) against the
+//! teacher-forcing baseline (MCP off), from the same initial weights, data
+//! and seed, at several frame rates of the synthetic physics set.
+//!
+//! For every (fps, method, seed) the run trains in segments of
+//! `eval_every` steps (each segment resumes the previous one's checkpoint,
+//! so the run is the same as one straight run), and after each segment the
+//! model is evaluated on held-out clips (another synth seed):
+//! - main-chunk validation loss: the video loss term with fixed draws,
+//!   averaged over chunk sizes 1..=4;
+//! - autoregressive rollout MSE over K chunks (standard mode, KV cache);
+//! - the physics abnormal ratio of the rollouts (`nf_worker::eval`).
+//!
+//! Results go to `<out_dir>/results.jsonl` (one line per evaluation; the
+//! study resumes where it stopped), `summary.md` and PNG curves.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor};
+use nf_dataset::synth::SynthConfig;
+use nf_dataset::Clip;
+use nf_model::{Batch, Objective, WanModel};
+use nf_worker::eval::{rollout_eval, EvalOptions};
+use nf_worker::RunConfig;
+use serde::{Deserialize, Serialize};
+
+/// One arm of the study: overrides on top of the base config.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Method {
+    pub name: String,
+    #[serde(default)]
+    pub set: Vec<String>,
+}
+
+/// What the rollout evaluation does.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RolloutSettings {
+    /// Held-out clips evaluated.
+    pub clips: usize,
+    /// Clean context chunks.
+    pub context_chunks: usize,
+    /// Chunks generated per clip (K).
+    pub chunks: usize,
+    /// Chunk size M of the rollout.
+    pub chunk_size: usize,
+    /// Euler steps per chunk.
+    pub steps: usize,
+}
+
+impl Default for RolloutSettings {
+    fn default() -> Self {
+        Self { clips: 16, context_chunks: 1, chunks: 3, chunk_size: 2, steps: 8 }
+    }
+}
+
+/// `configs/study.toml`.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudyConfig {
+    /// Run config every run starts from (relative to the study file).
+    pub base: PathBuf,
+    /// Overrides for every run, applied after the base file.
+    #[serde(default)]
+    pub set: Vec<String>,
+    /// Frame rates (latent frames per second) of the synthetic set.
+    pub fps: Vec<f32>,
+    /// Training seeds (init, data order, noise): the spread of each point.
+    pub seeds: Vec<u64>,
+    /// Steps per run, and the evaluation period.
+    pub steps: u64,
+    pub eval_every: u64,
+    /// Ranks (threads) per run.
+    #[serde(default = "one")]
+    pub world: usize,
+    /// Output directory (data, runs, results).
+    pub out_dir: PathBuf,
+    /// The training set's settings (`fps` is set per point; the physical
+    /// duration stays, so a higher fps samples the same motion more densely).
+    pub synth: SynthConfig,
+    /// Seed of the held-out set (the training set uses `synth.seed`).
+    pub heldout_seed: u64,
+    #[serde(default)]
+    pub rollout: RolloutSettings,
+    /// The arms; by default the baseline and Next Forcing.
+    pub method: Vec<Method>,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// One evaluation.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+pub struct EvalRecord {
+    pub fps: f32,
+    pub method: String,
+    pub seed: u64,
+    pub step: u64,
+    pub val_loss: f64,
+    pub rollout_mse: f64,
+    pub mse_per_chunk: Vec<f64>,
+    pub abnormal_ratio: Option<f64>,
+    pub gt_abnormal_ratio: Option<f64>,
+    pub train_seconds: f64,
+}
+
+impl StudyConfig {
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let mut c: StudyConfig = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        if c.base.is_relative() {
+            let dir = path.parent().unwrap_or(Path::new("."));
+            let candidate = dir.join(&c.base);
+            if candidate.exists() || !c.base.exists() {
+                c.base = candidate;
+            }
+        }
+        if c.fps.is_empty() || c.seeds.is_empty() || c.method.is_empty() {
+            bail!("study: fps, seeds and method must each have at least one entry");
+        }
+        if c.eval_every == 0 || c.steps % c.eval_every != 0 {
+            bail!("study: steps {} must be a positive multiple of eval_every {}", c.steps, c.eval_every);
+        }
+        Ok(c)
+    }
+
+    fn data_dir(&self, fps: f32, split: &str) -> PathBuf {
+        self.out_dir.join("data").join(format!("fps{fps}-{split}"))
+    }
+
+    fn run_dir(&self, fps: f32, method: &str, seed: u64) -> PathBuf {
+        self.out_dir.join(format!("fps{fps}")).join(method).join(format!("seed{seed}"))
+    }
+}
+
+/// Generates (once) the training and held-out sets of one frame rate.
+fn ensure_data(c: &StudyConfig, fps: f32) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let mut out = vec![];
+    for (split, seed, clips) in [("train", c.synth.seed, c.synth.clips), ("heldout", c.heldout_seed, c.rollout.clips)] {
+        let dir = c.data_dir(fps, split);
+        if !dir.join("done").exists() {
+            let mut s = c.synth.clone();
+            s.fps = fps;
+            s.seed = seed;
+            s.clips = clips;
+            let _ = std::fs::remove_dir_all(&dir);
+            nf_dataset::synth::write_synth(&dir, &s).with_context(|| format!("generating {}", dir.display()))?;
+            std::fs::write(dir.join("done"), b"")?;
+        }
+        out.push(dir);
+    }
+    Ok((out.remove(0), out.remove(0)))
+}
+
+/// The video loss term on held-out clips (first `frames` frames of each),
+/// with fixed draws, averaged over chunk sizes 1..=4: the main model's
+/// next-chunk validation loss.
+pub fn validation_loss(model: &WanModel, run: &RunConfig, clips: &[(usize, Clip)]) -> anyhow::Result<f64> {
+    let main = nf_model::sample::strip_mcp(model)?;
+    let obj = Objective::new(&run.objective.without_mcp());
+    let f = run.data.frames;
+    let dev = main.device().clone();
+    let crop = |t: &Tensor, dim: usize| -> candle_core::Result<Tensor> { t.narrow(dim, 0, f)?.unsqueeze(0) };
+    let mut lat = vec![];
+    let mut txt = vec![];
+    let mut act = vec![];
+    for (_, c) in clips {
+        lat.push(crop(&c.latents, 1)?);
+        if let Some(t) = &c.text {
+            txt.push(t.unsqueeze(0)?);
+        }
+        if let Some(a) = &c.actions {
+            act.push(crop(a, 0)?);
+        }
+    }
+    let batch = Batch {
+        latents: Tensor::cat(&lat, 0)?.to_device(&dev)?,
+        text: (main.cfg.has_text() && !txt.is_empty()).then(|| Tensor::cat(&txt, 0).and_then(|t| t.to_device(&dev))).transpose()?,
+        actions: (main.cfg.has_actions() && !act.is_empty()).then(|| Tensor::cat(&act, 0).and_then(|t| t.to_device(&dev))).transpose()?,
+    };
+    let dims = batch.dims(&main.cfg)?;
+    let mut total = 0.0;
+    let ms: Vec<usize> = (run.objective.chunk_size_min..=run.objective.chunk_size_max).collect();
+    for &m in &ms {
+        let mut d = obj.sample_draws(&main, &dims, 0x5eed, 0, 0)?;
+        d.chunk_size = m;
+        d.window = run.objective.window_max;
+        d.history = None;
+        total += obj.forward_train(&main, &batch, &d)?.values()?.video;
+    }
+    Ok(total / ms.len() as f64)
+}
+
+fn read_records(path: &Path) -> Vec<EvalRecord> {
+    std::fs::read_to_string(path)
+        .map(|s| s.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+        .unwrap_or_default()
+}
+
+/// Runs (or resumes) the whole study, then writes the summary.
+pub fn run(c: &StudyConfig) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&c.out_dir)?;
+    let results = c.out_dir.join("results.jsonl");
+    let done: Vec<EvalRecord> = read_records(&results);
+    let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&results)?;
+    let stop = std::sync::Arc::new(nf_worker::StopFlag::default());
+    for &fps in &c.fps {
+        let (train, heldout) = ensure_data(c, fps)?;
+        let clips: Vec<(usize, Clip)> = nf_dataset::read_clips(&[heldout.display().to_string()], Some(c.rollout.clips))?
+            .into_iter()
+            .enumerate()
+            .collect();
+        for method in &c.method {
+            for &seed in &c.seeds {
+                let dir = c.run_dir(fps, &method.name, seed);
+                for step in (c.eval_every..=c.steps).step_by(c.eval_every as usize) {
+                    if done.iter().any(|r| r.fps == fps && r.method == method.name && r.seed == seed && r.step == step) {
+                        continue;
+                    }
+                    let mut set = c.set.clone();
+                    set.extend(method.set.iter().cloned());
+                    set.extend([
+                        format!("job.seed={seed}"),
+                        format!("job.steps={step}"),
+                        format!("job.out_dir=\"{}\"", dir.display()),
+                        format!("data.urls=[\"{}\"]", train.display()),
+                        "checkpoint.every=0".into(),
+                        "checkpoint.keep=1".into(),
+                        "metrics.port=0".into(),
+                    ]);
+                    let run = RunConfig::load(Some(&c.base), &set)?;
+                    let t0 = std::time::Instant::now();
+                    nf_worker::launch::run_threads(&run, c.world, stop.clone())
+                        .map_err(|e| anyhow::anyhow!("{} fps {fps} seed {seed} to step {step}: {e}", method.name))?;
+                    let train_seconds = t0.elapsed().as_secs_f64();
+                    let ckpt = nf_worker::checkpoint::latest(&run.checkpoint_dir()).context("no checkpoint after training")?;
+                    let model = WanModel::load(&run.model, &ckpt.join("model.safetensors"), DType::F32, &Device::Cpu)?;
+                    let val_loss = validation_loss(&model, &run, &clips)?;
+                    let mut sample = nf_model::sample::SampleConfig::for_objective(&run.objective);
+                    sample.chunk_size = c.rollout.chunk_size;
+                    sample.steps = c.rollout.steps;
+                    let mut synth = c.synth.clone();
+                    synth.fps = fps;
+                    let opts = EvalOptions {
+                        sample,
+                        context_chunks: c.rollout.context_chunks,
+                        chunks: Some(c.rollout.chunks),
+                        synth: Some(synth),
+                        keep_videos: 0,
+                        ..Default::default()
+                    };
+                    let rep = rollout_eval(&model, &clips, &opts)?;
+                    let rec = EvalRecord {
+                        fps,
+                        method: method.name.clone(),
+                        seed,
+                        step,
+                        val_loss,
+                        rollout_mse: rep.mse_mean,
+                        mse_per_chunk: rep.mse_per_chunk.clone(),
+                        abnormal_ratio: rep.physics.abnormal_ratio,
+                        gt_abnormal_ratio: rep.physics.gt_abnormal_ratio,
+                        train_seconds,
+                    };
+                    println!(
+                        "study: fps {fps} {} seed {seed} step {step}: val loss {val_loss:.4}, rollout MSE {:.5}, abnormal {:?} ({train_seconds:.0} s)",
+                        method.name, rep.mse_mean, rep.physics.abnormal_ratio
+                    );
+                    writeln!(log, "{}", serde_json::to_string(&rec)?)?;
+                    log.flush()?;
+                }
+            }
+        }
+    }
+    summarize(c)
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let s = if v.len() > 1 { (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { 0.0 };
+    (m, s)
+}
+
+/// `summary.md` and the PNG curves from `results.jsonl`.
+pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
+    let recs = read_records(&c.out_dir.join("results.jsonl"));
+    // (fps, method, step) -> values over seeds
+    let mut by: BTreeMap<(String, String, u64), Vec<&EvalRecord>> = BTreeMap::new();
+    for r in &recs {
+        by.entry((format!("{}", r.fps), r.method.clone(), r.step)).or_default().push(r);
+    }
+    let stat = |fps: f32, m: &str, step: u64, f: &dyn Fn(&EvalRecord) -> Option<f64>| -> Option<(f64, f64, usize)> {
+        let v: Vec<f64> = by.get(&(format!("{fps}"), m.to_string(), step))?.iter().filter_map(|r| f(r)).collect();
+        (!v.is_empty()).then(|| {
+            let (a, b) = mean_std(&v);
+            (a, b, v.len())
+        })
+    };
+    let steps: Vec<u64> = (c.eval_every..=c.steps).step_by(c.eval_every as usize).collect();
+    let mut md = String::new();
+    md += &format!(
+        "# Convergence study (generated by `coordinator study`)\n\nmethods: {}; seeds: {:?}; {} steps, evaluation every {}; rollout: {} context chunk(s) + {} generated chunks of M = {} on {} held-out clips, {} Euler steps.\n\n",
+        c.method.iter().map(|m| m.name.as_str()).collect::<Vec<_>>().join(", "),
+        c.seeds,
+        c.steps,
+        c.eval_every,
+        c.rollout.context_chunks,
+        c.rollout.chunks,
+        c.rollout.chunk_size,
+        c.rollout.clips,
+        c.rollout.steps
+    );
+    let metrics: [(&str, &dyn Fn(&EvalRecord) -> Option<f64>); 3] = [
+        ("rollout MSE", &|r| Some(r.rollout_mse)),
+        ("validation loss (video term)", &|r| Some(r.val_loss)),
+        ("abnormal ratio", &|r| r.abnormal_ratio),
+    ];
+    let base = &c.method[0].name;
+    for &fps in &c.fps {
+        md += &format!("## {fps} fps\n\n");
+        for (name, f) in &metrics {
+            md += &format!("### {name} (mean ± std over seeds)\n\n| step |");
+            for m in &c.method {
+                md += &format!(" {} |", m.name);
+            }
+            md += "\n|---|";
+            md += &"---|".repeat(c.method.len());
+            md += "\n";
+            for &s in &steps {
+                md += &format!("| {s} |");
+                for m in &c.method {
+                    match stat(fps, &m.name, s, *f) {
+                        Some((a, b, n)) => md += &format!(" {a:.4} ± {b:.4} (n={n}) |"),
+                        None => md += " – |",
+                    }
+                }
+                md += "\n";
+            }
+            md += "\n";
+        }
+        // steps to reach the baseline's final rollout MSE; early improvement
+        if let Some((base_final, _, _)) = stat(fps, base, c.steps, &|r| Some(r.rollout_mse)) {
+            for m in c.method.iter().skip(1) {
+                let reach = steps.iter().find(|&&s| stat(fps, &m.name, s, &|r| Some(r.rollout_mse)).is_some_and(|v| v.0 <= base_final));
+                let first = steps[0];
+                let early = match (stat(fps, base, first, &|r| Some(r.rollout_mse)), stat(fps, &m.name, first, &|r| Some(r.rollout_mse))) {
+                    (Some(b), Some(x)) => format!("{:+.1}%", 100.0 * (b.0 - x.0) / b.0),
+                    _ => "–".into(),
+                };
+                md += &format!(
+                    "- {}: reaches the baseline's final rollout MSE ({base_final:.4}) at step {}; relative rollout-MSE improvement at step {first}: {early}\n",
+                    m.name,
+                    reach.map(|s| s.to_string()).unwrap_or_else(|| format!("— (not within {} steps)", c.steps))
+                );
+            }
+            md += "\n";
+        }
+    }
+    std::fs::write(c.out_dir.join("summary.md"), &md)?;
+    for (name, f) in &metrics[..2] {
+        let file = name.split_whitespace().next().unwrap_or("metric").to_string();
+        let panels: Vec<nf_worker::plot::Panel> = c
+            .fps
+            .iter()
+            .map(|&fps| {
+                let series = c
+                    .method
+                    .iter()
+                    .map(|m| {
+                        let pts = steps.iter().filter_map(|&s| stat(fps, &m.name, s, *f).map(|v| (s as f64, v.0))).collect();
+                        (format!("{} (mean of {} seeds)", m.name, c.seeds.len()), pts)
+                    })
+                    .collect();
+                (format!("{fps} fps"), name.to_string(), series)
+            })
+            .collect();
+        let out = c.out_dir.join(format!("{file}.png"));
+        nf_worker::plot::render_panels(&out, &format!("{name}: Next Forcing vs teacher forcing"), (1100, 330 * c.fps.len() as u32), c.steps as f64, &panels)?;
+    }
+    println!("{md}");
+    println!("study: wrote {}/summary.md and PNG curves", c.out_dir.display());
+    Ok(())
+}
