@@ -256,6 +256,17 @@ pub fn write_f32_checked(dst: &mut [MaybeUninit<f32>], bytes: &[u8], dtype: Late
         }
         return bad != 0;
     }
+    #[cfg(target_endian = "little")]
+    if dtype == LatentDtype::Bf16 {
+        // Aligned source (the usual case): u16 loads, widen and shift, vectorised.
+        if let Ok(src) = bytemuck::try_cast_slice::<u8, u16>(bytes) {
+            for (o, &bits) in dst.iter_mut().zip(src) {
+                bad |= (bits as u32 & m == m) as u32;
+                o.write(f32::from_bits((bits as u32) << 16));
+            }
+            return bad != 0;
+        }
+    }
     for (o, b) in dst.iter_mut().zip(bytes.chunks_exact(2)) {
         let bits = u16::from_le_bytes(b.try_into().expect("2 bytes"));
         bad |= (bits as u32 & m == m) as u32;
@@ -411,6 +422,22 @@ mod tests {
         let mut checked = vec![7.0];
         let e = extend_latent_crop_checked(&mut checked, &crate::writer::f32_bytes(&ys), LatentDtype::F32, shape, 1, 2);
         assert_eq!((e, checked), (Err(6), vec![7.0]));
+    }
+
+    #[test]
+    fn checked_half_conversions() {
+        let xs = [1.5f32, -2.25, 0.0, 8.0, 3.0, -1.0];
+        for dtype in [LatentDtype::Bf16, LatentDtype::F16] {
+            let enc = crate::synth::encode(&xs, dtype);
+            for (start, bytes) in [(0, &enc[..]), (2, &[&[0u8][..], &enc[..]].concat()[1..])] {
+                let mut out = Vec::new();
+                assert!(!extend_f32_checked(&mut out, bytes, dtype), "{dtype:?} offset {start}");
+                assert_eq!(out, xs, "{dtype:?} (aligned and unaligned sources)");
+            }
+            let mut bad = xs.to_vec();
+            bad[4] = f32::INFINITY;
+            assert!(extend_f32_checked(&mut Vec::new(), &crate::synth::encode(&bad, dtype), dtype));
+        }
     }
 
     #[test]
