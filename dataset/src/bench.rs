@@ -42,6 +42,8 @@ pub struct BenchConfig {
     pub repeats: usize,
     /// Reuse a set already in `dir` (written by an earlier run with the same size and dtype).
     pub reuse: bool,
+    /// Loader reads memory-mapped (`DataConfig::mmap`) instead of with `pread`.
+    pub mmap: bool,
 }
 
 impl Default for BenchConfig {
@@ -56,6 +58,7 @@ impl Default for BenchConfig {
             shuffle_buffer: 16,
             repeats: 3,
             reuse: false,
+            mmap: false,
         }
     }
 }
@@ -143,6 +146,7 @@ fn loader_run(dir: &Path, cfg: &BenchConfig, rows: u64) -> Result<Run> {
         streams: cfg.streams,
         shuffle_buffer: cfg.shuffle_buffer,
         prefetch: cfg.prefetch,
+        mmap: cfg.mmap,
         ..Default::default()
     };
     let expect = Expect { channels: DIMS[0], text: None, actions: None };
@@ -253,8 +257,12 @@ impl std::fmt::Display for BenchReport {
         writeln!(f, "dataset   {} files, {} clips {:?} {}, {:.0} MiB on disk", self.files, self.rows, DIMS, self.config.dtype.as_str(), self.file_bytes as f64 / (1 << 20) as f64)?;
         writeln!(
             f,
-            "loader    {} streams × {} per stream, prefetch {}, shuffle buffer {}",
-            self.config.streams, self.config.per_stream_batch, self.config.prefetch, self.config.shuffle_buffer
+            "loader    {} streams × {} per stream, prefetch {}, shuffle buffer {}, {} reads",
+            self.config.streams,
+            self.config.per_stream_batch,
+            self.config.prefetch,
+            self.config.shuffle_buffer,
+            if self.config.mmap { "mmap" } else { "pread" }
         )?;
         for (i, r) in self.runs.iter().enumerate() {
             writeln!(

@@ -38,6 +38,8 @@ pub struct ShardFile {
     /// Footer metadata, with the read hints of [`schema::read_hints`] applied.
     pub meta: ArrowReaderMetadata,
     pub cols: Columns,
+    /// The file's memory map, made on first mapped read (`DataConfig::mmap`).
+    pub(crate) mapped: std::sync::OnceLock<Arc<memmap2::Mmap>>,
 }
 
 impl ShardFile {
@@ -155,7 +157,16 @@ async fn read_footer(o: store::Object) -> Footer {
             })
         }
     };
-    Footer::Ok(ShardFile { url: o.url, store: o.store, path: o.path, size: o.size, local: o.local, meta, cols })
+    Footer::Ok(ShardFile {
+        url: o.url,
+        store: o.store,
+        path: o.path,
+        size: o.size,
+        local: o.local,
+        meta,
+        cols,
+        mapped: std::sync::OnceLock::new(),
+    })
 }
 
 impl DatasetIndex {

@@ -136,7 +136,7 @@ async fn scan(urls: &[String], opts: &StoreOptions, max_listed: usize) -> Result
     let jobs = futures::stream::iter(index.units.clone())
         .map(|u| {
             let (file, rules) = (index.files[u.file].clone(), rules.clone());
-            tokio::spawn(async move { (u, read_unit(file, u.row_group, proj, rules, None).await) })
+            tokio::spawn(async move { (u, read_unit(file, u.row_group, proj, rules, crate::rowgroup::LocalRead::Store).await) })
         })
         .buffered(2);
     futures::pin_mut!(jobs);

@@ -25,7 +25,7 @@ use crate::decode::{RowRules, Want};
 use crate::error::{DataError, Result};
 use crate::index::DatasetIndex;
 use crate::order::{DataCursor, StreamCursor};
-use crate::rowgroup::{read_unit, BufferPool, Projection};
+use crate::rowgroup::{read_unit, BufferPool, LocalRead, Projection};
 use crate::store::StoreOptions;
 use crate::stream::{BatchBuf, Shared, StreamState};
 
@@ -56,6 +56,11 @@ pub struct DataConfig {
     /// object_store options for cloud URLs (`aws_endpoint`, `aws_allow_http`,
     /// `aws_region`, ...); unset keys come from the environment.
     pub store_options: StoreOptions,
+    /// Read local shards through memory maps instead of `pread`: one copy
+    /// fewer (faster where cores are few), but a shard truncated or rewritten
+    /// while the run reads it kills the process (SIGBUS) instead of being
+    /// skipped. Off by default; only for immutable local shards.
+    pub mmap: bool,
 }
 
 impl Default for DataConfig {
@@ -69,6 +74,7 @@ impl Default for DataConfig {
             height: 0,
             width: 0,
             store_options: StoreOptions::new(),
+            mmap: false,
         }
     }
 }
@@ -307,8 +313,12 @@ impl Loader {
             frames: cfg.frames,
             proj,
             rules: Arc::new(rules),
-            // Per stream: the units in flight, in the channel and held by the shuffle buffer.
-            pool: BufferPool::new(2 * my_streams.len() * (cfg.prefetch.max(1) + 2)),
+            local: if cfg.mmap {
+                LocalRead::Mmap
+            } else {
+                // Per stream: the units in flight, in the channel and held by the shuffle buffer.
+                LocalRead::Pread(BufferPool::new(2 * my_streams.len() * (cfg.prefetch.max(1) + 2)))
+            },
         });
         let mut streams = Vec::new();
         for v in my_streams.clone() {
@@ -392,7 +402,7 @@ async fn first_hw(
     rules: Arc<RowRules>,
 ) -> Result<Option<(usize, usize)>> {
     for (file, row_group) in units {
-        match read_unit(file, row_group, proj, rules.clone(), None).await {
+        match read_unit(file, row_group, proj, rules.clone(), LocalRead::Store).await {
             Ok(data) => {
                 if let Some(info) = data.checks.iter().flatten().next() {
                     return Ok(Some((info.shape[2], info.shape[3])));

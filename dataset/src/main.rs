@@ -160,6 +160,9 @@ enum Cmd {
         /// Reuse the set already in --dir (same --mb and --dtype).
         #[arg(long, requires = "dir")]
         reuse: bool,
+        /// Memory-mapped reads (DataConfig.mmap) instead of pread.
+        #[arg(long)]
+        mmap: bool,
         #[arg(long)]
         json: bool,
     },
@@ -214,8 +217,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(if s.skipped.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(EXIT_PROBLEMS) })
         }
-        Cmd::Bench { dir, mb, dtype, streams, batch, prefetch, shuffle_buffer, repeats, reuse, json } => {
-            let cfg = BenchConfig { dir, megabytes: mb, dtype, streams, per_stream_batch: batch, prefetch, shuffle_buffer, repeats, reuse };
+        Cmd::Bench { dir, mb, dtype, streams, batch, prefetch, shuffle_buffer, repeats, reuse, mmap, json } => {
+            let cfg =
+                BenchConfig { dir, megabytes: mb, dtype, streams, per_stream_batch: batch, prefetch, shuffle_buffer, repeats, reuse, mmap };
             let r = bench::run(&cfg)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);

@@ -232,6 +232,58 @@ impl Drop for Pooled {
     }
 }
 
+/// How local shards are read (other stores always go through object_store).
+#[derive(Clone, Debug)]
+pub enum LocalRead {
+    /// Through object_store like any store (one-off reads: inspect, read_clips).
+    Store,
+    /// `pread` into recycled buffers (the loader's default).
+    Pread(Arc<BufferPool>),
+    /// Memory-mapped: no read copy at all. A shard truncated while mapped
+    /// kills the process (SIGBUS) instead of being skipped, hence opt-in.
+    Mmap,
+}
+
+/// A slice of a memory map as the owner of a [`Bytes`].
+struct Mapped {
+    map: Arc<memmap2::Mmap>,
+    range: Range<usize>,
+}
+
+impl AsRef<[u8]> for Mapped {
+    fn as_ref(&self) -> &[u8] {
+        &self.map[self.range.clone()]
+    }
+}
+
+/// Views of `ranges` of a local file through its memory map. Page tables are
+/// populated here, on the reading thread, so the assembler's copy does not fault.
+fn read_mapped(file: &ShardFile, path: &std::path::Path, ranges: &[Range<u64>]) -> std::io::Result<Vec<(u64, Bytes)>> {
+    let map = match file.mapped.get() {
+        Some(m) => m.clone(),
+        None => {
+            let f = std::fs::File::open(path)?;
+            // SAFETY: shards are immutable while a run reads them; a shard
+            // changed under the map is the documented risk of `mmap = true`.
+            let m = Arc::new(unsafe { memmap2::Mmap::map(&f)? });
+            let _ = file.mapped.set(m.clone());
+            m
+        }
+    };
+    let mut parts = Vec::with_capacity(ranges.len());
+    for r in ranges {
+        let (s, e) = (r.start as usize, r.end as usize);
+        if e > map.len() {
+            return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, format!("file is {} bytes, the footer needs {e}", map.len())));
+        }
+        let _ = map.advise_range(memmap2::Advice::WillNeed, s, e - s);
+        let touched = map[s..e].iter().step_by(4096).fold(0u8, |a, &b| a ^ b);
+        std::hint::black_box(touched);
+        parts.push((r.start, Bytes::from_owner(Mapped { map: map.clone(), range: s..e })));
+    }
+    Ok(parts)
+}
+
 /// Reads `ranges` of a local file with `pread` into pooled buffers (ranges
 /// closer than [`COALESCE_GAP`] share one read), returned as (file offset, bytes).
 fn read_local(path: &std::path::Path, ranges: &[Range<u64>], pool: &Arc<BufferPool>) -> std::io::Result<Vec<(u64, Bytes)>> {
@@ -272,14 +324,14 @@ fn root_indices(file: &ShardFile, proj: Projection) -> Vec<usize> {
     roots
 }
 
-/// Fetches, decodes and checks one row group. Local files are read with
-/// `pread` into buffers from `pool` (when given), other stores through object_store.
+/// Fetches, decodes and checks one row group. Local files are read as
+/// `local` says, other stores through object_store.
 pub async fn read_unit(
     file: Arc<ShardFile>,
     row_group: usize,
     proj: Projection,
     rules: Arc<RowRules>,
-    pool: Option<Arc<BufferPool>>,
+    local: LocalRead,
 ) -> Result<UnitData, UnitFailure> {
     let roots = root_indices(&file, proj);
     let mask = ProjectionMask::roots(file.meta.parquet_schema(), roots);
@@ -291,10 +343,13 @@ pub async fn read_unit(
             ranges.push(start..start + len);
         }
     }
-    if let (Some(path), Some(pool)) = (file.local.clone(), pool) {
+    if let (Some(path), false) = (file.local.clone(), matches!(local, LocalRead::Store)) {
         return tokio::task::spawn_blocking(move || {
-            let parts = read_local(&path, &ranges, &pool)
-                .map_err(|e| UnitFailure::Skip(Skip::new(SkipReason::UnreadableFile, e.to_string())))?;
+            let parts = match &local {
+                LocalRead::Pread(pool) => read_local(&path, &ranges, pool),
+                _ => read_mapped(&file, &path, &ranges),
+            }
+            .map_err(|e| UnitFailure::Skip(Skip::new(SkipReason::UnreadableFile, e.to_string())))?;
             let bytes_fetched = parts.iter().map(|p| p.1.len() as u64).sum();
             let chunks = FetchedChunks { file_len: file.size, parts };
             decode_unit(&file, row_group, chunks, mask, &rules, bytes_fetched)

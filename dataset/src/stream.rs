@@ -20,7 +20,7 @@ use crate::decode::{extend_f32, fill_latent_crop_checked, nonfinite_latent, RowR
 use crate::error::{DataError, Skip, SkipReason};
 use crate::index::DatasetIndex;
 use crate::order::{crop_offset, epoch_units, RowShuffle, StreamCursor};
-use crate::rowgroup::{read_unit, BufferPool, Projection, UnitData, UnitFailure};
+use crate::rowgroup::{read_unit, LocalRead, Projection, UnitData, UnitFailure};
 
 /// Everything the streams of one loader share.
 pub(crate) struct Shared {
@@ -32,7 +32,8 @@ pub(crate) struct Shared {
     pub frames: usize,
     pub proj: Projection,
     pub rules: Arc<RowRules>,
-    pub pool: Arc<BufferPool>,
+    /// How this loader reads local shards.
+    pub local: LocalRead,
 }
 
 /// One fetched unit on its way to the stream state.
@@ -306,7 +307,7 @@ async fn fetch_stream(sh: Arc<Shared>, v: usize, start: u64, done: Vec<bool>, tx
             tokio::spawn(async move {
                 let u = sh.index.units[unit];
                 let file = sh.index.files[u.file].clone();
-                let result = read_unit(file, u.row_group, sh.proj, sh.rules.clone(), Some(sh.pool.clone())).await;
+                let result = read_unit(file, u.row_group, sh.proj, sh.rules.clone(), sh.local.clone()).await;
                 Fetched { epoch, slot, unit, result }
             })
         })

@@ -214,3 +214,13 @@ async fn usable_and_droppable_from_async_code() {
     drop(l); // must not panic inside a runtime
     assert_eq!(nf_dataset::read_clips(&[dir.path().display().to_string()], Some(3)).unwrap().len(), 3);
 }
+
+#[test]
+fn mmap_reads_give_the_same_batches() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dataset(dir.path());
+    let mapped = DataConfig { mmap: true, ..cfg.clone() };
+    let a: Vec<_> = take(&mut open(&cfg, 4, 0..V, 2, None), 7).iter().map(content).collect();
+    let b: Vec<_> = take(&mut open(&mapped, 4, 0..V, 2, None), 7).iter().map(content).collect();
+    assert_eq!(a, b);
+}
