@@ -20,7 +20,7 @@
 //!
 //! The API the trainer uses:
 //! - [`DataConfig`] (serde): `urls`, `frames`, `streams` (V; 0 = world size),
-//!   `shuffle_buffer`, `prefetch`, `height`/`width` (0 = from the data), `store_options`;
+//!   `shuffle_buffer`, `prefetch`, `height`/`width` (0 = from the data), `store_options`, `mmap`;
 //!   [`DataConfig::num_streams`]`(world)`.
 //! - [`Expect`] `{channels, text: Option<(L, D)>, actions: Option<(A, action_dim)>}`,
 //!   [`Expect::from_model`]`(&ModelConfig)`.
