@@ -144,15 +144,19 @@ __device__ void rms_rope_fwd(const T* x, const T* w, const float* cs, const floa
   if (lane == 0) rstd_out[r] = rstd;
 }
 
-// dx per row, and dw accumulated per block over its rows then one atomicAdd per element.
-// Block = 4 warps, each warp walks rows r = blockIdx.x * ROWS + warp, + 4, ...; dw partial in smem (D floats).
+// dx per row, and dw accumulated per block over its rows, then one atomicAdd
+// per element and block. Block = 4 warps; warp w walks rows r0 + w, r0 + w + 4,
+// ...; each warp has a private dw slice in shared memory (4 * D floats) whose
+// addresses are owned by one lane each (pair p belongs to lane p % 32), so the
+// accumulation needs no atomics.
 template <typename T>
 __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const float* sn, const T* dy, const float* rstd_in,
                              T* dx, float* dw, int N, int L, int D, int Dh, int use_rope, int rows_per_block) {
-  extern __shared__ float sdw[];
-  for (int d = threadIdx.x; d < D; d += blockDim.x) sdw[d] = 0.f;
+  extern __shared__ float sdw[];  // [4][D]
+  for (int d = threadIdx.x; d < 4 * D; d += blockDim.x) sdw[d] = 0.f;
   __syncthreads();
   int warp = threadIdx.x / 32, lane = threadIdx.x % 32, half = Dh / 2;
+  float* my = sdw + warp * D;
   int r0 = blockIdx.x * rows_per_block;
   for (int r = r0 + warp; r < min(N, r0 + rows_per_block); r += 4) {
     const T* xr = x + (size_t)r * D;
@@ -171,8 +175,8 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
       }
       float n0 = tof(xr[d0]) * rstd, n1 = tof(xr[d0 + 1]) * rstd;
       dot += du0 * tof(w[d0]) * n0 + du1 * tof(w[d0 + 1]) * n1;
-      atomicAdd(&sdw[d0], du0 * n0);
-      atomicAdd(&sdw[d0 + 1], du1 * n1);
+      my[d0] += du0 * n0;
+      my[d0 + 1] += du1 * n1;
     }
     dot = warp_sum(dot) / D;
     T* dxr = dx + (size_t)r * D;
@@ -190,7 +194,7 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
     }
   }
   __syncthreads();
-  for (int d = threadIdx.x; d < D; d += blockDim.x) atomicAdd(&dw[d], sdw[d]);
+  for (int d = threadIdx.x; d < D; d += blockDim.x) atomicAdd(&dw[d], sdw[d] + sdw[D + d] + sdw[2 * D + d] + sdw[3 * D + d]);
 }
 
 // ---------------------------------------------------------------- GELU (tanh)

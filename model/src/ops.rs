@@ -78,6 +78,24 @@ pub fn layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
 /// Affine LayerNorm (the cross-attention `norm2`), in f32, cast back to x's dtype.
 pub fn layer_norm_affine(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
     profile::scope("layer_norm_affine", x.device(), || {
+        // On CUDA: the fused LN-modulate kernel with one group spanning every
+        // token, shift = bias and scale = weight − 1 (LN(x)·w + b).
+        #[cfg(feature = "cuda")]
+        if crate::cuda::enabled_for(x) && x.rank() == 3 {
+            let (b, l, d) = x.dims3()?;
+            let dev = x.device();
+            let w1 = (weight.to_dtype(DType::F32)? - 1.0)?;
+            let bb = bias.to_dtype(DType::F32)?;
+            let z = Tensor::zeros(d, DType::F32, dev)?;
+            let e = Tensor::stack(&[&bb, &w1, &z, &z, &z, &z], 0)?.reshape((1, 1, 6, d))?.broadcast_as((b, 1, 6, d))?.contiguous()?;
+            let groups = crate::layers::GroupMap::new(vec![l], dev);
+            let idx = crate::cuda::fused::GroupIndex {
+                row_group: groups.row_group()?.clone(),
+                group_start: groups.group_start()?.clone(),
+                groups: 1,
+            };
+            return x.contiguous()?.apply_op2(&e, crate::cuda::fused::LnMod::new(0, 1, eps, l, idx));
+        }
         let y = layer_norm(x, eps)?;
         let y = y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.broadcast_add(&bias.to_dtype(DType::F32)?)?;
         y.to_dtype(x.dtype())

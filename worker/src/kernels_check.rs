@@ -65,6 +65,10 @@ fn groups(runs: &[usize], dev: &Device) -> candle_core::Result<(GroupIndex, Tens
     Ok((GroupIndex { row_group: row_group.clone(), group_start, groups: runs.len() }, row_group))
 }
 
+fn nf_worker_optim_cfg() -> crate::optim::OptimizerConfig {
+    crate::optim::OptimizerConfig { weight_decay: 0.1, ..Default::default() }
+}
+
 pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
     let mut rng = Rng::new(2026);
     let mut rows = vec![];
@@ -183,6 +187,38 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         rows.push(Row { what: "GELU f32: dx".into(), err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
     }
 
+    {
+        // LN with affine (cross-attention norm) through the one-group LN-modulate kernel
+        let wv = Var::from_tensor(&randn(&mut rng, &[dm], dev, DType::F32)?.affine(0.3, 1.0)?)?;
+        let bv = Var::from_tensor(&randn(&mut rng, &[dm], dev, DType::F32)?)?;
+        let y = ops::layer_norm_affine(x.as_tensor(), wv.as_tensor(), bv.as_tensor(), 1e-6)?;
+        let g = (&y * &r)?.sum_all()?.backward()?;
+        let yr = {
+            let xn = ops::layer_norm(x.as_tensor(), 1e-6)?;
+            xn.broadcast_mul(wv.as_tensor())?.broadcast_add(bv.as_tensor())?
+        };
+        let gr = (&yr * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: "LN affine f32: out".into(), err: rel(&y, &yr)?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "LN affine f32: dx".into(), err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "LN affine f32: dw".into(), err: rel(g.get(wv.as_tensor()).unwrap(), gr.get(wv.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "LN affine f32: db".into(), err: rel(g.get(bv.as_tensor()).unwrap(), gr.get(bv.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    {
+        // fused AdamW vs the composite update, 3 steps
+        let n = 100_003;
+        let cfg = nf_worker_optim_cfg();
+        let p0 = randn(&mut rng, &[n], dev, DType::F32)?;
+        let mut fused = crate::optim::AdamW::new(&cfg, p0.clone())?;
+        let mut comp = crate::optim::AdamW::new(&cfg, p0.to_device(&Device::Cpu)?)?;
+        for i in 0..3 {
+            let g = randn(&mut rng, &[n], dev, DType::F32)?;
+            fused.step(&g, 0.7, 1e-3 * (i + 1) as f64)?;
+            comp.step(&g.to_device(&Device::Cpu)?, 0.7, 1e-3 * (i + 1) as f64)?;
+        }
+        rows.push(Row { what: "AdamW fused f32: master".into(), err: rel(&fused.master.to_device(&Device::Cpu)?, &comp.master)?, tol: 1e-6, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "AdamW fused f32: exp_avg_sq".into(), err: rel(&fused.v.to_device(&Device::Cpu)?, &comp.v)?, tol: 1e-6, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+
     // ---- timings at the small preset's shapes: B=2, L=2176, D=1024, H=16 (fwd+bwd)
     let (b, fr, hw, apf, dmod, h) = (2usize, 8usize, 120usize, 16usize, 1024usize, 16usize);
     let layout = SequenceLayout { frames: fr, video_per_frame: hw, actions_per_frame: apf };
@@ -236,6 +272,40 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
     let fused_gelu = time_it(dev, || xf.as_tensor().apply_op1(Gelu)?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
     let comp_gelu = time_it(dev, || xf.as_tensor().gelu()?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
     rows.push(Row { what: "time: GELU(tanh) (B, L, 4096) bf16 (fwd+bwd)".into(), err: 0.0, tol: 1.0, fused_ms: fused_gelu * 1e3, composite_ms: comp_gelu * 1e3 });
+    // AdamW over the small preset's 382M parameters (MCP on)
+    {
+        let n = 382_000_000usize;
+        let cfg = nf_worker_optim_cfg();
+        let g = Tensor::randn(0f32, 1.0, n, dev)?;
+        let p = Tensor::randn(0f32, 1.0, n, dev)?;
+        let mut fused = crate::optim::AdamW::new(&cfg, p.clone())?;
+        let t_f = time_it(dev, || fused.step(&g, 1.0, 1e-4))?;
+        drop(fused);
+        let mut comp = crate::optim::AdamW::new(&cfg, p.clone())?;
+        comp.master = comp.master.contiguous()?;
+        let mut comp = CompositeAdamW(comp);
+        let t_c = time_it(dev, || comp.step(&g))?;
+        rows.push(Row { what: "time: AdamW step, 382M fp32 parameters".into(), err: 0.0, tol: 1.0, fused_ms: t_f * 1e3, composite_ms: t_c * 1e3 });
+    }
     let _ = D::Minus1;
     Ok(rows)
+}
+
+/// The tensor-op AdamW update (what runs without the fused kernel), for timing.
+struct CompositeAdamW(crate::optim::AdamW);
+
+impl CompositeAdamW {
+    fn step(&mut self, g: &Tensor) -> candle_core::Result<()> {
+        let o = &mut self.0;
+        let c = o.cfg.clone();
+        o.t += 1;
+        o.m = ((&o.m * c.beta1)? + (g * (1.0 - c.beta1))?)?;
+        o.v = ((&o.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+        let bc1 = 1.0 - c.beta1.powi(o.t as i32);
+        let bc2 = 1.0 - c.beta2.powi(o.t as i32);
+        let denom = ((&o.v / bc2)?.sqrt()? + c.eps)?;
+        let update = ((&o.m / bc1)? / denom)?;
+        o.master = ((&o.master * (1.0 - 1e-4 * c.weight_decay))? - (update * 1e-4)?)?;
+        Ok(())
+    }
 }

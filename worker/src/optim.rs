@@ -73,7 +73,10 @@ pub fn clip_scale(norm: f64, max_norm: f64) -> f64 {
     }
 }
 
-/// AdamW state over a flat f32 buffer.
+/// AdamW state over a flat f32 buffer. On CUDA the three vectors are views
+/// of one `[master | exp_avg | exp_avg_sq]` buffer updated in place by one
+/// fused kernel (`nf_model::cuda::fused::AdamWStep`); elsewhere they are
+/// updated with tensor ops.
 #[derive(Debug)]
 pub struct AdamW {
     pub cfg: OptimizerConfig,
@@ -82,6 +85,8 @@ pub struct AdamW {
     pub master: Tensor,
     pub m: Tensor,
     pub v: Tensor,
+    /// The packed state on CUDA (`master`, `m`, `v` are its narrow views).
+    packed: Option<Tensor>,
 }
 
 impl AdamW {
@@ -90,7 +95,26 @@ impl AdamW {
         let master = master.to_dtype(DType::F32)?;
         let m = master.zeros_like()?;
         let v = master.zeros_like()?;
-        Ok(Self { cfg: cfg.clone(), t: 0, master, m, v })
+        Self::restore(cfg, master, m, v, 0)
+    }
+
+    /// State from saved vectors (all `(n,)` f32 on one device).
+    pub fn restore(cfg: &OptimizerConfig, master: Tensor, m: Tensor, v: Tensor, t: u64) -> candle_core::Result<Self> {
+        let (master, m, v) = (master.to_dtype(DType::F32)?, m.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?);
+        #[cfg(feature = "cuda")]
+        if nf_model::cuda::enabled_for(&master) {
+            let n = master.elem_count();
+            let packed = Tensor::cat(&[master.flatten_all()?, m.flatten_all()?, v.flatten_all()?], 0)?; // (3n,)
+            return Ok(Self {
+                cfg: cfg.clone(),
+                t,
+                master: packed.narrow(0, 0, n)?,
+                m: packed.narrow(0, n, n)?,
+                v: packed.narrow(0, 2 * n, n)?,
+                packed: Some(packed),
+            });
+        }
+        Ok(Self { cfg: cfg.clone(), t, master, m, v, packed: None })
     }
 
     /// One update with gradient `g` (same length as the master), already
@@ -98,6 +122,24 @@ impl AdamW {
     pub fn step(&mut self, g: &Tensor, grad_scale: f64, lr: f64) -> candle_core::Result<()> {
         let c = &self.cfg;
         self.t += 1;
+        if let Some(p) = &self.packed {
+            #[cfg(feature = "cuda")]
+            {
+                let op = nf_model::cuda::fused::AdamWStep {
+                    lr: lr as f32,
+                    b1: c.beta1 as f32,
+                    b2: c.beta2 as f32,
+                    eps: c.eps as f32,
+                    wd: c.weight_decay as f32,
+                    bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
+                    bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
+                    gscale: grad_scale as f32,
+                };
+                return p.inplace_op2(&g.to_dtype(DType::F32)?.contiguous()?, &op);
+            }
+            #[cfg(not(feature = "cuda"))]
+            let _ = p;
+        }
         let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g.clone() };
         self.m = ((&self.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
         self.v = ((&self.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
@@ -138,7 +180,7 @@ impl AdamW {
         }
         let step = get("step")?.flatten_all().and_then(|s| s.to_vec1::<i64>()).map_err(|e| e.to_string())?;
         let t = *step.first().ok_or("optimizer `step` is empty")? as u64;
-        Ok(Self { cfg: cfg.clone(), t, master, m, v })
+        Self::restore(cfg, master, m, v, t).map_err(|e| e.to_string())
     }
 }
 

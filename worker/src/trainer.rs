@@ -253,10 +253,7 @@ impl Trainer {
             model.params.assign_all(&weights)?;
             full_params = index.values(&device)?;
             let (m, a, v, t) = checkpoint::load_optimizer(dir, s, &layout, par.shard, par.rank)?;
-            opt.master = m.to_device(&device)?;
-            opt.m = a.to_device(&device)?;
-            opt.v = v.to_device(&device)?;
-            opt.t = t;
+            opt = AdamW::restore(&cfg.optimizer, m.to_device(&device)?, a.to_device(&device)?, v.to_device(&device)?, t)?;
             step = s.step;
             samples_seen = s.samples_seen;
             tokens_seen = s.tokens_seen;

@@ -261,8 +261,10 @@ impl RmsRope {
     }
 }
 
-/// Rows per block of the RMSNorm backward (one dw partial per block).
-const RMS_BWD_ROWS: usize = 64;
+/// Rows per block of the RMSNorm backward (one dw partial per block, merged
+/// with one atomicAdd per weight): 32 rows give the small preset's 4352 rows
+/// 136 blocks, about one per SM.
+const RMS_BWD_ROWS: usize = 32;
 
 impl CustomOp2 for RmsRope {
     fn name(&self) -> &'static str {
@@ -319,7 +321,7 @@ impl CustomOp2 for RmsRope {
             let cfg = LaunchConfig {
                 grid_dim: (n.div_ceil(RMS_BWD_ROWS) as u32, 1, 1),
                 block_dim: (THREADS, 1, 1),
-                shared_mem_bytes: (d * 4) as u32,
+                shared_mem_bytes: (4 * d * 4) as u32, // a dw slice per warp
             };
             let mut b = f.builder();
             b.arg(&xv.0).arg(&wv.0).arg(&csv.0).arg(&snv.0).arg(&dyv.0).arg(&rv.0).arg(&mut dx).arg(&mut dw);
