@@ -197,6 +197,31 @@ pub fn validation_loss(model: &WanModel, run: &RunConfig, clips: &[(usize, Clip)
     Ok(total / ms.len() as f64)
 }
 
+/// Reference rollout errors of trivial predictors on the held-out clips:
+/// repeating the last context frame, and predicting zeros, over the same
+/// generated frames as the rollout evaluation.
+pub fn reference_mse(c: &StudyConfig, clips: &[(usize, Clip)]) -> anyhow::Result<(f64, f64)> {
+    let m = c.rollout.chunk_size;
+    let ctx = c.rollout.context_chunks * m;
+    let gen = c.rollout.chunks * m;
+    let (mut copy, mut zero, mut n) = (0.0, 0.0, 0usize);
+    for (_, clip) in clips {
+        let f = clip.latents.dim(1)?;
+        if f < ctx + gen {
+            continue;
+        }
+        let truth = clip.latents.narrow(1, ctx, gen)?; // (C, gen, H, W)
+        let last = clip.latents.narrow(1, ctx - 1, 1)?.broadcast_as(truth.shape())?;
+        copy += (&truth - &last)?.sqr()?.mean_all()?.to_scalar::<f32>()? as f64;
+        zero += truth.sqr()?.mean_all()?.to_scalar::<f32>()? as f64;
+        n += 1;
+    }
+    if n == 0 {
+        bail!("no held-out clip has {} frames for the reference", ctx + gen);
+    }
+    Ok((copy / n as f64, zero / n as f64))
+}
+
 fn read_records(path: &Path) -> Vec<EvalRecord> {
     std::fs::read_to_string(path)
         .map(|s| s.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
@@ -363,6 +388,17 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
             md += "\n";
         }
     }
+    let mut refs = String::from("## Trivial references (held-out rollout frames)\n\n| fps | repeat last context frame | zeros |\n|---|---|---|\n");
+    for &fps in &c.fps {
+        let heldout = c.data_dir(fps, "heldout");
+        if let Ok(cl) = nf_dataset::read_clips(&[heldout.display().to_string()], Some(c.rollout.clips)) {
+            let cl: Vec<(usize, Clip)> = cl.into_iter().enumerate().collect();
+            if let Ok((copy, zero)) = reference_mse(c, &cl) {
+                refs += &format!("| {fps} | {copy:.5} | {zero:.5} |\n");
+            }
+        }
+    }
+    md += &refs;
     std::fs::write(c.out_dir.join("summary.md"), &md)?;
     for (name, f) in &metrics[..2] {
         let file = name.split_whitespace().next().unwrap_or("metric").to_string();
