@@ -143,6 +143,27 @@ pub fn measure_peak_flops(device: &Device, dtype: DType) -> candle_core::Result<
     Ok(2.0 * (n as f64).powi(3) * reps as f64 / t0.elapsed().as_secs_f64())
 }
 
+/// Fault injection for the fault-tolerance tests (docs/fault-tolerance.md);
+/// nothing happens unless the variable is set.
+/// `NF_FAULT_NONFINITE=<rank>:<attempt>[,<attempt>...]` makes rank `<rank>`'s
+/// local loss NaN in those step attempts. Attempts count every step begun
+/// since the run started, skipped ones included (`step + skipped steps so
+/// far`, restored on resume): without earlier skips attempt n is step n
+/// (0-based), `1:3` skips one step, `1:3,4,5` gives three consecutive
+/// non-finite steps. The NaN goes through the real detection path, the
+/// all-reduced flag ("3. agree on skipping" in `train_step`). A malformed
+/// value is a config error (exit 2).
+pub const FAULT_NONFINITE: &str = "NF_FAULT_NONFINITE";
+
+fn fault_nonfinite(rank: usize, attempt: u64) -> Result<bool, TrainError> {
+    let Ok(spec) = std::env::var(FAULT_NONFINITE) else { return Ok(false) };
+    let bad = || TrainError::Config(format!("{FAULT_NONFINITE}={spec:?}: expected <rank>:<attempt>[,<attempt>...]"));
+    let (r, list) = spec.split_once(':').ok_or_else(bad)?;
+    let r: usize = r.trim().parse().map_err(|_| bad())?;
+    let attempts: Vec<u64> = list.split(',').map(|a| a.trim().parse()).collect::<Result<_, _>>().map_err(|_| bad())?;
+    Ok(r == rank && attempts.contains(&attempt))
+}
+
 pub struct Trainer {
     cfg: RunConfig,
     par: Parallelism,
@@ -378,7 +399,7 @@ impl Trainer {
         let grads = losses.total.backward()?;
         let buckets = self.index.gradient_buckets(&grads, &self.layout, &dev)?;
         drop(grads);
-        let local = losses.values()?;
+        let mut local = losses.values()?;
         drop(losses);
         let mut local_sumsq = 0f64;
         for bk in &buckets {
@@ -388,6 +409,9 @@ impl Trainer {
 
         // 3. agree on skipping / stopping, and average the loss values (one small reduction)
         let t3 = Instant::now();
+        if fault_nonfinite(rank, self.step + self.nonfinite_total)? {
+            local.total = f64::NAN;
+        }
         let bad = !(local.total.is_finite() && local_sumsq.is_finite());
         let mut v = vec![bad as u8 as f64, (self.stop.kind() > 0) as u8 as f64, local.video, local.action.unwrap_or(0.0), local.total];
         v.extend(&local.mcp);
