@@ -1,9 +1,12 @@
 //! `coordinator launch --workers 2` with the real `worker train` on the
 //! tiny CPU config: a job end to end, and the failures the coordinator is
 //! for — a worker killed with SIGKILL mid-run (restart from the latest
-//! checkpoint, the run completes), a SIGSTOPped worker (alive but silent:
-//! caught by the heartbeat timeout, killed, restarted), and a killed
-//! coordinator (workers notice and exit cleanly on their own).
+//! checkpoint, the run completes with parameters bit-identical to an
+//! uninterrupted run), a SIGSTOPped worker (alive but silent: caught by the
+//! heartbeat timeout, killed, restarted, again bit-identical), and a killed
+//! coordinator (workers notice and exit cleanly on their own). More faults
+//! (a crash mid-checkpoint, failed saves, non-finite losses, preemption and
+//! resume, hostile rendezvous clients) are in `fault_tolerance.rs`.
 //!
 //! Needs the `worker` binary next to `coordinator` (`cargo nextest run
 //! --workspace` and `cargo build` build it; `cargo test -p nf-coordinator`
@@ -11,87 +14,11 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use common::train::*;
 use common::*;
 use nf_worker::exit::Exit;
-
-/// Generous: two workers share two cores, ~1.5 s per step, and tests may run in parallel.
-const T: Duration = Duration::from_secs(240);
-
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tiny-cpu.toml");
-
-fn worker_bin() -> PathBuf {
-    let bin = Path::new(env!("CARGO_BIN_EXE_coordinator")).with_file_name("worker");
-    assert!(bin.is_file(), "{} is missing: build it first (cargo build -p nf-worker)", bin.display());
-    bin
-}
-
-/// A training job in a temp dir: its own data, outputs and logs.
-struct TrainJob {
-    dir: tempfile::TempDir,
-}
-
-impl TrainJob {
-    fn new() -> Self {
-        Self { dir: tempfile::tempdir().unwrap() }
-    }
-
-    fn out(&self) -> PathBuf {
-        self.dir.path().join("out")
-    }
-
-    fn log(&self, rank: usize) -> String {
-        std::fs::read_to_string(self.out().join(format!("logs/rank-{rank}.log"))).unwrap_or_default()
-    }
-
-    fn checkpoint(&self, step: u64) -> PathBuf {
-        self.out().join(format!("checkpoints/step-{step:08}"))
-    }
-
-    /// `coordinator launch --workers 2 --cpu` on the tiny config for `steps`
-    /// steps, a checkpoint every `every`, plus `extra`.
-    fn launch(&self, steps: u64, every: u64, extra: &[&str]) -> Coord {
-        let bin = worker_bin();
-        let sets = [
-            format!("job.out_dir={}", self.out().display()),
-            format!("data.urls=[\"{}\"]", self.dir.path().join("data").display()),
-            format!("job.steps={steps}"),
-            format!("checkpoint.every={every}"),
-            "metrics.port=0".to_string(),
-            "parallel.heartbeat_interval_ms=200".to_string(),
-            "parallel.collective_timeout_ms=30000".to_string(),
-        ];
-        let mut args: Vec<&str> = vec!["launch", "--workers", "2", "--cpu", "--config", CONFIG, "--worker-bin", bin.to_str().unwrap()];
-        args.extend(["--rdzv-port", "0", "--metrics-port", "0", "--stop-grace-ms", "2000", "--kill-grace-ms", "5000"]);
-        for s in &sets {
-            args.extend(["--set", s.as_str()]);
-        }
-        args.extend_from_slice(extra);
-        Coord::start(&args, &[])
-    }
-
-    fn wait_for(&self, what: &str, c: &Coord, cond: impl Fn() -> bool) {
-        let t = Instant::now();
-        while !cond() {
-            assert!(t.elapsed() < T, "waited {T:?} for {what}\n{}", c.dump());
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-}
-
-/// The worker pids of `generation`, from the coordinator's log.
-fn worker_pids(c: &Coord, generation: u64) -> Vec<u32> {
-    let line = c.wait_stderr(&format!("generation {generation}: started 2 workers (pids ["), T);
-    let list = line.split("pids [").nth(1).unwrap().split(']').next().unwrap();
-    list.split(',').map(|p| p.trim().parse().unwrap()).collect()
-}
-
-fn signal(pid: u32, sig: i32) {
-    // SAFETY: kill(2) on a worker of this test's coordinator.
-    assert_eq!(unsafe { libc::kill(pid as i32, sig) }, 0, "kill({pid}, {sig})");
-}
 
 #[test]
 fn launch_two_workers_end_to_end() {
@@ -123,6 +50,10 @@ fn kill_9_of_a_worker_restarts_from_the_checkpoint_and_the_run_completes() {
     let pids = worker_pids(&c, 0);
     job.wait_for("the first checkpoint", &c, || job.checkpoint(2).is_dir());
     signal(pids[1], libc::SIGKILL);
+    let killed_at = Instant::now();
+    c.wait_stderr("stopping all workers", T);
+    // well within the default heartbeat timeout (10 s): the exit itself is the signal
+    assert!(killed_at.elapsed() < Duration::from_secs(10), "noticed after {:?}\n{}", killed_at.elapsed(), c.dump());
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
     let err = c.stderr_text();
     assert!(err.contains(&format!("rank 1 (pid {}) exited with 137 (killed by signal 9)", pids[1])), "{}", c.dump());
@@ -131,6 +62,9 @@ fn kill_9_of_a_worker_restarts_from_the_checkpoint_and_the_run_completes() {
     let gen1 = log.split("=== generation 1 (restart 1)").nth(1).unwrap_or_else(|| panic!("no generation 1 in\n{log}"));
     assert!(gen1.contains("resumed from"), "generation 1 did not resume:\n{log}");
     assert!(job.checkpoint(8).is_dir(), "{}", c.dump());
+    // deterministic resume: the same parameters as a run that was never killed
+    let reference = job.reference(8, 2, &[], &[]);
+    assert_bit_identical(&job.checkpoints(), &reference, 8, &|| format!("{}\n--- rank 0 ---\n{log}", c.dump()));
 }
 
 #[test]
@@ -150,6 +84,8 @@ fn a_sigstopped_worker_is_caught_by_the_heartbeat_timeout_and_the_job_restarts()
     assert!(err.contains(&format!("SIGKILL to silent rank 1 (pid {})", pids[1])), "{}", c.dump());
     assert!(err.contains("restart 1 of 1"), "{}", c.dump());
     assert!(job.checkpoint(8).is_dir(), "{}", c.dump());
+    let reference = job.reference(8, 2, &[], &[]);
+    assert_bit_identical(&job.checkpoints(), &reference, 8, &|| format!("{}\n--- rank 0 ---\n{}", c.dump(), job.log(0)));
 }
 
 /// Becomes the reaper of orphaned descendants, so the workers of a killed

@@ -11,6 +11,9 @@ use std::time::{Duration, Instant};
 
 use nf_worker::protocol::{encode, read_message, CoordMsg, WorkerMsg, PROTOCOL_VERSION};
 
+/// Real training jobs (`coordinator launch` + `worker train`) and their checkpoints.
+pub mod train;
+
 /// The job token the tests give `serve` (via `NF_JOB_TOKEN`).
 pub const TOKEN: &str = "test-token-0123456789abcdef";
 
