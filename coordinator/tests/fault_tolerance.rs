@@ -7,10 +7,10 @@
 //!   (`NF_FAULT_CRASH_BEFORE_COMMIT`): `latest` still names the previous
 //!   checkpoint, the resumed run removes the partial directory and ends
 //!   bit-identical to an uninterrupted run;
-//! - failed saves (the checkpoint directory cannot be created): logged,
-//!   counted in `nf_checkpoint_failures_total`, training continues, and once
-//!   the directory can be made the run checkpoints again and ends
-//!   bit-identical;
+//! - failed saves (the checkpoint directory cannot be created; a commit
+//!   that cannot rename into place): logged on every rank, counted in
+//!   `nf_checkpoint_failures_total`, training continues, later saves
+//!   succeed, and the run ends bit-identical;
 //! - non-finite losses on one rank (`NF_FAULT_NONFINITE`): isolated ones are
 //!   skipped on both ranks and counted; `job.max_nonfinite_steps`
 //!   consecutive ones stop the job with exit 5;
@@ -100,14 +100,21 @@ fn failed_checkpoint_saves_are_logged_and_counted_and_training_continues() {
     let failures = |r: u16| scrape(&format!("127.0.0.1:{}", port + r), "nf_checkpoint_failures_total");
     job.wait_for("two failed saves counted on both ranks", &c, || (0..2).all(|r| failures(r).is_some_and(|n| n >= 2.0)));
     assert!(!ckpt.exists());
-    // The disk is back: the next saves succeed.
+    // The disk is back, so the next saves succeed, except step 6's commit:
+    // a regular file where its final directory goes cannot be replaced.
     std::fs::remove_file(&blocker).unwrap();
+    std::fs::create_dir_all(&ckpt).unwrap();
+    std::fs::write(ckpt.join("step-00000006"), b"in the way").unwrap();
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
 
     let log = job.log(0);
     let failed = count(&log, "failed: checkpoint");
-    assert!(failed >= 2, "{failed} failed saves logged:\n{log}");
-    assert!(log.contains("checkpoint at step 1 failed") && log.contains("Not a directory") && log.contains("training continues"), "{log}");
+    let early = (1..=8).take_while(|s| log.contains(&format!("checkpoint at step {s} failed"))).count();
+    assert!(early >= 2 && log.contains("training continues"), "{log}");
+    assert!(log.contains(&format!("checkpoint at step 1 failed: checkpoint {}: Not a directory", ckpt.display())), "{log}");
+    assert!(log.contains("checkpoint at step 6 failed: checkpoint"), "{log}");
+    assert_eq!(failed, early + 1, "failed saves: steps 1..={early} (no directory) and 6 (commit)\n{log}");
+    assert!(job.log(1).contains("checkpoint at step 6 failed: rank 0 failed to commit the checkpoint"), "{}", job.log(1));
     assert_eq!(job.steps_done(), 8, "training went on through the failed saves\n{log}");
     let reference = job.reference(8, 1, &[], &[]);
     assert_bit_identical(&ckpt, &reference, 8, &|| format!("{}\n--- rank 0 ---\n{log}", c.dump()));
