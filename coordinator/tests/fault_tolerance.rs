@@ -18,7 +18,10 @@
 //!   from that checkpoint bit-identically;
 //! - hostile rendezvous clients during a real run: refused and logged, the
 //!   job unaffected; the rendezvous binds loopback and the token travels
-//!   only in the workers' environment.
+//!   only in the workers' environment;
+//! - a real `worker train` without the token, or with a wrong one: it does
+//!   not start (exit 2), the coordinator logs the refusal, and the job still
+//!   completes with the right worker.
 //!
 //! Needs the `worker` binary next to `coordinator` (`cargo nextest run
 //! --workspace` and `cargo build` build it; `cargo test -p nf-coordinator`
@@ -259,4 +262,53 @@ fn hostile_rendezvous_clients_are_refused_and_logged_while_a_launched_job_trains
     for (what, text) in [("coordinator stdout", c.stdout_text()), ("coordinator stderr", err), ("rank 0 log", job.log(0)), ("rank 1 log", job.log(1))] {
         assert!(!text.contains(&token), "the token appears in the {what}");
     }
+}
+
+/// Runs the real `worker train` (2 steps, outputs and data under `dir`) with
+/// only `envs` in its environment; (exit code, stderr).
+fn worker_train(envs: &[(&str, &str)], dir: &std::path::Path) -> (i32, String) {
+    let mut cmd = std::process::Command::new(worker_bin());
+    cmd.args(["train", "--config", CONFIG]);
+    let data = format!("data.urls=[\"{}\"]", dir.join("data").display());
+    for s in [&format!("job.out_dir={}", dir.join("out").display()), &data, "job.steps=2", "metrics.port=0", "job.device=\"cpu\""] {
+        cmd.args(["--set", s]);
+    }
+    cmd.env_clear().envs(envs.iter().copied()).stdin(std::process::Stdio::null());
+    cmd.stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+    let shown = format!("{cmd:?}");
+    let mut child = cmd.spawn().unwrap_or_else(|e| panic!("{shown}: {e}"));
+    let t = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t.elapsed() > T {
+            let _ = child.kill();
+            panic!("{shown} did not exit within {T:?}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn a_worker_without_the_right_token_does_not_join() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, out) = (tmp.path(), tmp.path().join("out"));
+    let (mut c, ep) = Coord::serve(1, &[]);
+    // No token at all: the worker refuses to start.
+    let (code, err) = worker_train(&[("NF_RDZV_ENDPOINT", &ep), ("NF_RANK", "0"), ("NF_WORLD_SIZE", "1")], dir);
+    assert_eq!(code, Exit::Usage.code(), "{err}");
+    assert!(err.contains("NF_JOB_TOKEN is not set"), "{err}");
+    // A wrong token: refused by the coordinator, which logs it; fatal for the worker.
+    let (code, err) = worker_train(&[("NF_RDZV_ENDPOINT", &ep), ("NF_JOB_TOKEN", "not-the-job-token"), ("NF_RANK", "0"), ("NF_WORLD_SIZE", "1")], dir);
+    assert_eq!(code, Exit::Usage.code(), "{err}\n{}", c.dump());
+    assert!(err.contains("wrong job token"), "{err}");
+    c.wait_stderr("refused join", T);
+    assert!(!out.exists(), "the refused worker wrote outputs");
+    // The job still waits for its worker: a correct one finishes it.
+    let (code, err) = worker_train(
+        &[("NF_RDZV_ENDPOINT", &ep), ("NF_JOB_TOKEN", TOKEN), ("NF_RANK", "0"), ("NF_WORLD_SIZE", "1")],
+        dir,
+    );
+    assert_eq!(code, 0, "{err}\n{}", c.dump());
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
 }
