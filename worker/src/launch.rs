@@ -163,6 +163,11 @@ fn job_collective(
 /// One rank of a multi-process job (after `Session::join`).
 pub fn run_in_job(run: &RunConfig, env: &LaunchEnv, session: &Session, stop: Arc<StopFlag>) -> Result<RunSummary, TrainError> {
     let device = device_for(run.job.device, env.local_rank)?;
+    if device.is_cpu() {
+        // the ranks of this host share its cores, as rank threads do (else
+        // each process sizes its pool to every core: 2.4x slower steps, tiny, 2 cores)
+        share_cpu_threads(env.local_world);
+    }
     let step_counter = Arc::new(AtomicU64::new(0));
     let mut heartbeats = None;
     let mut start_heartbeats = || -> Result<(), TrainError> {
