@@ -8,7 +8,8 @@
 #   bench/pack-gpu.sh               # strips + gzips both into .gpu/
 #   device run (carry .gpu):  bash bench/gpu.sh [sections...]
 #
-# Sections (default: all): check nccl bench torch profile
+# Sections (default: all): check kernels nccl bench torch profile
+# FUSED="1" skips the NF_FUSED=0 composite-op baseline runs of the bench section.
 # Every result goes to $OUT (the device tool returns it); a summary prints last.
 set -uo pipefail
 OUT=${OUT:-/tmp/nf-out}
@@ -59,7 +60,7 @@ fi
 
 if has bench; then
   # NF_FUSED=0: stock candle composite ops (the GPU-path baseline); default: the fused kernels
-  for fused in 0 1; do
+  for fused in ${FUSED:-0 1}; do
     for args in "${BENCH_ARGS[@]}"; do
       name=$(echo "f$fused $args" | tr -cd 'a-z0-9' | head -c 40)
       log "NF_FUSED=$fused worker bench $args"

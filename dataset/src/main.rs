@@ -99,6 +99,10 @@ enum Cmd {
         /// Latent dtype: f32, f16, bf16.
         #[arg(long, default_value = "f32")]
         dtype: LatentDtype,
+        /// Multiplies every latent value; the default 6 gives occupied channels
+        /// a std near 1, like normalised VAE latents.
+        #[arg(long, default_value_t = 6.0)]
+        scale: f32,
         /// Clips per shard file.
         #[arg(long, default_value_t = 128)]
         shard_rows: usize,
@@ -180,12 +184,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
         Cmd::Synth {
             out, clips, fps, seed, duration, frames, channels, height, width, objects, scenarios, actions,
-            actions_per_frame, action_dim, text_len, text_dim, dtype, shard_rows, write,
+            actions_per_frame, action_dim, text_len, text_dim, dtype, scale, shard_rows, write,
         } => {
             let defaults = SynthConfig::default();
             let cfg = SynthConfig {
                 clips, duration_s: duration, frames: frames.unwrap_or(0), fps, seed, channels, height, width, objects,
-                scenarios, actions: actions == "on", actions_per_frame, action_dim, text_len, text_dim, dtype, shard_rows,
+                scenarios, actions: actions == "on", actions_per_frame, action_dim, text_len, text_dim, dtype, scale, shard_rows,
                 writer: writer(&write, defaults.writer.row_group_bytes),
                 ..defaults
             };

@@ -114,8 +114,15 @@ pub struct SynthConfig {
     pub text_len: usize,
     /// Text width D; 0 = no text column.
     pub text_dim: usize,
-    /// Std of the Gaussian noise on every latent cell.
+    /// Std of the Gaussian noise on every latent cell (before `scale`).
     pub noise_std: f32,
+    /// Multiplies every latent value (blobs and noise). Blob peaks are 1–1.5
+    /// before it. The default 6 gives an occupied channel a std near 1, as
+    /// normalised VAE latents have: the noise schedule (shift 5, unit noise)
+    /// assumes that scale, and at scale 1 (std ≈ 0.15) a tiny model's rollouts
+    /// stayed noise — position error 1.46 cells vs 0.63 at scale 6 on the
+    /// clips it overfit (800 steps, 4 clips, tiny preset).
+    pub scale: f32,
     /// Gravity, cells/s² along +y; 0 = 1.8·H/duration² (a drop of ~H/2 over 0.7 of the clip).
     pub gravity: f32,
     /// Latent dtype written.
@@ -144,6 +151,7 @@ impl Default for SynthConfig {
             text_len: 4,
             text_dim: 16,
             noise_std: 0.02,
+            scale: 6.0,
             gravity: 0.0,
             dtype: LatentDtype::F32,
             shard_rows: 128,
@@ -195,6 +203,9 @@ impl SynthConfig {
         let bad = |m: String| Err(DataError::Config(format!("synth: {m}")));
         if self.fps.is_nan() || self.fps <= 0.0 || self.duration_s.is_nan() || self.duration_s <= 0.0 {
             return bad(format!("fps ({}) and duration_s ({}) must be positive", self.fps, self.duration_s));
+        }
+        if !(self.scale.is_finite() && self.scale > 0.0) {
+            return bad(format!("scale must be a positive finite number, got {}", self.scale));
         }
         if self.channels == 0 || self.height < 6 || self.width < 6 {
             return bad(format!("need channels ≥ 1 and a grid of at least 6×6, got C={} {}×{}", self.channels, self.height, self.width));
@@ -329,6 +340,9 @@ pub fn generate_clip(cfg: &SynthConfig, i: usize) -> SynthClip {
             }
         }
     });
+    if cfg.scale != 1.0 {
+        latents.iter_mut().for_each(|x| *x *= cfg.scale);
+    }
     let mut record = ClipRecord::from_f32(format!("{}-{i:06}", scenario.name()), &latents, [c, f, h, w], cfg.fps);
     if cfg.dtype != LatentDtype::F32 {
         record.latent = encode(&latents, cfg.dtype);
