@@ -8,5 +8,6 @@ grep -qx '/.gpu/' .git/info/exclude 2>/dev/null || echo /.gpu/ >> .git/info/excl
 strip -o .gpu/worker target-cuda/release/worker
 # the coordinator does no tensor work: the dev-profile build (dependencies optimised) serves
 strip -o .gpu/coordinator target/debug/coordinator
-gzip -f .gpu/worker .gpu/coordinator
+strip -o .gpu/dataset target/debug/dataset
+gzip -f .gpu/worker .gpu/coordinator .gpu/dataset
 ls -la .gpu

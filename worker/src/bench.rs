@@ -136,7 +136,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         note_mem(device);
         let t2 = Instant::now();
         let grad = join_buckets(&buckets, &layout)?;
-        let norm = grad.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?.sqrt();
+        let norm = crate::flat::sumsq(&grad)?.sqrt();
         opt.step(&grad, clip_scale(norm, 2.0), 1e-5)?;
         index.assign(&opt.master)?;
         device.synchronize()?;

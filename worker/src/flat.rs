@@ -95,6 +95,26 @@ impl ParamIndex {
     }
 }
 
+/// `Σ t²` over every element of `t` (f32), as f64. Candle's CUDA `sum_all`
+/// reduces with a single thread block (one SM): squared norms of the flat
+/// gradient took ~0.1 s for 2.4 G elements on an H200. Rows of 2¹⁶ are
+/// summed in parallel first, then their sums; the order is fixed, so the
+/// result is the same bit for bit on every run of a shape.
+pub fn sumsq(t: &Tensor) -> candle_core::Result<f64> {
+    const COLS: usize = 1 << 16;
+    let t = t.flatten_all()?;
+    let n = t.elem_count();
+    let rows = n / COLS;
+    let mut parts = Vec::with_capacity(2);
+    if rows > 0 {
+        parts.push(t.narrow(0, 0, rows * COLS)?.reshape((rows, COLS))?.sqr()?.sum(1)?);
+    }
+    if n > rows * COLS || n == 0 {
+        parts.push(t.narrow(0, rows * COLS, n - rows * COLS)?.sqr()?.sum_keepdim(0)?);
+    }
+    Tensor::cat(&parts, 0)?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()
+}
+
 /// Splits a flat `(N,)` tensor into the layout's padded buckets.
 pub fn split_buckets(flat: &Tensor, layout: &FlatLayout) -> candle_core::Result<Vec<Tensor>> {
     layout
@@ -148,6 +168,16 @@ pub fn unshard(shards: &[Tensor], layout: &FlatLayout) -> candle_core::Result<Te
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sumsq_matches_a_plain_sum_on_every_size() {
+        for n in [0usize, 1, 5, (1 << 16) - 1, 1 << 16, (1 << 16) * 3 + 7] {
+            let v: Vec<f32> = (0..n).map(|i| ((i % 97) as f32 - 48.0) / 17.0).collect();
+            let want: f64 = v.iter().map(|&x| x as f64 * x as f64).sum();
+            let got = sumsq(&Tensor::new(v.as_slice(), &Device::Cpu).unwrap()).unwrap();
+            assert!((got - want).abs() <= 1e-5 * want.max(1.0), "n = {n}: {got} vs {want}");
+        }
+    }
 
     #[test]
     fn shard_and_unshard_round_trip() {

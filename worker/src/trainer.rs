@@ -403,7 +403,7 @@ impl Trainer {
         drop(losses);
         let mut local_sumsq = 0f64;
         for bk in &buckets {
-            local_sumsq += bk.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+            local_sumsq += crate::flat::sumsq(bk)?;
         }
         let t_bwd = t2.elapsed().as_secs_f64();
 
@@ -457,7 +457,7 @@ impl Trainer {
         drop(buckets);
         // The norm is summed shard by shard in rank order in both modes, so
         // shard = none and shard = optimizer clip identically, bit for bit.
-        let sq = |t: &Tensor| -> candle_core::Result<f64> { t.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>() };
+        let sq = crate::flat::sumsq;
         let sumsq = match self.par.shard {
             ShardMode::None => {
                 let mut s = 0.0;
