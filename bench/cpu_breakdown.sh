@@ -99,6 +99,7 @@ done
   echo "Machine: $(nproc) cores${TASKSET:+ (jobs pinned to cores $TASKSET)}, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(uname -r)."
   echo "Binaries: $BIN. Median over steps $((WARMUP + 1))..end, ms; ratio = world 2 / world 1."
   echo
+  # shellcheck disable=SC2086 # one argument per case
   python3 - "$OUT" "$WARMUP" $CASES <<'EOF'
 import json, statistics, sys
 out, warmup, cases = sys.argv[1], int(sys.argv[2]), sys.argv[3:]

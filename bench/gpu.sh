@@ -50,7 +50,7 @@ fi
 if has nccl; then
   log "coordinator launch --workers 1 through NCCL (tiny, 20 steps)"
   rm -rf /tmp/nf-nccl
-  timeout 300 $C launch --workers 1 --config configs/tiny-cpu.toml --worker-bin "$W" --rdzv-port 0 --metrics-port 0 \
+  timeout 300 "$C" launch --workers 1 --config configs/tiny-cpu.toml --worker-bin "$W" --rdzv-port 0 --metrics-port 0 \
     --set job.device=\"cuda\" --set parallel.backend=\"nccl\" --set job.steps=20 --set job.log_every=5 \
     --set job.out_dir=\"/tmp/nf-nccl/run\" --set 'data.urls=["/tmp/nf-nccl/data"]' --set metrics.port=0 \
     > "$OUT/nccl-launch.txt" 2>&1
@@ -64,7 +64,8 @@ if has bench; then
     for args in "${BENCH_ARGS[@]}"; do
       name=$(echo "f$fused $args" | tr -cd 'a-z0-9' | head -c 40)
       log "NF_FUSED=$fused worker bench $args"
-      NF_FUSED=$fused timeout 300 $W bench $args --json "$OUT/bench-$name.json" 2>&1 | tee "$OUT/bench-$name.txt" | tail -25 | tee -a "$OUT/summary.txt"
+      # shellcheck disable=SC2086 # $args is a list of flags
+      NF_FUSED=$fused timeout 300 "$W" bench $args --json "$OUT/bench-$name.json" 2>&1 | tee "$OUT/bench-$name.txt" | tail -25 | tee -a "$OUT/summary.txt"
     done
   done
 fi
@@ -73,6 +74,7 @@ if has torch; then
   for args in "--preset small" "--preset small --no-mcp" "--preset small --compile" "--preset small --no-mcp --compile" \
               "--preset wan5b --layers 4 --batch 1" "--preset wan5b --layers 4 --batch 1 --no-mcp" "--preset wan5b --layers 4 --batch 1 --compile"; do
     log "torch_ref bench $args"
+    # shellcheck disable=SC2086
     timeout 400 python3 bench/torch_ref.py bench $args 2>"$OUT/torch-err.txt" | tee -a "$OUT/torch.jsonl" | \
       python3 -c 'import json,sys; [print("{impl} {preset} layers={layers} mcp={mcp} B={batch} L={seq_len}: {ms:.1f} ms/step, {tps:.0f} tok/s, peak alloc {pa:.1f} GiB, reserved {pr:.1f} GiB".format(ms=1e3*r["median_step_s"], tps=r["tokens_per_s"], pa=r["peak_allocated_gib"], pr=r["peak_reserved_gib"], **r)) for r in map(json.loads, sys.stdin)]' \
       | tee -a "$OUT/summary.txt"
@@ -84,7 +86,7 @@ if has profile; then
   log "ncu: kernels of one small training step (names, count, time)"
   if command -v ncu >/dev/null; then
     timeout 300 ncu --clock-control none --metrics gpu__time_duration.sum --csv --log-file "$OUT/ncu-small.csv" \
-      $W bench --preset small --warmup 1 --steps 1 > /dev/null 2>&1
+      "$W" bench --preset small --warmup 1 --steps 1 > /dev/null 2>&1
     python3 - "$OUT/ncu-small.csv" <<'PY' | tee -a "$OUT/summary.txt"
 import csv, sys, collections
 rows = list(csv.reader(l for l in open(sys.argv[1]) if not l.startswith("==")))

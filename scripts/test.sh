@@ -33,6 +33,7 @@ if [ -n "$missing" ]; then
     apt-get update -qq
     # policy-rc.d keeps the prometheus package from starting its service
     printf '#!/bin/sh\nexit 101\n' > /usr/sbin/policy-rc.d && chmod +x /usr/sbin/policy-rc.d
+    # shellcheck disable=SC2086 # one word per package
     apt-get install -y -qq --no-install-recommends $missing >/dev/null
     rm -f /usr/sbin/policy-rc.d
   else
@@ -43,4 +44,9 @@ fi
 
 # every linter above is installed now: tests that use one must not skip it
 export NF_REQUIRE_TOOLS=1
-exec cargo nextest run --workspace --no-fail-fast "$@"
+status=0
+cargo nextest run --workspace --no-fail-fast "$@" || status=$?
+# s3:// through object_store against a real S3-compatible server (moto) on
+# loopback: the cloud stores are a cargo feature, off in the default build
+cargo nextest run -p nf-dataset --features aws --test s3 --no-fail-fast "$@" || status=$?
+exit $status
