@@ -14,12 +14,13 @@
 //!    modes (per-chunk MSE against the ground truth).
 //!
 //! ```text
-//! cargo run -p nf-model --release --example infer_bench -- [--preset tiny|small|all] [--steps N] [--chunks K]
+//! cargo run -p nf-model --release --example infer_bench -- [--preset tiny|small|deep|all] [--steps N] [--chunks K]
 //!     [--iters I] [--small-steps N] [--small-chunks K] [--small-iters I] [--rounds R] [--train-steps S] [--skip-quality]
 //! ```
 //! Shapes (CPU-feasible): tiny at 16×16 latents (64 video tokens per frame);
 //! small at 8×8 latents (16 video tokens per frame, 48 channels) — the
-//! small preset's full width and depth, on a small grid. M = 2, one context chunk.
+//! small preset's full width and depth, on a small grid; deep: the tiny width
+//! with wan5b's depth structure at 8×8, where r is small. M = 2, one context chunk.
 
 use std::time::Instant;
 
@@ -46,7 +47,16 @@ fn preset(name: &str) -> (ModelConfig, usize, usize) {
     match name {
         "tiny" => (ModelConfig::tiny(), 16, 16),
         "small" => (ModelConfig::small(), 8, 8),
-        o => panic!("unknown preset {o}"),
+        // the tiny width with wan5b's depth structure (30 layers, 3 blocks per
+        // MCP depth, fusion of layers 3/11/19/29): r near wan5b's 0.1
+        "deep" => {
+            let mut c = ModelConfig::tiny();
+            c.layers = 30;
+            c.mcp.blocks_per_depth = 3;
+            c.mcp.fusion_layers = vec![3, 11, 19, 29];
+            (c, 8, 8)
+        }
+        o => panic!("unknown preset {o} (tiny, small, deep)"),
     }
 }
 
@@ -338,8 +348,10 @@ fn main() {
     println!("machine: {cpus} CPUs (nproc), {cpu}; load average at start {}", load.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
     println!("f32, CPU; M = 2, 1 context chunk; per preset N Euler steps, K chunks, median of I interleaved runs");
     let presets: Vec<&str> = match preset_arg.as_str() {
-        "all" => vec!["tiny", "small"],
-        p => vec![if p == "tiny" { "tiny" } else { "small" }],
+        "all" => vec!["tiny", "small", "deep"],
+        "tiny" => vec!["tiny"],
+        "deep" => vec!["deep"],
+        _ => vec!["small"],
     };
 
     println!("\n## Chunks per second, standard vs parallel");
