@@ -21,9 +21,12 @@
 #   tiny16  tiny preset, 4×16×16 latents, 8 frames, batch 2 per rank
 #   small8  small preset (219 M main + 163 M MCP parameters), 48×8×8
 #           latents, 8 frames, text 64×1024, 16 actions of 30 a frame,
-#           batch 1 per rank (one data stream per rank)
+#           batch 1 per rank (one data stream per rank), shard = optimizer
+#           (with shard = none, two ranks of small need more than the 24 GiB
+#           of the CI-sized machine: the world-2 job was OOM-killed)
 #
-# Environment: STEPS (default 8; tiny 4× that), WARMUP (default 2; steps
+# Environment: TABLE_ONLY (set: no runs, the table from the logs in $OUT),
+# STEPS (default 8; tiny 4× that), WARMUP (default 2; steps
 # left out of the medians), WORK (scratch directory, default a temp dir),
 # OUT (where the table and raw logs go, default $WORK), TASKSET (e.g. "0-1":
 # run every job under `taskset -c` to pin it to those cores).
@@ -53,7 +56,8 @@ case_sets() {
     tiny8) steps=$((STEPS * 4)); echo "model.preset=tiny synth.height=8 synth.width=8 parallel.batch_size=2 data.streams=2";;
     tiny16) steps=$((STEPS * 4)); echo "model.preset=tiny synth.height=16 synth.width=16 parallel.batch_size=2 data.streams=2";;
     small8) echo "model.preset=small synth.channels=48 synth.height=8 synth.width=8 synth.text_len=64 synth.text_dim=1024 \
-      synth.actions_per_frame=16 synth.action_dim=30 synth.clips=24 parallel.batch_size=1 data.streams=0 data.shuffle_buffer=4";;
+      synth.actions_per_frame=16 synth.action_dim=30 synth.clips=24 parallel.batch_size=1 data.streams=0 data.shuffle_buffer=4 \
+      parallel.shard=\"optimizer\"";;
     *) echo "unknown case $1" >&2; exit 2;;
   esac
   echo "job.steps=$((steps + WARMUP))"
@@ -89,11 +93,13 @@ run_job() {
   cp "$out/metrics.jsonl" "$OUT/$c-$l.metrics.jsonl"
 }
 
-for c in $CASES; do
-  for l in w1 w2 w2-tcp; do
-    run_job "$c" "$l"
+if [ -z "${TABLE_ONLY:-}" ]; then
+  for c in $CASES; do
+    for l in w1 w2 w2-tcp; do
+      run_job "$c" "$l"
+    done
   done
-done
+fi
 
 {
   echo "Machine: $(nproc) cores${TASKSET:+ (jobs pinned to cores $TASKSET)}, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(uname -r)."
