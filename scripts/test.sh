@@ -44,9 +44,8 @@ fi
 
 # every linter above is installed now: tests that use one must not skip it
 export NF_REQUIRE_TOOLS=1
-status=0
-cargo nextest run --workspace --no-fail-fast "$@" || status=$?
-# s3:// through object_store against a real S3-compatible server (moto) on
-# loopback: the cloud stores are a cargo feature, off in the default build
-cargo nextest run -p nf-dataset --features aws --test s3 --no-fail-fast "$@" || status=$?
-exit $status
+# nf-dataset/aws: the s3:// test against a real S3-compatible server (moto)
+# on loopback. The cloud stores are off in the default build; turning the
+# feature on here, for the whole workspace, keeps CI to one build (a second
+# `-p nf-dataset --features aws` run re-resolved features and rebuilt candle).
+exec cargo nextest run --workspace --features nf-dataset/aws --no-fail-fast "$@"
