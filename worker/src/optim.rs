@@ -73,10 +73,10 @@ pub fn clip_scale(norm: f64, max_norm: f64) -> f64 {
     }
 }
 
-/// AdamW state over a flat f32 buffer. On CUDA the three vectors are views
-/// of one `[master | exp_avg | exp_avg_sq]` buffer updated in place by one
-/// fused kernel (`nf_model::cuda::fused::AdamWStep`); elsewhere they are
-/// updated with tensor ops.
+/// AdamW state over a flat f32 buffer. On CPU and CUDA the three vectors are
+/// views of one `[master | exp_avg | exp_avg_sq]` buffer updated in place in
+/// one pass (CPU: [`FusedAdamW`], threads over slices; CUDA:
+/// `nf_model::cuda::fused::AdamWStep`); elsewhere with tensor ops.
 #[derive(Debug)]
 pub struct AdamW {
     pub cfg: OptimizerConfig,
@@ -87,6 +87,66 @@ pub struct AdamW {
     pub v: Tensor,
     /// The packed state on CUDA (`master`, `m`, `v` are its narrow views).
     packed: Option<Tensor>,
+}
+
+/// One AdamW update of the packed `(3n,)` state by a gradient `(n,)`, in
+/// place, on CPU: the formula of the CUDA kernel `nf_adamw_f32`, element by
+/// element in f32, over `RAYON_NUM_THREADS` slices (elements are
+/// independent, so the result does not depend on the thread count). The
+/// tensor-op version made ~10 single-threaded passes with a fresh 1.5 GB
+/// buffer each for the small preset: 26.6 s of a 66 s CPU step.
+#[derive(Clone, Copy, Debug)]
+struct FusedAdamW {
+    lr: f32,
+    b1: f32,
+    b2: f32,
+    eps: f32,
+    wd: f32,
+    bc1: f32,
+    bc2: f32,
+    gscale: f32,
+}
+
+impl FusedAdamW {
+    fn update(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+            let g = g * self.gscale;
+            let mi = self.b1 * *m + (1.0 - self.b1) * g;
+            let vi = self.b2 * *v + (1.0 - self.b2) * g * g;
+            *m = mi;
+            *v = vi;
+            let upd = (mi / self.bc1) / ((vi / self.bc2).sqrt() + self.eps);
+            *p = *p * (1.0 - self.lr * self.wd) - self.lr * upd;
+        }
+    }
+}
+
+impl candle_core::InplaceOp2 for FusedAdamW {
+    fn name(&self) -> &'static str {
+        "nf-adamw-cpu"
+    }
+
+    fn cpu_fwd(&self, s: &mut candle_core::CpuStorage, sl: &candle_core::Layout, g: &candle_core::CpuStorage, gl: &candle_core::Layout) -> candle_core::Result<()> {
+        use candle_core::CpuStorage;
+        let n = gl.shape().elem_count();
+        let (CpuStorage::F32(st), CpuStorage::F32(gs)) = (s, g) else {
+            candle_core::bail!("fused AdamW wants f32 state and gradient");
+        };
+        if sl.shape().elem_count() != 3 * n || !sl.is_contiguous() || !gl.is_contiguous() {
+            candle_core::bail!("fused AdamW wants contiguous state (3n = {}) and gradient (n = {n})", sl.shape().elem_count());
+        }
+        let st = &mut st[sl.start_offset()..sl.start_offset() + 3 * n];
+        let gs = &gs[gl.start_offset()..gl.start_offset() + n];
+        let (p, rest) = st.split_at_mut(n);
+        let (m, v) = rest.split_at_mut(n);
+        let chunk = n.div_ceil(candle_core::utils::get_num_threads().max(1)).max(1 << 16);
+        std::thread::scope(|scope| {
+            for (((p, m), v), g) in p.chunks_mut(chunk).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk)).zip(gs.chunks(chunk)) {
+                scope.spawn(move || self.update(p, m, v, g));
+            }
+        });
+        Ok(())
+    }
 }
 
 impl AdamW {
@@ -102,7 +162,10 @@ impl AdamW {
     pub fn restore(cfg: &OptimizerConfig, master: Tensor, m: Tensor, v: Tensor, t: u64) -> candle_core::Result<Self> {
         let (master, m, v) = (master.to_dtype(DType::F32)?, m.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?);
         #[cfg(feature = "cuda")]
-        if nf_model::cuda::enabled_for(&master) {
+        let fused = master.device().is_cpu() || nf_model::cuda::enabled_for(&master);
+        #[cfg(not(feature = "cuda"))]
+        let fused = master.device().is_cpu();
+        if fused {
             let n = master.elem_count();
             let packed = Tensor::cat(&[master.flatten_all()?, m.flatten_all()?, v.flatten_all()?], 0)?; // (3n,)
             return Ok(Self {
@@ -117,28 +180,48 @@ impl AdamW {
         Ok(Self { cfg: cfg.clone(), t, master, m, v, packed: None })
     }
 
+    /// The same state updated with tensor ops instead of the fused step (the
+    /// reference the fused CPU step is tested against).
+    #[cfg(test)]
+    fn unfused(mut self) -> candle_core::Result<Self> {
+        if self.packed.take().is_some() {
+            (self.master, self.m, self.v) = (self.master.copy()?, self.m.copy()?, self.v.copy()?);
+        }
+        Ok(self)
+    }
+
     /// One update with gradient `g` (same length as the master), already
     /// averaged over ranks, scaled by `grad_scale` (clipping), at rate `lr`.
     pub fn step(&mut self, g: &Tensor, grad_scale: f64, lr: f64) -> candle_core::Result<()> {
         let c = &self.cfg;
         self.t += 1;
         if let Some(p) = &self.packed {
+            let op = FusedAdamW {
+                lr: lr as f32,
+                b1: c.beta1 as f32,
+                b2: c.beta2 as f32,
+                eps: c.eps as f32,
+                wd: c.weight_decay as f32,
+                bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
+                bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
+                gscale: grad_scale as f32,
+            };
+            let g = g.to_dtype(DType::F32)?.contiguous()?;
             #[cfg(feature = "cuda")]
-            {
+            if !p.device().is_cpu() {
                 let op = nf_model::cuda::fused::AdamWStep {
-                    lr: lr as f32,
-                    b1: c.beta1 as f32,
-                    b2: c.beta2 as f32,
-                    eps: c.eps as f32,
-                    wd: c.weight_decay as f32,
-                    bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
-                    bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
-                    gscale: grad_scale as f32,
+                    lr: op.lr,
+                    b1: op.b1,
+                    b2: op.b2,
+                    eps: op.eps,
+                    wd: op.wd,
+                    bc1: op.bc1,
+                    bc2: op.bc2,
+                    gscale: op.gscale,
                 };
-                return p.inplace_op2(&g.to_dtype(DType::F32)?.contiguous()?, &op);
+                return p.inplace_op2(&g, &op);
             }
-            #[cfg(not(feature = "cuda"))]
-            let _ = p;
+            return p.inplace_op2(&g, &op);
         }
         let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g.clone() };
         self.m = ((&self.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
@@ -204,6 +287,26 @@ mod tests {
         let back = AdamW::from_state(&cfg, &st, &Device::Cpu).unwrap();
         assert_eq!(back.t, 1);
         assert_eq!(back.m.to_vec1::<f32>().unwrap(), o.m.to_vec1::<f32>().unwrap());
+    }
+
+    #[test]
+    fn fused_cpu_step_matches_the_tensor_op_step() {
+        let cfg = OptimizerConfig { lr: 1e-2, weight_decay: 0.05, ..Default::default() };
+        let n = (1 << 16) * 3 + 11; // several slices and a ragged tail
+        let r = |seed: u64| Tensor::from_vec(nf_model::Rng::new(seed).normals_f32(n), n, &Device::Cpu).unwrap();
+        let mut fused = AdamW::new(&cfg, r(1)).unwrap();
+        assert!(fused.packed.is_some(), "CPU state is packed for the fused step");
+        let mut plain = AdamW::new(&cfg, r(1)).unwrap().unfused().unwrap();
+        for step in 0..5u64 {
+            let g = r(10 + step);
+            fused.step(&g, 0.7, 1e-2).unwrap();
+            plain.step(&g, 0.7, 1e-2).unwrap();
+        }
+        for (name, a, b) in [("master", &fused.master, &plain.master), ("exp_avg", &fused.m, &plain.m), ("exp_avg_sq", &fused.v, &plain.v)] {
+            let d = (a - b).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let s = b.abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(d <= 1e-6 * s.max(1.0), "{name}: max |fused - tensor ops| = {d} (scale {s})");
+        }
     }
 
     #[test]
