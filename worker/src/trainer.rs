@@ -443,18 +443,26 @@ impl Trainer {
             mcp_active: local.mcp_active.clone(),
         };
 
-        // 4. gradients: mean over ranks (full, or this rank's shard)
-        let grad = match self.par.shard {
-            ShardMode::None => {
-                let reduced = buckets.iter().map(|bk| self.coll.all_reduce_sum(bk)).collect::<Result<Vec<_>, _>>()?;
-                (join_buckets(&reduced, &self.layout)? / wf)?
-            }
-            ShardMode::Optimizer => {
-                let chunks = buckets.iter().map(|bk| self.coll.reduce_scatter_sum(bk)).collect::<Result<Vec<_>, _>>()?;
-                (Tensor::cat(&chunks, 0)? / wf)?
-            }
+        // 4. gradients: mean over ranks (full, or this rank's shard). A world
+        // of one has nothing to exchange or average: skipping the collective's
+        // copies (9 s of a 40 s small-preset CPU step) changes no bit.
+        let solo = world == 1;
+        let exchanged: Vec<Tensor> = if solo {
+            buckets
+        } else {
+            let out = match self.par.shard {
+                ShardMode::None => buckets.iter().map(|bk| self.coll.all_reduce_sum(bk)).collect::<Result<Vec<_>, _>>()?,
+                ShardMode::Optimizer => buckets.iter().map(|bk| self.coll.reduce_scatter_sum(bk)).collect::<Result<Vec<_>, _>>()?,
+            };
+            drop(buckets);
+            out
         };
-        drop(buckets);
+        let grad = match self.par.shard {
+            ShardMode::None => join_buckets(&exchanged, &self.layout)?,
+            ShardMode::Optimizer => Tensor::cat(&exchanged, 0)?,
+        };
+        drop(exchanged);
+        let grad = if solo { grad } else { (grad / wf)? };
         // The norm is summed shard by shard in rank order in both modes, so
         // shard = none and shard = optimizer clip identically, bit for bit.
         let sq = crate::flat::sumsq;
@@ -485,7 +493,8 @@ impl Trainer {
                 let mut gathered = Vec::with_capacity(self.layout.buckets.len());
                 for bk in 0..self.layout.buckets.len() {
                     let k = self.layout.chunk(bk);
-                    gathered.push(self.coll.all_gather(&self.opt.master.narrow(0, off, k)?)?);
+                    let mine = self.opt.master.narrow(0, off, k)?;
+                    gathered.push(if solo { mine } else { self.coll.all_gather(&mine)? });
                     off += k;
                 }
                 t_comm += tg.elapsed().as_secs_f64();
