@@ -33,7 +33,7 @@ use common::train::*;
 use common::*;
 use nf_worker::checkpoint::{latest, read_tensors, read_train_state};
 use nf_worker::exit::Exit;
-use nf_worker::protocol::{CoordMsg, WorkerMsg, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use nf_worker::protocol::{CoordMsg, WorkerMsg, PROTOCOL_VERSION};
 use nf_worker::trainer::FAULT_NONFINITE;
 
 /// The worker's hook that aborts rank 0 inside `save_checkpoint`, after every
@@ -242,14 +242,7 @@ fn hostile_rendezvous_clients_are_refused_and_logged_while_a_launched_job_trains
     }
     refused(send_first(&ep, &j), "rank 1 is already taken");
     // Oversized, malformed and foreign frames: dropped without an answer.
-    let mut big = ((MAX_MESSAGE_BYTES + 1) as u32).to_be_bytes().to_vec();
-    big.extend_from_slice(&[b'{'; 64]);
-    assert_eq!(send_raw(&ep, &big), None);
-    let mut garbage = 9u32.to_be_bytes().to_vec();
-    garbage.extend_from_slice(b"\x00\xffnot json");
-    assert_eq!(send_raw(&ep, &garbage), None);
-    assert_eq!(send_raw(&ep, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n"), None);
-    assert_eq!(send_first(&ep, &WorkerMsg::Heartbeat { rank: 0, step: 1 }), None);
+    assert_bad_frames_get_no_answer(&ep);
 
     // The job is unaffected.
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());

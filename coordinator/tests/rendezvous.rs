@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use nf_worker::exit::Exit;
-use nf_worker::protocol::{encode, read_message, write_message, CoordMsg, WorkerMsg, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
+use nf_worker::protocol::{encode, read_message, write_message, CoordMsg, WorkerMsg, PROTOCOL_VERSION};
 use nf_worker::rdzv::{RdzvError, Session};
 
 const T: Duration = Duration::from_secs(20);
@@ -56,17 +56,8 @@ fn bad_peers_are_refused_and_logged_while_a_good_worker_is_assigned() {
         *world = Some(8);
     }
     assert!(matches!(send_first(&ep, &j), Some(CoordMsg::Refused { reason }) if reason.contains("world of 8")));
-    // oversized frame: dropped without an answer
-    let mut big = ((MAX_MESSAGE_BYTES + 1) as u32).to_be_bytes().to_vec();
-    big.extend_from_slice(&[b'{'; 64]);
-    assert_eq!(send_raw(&ep, &big), None);
-    // garbage with a plausible length, and raw noise
-    let mut garbage = 9u32.to_be_bytes().to_vec();
-    garbage.extend_from_slice(b"\x00\xffnot json");
-    assert_eq!(send_raw(&ep, &garbage), None);
-    assert_eq!(send_raw(&ep, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n"), None);
-    // a valid frame that is not a Join
-    assert_eq!(send_first(&ep, &WorkerMsg::Heartbeat { rank: 0, step: 1 }), None);
+    // Oversized, malformed and foreign frames: dropped without an answer.
+    assert_bad_frames_get_no_answer(&ep);
 
     // ...and the job is unaffected: a correct worker is assigned and finishes it.
     let s = good_worker(&ep, Some(0), 1, Duration::from_millis(200)).join().unwrap();

@@ -9,7 +9,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use nf_worker::protocol::{encode, read_message, CoordMsg, WorkerMsg, PROTOCOL_VERSION};
+use nf_worker::protocol::{encode, read_message, CoordMsg, WorkerMsg, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 
 /// Real training jobs (`coordinator launch` + `worker train`) and their checkpoints.
 pub mod train;
@@ -167,6 +167,20 @@ pub fn send_raw(endpoint: &str, bytes: &[u8]) -> Option<CoordMsg> {
 /// Sends one message as a client's first frame and returns the answer.
 pub fn send_first(endpoint: &str, msg: &WorkerMsg) -> Option<CoordMsg> {
     send_raw(endpoint, &encode(msg))
+}
+
+/// Frames a hostile or confused client sends first, each of which the
+/// coordinator must drop without an answer: an oversized length prefix, garbage
+/// with a plausible length, raw HTTP, and a valid frame that is not a Join.
+pub fn assert_bad_frames_get_no_answer(endpoint: &str) {
+    let mut big = ((MAX_MESSAGE_BYTES + 1) as u32).to_be_bytes().to_vec();
+    big.extend_from_slice(&[b'{'; 64]);
+    assert_eq!(send_raw(endpoint, &big), None, "oversized frame");
+    let mut garbage = 9u32.to_be_bytes().to_vec();
+    garbage.extend_from_slice(b"\x00\xffnot json");
+    assert_eq!(send_raw(endpoint, &garbage), None, "garbage");
+    assert_eq!(send_raw(endpoint, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n"), None, "raw HTTP");
+    assert_eq!(send_first(endpoint, &WorkerMsg::Heartbeat { rank: 0, step: 1 }), None, "a first frame that is not a Join");
 }
 
 /// A free TCP port on loopback (bound and released; fine for tests).
