@@ -33,6 +33,7 @@
 //! - [`explicit`]  — explicit-batch evaluation files (safetensors)
 //! - [`flops`]     — FLOP counts of a training step (main vs MCP)
 
+pub mod adamw;
 pub mod config;
 #[cfg(feature = "cuda")]
 pub mod cuda;

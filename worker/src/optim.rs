@@ -14,6 +14,7 @@
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
+use nf_model::adamw::AdamWStep;
 use serde::{Deserialize, Serialize};
 
 /// `[optimizer]` of the run config.
@@ -75,8 +76,8 @@ pub fn clip_scale(norm: f64, max_norm: f64) -> f64 {
 
 /// AdamW state over a flat f32 buffer. On CPU and CUDA the three vectors are
 /// views of one `[master | exp_avg | exp_avg_sq]` buffer updated in place in
-/// one pass (CPU: [`FusedAdamW`], threads over slices; CUDA:
-/// `nf_model::cuda::fused::AdamWStep`); elsewhere with tensor ops.
+/// one pass ([`nf_model::adamw::AdamWStep`]: threads over slices on CPU, one
+/// kernel on CUDA); elsewhere with tensor ops.
 #[derive(Debug)]
 pub struct AdamW {
     pub cfg: OptimizerConfig,
@@ -87,66 +88,6 @@ pub struct AdamW {
     pub v: Tensor,
     /// The packed state on CUDA (`master`, `m`, `v` are its narrow views).
     packed: Option<Tensor>,
-}
-
-/// One AdamW update of the packed `(3n,)` state by a gradient `(n,)`, in
-/// place, on CPU: the formula of the CUDA kernel `nf_adamw_f32`, element by
-/// element in f32, over `RAYON_NUM_THREADS` slices (elements are
-/// independent, so the result does not depend on the thread count). The
-/// tensor-op version made ~10 single-threaded passes with a fresh 1.5 GB
-/// buffer each for the small preset: 26.6 s of a 66 s CPU step.
-#[derive(Clone, Copy, Debug)]
-struct FusedAdamW {
-    lr: f32,
-    b1: f32,
-    b2: f32,
-    eps: f32,
-    wd: f32,
-    bc1: f32,
-    bc2: f32,
-    gscale: f32,
-}
-
-impl FusedAdamW {
-    fn update(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-        for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
-            let g = g * self.gscale;
-            let mi = self.b1 * *m + (1.0 - self.b1) * g;
-            let vi = self.b2 * *v + (1.0 - self.b2) * g * g;
-            *m = mi;
-            *v = vi;
-            let upd = (mi / self.bc1) / ((vi / self.bc2).sqrt() + self.eps);
-            *p = *p * (1.0 - self.lr * self.wd) - self.lr * upd;
-        }
-    }
-}
-
-impl candle_core::InplaceOp2 for FusedAdamW {
-    fn name(&self) -> &'static str {
-        "nf-adamw-cpu"
-    }
-
-    fn cpu_fwd(&self, s: &mut candle_core::CpuStorage, sl: &candle_core::Layout, g: &candle_core::CpuStorage, gl: &candle_core::Layout) -> candle_core::Result<()> {
-        use candle_core::CpuStorage;
-        let n = gl.shape().elem_count();
-        let (CpuStorage::F32(st), CpuStorage::F32(gs)) = (s, g) else {
-            candle_core::bail!("fused AdamW wants f32 state and gradient");
-        };
-        if sl.shape().elem_count() != 3 * n || !sl.is_contiguous() || !gl.is_contiguous() {
-            candle_core::bail!("fused AdamW wants contiguous state (3n = {}) and gradient (n = {n})", sl.shape().elem_count());
-        }
-        let st = &mut st[sl.start_offset()..sl.start_offset() + 3 * n];
-        let gs = &gs[gl.start_offset()..gl.start_offset() + n];
-        let (p, rest) = st.split_at_mut(n);
-        let (m, v) = rest.split_at_mut(n);
-        let chunk = n.div_ceil(candle_core::utils::get_num_threads().max(1)).max(1 << 16);
-        std::thread::scope(|scope| {
-            for (((p, m), v), g) in p.chunks_mut(chunk).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk)).zip(gs.chunks(chunk)) {
-                scope.spawn(move || self.update(p, m, v, g));
-            }
-        });
-        Ok(())
-    }
 }
 
 impl AdamW {
@@ -196,7 +137,7 @@ impl AdamW {
         let c = &self.cfg;
         self.t += 1;
         if let Some(p) = &self.packed {
-            let op = FusedAdamW {
+            let op = AdamWStep {
                 lr: lr as f32,
                 b1: c.beta1 as f32,
                 b2: c.beta2 as f32,
@@ -206,22 +147,7 @@ impl AdamW {
                 bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
                 gscale: grad_scale as f32,
             };
-            let g = g.to_dtype(DType::F32)?.contiguous()?;
-            #[cfg(feature = "cuda")]
-            if !p.device().is_cpu() {
-                let op = nf_model::cuda::fused::AdamWStep {
-                    lr: op.lr,
-                    b1: op.b1,
-                    b2: op.b2,
-                    eps: op.eps,
-                    wd: op.wd,
-                    bc1: op.bc1,
-                    bc2: op.bc2,
-                    gscale: op.gscale,
-                };
-                return p.inplace_op2(&g, &op);
-            }
-            return p.inplace_op2(&g, &op);
+            return p.inplace_op2(&g.to_dtype(DType::F32)?.contiguous()?, &op);
         }
         let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g.clone() };
         self.m = ((&self.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?;

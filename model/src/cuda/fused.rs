@@ -10,7 +10,7 @@ use std::sync::Mutex;
 use candle_core::backend::BackendStorage;
 use candle_core::cuda_backend::cudarc::driver::{LaunchConfig, PushKernelArg};
 use candle_core::cuda_backend::{CudaStorage, WrapErr};
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, InplaceOp2, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
 use half::bf16;
 
 use super::{cuda_device, wrap, FUSED_PTX, THREADS};
@@ -381,40 +381,22 @@ impl CustomOp1 for Gelu {
 
 // ---------------------------------------------------------------- AdamW
 
-/// One fused AdamW update of `state = [master | exp_avg | exp_avg_sq]` (3n f32, in place) with gradient `g` (n f32).
-pub struct AdamWStep {
-    pub lr: f32,
-    pub b1: f32,
-    pub b2: f32,
-    pub eps: f32,
-    pub wd: f32,
-    pub bc1: f32,
-    pub bc2: f32,
-    pub gscale: f32,
-}
-
-impl InplaceOp2 for AdamWStep {
-    fn name(&self) -> &'static str {
-        "nf-adamw"
+/// The CUDA side of [`crate::adamw::AdamWStep`]: one thread per element of
+/// `state = [master | exp_avg | exp_avg_sq]` (3n f32, in place), gradient `g` (n f32).
+pub(crate) fn adamw_step(op: &crate::adamw::AdamWStep, s: &mut CudaStorage, sl: &Layout, g: &CudaStorage, gl: &Layout) -> Result<()> {
+    let n = gl.shape().elem_count();
+    if sl.shape().elem_count() != 3 * n || !sl.is_contiguous() || !gl.is_contiguous() || s.dtype() != DType::F32 || g.dtype() != DType::F32 {
+        candle_core::bail!("fused AdamW wants contiguous f32 state (3n) and gradient (n)");
     }
-    fn cpu_fwd(&self, _: &mut CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<()> {
-        candle_core::bail!("fused AdamW runs on CUDA only")
-    }
-    fn cuda_fwd(&self, s: &mut CudaStorage, sl: &Layout, g: &CudaStorage, gl: &Layout) -> Result<()> {
-        let n = gl.shape().elem_count();
-        if sl.shape().elem_count() != 3 * n || !sl.is_contiguous() || !gl.is_contiguous() || s.dtype() != DType::F32 || g.dtype() != DType::F32 {
-            candle_core::bail!("fused AdamW wants contiguous f32 state (3n) and gradient (n)");
-        }
-        let dev = s.device().clone();
-        let gs = g.as_cuda_slice::<f32>()?.slice(gl.start_offset()..);
-        let off = sl.start_offset();
-        let st = s.as_cuda_slice_mut::<f32>()?;
-        let mut st = st.slice_mut(off..);
-        let f = dev.get_or_load_custom_func("nf_adamw_f32", "nf_fused", FUSED_PTX)?;
-        let mut b = f.builder();
-        b.arg(&mut st).arg(&gs).arg(&n).arg(&self.lr).arg(&self.b1).arg(&self.b2).arg(&self.eps).arg(&self.wd);
-        b.arg(&self.bc1).arg(&self.bc2).arg(&self.gscale);
-        unsafe { b.launch(cfg1(n)) }.w()?;
-        Ok(())
-    }
+    let dev = s.device().clone();
+    let gs = g.as_cuda_slice::<f32>()?.slice(gl.start_offset()..);
+    let off = sl.start_offset();
+    let st = s.as_cuda_slice_mut::<f32>()?;
+    let mut st = st.slice_mut(off..);
+    let f = dev.get_or_load_custom_func("nf_adamw_f32", "nf_fused", FUSED_PTX)?;
+    let mut b = f.builder();
+    b.arg(&mut st).arg(&gs).arg(&n).arg(&op.lr).arg(&op.b1).arg(&op.b2).arg(&op.eps).arg(&op.wd);
+    b.arg(&op.bc1).arg(&op.bc2).arg(&op.gscale);
+    unsafe { b.launch(cfg1(n)) }.w()?;
+    Ok(())
 }

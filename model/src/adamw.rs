@@ -1,0 +1,81 @@
+//! One AdamW update of a packed fp32 state, in place, on CPU or CUDA (the
+//! trainer's optimizer, `nf_worker::optim`, keeps its state this way).
+//!
+//! `state = [master | exp_avg | exp_avg_sq]` (3n f32) and a gradient `g` (n
+//! f32), per element, in f32 (PyTorch `AdamW`, decoupled weight decay):
+//! ```text
+//! g ← gscale·g;  m ← β1·m + (1−β1)·g;  v ← β2·v + (1−β2)·g²
+//! p ← p·(1 − lr·wd) − lr · (m / bc1) / (sqrt(v / bc2) + eps)
+//! ```
+//! CPU: `RAYON_NUM_THREADS` slices (elements are independent, so the result
+//! does not depend on the thread count; the tensor-op update it replaced made
+//! ~10 single-threaded passes: 26.6 s of a 66 s small-preset CPU step).
+//! CUDA: the kernel `nf_adamw_f32`.
+
+use candle_core::{CpuStorage, InplaceOp2, Layout, Result};
+
+/// The hyper-parameters of one step; `bc1`/`bc2` are the bias corrections
+/// `1 − β^t`, `gscale` the gradient-clipping scale.
+#[derive(Clone, Copy, Debug)]
+pub struct AdamWStep {
+    pub lr: f32,
+    pub b1: f32,
+    pub b2: f32,
+    pub eps: f32,
+    pub wd: f32,
+    pub bc1: f32,
+    pub bc2: f32,
+    pub gscale: f32,
+}
+
+impl AdamWStep {
+    fn update(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+            let g = g * self.gscale;
+            let mi = self.b1 * *m + (1.0 - self.b1) * g;
+            let vi = self.b2 * *v + (1.0 - self.b2) * g * g;
+            *m = mi;
+            *v = vi;
+            let upd = (mi / self.bc1) / ((vi / self.bc2).sqrt() + self.eps);
+            *p = *p * (1.0 - self.lr * self.wd) - self.lr * upd;
+        }
+    }
+}
+
+impl InplaceOp2 for AdamWStep {
+    fn name(&self) -> &'static str {
+        "nf-adamw"
+    }
+
+    fn cpu_fwd(&self, s: &mut CpuStorage, sl: &Layout, g: &CpuStorage, gl: &Layout) -> Result<()> {
+        let n = gl.shape().elem_count();
+        let (CpuStorage::F32(st), CpuStorage::F32(gs)) = (s, g) else {
+            candle_core::bail!("fused AdamW wants f32 state and gradient");
+        };
+        if sl.shape().elem_count() != 3 * n || !sl.is_contiguous() || !gl.is_contiguous() {
+            candle_core::bail!("fused AdamW wants contiguous state (3n = {}) and gradient (n = {n})", sl.shape().elem_count());
+        }
+        let st = &mut st[sl.start_offset()..sl.start_offset() + 3 * n];
+        let gs = &gs[gl.start_offset()..gl.start_offset() + n];
+        let (p, rest) = st.split_at_mut(n);
+        let (m, v) = rest.split_at_mut(n);
+        let chunk = n.div_ceil(candle_core::utils::get_num_threads().max(1)).max(1 << 16);
+        std::thread::scope(|scope| {
+            for (((p, m), v), g) in p.chunks_mut(chunk).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk)).zip(gs.chunks(chunk)) {
+                scope.spawn(move || self.update(p, m, v, g));
+            }
+        });
+        Ok(())
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s: &mut candle_core::CudaStorage,
+        sl: &Layout,
+        g: &candle_core::CudaStorage,
+        gl: &Layout,
+    ) -> Result<()> {
+        crate::cuda::fused::adamw_step(self, s, sl, g, gl)
+    }
+}
