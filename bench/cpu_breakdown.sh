@@ -14,7 +14,9 @@
 # data_wait, forward, backward, allreduce, optimizer, step seconds; the
 # trainer measures them, see worker/src/trainer.rs `train_step`). The table
 # gives the median over the steps after WARMUP, in ms, and each world-2
-# column's ratio to world 1.
+# column's ratio to world 1, and each job's peak resident memory (GNU time's
+# maximum RSS of the largest process: both ranks for threads, one worker for
+# TCP processes).
 #
 # Cases (CASES, default "tiny8 tiny16 small8"):
 #   tiny8   tiny preset, 4×8×8 latents, 8 frames, batch 2 per rank
@@ -80,7 +82,7 @@ run_job() {
     w2) args=(--cpu --world-size 2);;
     w2-tcp) args=(--cpu --workers 2 --worker-bin "$BIN/worker" --rdzv-port 0 --metrics-port 0 --heartbeat-timeout-ms 600000);;
   esac
-  local cmd=("${PIN[@]}" "$BIN/coordinator" launch "${args[@]}" --config configs/tiny-cpu.toml)
+  local cmd=("${PIN[@]}" /usr/bin/time -o "$OUT/$c-$l.maxrss" -f %M "$BIN/coordinator" launch "${args[@]}" --config configs/tiny-cpu.toml)
   for s in "${sets[@]}"; do cmd+=(--set "$s"); done
   echo "== $c $l: ${cmd[*]}" >&2
   local t0=$SECONDS
@@ -134,6 +136,14 @@ for c in cases:
         v = {l: 1000 * med(rows, f) for l, rows in runs.items()}
         ratio = lambda l: f"{v[l] / v['w1']:.2f}" if v["w1"] > 1e-3 else "–"
         print(f"| {name} | {v['w1']:.1f} | {v['w2']:.1f} | {ratio('w2')} | {v['w2-tcp']:.1f} | {ratio('w2-tcp')} |")
+    rss = {}
+    for l in runs:
+        try:
+            rss[l] = int(open(f"{out}/{c}-{l}.maxrss").read().split()[-1]) / 2**20
+        except (OSError, ValueError, IndexError):
+            rss[l] = None
+    if all(v is not None for v in rss.values()):
+        print(f"| peak RSS, largest process, GiB | {rss['w1']:.2f} | {rss['w2']:.2f} (both ranks) | {rss['w2'] / rss['w1']:.2f} | {rss['w2-tcp']:.2f} (one rank) | {rss['w2-tcp'] / rss['w1']:.2f} |")
     sps = {l: med(rows, lambda r: 1.0 / r["step_seconds"]) * (rows[0]["samples"] / rows[0]["step"] if rows else 0) for l, rows in runs.items()}
     print(f"| samples/s (global) | {sps['w1']:.2f} | {sps['w2']:.2f} | {sps['w2'] / sps['w1']:.2f} | {sps['w2-tcp']:.2f} | {sps['w2-tcp'] / sps['w1']:.2f} |")
     print()

@@ -24,11 +24,16 @@ W=$PWD/.gpu/worker
 C=$PWD/.gpu/coordinator
 sections=${*:-check kernels nccl bench torch profile}
 # BENCH=small|wan5b|all picks the worker benchmarks of the bench section
+# BENCH_LIST="args;args;..." replaces them with these lists (one run each); TORCH_LIST likewise for torch
 case "${BENCH:-all}" in
   small) BENCH_ARGS=("--preset small --compare-mcp --profile-ops");;
   wan5b) BENCH_ARGS=("--preset wan5b --layers 4 --batch 1 --compare-mcp");;
   *) BENCH_ARGS=("--preset small --compare-mcp --profile-ops" "--preset wan5b --layers 4 --batch 1 --compare-mcp");;
 esac
+if [ -n "${BENCH_LIST:-}" ]; then IFS=';' read -r -a BENCH_ARGS <<< "$BENCH_LIST"; fi
+TORCH_ARGS=("--preset small" "--preset small --no-mcp" "--preset small --compile" "--preset small --no-mcp --compile"
+            "--preset wan5b --layers 4 --batch 1" "--preset wan5b --layers 4 --batch 1 --no-mcp" "--preset wan5b --layers 4 --batch 1 --compile")
+if [ -n "${TORCH_LIST:-}" ]; then IFS=';' read -r -a TORCH_ARGS <<< "$TORCH_LIST"; fi
 has() { case " $sections " in *" $1 "*) return 0;; esac; return 1; }
 log() { echo "== $*" | tee -a "$OUT/summary.txt"; }
 
@@ -62,7 +67,7 @@ if has bench; then
   # NF_FUSED=0: stock candle composite ops (the GPU-path baseline); default: the fused kernels
   for fused in ${FUSED:-0 1}; do
     for args in "${BENCH_ARGS[@]}"; do
-      name=$(echo "f$fused $args" | tr -cd 'a-z0-9' | head -c 40)
+      name=$(echo "f$fused $args" | tr -cd 'a-z0-9' | head -c 60)
       log "NF_FUSED=$fused worker bench $args"
       # shellcheck disable=SC2086 # $args is a list of flags
       NF_FUSED=$fused timeout 300 "$W" bench $args --json "$OUT/bench-$name.json" 2>&1 | tee "$OUT/bench-$name.txt" | tail -25 | tee -a "$OUT/summary.txt"
@@ -71,8 +76,7 @@ if has bench; then
 fi
 
 if has torch; then
-  for args in "--preset small" "--preset small --no-mcp" "--preset small --compile" "--preset small --no-mcp --compile" \
-              "--preset wan5b --layers 4 --batch 1" "--preset wan5b --layers 4 --batch 1 --no-mcp" "--preset wan5b --layers 4 --batch 1 --compile"; do
+  for args in "${TORCH_ARGS[@]}"; do
     log "torch_ref bench $args"
     # shellcheck disable=SC2086
     timeout 400 python3 bench/torch_ref.py bench $args 2>"$OUT/torch-err.txt" | tee -a "$OUT/torch.jsonl" | \

@@ -51,7 +51,7 @@ fn bench(name: &str, cfg: &ModelConfig, b: usize, f: usize, h: usize, w: usize, 
         for i in 0..iters + 1 {
             let t0 = Instant::now();
             let l = obj.forward_train(&model, &batch, &d)?;
-            let _g = l.total.backward()?;
+            let _g = l.backward()?;
             if i > 0 {
                 times.push(t0.elapsed().as_secs_f64());
             }

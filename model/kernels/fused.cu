@@ -219,12 +219,13 @@ __device__ void gelu_bwd(const T* x, const T* dy, T* dx, size_t n) {
 }
 
 // ---------------------------------------------------------------- AdamW (in place, flat fp32)
-// state = [master | exp_avg | exp_avg_sq], each n values; g the gradient (f32).
-extern "C" __global__ void nf_adamw_f32(float* state, const float* g, size_t n, float lr, float b1, float b2, float eps,
+// state = [master | exp_avg | exp_avg_sq], each n values; g the gradient (f32)
+// of the k elements off..off + k.
+extern "C" __global__ void nf_adamw_f32(float* state, const float* g, size_t n, size_t off, size_t k, float lr, float b1, float b2, float eps,
                                         float wd, float bc1, float bc2, float gscale) {
   size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
-  if (i >= n) return;
-  float* p = state; float* m = state + n; float* v = state + 2 * n;
+  if (i >= k) return;
+  float* p = state + off; float* m = state + n + off; float* v = state + 2 * n + off;
   float gi = g[i] * gscale;
   float mi = b1 * m[i] + (1.f - b1) * gi;
   float vi = b2 * v[i] + (1.f - b2) * gi * gi;

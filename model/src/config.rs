@@ -277,6 +277,20 @@ pub struct ObjectiveConfig {
     /// Attention window (block-id units) drawn from `window_min..=window_max`.
     pub window_min: usize,
     pub window_max: usize,
+    /// Activation recomputation: `"none"` keeps every block's activations
+    /// for backward; `"blocks"` keeps only each block's input and recomputes
+    /// the rest in backward (main and MCP blocks; ~1/3 more block compute,
+    /// activation memory ~1 tensor per block instead of a dozen).
+    pub recompute: Recompute,
+}
+
+/// See [`ObjectiveConfig::recompute`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Recompute {
+    #[default]
+    None,
+    Blocks,
 }
 
 impl Default for ObjectiveConfig {
@@ -294,6 +308,7 @@ impl Default for ObjectiveConfig {
             chunk_size_max: 4,
             window_min: 4,
             window_max: 64,
+            recompute: Recompute::None,
         }
     }
 }

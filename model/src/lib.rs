@@ -30,6 +30,7 @@
 //! - [`draws`]     — `Batch` and `StepDraws`: every random quantity of a step
 //! - [`objective`] — `forward_train` → `Losses {video, action, mcp[k], total}`
 //! - [`sample`]    — inference: KV cache, zero-overhead (standard) and parallel-chunk modes
+//! - [`recompute`] — activation recomputation per block (`objective.recompute`)
 //! - [`explicit`]  — explicit-batch evaluation files (safetensors)
 //! - [`flops`]     — FLOP counts of a training step (main vs MCP)
 
@@ -48,11 +49,12 @@ pub mod model;
 pub mod objective;
 pub mod ops;
 pub mod params;
+pub mod recompute;
 pub mod rng;
 pub mod sample;
 pub mod schedule;
 
-pub use config::{McpConfig, ModelConfig, ObjectiveConfig};
+pub use config::{McpConfig, ModelConfig, ObjectiveConfig, Recompute};
 pub use draws::{Batch, BatchDims, NoiseDraw, StepDraws};
 pub use error::{ModelError, Result};
 pub use model::WanModel;

@@ -130,7 +130,7 @@ impl BlockMask {
 /// An attention mask as the model passes it around: the tags it is made of,
 /// with the additive `(Lq, Lk)` tensor (composite attention) and the device
 /// tag vectors (fused attention) each built on first use, once per step.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct AttnMask {
     pub q: Vec<TokenTag>,
     pub k: Vec<TokenTag>,

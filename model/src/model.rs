@@ -153,7 +153,9 @@ impl WanModel {
 
     /// Runs `blocks` over `x (B, L, D)` with the compact modulation `m` (the training path);
     /// returns the final hidden states and, for each index of `collect` (in
-    /// that order), the output of that block.
+    /// that order), the output of that block. With `recompute`, each block's
+    /// activations are recomputed in backward (its parameters' gradients
+    /// land in that store: see [`crate::recompute`]).
     pub fn run_blocks(
         blocks: &[WanBlock],
         x: &Tensor,
@@ -162,11 +164,15 @@ impl WanModel {
         rope: &RopeTable,
         mask: Option<&AttnMask>,
         collect: &[usize],
+        recompute: Option<&crate::recompute::RecomputeGrads>,
     ) -> CResult<(Tensor, Vec<Tensor>)> {
         let mut h = x.clone();
         let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
         for (i, block) in blocks.iter().enumerate() {
-            h = block.forward_fused(&h, text, m, rope, mask)?;
+            h = match recompute {
+                Some(g) => crate::recompute::checkpointed_block(block, &h, text, m, rope, mask, g)?,
+                None => block.forward_fused(&h, text, m, rope, mask)?,
+            };
             for (slot, &l) in collect.iter().enumerate() {
                 if l == i {
                     collected[slot] = Some(h.clone());

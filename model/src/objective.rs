@@ -32,6 +32,20 @@ pub struct Losses {
     /// depth's 0 is "not measured", not a loss of 0.
     pub mcp_active: Vec<bool>,
     pub total: Tensor,
+    /// Parameter gradients of checkpointed blocks (`objective.recompute`).
+    pub recomputed: Option<crate::recompute::RecomputeGrads>,
+}
+
+impl Losses {
+    /// Gradients of `total` for every parameter, including those of blocks
+    /// whose activations were recomputed (use this, not `total.backward()`).
+    pub fn backward(&self) -> CResult<candle_core::backprop::GradStore> {
+        let mut g = self.total.backward()?;
+        if let Some(r) = &self.recomputed {
+            r.merge_into(&mut g)?;
+        }
+        Ok(g)
+    }
 }
 
 /// The loss terms as numbers.
@@ -204,7 +218,9 @@ impl Objective {
 
         // --- main pass
         let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
-        let (h, collected) = WanModel::run_blocks(&model.blocks, &x, text.as_ref(), &mods, &rope, Some(&mask), &collect)?;
+        let recomputed = (self.cfg.recompute == crate::config::Recompute::Blocks).then(crate::recompute::RecomputeGrads::default);
+        let rc = recomputed.as_ref();
+        let (h, collected) = WanModel::run_blocks(&model.blocks, &x, text.as_ref(), &mods, &rope, Some(&mask), &collect, rc)?;
 
         let v_pred = model.head.video(&h.narrow(1, 0, nv)?, &temb_nv)?; // (B, Nv, C·ph·pw)
         let v_pred = unpatchify(&v_pred, dims.channels, f, dims.height, dims.width, ph, pw)?;
@@ -258,7 +274,7 @@ impl Objective {
                 let mk = TokenMod::cat(&[&m_k, &m_rest])?;
                 let rope_future = RopeTable::new(&Positions::video(f, gh, gw, shift.shift() as f64), cfg.head_dim(), cfg.rope_theta, &dev)?;
                 let rope_k = RopeTable::cat(&[&rope_future, &rope_rest])?;
-                let (out, _) = WanModel::run_blocks(&depth.blocks, &seq, text.as_ref(), &mk, &rope_k, Some(&mask), &[])?;
+                let (out, _) = WanModel::run_blocks(&depth.blocks, &seq, text.as_ref(), &mk, &rope_k, Some(&mask), &[], rc)?;
                 h_prev = out.narrow(1, 0, nv)?;
                 let pred = model.head.video(&h_prev, &temb_k)?;
                 let pred = unpatchify(&pred, dims.channels, f, dims.height, dims.width, ph, pw)?;
@@ -277,6 +293,6 @@ impl Objective {
             total = (total + (l * *w)?)?;
         }
         let mcp_active = (1..=mcp_losses.len()).map(|k| k * m < f).collect();
-        Ok(Losses { video, action, mcp: mcp_losses, mcp_active, total })
+        Ok(Losses { video, action, mcp: mcp_losses, mcp_active, total, recomputed })
     }
 }

@@ -20,7 +20,7 @@ fn every_parameter_of_main_model_and_every_mcp_depth_gets_a_gradient() {
     for history in [false, true] {
         let d = draws(&m, &obj, &dims, 0, 1, history);
         let losses = obj.forward_train(&m, &b, &d).unwrap();
-        let grads = losses.total.backward().unwrap();
+        let grads = losses.backward().unwrap();
         let mut missing = vec![];
         let mut zero = vec![];
         for (name, var) in m.params.vars() {
@@ -173,7 +173,7 @@ fn splitting_the_batch_across_ranks_gives_the_same_loss_and_gradients() {
     let mut whole = obj.sample_draws(&m, &dims, 3, 2, 0).unwrap();
     whole.chunk_size = 1;
     let lw = obj.forward_train(&m, &b, &whole).unwrap();
-    let gw = lw.total.backward().unwrap();
+    let gw = lw.backward().unwrap();
     let mut halves = vec![];
     let mut grads = vec![];
     for r in 0..2 {
@@ -181,7 +181,7 @@ fn splitting_the_batch_across_ranks_gives_the_same_loss_and_gradients() {
         let mut dr = obj.sample_draws(&m, &br.dims(&cfg).unwrap(), 3, 2, r as u64).unwrap();
         dr.chunk_size = 1;
         let l = obj.forward_train(&m, &br, &dr).unwrap();
-        grads.push(l.total.backward().unwrap());
+        grads.push(l.backward().unwrap());
         halves.push(l.values().unwrap());
     }
     let lw = lw.values().unwrap();
@@ -226,4 +226,35 @@ fn overfitting_one_tiny_batch_lowers_every_loss_term() {
         assert!(last.mcp[k] < 0.7 * first.mcp[k], "mcp {k}: {} -> {}", first.mcp[k], last.mcp[k]);
     }
     assert!(last.total < 0.7 * first.total);
+}
+
+#[test]
+fn recomputed_blocks_give_the_stored_activation_losses_and_gradients() {
+    let cfg = ModelConfig::tiny(); // text and actions on, 3 MCP depths
+    let m = model(&cfg, 4);
+    let plain = objective(&cfg);
+    let mut oc = plain.cfg.clone();
+    oc.recompute = nf_model::Recompute::Blocks;
+    let ckpt = nf_model::Objective::new(&oc);
+    let b = batch(&cfg, 2, 5, 4, 4, 9);
+    let dims = b.dims(&cfg).unwrap();
+    for history in [false, true] {
+        let d = draws(&m, &plain, &dims, 3, 1, history);
+        let (lp, lc) = (plain.forward_train(&m, &b, &d).unwrap(), ckpt.forward_train(&m, &b, &d).unwrap());
+        assert_eq!(lp.values().unwrap(), lc.values().unwrap(), "the forward is the same computation");
+        let (gp, gc) = (lp.backward().unwrap(), lc.backward().unwrap());
+        let mut worst = (0.0f64, String::new());
+        for (name, var) in m.params.vars() {
+            let (a, c) = (gp.get(var.as_tensor()), gc.get(var.as_tensor()));
+            let (Some(a), Some(c)) = (a, c) else {
+                panic!("{name}: gradient present with stored activations {}, recomputed {}", a.is_some(), c.is_some());
+            };
+            let d = scalar(&(a - c).unwrap().abs().unwrap().max_all().unwrap());
+            let s = scalar(&a.abs().unwrap().max_all().unwrap()).max(1e-6);
+            if d / s > worst.0 {
+                worst = (d / s, name);
+            }
+        }
+        assert!(worst.0 < 1e-5, "history={history}: worst relative gradient gap {:.2e} at {}", worst.0, worst.1);
+    }
 }

@@ -17,7 +17,7 @@ use nf_model::flops::{step_flops, SampleTokens};
 use nf_model::{Batch, ModelConfig, Objective, ObjectiveConfig, Rng, WanModel};
 use serde::Serialize;
 
-use crate::flat::{join_buckets, ParamIndex};
+use crate::flat::ParamIndex;
 use crate::optim::{clip_scale, AdamW, OptimizerConfig};
 use crate::parallel::FlatLayout;
 use crate::trainer::measure_peak_flops;
@@ -36,12 +36,15 @@ pub struct BenchOptions {
     pub dtype: DType,
     /// After the timed steps, one more step with per-primitive forward timing.
     pub profile_ops: bool,
+    /// Activation recomputation per block (`objective.recompute = "blocks"`).
+    pub recompute: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchResult {
     pub preset_layers: usize,
     pub mcp: bool,
+    pub recompute: bool,
     pub batch: usize,
     pub seq_len: usize,
     pub params: usize,
@@ -102,6 +105,9 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     let model = WanModel::init(cfg, 0, o.dtype, device)?;
     let mut oc = ObjectiveConfig::default();
     oc.mcp_loss_weights.truncate(cfg.mcp.depths);
+    if o.recompute {
+        oc.recompute = nf_model::Recompute::Blocks;
+    }
     let obj = Objective::new(&oc);
     let batch = synthetic_batch(cfg, o.batch, o.frames, o.height, o.width, device)?;
     let dims = batch.dims(cfg)?;
@@ -128,16 +134,16 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         device.synchronize()?;
         note_mem(device);
         let t1 = Instant::now();
-        let g = l.total.backward()?;
-        let buckets = index.gradient_buckets(&g, &layout, device)?;
-        drop(g);
+        let mut g = l.backward()?;
         drop(l);
+        let buckets = index.take_gradient_buckets(&mut g, &layout, device)?;
+        drop(g);
         device.synchronize()?;
         note_mem(device);
         let t2 = Instant::now();
-        let grad = join_buckets(&buckets, &layout)?;
-        let norm = crate::flat::sumsq(&grad)?.sqrt();
-        opt.step(&grad, clip_scale(norm, 2.0), 1e-5)?;
+        let norm = crate::flat::sumsq_parts(&buckets)?.sqrt();
+        let parts: Vec<(usize, Tensor)> = buckets.into_iter().zip(&layout.buckets).map(|(t, b)| (b.start, t)).collect();
+        opt.step_parts(&parts, clip_scale(norm, 2.0), 1e-5)?;
         index.assign(&opt.master)?;
         device.synchronize()?;
         let t3 = Instant::now();
@@ -165,6 +171,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         forward_profile,
         preset_layers: cfg.layers,
         mcp: cfg.mcp_enabled(),
+        recompute: o.recompute,
         batch: o.batch,
         seq_len: tok.seq_len(),
         params: model.params.num_elements(),
@@ -230,8 +237,8 @@ pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result
         rows.push((format!("loss.mcp{}", k + 1), rel(*a, *b)));
     }
     rows.push(("loss.total".to_string(), rel(vd.total, vc.total)));
-    let gc = lc.total.backward()?;
-    let gd = ld.total.backward()?;
+    let gc = lc.backward()?;
+    let gd = ld.backward()?;
     // Pass/fail on the relative error of all gradients together; the worst
     // single tensor is reported too, among tensors whose gradient is not
     // negligible (a key bias has a ~zero true gradient, so its relative error

@@ -59,21 +59,73 @@ impl ParamIndex {
         Tensor::cat(&parts, 0)
     }
 
-    /// Gradients as flat f32 buckets (each padded to `bucket.padded` with
-    /// zeros). A parameter without a gradient (e.g. an MCP depth whose frames
-    /// were all padding this step) contributes zeros.
-    pub fn gradient_buckets(&self, grads: &GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<Vec<Tensor>> {
+    /// Moves the gradients out of `grads` into flat f32 buckets (each padded
+    /// to `bucket.padded` with zeros), one bucket at a time: a gradient
+    /// leaves the store as soon as its last value is copied, so the store and
+    /// the buckets together hold about one gradient's worth of memory, not
+    /// the three copies a whole-length concatenation and split made (the
+    /// reason two small-preset CPU ranks did not fit 24 GiB). A parameter
+    /// without a gradient (e.g. an MCP depth whose frames were all padding
+    /// this step) contributes zeros.
+    pub fn take_gradient_buckets(&self, grads: &mut GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<Vec<Tensor>> {
         let vars = self.store.vars();
-        let mut flat_parts = Vec::with_capacity(vars.len());
-        for ((_, var), e) in vars.iter().zip(&self.entries) {
-            let g = match grads.get(var.as_tensor()) {
-                Some(g) => g.to_dtype(DType::F32)?.flatten_all()?,
-                None => Tensor::zeros(e.numel, DType::F32, device)?,
-            };
-            flat_parts.push(g);
+        let mut out = Vec::with_capacity(layout.buckets.len());
+        let (mut ei, mut cur): (usize, Option<Tensor>) = (0, None);
+        for bk in &layout.buckets {
+            let (end, mut pos) = (bk.start + bk.len, bk.start);
+            let mut parts = vec![];
+            while pos < end {
+                let e = &self.entries[ei];
+                if cur.is_none() {
+                    cur = Some(match grads.remove(vars[ei].1.as_tensor()) {
+                        Some(g) => g.to_dtype(DType::F32)?.flatten_all()?,
+                        None => Tensor::zeros(e.numel, DType::F32, device)?,
+                    });
+                }
+                let k = (e.offset + e.numel).min(end) - pos;
+                parts.push(cur.as_ref().expect("set above").narrow(0, pos - e.offset, k)?);
+                pos += k;
+                if pos == e.offset + e.numel {
+                    (ei, cur) = (ei + 1, None);
+                }
+            }
+            if bk.padded > bk.len {
+                parts.push(Tensor::zeros(bk.padded - bk.len, DType::F32, device)?);
+            }
+            out.push(if parts.len() == 1 { parts.pop().expect("one part").copy()? } else { Tensor::cat(&parts, 0)? });
         }
-        let flat = Tensor::cat(&flat_parts, 0)?; // (N,)
-        split_buckets(&flat, layout)
+        Ok(out)
+    }
+
+    /// Writes full-length padded buckets (e.g. all-gathered parameters) into
+    /// the parameters, without joining them into one flat tensor first.
+    pub fn assign_buckets(&self, buckets: &[Tensor], layout: &FlatLayout) -> candle_core::Result<()> {
+        let (mut b, vars) = (0, self.store.vars());
+        for ((_, var), e) in vars.iter().zip(&self.entries) {
+            if e.numel == 0 {
+                continue;
+            }
+            let mut parts = vec![];
+            let (end, mut pos) = (e.offset + e.numel, e.offset);
+            while pos < end {
+                let bk = &layout.buckets[b];
+                let k = (bk.start + bk.len).min(end) - pos;
+                parts.push(buckets[b].narrow(0, pos - bk.start, k)?);
+                pos += k;
+                if pos == bk.start + bk.len {
+                    b += 1;
+                }
+            }
+            let v = if parts.len() == 1 { parts.pop().expect("one part") } else { Tensor::cat(&parts, 0)? };
+            var.set(&v.reshape(e.shape.as_slice())?.to_dtype(var.dtype())?)?;
+        }
+        Ok(())
+    }
+
+    /// Whether every parameter is f32 (then the parameters themselves hold
+    /// the master values exactly, and no separate full copy need be kept).
+    pub fn all_f32(&self) -> bool {
+        self.store.vars().iter().all(|(_, v)| v.dtype() == DType::F32)
     }
 
     /// Writes the flat f32 values `(N,)` into the parameters (cast to their dtype).
@@ -101,18 +153,36 @@ impl ParamIndex {
 /// summed in parallel first, then their sums; the order is fixed, so the
 /// result is the same bit for bit on every run of a shape.
 pub fn sumsq(t: &Tensor) -> candle_core::Result<f64> {
+    sumsq_parts(std::slice::from_ref(t))
+}
+
+/// `Σ t²` over every element of every part, as f64, with one transfer to
+/// the host: each part's row sums (f32, on the device) are summed in f64 in
+/// part order, so the result depends only on how the values are cut into
+/// parts, never on the run.
+pub fn sumsq_parts(parts: &[Tensor]) -> candle_core::Result<f64> {
     const COLS: usize = 1 << 16;
-    let t = t.flatten_all()?;
-    let n = t.elem_count();
-    let rows = n / COLS;
-    let mut parts = Vec::with_capacity(2);
-    if rows > 0 {
-        parts.push(t.narrow(0, 0, rows * COLS)?.reshape((rows, COLS))?.sqr()?.sum(1)?);
+    let mut sums = Vec::with_capacity(2 * parts.len());
+    for t in parts {
+        let t = t.flatten_all()?.to_dtype(DType::F32)?;
+        let n = t.elem_count();
+        let rows = n / COLS;
+        if rows > 0 {
+            sums.push(t.narrow(0, 0, rows * COLS)?.reshape((rows, COLS))?.sqr()?.sum(1)?);
+        }
+        if n > rows * COLS {
+            sums.push(t.narrow(0, rows * COLS, n - rows * COLS)?.sqr()?.sum_keepdim(0)?);
+        }
     }
-    if n > rows * COLS || n == 0 {
-        parts.push(t.narrow(0, rows * COLS, n - rows * COLS)?.sqr()?.sum_keepdim(0)?);
+    if sums.is_empty() {
+        return Ok(0.0);
     }
-    Tensor::cat(&parts, 0)?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()
+    Ok(Tensor::cat(&sums, 0)?.to_vec1::<f32>()?.iter().map(|&x| x as f64).sum())
+}
+
+/// Rank `r`'s chunk of each padded bucket (views, no copies).
+pub fn bucket_chunks(buckets: &[Tensor], layout: &FlatLayout, r: usize) -> candle_core::Result<Vec<Tensor>> {
+    buckets.iter().enumerate().map(|(b, t)| t.narrow(0, r * layout.chunk(b), layout.chunk(b))).collect()
 }
 
 /// Splits a flat `(N,)` tensor into the layout's padded buckets.
@@ -177,6 +247,50 @@ mod tests {
             let got = sumsq(&Tensor::new(v.as_slice(), &Device::Cpu).unwrap()).unwrap();
             assert!((got - want).abs() <= 1e-5 * want.max(1.0), "n = {n}: {got} vs {want}");
         }
+    }
+
+    /// Five parameters (one without a gradient) in buckets of 7 that cut
+    /// through them, padded for world 3.
+    fn toy() -> (ParamIndex, Vec<Tensor>, FlatLayout) {
+        use nf_model::params::{Init, ParamBuilder};
+        let store = ParamStore::new();
+        let pb = ParamBuilder::init(&store, 3, DType::F32, &Device::Cpu);
+        let shapes: [(&str, &[usize]); 5] = [("a", &[2, 3]), ("b", &[5]), ("c", &[1]), ("d", &[3, 4]), ("e", &[2])];
+        let ts: Vec<Tensor> = shapes.iter().map(|(n, s)| pb.get(s, n, Init::Normal(1.0)).unwrap()).collect();
+        let index = ParamIndex::new(&store);
+        let layout = FlatLayout::new(index.numel, 7, 3).unwrap();
+        (index, ts, layout)
+    }
+
+    #[test]
+    fn gradient_buckets_are_the_split_flat_gradient_and_empty_the_store() {
+        let (index, ts, layout) = toy();
+        // a loss over every parameter but `c`: c gets no gradient (zeros)
+        let w: Vec<Tensor> = ts.iter().enumerate().map(|(i, t)| (t.sqr().unwrap() * (i + 1) as f64).unwrap().sum_all().unwrap()).collect();
+        let loss = (((&w[0] + &w[1]).unwrap() + &w[3]).unwrap() + &w[4]).unwrap();
+        let mut grads = loss.backward().unwrap();
+        let want: Vec<Tensor> = ts
+            .iter()
+            .map(|t| grads.get(t).map(|g| g.flatten_all().unwrap()).unwrap_or_else(|| t.zeros_like().unwrap().flatten_all().unwrap()))
+            .collect();
+        let want = split_buckets(&Tensor::cat(&want, 0).unwrap(), &layout).unwrap();
+        let got = index.take_gradient_buckets(&mut grads, &layout, &Device::Cpu).unwrap();
+        assert_eq!(got.len(), want.len());
+        for (b, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert_eq!(g.to_vec1::<f32>().unwrap(), w.to_vec1::<f32>().unwrap(), "bucket {b}");
+        }
+        assert!(ts.iter().all(|t| grads.get(t).is_none()), "every gradient left the store");
+        let whole = sumsq(&Tensor::cat(&want, 0).unwrap()).unwrap();
+        assert!((sumsq_parts(&got).unwrap() - whole).abs() <= 1e-6 * whole);
+    }
+
+    #[test]
+    fn assigning_buckets_equals_assigning_the_flat_values() {
+        let (index, _, layout) = toy();
+        let flat = Tensor::arange(0f32, index.numel as f32, &Device::Cpu).unwrap();
+        index.assign_buckets(&split_buckets(&flat, &layout).unwrap(), &layout).unwrap();
+        assert_eq!(index.values(&Device::Cpu).unwrap().to_vec1::<f32>().unwrap(), flat.to_vec1::<f32>().unwrap());
+        assert!(index.all_f32());
     }
 
     #[test]

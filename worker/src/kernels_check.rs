@@ -212,11 +212,33 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         let mut comp = crate::optim::AdamW::new(&cfg, p0.to_device(&Device::Cpu)?)?;
         for i in 0..3 {
             let g = randn(&mut rng, &[n], dev, DType::F32)?;
-            fused.step(&g, 0.7, 1e-3 * (i + 1) as f64)?;
+            // the device steps bucket by bucket (offsets into the packed state), as the trainer does
+            let k = n / 3 + 1;
+            fused.step_parts(&[(0, g.narrow(0, 0, k)?), (k, g.narrow(0, k, n - k)?)], 0.7, 1e-3 * (i + 1) as f64)?;
             comp.step(&g.to_device(&Device::Cpu)?, 0.7, 1e-3 * (i + 1) as f64)?;
         }
         rows.push(Row { what: "AdamW fused f32: master".into(), err: rel(&fused.master.to_device(&Device::Cpu)?, &comp.master)?, tol: 1e-6, fused_ms: 0.0, composite_ms: 0.0 });
         rows.push(Row { what: "AdamW fused f32: exp_avg_sq".into(), err: rel(&fused.v.to_device(&Device::Cpu)?, &comp.v)?, tol: 1e-6, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+
+    {
+        // activation recomputation on the device: a tiny model's gradients, recomputed vs stored
+        let cfg = nf_model::ModelConfig::tiny();
+        let model = nf_model::WanModel::init(&cfg, 5, DType::F32, dev).map_err(candle_core::Error::wrap)?;
+        let batch = crate::bench::synthetic_batch(&cfg, 2, 5, 4, 4, dev)?;
+        let dims = batch.dims(&cfg).map_err(candle_core::Error::wrap)?;
+        let mut oc = nf_model::ObjectiveConfig::default();
+        oc.mcp_loss_weights.truncate(cfg.mcp.depths);
+        let plain = nf_model::Objective::new(&oc);
+        oc.recompute = nf_model::Recompute::Blocks;
+        let ckpt = nf_model::Objective::new(&oc);
+        let d = plain.sample_draws(&model, &dims, 1, 0, 0).map_err(candle_core::Error::wrap)?;
+        let grads = |o: &nf_model::Objective| -> candle_core::Result<Tensor> {
+            let g = o.forward_train(&model, &batch, &d).map_err(candle_core::Error::wrap)?.backward()?;
+            let parts = model.params.vars().iter().map(|(_, v)| g.get(v.as_tensor()).map(|t| t.flatten_all()).unwrap_or_else(|| v.as_tensor().zeros_like()?.flatten_all())).collect::<candle_core::Result<Vec<_>>>()?;
+            Tensor::cat(&parts, 0)
+        };
+        rows.push(Row { what: "block recompute f32: every parameter's gradient".into(), err: rel(&grads(&ckpt)?, &grads(&plain)?)?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
     }
 
     // ---- timings at the small preset's shapes: B=2, L=2176, D=1024, H=16 (fwd+bwd)

@@ -191,6 +191,9 @@ struct BenchArgs {
     /// bf16 or f32 compute.
     #[arg(long, default_value = "bf16")]
     dtype: String,
+    /// Recompute each block's activations in backward (objective.recompute = "blocks").
+    #[arg(long)]
+    recompute: bool,
     /// cpu or cuda.
     #[arg(long, default_value = "cuda")]
     device: String,
@@ -432,6 +435,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         steps: a.steps.max(1),
         dtype: parse_dtype(&a.dtype)?,
         profile_ops: a.profile_ops,
+        recompute: a.recompute,
     };
     let mut results = vec![run_bench(&opts, &device)?];
     if a.compare_mcp && opts.model.mcp_enabled() {
@@ -446,7 +450,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             "| {} | {} | {} | {} | {} | {:.1}M | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.1}% | {} |",
             a.preset,
             r.preset_layers,
-            if r.mcp { "on" } else { "off" },
+            format!("{}{}", if r.mcp { "on" } else { "off" }, if r.recompute { ", recompute" } else { "" }),
             r.batch,
             r.seq_len,
             r.params as f64 / 1e6,

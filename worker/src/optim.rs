@@ -93,22 +93,32 @@ pub struct AdamW {
 impl AdamW {
     /// Fresh state over `master` (fp32 master weights, flat).
     pub fn new(cfg: &OptimizerConfig, master: Tensor) -> candle_core::Result<Self> {
-        let master = master.to_dtype(DType::F32)?;
-        let m = master.zeros_like()?;
-        let v = master.zeros_like()?;
-        Self::restore(cfg, master, m, v, 0)
+        Self::build(cfg, master, None, 0)
     }
 
     /// State from saved vectors (all `(n,)` f32 on one device).
     pub fn restore(cfg: &OptimizerConfig, master: Tensor, m: Tensor, v: Tensor, t: u64) -> candle_core::Result<Self> {
-        let (master, m, v) = (master.to_dtype(DType::F32)?, m.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?);
+        Self::build(cfg, master, Some((m, v)), t)
+    }
+
+    /// The packed state is allocated once and filled in place: building it
+    /// by concatenation held the inputs and the result at once (3 extra
+    /// copies of the master: the peak of a small-preset rank's memory).
+    fn build(cfg: &OptimizerConfig, master: Tensor, moments: Option<(Tensor, Tensor)>, t: u64) -> candle_core::Result<Self> {
         #[cfg(feature = "cuda")]
         let fused = master.device().is_cpu() || nf_model::cuda::enabled_for(&master);
         #[cfg(not(feature = "cuda"))]
         let fused = master.device().is_cpu();
+        let f32_flat = |t: &Tensor| t.to_dtype(DType::F32)?.flatten_all();
         if fused {
             let n = master.elem_count();
-            let packed = Tensor::cat(&[master.flatten_all()?, m.flatten_all()?, v.flatten_all()?], 0)?; // (3n,)
+            let packed = Tensor::zeros(3 * n, DType::F32, master.device())?; // (3n,)
+            packed.slice_set(&f32_flat(&master)?, 0, 0)?;
+            drop(master);
+            if let Some((m, v)) = moments {
+                packed.slice_set(&f32_flat(&m)?, 0, n)?;
+                packed.slice_set(&f32_flat(&v)?, 0, 2 * n)?;
+            }
             return Ok(Self {
                 cfg: cfg.clone(),
                 t,
@@ -118,6 +128,11 @@ impl AdamW {
                 packed: Some(packed),
             });
         }
+        let master = master.to_dtype(DType::F32)?;
+        let (m, v) = match moments {
+            Some((m, v)) => (m.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?),
+            None => (master.zeros_like()?, master.zeros_like()?),
+        };
         Ok(Self { cfg: cfg.clone(), t, master, m, v, packed: None })
     }
 
@@ -134,21 +149,50 @@ impl AdamW {
     /// One update with gradient `g` (same length as the master), already
     /// averaged over ranks, scaled by `grad_scale` (clipping), at rate `lr`.
     pub fn step(&mut self, g: &Tensor, grad_scale: f64, lr: f64) -> candle_core::Result<()> {
+        self.step_parts(&[(0, g.clone())], grad_scale, lr)
+    }
+
+    /// One update whose gradient comes in parts `(offset, values)` that
+    /// together cover the master once, in order (the trainer's reduced
+    /// buckets: no full-length gradient is joined), each multiplied by
+    /// `grad_scale` (clipping, and 1/world for a sum over ranks). The fused
+    /// step updates part by part; elements are independent, so the result is
+    /// the same bits as one whole-length step.
+    pub fn step_parts(&mut self, parts: &[(usize, Tensor)], grad_scale: f64, lr: f64) -> candle_core::Result<()> {
         let c = &self.cfg;
+        let n = self.master.elem_count();
+        let mut next = 0;
+        for (off, g) in parts {
+            if *off != next {
+                candle_core::bail!("AdamW gradient parts must cover 0..{n} in order: a part starts at {off}, expected {next}");
+            }
+            next += g.elem_count();
+        }
+        if next != n {
+            candle_core::bail!("AdamW gradient parts cover {next} values, the master has {n}");
+        }
         self.t += 1;
         if let Some(p) = &self.packed {
-            let op = AdamWStep {
-                lr: lr as f32,
-                b1: c.beta1 as f32,
-                b2: c.beta2 as f32,
-                eps: c.eps as f32,
-                wd: c.weight_decay as f32,
-                bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
-                bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
-                gscale: grad_scale as f32,
-            };
-            return p.inplace_op2(&g.to_dtype(DType::F32)?.contiguous()?, &op);
+            for (offset, g) in parts {
+                let op = AdamWStep {
+                    lr: lr as f32,
+                    b1: c.beta1 as f32,
+                    b2: c.beta2 as f32,
+                    eps: c.eps as f32,
+                    wd: c.weight_decay as f32,
+                    bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
+                    bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
+                    gscale: grad_scale as f32,
+                    offset: *offset,
+                };
+                p.inplace_op2(&g.to_dtype(DType::F32)?.flatten_all()?.contiguous()?, &op)?;
+            }
+            return Ok(());
         }
+        let g = match parts {
+            [(_, g)] => g.flatten_all()?,
+            _ => Tensor::cat(&parts.iter().map(|(_, g)| g.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?, 0)?,
+        };
         let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g.clone() };
         self.m = ((&self.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
         self.v = ((&self.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
@@ -233,6 +277,28 @@ mod tests {
             let s = b.abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
             assert!(d <= 1e-6 * s.max(1.0), "{name}: max |fused - tensor ops| = {d} (scale {s})");
         }
+    }
+
+    #[test]
+    fn a_step_in_parts_is_the_whole_step_bit_for_bit() {
+        let cfg = OptimizerConfig { lr: 1e-2, weight_decay: 0.05, ..Default::default() };
+        let n = 1000;
+        let r = |seed: u64| Tensor::from_vec(nf_model::Rng::new(seed).normals_f32(n), n, &Device::Cpu).unwrap();
+        let (mut whole, mut parts) = (AdamW::new(&cfg, r(1)).unwrap(), AdamW::new(&cfg, r(1)).unwrap());
+        for step in 0..3u64 {
+            let g = r(10 + step);
+            whole.step(&g, 0.5, 1e-2).unwrap();
+            let cut = [(0, 0), (0, 300), (300, 7), (307, 693)].map(|(o, k)| (o, g.narrow(0, o, k).unwrap()));
+            parts.step_parts(&cut, 0.5, 1e-2).unwrap();
+        }
+        for (a, b) in [(&whole.master, &parts.master), (&whole.m, &parts.m), (&whole.v, &parts.v)] {
+            assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        }
+        let gap = [(0, r(2).narrow(0, 0, 10).unwrap()), (20, r(2).narrow(0, 0, 980).unwrap())];
+        let e = parts.step_parts(&gap, 1.0, 1e-2).unwrap_err().to_string();
+        assert!(e.contains("starts at 20, expected 10"), "{e}");
+        let e = parts.step_parts(&[(0, r(2).narrow(0, 0, 999).unwrap())], 1.0, 1e-2).unwrap_err().to_string();
+        assert!(e.contains("cover 999 values, the master has 1000"), "{e}");
     }
 
     #[test]

@@ -174,8 +174,11 @@ pub struct Trainer {
     index: ParamIndex,
     layout: FlatLayout,
     opt: AdamW,
-    /// Full fp32 parameters after the last update (what `model.safetensors` holds).
-    full_params: Tensor,
+    /// Full fp32 parameters after the last update (what `model.safetensors`
+    /// holds); `None` when the parameters themselves are f32 and sharded
+    /// (then they hold exactly these values, and a full copy would cost a
+    /// model's worth of memory per rank).
+    full_params: Option<Tensor>,
     data: RankData,
     step: u64,
     samples_seen: u64,
@@ -255,13 +258,9 @@ impl Trainer {
             .map_err(|e| TrainError::Config(e.to_string()))?;
 
         // Optimizer: fp32 master weights and moments, full or this rank's shard.
-        let full = index.values(&device)?;
-        let master = match par.shard {
-            ShardMode::None => full.clone(),
-            ShardMode::Optimizer => crate::flat::shard_of(&full, &layout, par.rank)?,
-        };
-        let mut opt = AdamW::new(&cfg.optimizer, master)?;
-        let mut full_params = full;
+        // (Built once, after the resume check: a fresh state then a restored
+        // one would hold two at once.)
+        let mut opt = None;
 
         // Resume: weights, optimizer state, step, counters.
         let mut step = 0;
@@ -272,9 +271,8 @@ impl Trainer {
             }
             let (weights, _) = checkpoint::read_tensors(&dir.join("model.safetensors"))?;
             model.params.assign_all(&weights)?;
-            full_params = index.values(&device)?;
             let (m, a, v, t) = checkpoint::load_optimizer(dir, s, &layout, par.shard, par.rank)?;
-            opt = AdamW::restore(&cfg.optimizer, m.to_device(&device)?, a.to_device(&device)?, v.to_device(&device)?, t)?;
+            opt = Some(AdamW::restore(&cfg.optimizer, m.to_device(&device)?, a.to_device(&device)?, v.to_device(&device)?, t)?);
             step = s.step;
             samples_seen = s.samples_seen;
             tokens_seen = s.tokens_seen;
@@ -283,7 +281,22 @@ impl Trainer {
                 tracing::info!("resumed from {} at step {step}", dir.display());
             }
         }
+        let opt = match opt {
+            Some(o) => o,
+            None => AdamW::new(
+                &cfg.optimizer,
+                match par.shard {
+                    ShardMode::None => index.values(&device)?,
+                    ShardMode::Optimizer => crate::flat::shard_of(&index.values(&device)?, &layout, par.rank)?,
+                },
+            )?,
+        };
         step_counter.store(step, Ordering::SeqCst);
+        let full_params = match par.shard {
+            ShardMode::None => Some(opt.master.clone()),
+            ShardMode::Optimizer if index.all_f32() => None,
+            ShardMode::Optimizer => Some(index.values(&device)?),
+        };
 
         // Metrics and console.
         let backend = coll.backend();
@@ -396,15 +409,12 @@ impl Trainer {
         dev.synchronize()?;
         let t_fwd = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
-        let grads = losses.total.backward()?;
-        let buckets = self.index.gradient_buckets(&grads, &self.layout, &dev)?;
-        drop(grads);
+        let mut grads = losses.backward()?;
         let mut local = losses.values()?;
-        drop(losses);
-        let mut local_sumsq = 0f64;
-        for bk in &buckets {
-            local_sumsq += crate::flat::sumsq(bk)?;
-        }
+        drop(losses); // the graph: activations go before the gradients are copied
+        let mut buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
+        drop(grads);
+        let local_sumsq = crate::flat::sumsq_parts(&buckets)?;
         let t_bwd = t2.elapsed().as_secs_f64();
 
         // 3. agree on skipping / stopping, and average the loss values (one small reduction)
@@ -443,50 +453,61 @@ impl Trainer {
             mcp_active: local.mcp_active.clone(),
         };
 
-        // 4. gradients: mean over ranks (full, or this rank's shard). A world
-        // of one has nothing to exchange or average: skipping the collective's
-        // copies (9 s of a 40 s small-preset CPU step) changes no bit.
+        // 4. gradients: summed over ranks bucket by bucket, each replacing its
+        // local bucket (full buckets, or this rank's chunk of each), so no
+        // whole-length copy is made; the mean's 1/world rides in the AdamW
+        // step's gradient scale. A world of one has nothing to exchange.
         let solo = world == 1;
-        let exchanged: Vec<Tensor> = if solo {
-            buckets
-        } else {
-            let out = match self.par.shard {
-                ShardMode::None => buckets.iter().map(|bk| self.coll.all_reduce_sum(bk)).collect::<Result<Vec<_>, _>>()?,
-                ShardMode::Optimizer => buckets.iter().map(|bk| self.coll.reduce_scatter_sum(bk)).collect::<Result<Vec<_>, _>>()?,
-            };
-            drop(buckets);
-            out
-        };
-        let grad = match self.par.shard {
-            ShardMode::None => join_buckets(&exchanged, &self.layout)?,
-            ShardMode::Optimizer => Tensor::cat(&exchanged, 0)?,
-        };
-        drop(exchanged);
-        let grad = if solo { grad } else { (grad / wf)? };
-        // The norm is summed shard by shard in rank order in both modes, so
-        // shard = none and shard = optimizer clip identically, bit for bit.
-        let sq = crate::flat::sumsq;
+        if !solo {
+            for bk in buckets.iter_mut() {
+                *bk = match self.par.shard {
+                    ShardMode::None => self.coll.all_reduce_sum(bk)?,
+                    ShardMode::Optimizer => self.coll.reduce_scatter_sum(bk)?,
+                };
+            }
+        }
+        // The squared norm is summed chunk by chunk in rank order in both
+        // modes, so shard = none and shard = optimizer clip identically, bit
+        // for bit (the sum over ranks is of the rank-summed gradient: ÷ world²).
+        let sq = crate::flat::sumsq_parts;
         let sumsq = match self.par.shard {
             ShardMode::None => {
                 let mut s = 0.0;
                 for r in 0..world {
-                    s += sq(&crate::flat::shard_of(&grad, &self.layout, r)?)?;
+                    s += sq(&crate::flat::bucket_chunks(&buckets, &self.layout, r)?)?;
                 }
                 s
             }
-            ShardMode::Optimizer => self.coll.all_reduce_f64(&[sq(&grad)?])?[0],
-        };
+            ShardMode::Optimizer if solo => sq(&buckets)?,
+            ShardMode::Optimizer => self.coll.all_reduce_f64(&[sq(&buckets)?])?[0],
+        } / (wf * wf);
         let mut t_comm = t3.elapsed().as_secs_f64();
 
-        // 5. clip, AdamW on fp32 master, parameters back into the model
+        // 5. clip, AdamW on fp32 master (bucket by bucket), parameters back into the model
         let t4 = Instant::now();
         let grad_norm = sumsq.sqrt();
         let scale = clip_scale(grad_norm, self.cfg.optimizer.grad_clip);
         let lr = self.cfg.optimizer.lr_at(self.step);
-        self.opt.step(&grad, scale, lr)?;
-        drop(grad);
-        let full = match self.par.shard {
-            ShardMode::None => self.opt.master.clone(),
+        // (offset in the master, values): a full bucket's real values, or this
+        // rank's chunk of it (the shard includes the padding, zero in both)
+        let mut parts = Vec::with_capacity(buckets.len());
+        let mut off = 0;
+        for (b, bk) in buckets.into_iter().enumerate() {
+            let k = match self.par.shard {
+                ShardMode::None => self.layout.buckets[b].len,
+                ShardMode::Optimizer => self.layout.chunk(b),
+            };
+            parts.push((off, bk.narrow(0, 0, k)?));
+            off += k;
+        }
+        self.opt.step_parts(&parts, if solo { scale } else { scale / wf }, lr)?;
+        let mut t_gather = 0.0; // the all-gather counts as communication, not optimizer
+        drop(parts);
+        match self.par.shard {
+            ShardMode::None => {
+                self.index.assign(&self.opt.master)?;
+                self.full_params = Some(self.opt.master.clone());
+            }
             ShardMode::Optimizer => {
                 let tg = Instant::now();
                 let mut off = 0;
@@ -497,14 +518,16 @@ impl Trainer {
                     gathered.push(if solo { mine } else { self.coll.all_gather(&mine)? });
                     off += k;
                 }
-                t_comm += tg.elapsed().as_secs_f64();
-                join_buckets(&gathered, &self.layout)?
+                t_gather = tg.elapsed().as_secs_f64();
+                self.index.assign_buckets(&gathered, &self.layout)?;
+                // f32 parameters are the master values exactly; others (bf16 on
+                // a GPU) keep the f32 copy for checkpoints
+                self.full_params = if self.index.all_f32() { None } else { Some(join_buckets(&gathered, &self.layout)?) };
             }
-        };
-        self.index.assign(&full)?;
-        self.full_params = full;
+        }
         dev.synchronize()?;
-        let t_opt = t4.elapsed().as_secs_f64();
+        let t_opt = t4.elapsed().as_secs_f64() - t_gather;
+        t_comm += t_gather;
 
         // 6. bookkeeping
         self.step += 1;
@@ -540,6 +563,7 @@ impl Trainer {
                 "tokens": self.tokens_seen, "step_seconds": step_seconds, "data_wait_seconds": t_data,
                 "forward_seconds": t_fwd, "backward_seconds": t_bwd, "allreduce_seconds": t_comm,
                 "optimizer_seconds": t_opt, "mfu": mfu, "unix": unix_now(),
+                "rss_bytes": proc_status_bytes("VmRSS:"), "peak_rss_bytes": proc_status_bytes("VmHWM:"),
             });
             let _ = writeln!(f, "{line}");
         }
@@ -652,7 +676,11 @@ impl Trainer {
 
     fn write_shard_files(&self, partial: &std::path::Path) -> Result<(), CheckpointError> {
         if self.par.is_primary() {
-            let named = self.index.named(&self.full_params)?;
+            let full = match &self.full_params {
+                Some(t) => t.clone(),
+                None => self.index.values(&Device::Cpu)?,
+            };
+            let named = self.index.named(&full)?;
             checkpoint::write_tensors(&partial.join("model.safetensors"), &named, Default::default())?;
         }
         let (write, file_rank, file_world) = match self.par.shard {
@@ -679,4 +707,12 @@ impl Trainer {
         self.metrics.checkpoint_failed();
         Ok(None)
     }
+}
+
+/// A `kB` field of `/proc/self/status` (`VmRSS:` resident now, `VmHWM:` the
+/// peak) in bytes; `None` where there is no procfs.
+fn proc_status_bytes(field: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(field))?;
+    line[field.len()..].trim().trim_end_matches("kB").trim().parse::<u64>().ok().map(|kb| kb * 1024)
 }

@@ -382,11 +382,15 @@ impl CustomOp1 for Gelu {
 // ---------------------------------------------------------------- AdamW
 
 /// The CUDA side of [`crate::adamw::AdamWStep`]: one thread per element of
-/// `state = [master | exp_avg | exp_avg_sq]` (3n f32, in place), gradient `g` (n f32).
+/// `state = [master | exp_avg | exp_avg_sq]` (3n f32, in place), gradient `g`
+/// (k f32) for the elements `op.offset..op.offset + k`.
 pub(crate) fn adamw_step(op: &crate::adamw::AdamWStep, s: &mut CudaStorage, sl: &Layout, g: &CudaStorage, gl: &Layout) -> Result<()> {
-    let n = gl.shape().elem_count();
-    if sl.shape().elem_count() != 3 * n || !sl.is_contiguous() || !gl.is_contiguous() || s.dtype() != DType::F32 || g.dtype() != DType::F32 {
-        candle_core::bail!("fused AdamW wants contiguous f32 state (3n) and gradient (n)");
+    let (n, k) = op.check(sl, gl)?;
+    if s.dtype() != DType::F32 || g.dtype() != DType::F32 {
+        candle_core::bail!("fused AdamW wants f32 state and gradient, got {:?} and {:?}", s.dtype(), g.dtype());
+    }
+    if k == 0 {
+        return Ok(());
     }
     let dev = s.device().clone();
     let gs = g.as_cuda_slice::<f32>()?.slice(gl.start_offset()..);
@@ -395,8 +399,8 @@ pub(crate) fn adamw_step(op: &crate::adamw::AdamWStep, s: &mut CudaStorage, sl: 
     let mut st = st.slice_mut(off..);
     let f = dev.get_or_load_custom_func("nf_adamw_f32", "nf_fused", FUSED_PTX)?;
     let mut b = f.builder();
-    b.arg(&mut st).arg(&gs).arg(&n).arg(&op.lr).arg(&op.b1).arg(&op.b2).arg(&op.eps).arg(&op.wd);
+    b.arg(&mut st).arg(&gs).arg(&n).arg(&op.offset).arg(&k).arg(&op.lr).arg(&op.b1).arg(&op.b2).arg(&op.eps).arg(&op.wd);
     b.arg(&op.bc1).arg(&op.bc2).arg(&op.gscale);
-    unsafe { b.launch(cfg1(n)) }.w()?;
+    unsafe { b.launch(cfg1(k)) }.w()?;
     Ok(())
 }

@@ -1,0 +1,161 @@
+//! Activation recomputation per block (`objective.recompute = "blocks"`,
+//! torchtitan's `activation_checkpoint.mode = "full"`).
+//!
+//! A checkpointed block runs forward once without keeping its graph: only
+//! its inputs (hidden states, modulation, text) and output stay alive, not
+//! the dozen `(B, L, D)`-sized activations inside it (and the attention
+//! statistics). Its node in the autograd graph is one custom op
+//! ([`BlockRecompute`]) whose backward runs the block forward again, with
+//! the graph this time, and back-propagates through it. The inputs'
+//! gradients flow on through the outer graph; the block's parameters are not
+//! in the outer graph, so their gradients are collected in a
+//! [`RecomputeGrads`] and merged into the outer [`GradStore`] by
+//! [`RecomputeGrads::merge_into`] (which `Losses::backward` does: calling
+//! `losses.total.backward()` directly would drop them).
+//!
+//! The recomputed forward is the same sequence of ops on the same values, so
+//! the gradients equal the stored-activation ones up to the order in which
+//! candle sums a gradient's contributions (tested within float tolerance).
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use candle_core::backend::{BackendDevice, BackendStorage};
+use candle_core::backprop::GradStore;
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, TensorId, Var};
+
+use crate::layers::{GroupMap, RopeTable, TokenMod, WanBlock};
+use crate::mask::AttnMask;
+
+/// Gradients of checkpointed blocks' parameters, filled during backward.
+#[derive(Clone, Debug, Default)]
+pub struct RecomputeGrads(Arc<Mutex<HashMap<TensorId, Tensor>>>);
+
+impl RecomputeGrads {
+    fn add(&self, id: TensorId, g: &Tensor) -> Result<()> {
+        let mut m = self.0.lock().expect("recompute grads poisoned");
+        let g = match m.remove(&id) {
+            Some(prev) => (prev + g)?,
+            None => g.clone(),
+        };
+        m.insert(id, g);
+        Ok(())
+    }
+
+    /// Adds every collected gradient into `grads` (and empties this store).
+    pub fn merge_into(&self, grads: &mut GradStore) -> Result<()> {
+        let taken = std::mem::take(&mut *self.0.lock().expect("recompute grads poisoned"));
+        for (id, g) in taken {
+            let g = match grads.get_id(id) {
+                Some(prev) => (prev + &g)?,
+                None => g,
+            };
+            grads.insert_id(id, g);
+        }
+        Ok(())
+    }
+}
+
+/// One checkpointed block: `y = block(x, text, m)` as a single autograd
+/// node over `(x, m, text)`.
+struct BlockRecompute {
+    block: WanBlock,
+    groups: Arc<GroupMap>,
+    rope: RopeTable,
+    mask: Option<AttnMask>,
+    has_text: bool,
+    /// The forward result (no graph), handed to candle as the op's output.
+    out: Tensor,
+    grads: RecomputeGrads,
+}
+
+/// A copy of the values `l` addresses in `src`, as a contiguous storage.
+fn copy_out<S: BackendStorage<Device = D>, D: BackendDevice<Storage = S>>(src: &S, l: &Layout) -> Result<S> {
+    // Safety: every element is written by `copy_strided_src` right below.
+    let mut dst = unsafe { src.device().alloc_uninit(l.shape(), src.dtype())? };
+    src.copy_strided_src(&mut dst, 0, l)?;
+    Ok(dst)
+}
+
+impl CustomOp3 for BlockRecompute {
+    fn name(&self) -> &'static str {
+        "nf-block-recompute"
+    }
+
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (st, l) = self.out.storage_and_layout();
+        match &*st {
+            Storage::Cpu(s) => Ok((copy_out(s, l)?, l.shape().clone())),
+            _ => candle_core::bail!("block recompute: output is not on the CPU"),
+        }
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        _: &candle_core::CudaStorage,
+        _: &Layout,
+        _: &candle_core::CudaStorage,
+        _: &Layout,
+        _: &candle_core::CudaStorage,
+        _: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let (st, l) = self.out.storage_and_layout();
+        match &*st {
+            Storage::Cuda(s) => Ok((copy_out(s, l)?, l.shape().clone())),
+            _ => candle_core::bail!("block recompute: output is not on the GPU"),
+        }
+    }
+
+    fn bwd(&self, x: &Tensor, m: &Tensor, text: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let x = Var::from_tensor(&x.detach())?;
+        let m = Var::from_tensor(&m.detach())?;
+        let text = if self.has_text { Some(Var::from_tensor(&text.detach())?) } else { None };
+        let tm = TokenMod { m: m.as_tensor().clone(), groups: self.groups.clone() };
+        let y = self.block.forward_fused(x.as_tensor(), text.as_ref().map(|t| t.as_tensor()), &tm, &self.rope, self.mask.as_ref())?;
+        // d/dy Σ(y ⊙ grad) = grad exactly: the block's backward sees the outer gradient
+        let mut g = (y * grad.detach())?.sum_all()?.backward()?;
+        let gx = g.remove(x.as_tensor());
+        let gm = g.remove(m.as_tensor());
+        let gt = text.as_ref().and_then(|t| g.remove(t.as_tensor()));
+        let ids: Vec<TensorId> = g.get_ids().copied().collect();
+        for id in ids {
+            if let Some(p) = g.get_id(id) {
+                self.grads.add(id, p)?;
+            }
+        }
+        Ok((gx, gm, gt))
+    }
+}
+
+/// `block(x, text, m)` with its activations recomputed in backward; the
+/// parameters' gradients go to `grads`.
+pub fn checkpointed_block(
+    block: &WanBlock,
+    x: &Tensor,
+    text: Option<&Tensor>,
+    m: &TokenMod,
+    rope: &RopeTable,
+    mask: Option<&AttnMask>,
+    grads: &RecomputeGrads,
+) -> Result<Tensor> {
+    let out = block.forward_fused(&x.detach(), text.map(|t| t.detach()).as_ref(), &TokenMod { m: m.m.detach(), groups: m.groups.clone() }, rope, mask)?.detach();
+    let dummy;
+    let t3 = match text {
+        Some(t) => t,
+        None => {
+            dummy = Tensor::zeros(1, x.dtype(), x.device())?;
+            &dummy
+        }
+    };
+    let op = BlockRecompute {
+        block: block.clone(),
+        groups: m.groups.clone(),
+        rope: rope.clone(),
+        mask: mask.cloned(),
+        has_text: text.is_some(),
+        out,
+        grads: grads.clone(),
+    };
+    x.apply_op3_arc(&m.m, t3, Arc::new(Box::new(op)))
+}
