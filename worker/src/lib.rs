@@ -14,6 +14,7 @@
 //! - [`data`]       — this rank's data streams, synthetic data on first use, global cursor
 //! - [`checkpoint`] — atomic `step-N/` checkpoints, `latest`, rotation, resharding
 //! - [`trainer`]    — `Trainer::new` (the recipe) and `train_step`
+//! - [`update`]     — one step's data-parallel update: reduce buckets, clip, AdamW, gather
 //! - [`generate`]   — `worker generate`: checkpoint → autoregressive rollouts (standard / parallel) → Parquet or safetensors
 //! - [`eval`]       — rollout evaluation: per-chunk MSE, physics abnormal ratio, PNG figure
 //! - [`plot`]       — `worker plot`: a run's per-depth loss curves (metrics.jsonl) as a PNG
@@ -47,6 +48,7 @@ pub mod progress;
 pub mod protocol;
 pub mod rdzv;
 pub mod trainer;
+pub mod update;
 
 pub use config::RunConfig;
 pub use trainer::{RunSummary, StopFlag, TrainError, Trainer, WorkerContext};

@@ -17,11 +17,11 @@ use crate::collective::{Collective, CollectiveError};
 use crate::config::{ComputeDtype, RunConfig};
 use crate::data::{ensure_synthetic, stream_share, RankData};
 use crate::exit::Exit;
-use crate::flat::{join_buckets, ParamIndex};
+use crate::flat::ParamIndex;
 use crate::metrics::http::MetricsServer;
 use crate::metrics::prom::PromMetrics;
 use crate::metrics::{Metrics, NoMetrics, StepReport};
-use crate::optim::{clip_scale, AdamW};
+use crate::optim::AdamW;
 use crate::parallel::{FlatLayout, Parallelism, ShardMode};
 use crate::progress::Progress;
 
@@ -412,7 +412,7 @@ impl Trainer {
         let mut grads = losses.backward()?;
         let mut local = losses.values()?;
         drop(losses); // the graph: activations go before the gradients are copied
-        let mut buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
+        let buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
         drop(grads);
         let local_sumsq = crate::flat::sumsq_parts(&buckets)?;
         let t_bwd = t2.elapsed().as_secs_f64();
@@ -453,81 +453,21 @@ impl Trainer {
             mcp_active: local.mcp_active.clone(),
         };
 
-        // 4. gradients: summed over ranks bucket by bucket, each replacing its
-        // local bucket (full buckets, or this rank's chunk of each), so no
-        // whole-length copy is made; the mean's 1/world rides in the AdamW
-        // step's gradient scale. A world of one has nothing to exchange.
-        let solo = world == 1;
-        if !solo {
-            for bk in buckets.iter_mut() {
-                *bk = match self.par.shard {
-                    ShardMode::None => self.coll.all_reduce_sum(bk)?,
-                    ShardMode::Optimizer => self.coll.reduce_scatter_sum(bk)?,
-                };
-            }
-        }
-        // The squared norm is summed chunk by chunk in rank order in both
-        // modes, so shard = none and shard = optimizer clip identically, bit
-        // for bit (the sum over ranks is of the rank-summed gradient: ÷ world²).
-        let sq = crate::flat::sumsq_parts;
-        let sumsq = match self.par.shard {
-            ShardMode::None => {
-                let mut s = 0.0;
-                for r in 0..world {
-                    s += sq(&crate::flat::bucket_chunks(&buckets, &self.layout, r)?)?;
-                }
-                s
-            }
-            ShardMode::Optimizer if solo => sq(&buckets)?,
-            ShardMode::Optimizer => self.coll.all_reduce_f64(&[sq(&buckets)?])?[0],
-        } / (wf * wf);
-        let mut t_comm = t3.elapsed().as_secs_f64();
-
-        // 5. clip, AdamW on fp32 master (bucket by bucket), parameters back into the model
-        let t4 = Instant::now();
-        let grad_norm = sumsq.sqrt();
-        let scale = clip_scale(grad_norm, self.cfg.optimizer.grad_clip);
+        // 4–5. gradients exchanged, clipped, AdamW, parameters back into the model
         let lr = self.cfg.optimizer.lr_at(self.step);
-        // (offset in the master, values): a full bucket's real values, or this
-        // rank's chunk of it (the shard includes the padding, zero in both)
-        let mut parts = Vec::with_capacity(buckets.len());
-        let mut off = 0;
-        for (b, bk) in buckets.into_iter().enumerate() {
-            let k = match self.par.shard {
-                ShardMode::None => self.layout.buckets[b].len,
-                ShardMode::Optimizer => self.layout.chunk(b),
-            };
-            parts.push((off, bk.narrow(0, 0, k)?));
-            off += k;
-        }
-        self.opt.step_parts(&parts, if solo { scale } else { scale / wf }, lr)?;
-        let mut t_gather = 0.0; // the all-gather counts as communication, not optimizer
-        drop(parts);
-        match self.par.shard {
-            ShardMode::None => {
-                self.index.assign(&self.opt.master)?;
-                self.full_params = Some(self.opt.master.clone());
-            }
-            ShardMode::Optimizer => {
-                let tg = Instant::now();
-                let mut off = 0;
-                let mut gathered = Vec::with_capacity(self.layout.buckets.len());
-                for bk in 0..self.layout.buckets.len() {
-                    let k = self.layout.chunk(bk);
-                    let mine = self.opt.master.narrow(0, off, k)?;
-                    gathered.push(if solo { mine } else { self.coll.all_gather(&mine)? });
-                    off += k;
-                }
-                t_gather = tg.elapsed().as_secs_f64();
-                self.index.assign_buckets(&gathered, &self.layout)?;
-                // f32 parameters are the master values exactly; others (bf16 on
-                // a GPU) keep the f32 copy for checkpoints
-                self.full_params = if self.index.all_f32() { None } else { Some(join_buckets(&gathered, &self.layout)?) };
-            }
-        }
-        dev.synchronize()?;
-        let t_opt = t4.elapsed().as_secs_f64() - t_gather;
-        t_comm += t_gather;
+        let agree_s = t3.elapsed().as_secs_f64();
+        let up = crate::update::apply(
+            &mut *self.coll,
+            &self.par,
+            &self.layout,
+            &self.index,
+            &mut self.opt,
+            buckets,
+            self.cfg.optimizer.grad_clip,
+            lr,
+        )?;
+        self.full_params = up.full_params;
+        let (grad_norm, t_comm, t_opt) = (up.grad_norm, agree_s + up.comm_s, up.opt_s);
 
         // 6. bookkeeping
         self.step += 1;

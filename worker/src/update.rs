@@ -1,0 +1,123 @@
+//! The data-parallel update of one step, after backward: the gradient
+//! buckets summed over ranks (all-reduce, or reduce-scatter with `shard =
+//! "optimizer"`), the global norm and its clip, AdamW on the fp32 master,
+//! and the new values back into the model's parameters (all-gathered when
+//! sharded).
+//!
+//! Memory: each reduced bucket replaces the local one, AdamW steps bucket by
+//! bucket at its offset in the packed state, and gathered buckets go
+//! straight into the parameters, so no whole-length gradient or parameter
+//! copy is ever made (BENCHMARKS.md, "Memory: what made world 2 of small fit").
+
+use std::time::Instant;
+
+use candle_core::Tensor;
+
+use crate::collective::Collective;
+use crate::flat::{bucket_chunks, join_buckets, sumsq_parts, ParamIndex};
+use crate::optim::{clip_scale, AdamW};
+use crate::parallel::{FlatLayout, Parallelism, ShardMode};
+use crate::trainer::TrainError;
+
+/// What an update did.
+pub struct Applied {
+    /// Global L2 norm of the rank-mean gradient, before clipping.
+    pub grad_norm: f64,
+    /// The full f32 parameters when the model's own do not hold them exactly
+    /// (see `Trainer::full_params`).
+    pub full_params: Option<Tensor>,
+    /// Seconds in collectives (exchange and all-gather) and in the rest.
+    pub comm_s: f64,
+    pub opt_s: f64,
+}
+
+/// Applies this rank's gradient `buckets` (padded, in layout order) at rate `lr`.
+#[allow(clippy::too_many_arguments)]
+pub fn apply(
+    coll: &mut dyn Collective,
+    par: &Parallelism,
+    layout: &FlatLayout,
+    index: &ParamIndex,
+    opt: &mut AdamW,
+    mut buckets: Vec<Tensor>,
+    grad_clip: f64,
+    lr: f64,
+) -> Result<Applied, TrainError> {
+    let t0 = Instant::now();
+    let (world, wf) = (par.world, par.world as f64);
+    // Summed over ranks bucket by bucket (full buckets, or this rank's chunk
+    // of each); the mean's 1/world rides in the AdamW step's gradient scale.
+    // A world of one has nothing to exchange.
+    let solo = world == 1;
+    if !solo {
+        for bk in buckets.iter_mut() {
+            *bk = match par.shard {
+                ShardMode::None => coll.all_reduce_sum(bk)?,
+                ShardMode::Optimizer => coll.reduce_scatter_sum(bk)?,
+            };
+        }
+    }
+    // The squared norm is summed chunk by chunk in rank order in both modes,
+    // so shard = none and shard = optimizer clip identically, bit for bit
+    // (the sum over ranks is of the rank-summed gradient: ÷ world²).
+    let sumsq = match par.shard {
+        ShardMode::None => {
+            let mut s = 0.0;
+            for r in 0..world {
+                s += sumsq_parts(&bucket_chunks(&buckets, layout, r)?)?;
+            }
+            s
+        }
+        ShardMode::Optimizer if solo => sumsq_parts(&buckets)?,
+        ShardMode::Optimizer => coll.all_reduce_f64(&[sumsq_parts(&buckets)?])?[0],
+    } / (wf * wf);
+    let mut comm_s = t0.elapsed().as_secs_f64();
+
+    let t1 = Instant::now();
+    let grad_norm = sumsq.sqrt();
+    let scale = clip_scale(grad_norm, grad_clip);
+    // (offset in the master, values): a full bucket's real values, or this
+    // rank's chunk of it (the shard includes the padding, zero in both)
+    let mut parts = Vec::with_capacity(buckets.len());
+    let mut off = 0;
+    for (b, bk) in buckets.into_iter().enumerate() {
+        let k = match par.shard {
+            ShardMode::None => layout.buckets[b].len,
+            ShardMode::Optimizer => layout.chunk(b),
+        };
+        parts.push((off, bk.narrow(0, 0, k)?));
+        off += k;
+    }
+    opt.step_parts(&parts, if solo { scale } else { scale / wf }, lr)?;
+    drop(parts);
+    let mut gather_s = 0.0; // the all-gather counts as communication
+    let full_params = match par.shard {
+        ShardMode::None => {
+            index.assign(&opt.master)?;
+            Some(opt.master.clone())
+        }
+        ShardMode::Optimizer => {
+            let tg = Instant::now();
+            let mut off = 0;
+            let mut gathered = Vec::with_capacity(layout.buckets.len());
+            for b in 0..layout.buckets.len() {
+                let k = layout.chunk(b);
+                let mine = opt.master.narrow(0, off, k)?;
+                gathered.push(if solo { mine } else { coll.all_gather(&mine)? });
+                off += k;
+            }
+            gather_s = tg.elapsed().as_secs_f64();
+            index.assign_buckets(&gathered, layout)?;
+            // f32 parameters are the master values exactly; others (bf16 on a
+            // GPU) keep the f32 copy for checkpoints
+            if index.all_f32() {
+                None
+            } else {
+                Some(join_buckets(&gathered, layout)?)
+            }
+        }
+    };
+    opt.master.device().synchronize()?;
+    comm_s += gather_s;
+    Ok(Applied { grad_norm, full_params, comm_s, opt_s: t1.elapsed().as_secs_f64() - gather_s })
+}
