@@ -64,8 +64,9 @@ struct BlockRecompute {
     rope: RopeTable,
     mask: Option<AttnMask>,
     has_text: bool,
-    /// The forward result (no graph), handed to candle as the op's output.
-    out: Tensor,
+    /// The forward result (no graph), copied into the op's output and then
+    /// dropped (kept, it would hold every block's output twice).
+    out: Mutex<Option<Tensor>>,
     grads: RecomputeGrads,
 }
 
@@ -77,13 +78,23 @@ fn copy_out<S: BackendStorage<Device = D>, D: BackendDevice<Storage = S>>(src: &
     Ok(dst)
 }
 
+impl BlockRecompute {
+    fn take_out(&self) -> Result<Tensor> {
+        match self.out.lock().expect("recompute output poisoned").take() {
+            Some(t) => Ok(t),
+            None => candle_core::bail!("block recompute: the forward output was already taken"),
+        }
+    }
+}
+
 impl CustomOp3 for BlockRecompute {
     fn name(&self) -> &'static str {
         "nf-block-recompute"
     }
 
     fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (st, l) = self.out.storage_and_layout();
+        let out = self.take_out()?;
+        let (st, l) = out.storage_and_layout();
         match &*st {
             Storage::Cpu(s) => Ok((copy_out(s, l)?, l.shape().clone())),
             _ => candle_core::bail!("block recompute: output is not on the CPU"),
@@ -100,7 +111,8 @@ impl CustomOp3 for BlockRecompute {
         _: &candle_core::CudaStorage,
         _: &Layout,
     ) -> Result<(candle_core::CudaStorage, Shape)> {
-        let (st, l) = self.out.storage_and_layout();
+        let out = self.take_out()?;
+        let (st, l) = out.storage_and_layout();
         match &*st {
             Storage::Cuda(s) => Ok((copy_out(s, l)?, l.shape().clone())),
             _ => candle_core::bail!("block recompute: output is not on the GPU"),
@@ -154,7 +166,7 @@ pub fn checkpointed_block(
         rope: rope.clone(),
         mask: mask.cloned(),
         has_text: text.is_some(),
-        out,
+        out: Mutex::new(Some(out)),
         grads: grads.clone(),
     };
     x.apply_op3_arc(&m.m, t3, Arc::new(Box::new(op)))
