@@ -85,3 +85,25 @@ fn resume_after_five_steps_equals_ten_straight() {
     assert_eq!(sa.data_cursor, sb.data_cursor);
     assert_eq!((sa.step, sb.step), (10, 10));
 }
+
+#[test]
+fn recomputing_block_activations_trains_the_same_parameters() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, 12, 6);
+    let run = |name: &str, recompute: &str| {
+        let out = tmp.path().join(name);
+        let cfg = config(&data, &out, &[&format!("objective.recompute=\"{recompute}\""), "optimizer.lr=2e-4"]);
+        run_threads(&cfg, 2, stop()).unwrap();
+        (final_weights(&out), step_log(&out))
+    };
+    let ((stored, log_s), (recomputed, log_r)) = (run("stored", "none"), run("recomputed", "blocks"));
+    for (a, b) in log_s.iter().zip(&log_r) {
+        for key in ["total", "grad_norm"] {
+            assert!((a[key] - b[key]).abs() <= 1e-5 * a[key].abs(), "step {}: {key} {} (stored) vs {} (recomputed)", a["step"], a[key], b[key]);
+        }
+    }
+    assert_eq!(log_s.len(), 5);
+    let d = max_abs_diff(&stored, &recomputed);
+    assert!(d < 1e-5, "stored vs recomputed activations: max |Δ parameter| = {d}");
+}
