@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Result as CResult, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{patchify, ConditionEmbedder, Head, KeyValue, Linear, RopeTable, TokenMod, WanBlock};
+use crate::layers::{patchify, BlocksText, ConditionEmbedder, CrossText, Head, KeyValue, Linear, RopeTable, TokenMod, WanBlock};
 use crate::mask::AttnMask;
 use crate::mcp::McpChain;
 use crate::params::{ParamBuilder, ParamStore};
@@ -197,7 +197,7 @@ impl WanModel {
         let mut h = x.clone();
         let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
         for (i, block) in blocks.iter().enumerate() {
-            h = block.forward(&h, text, m, rope, mask, None)?.0;
+            h = block.forward(&h, text.map(CrossText::Raw), m, rope, mask, None)?.0;
             for (slot, &l) in collect.iter().enumerate() {
                 if l == i {
                     collected[slot] = Some(h.clone());
@@ -213,7 +213,7 @@ impl WanModel {
     pub fn run_blocks_cached(
         &self,
         x: &Tensor,
-        text: Option<&Tensor>,
+        text: BlocksText<'_>,
         m: &Tensor,
         rope: &RopeTable,
         mask: Option<&Tensor>,
@@ -224,7 +224,7 @@ impl WanModel {
         let mut kvs = Vec::with_capacity(self.blocks.len());
         let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
         for (i, block) in self.blocks.iter().enumerate() {
-            let (out, kv) = block.forward(&h, text, m, rope, mask, past.map(|p| &p[i]))?;
+            let (out, kv) = block.forward(&h, text.block(i), m, rope, mask, past.map(|p| &p[i]))?;
             h = out;
             kvs.push(kv);
             for (slot, &l) in collect.iter().enumerate() {

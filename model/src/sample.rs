@@ -46,7 +46,7 @@ use candle_core::{DType, Device, Result as CResult, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{unpatchify, KeyValue, Positions, RopeTable, TimeCond, WanBlock};
+use crate::layers::{unpatchify, BlocksText, KeyValue, Positions, RopeTable, TimeCond, WanBlock};
 use crate::mask::{BlockMask, TokenTag};
 use crate::model::WanModel;
 use crate::params::{ParamBuilder, ParamStore};
@@ -107,7 +107,7 @@ impl Cache {
 fn run_blocks_past(
     blocks: &[WanBlock],
     x: &Tensor,
-    text: Option<&Tensor>,
+    text: BlocksText<'_>,
     m: &Tensor,
     rope: &RopeTable,
     mask: &Tensor,
@@ -116,7 +116,7 @@ fn run_blocks_past(
     let mut h = x.clone();
     let mut kvs = Vec::with_capacity(blocks.len());
     for (i, block) in blocks.iter().enumerate() {
-        let (out, kv) = block.forward(&h, text, m, rope, Some(mask), past.map(|p| &p[i]))?;
+        let (out, kv) = block.forward(&h, text.block(i), m, rope, Some(mask), past.map(|p| &p[i]))?;
         h = out;
         kvs.push(kv);
     }
@@ -140,8 +140,10 @@ pub struct Rollout<'a> {
     bx: usize,
     height: usize,
     width: usize,
-    /// Projected text `(bx, L_text, D)`: `[cond ; uncond]` with CFG.
-    text: Option<Tensor>,
+    /// The projected text's cross-attention keys/values `(bx, H, L_text, Dh)`
+    /// (`[cond ; uncond]` with CFG), once per main block and per depth-1 MCP
+    /// block (parallel mode): the text is the same in every pass.
+    text_kv: Option<(Vec<KeyValue>, Vec<KeyValue>)>,
     /// Given actions `(B, F_a, A, action_dim)`.
     actions: Option<Tensor>,
     main: Cache,
@@ -177,6 +179,20 @@ impl<'a> Rollout<'a> {
             (p, _) => p,
         }
         .map(|t| t.detach());
+        let text_kv = match &text {
+            None => None,
+            Some(t) => {
+                let per = |blocks: &[WanBlock]| -> Result<Vec<KeyValue>> {
+                    let kvs = blocks.iter().map(|b| b.text_keys_values(t)).collect::<CResult<Vec<_>>>()?;
+                    Ok(kvs.into_iter().flatten().map(|kv| KeyValue { k: kv.k.detach(), v: kv.v.detach() }).collect())
+                };
+                let mcp = match (&model.mcp, cfg.mode) {
+                    (Some(chain), Mode::Parallel) => per(&chain.depths[0].blocks)?,
+                    _ => vec![],
+                };
+                Some((per(&model.blocks)?, mcp))
+            }
+        };
         let actions = match (&cond.actions, mc.has_actions()) {
             (Some(a), true) => {
                 let d = a.dims();
@@ -208,7 +224,7 @@ impl<'a> Rollout<'a> {
             bx,
             height,
             width,
-            text,
+            text_kv,
             actions,
             main: Cache::default(),
             mcp: (cfg.mode == Mode::Parallel).then(Cache::default),
@@ -217,6 +233,14 @@ impl<'a> Rollout<'a> {
             clean_video,
             clean_action,
         })
+    }
+
+    fn main_text(&self) -> BlocksText<'_> {
+        self.text_kv.as_ref().map_or(BlocksText::None, |(kv, _)| BlocksText::PerBlock(kv))
+    }
+
+    fn mcp_text(&self) -> BlocksText<'_> {
+        self.text_kv.as_ref().map_or(BlocksText::None, |(_, kv)| BlocksText::PerBlock(kv))
     }
 
     pub fn counts(&self) -> PassCounts {
@@ -329,7 +353,7 @@ impl<'a> Rollout<'a> {
         let chain = model.mcp.as_ref().filter(|_| self.mcp.is_some());
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
         let (h, kvs, collected) =
-            model.run_blocks_cached(&x, self.text.as_ref(), &mods, &rope, Some(&mask), self.main.past(), &collect)?;
+            model.run_blocks_cached(&x, self.main_text(), &mods, &rope, Some(&mask), self.main.past(), &collect)?;
         self.counts.main_commit += 1;
 
         if let (Some(chain), Some(cache)) = (chain, self.mcp.as_mut()) {
@@ -343,7 +367,11 @@ impl<'a> Rollout<'a> {
             let mkeys: Vec<TokenTag> = cache.tags.iter().chain(&tags).copied().collect();
             let mmask = BlockMask::from_tags(&tags, &mkeys, self.cfg.window).additive(&dev)?;
             let blocks = &chain.depths[0].blocks;
-            let (_, mkv) = run_blocks_past(blocks, &ctx, self.text.as_ref(), &mods, &rope, &mmask, cache.past())?;
+            let mcp_text = match &self.text_kv {
+                Some((_, kv)) => BlocksText::PerBlock(kv),
+                None => BlocksText::None,
+            };
+            let (_, mkv) = run_blocks_past(blocks, &ctx, mcp_text, &mods, &rope, &mmask, cache.past())?;
             cache.append(mkv, tags.clone())?;
             self.counts.mcp_commit += 1;
         }
@@ -397,7 +425,7 @@ impl<'a> Rollout<'a> {
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
         let tokens = model.embed_video(&self.dup(x)?)?; // (bx, n, D)
         let (hid, _, collected) =
-            model.run_blocks_cached(&tokens, self.text.as_ref(), &mods, &rope, Some(&mask_for(&self.main)?), self.main.past(), &collect)?;
+            model.run_blocks_cached(&tokens, self.main_text(), &mods, &rope, Some(&mask_for(&self.main)?), self.main.past(), &collect)?;
         self.counts.main_denoise += 1;
         let v = unpatchify(&model.head.video(&hid, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
         let v = self.guide(v)?;
@@ -409,7 +437,7 @@ impl<'a> Rollout<'a> {
                 let depth = &chain.depths[0];
                 let z = depth.fuse_input(&fused, &model.embed_video(&self.dup(xn)?)?)?; // (bx, n, D)
                 let rope_z = RopeTable::new(&Positions::video(m, gh, gw, ((i + 1) * m) as f64), mc.head_dim(), mc.rope_theta, &dev)?;
-                let (out, _) = run_blocks_past(&depth.blocks, &z, self.text.as_ref(), &mods, &rope_z, &mask_for(cache)?, cache.past())?;
+                let (out, _) = run_blocks_past(&depth.blocks, &z, self.mcp_text(), &mods, &rope_z, &mask_for(cache)?, cache.past())?;
                 self.counts.mcp_denoise += 1;
                 let vn = unpatchify(&model.head.video(&out, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
                 Some(self.guide(vn)?)
@@ -574,7 +602,9 @@ mod tests {
         for c in [&r.main, r.mcp.as_ref().unwrap()] {
             assert!(c.kv.iter().all(|kv| !kv.k.track_op() && !kv.v.track_op()));
         }
-        assert!(!r.text.as_ref().unwrap().track_op());
+        let (main_text, mcp_text) = r.text_kv.as_ref().unwrap();
+        assert_eq!((main_text.len(), mcp_text.len()), (cfg.layers, cfg.mcp.blocks_per_depth), "text keys/values per block");
+        assert!(main_text.iter().chain(mcp_text).all(|kv| !kv.k.track_op() && !kv.v.track_op()));
     }
 
     #[test]

@@ -142,8 +142,14 @@ impl Attention {
 
     /// Unmasked cross-attention of `x (B, L, D)` to `ctx (B, L_text, D)`, no RoPE.
     pub fn cross_attention(&self, x: &Tensor, ctx: &Tensor) -> CResult<Tensor> {
+        self.cross_attention_cached(x, &self.keys_values(ctx, None)?)
+    }
+
+    /// [`Self::cross_attention`] with the context's keys/values already
+    /// computed ([`Self::keys_values`] of it, no RoPE): inference projects the
+    /// text once per rollout instead of in every pass.
+    pub fn cross_attention_cached(&self, x: &Tensor, kv: &KeyValue) -> CResult<Tensor> {
         let q = self.queries(x, None)?;
-        let kv = self.keys_values(ctx, None)?;
         self.merge_out(&ops::attention(&q, &kv.k, &kv.v, None)?)
     }
 }

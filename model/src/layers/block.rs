@@ -56,6 +56,38 @@ pub struct AffineNorm {
     pub bias: Tensor,
 }
 
+/// What a block's cross-attention reads: the projected text, or the text's
+/// keys/values for this block computed once ([`WanBlock::text_keys_values`]).
+#[derive(Clone, Copy, Debug)]
+pub enum CrossText<'a> {
+    Raw(&'a Tensor),
+    Cached(&'a KeyValue),
+}
+
+/// The text of a stack of blocks: none, the projected text, or one cached
+/// [`CrossText::Cached`] per block (in block order).
+#[derive(Clone, Copy, Debug)]
+pub enum BlocksText<'a> {
+    None,
+    Raw(&'a Tensor),
+    PerBlock(&'a [KeyValue]),
+}
+
+impl<'a> BlocksText<'a> {
+    pub fn from_raw(t: Option<&'a Tensor>) -> Self {
+        t.map_or(Self::None, Self::Raw)
+    }
+
+    /// What block `i` reads.
+    pub fn block(&self, i: usize) -> Option<CrossText<'a>> {
+        match *self {
+            Self::None => None,
+            Self::Raw(t) => Some(CrossText::Raw(t)),
+            Self::PerBlock(kv) => kv.get(i).map(CrossText::Cached),
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct WanBlock {
     pub attn1: Attention,
@@ -134,6 +166,12 @@ impl WanBlock {
         })
     }
 
+    /// The cross-attention keys/values of the projected `text (B, L_text, D)`
+    /// (`None` for a block without text).
+    pub fn text_keys_values(&self, text: &Tensor) -> CResult<Option<KeyValue>> {
+        self.attn2.as_ref().map(|a| a.keys_values(text, None)).transpose()
+    }
+
     /// One block over `x (B, L, D)`; `m (B, L, 6, D)` is the per-token time
     /// projection; `text (B, L_text, D)` the projected text (if the model has
     /// text). `past` are cached keys/values the self-attention also sees.
@@ -141,7 +179,7 @@ impl WanBlock {
     pub fn forward(
         &self,
         x: &Tensor,
-        text: Option<&Tensor>,
+        text: Option<CrossText<'_>>,
         m: &Tensor,
         rope: &RopeTable,
         mask: Option<&Tensor>,
@@ -155,7 +193,11 @@ impl WanBlock {
         // 2. cross-attention (ungated)
         if let (Some(attn2), Some(n), Some(text)) = (&self.attn2, &self.norm2, text) {
             let h = ops::layer_norm_affine(&x, &n.weight, &n.bias, self.eps)?;
-            x = (x + attn2.cross_attention(&h, text)?)?;
+            let c = match text {
+                CrossText::Raw(t) => attn2.cross_attention(&h, t)?,
+                CrossText::Cached(kv) => attn2.cross_attention_cached(&h, kv)?,
+            };
+            x = (x + c)?;
         }
         // 3. feed-forward
         let h = ops::ln_modulate(&x, &e.c_shift, &e.c_scale, self.eps)?;

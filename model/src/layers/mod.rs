@@ -17,7 +17,7 @@ pub mod modulation;
 pub mod rope3d;
 
 pub use attention::{Attention, KeyValue};
-pub use block::{Modulation, WanBlock};
+pub use block::{BlocksText, CrossText, Modulation, WanBlock};
 pub use embeddings::{patchify, sinusoidal, unpatchify, ConditionEmbedder, TimeCond};
 pub use head::Head;
 pub use linear::Linear;
