@@ -44,9 +44,7 @@ impl AdamWStep {
             *p = *p * (1.0 - self.lr * self.wd) - self.lr * upd;
         }
     }
-}
 
-impl AdamWStep {
     /// `(n, k)`: the state's length per part and the gradient's, checked
     /// (contiguous, 3n state, `offset + k ≤ n`).
     pub(crate) fn check(&self, sl: &Layout, gl: &Layout) -> Result<(usize, usize)> {

@@ -130,11 +130,9 @@ impl CustomOp3 for BlockRecompute {
         let gx = g.remove(x.as_tensor());
         let gm = g.remove(m.as_tensor());
         let gt = text.as_ref().and_then(|t| g.remove(t.as_tensor()));
-        let ids: Vec<TensorId> = g.get_ids().copied().collect();
-        for id in ids {
-            if let Some(p) = g.get_id(id) {
-                self.grads.add(id, p)?;
-            }
+        // what is left are the block's parameters
+        for &id in g.get_ids() {
+            self.grads.add(id, g.get_id(id).expect("an id the store listed"))?;
         }
         Ok((gx, gm, gt))
     }

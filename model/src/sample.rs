@@ -101,6 +101,16 @@ impl Cache {
     }
 }
 
+/// The cached text keys/values of a rollout (`Rollout::text_kv`) for the
+/// main blocks or, with `mcp`, the depth-1 MCP blocks. A free function over
+/// the field, so a commit can read it while it holds the MCP cache mutably.
+fn text_of(kv: &Option<(Vec<KeyValue>, Vec<KeyValue>)>, mcp: bool) -> BlocksText<'_> {
+    match kv {
+        Some((main, depth1)) => BlocksText::PerBlock(if mcp { depth1 } else { main }),
+        None => BlocksText::None,
+    }
+}
+
 /// `blocks` over `x` with each block's self-attention also seeing `past[i]`;
 /// returns the output and each block's new keys/values (the MCP depth's
 /// counterpart of [`WanModel::run_blocks_cached`]).
@@ -235,14 +245,6 @@ impl<'a> Rollout<'a> {
         })
     }
 
-    fn main_text(&self) -> BlocksText<'_> {
-        self.text_kv.as_ref().map_or(BlocksText::None, |(kv, _)| BlocksText::PerBlock(kv))
-    }
-
-    fn mcp_text(&self) -> BlocksText<'_> {
-        self.text_kv.as_ref().map_or(BlocksText::None, |(_, kv)| BlocksText::PerBlock(kv))
-    }
-
     pub fn counts(&self) -> PassCounts {
         self.counts
     }
@@ -353,7 +355,7 @@ impl<'a> Rollout<'a> {
         let chain = model.mcp.as_ref().filter(|_| self.mcp.is_some());
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
         let (h, kvs, collected) =
-            model.run_blocks_cached(&x, self.main_text(), &mods, &rope, Some(&mask), self.main.past(), &collect)?;
+            model.run_blocks_cached(&x, text_of(&self.text_kv, false), &mods, &rope, Some(&mask), self.main.past(), &collect)?;
         self.counts.main_commit += 1;
 
         if let (Some(chain), Some(cache)) = (chain, self.mcp.as_mut()) {
@@ -367,11 +369,7 @@ impl<'a> Rollout<'a> {
             let mkeys: Vec<TokenTag> = cache.tags.iter().chain(&tags).copied().collect();
             let mmask = BlockMask::from_tags(&tags, &mkeys, self.cfg.window).additive(&dev)?;
             let blocks = &chain.depths[0].blocks;
-            let mcp_text = match &self.text_kv {
-                Some((_, kv)) => BlocksText::PerBlock(kv),
-                None => BlocksText::None,
-            };
-            let (_, mkv) = run_blocks_past(blocks, &ctx, mcp_text, &mods, &rope, &mmask, cache.past())?;
+            let (_, mkv) = run_blocks_past(blocks, &ctx, text_of(&self.text_kv, true), &mods, &rope, &mmask, cache.past())?;
             cache.append(mkv, tags.clone())?;
             self.counts.mcp_commit += 1;
         }
@@ -425,7 +423,7 @@ impl<'a> Rollout<'a> {
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
         let tokens = model.embed_video(&self.dup(x)?)?; // (bx, n, D)
         let (hid, _, collected) =
-            model.run_blocks_cached(&tokens, self.main_text(), &mods, &rope, Some(&mask_for(&self.main)?), self.main.past(), &collect)?;
+            model.run_blocks_cached(&tokens, text_of(&self.text_kv, false), &mods, &rope, Some(&mask_for(&self.main)?), self.main.past(), &collect)?;
         self.counts.main_denoise += 1;
         let v = unpatchify(&model.head.video(&hid, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
         let v = self.guide(v)?;
@@ -437,7 +435,7 @@ impl<'a> Rollout<'a> {
                 let depth = &chain.depths[0];
                 let z = depth.fuse_input(&fused, &model.embed_video(&self.dup(xn)?)?)?; // (bx, n, D)
                 let rope_z = RopeTable::new(&Positions::video(m, gh, gw, ((i + 1) * m) as f64), mc.head_dim(), mc.rope_theta, &dev)?;
-                let (out, _) = run_blocks_past(&depth.blocks, &z, self.mcp_text(), &mods, &rope_z, &mask_for(cache)?, cache.past())?;
+                let (out, _) = run_blocks_past(&depth.blocks, &z, text_of(&self.text_kv, true), &mods, &rope_z, &mask_for(cache)?, cache.past())?;
                 self.counts.mcp_denoise += 1;
                 let vn = unpatchify(&model.head.video(&out, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
                 Some(self.guide(vn)?)

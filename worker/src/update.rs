@@ -88,7 +88,7 @@ pub fn apply(
         parts.push((off, bk.narrow(0, 0, k)?));
         off += k;
     }
-    opt.step_parts(&parts, if solo { scale } else { scale / wf }, lr)?;
+    opt.step_parts(&parts, scale / wf, lr)?; // ÷ 1 is exact: a world of one keeps its bits
     drop(parts);
     let mut gather_s = 0.0; // the all-gather counts as communication
     let full_params = match par.shard {

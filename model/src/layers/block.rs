@@ -64,25 +64,19 @@ pub enum CrossText<'a> {
     Cached(&'a KeyValue),
 }
 
-/// The text of a stack of blocks: none, the projected text, or one cached
+/// The text of a cached stack of blocks (inference): none, or one
 /// [`CrossText::Cached`] per block (in block order).
 #[derive(Clone, Copy, Debug)]
 pub enum BlocksText<'a> {
     None,
-    Raw(&'a Tensor),
     PerBlock(&'a [KeyValue]),
 }
 
 impl<'a> BlocksText<'a> {
-    pub fn from_raw(t: Option<&'a Tensor>) -> Self {
-        t.map_or(Self::None, Self::Raw)
-    }
-
     /// What block `i` reads.
     pub fn block(&self, i: usize) -> Option<CrossText<'a>> {
         match *self {
             Self::None => None,
-            Self::Raw(t) => Some(CrossText::Raw(t)),
             Self::PerBlock(kv) => kv.get(i).map(CrossText::Cached),
         }
     }
