@@ -57,10 +57,16 @@ pub struct BenchResult {
     pub matmul_peak_flops: f64,
     pub mfu: f64,
     pub peak_memory_gib: Option<f64>,
+    /// Device memory in use (GiB, max over steps) at the phase boundaries
+    /// [`MEMORY_POINTS`], where the driver can report it (CUDA).
+    pub memory_at_gib: Vec<f64>,
     pub all_step_s: Vec<f64>,
     /// Forward time per primitive of one profiled step: (name, calls, seconds).
     pub forward_profile: Vec<(String, u64, f64)>,
 }
+
+/// The points of a step where `memory_at_gib` is read.
+pub const MEMORY_POINTS: [&str; 4] = ["step start", "after forward", "after backward", "after optimizer"];
 
 fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
@@ -118,10 +124,10 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     let flops = step_flops(cfg, &tok, 1.0).training() * o.batch as f64;
     let peak = measure_peak_flops(device, o.dtype)?;
     let (mut ts, mut tf, mut tb, mut to) = (vec![], vec![], vec![], vec![]);
-    let mut peak_mem: Option<u64> = None;
-    let mut note_mem = |d: &Device| {
+    let mut at = [None::<u64>; MEMORY_POINTS.len()];
+    let mut note_mem = |d: &Device, point: usize| {
         if let Some(m) = device_memory_used(d) {
-            peak_mem = Some(peak_mem.map_or(m, |p| p.max(m)));
+            at[point] = Some(at[point].map_or(m, |p| p.max(m)));
         }
     };
     for i in 0..o.warmup + o.steps {
@@ -129,23 +135,24 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         d.chunk_size = o.chunk_size;
         d.window = 64;
         device.synchronize()?;
+        note_mem(device, 0);
         let t0 = Instant::now();
         let l = obj.forward_train(&model, &batch, &d)?;
         device.synchronize()?;
-        note_mem(device);
+        note_mem(device, 1);
         let t1 = Instant::now();
         let mut g = l.backward()?;
         drop(l);
-        let buckets = index.take_gradient_buckets(&mut g, &layout, device)?;
-        drop(g);
         device.synchronize()?;
-        note_mem(device);
+        note_mem(device, 2);
         let t2 = Instant::now();
-        let norm = crate::flat::sumsq_parts(&buckets)?.sqrt();
-        let parts: Vec<(usize, Tensor)> = buckets.into_iter().zip(&layout.buckets).map(|(t, b)| (b.start, t)).collect();
-        opt.step_parts(&parts, clip_scale(norm, 2.0), 1e-5)?;
+        // as the trainer does at world size 1 (update::apply)
+        let norm = index.gradient_sumsq(&mut g, &layout, device)?.sqrt();
+        crate::update::step_from_store(&mut opt, &index, &mut g, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5)?;
+        drop(g);
         index.assign(&opt.master)?;
         device.synchronize()?;
+        note_mem(device, 3);
         let t3 = Instant::now();
         if i >= o.warmup {
             ts.push((t3 - t0).as_secs_f64());
@@ -183,7 +190,8 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         train_flops_per_step: flops,
         matmul_peak_flops: peak,
         mfu: flops / med / peak,
-        peak_memory_gib: peak_mem.map(|b| b as f64 / (1u64 << 30) as f64),
+        peak_memory_gib: at.iter().flatten().max().map(|&b| b as f64 / (1u64 << 30) as f64),
+        memory_at_gib: at.iter().flatten().map(|&b| b as f64 / (1u64 << 30) as f64).collect(),
         all_step_s: ts,
     })
 }

@@ -68,33 +68,54 @@ impl ParamIndex {
     /// without a gradient (e.g. an MCP depth whose frames were all padding
     /// this step) contributes zeros.
     pub fn take_gradient_buckets(&self, grads: &mut GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<Vec<Tensor>> {
+        (0..layout.buckets.len()).map(|b| self.gradient_bucket(grads, layout, b, true, device)).collect()
+    }
+
+    /// Bucket `b` of the gradients in `grads` as a new flat f32 tensor
+    /// (padded with zeros); only this bucket's values are converted. With
+    /// `release`, a gradient leaves the store once its last value is copied.
+    pub fn gradient_bucket(&self, grads: &mut GradStore, layout: &FlatLayout, b: usize, release: bool, device: &Device) -> candle_core::Result<Tensor> {
+        let bk = &layout.buckets[b];
+        let (start, end) = (bk.start, bk.start + bk.len);
         let vars = self.store.vars();
-        let mut out = Vec::with_capacity(layout.buckets.len());
-        let (mut ei, mut cur): (usize, Option<Tensor>) = (0, None);
-        for bk in &layout.buckets {
-            let (end, mut pos) = (bk.start + bk.len, bk.start);
-            let mut parts = vec![];
-            while pos < end {
-                let e = &self.entries[ei];
-                if cur.is_none() {
-                    cur = Some(match grads.remove(vars[ei].1.as_tensor()) {
-                        Some(g) => g.to_dtype(DType::F32)?.flatten_all()?,
-                        None => Tensor::zeros(e.numel, DType::F32, device)?,
-                    });
-                }
-                let k = (e.offset + e.numel).min(end) - pos;
-                parts.push(cur.as_ref().expect("set above").narrow(0, pos - e.offset, k)?);
-                pos += k;
-                if pos == e.offset + e.numel {
-                    (ei, cur) = (ei + 1, None);
-                }
+        let first = self.entries.partition_point(|e| e.offset + e.numel <= start);
+        let mut parts = vec![];
+        for (e, (_, var)) in self.entries[first..].iter().zip(&vars[first..]) {
+            if e.offset >= end {
+                break;
             }
-            if bk.padded > bk.len {
-                parts.push(Tensor::zeros(bk.padded - bk.len, DType::F32, device)?);
+            if e.numel == 0 {
+                continue;
             }
-            out.push(if parts.len() == 1 { parts.pop().expect("one part").copy()? } else { Tensor::cat(&parts, 0)? });
+            let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
+            parts.push(match grads.get(var.as_tensor()) {
+                Some(g) => g.flatten_all()?.narrow(0, a - e.offset, z - a)?.to_dtype(DType::F32)?,
+                None => Tensor::zeros(z - a, DType::F32, device)?,
+            });
+            if release && z == e.offset + e.numel {
+                grads.remove(var.as_tensor());
+            }
         }
-        Ok(out)
+        if bk.padded > bk.len {
+            parts.push(Tensor::zeros(bk.padded - bk.len, DType::F32, device)?);
+        }
+        // a copy even of a single f32 part: the bucket must not alias the gradient
+        if parts.len() == 1 {
+            parts.pop().expect("one part").copy()
+        } else {
+            Tensor::cat(&parts, 0)
+        }
+    }
+
+    /// The squared L2 norm of the gradients in `grads`, summed exactly as
+    /// [`sumsq_parts`] sums the buckets [`Self::take_gradient_buckets`]
+    /// would make (the same bits), one transient bucket at a time.
+    pub fn gradient_sumsq(&self, grads: &mut GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<f64> {
+        let mut partials = vec![];
+        for b in 0..layout.buckets.len() {
+            sumsq_partials(&self.gradient_bucket(grads, layout, b, false, device)?, &mut partials)?;
+        }
+        sumsq_finish(partials)
     }
 
     /// Writes full-length padded buckets (e.g. all-gathered parameters) into
@@ -161,23 +182,34 @@ pub fn sumsq(t: &Tensor) -> candle_core::Result<f64> {
 /// part order, so the result depends only on how the values are cut into
 /// parts, never on the run.
 pub fn sumsq_parts(parts: &[Tensor]) -> candle_core::Result<f64> {
-    const COLS: usize = 1 << 16;
-    let mut sums = Vec::with_capacity(2 * parts.len());
+    let mut partials = Vec::with_capacity(2 * parts.len());
     for t in parts {
-        let t = t.flatten_all()?.to_dtype(DType::F32)?;
-        let n = t.elem_count();
-        let rows = n / COLS;
-        if rows > 0 {
-            sums.push(t.narrow(0, 0, rows * COLS)?.reshape((rows, COLS))?.sqr()?.sum(1)?);
-        }
-        if n > rows * COLS {
-            sums.push(t.narrow(0, rows * COLS, n - rows * COLS)?.sqr()?.sum_keepdim(0)?);
-        }
+        sumsq_partials(t, &mut partials)?;
     }
-    if sums.is_empty() {
+    sumsq_finish(partials)
+}
+
+/// Row sums of squares of `t` (rows of 2^16 values, then the rest), on its device.
+fn sumsq_partials(t: &Tensor, out: &mut Vec<Tensor>) -> candle_core::Result<()> {
+    const COLS: usize = 1 << 16;
+    let t = t.flatten_all()?.to_dtype(DType::F32)?;
+    let n = t.elem_count();
+    let rows = n / COLS;
+    if rows > 0 {
+        out.push(t.narrow(0, 0, rows * COLS)?.reshape((rows, COLS))?.sqr()?.sum(1)?);
+    }
+    if n > rows * COLS {
+        out.push(t.narrow(0, rows * COLS, n - rows * COLS)?.sqr()?.sum_keepdim(0)?);
+    }
+    Ok(())
+}
+
+/// The f64 sum, in order, of partial sums from [`sumsq_partials`].
+fn sumsq_finish(partials: Vec<Tensor>) -> candle_core::Result<f64> {
+    if partials.is_empty() {
         return Ok(0.0);
     }
-    Ok(Tensor::cat(&sums, 0)?.to_vec1::<f32>()?.iter().map(|&x| x as f64).sum())
+    Ok(Tensor::cat(&partials, 0)?.to_vec1::<f32>()?.iter().map(|&x| x as f64).sum())
 }
 
 /// Rank `r`'s chunk of each padded bucket (views, no copies).
@@ -282,6 +314,34 @@ mod tests {
         assert!(ts.iter().all(|t| grads.get(t).is_none()), "every gradient left the store");
         let whole = sumsq(&Tensor::cat(&want, 0).unwrap()).unwrap();
         assert!((sumsq_parts(&got).unwrap() - whole).abs() <= 1e-6 * whole);
+    }
+
+    /// A world of one norms and steps straight from the store (no taken
+    /// buckets): the same norm bits and the same AdamW state as taking them.
+    #[test]
+    fn stepping_from_the_store_equals_stepping_the_taken_buckets() {
+        use crate::optim::{AdamW, OptimizerConfig};
+        let (index, ts, _) = toy();
+        let layout = FlatLayout::new(index.numel, 7, 1).unwrap();
+        let loss = || ts.iter().enumerate().filter(|(i, _)| *i != 2).map(|(i, t)| (t.sqr().unwrap() * (i + 1) as f64).unwrap().sum_all().unwrap()).reduce(|a, b| (a + b).unwrap()).unwrap();
+        let cfg = OptimizerConfig { weight_decay: 0.1, ..Default::default() };
+        let dev = Device::Cpu;
+        let mut taken = AdamW::new(&cfg, index.values(&dev).unwrap()).unwrap();
+        let mut streamed = AdamW::new(&cfg, index.values(&dev).unwrap()).unwrap();
+        let mut g1 = loss().backward().unwrap();
+        let buckets = index.take_gradient_buckets(&mut g1, &layout, &dev).unwrap();
+        let mut g2 = loss().backward().unwrap();
+        let s_taken = sumsq_parts(&buckets).unwrap();
+        let s_store = index.gradient_sumsq(&mut g2, &layout, &dev).unwrap();
+        assert_eq!(s_taken.to_bits(), s_store.to_bits(), "norms {s_taken} vs {s_store}");
+        assert!(ts.iter().enumerate().all(|(i, t)| (i == 2) == g2.get(t).is_none()), "the norm leaves the gradients in the store");
+        let parts: Vec<(usize, Tensor)> = buckets.iter().zip(&layout.buckets).map(|(t, b)| (b.start, t.narrow(0, 0, b.len).unwrap())).collect();
+        taken.step_parts(&parts, 0.5, 1e-2).unwrap();
+        crate::update::step_from_store(&mut streamed, &index, &mut g2, &layout, |b| layout.buckets[b].len, 0.5, 1e-2).unwrap();
+        assert!(ts.iter().all(|t| g2.get(t).is_none()), "every gradient left the store");
+        for (a, b) in [(&taken.master, &streamed.master), (&taken.m, &streamed.m), (&taken.v, &streamed.v)] {
+            assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        }
     }
 
     #[test]

@@ -464,6 +464,10 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         );
     }
     println!("matmul peak measured in this run: {:.1} TFLOP/s ({})", results[0].matmul_peak_flops / 1e12, a.dtype);
+    for r in results.iter().filter(|r| r.memory_at_gib.len() == nf_worker::bench::MEMORY_POINTS.len()) {
+        let pts: Vec<String> = nf_worker::bench::MEMORY_POINTS.iter().zip(&r.memory_at_gib).map(|(p, g)| format!("{p} {g:.1}")).collect();
+        println!("device memory, GiB (MCP {}): {}", if r.mcp { "on" } else { "off" }, pts.join(", "));
+    }
     for r in &results {
         if !r.forward_profile.is_empty() {
             let total: f64 = r.forward_profile.iter().map(|p| p.2).sum();
@@ -513,7 +517,7 @@ fn check_kernels() -> anyhow::Result<bool> {
     for r in &rows {
         let pass = r.err <= r.tol && r.err.is_finite();
         ok &= pass;
-        let speed = if r.fused_ms > 0.0 { format!("{:.1}x", r.composite_ms / r.fused_ms) } else { String::new() };
+        let speed = if r.fused_ms > 0.0 && r.composite_ms > 0.0 { format!("{:.1}x", r.composite_ms / r.fused_ms) } else { String::new() };
         let t = |v: f64| if v > 0.0 { format!("{v:.3}") } else { String::new() };
         println!("| {} | {:.2e} | {:.0e} | {} | {} | {} | {} |", r.what, r.err, r.tol, if pass { "yes" } else { "NO" }, t(r.fused_ms), t(r.composite_ms), speed);
     }

@@ -152,6 +152,44 @@ impl AdamW {
         self.step_parts(&[(0, g.clone())], grad_scale, lr)
     }
 
+    /// [`Self::step_parts`] with the parts made one at a time (a world of
+    /// one steps straight from candle's gradient store, bucket by bucket, so
+    /// no f32 copy of the whole gradient exists). With the fused (packed)
+    /// state each part is applied as it comes; otherwise they are collected.
+    pub fn step_stream(&mut self, parts: impl IntoIterator<Item = candle_core::Result<(usize, Tensor)>>, grad_scale: f64, lr: f64) -> candle_core::Result<()> {
+        let Some(p) = self.packed.clone() else {
+            let parts = parts.into_iter().collect::<candle_core::Result<Vec<_>>>()?;
+            return self.step_parts(&parts, grad_scale, lr);
+        };
+        let c = &self.cfg;
+        let n = self.master.elem_count();
+        self.t += 1;
+        let mut next = 0;
+        for part in parts {
+            let (offset, g) = part?;
+            if offset != next || next + g.elem_count() > n {
+                candle_core::bail!("AdamW gradient parts must cover 0..{n} in order: a part of {} values starts at {offset}, expected {next}", g.elem_count());
+            }
+            next += g.elem_count();
+            let op = AdamWStep {
+                lr: lr as f32,
+                b1: c.beta1 as f32,
+                b2: c.beta2 as f32,
+                eps: c.eps as f32,
+                wd: c.weight_decay as f32,
+                bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
+                bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
+                gscale: grad_scale as f32,
+                offset,
+            };
+            p.inplace_op2(&g.to_dtype(DType::F32)?.flatten_all()?.contiguous()?, &op)?;
+        }
+        if next != n {
+            candle_core::bail!("AdamW gradient parts cover {next} values, the master has {n}");
+        }
+        Ok(())
+    }
+
     /// One update whose gradient comes in parts `(offset, values)` that
     /// together cover the master once, in order (the trainer's reduced
     /// buckets: no full-length gradient is joined), each multiplied by
@@ -159,7 +197,6 @@ impl AdamW {
     /// step updates part by part; elements are independent, so the result is
     /// the same bits as one whole-length step.
     pub fn step_parts(&mut self, parts: &[(usize, Tensor)], grad_scale: f64, lr: f64) -> candle_core::Result<()> {
-        let c = &self.cfg;
         let n = self.master.elem_count();
         let mut next = 0;
         for (off, g) in parts {
@@ -171,24 +208,11 @@ impl AdamW {
         if next != n {
             candle_core::bail!("AdamW gradient parts cover {next} values, the master has {n}");
         }
-        self.t += 1;
-        if let Some(p) = &self.packed {
-            for (offset, g) in parts {
-                let op = AdamWStep {
-                    lr: lr as f32,
-                    b1: c.beta1 as f32,
-                    b2: c.beta2 as f32,
-                    eps: c.eps as f32,
-                    wd: c.weight_decay as f32,
-                    bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
-                    bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
-                    gscale: grad_scale as f32,
-                    offset: *offset,
-                };
-                p.inplace_op2(&g.to_dtype(DType::F32)?.flatten_all()?.contiguous()?, &op)?;
-            }
-            return Ok(());
+        if self.packed.is_some() {
+            return self.step_stream(parts.iter().map(|(o, g)| Ok((*o, g.clone()))), grad_scale, lr);
         }
+        self.t += 1;
+        let c = &self.cfg;
         let g = match parts {
             [(_, g)] => g.flatten_all()?,
             _ => Tensor::cat(&parts.iter().map(|(_, g)| g.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?, 0)?,

@@ -412,9 +412,15 @@ impl Trainer {
         let mut grads = losses.backward()?;
         let mut local = losses.values()?;
         drop(losses); // the graph: activations go before the gradients are copied
-        let buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
-        drop(grads);
-        let local_sumsq = crate::flat::sumsq_parts(&buckets)?;
+        // A world of one steps from candle's store bucket by bucket (no f32
+        // copy of the whole gradient); others exchange f32 buckets.
+        let (buckets, local_sumsq) = if world == 1 {
+            (None, self.index.gradient_sumsq(&mut grads, &self.layout, &dev)?)
+        } else {
+            let buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
+            let s = crate::flat::sumsq_parts(&buckets)?;
+            (Some(buckets), s)
+        };
         let t_bwd = t2.elapsed().as_secs_f64();
 
         // 3. agree on skipping / stopping, and average the loss values (one small reduction)
@@ -462,7 +468,10 @@ impl Trainer {
             &self.layout,
             &self.index,
             &mut self.opt,
-            buckets,
+            match buckets {
+                Some(b) => crate::update::Gradients::Buckets(b),
+                None => crate::update::Gradients::Store { grads: &mut grads, sumsq: local_sumsq },
+            },
             self.cfg.optimizer.grad_clip,
             lr,
         )?;

@@ -11,6 +11,7 @@
 
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 
 use crate::collective::Collective;
@@ -31,7 +32,41 @@ pub struct Applied {
     pub opt_s: f64,
 }
 
-/// Applies this rank's gradient `buckets` (padded, in layout order) at rate `lr`.
+/// This rank's gradients, as an update takes them.
+pub enum Gradients<'a> {
+    /// Taken into f32 buckets (padded, in layout order).
+    Buckets(Vec<Tensor>),
+    /// Still in candle's store, with their squared norm
+    /// ([`ParamIndex::gradient_sumsq`]): a world of one has nothing to
+    /// exchange and steps from the store bucket by bucket, so no f32 copy of
+    /// the whole gradient is ever held.
+    Store { grads: &'a mut GradStore, sumsq: f64 },
+}
+
+/// AdamW on one bucket at a time made from `grads` (each gradient leaves the
+/// store with its last value): part `b` is the first `len(b)` values of
+/// bucket `b`. The same bits as stepping the taken buckets.
+#[allow(clippy::too_many_arguments)]
+pub fn step_from_store(
+    opt: &mut AdamW,
+    index: &ParamIndex,
+    grads: &mut GradStore,
+    layout: &FlatLayout,
+    len: impl Fn(usize) -> usize,
+    grad_scale: f64,
+    lr: f64,
+) -> candle_core::Result<()> {
+    let dev = opt.master.device().clone();
+    let mut off = 0;
+    let parts = (0..layout.buckets.len()).map(|b| {
+        let (o, k) = (off, len(b));
+        off += k;
+        index.gradient_bucket(grads, layout, b, true, &dev)?.narrow(0, 0, k).map(|t| (o, t))
+    });
+    opt.step_stream(parts, grad_scale, lr)
+}
+
+/// Applies this rank's gradients at rate `lr`.
 #[allow(clippy::too_many_arguments)]
 pub fn apply(
     coll: &mut dyn Collective,
@@ -39,16 +74,34 @@ pub fn apply(
     layout: &FlatLayout,
     index: &ParamIndex,
     opt: &mut AdamW,
-    mut buckets: Vec<Tensor>,
+    grads: Gradients,
     grad_clip: f64,
     lr: f64,
 ) -> Result<Applied, TrainError> {
     let t0 = Instant::now();
     let (world, wf) = (par.world, par.world as f64);
+    // a part of the optimizer's master: a full bucket's real values, or this
+    // rank's chunk of it (the shard includes the padding, zero in both)
+    let part_len = |b: usize| match par.shard {
+        ShardMode::None => layout.buckets[b].len,
+        ShardMode::Optimizer => layout.chunk(b),
+    };
+    let solo = world == 1;
+    let mut buckets = match grads {
+        Gradients::Buckets(b) => b,
+        Gradients::Store { grads, sumsq } => {
+            if !solo {
+                return Err(candle_core::Error::Msg(format!("gradients left in the store on a world of {world}: they must be exchanged")).into());
+            }
+            let t1 = Instant::now();
+            let grad_norm = sumsq.sqrt();
+            step_from_store(opt, index, grads, layout, part_len, clip_scale(grad_norm, grad_clip), lr)?;
+            let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo)?;
+            return Ok(Applied { grad_norm, full_params, comm_s: gather_s, opt_s: t1.elapsed().as_secs_f64() - gather_s });
+        }
+    };
     // Summed over ranks bucket by bucket (full buckets, or this rank's chunk
     // of each); the mean's 1/world rides in the AdamW step's gradient scale.
-    // A world of one has nothing to exchange.
-    let solo = world == 1;
     if !solo {
         for bk in buckets.iter_mut() {
             *bk = match par.shard {
@@ -76,20 +129,24 @@ pub fn apply(
     let t1 = Instant::now();
     let grad_norm = sumsq.sqrt();
     let scale = clip_scale(grad_norm, grad_clip);
-    // (offset in the master, values): a full bucket's real values, or this
-    // rank's chunk of it (the shard includes the padding, zero in both)
     let mut parts = Vec::with_capacity(buckets.len());
     let mut off = 0;
     for (b, bk) in buckets.into_iter().enumerate() {
-        let k = match par.shard {
-            ShardMode::None => layout.buckets[b].len,
-            ShardMode::Optimizer => layout.chunk(b),
-        };
+        let k = part_len(b);
         parts.push((off, bk.narrow(0, 0, k)?));
         off += k;
     }
     opt.step_parts(&parts, scale / wf, lr)?; // ÷ 1 is exact: a world of one keeps its bits
     drop(parts);
+    let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo)?;
+    comm_s += gather_s;
+    Ok(Applied { grad_norm, full_params, comm_s, opt_s: t1.elapsed().as_secs_f64() - gather_s })
+}
+
+/// The new values into the model's parameters (all-gathered when sharded):
+/// the full f32 parameters where the model's own do not hold them exactly,
+/// and the seconds spent gathering.
+fn finish(coll: &mut dyn Collective, par: &Parallelism, layout: &FlatLayout, index: &ParamIndex, opt: &AdamW, solo: bool) -> Result<(Option<Tensor>, f64), TrainError> {
     let mut gather_s = 0.0; // the all-gather counts as communication
     let full_params = match par.shard {
         ShardMode::None => {
@@ -118,6 +175,5 @@ pub fn apply(
         }
     };
     opt.master.device().synchronize()?;
-    comm_s += gather_s;
-    Ok(Applied { grad_norm, full_params, comm_s, opt_s: t1.elapsed().as_secs_f64() - gather_s })
+    Ok((full_params, gather_s))
 }
