@@ -121,13 +121,10 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         let reff = ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, None)?.transpose(1, 2)?;
         let gr = (&reff * &r)?.sum_all()?.backward()?;
         rows.push(Row { what: "flash cross-attn Lq=150 Lk=77: out".into(), err: rel(&out, &reff)?, tol: 2e-2, fused_ms: 0.0, composite_ms: 0.0 });
-        rows.push(Row {
-            what: "flash cross-attn: dk".into(),
-            err: rel(g.get(k.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap())?,
-            tol: 2e-2,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        for (what, a, r) in [("dq", &q, &qv), ("dk", &k, &kv), ("dv", &v, &vv)] {
+            let e = rel(g.get(a.as_tensor()).unwrap(), gr.get(r.as_tensor()).unwrap())?;
+            rows.push(Row { what: format!("flash cross-attn: {what}"), err: e, tol: 2e-2, fused_ms: 0.0, composite_ms: 0.0 });
+        }
     }
 
     // ---- fused norms in f32 (exactness) on a small case
@@ -263,6 +260,21 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
     })?;
     rows.push(Row { what: format!("time: masked attention B=2 L={l} H=16 Dh=64 bf16 (fwd+bwd)"), err: 0.0, tol: 1.0, fused_ms: fused_attn * 1e3, composite_ms: comp_attn * 1e3 });
+    // the same without the mask (PyTorch: SDPA's flash kernel; bench/attn_torch.py), and Dh = 128 (wan5b's head width)
+    let fused_unmasked = time_it(dev, || {
+        let o = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), None)?;
+        o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+    })?;
+    rows.push(Row { what: format!("time: unmasked attention B=2 L={l} H=16 Dh=64 bf16 (fwd+bwd)"), err: 0.0, tol: 1.0, fused_ms: fused_unmasked * 1e3, composite_ms: 0.0 });
+    {
+        let (q, k, v) = (q.reshape((b, l, 8, 128))?, k.reshape((b, l, 8, 128))?, v.reshape((b, l, 8, 128))?);
+        let (q, k, v) = (Var::from_tensor(&q)?, Var::from_tensor(&k)?, Var::from_tensor(&v)?);
+        let fused = time_it(dev, || {
+            let o = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&fmask))?;
+            o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+        })?;
+        rows.push(Row { what: format!("time: masked attention B=2 L={l} H=8 Dh=128 bf16 (fwd+bwd)"), err: 0.0, tol: 1.0, fused_ms: fused * 1e3, composite_ms: 0.0 });
+    }
     let runs: Vec<usize> = (0..2 * fr).map(|_| hw).chain((0..2 * fr).map(|_| apf)).collect();
     let (idx, rg) = groups(&runs, dev)?;
     let x = Var::from_tensor(&randn(&mut rng, &[b, l, dmod], dev, bf)?)?;
