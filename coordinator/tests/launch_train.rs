@@ -23,7 +23,7 @@ use nf_worker::exit::Exit;
 #[test]
 fn launch_two_workers_end_to_end() {
     let job = TrainJob::new();
-    let mport = free_port();
+    let mport = free_ports(2); // rank r serves metrics on mport + r
     let mset = format!("metrics.port={mport}");
     let mut c = job.launch(4, 2, &["--set", &mset, "--tee", "all"]);
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());

@@ -39,7 +39,8 @@ pub enum Gradients<'a> {
     /// Still in candle's store, with their squared norm
     /// ([`ParamIndex::gradient_sumsq`]): a world of one has nothing to
     /// exchange and steps from the store bucket by bucket, so no f32 copy of
-    /// the whole gradient is ever held.
+    /// the whole gradient is ever held (with bf16 gradients: 2 bytes a
+    /// parameter after backward instead of 4).
     Store { grads: &'a mut GradStore, sumsq: f64 },
 }
 

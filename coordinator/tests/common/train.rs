@@ -192,11 +192,15 @@ pub fn signal(pid: u32, sig: i32) {
 /// `n` consecutive free loopback ports (workers serve `/metrics` on
 /// `metrics.port + local_rank`).
 pub fn free_ports(n: u16) -> u16 {
-    for _ in 0..200 {
-        let base = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-        if base.checked_add(n).is_none() {
-            continue;
-        }
+    // Below Linux's ephemeral range (32768–60999): an outgoing connection of
+    // a test running beside this one cannot be handed one of these ports
+    // between this check and the worker's bind (it was, once: rank 1's
+    // metrics port taken, the job failing with exit code 2).
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static NEXT: AtomicU32 = AtomicU32::new(0);
+    let seed = (std::process::id() % 1000) * 12;
+    for _ in 0..400 {
+        let base = 20000 + ((seed + NEXT.fetch_add(n.max(1) as u32, Ordering::Relaxed)) % 12000) as u16;
         let held: Vec<_> = (0..n).map_while(|i| std::net::TcpListener::bind(("127.0.0.1", base + i)).ok()).collect();
         if held.len() == n as usize {
             return base;
