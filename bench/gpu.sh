@@ -8,7 +8,8 @@
 #   bench/pack-gpu.sh               # strips + gzips both into .gpu/
 #   device run (carry .gpu):  bash bench/gpu.sh [sections...]
 #
-# Sections (default: all): check kernels nccl bench torch profile
+# Sections (default: all): check kernels attn nccl bench torch profile
+# (attn: PyTorch SDPA on the shapes of check-kernels' attention timing rows)
 # FUSED="1" skips the NF_FUSED=0 composite-op baseline runs of the bench section.
 # Every result goes to $OUT (the device tool returns it); a summary prints last.
 set -uo pipefail
@@ -22,7 +23,7 @@ for b in worker coordinator; do
 done
 W=$PWD/.gpu/worker
 C=$PWD/.gpu/coordinator
-sections=${*:-check kernels nccl bench torch profile}
+sections=${*:-check kernels attn nccl bench torch profile}
 # BENCH=small|wan5b|all picks the worker benchmarks of the bench section
 # BENCH_LIST="args;args;..." replaces them with these lists (one run each); TORCH_LIST likewise for torch
 case "${BENCH:-all}" in
@@ -50,6 +51,11 @@ fi
 if has kernels; then
   log "check-kernels: fused CUDA kernels vs composite ops"
   $W check-kernels 2>&1 | tee "$OUT/check-kernels.txt" | tail -40 | tee -a "$OUT/summary.txt"
+fi
+
+if has attn; then
+  log "PyTorch SDPA attention, fwd+bwd (bench/attn_torch.py)"
+  (cd bench && timeout 120 python3 attn_torch.py) 2>&1 | tee "$OUT/attn-torch.txt" | tee -a "$OUT/summary.txt"
 fi
 
 if has nccl; then
