@@ -147,7 +147,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         note_mem(device, 2);
         let t2 = Instant::now();
         // as the trainer does at world size 1 (update::apply)
-        let norm = index.gradient_sumsq(&mut g, &layout, device)?.sqrt();
+        let norm = index.gradient_sumsq(&g, &layout, device)?.sqrt();
         crate::update::step_from_store(&mut opt, &index, &mut g, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5)?;
         drop(g);
         index.assign(&opt.master)?;

@@ -68,52 +68,71 @@ impl ParamIndex {
     /// without a gradient (e.g. an MCP depth whose frames were all padding
     /// this step) contributes zeros.
     pub fn take_gradient_buckets(&self, grads: &mut GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<Vec<Tensor>> {
-        (0..layout.buckets.len()).map(|b| self.gradient_bucket(grads, layout, b, true, device)).collect()
+        (0..layout.buckets.len()).map(|b| self.take_gradient_bucket(grads, layout, b, device)).collect()
     }
 
     /// Bucket `b` of the gradients in `grads` as a new flat f32 tensor
-    /// (padded with zeros); only this bucket's values are converted. With
-    /// `release`, a gradient leaves the store once its last value is copied.
-    pub fn gradient_bucket(&self, grads: &mut GradStore, layout: &FlatLayout, b: usize, release: bool, device: &Device) -> candle_core::Result<Tensor> {
+    /// (padded with zeros); a gradient leaves the store once its last value
+    /// is in a taken bucket.
+    pub fn take_gradient_bucket(&self, grads: &mut GradStore, layout: &FlatLayout, b: usize, device: &Device) -> candle_core::Result<Tensor> {
+        let (bucket, view) = self.gradient_bucket_view(grads, layout, b, device)?;
+        let vars = self.store.vars();
+        let bk = &layout.buckets[b];
+        for (i, e) in self.entries_in(bk.start, bk.start + bk.len) {
+            if e.offset + e.numel <= bk.start + bk.len {
+                grads.remove(vars[i].1.as_tensor());
+            }
+        }
+        // the bucket must not alias a gradient
+        if view {
+            bucket.copy()
+        } else {
+            Ok(bucket)
+        }
+    }
+
+    /// Bucket `b` of the gradients in `grads`, flat f32 and padded with zeros
+    /// (only this bucket's values are converted), and whether it is a view
+    /// of an f32 gradient rather than a new tensor.
+    fn gradient_bucket_view(&self, grads: &GradStore, layout: &FlatLayout, b: usize, device: &Device) -> candle_core::Result<(Tensor, bool)> {
         let bk = &layout.buckets[b];
         let (start, end) = (bk.start, bk.start + bk.len);
         let vars = self.store.vars();
-        let first = self.entries.partition_point(|e| e.offset + e.numel <= start);
         let mut parts = vec![];
-        for (e, (_, var)) in self.entries[first..].iter().zip(&vars[first..]) {
-            if e.offset >= end {
-                break;
-            }
-            if e.numel == 0 {
-                continue;
-            }
+        let mut view = false;
+        for (i, e) in self.entries_in(start, end) {
             let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
-            parts.push(match grads.get(var.as_tensor()) {
-                Some(g) => g.flatten_all()?.narrow(0, a - e.offset, z - a)?.to_dtype(DType::F32)?,
+            parts.push(match grads.get(vars[i].1.as_tensor()) {
+                Some(g) => {
+                    view = g.dtype() == DType::F32; // to_dtype is then the same storage
+                    g.flatten_all()?.narrow(0, a - e.offset, z - a)?.to_dtype(DType::F32)?
+                }
                 None => Tensor::zeros(z - a, DType::F32, device)?,
             });
-            if release && z == e.offset + e.numel {
-                grads.remove(var.as_tensor());
-            }
         }
         if bk.padded > bk.len {
             parts.push(Tensor::zeros(bk.padded - bk.len, DType::F32, device)?);
         }
-        // a copy even of a single f32 part: the bucket must not alias the gradient
-        if parts.len() == 1 {
-            parts.pop().expect("one part").copy()
-        } else {
-            Tensor::cat(&parts, 0)
+        match parts.len() {
+            1 => Ok((parts.pop().expect("one part"), view)),
+            _ => Ok((Tensor::cat(&parts, 0)?, false)),
         }
+    }
+
+    /// The non-empty parameters with values in `start..end`, with their index.
+    fn entries_in(&self, start: usize, end: usize) -> impl Iterator<Item = (usize, &ParamEntry)> {
+        let first = self.entries.partition_point(|e| e.offset + e.numel <= start);
+        self.entries[first..].iter().enumerate().map(move |(i, e)| (first + i, e)).take_while(move |(_, e)| e.offset < end).filter(|(_, e)| e.numel > 0)
     }
 
     /// The squared L2 norm of the gradients in `grads`, summed exactly as
     /// [`sumsq_parts`] sums the buckets [`Self::take_gradient_buckets`]
-    /// would make (the same bits), one transient bucket at a time.
-    pub fn gradient_sumsq(&self, grads: &mut GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<f64> {
+    /// would make (the same bits), one bucket at a time (views of f32
+    /// gradients, transient tensors of others).
+    pub fn gradient_sumsq(&self, grads: &GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<f64> {
         let mut partials = vec![];
         for b in 0..layout.buckets.len() {
-            sumsq_partials(&self.gradient_bucket(grads, layout, b, false, device)?, &mut partials)?;
+            sumsq_partials(&self.gradient_bucket_view(grads, layout, b, device)?.0, &mut partials)?;
         }
         sumsq_finish(partials)
     }
@@ -332,7 +351,7 @@ mod tests {
         let buckets = index.take_gradient_buckets(&mut g1, &layout, &dev).unwrap();
         let mut g2 = loss().backward().unwrap();
         let s_taken = sumsq_parts(&buckets).unwrap();
-        let s_store = index.gradient_sumsq(&mut g2, &layout, &dev).unwrap();
+        let s_store = index.gradient_sumsq(&g2, &layout, &dev).unwrap();
         assert_eq!(s_taken.to_bits(), s_store.to_bits(), "norms {s_taken} vs {s_store}");
         assert!(ts.iter().enumerate().all(|(i, t)| (i == 2) == g2.get(t).is_none()), "the norm leaves the gradients in the store");
         let parts: Vec<(usize, Tensor)> = buckets.iter().zip(&layout.buckets).map(|(t, b)| (b.start, t.narrow(0, 0, b.len).unwrap())).collect();

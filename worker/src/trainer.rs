@@ -415,7 +415,7 @@ impl Trainer {
         // A world of one steps from candle's store bucket by bucket (no f32
         // copy of the whole gradient); others exchange f32 buckets.
         let (buckets, local_sumsq) = if world == 1 {
-            (None, self.index.gradient_sumsq(&mut grads, &self.layout, &dev)?)
+            (None, self.index.gradient_sumsq(&grads, &self.layout, &dev)?)
         } else {
             let buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
             let s = crate::flat::sumsq_parts(&buckets)?;

@@ -62,7 +62,7 @@ pub fn step_from_store(
     let parts = (0..layout.buckets.len()).map(|b| {
         let (o, k) = (off, len(b));
         off += k;
-        index.gradient_bucket(grads, layout, b, true, &dev)?.narrow(0, 0, k).map(|t| (o, t))
+        index.take_gradient_bucket(grads, layout, b, &dev)?.narrow(0, 0, k).map(|t| (o, t))
     });
     opt.step_stream(parts, grad_scale, lr)
 }
