@@ -33,17 +33,19 @@ impl Linear {
         self.weight.dims()[0]
     }
 
-    /// `x·Wᵀ + b` over the last dim of `x` (any leading dims).
+    /// `x·Wᵀ + b` over the last dim of `x` (any leading dims). Profiled as
+    /// three primitives (the input's reshape, which copies a strided input;
+    /// the matmul; the bias add), so a profile tells the GEMMs from the
+    /// elementwise work around them.
     pub fn forward(&self, x: &Tensor) -> CResult<Tensor> {
-        crate::ops::profile::scope("linear", x.device(), || self.forward_inner(x))
-    }
-
-    fn forward_inner(&self, x: &Tensor) -> CResult<Tensor> {
+        use crate::ops::profile::scope;
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().expect("linear input has a last dim");
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let x2 = x.reshape((rows, in_dim))?; // (N, in)
-        let y = x2.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?; // (N, out)
+        let dev = x.device();
+        let x2 = scope("linear_reshape", dev, || x.reshape((rows, in_dim)))?; // (N, in)
+        let y = scope("linear_matmul", dev, || x2.matmul(&self.weight.t()?))?;
+        let y = scope("linear_bias", dev, || y.broadcast_add(&self.bias))?; // (N, out)
         let mut out_dims = dims;
         *out_dims.last_mut().unwrap() = self.out_dim();
         y.reshape(out_dims)
