@@ -61,3 +61,16 @@ pub use model::WanModel;
 pub use objective::{LossValues, Losses, Objective};
 pub use params::{Init, ParamBuilder, ParamStore};
 pub use rng::Rng;
+
+/// CUDA device `ordinal` as training and inference use it: with the `cuda`
+/// feature, its memory pool keeps freed memory across synchronisations
+/// (`cuda::pool`), as PyTorch's caching allocator does. Without CUDA
+/// support, candle's error.
+pub fn cuda_device(ordinal: usize) -> candle_core::Result<candle_core::Device> {
+    let dev = candle_core::Device::new_cuda(ordinal)?;
+    #[cfg(feature = "cuda")]
+    if let candle_core::Device::Cuda(d) = &dev {
+        cuda::pool::retain_freed_memory(d)?;
+    }
+    Ok(dev)
+}

@@ -60,6 +60,9 @@ pub struct BenchResult {
     /// Device memory in use (GiB, max over steps) at the phase boundaries
     /// [`MEMORY_POINTS`], where the driver can report it (CUDA).
     pub memory_at_gib: Vec<f64>,
+    /// Peaks of the CUDA memory pool over the timed steps (GiB): in use by
+    /// tensors and held by the pool, PyTorch's max allocated / max reserved.
+    pub pool_peak_gib: Option<(f64, f64)>,
     pub all_step_s: Vec<f64>,
     /// Forward time per primitive of one profiled step: (name, calls, seconds).
     pub forward_profile: Vec<(String, u64, f64)>,
@@ -83,6 +86,28 @@ pub fn device_memory_used(device: &Device) -> Option<u64> {
     }
     let _ = device;
     None
+}
+
+/// Restarts the CUDA pool's peaks (no-op elsewhere).
+fn reset_pool_peaks(device: &Device) -> candle_core::Result<()> {
+    #[cfg(feature = "cuda")]
+    if let Device::Cuda(d) = device {
+        return nf_model::cuda::pool::reset_high_water(d);
+    }
+    let _ = device;
+    Ok(())
+}
+
+/// The CUDA pool's (in use, held) peaks in GiB since the last reset.
+fn pool_peaks(device: &Device) -> candle_core::Result<Option<(f64, f64)>> {
+    #[cfg(feature = "cuda")]
+    if let Device::Cuda(d) = device {
+        let (used, held) = nf_model::cuda::pool::high_water(d)?;
+        let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+        return Ok(Some((gib(used), gib(held))));
+    }
+    let _ = device;
+    Ok(None)
 }
 
 /// A synthetic batch of the benchmark shapes on `device`.
@@ -135,6 +160,9 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         d.chunk_size = o.chunk_size;
         d.window = 64;
         device.synchronize()?;
+        if i == o.warmup {
+            reset_pool_peaks(device)?;
+        }
         note_mem(device, 0);
         let t0 = Instant::now();
         let l = obj.forward_train(&model, &batch, &d)?;
@@ -161,6 +189,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
             to.push((t3 - t2).as_secs_f64());
         }
     }
+    let pool_peak_gib = pool_peaks(device)?;
     let mut forward_profile = vec![];
     if o.profile_ops {
         let mut d = obj.sample_draws(&model, &dims, 0, 999, 0)?;
@@ -192,6 +221,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         mfu: flops / med / peak,
         peak_memory_gib: at.iter().flatten().max().map(|&b| b as f64 / (1u64 << 30) as f64),
         memory_at_gib: at.iter().flatten().map(|&b| b as f64 / (1u64 << 30) as f64).collect(),
+        pool_peak_gib,
         all_step_s: ts,
     })
 }

@@ -24,9 +24,9 @@ pub const RANK_STACK_BYTES: usize = 256 * 1024 * 1024;
 pub fn device_for(kind: DeviceKind, local_rank: usize) -> Result<Device, TrainError> {
     match kind {
         DeviceKind::Cpu => Ok(Device::Cpu),
-        DeviceKind::Cuda => Device::new_cuda(local_rank).map_err(|e| TrainError::Config(format!("CUDA device {local_rank}: {e}"))),
+        DeviceKind::Cuda => nf_model::cuda_device(local_rank).map_err(|e| TrainError::Config(format!("CUDA device {local_rank}: {e}"))),
         DeviceKind::Auto => Ok(if candle_core::utils::cuda_is_available() {
-            Device::new_cuda(local_rank).map_err(|e| TrainError::Config(format!("CUDA device {local_rank}: {e}")))?
+            nf_model::cuda_device(local_rank).map_err(|e| TrainError::Config(format!("CUDA device {local_rank}: {e}")))?
         } else {
             Device::Cpu
         }),

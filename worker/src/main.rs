@@ -404,7 +404,7 @@ fn parse_dtype(s: &str) -> anyhow::Result<candle_core::DType> {
 fn bench_device(s: &str) -> anyhow::Result<candle_core::Device> {
     Ok(match s {
         "cpu" => candle_core::Device::Cpu,
-        "cuda" => candle_core::Device::new_cuda(0)?,
+        "cuda" => nf_model::cuda_device(0)?,
         other => anyhow::bail!("device {other:?}: expected cpu or cuda"),
     })
 }
@@ -469,6 +469,11 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         println!("device memory, GiB (MCP {}): {}", if r.mcp { "on" } else { "off" }, pts.join(", "));
     }
     for r in &results {
+        if let Some((used, held)) = r.pool_peak_gib {
+            println!("memory pool peaks over the timed steps, GiB (MCP {}): in use {used:.1}, held {held:.1}", if r.mcp { "on" } else { "off" });
+        }
+    }
+    for r in &results {
         if !r.forward_profile.is_empty() {
             let total: f64 = r.forward_profile.iter().map(|p| p.2).sum();
             println!("forward by primitive (MCP {}; device-synchronised, so launch gaps are included):", if r.mcp { "on" } else { "off" });
@@ -496,7 +501,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
 fn check_device(dtype: &str, tol: Option<f64>) -> anyhow::Result<bool> {
     let dt = parse_dtype(dtype)?;
     let tol = tol.unwrap_or(if dt == candle_core::DType::F32 { 1e-4 } else { 2e-2 });
-    let device = if candle_core::utils::cuda_is_available() { candle_core::Device::new_cuda(0)? } else { candle_core::Device::Cpu };
+    let device = if candle_core::utils::cuda_is_available() { nf_model::cuda_device(0)? } else { candle_core::Device::Cpu };
     let rows = nf_worker::bench::check_device(&device, dt, tol)?;
     println!("device {device:?}, dtype {dtype}, tolerance {tol:e} (relative)");
     println!("| quantity | relative error | ok |");
@@ -509,7 +514,7 @@ fn check_device(dtype: &str, tol: Option<f64>) -> anyhow::Result<bool> {
 
 #[cfg(feature = "cuda")]
 fn check_kernels() -> anyhow::Result<bool> {
-    let dev = candle_core::Device::new_cuda(0)?;
+    let dev = nf_model::cuda_device(0)?;
     let rows = nf_worker::kernels_check::run(&dev)?;
     println!("| kernel check | rel. error | tol | ok | fused ms | composite ms | speed-up |");
     println!("|---|---|---|---|---|---|---|");

@@ -39,3 +39,56 @@ pub(crate) fn wrap<T: candle_core::cuda_backend::CudaDType>(
 pub fn enabled_for(t: &Tensor) -> bool {
     t.device().is_cuda() && std::env::var("NF_FUSED").map(|v| v != "0").unwrap_or(true)
 }
+
+/// The stream-ordered memory pool candle allocates from.
+///
+/// cudarc allocates every tensor with `cuMemAllocAsync` from the device's
+/// default pool, whose release threshold is 0: at every synchronisation (a
+/// loss read, a phase timer, a host copy) the driver takes back all freed
+/// memory, and the next step maps it again, allocation by allocation.
+/// PyTorch's caching allocator keeps what it has reserved; [`retain_freed_memory`]
+/// makes the pool do the same. [`high_water`] reads the pool's peaks, the
+/// analogues of `torch.cuda.max_memory_allocated` / `max_memory_reserved`.
+pub mod pool {
+    use candle_core::cuda_backend::cudarc::driver::sys;
+    use candle_core::cuda_backend::CudaDevice;
+    use candle_core::Result;
+
+    fn default_pool(dev: &CudaDevice) -> Result<sys::CUmemoryPool> {
+        let cu_dev = dev.cuda_stream().context().cu_device();
+        let mut pool = std::ptr::null_mut();
+        unsafe { sys::cuDeviceGetDefaultMemPool(&mut pool, cu_dev) }
+            .result()
+            .map_err(|e| candle_core::Error::Msg(format!("default memory pool of CUDA device {cu_dev}: {e}")))?;
+        Ok(pool)
+    }
+
+    fn attr(pool: sys::CUmemoryPool, a: sys::CUmemPool_attribute, set: Option<u64>) -> Result<u64> {
+        let mut v: u64 = set.unwrap_or(0);
+        let p = &mut v as *mut u64 as *mut core::ffi::c_void;
+        let r = unsafe { if set.is_some() { sys::cuMemPoolSetAttribute(pool, a, p) } else { sys::cuMemPoolGetAttribute(pool, a, p) } };
+        r.result().map_err(|e| candle_core::Error::Msg(format!("memory pool attribute {a:?}: {e}")))?;
+        Ok(v)
+    }
+
+    /// Freed memory stays in the pool across synchronisations.
+    pub fn retain_freed_memory(dev: &CudaDevice) -> Result<()> {
+        attr(default_pool(dev)?, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RELEASE_THRESHOLD, Some(u64::MAX)).map(|_| ())
+    }
+
+    /// (peak bytes in use by tensors, peak bytes the pool held) since the last [`reset_high_water`].
+    pub fn high_water(dev: &CudaDevice) -> Result<(u64, u64)> {
+        let p = default_pool(dev)?;
+        Ok((
+            attr(p, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_USED_MEM_HIGH, None)?,
+            attr(p, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RESERVED_MEM_HIGH, None)?,
+        ))
+    }
+
+    /// Restarts both peaks from the current use.
+    pub fn reset_high_water(dev: &CudaDevice) -> Result<()> {
+        let p = default_pool(dev)?;
+        attr(p, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_USED_MEM_HIGH, Some(0))?;
+        attr(p, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RESERVED_MEM_HIGH, Some(0)).map(|_| ())
+    }
+}
