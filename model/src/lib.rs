@@ -64,12 +64,13 @@ pub use rng::Rng;
 
 /// CUDA device `ordinal` as training and inference use it: with the `cuda`
 /// feature, its memory pool keeps freed memory across synchronisations
-/// (`cuda::pool`), as PyTorch's caching allocator does. Without CUDA
+/// (`cuda::pool`), as PyTorch's caching allocator does, unless
+/// `NF_POOL_RETAIN=0` (to measure the driver's default). Without CUDA
 /// support, candle's error.
 pub fn cuda_device(ordinal: usize) -> candle_core::Result<candle_core::Device> {
     let dev = candle_core::Device::new_cuda(ordinal)?;
     #[cfg(feature = "cuda")]
-    if let candle_core::Device::Cuda(d) = &dev {
+    if let (candle_core::Device::Cuda(d), false) = (&dev, std::env::var("NF_POOL_RETAIN").is_ok_and(|v| v == "0")) {
         cuda::pool::retain_freed_memory(d)?;
     }
     Ok(dev)
