@@ -1,27 +1,95 @@
 // Block-masked flash attention, forward and backward (bf16 in, f32 accumulate).
 //
 // Layout: Q (B, Lq, H, D), K/V (B, Lk, H, D), O like Q, all bf16 contiguous;
-// LSE (B, H, Lq) f32. The teacher-forcing mask is evaluated on the fly from
-// one int tag per token, tag = block_id * 2 + noisy (nf_model::mask):
+// LSE (B, H, Lq) f32 (natural log). The teacher-forcing mask is evaluated on
+// the fly from one int tag per token, tag = block_id * 2 + noisy
+// (nf_model::mask):
 //   clean->clean b_k <= b_q; noisy->clean b_k < b_q; noisy->noisy b_k == b_q;
 //   clean->noisy never; and |b_q - b_k| <= window.
 // No L x L matrix is ever stored; a (query tile, key tile) pair that the mask
-// rules out entirely is skipped. WMMA 16x16x16 tiles on tensor cores.
+// rules out entirely is skipped, and a pair it allows entirely skips the
+// per-element test.
 //
-// Forward is two passes over the key tiles (row max/sum, then P·V with the
-// final log-sum-exp), so the output accumulates in tensor-core fragments
-// without per-row rescaling. Backward is FlashAttention-2's: one block per key
-// tile, dK/dV in fragments, dQ by atomicAdd into an f32 buffer.
+// FlashAttention-2 structure on mma.sync m16n8k16 (bf16 -> f32): each warp
+// owns 16 rows; scores and probabilities stay in registers (the accumulator
+// layout of S is the A-operand layout of P, so P·V needs no shared-memory
+// round trip); one pass with an online softmax; K/V (forward) and Q/dO
+// (backward) tiles are double-buffered with cp.async. Shared-memory rows are
+// padded by 16 bytes so ldmatrix is free of bank conflicts.
+//
+// Forward: one block per 64-query tile, 4 warps x 16 queries.
+// Backward: one block per 64-key tile, 4 warps x 16 keys; dK/dV in registers,
+// dS through shared memory for dQ, which is added to an f32 buffer atomically.
 #include <cuda_bf16.h>
-#include <mma.h>
 #include <stdint.h>
-using namespace nvcuda;
 typedef __nv_bfloat16 bf16;
 
 #define NWARPS 4
 #define NTHREADS (NWARPS * 32)
 #define NEG_INF (-__int_as_float(0x7f800000))
+#define LOG2E 1.4426950408889634f
+#define LN2 0.6931471805599453f
 
+// ---------------------------------------------------------------- PTX wrappers
+__device__ __forceinline__ uint32_t smem_addr(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+__device__ __forceinline__ void ldsm_x4(uint32_t (&r)[4], const bf16* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(smem_addr(p)));
+}
+
+__device__ __forceinline__ void ldsm_x4_t(uint32_t (&r)[4], const bf16* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(smem_addr(p)));
+}
+
+// c += a (16x16, row) * b (16x8, col)
+__device__ __forceinline__ void mma16816(float (&c)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, "
+      "{%0,%1,%2,%3};\n"
+      : "+f"(c[0]), "+f"(c[1]), "+f"(c[2]), "+f"(c[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
+
+template <int N>
+__device__ __forceinline__ void zero(float (&a)[N][4]) {
+#pragma unroll
+  for (int j = 0; j < N; j++) a[j][0] = a[j][1] = a[j][2] = a[j][3] = 0.0f;
+}
+
+__device__ __forceinline__ uint32_t pack_bf16(float lo, float hi) {
+  __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);
+  return *reinterpret_cast<uint32_t*>(&v);
+}
+
+// 16 bytes global -> shared, zero-filled when !valid (src is then not read).
+__device__ __forceinline__ void cp_async16(void* dst, const void* src, bool valid) {
+  int n = valid ? 16 : 0;
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_addr(dst)), "l"(src), "r"(n));
+}
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+__device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
+
+// rows x D tile of head h from (B, L, H, D) at rows r0.. into shared memory
+// with row pitch LD elements; rows past L read as zeros.
+template <int D, int LD, int ROWS>
+__device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
+  constexpr int VEC = D / 8;
+  for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
+    int r = i / VEC, c = i % VEC;
+    bool ok = r0 + r < L;
+    const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
+    cp_async16(dst + r * LD + c * 8, s, ok);
+  }
+}
+
+// ---------------------------------------------------------------- the mask
 __device__ __forceinline__ bool tag_allowed(int qt, int kt, int window) {
   int qn = qt & 1, kn = kt & 1, qb = qt >> 1, kb = kt >> 1;
   bool ok;
@@ -34,17 +102,30 @@ __device__ __forceinline__ bool tag_allowed(int qt, int kt, int window) {
   return ok && d <= window;
 }
 
-// Per-tile summary of tags: min/max block of its clean and noisy tokens.
-struct TileSum { int cmin, cmax, nmin, nmax; };
+// Summary of a tile's tags: min/max block of its clean and of its noisy
+// tokens, and whether every row of the tile is in range.
+struct TileSum {
+  int cmin, cmax, nmin, nmax;
+  bool complete;
+};
 
-__device__ __forceinline__ void tile_sum_init(TileSum* s) {
-  if (threadIdx.x == 0) { s->cmin = 1 << 30; s->cmax = -(1 << 30); s->nmin = 1 << 30; s->nmax = -(1 << 30); }
-}
-
-__device__ __forceinline__ void tile_sum_add(TileSum* s, int tag) {
-  int b = tag >> 1;
-  if (tag & 1) { atomicMin(&s->nmin, b); atomicMax(&s->nmax, b); }
-  else { atomicMin(&s->cmin, b); atomicMax(&s->cmax, b); }
+// Computed by every warp on its own (warp reductions, no shared memory).
+__device__ __forceinline__ TileSum tile_summary(const int* tag, int r0, int rows, int L, int has_mask) {
+  int cmin = 1 << 30, cmax = -(1 << 30), nmin = 1 << 30, nmax = -(1 << 30);
+  const int lane = threadIdx.x & 31;
+  for (int i = lane; i < rows; i += 32) {
+    if (r0 + i >= L) continue;
+    int t = has_mask ? __ldg(tag + r0 + i) : 0, blk = t >> 1;
+    if (t & 1) { nmin = min(nmin, blk); nmax = max(nmax, blk); }
+    else { cmin = min(cmin, blk); cmax = max(cmax, blk); }
+  }
+  TileSum s;
+  s.cmin = __reduce_min_sync(0xffffffff, cmin);
+  s.cmax = __reduce_max_sync(0xffffffff, cmax);
+  s.nmin = __reduce_min_sync(0xffffffff, nmin);
+  s.nmax = __reduce_max_sync(0xffffffff, nmax);
+  s.complete = r0 + rows <= L;
+  return s;
 }
 
 // Can any query of tile q attend any key of tile k? (conservative)
@@ -56,186 +137,186 @@ __device__ __forceinline__ bool tiles_may_attend(const TileSum& q, const TileSum
   return cc || nc || nn;
 }
 
-// rows x D bf16 tile from (B, L, H, D) at rows r0.. of head h into smem (ld = D); zeros past L.
-template <int D>
-__device__ __forceinline__ void load_rows(bf16* dst, const bf16* src, int b, int h, int r0, int rows, int L, int H) {
-  const int vec = D / 8;  // 16-byte vectors per row
-  for (int i = threadIdx.x; i < rows * vec; i += NTHREADS) {
-    int r = i / vec, c = i % vec;
-    uint4 v = make_uint4(0, 0, 0, 0);
-    if (r0 + r < L) v = *reinterpret_cast<const uint4*>(src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8);
-    *reinterpret_cast<uint4*>(dst + r * D + c * 8) = v;
-  }
+// Does every query of tile q attend every key of tile k? (exact for the
+// cases it accepts; mixed tiles take the per-element path)
+__device__ __forceinline__ bool tiles_all_attend(const TileSum& q, const TileSum& k, int w, int has_mask) {
+  if (!q.complete || !k.complete) return false;
+  if (!has_mask) return true;
+  bool qc = q.cmin <= q.cmax, qn = q.nmin <= q.nmax, kc = k.cmin <= k.cmax, kn = k.nmin <= k.nmax;
+  if (qc && !qn && kc && !kn) return k.cmax <= q.cmin && q.cmax - k.cmin <= w;
+  if (!qc && qn && kc && !kn) return k.cmax < q.nmin && q.nmax - k.cmin <= w;
+  if (!qc && qn && !kc && kn) return q.nmin == q.nmax && k.nmin == k.nmax && q.nmin == k.nmin;
+  return false;
 }
 
-// C(M x N, f32, ld = N) = A(M x K) * B(K x N) over 16x16 fragments, fragments dealt round-robin to warps.
-// a_row: A row-major (ld = lda) else col-major; b_row likewise.
-template <int M, int N, int K, bool A_ROW, bool B_ROW>
-__device__ __forceinline__ void mma_store(float* C, const bf16* A, int lda, const bf16* Bm, int ldb) {
-  typedef typename std::conditional<A_ROW, wmma::row_major, wmma::col_major>::type LA;
-  typedef typename std::conditional<B_ROW, wmma::row_major, wmma::col_major>::type LB;
-  const int warp = threadIdx.x / 32;
-  for (int f = warp; f < (M / 16) * (N / 16); f += NWARPS) {
-    int fm = f / (N / 16), fn = f % (N / 16);
-    wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc;
-    wmma::fill_fragment(acc, 0.0f);
-    for (int kk = 0; kk < K / 16; kk++) {
-      wmma::fragment<wmma::matrix_a, 16, 16, 16, bf16, LA> a;
-      wmma::fragment<wmma::matrix_b, 16, 16, 16, bf16, LB> bfr;
-      const bf16* ap = A_ROW ? A + fm * 16 * lda + kk * 16 : A + kk * 16 * lda + fm * 16;
-      const bf16* bp = B_ROW ? Bm + kk * 16 * ldb + fn * 16 : Bm + fn * 16 * ldb + kk * 16;
-      wmma::load_matrix_sync(a, ap, lda);
-      wmma::load_matrix_sync(bfr, bp, ldb);
-      wmma::mma_sync(acc, a, bfr, acc);
-    }
-    wmma::store_matrix_sync(C + fm * 16 * N + fn * 16, acc, N, wmma::mem_row_major);
-  }
+// Tag of row r (or -1 past L); 0 for every row when unmasked.
+__device__ __forceinline__ int row_tag(const int* tag, int r, int L, int has_mask) {
+  return r < L ? (has_mask ? __ldg(tag + r) : 0) : -1;
 }
 
-// Accumulating version: acc[] are this warp's fragments of an M x N result.
-template <int M, int N, int K, bool A_ROW, bool B_ROW, int NF>
-__device__ __forceinline__ void mma_accum(wmma::fragment<wmma::accumulator, 16, 16, 16, float> (&acc)[NF],
-                                          const bf16* A, int lda, const bf16* Bm, int ldb) {
-  typedef typename std::conditional<A_ROW, wmma::row_major, wmma::col_major>::type LA;
-  typedef typename std::conditional<B_ROW, wmma::row_major, wmma::col_major>::type LB;
-  const int warp = threadIdx.x / 32;
-#pragma unroll
-  for (int i = 0; i < NF; i++) {
-    int f = warp + i * NWARPS;
-    int fm = f / (N / 16), fn = f % (N / 16);
-    for (int kk = 0; kk < K / 16; kk++) {
-      wmma::fragment<wmma::matrix_a, 16, 16, 16, bf16, LA> a;
-      wmma::fragment<wmma::matrix_b, 16, 16, 16, bf16, LB> bfr;
-      const bf16* ap = A_ROW ? A + fm * 16 * lda + kk * 16 : A + kk * 16 * lda + fm * 16;
-      const bf16* bp = B_ROW ? Bm + kk * 16 * ldb + fn * 16 : Bm + fn * 16 * ldb + kk * 16;
-      wmma::load_matrix_sync(a, ap, lda);
-      wmma::load_matrix_sync(bfr, bp, ldb);
-      wmma::mma_sync(acc[i], a, bfr, acc[i]);
-    }
-  }
+__device__ __forceinline__ bool pair_allowed(int qt, int kt, int has_mask, int window) {
+  return qt >= 0 && kt >= 0 && (!has_mask || tag_allowed(qt, kt, window));
 }
-
-template <int NF, int M, int N>
-__device__ __forceinline__ void frags_store(float* C, wmma::fragment<wmma::accumulator, 16, 16, 16, float> (&acc)[NF]) {
-  const int warp = threadIdx.x / 32;
-#pragma unroll
-  for (int i = 0; i < NF; i++) {
-    int f = warp + i * NWARPS;
-    int fm = f / (N / 16), fn = f % (N / 16);
-    wmma::store_matrix_sync(C + fm * 16 * N + fn * 16, acc[i], N, wmma::mem_row_major);
-  }
-}
-
-__device__ __forceinline__ size_t align128(size_t x) { return (x + 127) & ~(size_t)127; }
 
 // ---------------------------------------------------------------- forward
-template <int D, int BQ, int BK>
+template <int D>
+struct FwdCfg {
+  static constexpr int BQ = 16 * NWARPS, BK = 64, LD = D + 8;
+  static constexpr int SMEM = (BQ + 4 * BK) * LD * 2;  // Q, 2 x (K, V)
+};
+
+template <int D>
 __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           bf16* __restrict__ O, float* __restrict__ LSE, const int* __restrict__ qtag,
                           const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {
+  typedef FwdCfg<D> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
   extern __shared__ __align__(128) unsigned char smem[];
-  const int qt = blockIdx.x, h = blockIdx.y, b = blockIdx.z, q0 = qt * BQ;
-  size_t off = 0;
-  bf16* sQ = (bf16*)(smem + off); off = align128(off + BQ * D * 2);
-  bf16* sK = (bf16*)(smem + off); off = align128(off + BK * D * 2);
-  bf16* sV = (bf16*)(smem + off); off = align128(off + BK * D * 2);
-  float* sS = (float*)(smem + off); off = align128(off + (BQ * (BK > D ? BK : D)) * 4);
-  bf16* sP = (bf16*)(smem + off); off = align128(off + BQ * BK * 2);
-  int* sqt = (int*)(smem + off); off = align128(off + BQ * 4);
-  int* skt = (int*)(smem + off); off = align128(off + BK * 4);
-  float* slse = (float*)(smem + off); off = align128(off + BQ * 4);
-  TileSum* qs = (TileSum*)(smem + off); off = align128(off + sizeof(TileSum));
-  TileSum* ks = (TileSum*)(smem + off);
+  bf16* sQ = reinterpret_cast<bf16*>(smem);
+  bf16* sK = sQ + BQ * LD;      // [2][BK][LD]
+  bf16* sV = sK + 2 * BK * LD;  // [2][BK][LD]
+  const int h = blockIdx.y, b = blockIdx.z, q0 = blockIdx.x * BQ;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
+  const float sl2 = scale * LOG2E;
 
-  load_rows<D>(sQ, Q, b, h, q0, BQ, Lq, H);
-  tile_sum_init(qs);
-  __syncthreads();
-  for (int i = threadIdx.x; i < BQ; i += NTHREADS) {
-    int t = (q0 + i < Lq) ? (has_mask ? qtag[q0 + i] : 0) : -1;
-    sqt[i] = t;
-    if (t >= 0 && has_mask) tile_sum_add(qs, t);
-  }
-  __syncthreads();
-
-  // Each row is owned by NTHREADS/BQ threads (adjacent lanes).
-  const int TPR = NTHREADS / BQ;                 // threads per row
-  const int row = threadIdx.x / TPR, part = threadIdx.x % TPR;
-  const int CPT = BK / TPR;                      // columns per thread
-  float m = NEG_INF, l = 0.0f;
+  const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
   const int ntiles = (Lk + BK - 1) / BK;
+  auto visits = [&](int kt) { return !has_mask || tiles_may_attend(qs, tile_summary(ktag, kt * BK, BK, Lk, has_mask), window); };
+  auto next_tile = [&](int kt) { while (kt < ntiles && !visits(kt)) kt++; return kt; };
+  auto load_kv = [&](int kt, int buf) {
+    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
+    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+  };
 
-  for (int pass = 0; pass < 2; pass++) {
-    const int NFO = (BQ / 16) * (D / 16) / NWARPS;
-    wmma::fragment<wmma::accumulator, 16, 16, 16, float> oacc[NFO > 0 ? NFO : 1];
-    if (pass == 1) {
+  load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
+  int cur = next_tile(0);
+  if (cur < ntiles) load_kv(cur, 0);
+  cp_async_commit();
+
+  const int r0 = warp * 16 + g;  // this thread's rows r0 and r0 + 8 of the tile
+  const int qt0 = row_tag(qtag, q0 + r0, Lq, has_mask), qt1 = row_tag(qtag, q0 + r0 + 8, Lq, has_mask);
+  float o[ND][4];
+  zero(o);
+  float m0 = NEG_INF, m1 = NEG_INF, l0 = 0.0f, l1 = 0.0f;
+  uint32_t qf[D / 16][4];
+  bool qf_loaded = false;
+
+  for (int it = 0; cur < ntiles; it++) {
+    const int nxt = next_tile(cur + 1);
+    if (nxt < ntiles) load_kv(nxt, (it + 1) & 1);
+    cp_async_commit();
+    cp_async_wait<1>();
+    __syncthreads();
+    if (!qf_loaded) {
 #pragma unroll
-      for (int i = 0; i < NFO; i++) wmma::fill_fragment(oacc[i], 0.0f);
+      for (int kk = 0; kk < D / 16; kk++) ldsm_x4(qf[kk], sQ + (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+      qf_loaded = true;
     }
-    for (int kt = 0; kt < ntiles; kt++) {
-      const int k0 = kt * BK;
-      __syncthreads();
-      tile_sum_init(ks);
-      __syncthreads();
-      for (int i = threadIdx.x; i < BK; i += NTHREADS) {
-        int t = (k0 + i < Lk) ? (has_mask ? ktag[k0 + i] : 0) : -1;
-        skt[i] = t;
-        if (t >= 0 && has_mask) tile_sum_add(ks, t);
-      }
-      __syncthreads();
-      if (has_mask && !tiles_may_attend(*qs, *ks, window)) continue;  // uniform across the block
-      load_rows<D>(sK, K, b, h, k0, BK, Lk, H);
-      if (pass == 1) load_rows<D>(sV, V, b, h, k0, BK, Lk, H);
-      __syncthreads();
-      mma_store<BQ, BK, D, true, false>(sS, sQ, D, sK, D);
-      __syncthreads();
-      const int qtr = sqt[row];
-      if (pass == 0) {
-        float tmax = NEG_INF;
-        for (int c = part * CPT; c < (part + 1) * CPT; c++) {
-          int ktc = skt[c];
-          bool ok = qtr >= 0 && ktc >= 0 && (!has_mask || tag_allowed(qtr, ktc, window));
-          float s = ok ? sS[row * BK + c] * scale : NEG_INF;
-          sS[row * BK + c] = s;
-          tmax = fmaxf(tmax, s);
-        }
-        for (int o = 1; o < TPR; o <<= 1) tmax = fmaxf(tmax, __shfl_xor_sync(0xffffffff, tmax, o));
-        float mnew = fmaxf(m, tmax);
-        float sum = 0.0f;
-        if (mnew != NEG_INF) {
-          for (int c = part * CPT; c < (part + 1) * CPT; c++) {
-            float s = sS[row * BK + c];
-            sum += (s == NEG_INF) ? 0.0f : __expf(s - mnew);
-          }
-        }
-        for (int o = 1; o < TPR; o <<= 1) sum += __shfl_xor_sync(0xffffffff, sum, o);
-        l = (m == NEG_INF ? 0.0f : l * __expf(m - mnew)) + sum;
-        m = mnew;
-      } else {
-        const float lse = slse[row];
-        for (int c = part * CPT; c < (part + 1) * CPT; c++) {
-          int ktc = skt[c];
-          bool ok = qtr >= 0 && ktc >= 0 && lse != NEG_INF && (!has_mask || tag_allowed(qtr, ktc, window));
-          float p = ok ? __expf(sS[row * BK + c] * scale - lse) : 0.0f;
-          sP[row * BK + c] = __float2bfloat16(p);
-        }
-        __syncthreads();
-        mma_accum<BQ, D, BK, true, true, NFO>(oacc, sP, BK, sV, D);
+    const bf16* cK = sK + (it & 1) * BK * LD;
+    const bf16* cV = sV + (it & 1) * BK * LD;
+    const int k0 = cur * BK;
+
+    // S = Q K^T (16 x BK per warp)
+    float s[NT][4];
+    zero(s);
+#pragma unroll
+    for (int kk = 0; kk < D / 16; kk++) {
+#pragma unroll
+      for (int jj = 0; jj < NT / 2; jj++) {
+        uint32_t kb[4];
+        ldsm_x4(kb, cK + (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8);
+        mma16816(s[2 * jj], qf[kk], kb[0], kb[1]);
+        mma16816(s[2 * jj + 1], qf[kk], kb[2], kb[3]);
       }
     }
-    if (pass == 0) {
-      if (part == 0) slse[row] = (l > 0.0f) ? m + __logf(l) : NEG_INF;
-      __syncthreads();
-    } else {
-      __syncthreads();
-      frags_store<NFO, BQ, D>(sS, oacc);
-      __syncthreads();
-      for (int i = threadIdx.x; i < BQ * D; i += NTHREADS) {
-        int r = i / D, d = i % D;
-        if (q0 + r < Lq) O[((size_t)(b * Lq + q0 + r) * H + h) * D + d] = __float2bfloat16(sS[r * D + d]);
+    // mask, scale to log2 units
+    const bool all = tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask);
+#pragma unroll
+    for (int j = 0; j < NT; j++) {
+#pragma unroll
+      for (int e = 0; e < 2; e++) {
+        bool ok0 = true, ok1 = true;
+        if (!all) {
+          int kt = row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
+          ok0 = pair_allowed(qt0, kt, has_mask, window);
+          ok1 = pair_allowed(qt1, kt, has_mask, window);
+        }
+        s[j][e] = ok0 ? s[j][e] * sl2 : NEG_INF;
+        s[j][2 + e] = ok1 ? s[j][2 + e] * sl2 : NEG_INF;
       }
-      for (int i = threadIdx.x; i < BQ; i += NTHREADS)
-        if (q0 + i < Lq) LSE[((size_t)b * H + h) * Lq + q0 + i] = slse[i];
     }
+    // online softmax (rows r0: s[.][0..1], r0 + 8: s[.][2..3]; 4 lanes per row)
+    float mx0 = NEG_INF, mx1 = NEG_INF;
+#pragma unroll
+    for (int j = 0; j < NT; j++) {
+      mx0 = fmaxf(mx0, fmaxf(s[j][0], s[j][1]));
+      mx1 = fmaxf(mx1, fmaxf(s[j][2], s[j][3]));
+    }
+#pragma unroll
+    for (int x = 1; x < 4; x <<= 1) {
+      mx0 = fmaxf(mx0, __shfl_xor_sync(0xffffffff, mx0, x));
+      mx1 = fmaxf(mx1, __shfl_xor_sync(0xffffffff, mx1, x));
+    }
+    const float n0 = fmaxf(m0, mx0), n1 = fmaxf(m1, mx1);
+    const float u0 = n0 == NEG_INF ? 0.0f : n0, u1 = n1 == NEG_INF ? 0.0f : n1;
+    const float a0 = exp2f(m0 - u0), a1 = exp2f(m1 - u1);
+    m0 = n0;
+    m1 = n1;
+    float sum0 = 0.0f, sum1 = 0.0f;
+#pragma unroll
+    for (int j = 0; j < NT; j++) {
+      s[j][0] = exp2f(s[j][0] - u0);
+      s[j][1] = exp2f(s[j][1] - u0);
+      s[j][2] = exp2f(s[j][2] - u1);
+      s[j][3] = exp2f(s[j][3] - u1);
+      sum0 += s[j][0] + s[j][1];
+      sum1 += s[j][2] + s[j][3];
+    }
+    l0 = l0 * a0 + sum0;
+    l1 = l1 * a1 + sum1;
+#pragma unroll
+    for (int j = 0; j < ND; j++) {
+      o[j][0] *= a0;
+      o[j][1] *= a0;
+      o[j][2] *= a1;
+      o[j][3] *= a1;
+    }
+    // O += P V; P's accumulator layout is the A-operand layout
+#pragma unroll
+    for (int kk = 0; kk < BK / 16; kk++) {
+      uint32_t pa[4] = {pack_bf16(s[2 * kk][0], s[2 * kk][1]), pack_bf16(s[2 * kk][2], s[2 * kk][3]),
+                        pack_bf16(s[2 * kk + 1][0], s[2 * kk + 1][1]), pack_bf16(s[2 * kk + 1][2], s[2 * kk + 1][3])};
+#pragma unroll
+      for (int dd = 0; dd < D / 16; dd++) {
+        uint32_t vb[4];
+        ldsm_x4_t(vb, cV + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8);
+        mma16816(o[2 * dd], pa, vb[0], vb[1]);
+        mma16816(o[2 * dd + 1], pa, vb[2], vb[3]);
+      }
+    }
+    __syncthreads();  // this buffer is refilled two tiles on
+    cur = nxt;
+  }
+  cp_async_wait<0>();
+
+#pragma unroll
+  for (int x = 1; x < 4; x <<= 1) {
+    l0 += __shfl_xor_sync(0xffffffff, l0, x);
+    l1 += __shfl_xor_sync(0xffffffff, l1, x);
+  }
+  const float i0 = l0 > 0.0f ? 1.0f / l0 : 0.0f, i1 = l1 > 0.0f ? 1.0f / l1 : 0.0f;
+  const int qa = q0 + r0, qb = q0 + r0 + 8;
+#pragma unroll
+  for (int j = 0; j < ND; j++) {
+    const int d = j * 8 + 2 * t4;
+    if (qa < Lq)
+      *reinterpret_cast<uint32_t*>(O + ((size_t)(b * Lq + qa) * H + h) * D + d) = pack_bf16(o[j][0] * i0, o[j][1] * i0);
+    if (qb < Lq)
+      *reinterpret_cast<uint32_t*>(O + ((size_t)(b * Lq + qb) * H + h) * D + d) = pack_bf16(o[j][2] * i1, o[j][3] * i1);
+  }
+  if (t4 == 0) {
+    if (qa < Lq) LSE[((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? m0 * LN2 + __logf(l0) : NEG_INF;
+    if (qb < Lq) LSE[((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? m1 * LN2 + __logf(l1) : NEG_INF;
   }
 }
 
@@ -254,128 +335,214 @@ __device__ void flash_bwd_dot(const bf16* __restrict__ dO, const bf16* __restric
   if (lane == 0) Dv[((size_t)b * H + h) * L + q] = s;
 }
 
-template <int D, int BQ, int BK>
+template <int D>
+struct BwdCfg {
+  // D = 128 takes 32-query tiles so dK, dV, S^T and dP^T fit in registers.
+  static constexpr int BK = 16 * NWARPS, BQ = D > 64 ? 32 : 64, LD = D + 8, LDS = BQ + 8;
+  // K, V, 2 x (Q, dO), dS^T, 2 x (lse, Dv)
+  static constexpr int SMEM = (2 * BK + 4 * BQ) * LD * 2 + BK * LDS * 2 + 4 * BQ * 4;
+};
+
+__device__ __forceinline__ void atomic_add2(float* p, float a, float b) {
+#if __CUDA_ARCH__ >= 900
+  atomicAdd(reinterpret_cast<float2*>(p), make_float2(a, b));
+#else
+  atomicAdd(p, a);
+  atomicAdd(p + 1, b);
+#endif
+}
+
+template <int D>
 __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
-                          float* __restrict__ dQ, float* __restrict__ dK, float* __restrict__ dV,
+                          float* __restrict__ dQ, bf16* __restrict__ dK, bf16* __restrict__ dV,
                           const int* __restrict__ qtag, const int* __restrict__ ktag, int has_mask, int window,
                           float scale, int H, int Lq, int Lk) {
+  typedef BwdCfg<D> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, LDS = C::LDS, NQ = BQ / 8, ND = D / 8;
+  // dQ: (BQ / 16) row tiles x WPM warps each, every warp DW columns of D
+  constexpr int MT = BQ / 16, WPM = NWARPS / MT, DW = D / WPM;
   extern __shared__ __align__(128) unsigned char smem[];
-  const int kt = blockIdx.x, h = blockIdx.y, b = blockIdx.z, k0 = kt * BK;
-  size_t off = 0;
-  bf16* sK = (bf16*)(smem + off); off = align128(off + BK * D * 2);
-  bf16* sV = (bf16*)(smem + off); off = align128(off + BK * D * 2);
-  bf16* sQ = (bf16*)(smem + off); off = align128(off + BQ * D * 2);
-  bf16* sdO = (bf16*)(smem + off); off = align128(off + BQ * D * 2);
-  float* sS = (float*)(smem + off); off = align128(off + BQ * BK * 4);
-  float* sdP = (float*)(smem + off); off = align128(off + BQ * BK * 4);
-  bf16* sPb = (bf16*)(smem + off); off = align128(off + BQ * BK * 2);
-  bf16* sdS = (bf16*)(smem + off); off = align128(off + BQ * BK * 2);
-  float* sT = (float*)(smem + off); off = align128(off + (BQ > BK ? BQ : BK) * D * 4);
-  int* sqt = (int*)(smem + off); off = align128(off + BQ * 4);
-  int* skt = (int*)(smem + off); off = align128(off + BK * 4);
-  float* slse = (float*)(smem + off); off = align128(off + BQ * 4);
-  float* sdv = (float*)(smem + off); off = align128(off + BQ * 4);
-  TileSum* qs = (TileSum*)(smem + off); off = align128(off + sizeof(TileSum));
-  TileSum* ks = (TileSum*)(smem + off);
+  bf16* sK = reinterpret_cast<bf16*>(smem);
+  bf16* sV = sK + BK * LD;
+  bf16* sQ = sV + BK * LD;        // [2][BQ][LD]
+  bf16* sdO = sQ + 2 * BQ * LD;   // [2][BQ][LD]
+  bf16* sdS = sdO + 2 * BQ * LD;  // [BK][LDS], dS^T
+  float* slse = reinterpret_cast<float*>(sdS + BK * LDS);  // [2][BQ], log2 units
+  float* sdv = slse + 2 * BQ;                              // [2][BQ]
+  const int h = blockIdx.y, b = blockIdx.z, k0 = blockIdx.x * BK;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
+  const float sl2 = scale * LOG2E;
 
-  load_rows<D>(sK, K, b, h, k0, BK, Lk, H);
-  load_rows<D>(sV, V, b, h, k0, BK, Lk, H);
-  tile_sum_init(ks);
-  __syncthreads();
-  for (int i = threadIdx.x; i < BK; i += NTHREADS) {
-    int t = (k0 + i < Lk) ? (has_mask ? ktag[k0 + i] : 0) : -1;
-    skt[i] = t;
-    if (t >= 0 && has_mask) tile_sum_add(ks, t);
-  }
-  const int NFK = (BK / 16) * (D / 16) / NWARPS;
-  wmma::fragment<wmma::accumulator, 16, 16, 16, float> dk[NFK], dv[NFK];
-#pragma unroll
-  for (int i = 0; i < NFK; i++) { wmma::fill_fragment(dk[i], 0.0f); wmma::fill_fragment(dv[i], 0.0f); }
-  const int nq = (Lq + BQ - 1) / BQ;
-  for (int qi = 0; qi < nq; qi++) {
-    const int q0 = qi * BQ;
-    __syncthreads();
-    tile_sum_init(qs);
-    __syncthreads();
+  const TileSum ks = tile_summary(ktag, k0, BK, Lk, has_mask);
+  const int ntiles = (Lq + BQ - 1) / BQ;
+  auto visits = [&](int qt) { return !has_mask || tiles_may_attend(tile_summary(qtag, qt * BQ, BQ, Lq, has_mask), ks, window); };
+  auto next_tile = [&](int qt) { while (qt < ntiles && !visits(qt)) qt++; return qt; };
+  auto load_q = [&](int qt, int buf) {
+    load_tile<D, LD, BQ>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
+    load_tile<D, LD, BQ>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
     for (int i = threadIdx.x; i < BQ; i += NTHREADS) {
-      bool in = q0 + i < Lq;
-      int t = in ? (has_mask ? qtag[q0 + i] : 0) : -1;
-      sqt[i] = t;
-      slse[i] = in ? LSE[((size_t)b * H + h) * Lq + q0 + i] : NEG_INF;
-      sdv[i] = in ? Dv[((size_t)b * H + h) * Lq + q0 + i] : 0.0f;
-      if (t >= 0 && has_mask) tile_sum_add(qs, t);
+      int q = qt * BQ + i;
+      bool in = q < Lq;
+      slse[buf * BQ + i] = in ? LSE[((size_t)b * H + h) * Lq + q] * LOG2E : NEG_INF;
+      sdv[buf * BQ + i] = in ? Dv[((size_t)b * H + h) * Lq + q] : 0.0f;
+    }
+  };
+
+  load_tile<D, LD, BK>(sK, K, b, h, k0, Lk, H);
+  load_tile<D, LD, BK>(sV, V, b, h, k0, Lk, H);
+  int cur = next_tile(0);
+  if (cur < ntiles) load_q(cur, 0);
+  cp_async_commit();
+
+  const int r0 = warp * 16 + g;  // this thread's keys r0 and r0 + 8 of the tile
+  const int kt0 = row_tag(ktag, k0 + r0, Lk, has_mask), kt1 = row_tag(ktag, k0 + r0 + 8, Lk, has_mask);
+  float dk[ND][4], dv[ND][4];
+  zero(dk);
+  zero(dv);
+
+  for (int it = 0; cur < ntiles; it++) {
+    const int nxt = next_tile(cur + 1);
+    if (nxt < ntiles) load_q(nxt, (it + 1) & 1);
+    cp_async_commit();
+    cp_async_wait<1>();
+    __syncthreads();
+    const bf16* cQ = sQ + (it & 1) * BQ * LD;
+    const bf16* cdO = sdO + (it & 1) * BQ * LD;
+    const float* clse = slse + (it & 1) * BQ;
+    const float* cdv = sdv + (it & 1) * BQ;
+    const int q0 = cur * BQ;
+
+    // S^T = K Q^T and dP^T = V dO^T (16 keys x BQ queries per warp)
+    float st[NQ][4], dp[NQ][4];
+    zero(st);
+    zero(dp);
+#pragma unroll
+    for (int kk = 0; kk < D / 16; kk++) {
+      uint32_t ka[4], va[4];
+      ldsm_x4(ka, sK + (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+      ldsm_x4(va, sV + (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+#pragma unroll
+      for (int jj = 0; jj < NQ / 2; jj++) {
+        uint32_t qb[4], ob[4];
+        const int off = (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8;
+        ldsm_x4(qb, cQ + off);
+        ldsm_x4(ob, cdO + off);
+        mma16816(st[2 * jj], ka, qb[0], qb[1]);
+        mma16816(st[2 * jj + 1], ka, qb[2], qb[3]);
+        mma16816(dp[2 * jj], va, ob[0], ob[1]);
+        mma16816(dp[2 * jj + 1], va, ob[2], ob[3]);
+      }
+    }
+    // P^T and dS^T = P^T (dP^T - D) * scale, in place of st and dp
+    const bool all = tiles_all_attend(tile_summary(qtag, q0, BQ, Lq, has_mask), ks, window, has_mask);
+#pragma unroll
+    for (int j = 0; j < NQ; j++) {
+#pragma unroll
+      for (int e = 0; e < 2; e++) {
+        const int c = j * 8 + 2 * t4 + e;
+        const float lse = clse[c], dd = cdv[c];
+        bool ok0 = lse != NEG_INF, ok1 = ok0;
+        if (!all) {
+          int qt = row_tag(qtag, q0 + c, Lq, has_mask);
+          ok0 = ok0 && pair_allowed(qt, kt0, has_mask, window);
+          ok1 = ok1 && pair_allowed(qt, kt1, has_mask, window);
+        }
+        const float p0 = ok0 ? exp2f(st[j][e] * sl2 - lse) : 0.0f;
+        const float p1 = ok1 ? exp2f(st[j][2 + e] * sl2 - lse) : 0.0f;
+        st[j][e] = p0;
+        st[j][2 + e] = p1;
+        dp[j][e] = p0 * (dp[j][e] - dd) * scale;
+        dp[j][2 + e] = p1 * (dp[j][2 + e] - dd) * scale;
+      }
+    }
+    // dV += P^T dO, dK += dS^T Q (A operands from registers); dS^T to shared memory
+#pragma unroll
+    for (int kq = 0; kq < BQ / 16; kq++) {
+      uint32_t pa[4] = {pack_bf16(st[2 * kq][0], st[2 * kq][1]), pack_bf16(st[2 * kq][2], st[2 * kq][3]),
+                        pack_bf16(st[2 * kq + 1][0], st[2 * kq + 1][1]), pack_bf16(st[2 * kq + 1][2], st[2 * kq + 1][3])};
+      uint32_t sa[4] = {pack_bf16(dp[2 * kq][0], dp[2 * kq][1]), pack_bf16(dp[2 * kq][2], dp[2 * kq][3]),
+                        pack_bf16(dp[2 * kq + 1][0], dp[2 * kq + 1][1]), pack_bf16(dp[2 * kq + 1][2], dp[2 * kq + 1][3])};
+      *reinterpret_cast<uint32_t*>(sdS + r0 * LDS + kq * 16 + 2 * t4) = sa[0];
+      *reinterpret_cast<uint32_t*>(sdS + (r0 + 8) * LDS + kq * 16 + 2 * t4) = sa[1];
+      *reinterpret_cast<uint32_t*>(sdS + r0 * LDS + kq * 16 + 8 + 2 * t4) = sa[2];
+      *reinterpret_cast<uint32_t*>(sdS + (r0 + 8) * LDS + kq * 16 + 8 + 2 * t4) = sa[3];
+#pragma unroll
+      for (int dd = 0; dd < D / 16; dd++) {
+        uint32_t ob[4], qb[4];
+        const int off = (kq * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8;
+        ldsm_x4_t(ob, cdO + off);
+        ldsm_x4_t(qb, cQ + off);
+        mma16816(dv[2 * dd], pa, ob[0], ob[1]);
+        mma16816(dv[2 * dd + 1], pa, ob[2], ob[3]);
+        mma16816(dk[2 * dd], sa, qb[0], qb[1]);
+        mma16816(dk[2 * dd + 1], sa, qb[2], qb[3]);
+      }
     }
     __syncthreads();
-    if (has_mask && !tiles_may_attend(*qs, *ks, window)) continue;
-    load_rows<D>(sQ, Q, b, h, q0, BQ, Lq, H);
-    load_rows<D>(sdO, dO, b, h, q0, BQ, Lq, H);
-    __syncthreads();
-    // S = Q K^T
-    mma_store<BQ, BK, D, true, false>(sS, sQ, D, sK, D);
-    // dP = dO V^T
-    mma_store<BQ, BK, D, true, false>(sdP, sdO, D, sV, D);
-    __syncthreads();
-    for (int i = threadIdx.x; i < BQ * BK; i += NTHREADS) {
-      int r = i / BK, c = i % BK;
-      int qtr = sqt[r], ktc = skt[c];
-      float lse = slse[r];
-      bool ok = qtr >= 0 && ktc >= 0 && lse != NEG_INF && (!has_mask || tag_allowed(qtr, ktc, window));
-      float p = ok ? __expf(sS[i] * scale - lse) : 0.0f;
-      float ds = p * (sdP[i] - sdv[r]) * scale;
-      sPb[i] = __float2bfloat16(p);
-      sdS[i] = __float2bfloat16(ds);
+    // dQ (BQ x D) += dS K over this block's keys: warp -> row tile mt, columns [dw0, dw0 + DW)
+    {
+      const int mt = warp % MT, dw0 = (warp / MT) * DW;
+      float dq[DW / 8][4];
+      zero(dq);
+#pragma unroll
+      for (int kk = 0; kk < BK / 16; kk++) {
+        uint32_t a[4];
+        ldsm_x4_t(a, sdS + (kk * 16 + (lane & 7) + ((lane >> 4) << 3)) * LDS + mt * 16 + ((lane >> 3) & 1) * 8);
+#pragma unroll
+        for (int dd = 0; dd < DW / 16; dd++) {
+          uint32_t kb[4];
+          ldsm_x4_t(kb, sK + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dw0 + dd * 16 + (lane >> 4) * 8);
+          mma16816(dq[2 * dd], a, kb[0], kb[1]);
+          mma16816(dq[2 * dd + 1], a, kb[2], kb[3]);
+        }
+      }
+      const int qa = q0 + mt * 16 + g, qb = qa + 8;
+#pragma unroll
+      for (int j = 0; j < DW / 8; j++) {
+        const int d = dw0 + j * 8 + 2 * t4;
+        if (qa < Lq) atomic_add2(dQ + ((size_t)(b * Lq + qa) * H + h) * D + d, dq[j][0], dq[j][1]);
+        if (qb < Lq) atomic_add2(dQ + ((size_t)(b * Lq + qb) * H + h) * D + d, dq[j][2], dq[j][3]);
+      }
     }
-    __syncthreads();
-    // dV += P^T dO ; dK += dS^T Q
-    mma_accum<BK, D, BQ, false, true, NFK>(dv, sPb, BK, sdO, D);
-    mma_accum<BK, D, BQ, false, true, NFK>(dk, sdS, BK, sQ, D);
-    // dQ += dS K
-    mma_store<BQ, D, BK, true, true>(sT, sdS, BK, sK, D);
-    __syncthreads();
-    for (int i = threadIdx.x; i < BQ * D; i += NTHREADS) {
-      int r = i / D, d = i % D;
-      if (q0 + r < Lq) atomicAdd(dQ + ((size_t)(b * Lq + q0 + r) * H + h) * D + d, sT[i]);
-    }
+    __syncthreads();  // dS^T and this Q/dO buffer are rewritten on
+    cur = nxt;
   }
-  __syncthreads();
-  frags_store<NFK, BK, D>(sT, dk);
-  __syncthreads();
-  for (int i = threadIdx.x; i < BK * D; i += NTHREADS) {
-    int r = i / D, d = i % D;
-    if (k0 + r < Lk) dK[((size_t)(b * Lk + k0 + r) * H + h) * D + d] = sT[i];
-  }
-  __syncthreads();
-  frags_store<NFK, BK, D>(sT, dv);
-  __syncthreads();
-  for (int i = threadIdx.x; i < BK * D; i += NTHREADS) {
-    int r = i / D, d = i % D;
-    if (k0 + r < Lk) dV[((size_t)(b * Lk + k0 + r) * H + h) * D + d] = sT[i];
+  cp_async_wait<0>();
+
+  const int ka = k0 + r0, kb = ka + 8;
+#pragma unroll
+  for (int j = 0; j < ND; j++) {
+    const int d = j * 8 + 2 * t4;
+    if (ka < Lk) {
+      *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + ka) * H + h) * D + d) = pack_bf16(dk[j][0], dk[j][1]);
+      *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + ka) * H + h) * D + d) = pack_bf16(dv[j][0], dv[j][1]);
+    }
+    if (kb < Lk) {
+      *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dk[j][2], dk[j][3]);
+      *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dv[j][2], dv[j][3]);
+    }
   }
 }
 
 // ---------------------------------------------------------------- entry points
-#define FWD(DD, BQQ, BKK)                                                                                        \
+// Shared-memory sizes (FwdCfg/BwdCfg::SMEM) are mirrored by nf_model::cuda::flash.
+#define ENTRY(DD)                                                                                                \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_fwd_d##DD(                                     \
       const bf16* Q, const bf16* K, const bf16* V, bf16* O, float* LSE, const int* qtag, const int* ktag,        \
       int has_mask, int window, float scale, int H, int Lq, int Lk) {                                            \
-    flash_fwd<DD, BQQ, BKK>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk);                    \
-  }
-#define BWD(DD, BQQ, BKK)                                                                                        \
+    flash_fwd<DD>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk);                              \
+  }                                                                                                              \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_d##DD(                                     \
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, float* dQ, \
-      float* dK, float* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,      \
+      bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
       int Lq, int Lk) {                                                                                          \
-    flash_bwd<DD, BQQ, BKK>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk);   \
+    flash_bwd<DD>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk);             \
   }
-FWD(16, 64, 64)
-FWD(32, 64, 64)
-FWD(64, 64, 64)
-FWD(128, 64, 64)
-BWD(16, 64, 64)
-BWD(32, 64, 64)
-BWD(64, 64, 64)
-BWD(128, 64, 64)
+ENTRY(16)
+ENTRY(32)
+ENTRY(64)
+ENTRY(128)
 
 extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dot(const bf16* dO, const bf16* O, float* Dv,
                                                                         int B, int H, int L, int D) {

@@ -23,45 +23,23 @@ pub struct FlashMask {
     pub window: usize,
 }
 
-const BQ: usize = 64;
-const BK: usize = 64;
+// Tile geometry and dynamic shared memory, mirroring FwdCfg / BwdCfg in
+// flash_attn.cu: 16-byte padded rows; the forward holds Q and two K/V
+// buffers, the backward K, V, two Q/dO buffers, dSᵀ and two (lse, D) rows.
+const BQ_FWD: usize = 64;
+const BK_BWD: usize = 64;
 
-fn align128(x: usize) -> usize {
-    (x + 127) & !127
+fn bq_bwd(d: usize) -> usize {
+    if d > 64 { 32 } else { 64 }
 }
 
-/// Dynamic shared memory of the forward kernel (mirrors flash_attn.cu).
 fn fwd_smem(d: usize) -> usize {
-    let mut o = 0;
-    o = align128(o + BQ * d * 2); // sQ
-    o = align128(o + BK * d * 2); // sK
-    o = align128(o + BK * d * 2); // sV
-    o = align128(o + BQ * BK.max(d) * 4); // sS / O staging
-    o = align128(o + BQ * BK * 2); // sP
-    o = align128(o + BQ * 4); // q tags
-    o = align128(o + BK * 4); // k tags
-    o = align128(o + BQ * 4); // lse
-    o = align128(o + 16); // q tile summary
-    o + 16 // k tile summary
+    (BQ_FWD + 4 * 64) * (d + 8) * 2
 }
 
 fn bwd_smem(d: usize) -> usize {
-    let mut o = 0;
-    o = align128(o + BK * d * 2); // sK
-    o = align128(o + BK * d * 2); // sV
-    o = align128(o + BQ * d * 2); // sQ
-    o = align128(o + BQ * d * 2); // sdO
-    o = align128(o + BQ * BK * 4); // sS
-    o = align128(o + BQ * BK * 4); // sdP
-    o = align128(o + BQ * BK * 2); // sPb
-    o = align128(o + BQ * BK * 2); // sdS
-    o = align128(o + BQ.max(BK) * d * 4); // sT
-    o = align128(o + BQ * 4);
-    o = align128(o + BK * 4);
-    o = align128(o + BQ * 4);
-    o = align128(o + BQ * 4);
-    o = align128(o + 16);
-    o + 16
+    let bq = bq_bwd(d);
+    (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4
 }
 
 fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usize)> {
@@ -150,7 +128,7 @@ impl CustomOp3 for FlashAttn {
         let smem = fwd_smem(d);
         func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
         let cfg = LaunchConfig {
-            grid_dim: (lq.div_ceil(BQ) as u32, h as u32, b as u32),
+            grid_dim: (lq.div_ceil(BQ_FWD) as u32, h as u32, b as u32),
             block_dim: (THREADS, 1, 1),
             shared_mem_bytes: smem as u32,
         };
@@ -189,8 +167,9 @@ impl CustomOp3 for FlashAttn {
             unsafe { bld.launch(cfg) }.w()?;
         }
         let mut dq = dev.alloc_zeros::<f32>(b * lq * h * d)?;
-        let mut dk = dev.alloc_zeros::<f32>(b * lk * h * d)?;
-        let mut dv = dev.alloc_zeros::<f32>(b * lk * h * d)?;
+        // dK and dV: every in-range row is written by the kernel, in bf16
+        let mut dk = unsafe { dev.alloc::<bf16>(b * lk * h * d) }?;
+        let mut dv = unsafe { dev.alloc::<bf16>(b * lk * h * d) }?;
         {
             let (qs, qo) = slice_of!(q, bf16);
             let (ks, ko) = slice_of!(k, bf16);
@@ -206,7 +185,7 @@ impl CustomOp3 for FlashAttn {
             let smem = bwd_smem(d);
             func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
             let cfg = LaunchConfig {
-                grid_dim: (lk.div_ceil(BK) as u32, h as u32, b as u32),
+                grid_dim: (lk.div_ceil(BK_BWD) as u32, h as u32, b as u32),
                 block_dim: (THREADS, 1, 1),
                 shared_mem_bytes: smem as u32,
             };
@@ -216,12 +195,7 @@ impl CustomOp3 for FlashAttn {
             bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
             unsafe { bld.launch(cfg) }.w()?;
         }
-        let dt = q.dtype();
-        Ok((
-            Some(wrap(dq, &dev, (b, lq, h, d)).to_dtype(dt)?),
-            Some(wrap(dk, &dev, (b, lk, h, d)).to_dtype(dt)?),
-            Some(wrap(dv, &dev, (b, lk, h, d)).to_dtype(dt)?),
-        ))
+        Ok((Some(wrap(dq, &dev, (b, lq, h, d)).to_dtype(DType::BF16)?), Some(wrap(dk, &dev, (b, lk, h, d))), Some(wrap(dv, &dev, (b, lk, h, d)))))
     }
 }
 
