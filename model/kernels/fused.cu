@@ -219,20 +219,97 @@ __device__ void gelu_bwd(const T* x, const T* dy, T* dx, size_t n) {
 }
 
 // ---------------------------------------------------------------- AdamW (in place, flat fp32)
-// state = [master | exp_avg | exp_avg_sq], each n values; g the gradient (f32)
-// of the k elements off..off + k.
-extern "C" __global__ void nf_adamw_f32(float* state, const float* g, size_t n, size_t off, size_t k, float lr, float b1, float b2, float eps,
-                                        float wd, float bc1, float bc2, float gscale) {
+// state = [master | exp_avg | exp_avg_sq], each n values; g the gradient (f32,
+// or bf16 straight from the gradient store: the conversion is exact) of the k
+// elements off..off + k.
+template <typename G>
+__device__ void adamw(float* state, const G* g, size_t n, size_t off, size_t k, float lr, float b1, float b2, float eps,
+                      float wd, float bc1, float bc2, float gscale) {
   size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
   if (i >= k) return;
   float* p = state + off; float* m = state + n + off; float* v = state + 2 * n + off;
-  float gi = g[i] * gscale;
+  float gi = tof(g[i]) * gscale;
   float mi = b1 * m[i] + (1.f - b1) * gi;
   float vi = b2 * v[i] + (1.f - b2) * gi * gi;
   m[i] = mi; v[i] = vi;
   float upd = (mi / bc1) / (sqrtf(vi / bc2) + eps);
   p[i] = p[i] * (1.f - lr * wd) - lr * upd;
 }
+#define ADAMW_ENTRY(G, S)                                                                                            \
+  extern "C" __global__ void nf_adamw_##S(float* state, const G* g, size_t n, size_t off, size_t k, float lr, float b1, \
+                                          float b2, float eps, float wd, float bc1, float bc2, float gscale) {         \
+    adamw<G>(state, g, n, off, k, lr, b1, b2, eps, wd, bc1, bc2, gscale);                                              \
+  }
+ADAMW_ENTRY(float, f32)
+ADAMW_ENTRY(bf16, bf16g)
+
+// ---------------------------------------------------------------- squared norms
+// out[r] = sum of x[i]^2 over row r of SUMSQ_ROW values (the last row shorter),
+// in f32, one block per row, in a fixed order (the same bits on every run).
+#define SUMSQ_ROW 65536
+template <typename T>
+__device__ void sumsq_rows(const T* x, size_t n, float* out) {
+  const size_t a = (size_t)blockIdx.x * SUMSQ_ROW, e = min(n, a + SUMSQ_ROW);
+  float s = 0.f;
+  for (size_t i = a + threadIdx.x; i < e; i += blockDim.x) { float v = tof(x[i]); s += v * v; }
+  __shared__ float ws[32];
+  s = warp_sum(s);
+  if ((threadIdx.x & 31) == 0) ws[threadIdx.x >> 5] = s;
+  __syncthreads();
+  if (threadIdx.x < 32) {
+    s = threadIdx.x < (blockDim.x >> 5) ? ws[threadIdx.x] : 0.f;
+    s = warp_sum(s);
+    if (threadIdx.x == 0) out[blockIdx.x] = s;
+  }
+}
+extern "C" __global__ void nf_sumsq_rows_f32(const float* x, size_t n, float* out) { sumsq_rows<float>(x, n, out); }
+extern "C" __global__ void nf_sumsq_rows_bf16(const bf16* x, size_t n, float* out) { sumsq_rows<bf16>(x, n, out); }
+
+// ---------------------------------------------------------------- master -> parameter
+// dst[i] = src[i] (f32 master values into a parameter of dtype T, in place).
+template <typename T>
+__device__ void cast_from_f32(T* dst, const float* src, size_t n) {
+  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (i < n) dst[i] = fromf<T>(src[i]);
+}
+extern "C" __global__ void nf_cast_from_f32_f32(float* dst, const float* src, size_t n) { cast_from_f32<float>(dst, src, n); }
+extern "C" __global__ void nf_cast_from_f32_bf16(bf16* dst, const float* src, size_t n) { cast_from_f32<bf16>(dst, src, n); }
+
+// ---------------------------------------------------------------- bias add (Linear)
+// y = x + b over rows of D (b broadcast); the sum in f32, rounded once, as candle's add.
+template <typename T>
+__device__ void bias_add(const T* x, const T* b, T* y, size_t n, unsigned D) {
+  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
+  if (i < n) y[i] = fromf<T>(tof(x[i]) + tof(b[(unsigned)(i % D)]));
+}
+// db = column sums of dy (N, D) in f32, in a fixed order: partial sums over
+// chunks of BG_ROWS rows (grid.y = chunk), then over the chunks.
+#define BG_ROWS 64
+template <typename T>
+__device__ void bias_grad_part(const T* dy, float* part, int N, int D) {
+  int col = blockIdx.x * blockDim.x + threadIdx.x, c = blockIdx.y;
+  if (col >= D) return;
+  int r0 = c * BG_ROWS, r1 = min(N, r0 + BG_ROWS);
+  float s = 0.f;
+  for (int r = r0; r < r1; r++) s += tof(dy[(size_t)r * D + col]);
+  part[(size_t)c * D + col] = s;
+}
+extern "C" __global__ void nf_bias_grad_finish(const float* part, float* db, int chunks, int D) {
+  int col = blockIdx.x * blockDim.x + threadIdx.x;
+  if (col >= D) return;
+  float s = 0.f;
+  for (int c = 0; c < chunks; c++) s += part[(size_t)c * D + col];
+  db[col] = s;
+}
+#define BIAS_ENTRIES(T, S)                                                                                  \
+  extern "C" __global__ void nf_bias_add_##S(const T* x, const T* b, T* y, size_t n, unsigned D) {           \
+    bias_add<T>(x, b, y, n, D);                                                                              \
+  }                                                                                                          \
+  extern "C" __global__ void nf_bias_grad_part_##S(const T* dy, float* part, int N, int D) {                 \
+    bias_grad_part<T>(dy, part, N, D);                                                                       \
+  }
+BIAS_ENTRIES(float, f32)
+BIAS_ENTRIES(bf16, bf16)
 
 // ---------------------------------------------------------------- entry points
 #define LN_ENTRIES(T, S)                                                                                              \

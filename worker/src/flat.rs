@@ -96,19 +96,11 @@ impl ParamIndex {
     /// of an f32 gradient rather than a new tensor.
     fn gradient_bucket_view(&self, grads: &GradStore, layout: &FlatLayout, b: usize, device: &Device) -> candle_core::Result<(Tensor, bool)> {
         let bk = &layout.buckets[b];
-        let (start, end) = (bk.start, bk.start + bk.len);
-        let vars = self.store.vars();
-        let mut parts = vec![];
-        let mut view = false;
-        for (i, e) in self.entries_in(start, end) {
-            let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
-            parts.push(match grads.get(vars[i].1.as_tensor()) {
-                Some(g) => {
-                    view = g.dtype() == DType::F32; // to_dtype is then the same storage
-                    g.flatten_all()?.narrow(0, a - e.offset, z - a)?.to_dtype(DType::F32)?
-                }
-                None => Tensor::zeros(z - a, DType::F32, device)?,
-            });
+        let mut parts = self.gradient_parts(grads, layout, b, device)?;
+        // to_dtype of an f32 gradient is the same storage (a fresh zeros part copies needlessly, harmlessly)
+        let view = parts.len() == 1 && parts[0].dtype() == DType::F32 && bk.padded == bk.len;
+        for p in parts.iter_mut() {
+            *p = p.to_dtype(DType::F32)?;
         }
         if bk.padded > bk.len {
             parts.push(Tensor::zeros(bk.padded - bk.len, DType::F32, device)?);
@@ -119,22 +111,47 @@ impl ParamIndex {
         }
     }
 
+    /// Bucket `b`'s values of the gradients in `grads`, parameter by
+    /// parameter in layout order: flat views of the gradients as they are
+    /// (any dtype, nothing copied), f32 zeros for a parameter without one.
+    pub fn gradient_parts(&self, grads: &GradStore, layout: &FlatLayout, b: usize, device: &Device) -> candle_core::Result<Vec<Tensor>> {
+        let bk = &layout.buckets[b];
+        let (start, end) = (bk.start, bk.start + bk.len);
+        let vars = self.store.vars();
+        self.entries_in(start, end)
+            .map(|(i, e)| {
+                let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
+                match grads.get(vars[i].1.as_tensor()) {
+                    Some(g) => g.flatten_all()?.narrow(0, a - e.offset, z - a),
+                    None => Tensor::zeros(z - a, DType::F32, device),
+                }
+            })
+            .collect()
+    }
+
+    /// Removes every gradient of these parameters from `grads`.
+    pub fn release_gradients(&self, grads: &mut GradStore) {
+        for (_, var) in self.store.vars() {
+            grads.remove(var.as_tensor());
+        }
+    }
+
     /// The non-empty parameters with values in `start..end`, with their index.
     fn entries_in(&self, start: usize, end: usize) -> impl Iterator<Item = (usize, &ParamEntry)> {
         let first = self.entries.partition_point(|e| e.offset + e.numel <= start);
         self.entries[first..].iter().enumerate().map(move |(i, e)| (first + i, e)).take_while(move |(_, e)| e.offset < end).filter(|(_, e)| e.numel > 0)
     }
 
-    /// The squared L2 norm of the gradients in `grads`, summed exactly as
-    /// [`sumsq_parts`] sums the buckets [`Self::take_gradient_buckets`]
-    /// would make (the same bits), one bucket at a time (views of f32
-    /// gradients, transient tensors of others).
+    /// The squared L2 norm of the gradients in `grads`, read in place: the
+    /// [`sumsq_parts`] of every bucket's [`Self::gradient_parts`] in order
+    /// (a fixed order, so the same bits on every run; not necessarily the
+    /// bits of the buckets' own norm, whose rows cut across parameters).
     pub fn gradient_sumsq(&self, grads: &GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<f64> {
-        let mut partials = vec![];
+        let mut parts = vec![];
         for b in 0..layout.buckets.len() {
-            sumsq_partials(&self.gradient_bucket_view(grads, layout, b, device)?.0, &mut partials)?;
+            parts.extend(self.gradient_parts(grads, layout, b, device)?);
         }
-        sumsq_finish(partials)
+        sumsq_parts(&parts)
     }
 
     /// Writes full-length padded buckets (e.g. all-gathered parameters) into
@@ -170,6 +187,16 @@ impl ParamIndex {
 
     /// Writes the flat f32 values `(N,)` into the parameters (cast to their dtype).
     pub fn assign(&self, flat: &Tensor) -> candle_core::Result<()> {
+        #[cfg(feature = "cuda")]
+        if nf_model::cuda::enabled_for(flat) {
+            // converted in place by one kernel per parameter (to_dtype + set made two passes)
+            for ((_, var), e) in self.store.vars().iter().zip(&self.entries) {
+                if e.numel > 0 {
+                    var.as_tensor().inplace_op2(&flat.narrow(0, e.offset, e.numel)?, &nf_model::cuda::fused::CastInto)?;
+                }
+            }
+            return Ok(());
+        }
         for ((_, var), e) in self.store.vars().iter().zip(&self.entries) {
             let v = flat.narrow(0, e.offset, e.numel)?.reshape(e.shape.as_slice())?.to_dtype(var.dtype())?;
             var.set(&v)?;
@@ -197,10 +224,23 @@ pub fn sumsq(t: &Tensor) -> candle_core::Result<f64> {
 }
 
 /// `Σ t²` over every element of every part, as f64, with one transfer to
-/// the host: each part's row sums (f32, on the device) are summed in f64 in
-/// part order, so the result depends only on how the values are cut into
-/// parts, never on the run.
+/// the host: each part's row sums (f32, on the device; rows of 2¹⁶ values,
+/// then the rest) are summed in f64 in part order, so the result depends
+/// only on how the values are cut into parts, never on the run. On CUDA one
+/// kernel per part reads it in place (f32 or bf16) into a shared buffer.
 pub fn sumsq_parts(parts: &[Tensor]) -> candle_core::Result<f64> {
+    #[cfg(feature = "cuda")]
+    if let Some(p) = parts.first().filter(|p| nf_model::cuda::enabled_for(p)) {
+        use nf_model::cuda::fused::SumsqRows;
+        let rows: usize = parts.iter().map(|p| SumsqRows::rows(p.elem_count())).sum();
+        let acc = Tensor::zeros(rows.max(1), DType::F32, p.device())?;
+        let mut at = 0;
+        for p in parts {
+            acc.inplace_op2(&p.flatten_all()?.contiguous()?, &SumsqRows { at })?;
+            at += SumsqRows::rows(p.elem_count());
+        }
+        return Ok(acc.to_vec1::<f32>()?.iter().map(|&x| x as f64).sum());
+    }
     let mut partials = Vec::with_capacity(2 * parts.len());
     for t in parts {
         sumsq_partials(t, &mut partials)?;
@@ -336,7 +376,8 @@ mod tests {
     }
 
     /// A world of one norms and steps straight from the store (no taken
-    /// buckets): the same norm bits and the same AdamW state as taking them.
+    /// buckets): the same norm up to rounding and the same AdamW state bits
+    /// as taking them.
     #[test]
     fn stepping_from_the_store_equals_stepping_the_taken_buckets() {
         use crate::optim::{AdamW, OptimizerConfig};
@@ -352,7 +393,9 @@ mod tests {
         let mut g2 = loss().backward().unwrap();
         let s_taken = sumsq_parts(&buckets).unwrap();
         let s_store = index.gradient_sumsq(&g2, &layout, &dev).unwrap();
-        assert_eq!(s_taken.to_bits(), s_store.to_bits(), "norms {s_taken} vs {s_store}");
+        // the same values summed in other rows (per parameter, not per bucket)
+        assert!((s_taken - s_store).abs() <= 1e-6 * s_taken, "norms {s_taken} vs {s_store}");
+        assert_eq!(s_store.to_bits(), index.gradient_sumsq(&g2, &layout, &dev).unwrap().to_bits(), "the store's norm is the same on every call");
         assert!(ts.iter().enumerate().all(|(i, t)| (i == 2) == g2.get(t).is_none()), "the norm leaves the gradients in the store");
         let parts: Vec<(usize, Tensor)> = buckets.iter().zip(&layout.buckets).map(|(t, b)| (b.start, t.narrow(0, 0, b.len).unwrap())).collect();
         taken.step_parts(&parts, 0.5, 1e-2).unwrap();

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var, D};
 use nf_model::cuda::flash::{flash_attention, FlashMask};
-use nf_model::cuda::fused::{GroupIndex, Gated, Gelu, LnMod, RmsRope};
+use nf_model::cuda::fused::{BiasAdd, GroupIndex, Gated, Gelu, LnMod, RmsRope};
 use nf_model::mask::{BlockMask, SequenceLayout};
 use nf_model::ops;
 use nf_model::Rng;
@@ -217,6 +217,52 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         rows.push(Row { what: "AdamW fused f32: master".into(), err: rel(&fused.master.to_device(&Device::Cpu)?, &comp.master)?, tol: 1e-6, fused_ms: 0.0, composite_ms: 0.0 });
         rows.push(Row { what: "AdamW fused f32: exp_avg_sq".into(), err: rel(&fused.v.to_device(&Device::Cpu)?, &comp.v)?, tol: 1e-6, fused_ms: 0.0, composite_ms: 0.0 });
     }
+    {
+        // the Linear's bias add: rows of 300 (not a multiple of the block), 1001 rows (> one chunk of the bias gradient)
+        let x = Var::from_tensor(&randn(&mut rng, &[1001, 300], dev, DType::F32)?)?;
+        let bv = Var::from_tensor(&randn(&mut rng, &[300], dev, DType::F32)?)?;
+        let r = randn(&mut rng, &[1001, 300], dev, DType::F32)?;
+        let y = x.as_tensor().apply_op2(bv.as_tensor(), BiasAdd)?;
+        let g = (&y * &r)?.sum_all()?.backward()?;
+        let yr = x.as_tensor().broadcast_add(bv.as_tensor())?;
+        let gr = (&yr * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: "bias add f32: out".into(), err: rel(&y, &yr)?, tol: 1e-7, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "bias add f32: dx".into(), err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?, tol: 1e-7, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "bias add f32: db".into(), err: rel(g.get(bv.as_tensor()).unwrap(), gr.get(bv.as_tensor()).unwrap())?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    {
+        // a world of one steps from bf16 gradients as they are: the same bits as from their f32 copies
+        let n = 70_001;
+        let cfg = nf_worker_optim_cfg();
+        let p0 = randn(&mut rng, &[n], dev, DType::F32)?;
+        let mut from16 = crate::optim::AdamW::new(&cfg, p0.clone())?;
+        let mut from32 = crate::optim::AdamW::new(&cfg, p0)?;
+        for i in 0..2 {
+            let g = randn(&mut rng, &[n], dev, DType::BF16)?;
+            let k = n / 2;
+            let lr = 1e-3 * (i + 1) as f64;
+            from16.step_parts(&[(0, g.narrow(0, 0, k)?), (k, g.narrow(0, k, n - k)?)], 0.7, lr)?;
+            from32.step(&g.to_dtype(DType::F32)?, 0.7, lr)?;
+        }
+        let diff = (&from16.master - &from32.master)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
+        rows.push(Row { what: "AdamW from bf16 gradients = from f32 copies (max abs diff)".into(), err: diff, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    {
+        // squared norms read in place (f32 and bf16, parts of several rows) vs f64 on the host
+        let parts = [randn(&mut rng, &[(1 << 16) * 3 + 77], dev, DType::F32)?, randn(&mut rng, &[1000], dev, DType::BF16)?, randn(&mut rng, &[1 << 17], dev, DType::BF16)?];
+        let want: f64 = parts.iter().map(|p| -> candle_core::Result<f64> { Ok(p.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_device(&Device::Cpu)?.to_scalar::<f64>()?) }).sum::<candle_core::Result<f64>>()?;
+        let got = crate::flat::sumsq_parts(&parts)?;
+        rows.push(Row { what: "squared norm of f32 + bf16 parts (in-place rows)".into(), err: (got - want).abs() / want, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    for dt in [DType::BF16, DType::F32] {
+        // master values into a parameter in place: the same values as to_dtype
+        let src = randn(&mut rng, &[10_000], dev, DType::F32)?;
+        let param = Tensor::zeros((40, 50), dt, dev)?;
+        param.inplace_op2(&src.narrow(0, 3000, 2000)?, &nf_model::cuda::fused::CastInto)?;
+        let want = src.narrow(0, 3000, 2000)?.reshape((40, 50))?.to_dtype(dt)?;
+        let diff = (param.to_dtype(DType::F32)? - want.to_dtype(DType::F32)?)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
+        rows.push(Row { what: format!("master into a {dt:?} parameter in place (max abs diff)"), err: diff, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+    }
 
     {
         // activation recomputation on the device: a tiny model's gradients, recomputed vs stored
@@ -306,6 +352,14 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
     let fused_gelu = time_it(dev, || xf.as_tensor().apply_op1(Gelu)?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
     let comp_gelu = time_it(dev, || xf.as_tensor().gelu()?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
     rows.push(Row { what: "time: GELU(tanh) (B, L, 4096) bf16 (fwd+bwd)".into(), err: 0.0, tol: 1.0, fused_ms: fused_gelu * 1e3, composite_ms: comp_gelu * 1e3 });
+    {
+        // the FFN's first Linear's bias at the small preset's shape
+        let y = Var::from_tensor(&randn(&mut rng, &[2 * l, 4096], dev, bf)?)?;
+        let bb = Var::from_tensor(&randn(&mut rng, &[4096], dev, bf)?)?;
+        let fused = time_it(dev, || y.as_tensor().apply_op2(bb.as_tensor(), BiasAdd)?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
+        let comp = time_it(dev, || y.as_tensor().broadcast_add(bb.as_tensor())?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
+        rows.push(Row { what: format!("time: bias add ({}, 4096) bf16 (fwd+bwd)", 2 * l), err: 0.0, tol: 1.0, fused_ms: fused * 1e3, composite_ms: comp * 1e3 });
+    }
     // AdamW over the small preset's 382M parameters (MCP on)
     {
         let n = 382_000_000usize;

@@ -182,7 +182,9 @@ impl AdamW {
                 gscale: grad_scale as f32,
                 offset,
             };
-            p.inplace_op2(&g.to_dtype(DType::F32)?.flatten_all()?.contiguous()?, &op)?;
+            // a bf16 gradient on CUDA is read as it is (the kernel converts, exactly)
+            let g = if g.dtype() == DType::BF16 && g.device().is_cuda() { g } else { g.to_dtype(DType::F32)? };
+            p.inplace_op2(&g.flatten_all()?.contiguous()?, &op)?;
         }
         if next != n {
             candle_core::bail!("AdamW gradient parts cover {next} values, the master has {n}");

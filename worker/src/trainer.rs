@@ -412,8 +412,8 @@ impl Trainer {
         let mut grads = losses.backward()?;
         let mut local = losses.values()?;
         drop(losses); // the graph: activations go before the gradients are copied
-        // A world of one steps from candle's store bucket by bucket (no f32
-        // copy of the whole gradient); others exchange f32 buckets.
+        // A world of one norms and steps reading candle's store in place (no
+        // f32 copy of any gradient); others exchange f32 buckets.
         let (buckets, local_sumsq) = if world == 1 {
             (None, self.index.gradient_sumsq(&grads, &self.layout, &dev)?)
         } else {

@@ -38,15 +38,18 @@ pub enum Gradients<'a> {
     Buckets(Vec<Tensor>),
     /// Still in candle's store, with their squared norm
     /// ([`ParamIndex::gradient_sumsq`]): a world of one has nothing to
-    /// exchange and steps from the store bucket by bucket, so no f32 copy of
-    /// the whole gradient is ever held (with bf16 gradients: 2 bytes a
-    /// parameter after backward instead of 4).
+    /// exchange and steps from the store, reading each gradient in place, so
+    /// no f32 copy of any gradient is made (with bf16 gradients: 2 bytes a
+    /// parameter after backward instead of 4, and no conversion pass).
     Store { grads: &'a mut GradStore, sumsq: f64 },
 }
 
-/// AdamW on one bucket at a time made from `grads` (each gradient leaves the
-/// store with its last value): part `b` is the first `len(b)` values of
-/// bucket `b`. The same bits as stepping the taken buckets.
+/// AdamW straight from `grads`, parameter part by parameter part
+/// ([`ParamIndex::gradient_parts`]: the gradients read in place, bf16
+/// included, so no f32 bucket is built); part `b` of the master is bucket
+/// `b`'s `len(b)` values (its real values, then zeros: a world-of-one shard
+/// holds the bucket's padding). The same AdamW bits as stepping the taken
+/// buckets; every gradient then leaves the store.
 #[allow(clippy::too_many_arguments)]
 pub fn step_from_store(
     opt: &mut AdamW,
@@ -58,13 +61,25 @@ pub fn step_from_store(
     lr: f64,
 ) -> candle_core::Result<()> {
     let dev = opt.master.device().clone();
+    let mut parts = vec![];
     let mut off = 0;
-    let parts = (0..layout.buckets.len()).map(|b| {
-        let (o, k) = (off, len(b));
-        off += k;
-        index.take_gradient_bucket(grads, layout, b, &dev)?.narrow(0, 0, k).map(|t| (o, t))
-    });
-    opt.step_stream(parts, grad_scale, lr)
+    for (b, bk) in layout.buckets.iter().enumerate() {
+        let k = len(b);
+        if k < bk.len {
+            candle_core::bail!("part {b} of the master has {k} values, fewer than its bucket's {}", bk.len);
+        }
+        for p in index.gradient_parts(grads, layout, b, &dev)? {
+            let n = p.elem_count();
+            parts.push((off, p));
+            off += n;
+        }
+        if k > bk.len {
+            parts.push((off, Tensor::zeros(k - bk.len, candle_core::DType::F32, &dev)?));
+            off += k - bk.len;
+        }
+    }
+    index.release_gradients(grads);
+    opt.step_stream(parts.into_iter().map(Ok), grad_scale, lr)
 }
 
 /// Applies this rank's gradients at rate `lr`.

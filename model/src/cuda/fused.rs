@@ -379,28 +379,209 @@ impl CustomOp1 for Gelu {
     }
 }
 
+// ---------------------------------------------------------------- bias add
+
+/// `y = x + b` with `b (D,)` broadcast over the rows of `x (…, D)` (the
+/// Linear's bias): one vectorless pass where candle's broadcast add indexes
+/// strides per element (it took twice the GEMMs' time in the small
+/// preset's forward). Backward: `dx = dy`, `db` = column sums of `dy` in
+/// f32, in a fixed order.
+pub struct BiasAdd;
+
+const BG_ROWS: usize = 64;
+
+impl CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "nf-bias-add"
+    }
+    fn cpu_fwd(&self, _: &CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<(CpuStorage, Shape)> {
+        candle_core::bail!("fused bias add runs on CUDA only")
+    }
+    fn cuda_fwd(&self, x: &CudaStorage, xl: &Layout, b: &CudaStorage, bl: &Layout) -> Result<(CudaStorage, Shape)> {
+        let d = *xl.dims().last().unwrap_or(&0);
+        if !xl.is_contiguous() || !bl.is_contiguous() || bl.dims() != [d] || x.dtype() != b.dtype() {
+            candle_core::bail!(
+                "fused bias add wants a contiguous input (…, D) and a bias (D,) of its dtype: input {:?} {:?}, bias {:?} {:?}",
+                xl.dims(),
+                x.dtype(),
+                bl.dims(),
+                b.dtype()
+            );
+        }
+        let dev = x.device().clone();
+        let n = xl.shape().elem_count();
+        let du = d as u32;
+        let out = with_dtype!(x.dtype(), T, {
+            let xs = x.as_cuda_slice::<T>()?.slice(xl.start_offset()..);
+            let bs = b.as_cuda_slice::<T>()?.slice(bl.start_offset()..);
+            let mut y = unsafe { dev.alloc::<T>(n) }?;
+            if n > 0 {
+                let f = dev.get_or_load_custom_func(&format!("nf_bias_add_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+                let mut bld = f.builder();
+                bld.arg(&xs).arg(&bs).arg(&mut y).arg(&n).arg(&du);
+                unsafe { bld.launch(cfg1(n)) }.w()?;
+            }
+            CudaStorage::wrap_cuda_slice(y, dev.clone())
+        });
+        Ok((out, xl.shape().clone()))
+    }
+    fn bwd(&self, _x: &Tensor, b: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dev = cuda_device(dy)?;
+        let d = b.elem_count();
+        let dyc = dy.contiguous()?;
+        let rows = dyc.elem_count() / d.max(1);
+        let chunks = rows.div_ceil(BG_ROWS).max(1);
+        let mut part = dev.alloc_zeros::<f32>(chunks * d)?;
+        let mut db = dev.alloc_zeros::<f32>(d)?;
+        let (ni, di, ci) = (rows as i32, d as i32, chunks as i32);
+        with_dtype!(dyc.dtype(), T, {
+            view!(dyc, T, dyv);
+            let f = dev.get_or_load_custom_func(&format!("nf_bias_grad_part_{}", suffix(dyc.dtype())?), "nf_fused", FUSED_PTX)?;
+            let mut bld = f.builder();
+            bld.arg(&dyv.0).arg(&mut part).arg(&ni).arg(&di);
+            let cfg = LaunchConfig { grid_dim: (d.div_ceil(THREADS as usize) as u32, chunks as u32, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 };
+            unsafe { bld.launch(cfg) }.w()?;
+        });
+        let f = dev.get_or_load_custom_func("nf_bias_grad_finish", "nf_fused", FUSED_PTX)?;
+        let mut bld = f.builder();
+        bld.arg(&part).arg(&mut db).arg(&ci).arg(&di);
+        unsafe { bld.launch(cfg1(d)) }.w()?;
+        Ok((Some(dy.clone()), Some(wrap(db, &dev, d).to_dtype(b.dtype())?)))
+    }
+}
+
 // ---------------------------------------------------------------- AdamW
 
 /// The CUDA side of [`crate::adamw::AdamWStep`]: one thread per element of
 /// `state = [master | exp_avg | exp_avg_sq]` (3n f32, in place), gradient `g`
-/// (k f32) for the elements `op.offset..op.offset + k`.
+/// (k values, f32 or bf16: a gradient straight from candle's store needs no
+/// f32 copy) for the elements `op.offset..op.offset + k`.
 pub(crate) fn adamw_step(op: &crate::adamw::AdamWStep, s: &mut CudaStorage, sl: &Layout, g: &CudaStorage, gl: &Layout) -> Result<()> {
     let (n, k) = op.check(sl, gl)?;
-    if s.dtype() != DType::F32 || g.dtype() != DType::F32 {
-        candle_core::bail!("fused AdamW wants f32 state and gradient, got {:?} and {:?}", s.dtype(), g.dtype());
-    }
+    let kernel = match (s.dtype(), g.dtype()) {
+        (DType::F32, DType::F32) => "nf_adamw_f32",
+        (DType::F32, DType::BF16) => "nf_adamw_bf16g",
+        (sd, gd) => candle_core::bail!("fused AdamW wants an f32 state and an f32 or bf16 gradient, got {sd:?} and {gd:?}"),
+    };
     if k == 0 {
         return Ok(());
     }
     let dev = s.device().clone();
-    let gs = g.as_cuda_slice::<f32>()?.slice(gl.start_offset()..);
     let off = sl.start_offset();
     let st = s.as_cuda_slice_mut::<f32>()?;
     let mut st = st.slice_mut(off..);
-    let f = dev.get_or_load_custom_func("nf_adamw_f32", "nf_fused", FUSED_PTX)?;
+    let f = dev.get_or_load_custom_func(kernel, "nf_fused", FUSED_PTX)?;
     let mut b = f.builder();
-    b.arg(&mut st).arg(&gs).arg(&n).arg(&op.offset).arg(&k).arg(&op.lr).arg(&op.b1).arg(&op.b2).arg(&op.eps).arg(&op.wd);
+    let (g32, g16);
+    b.arg(&mut st);
+    if g.dtype() == DType::F32 {
+        g32 = g.as_cuda_slice::<f32>()?.slice(gl.start_offset()..);
+        b.arg(&g32);
+    } else {
+        g16 = g.as_cuda_slice::<bf16>()?.slice(gl.start_offset()..);
+        b.arg(&g16);
+    }
+    b.arg(&n).arg(&op.offset).arg(&k).arg(&op.lr).arg(&op.b1).arg(&op.b2).arg(&op.eps).arg(&op.wd);
     b.arg(&op.bc1).arg(&op.bc2).arg(&op.gscale);
     unsafe { b.launch(cfg1(k)) }.w()?;
     Ok(())
+}
+
+// ---------------------------------------------------------------- squared norms, master -> parameters
+
+/// Values per row of [`sumsq_rows`].
+pub const SUMSQ_ROW: usize = 1 << 16;
+
+/// `Σ x²` of each row of [`SUMSQ_ROW`] values of a contiguous f32 or bf16
+/// tensor (the last row shorter), read in place, into `acc[at..at + rows]`
+/// (f32): `acc.inplace_op2(&x, &SumsqRows { at })`. One pass over the values
+/// in a fixed order (the same bits on every run), where a cast, a square and
+/// a candle reduction made three; many tensors' rows share one `acc`, so
+/// one transfer reads every partial sum.
+pub struct SumsqRows {
+    pub at: usize,
+}
+
+impl SumsqRows {
+    /// Rows of a tensor of `n` values.
+    pub fn rows(n: usize) -> usize {
+        n.div_ceil(SUMSQ_ROW)
+    }
+}
+
+impl candle_core::InplaceOp2 for SumsqRows {
+    fn name(&self) -> &'static str {
+        "nf-sumsq-rows"
+    }
+    fn cpu_fwd(&self, _: &mut CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<()> {
+        candle_core::bail!("SumsqRows runs on CUDA only")
+    }
+    fn cuda_fwd(&self, acc: &mut CudaStorage, al: &Layout, x: &CudaStorage, xl: &Layout) -> Result<()> {
+        let n = xl.shape().elem_count();
+        let rows = Self::rows(n);
+        if !al.is_contiguous() || !xl.is_contiguous() || acc.dtype() != DType::F32 || self.at + rows > al.shape().elem_count() {
+            candle_core::bail!(
+                "SumsqRows wants a contiguous f32 accumulator with room for {rows} rows at {} and a contiguous input: accumulator {:?} {:?}",
+                self.at,
+                al.shape(),
+                acc.dtype()
+            );
+        }
+        if rows == 0 {
+            return Ok(());
+        }
+        let dev = acc.device().clone();
+        let f = dev.get_or_load_custom_func(&format!("nf_sumsq_rows_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+        let out = acc.as_cuda_slice_mut::<f32>()?;
+        let mut out = out.slice_mut(al.start_offset() + self.at..);
+        let mut b = f.builder();
+        with_dtype!(x.dtype(), T, {
+            let xs = x.as_cuda_slice::<T>()?.slice(xl.start_offset()..);
+            b.arg(&xs).arg(&n).arg(&mut out);
+            let cfg = LaunchConfig { grid_dim: (rows as u32, 1, 1), block_dim: (256, 1, 1), shared_mem_bytes: 0 };
+            unsafe { b.launch(cfg) }.w()?;
+        });
+        Ok(())
+    }
+}
+
+/// Writes f32 values into a parameter in place (f32 or bf16, converted in
+/// the kernel): `param.inplace_op2(&values, &CastInto)`, `values` a
+/// contiguous view with the parameter's element count (a slice of the
+/// optimizer's master). One pass, where `to_dtype` then `Var::set` made two.
+pub struct CastInto;
+
+impl candle_core::InplaceOp2 for CastInto {
+    fn name(&self) -> &'static str {
+        "nf-cast-into"
+    }
+    fn cpu_fwd(&self, _: &mut CpuStorage, _: &Layout, _: &CpuStorage, _: &Layout) -> Result<()> {
+        candle_core::bail!("CastInto runs on CUDA only")
+    }
+    fn cuda_fwd(&self, d: &mut CudaStorage, dl: &Layout, s: &CudaStorage, sl: &Layout) -> Result<()> {
+        let n = dl.shape().elem_count();
+        if !dl.is_contiguous() || !sl.is_contiguous() || sl.shape().elem_count() != n || s.dtype() != DType::F32 {
+            candle_core::bail!(
+                "CastInto wants a contiguous destination and a contiguous f32 source of its size: destination {:?}, source {:?} {:?}",
+                dl.shape(),
+                sl.shape(),
+                s.dtype()
+            );
+        }
+        if n == 0 {
+            return Ok(());
+        }
+        let dev = d.device().clone();
+        let src = s.as_cuda_slice::<f32>()?.slice(sl.start_offset()..);
+        let name = format!("nf_cast_from_f32_{}", suffix(d.dtype())?);
+        let f = dev.get_or_load_custom_func(&name, "nf_fused", FUSED_PTX)?;
+        let mut b = f.builder();
+        with_dtype!(d.dtype(), T, {
+            let dst = d.as_cuda_slice_mut::<T>()?;
+            let mut dst = dst.slice_mut(dl.start_offset()..);
+            b.arg(&mut dst).arg(&src).arg(&n);
+            unsafe { b.launch(cfg1(n)) }.w()?;
+        });
+        Ok(())
+    }
 }
