@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# One device call of the 2026-12-14 session (bench/gpu.sh's sections, with a
+# deadline and partial results saved after each step): .gpu/worker is the
+# build under test, .gpu/worker-old the previous build (the fallback when a
+# kernel check fails). Carry .gpu (bench/pack-gpu.sh, then gzip the old
+# worker as .gpu/worker-old.gz). The first call (05:44Z, raw results in
+# bench/results/h100-fa2/) ran: check-kernels (new), bench small
+# --compare-mcp --profile-ops, torch small, bench small with
+# NF_POOL_RETAIN=0, bench wan5b 4L B=1, torch wan5b, check-kernels (old),
+# attn_torch.py, bench small (old); this version is the second call's list.
+set -u
+R=$OUT; export OUT=/tmp/o; mkdir -p $OUT
+SP=/opt/torch/.venv/lib/python3.12/site-packages
+export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:/usr/local/cuda/lib64
+export NCCL_NVLS_ENABLE=0
+for b in worker worker-old coordinator; do gunzip -kf .gpu/$b.gz; chmod +x .gpu/$b; done
+END=$((SECONDS + 140))
+save() { tar czf $R/r.tgz -C $OUT . ; }
+run() { # name timeout cmd...
+  local n=$1 t=$2; shift 2
+  local l=$((END - SECONDS)); [ $l -lt 20 ] && { echo "skip $n" >> $OUT/summary.txt; return 1; }
+  [ $t -gt $l ] && t=$l
+  echo "== $n $(date -u +%T)" >> $OUT/summary.txt
+  timeout $t "$@" > $OUT/$n.txt 2>&1; local rc=$?
+  echo "rc=$rc" >> $OUT/$n.txt; echo "   rc=$rc ($SECONDS s)" >> $OUT/summary.txt; save; return $rc
+}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > $OUT/gpu.txt; date -u >> $OUT/gpu.txt
+run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
+W=.gpu/worker; [ $NEWOK -ne 0 ] && W=.gpu/worker-old
+echo "bench worker: $W" >> $OUT/summary.txt
+run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
+run torch-small 100 python3 bench/torch_ref.py bench --preset small
+run bench-wan5b 120 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b.json
+run torch-wan5b 120 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
+rm -rf /tmp/nf-nccl
+run nccl-tiny 120 .gpu/coordinator launch --workers 1 --config configs/tiny-cpu.toml --worker-bin $PWD/$W --rdzv-port 0 --metrics-port 0 \
+    --set job.device=\"cuda\" --set parallel.backend=\"nccl\" --set job.steps=20 --set job.log_every=5 \
+    --set job.out_dir=\"/tmp/nf-nccl/run\" --set 'data.urls=["/tmp/nf-nccl/data"]' --set metrics.port=0
+run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --compile
+echo done >> $OUT/summary.txt; save
+cat $OUT/summary.txt
