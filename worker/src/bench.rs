@@ -66,6 +66,9 @@ pub struct BenchResult {
     pub all_step_s: Vec<f64>,
     /// Forward time per primitive of one profiled step: (name, calls, seconds).
     pub forward_profile: Vec<(String, u64, f64)>,
+    /// Backward time per op kind of that step (candle's backprop, patched:
+    /// `vendor/candle-core/NF-PATCH.md`), slowest first.
+    pub backward_profile: Vec<(String, u64, f64)>,
 }
 
 /// The points of a step where `memory_at_gib` is read.
@@ -190,7 +193,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         }
     }
     let pool_peak_gib = pool_peaks(device)?;
-    let mut forward_profile = vec![];
+    let (mut forward_profile, mut backward_profile) = (vec![], vec![]);
     if o.profile_ops {
         let mut d = obj.sample_draws(&model, &dims, 0, 999, 0)?;
         d.chunk_size = o.chunk_size;
@@ -199,12 +202,19 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         let _ = nf_model::ops::profile::take();
         let l = obj.forward_train(&model, &batch, &d)?;
         nf_model::ops::profile::enable(false);
-        drop(l);
         forward_profile = nf_model::ops::profile::take().into_iter().map(|(n, c, s)| (n.to_string(), c, s)).collect();
+        candle_core::backprop::profile::enable(true);
+        let _ = candle_core::backprop::profile::take();
+        let g = l.backward();
+        candle_core::backprop::profile::enable(false);
+        drop((g?, l));
+        backward_profile = candle_core::backprop::profile::take();
+        backward_profile.sort_by(|a, b| b.2.total_cmp(&a.2));
     }
     let med = median(&ts);
     Ok(BenchResult {
         forward_profile,
+        backward_profile,
         preset_layers: cfg.layers,
         mcp: cfg.mcp_enabled(),
         recompute: o.recompute,
@@ -313,4 +323,38 @@ pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result
         out.push(CheckRow { what: format!("gradients missing on the device: {missing:?}"), rel_err: f64::INFINITY, tol, ok: false });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `--profile-ops` times the forward by primitive and the backward by op
+    /// kind, and leaves both profilers off afterwards.
+    #[test]
+    fn profiled_step_names_forward_primitives_and_backward_ops() {
+        let o = BenchOptions {
+            model: ModelConfig::tiny(),
+            batch: 1,
+            frames: 4,
+            height: 4,
+            width: 4,
+            chunk_size: 2,
+            warmup: 0,
+            steps: 1,
+            dtype: DType::F32,
+            profile_ops: true,
+            recompute: false,
+        };
+        let r = run_bench(&o, &Device::Cpu).unwrap();
+        let names = |p: &[(String, u64, f64)]| p.iter().map(|(n, _, _)| n.clone()).collect::<Vec<_>>();
+        assert!(names(&r.forward_profile).contains(&"attention".to_string()), "forward: {:?}", r.forward_profile);
+        let mm = r.backward_profile.iter().find(|(n, _, _)| n == "matmul").unwrap_or_else(|| panic!("backward: {:?}", r.backward_profile));
+        assert!(mm.1 > 0 && mm.2 >= 0.0);
+        assert!(r.backward_profile.windows(2).all(|w| w[0].2 >= w[1].2), "slowest first");
+        // off again: a plain backward records nothing
+        let x = candle_core::Var::new(&[1f32, 2.0], &Device::Cpu).unwrap();
+        let _ = x.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(candle_core::backprop::profile::take().is_empty());
+    }
 }

@@ -482,6 +482,13 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             for (n, c, s) in &r.forward_profile {
                 println!("| {n} | {c} | {:.2} | {:.1}% |", s * 1e3, 100.0 * s / total);
             }
+            let total: f64 = r.backward_profile.iter().map(|p| p.2).sum();
+            println!("backward by op (MCP {}; device-synchronised per node), slowest first:", if r.mcp { "on" } else { "off" });
+            println!("| op | nodes | ms | share |");
+            println!("|---|---|---|---|");
+            for (n, c, s) in &r.backward_profile {
+                println!("| {n} | {c} | {:.2} | {:.1}% |", s * 1e3, 100.0 * s / total);
+            }
         }
     }
     if results.len() == 2 {
