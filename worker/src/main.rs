@@ -409,6 +409,17 @@ fn bench_device(s: &str) -> anyhow::Result<candle_core::Device> {
     })
 }
 
+/// A profile as a markdown table: name, count, ms, share of the total.
+fn print_profile(title: &str, head: &str, rows: &[(&str, u64, f64)]) {
+    let total: f64 = rows.iter().map(|p| p.2).sum();
+    println!("{title}");
+    println!("| {head} | ms | share |");
+    println!("|---|---|---|---|");
+    for (n, c, s) in rows {
+        println!("| {n} | {c} | {:.2} | {:.1}% |", s * 1e3, 100.0 * s / total);
+    }
+}
+
 fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     use nf_worker::bench::{run_bench, BenchOptions};
     let mut model = nf_model::ModelConfig::preset(&a.preset)?;
@@ -475,20 +486,11 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     }
     for r in &results {
         if !r.forward_profile.is_empty() {
-            let total: f64 = r.forward_profile.iter().map(|p| p.2).sum();
-            println!("forward by primitive (MCP {}; device-synchronised, so launch gaps are included):", if r.mcp { "on" } else { "off" });
-            println!("| primitive | calls | ms | share |");
-            println!("|---|---|---|---|");
-            for (n, c, s) in &r.forward_profile {
-                println!("| {n} | {c} | {:.2} | {:.1}% |", s * 1e3, 100.0 * s / total);
-            }
-            let total: f64 = r.backward_profile.iter().map(|p| p.2).sum();
-            println!("backward by op (MCP {}; device-synchronised per node), slowest first:", if r.mcp { "on" } else { "off" });
-            println!("| op | nodes | ms | share |");
-            println!("|---|---|---|---|");
-            for (n, c, s) in &r.backward_profile {
-                println!("| {n} | {c} | {:.2} | {:.1}% |", s * 1e3, 100.0 * s / total);
-            }
+            let mcp = if r.mcp { "on" } else { "off" };
+            let fwd: Vec<_> = r.forward_profile.iter().map(|(n, c, s)| (n.as_str(), *c, *s)).collect();
+            print_profile(&format!("forward by primitive (MCP {mcp}; device-synchronised, so launch gaps are included):"), "primitive | calls", &fwd);
+            let bwd: Vec<_> = r.backward_profile.iter().map(|(n, c, s)| (n.as_str(), *c, *s)).collect();
+            print_profile(&format!("backward by op (MCP {mcp}; device-synchronised per node), slowest first:"), "op | nodes", &bwd);
         }
     }
     if results.len() == 2 {
