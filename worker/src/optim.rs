@@ -215,9 +215,10 @@ impl AdamW {
         }
         self.t += 1;
         let c = &self.cfg;
+        // f32 whatever the parts' dtype: a world of one hands over its gradients as they are (bf16 on a GPU)
         let g = match parts {
-            [(_, g)] => g.flatten_all()?,
-            _ => Tensor::cat(&parts.iter().map(|(_, g)| g.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?, 0)?,
+            [(_, g)] => g.to_dtype(DType::F32)?.flatten_all()?,
+            _ => Tensor::cat(&parts.iter().map(|(_, g)| g.to_dtype(DType::F32)?.flatten_all()).collect::<candle_core::Result<Vec<_>>>()?, 0)?,
         };
         let g = if grad_scale != 1.0 { (g * grad_scale)? } else { g.clone() };
         self.m = ((&self.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
