@@ -152,46 +152,6 @@ impl AdamW {
         self.step_parts(&[(0, g.clone())], grad_scale, lr)
     }
 
-    /// [`Self::step_parts`] with the parts made one at a time (a world of
-    /// one steps straight from candle's gradient store, bucket by bucket, so
-    /// no f32 copy of the whole gradient exists). With the fused (packed)
-    /// state each part is applied as it comes; otherwise they are collected.
-    pub fn step_stream(&mut self, parts: impl IntoIterator<Item = candle_core::Result<(usize, Tensor)>>, grad_scale: f64, lr: f64) -> candle_core::Result<()> {
-        let Some(p) = self.packed.clone() else {
-            let parts = parts.into_iter().collect::<candle_core::Result<Vec<_>>>()?;
-            return self.step_parts(&parts, grad_scale, lr);
-        };
-        let c = &self.cfg;
-        let n = self.master.elem_count();
-        self.t += 1;
-        let mut next = 0;
-        for part in parts {
-            let (offset, g) = part?;
-            if offset != next || next + g.elem_count() > n {
-                candle_core::bail!("AdamW gradient parts must cover 0..{n} in order: a part of {} values starts at {offset}, expected {next}", g.elem_count());
-            }
-            next += g.elem_count();
-            let op = AdamWStep {
-                lr: lr as f32,
-                b1: c.beta1 as f32,
-                b2: c.beta2 as f32,
-                eps: c.eps as f32,
-                wd: c.weight_decay as f32,
-                bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
-                bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
-                gscale: grad_scale as f32,
-                offset,
-            };
-            // a bf16 gradient on CUDA is read as it is (the kernel converts, exactly)
-            let g = if g.dtype() == DType::BF16 && g.device().is_cuda() { g } else { g.to_dtype(DType::F32)? };
-            p.inplace_op2(&g.flatten_all()?.contiguous()?, &op)?;
-        }
-        if next != n {
-            candle_core::bail!("AdamW gradient parts cover {next} values, the master has {n}");
-        }
-        Ok(())
-    }
-
     /// One update whose gradient comes in parts `(offset, values)` that
     /// together cover the master once, in order (the trainer's reduced
     /// buckets: no full-length gradient is joined), each multiplied by
@@ -210,11 +170,27 @@ impl AdamW {
         if next != n {
             candle_core::bail!("AdamW gradient parts cover {next} values, the master has {n}");
         }
-        if self.packed.is_some() {
-            return self.step_stream(parts.iter().map(|(o, g)| Ok((*o, g.clone()))), grad_scale, lr);
-        }
         self.t += 1;
         let c = &self.cfg;
+        if let Some(p) = &self.packed {
+            for (offset, g) in parts {
+                let op = AdamWStep {
+                    lr: lr as f32,
+                    b1: c.beta1 as f32,
+                    b2: c.beta2 as f32,
+                    eps: c.eps as f32,
+                    wd: c.weight_decay as f32,
+                    bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
+                    bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
+                    gscale: grad_scale as f32,
+                    offset: *offset,
+                };
+                // a bf16 gradient on CUDA is read as it is (the kernel converts, exactly)
+                let g = if g.dtype() == DType::BF16 && g.device().is_cuda() { g.clone() } else { g.to_dtype(DType::F32)? };
+                p.inplace_op2(&g.flatten_all()?.contiguous()?, &op)?;
+            }
+            return Ok(());
+        }
         // f32 whatever the parts' dtype: a world of one hands over its gradients as they are (bf16 on a GPU)
         let g = match parts {
             [(_, g)] => g.to_dtype(DType::F32)?.flatten_all()?,

@@ -79,7 +79,7 @@ pub fn step_from_store(
         }
     }
     index.release_gradients(grads);
-    opt.step_stream(parts.into_iter().map(Ok), grad_scale, lr)
+    opt.step_parts(&parts, grad_scale, lr)
 }
 
 /// Applies this rank's gradients at rate `lr`.
