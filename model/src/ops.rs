@@ -161,6 +161,17 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     })
 }
 
+/// `y + b`, the bias `b (D,)` broadcast over the rows of `y (…, D)` (the
+/// Linear's bias; the Linear profiles it as `linear_bias`). On CUDA one fused
+/// pass, backward with a fixed-order f32 column sum (`cuda::fused::BiasAdd`).
+pub fn bias_add(y: &Tensor, b: &Tensor) -> Result<Tensor> {
+    #[cfg(feature = "cuda")]
+    if crate::cuda::enabled_for(y) && y.dtype() == b.dtype() {
+        return y.contiguous()?.apply_op2(b, crate::cuda::fused::BiasAdd);
+    }
+    y.broadcast_add(b)
+}
+
 /// Numerically stable softmax over the last dim. The row max is a constant
 /// shift (softmax is invariant to it), so it is detached.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {

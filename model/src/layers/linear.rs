@@ -45,13 +45,7 @@ impl Linear {
         let dev = x.device();
         let x2 = scope("linear_reshape", dev, || x.reshape((rows, in_dim)))?; // (N, in)
         let y = scope("linear_matmul", dev, || x2.matmul(&self.weight.t()?))?;
-        let y = scope("linear_bias", dev, || {
-            #[cfg(feature = "cuda")]
-            if crate::cuda::enabled_for(&y) && y.dtype() == self.bias.dtype() {
-                return y.apply_op2(&self.bias, crate::cuda::fused::BiasAdd);
-            }
-            y.broadcast_add(&self.bias)
-        })?; // (N, out)
+        let y = scope("linear_bias", dev, || crate::ops::bias_add(&y, &self.bias))?; // (N, out)
         let mut out_dims = dims;
         *out_dims.last_mut().unwrap() = self.out_dim();
         y.reshape(out_dims)
