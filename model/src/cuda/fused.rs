@@ -382,12 +382,13 @@ impl CustomOp1 for Gelu {
 // ---------------------------------------------------------------- bias add
 
 /// `y = x + b` with `b (D,)` broadcast over the rows of `x (…, D)` (the
-/// Linear's bias): one vectorless pass where candle's broadcast add indexes
-/// strides per element (it took twice the GEMMs' time in the small
+/// Linear's bias): one elementwise pass, where candle's broadcast add
+/// computes a strided index per element (it took twice the GEMMs' time in the small
 /// preset's forward). Backward: `dx = dy`, `db` = column sums of `dy` in
 /// f32, in a fixed order.
 pub struct BiasAdd;
 
+/// Rows per partial sum of the bias gradient (`BG_ROWS` in fused.cu).
 const BG_ROWS: usize = 64;
 
 impl CustomOp2 for BiasAdd {
