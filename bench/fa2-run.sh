@@ -7,14 +7,16 @@
 # bench/results/h100-fa2/) ran: check-kernels (new), bench small
 # --compare-mcp --profile-ops, torch small, bench small with
 # NF_POOL_RETAIN=0, bench wan5b 4L B=1, torch wan5b, check-kernels (old),
-# attn_torch.py, bench small (old); this version is the second call's list.
+# attn_torch.py, bench small (old). The second call (2026-12-14 08:1xZ,
+# raw in bench/results/h100-bias/) measures the fused bias add and the
+# in-place world-1 optimizer: this version is its list.
 set -u
 R=$OUT; export OUT=/tmp/o; mkdir -p $OUT
 SP=/opt/torch/.venv/lib/python3.12/site-packages
 export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:/usr/local/cuda/lib64
 export NCCL_NVLS_ENABLE=0
 for b in worker worker-old coordinator; do gunzip -kf .gpu/$b.gz; chmod +x .gpu/$b; done
-END=$((SECONDS + 140))
+END=$((SECONDS + ${NF_DEADLINE:-200}))
 save() { tar czf $R/r.tgz -C $OUT . ; }
 run() { # name timeout cmd...
   local n=$1 t=$2; shift 2
@@ -30,12 +32,16 @@ W=.gpu/worker; [ $NEWOK -ne 0 ] && W=.gpu/worker-old
 echo "bench worker: $W" >> $OUT/summary.txt
 run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
 run torch-small 100 python3 bench/torch_ref.py bench --preset small
-run bench-wan5b 120 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b.json
+run bench-wan5b 150 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
 run torch-wan5b 120 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
+run bench-wan5b-b4 150 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
+run torch-wan5b-b4 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4
 rm -rf /tmp/nf-nccl
 run nccl-tiny 120 .gpu/coordinator launch --workers 1 --config configs/tiny-cpu.toml --worker-bin $PWD/$W --rdzv-port 0 --metrics-port 0 \
     --set job.device=\"cuda\" --set parallel.backend=\"nccl\" --set job.steps=20 --set job.log_every=5 \
     --set job.out_dir=\"/tmp/nf-nccl/run\" --set 'data.urls=["/tmp/nf-nccl/data"]' --set metrics.port=0
 run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --compile
-echo done >> $OUT/summary.txt; save
+run torch-wan5b-compile 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1 --compile
+run bench-wan5b-b8-rc 150 $W bench --preset wan5b --layers 4 --batch 8 --recompute --json $OUT/bench-wan5b-b8-rc.json
+echo "done" >> $OUT/summary.txt; save
 cat $OUT/summary.txt
