@@ -442,14 +442,19 @@ def cmd_bench(a):
     sched = schedules(obj)
     fwd = torch.compile(forward_train) if a.compile else forward_train
 
-    def step():
+    def step(marks=None):
+        mark = (lambda: (torch.cuda.synchronize(), marks.append(time.perf_counter()))) if marks is not None else (lambda: None)
+        mark()
         draws = random_draws(c, B, F_, H, W, a.chunk_size, dev)
         with torch.autocast("cuda", dtype=torch.bfloat16):
             out = fwd(model, obj, batch, draws, sched)
+        mark()
         out["total"].backward()
+        mark()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 2.0)
         opt.step()
         opt.zero_grad(set_to_none=True)
+        mark()
 
     for _ in range(a.warmup):
         step()
@@ -461,11 +466,20 @@ def cmd_bench(a):
         step()
         torch.cuda.synchronize()
         ts.append(time.perf_counter() - t0)
+    # phases (forward / backward / clip + optimizer), synchronised at their
+    # boundaries in steps of their own after the timed ones, as `worker bench`
+    phases = []
+    for _ in range(a.steps):
+        m = []
+        step(m)
+        phases.append([m[i + 1] - m[i] for i in range(3)])
     L = 2 * (F_ * (H // 2) * (W // 2) + (F_ * c.apf if c.action_dim > 0 else 0))
     med = statistics.median(ts)
+    fwd_s, bwd_s, opt_s = (statistics.median(p[i] for p in phases) for i in range(3))
     print(json.dumps({
         "impl": "torch-compile" if a.compile else "torch-eager", "preset": a.preset, "layers": c.layers,
         "mcp": c.depths > 0, "batch": B, "seq_len": L, "median_step_s": med, "tokens_per_s": B * L / med,
+        "median_forward_s": fwd_s, "median_backward_s": bwd_s, "median_optimizer_s": opt_s,
         "params": sum(p.numel() for p in model.parameters()),
         "peak_allocated_gib": torch.cuda.max_memory_allocated() / 2 ** 30,
         "peak_reserved_gib": torch.cuda.max_memory_reserved() / 2 ** 30,
