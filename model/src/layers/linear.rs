@@ -56,7 +56,11 @@ impl Linear {
 mod tests {
     use super::*;
     use crate::params::ParamStore;
-    use candle_core::{DType, Device, D};
+    use candle_core::{DType, Device};
+
+    fn max_abs_err(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
 
     /// The gradients of `sum(c ⊙ (x·Wᵀ + b))` against the explicit sums
     /// dW[o,i] = Σₙ c[n,o]·x[n,i], db = Σₙ c[n,·], dx = c·W, and W's
@@ -117,18 +121,10 @@ mod tests {
         );
         let dx = grads.get(x.as_tensor()).expect("input gradient");
         let want_dx = c.broadcast_matmul(&lin.weight).unwrap();
-        let err = (dx - want_dx)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max(D::Minus1)
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let err = max_abs_err(dx, &want_dx);
         assert!(err < 1e-5, "dx max abs error {err}");
     }
+
     /// One transposed view `wᵀ` used by two matmuls (its gradient is
     /// accumulated, strided on the first and added on the second), and one
     /// weight used by two Linear calls: W's gradient is the sum of both
@@ -161,14 +157,7 @@ mod tests {
         for (what, g) in [("shared wᵀ", &shared), ("two wᵀ views", &separate)] {
             let dw = g.get(w.as_tensor()).expect("weight gradient");
             assert!(dw.is_contiguous(), "{what}: layout {:?}", dw.layout());
-            let err = (dw - &want)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let err = max_abs_err(dw, &want);
             assert!(err < 1e-5, "{what}: max abs error {err}");
         }
     }
