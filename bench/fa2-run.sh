@@ -28,8 +28,10 @@ run() { # name timeout cmd...
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > $OUT/gpu.txt; date -u >> $OUT/gpu.txt
 run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
-W=.gpu/worker; [ $NEWOK -ne 0 ] && W=.gpu/worker-old
-echo "bench worker: $W" >> $OUT/summary.txt
+# The benches run the new build even when a check row fails (the failure is
+# reported with the figures); the old build's small bench is added then.
+W=.gpu/worker
+echo "bench worker: $W (check-kernels rc=$NEWOK)" >> $OUT/summary.txt
 run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
 run torch-small 100 python3 bench/torch_ref.py bench --preset small
 run bench-wan5b 150 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
@@ -43,5 +45,7 @@ run nccl-tiny 120 .gpu/coordinator launch --workers 1 --config configs/tiny-cpu.
 run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --compile
 run torch-wan5b-compile 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1 --compile
 run bench-wan5b-b8-rc 150 $W bench --preset wan5b --layers 4 --batch 8 --recompute --json $OUT/bench-wan5b-b8-rc.json
+run bench-wan5b-b16-rc 150 $W bench --preset wan5b --layers 4 --batch 16 --recompute --json $OUT/bench-wan5b-b16-rc.json
+[ $NEWOK -ne 0 ] && run bench-small-old 120 .gpu/worker-old bench --preset small --json $OUT/bench-small-old.json
 echo "done" >> $OUT/summary.txt; save
 cat $OUT/summary.txt
