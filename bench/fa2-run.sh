@@ -9,7 +9,9 @@
 # NF_POOL_RETAIN=0, bench wan5b 4L B=1, torch wan5b, check-kernels (old),
 # attn_torch.py, bench small (old). The second call (2026-12-14 08:1xZ,
 # raw in bench/results/h100-bias/) measures the fused bias add and the
-# in-place world-1 optimizer: this version is its list.
+# in-place world-1 optimizer, and the cuBLASLt Linear (bias in the GEMM's
+# epilogue) against the same build with NF_LINEAR_LT=0: this version is
+# its list.
 set -u
 R=$OUT; export OUT=/tmp/o; mkdir -p $OUT
 SP=/opt/torch/.venv/lib/python3.12/site-packages
@@ -29,13 +31,19 @@ run() { # name timeout cmd...
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > $OUT/gpu.txt; date -u >> $OUT/gpu.txt
 run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
 # The benches run the new build even when a check row fails (the failure is
-# reported with the figures); the old build's small bench is added then.
+# reported with the figures); the old build's small bench is added then. A
+# failed or missing cuBLASLt Linear row switches that op off for them.
 W=.gpu/worker
-echo "bench worker: $W (check-kernels rc=$NEWOK)" >> $OUT/summary.txt
+if grep -q 'Linear cuBLASLt.*| NO |' $OUT/kernels-new.txt || ! grep -q 'Linear cuBLASLt bf16: db' $OUT/kernels-new.txt; then export NF_LINEAR_LT=0; fi
+echo "bench worker: $W (check-kernels rc=$NEWOK, NF_LINEAR_LT=${NF_LINEAR_LT:-1})" >> $OUT/summary.txt
 run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
 run torch-small 100 python3 bench/torch_ref.py bench --preset small
 run bench-wan5b 150 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
 run torch-wan5b 120 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
+if [ "${NF_LINEAR_LT:-1}" != 0 ]; then # the same build with candle's matmul + the fused bias add (A/B)
+  NF_LINEAR_LT=0 run bench-small-nolt 120 $W bench --preset small --json $OUT/bench-small-nolt.json
+  NF_LINEAR_LT=0 run bench-wan5b-nolt 150 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b-nolt.json
+fi
 run bench-wan5b-b4 150 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
 run torch-wan5b-b4 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4
 rm -rf /tmp/nf-nccl

@@ -9,6 +9,7 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor, Var, D};
 use nf_model::cuda::flash::{flash_attention, FlashMask};
 use nf_model::cuda::fused::{BiasAdd, GroupIndex, Gated, Gelu, LnMod, RmsRope};
+use nf_model::cuda::gemm::LinearBias;
 use nf_model::mask::{BlockMask, SequenceLayout};
 use nf_model::ops;
 use nf_model::Rng;
@@ -231,6 +232,27 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         rows.push(Row { what: "bias add f32: db".into(), err: rel(g.get(bv.as_tensor()).unwrap(), gr.get(bv.as_tensor()).unwrap())?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
     }
     {
+        // the cuBLASLt Linear (bias in the epilogue) against the f32 composite, and run twice: the same bits
+        let (n, k, m) = (1000, 320, 192);
+        let x = Var::from_tensor(&randn(&mut rng, &[n, k], dev, DType::BF16)?)?;
+        let w = Var::from_tensor(&(randn(&mut rng, &[m, k], dev, DType::F32)? * 0.05)?.to_dtype(DType::BF16)?)?;
+        let bv = Var::from_tensor(&randn(&mut rng, &[m], dev, DType::BF16)?)?;
+        let r = randn(&mut rng, &[n, m], dev, DType::F32)?;
+        let y = x.as_tensor().apply_op3(w.as_tensor(), bv.as_tensor(), LinearBias)?;
+        let y2 = x.as_tensor().apply_op3(w.as_tensor(), bv.as_tensor(), LinearBias)?;
+        let g = (y.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
+        let (xf, wf, bf32) = (x.as_tensor().to_dtype(DType::F32)?, w.as_tensor().to_dtype(DType::F32)?, bv.as_tensor().to_dtype(DType::F32)?);
+        let (xr, wr, br) = (Var::from_tensor(&xf)?, Var::from_tensor(&wf)?, Var::from_tensor(&bf32)?);
+        let yr = xr.as_tensor().matmul(&wr.as_tensor().t()?)?.broadcast_add(br.as_tensor())?;
+        let gr = (&yr * &r)?.sum_all()?.backward()?;
+        let d = |t: &Tensor| (t.to_dtype(DType::F64)? - y.to_dtype(DType::F64)?)?.abs()?.max_all()?.to_scalar::<f64>();
+        rows.push(Row { what: "Linear cuBLASLt bf16: out".into(), err: rel(&y, &yr)?, tol: 1e-2, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "Linear cuBLASLt bf16: twice, max |diff|".into(), err: d(&y2)?, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "Linear cuBLASLt bf16: dx".into(), err: rel(g.get(x.as_tensor()).unwrap(), gr.get(xr.as_tensor()).unwrap())?, tol: 1e-2, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "Linear cuBLASLt bf16: dW".into(), err: rel(g.get(w.as_tensor()).unwrap(), gr.get(wr.as_tensor()).unwrap())?, tol: 1e-2, fused_ms: 0.0, composite_ms: 0.0 });
+        rows.push(Row { what: "Linear cuBLASLt bf16: db".into(), err: rel(g.get(bv.as_tensor()).unwrap(), gr.get(br.as_tensor()).unwrap())?, tol: 1e-2, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    {
         // a world of one steps from bf16 gradients as they are: the same bits as from their f32 copies
         let n = 70_001;
         let cfg = nf_worker_optim_cfg();
@@ -359,6 +381,18 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         let fused = time_it(dev, || y.as_tensor().apply_op2(bb.as_tensor(), BiasAdd)?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
         let comp = time_it(dev, || y.as_tensor().broadcast_add(bb.as_tensor())?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
         rows.push(Row { what: format!("time: bias add ({}, 4096) bf16 (fwd+bwd)", 2 * l), err: 0.0, tol: 1.0, fused_ms: fused * 1e3, composite_ms: comp * 1e3 });
+    }
+    {
+        // the FFN's first Linear at the small preset's shape: cuBLASLt with the bias vs candle's matmul + fused bias add
+        let x = Var::from_tensor(&randn(&mut rng, &[2 * l, dmod], dev, bf)?)?;
+        let w = Var::from_tensor(&(randn(&mut rng, &[4096, dmod], dev, DType::F32)? * 0.03)?.to_dtype(bf)?)?;
+        let bb = Var::from_tensor(&randn(&mut rng, &[4096], dev, bf)?)?;
+        let lt = time_it(dev, || x.as_tensor().apply_op3(w.as_tensor(), bb.as_tensor(), LinearBias)?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
+        let two = time_it(dev, || {
+            let y = x.as_tensor().matmul(&w.as_tensor().t()?)?.apply_op2(bb.as_tensor(), BiasAdd)?;
+            y.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+        })?;
+        rows.push(Row { what: format!("time: Linear {dmod}→4096 on ({}, {dmod}) bf16, cuBLASLt vs matmul + bias add (fwd+bwd)", 2 * l), err: 0.0, tol: 1.0, fused_ms: lt * 1e3, composite_ms: two * 1e3 });
     }
     // AdamW over the small preset's 382M parameters (MCP on)
     {

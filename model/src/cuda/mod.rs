@@ -3,10 +3,12 @@
 //! and JIT-loaded through cudarc. `ops` dispatches to them for CUDA tensors.
 //!
 //! - [`flash`] — block-masked flash attention (self and cross), fwd + bwd
+//! - [`gemm`] — the Linear as one cuBLASLt GEMM with the bias in its epilogue
 //! - [`fused`] — LayerNorm + adaLN modulate, gated residual, RMSNorm + RoPE, GELU(tanh), AdamW
 
 pub mod flash;
 pub mod fused;
+pub mod gemm;
 
 use candle_core::cuda_backend::{CudaDevice, CudaStorage};
 use candle_core::op::BackpropOp;

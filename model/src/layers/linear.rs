@@ -33,10 +33,9 @@ impl Linear {
         self.weight.dims()[0]
     }
 
-    /// `x·Wᵀ + b` over the last dim of `x` (any leading dims). Profiled as
-    /// three primitives (the input's reshape, which copies a strided input;
-    /// the matmul; the bias add), so a profile tells the GEMMs from the
-    /// elementwise work around them.
+    /// `x·Wᵀ + b` over the last dim of `x` (any leading dims): the input's
+    /// reshape to 2-D (profiled apart: it copies a strided input), then
+    /// [`crate::ops::linear`].
     pub fn forward(&self, x: &Tensor) -> CResult<Tensor> {
         use crate::ops::profile::scope;
         let dims = x.dims().to_vec();
@@ -44,8 +43,7 @@ impl Linear {
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let dev = x.device();
         let x2 = scope("linear_reshape", dev, || x.reshape((rows, in_dim)))?; // (N, in)
-        let y = scope("linear_matmul", dev, || x2.matmul(&self.weight.t()?))?;
-        let y = scope("linear_bias", dev, || crate::ops::bias_add(&y, &self.bias))?; // (N, out)
+        let y = crate::ops::linear(&x2, &self.weight, &self.bias)?; // (N, out)
         let mut out_dims = dims;
         *out_dims.last_mut().unwrap() = self.out_dim();
         y.reshape(out_dims)
