@@ -32,15 +32,16 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
 # The benches run the new build even when a check row fails (the failure is
 # reported with the figures); the old build's small bench is added then. A
-# failed or missing cuBLASLt Linear row switches that op off for them.
+# cuBLASLt Linear (opt-in, NF_LINEAR_LT=1) is on for them when its rows pass.
 W=.gpu/worker
-if grep -q 'Linear cuBLASLt.*| NO |' $OUT/kernels-new.txt || ! grep -q 'Linear cuBLASLt bf16: db' $OUT/kernels-new.txt; then export NF_LINEAR_LT=0; fi
-echo "bench worker: $W (check-kernels rc=$NEWOK, NF_LINEAR_LT=${NF_LINEAR_LT:-1})" >> $OUT/summary.txt
+export NF_LINEAR_LT=0
+grep -q 'Linear cuBLASLt bf16: db' $OUT/kernels-new.txt && ! grep -q 'Linear cuBLASLt.*| NO |' $OUT/kernels-new.txt && export NF_LINEAR_LT=1
+echo "bench worker: $W (check-kernels rc=$NEWOK, NF_LINEAR_LT=$NF_LINEAR_LT)" >> $OUT/summary.txt
 run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
 run torch-small 100 python3 bench/torch_ref.py bench --preset small
 run bench-wan5b 150 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
 run torch-wan5b 120 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
-if [ "${NF_LINEAR_LT:-1}" != 0 ]; then # the same build with candle's matmul + the fused bias add (A/B)
+if [ $NF_LINEAR_LT = 1 ]; then # the same build with candle's matmul + the fused bias add (A/B)
   NF_LINEAR_LT=0 run bench-small-nolt 120 $W bench --preset small --json $OUT/bench-small-nolt.json
   NF_LINEAR_LT=0 run bench-wan5b-nolt 150 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b-nolt.json
 fi

@@ -172,14 +172,14 @@ pub fn bias_add(y: &Tensor, b: &Tensor) -> Result<Tensor> {
     y.broadcast_add(b)
 }
 
-/// The Linear `x·Wᵀ + b`, `x (N, in)`, `W (out, in)`, `b (out,)`. On CUDA
-/// in bf16: one cuBLASLt GEMM with the bias in its epilogue
-/// (`cuda::gemm::LinearBias`; `NF_LINEAR_LT=0` switches it off, to measure
-/// the two-op path). Elsewhere: candle's matmul, then [`bias_add`], each
-/// profiled apart so a profile tells the GEMMs from the bias pass.
+/// The Linear `x·Wᵀ + b`, `x (N, in)`, `W (out, in)`, `b (out,)`: candle's
+/// matmul, then [`bias_add`], each profiled apart so a profile tells the
+/// GEMMs from the bias pass. With `NF_LINEAR_LT=1`, on CUDA in bf16: one
+/// cuBLASLt GEMM with the bias in its epilogue (`cuda::gemm::LinearBias`),
+/// opt-in until a device run has checked and timed it (BENCHMARKS.md).
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
     #[cfg(feature = "cuda")]
-    if crate::cuda::enabled_for(x) && crate::cuda::gemm::LinearBias::accepts(x, w, b) && std::env::var("NF_LINEAR_LT").map(|v| v != "0").unwrap_or(true) {
+    if crate::cuda::enabled_for(x) && crate::cuda::gemm::LinearBias::accepts(x, w, b) && std::env::var("NF_LINEAR_LT").is_ok_and(|v| v == "1") {
         return profile::scope("linear_lt", x.device(), || x.contiguous()?.apply_op3(w, b, crate::cuda::gemm::LinearBias));
     }
     let y = profile::scope("linear_matmul", x.device(), || x.matmul(&w.t()?))?;
