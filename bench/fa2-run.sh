@@ -29,6 +29,11 @@ run() { # name timeout cmd...
   echo "rc=$rc" >> $OUT/$n.txt; echo "   rc=$rc ($SECONDS s)" >> $OUT/summary.txt; save; return $rc
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > $OUT/gpu.txt; date -u >> $OUT/gpu.txt
+# NF_PART=1: the checks and the core comparison only (a short call, less
+# exposed to a machine taken back mid-call); NF_PART=2: the rest only, with
+# NF_LINEAR_LT as the caller sets it (default 0); unset: everything.
+PART=${NF_PART:-all}
+if [ $PART != 2 ]; then
 run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
 # The benches run the new build even when a check row fails (the failure is
 # reported with the figures); the old build's small bench is added then. A
@@ -45,6 +50,10 @@ if [ $NF_LINEAR_LT = 1 ]; then # the same build with candle's matmul + the fused
   NF_LINEAR_LT=0 run bench-small-nolt 120 $W bench --preset small --json $OUT/bench-small-nolt.json
   NF_LINEAR_LT=0 run bench-wan5b-nolt 150 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b-nolt.json
 fi
+else
+  W=.gpu/worker NEWOK=0; export NF_LINEAR_LT=${NF_LINEAR_LT:-0}
+fi
+if [ $PART != 1 ]; then
 run bench-wan5b-b4 150 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
 run torch-wan5b-b4 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4
 rm -rf /tmp/nf-nccl
@@ -55,6 +64,7 @@ run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --co
 run torch-wan5b-compile 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1 --compile
 run bench-wan5b-b8-rc 150 $W bench --preset wan5b --layers 4 --batch 8 --recompute --json $OUT/bench-wan5b-b8-rc.json
 run bench-wan5b-b16-rc 150 $W bench --preset wan5b --layers 4 --batch 16 --recompute --json $OUT/bench-wan5b-b16-rc.json
+fi
 [ $NEWOK -ne 0 ] && run bench-small-old 120 .gpu/worker-old bench --preset small --json $OUT/bench-small-old.json
 echo "done" >> $OUT/summary.txt; save
 cat $OUT/summary.txt
