@@ -272,7 +272,7 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
     {
         // squared norms read in place (f32 and bf16, parts of several rows) vs f64 on the host
         let parts = [randn(&mut rng, &[(1 << 16) * 3 + 77], dev, DType::F32)?, randn(&mut rng, &[1000], dev, DType::BF16)?, randn(&mut rng, &[1 << 17], dev, DType::BF16)?];
-        let want: f64 = parts.iter().map(|p| -> candle_core::Result<f64> { Ok(p.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_device(&Device::Cpu)?.to_scalar::<f64>()?) }).sum::<candle_core::Result<f64>>()?;
+        let want: f64 = parts.iter().map(|p| p.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_device(&Device::Cpu)?.to_scalar::<f64>()).sum::<candle_core::Result<f64>>()?;
         let got = crate::flat::sumsq_parts(&parts)?;
         rows.push(Row { what: "squared norm of f32 + bf16 parts (in-place rows)".into(), err: (got - want).abs() / want, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
     }
