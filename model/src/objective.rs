@@ -39,8 +39,13 @@ pub struct Losses {
 impl Losses {
     /// Gradients of `total` for every parameter, including those of blocks
     /// whose activations were recomputed (use this, not `total.backward()`).
+    /// The graph is released as the backward goes (vendored candle's
+    /// `backward_release`): each node's saved activations are freed once its
+    /// backward has run, as PyTorch frees them, instead of all staying alive
+    /// until the losses are dropped. So a `Losses` is backpropagated once
+    /// (a second call is an error); its values stay readable.
     pub fn backward(&self) -> CResult<candle_core::backprop::GradStore> {
-        let mut g = self.total.backward()?;
+        let mut g = self.total.backward_release()?;
         if let Some(r) = &self.recomputed {
             r.merge_into(&mut g)?;
         }

@@ -126,7 +126,7 @@ impl CustomOp3 for BlockRecompute {
         let tm = TokenMod { m: m.as_tensor().clone(), groups: self.groups.clone() };
         let y = self.block.forward_fused(x.as_tensor(), text.as_ref().map(|t| t.as_tensor()), &tm, &self.rope, self.mask.as_ref())?;
         // d/dy Σ(y ⊙ grad) = grad exactly: the block's backward sees the outer gradient
-        let mut g = (y * grad.detach())?.sum_all()?.backward()?;
+        let mut g = (y * grad.detach())?.sum_all()?.backward_release()?;
         let gx = g.remove(x.as_tensor());
         let gm = g.remove(m.as_tensor());
         let gt = text.as_ref().and_then(|t| g.remove(t.as_tensor()));

@@ -258,3 +258,41 @@ fn recomputed_blocks_give_the_stored_activation_losses_and_gradients() {
         assert!(worst.0 < 1e-5, "history={history}: worst relative gradient gap {:.2e} at {}", worst.0, worst.1);
     }
 }
+
+/// `Losses::backward` releases the graph as it goes (vendored candle's
+/// `backward_release`): the same gradients as the stock backward, bit for
+/// bit; the loss terms' ops are dropped (only the caller's handle is left
+/// on them, where the stock backward leaves the graph holding them until
+/// the losses go); the values stay readable; a second backward is an error.
+#[test]
+fn the_released_backward_gives_the_same_gradients_frees_the_graph_and_refuses_a_second_pass() {
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 3);
+    let obj = objective(&cfg);
+    let b = batch(&cfg, 2, 5, 4, 4, 7);
+    let dims = b.dims(&cfg).unwrap();
+    let d = draws(&m, &obj, &dims, 0, 2, true);
+    let stock = obj.forward_train(&m, &b, &d).unwrap();
+    let released = obj.forward_train(&m, &b, &d).unwrap();
+    let g_stock = stock.total.backward().unwrap();
+    let g_rel = released.backward().unwrap();
+    let mut compared = 0;
+    for (name, var) in m.params.vars() {
+        // (a depth with no valid frame at this chunk size has no gradient in either)
+        let (a, r) = match (g_stock.get(var.as_tensor()), g_rel.get(var.as_tensor())) {
+            (Some(a), Some(r)) => (a, r),
+            (None, None) => continue,
+            (a, r) => panic!("{name}: stock gradient {}, released {}", a.is_some(), r.is_some()),
+        };
+        compared += 1;
+        let (a, r) = (a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), r.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert!(a.iter().zip(&r).all(|(x, y)| x.to_bits() == y.to_bits()), "{name}: gradients differ");
+    }
+    assert!(compared > m.params.vars().len() / 2, "only {compared} parameters had gradients");
+    // the video loss is an input of the total's op: the stock graph still holds it
+    assert!(stock.video.handle_count() >= 2, "stock: {}", stock.video.handle_count());
+    assert_eq!(released.video.handle_count(), 1, "released: the graph still holds the video loss");
+    assert_eq!(released.values().unwrap(), stock.values().unwrap());
+    let again = released.backward().err().expect("a second backward through a released graph must fail").to_string();
+    assert!(again.contains("backward_release"), "{again}");
+}
