@@ -411,7 +411,7 @@ impl Trainer {
         let t2 = Instant::now();
         let mut grads = losses.backward()?;
         let mut local = losses.values()?;
-        drop(losses); // the graph: activations go before the gradients are copied
+        drop(losses); // what the released backward left of the graph goes before the gradients are copied
         // A world of one norms and steps reading candle's store in place (no
         // f32 copy of any gradient); others exchange f32 buckets.
         let (buckets, local_sumsq) = if world == 1 {
