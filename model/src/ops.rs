@@ -179,7 +179,7 @@ pub fn bias_add(y: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// opt-in until a device run has checked and timed it (BENCHMARKS.md).
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
     #[cfg(feature = "cuda")]
-    if crate::cuda::enabled_for(x) && crate::cuda::gemm::LinearBias::accepts(x, w, b) && std::env::var("NF_LINEAR_LT").is_ok_and(|v| v == "1") {
+    if crate::cuda::enabled_for(x) && crate::cuda::linear_lt_enabled() && crate::cuda::gemm::LinearBias::accepts(x, w, b) {
         return profile::scope("linear_lt", x.device(), || x.contiguous()?.apply_op3(w, b, crate::cuda::gemm::LinearBias));
     }
     let y = profile::scope("linear_matmul", x.device(), || x.matmul(&w.t()?))?;

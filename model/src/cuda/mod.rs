@@ -36,10 +36,28 @@ pub(crate) fn wrap<T: candle_core::cuda_backend::CudaDType>(
     Tensor::from_storage(Storage::Cuda(CudaStorage::wrap_cuda_slice(slice, dev.clone())), shape, BackpropOp::none(), false)
 }
 
+/// A process-wide switch from the environment, read once (the benches set
+/// these per process; the primitives ask on every call).
+fn env_switch(cell: &'static std::sync::OnceLock<bool>, name: &str, default: bool) -> bool {
+    *cell.get_or_init(|| match std::env::var(name) {
+        Ok(v) if default => v != "0",
+        Ok(v) => v == "1",
+        Err(_) => default,
+    })
+}
+
 /// Whether the fused kernels may be used for this tensor: a CUDA device,
 /// and not switched off by `NF_FUSED=0` (to measure the composite path).
 pub fn enabled_for(t: &Tensor) -> bool {
-    t.device().is_cuda() && std::env::var("NF_FUSED").map(|v| v != "0").unwrap_or(true)
+    static FUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    t.device().is_cuda() && env_switch(&FUSED, "NF_FUSED", true)
+}
+
+/// Whether the Linear goes through [`gemm::LinearBias`]: opt-in with
+/// `NF_LINEAR_LT=1` until a device run has checked and timed it.
+pub fn linear_lt_enabled() -> bool {
+    static LT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    env_switch(&LT, "NF_LINEAR_LT", false)
 }
 
 /// The stream-ordered memory pool candle allocates from.
