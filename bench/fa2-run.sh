@@ -31,7 +31,8 @@ run() { # name timeout cmd...
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > $OUT/gpu.txt; date -u >> $OUT/gpu.txt
 # NF_PART=1: the checks and the core comparison only (a short call, less
 # exposed to a machine taken back mid-call); NF_PART=2: the rest only, with
-# NF_LINEAR_LT as the caller sets it (default 0); unset: everything.
+# NF_LINEAR_LT as the caller sets it (default 1, as in the code since the
+# 14:5xZ call); unset: everything.
 PART=${NF_PART:-all}
 if [ $PART != 2 ]; then
 run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
@@ -51,7 +52,7 @@ if [ $NF_LINEAR_LT = 1 ]; then # the same build with candle's matmul + the fused
   NF_LINEAR_LT=0 run bench-wan5b-nolt 150 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b-nolt.json
 fi
 else
-  W=.gpu/worker NEWOK=0; export NF_LINEAR_LT=${NF_LINEAR_LT:-0}
+  W=.gpu/worker NEWOK=0; export NF_LINEAR_LT=${NF_LINEAR_LT:-1}
 fi
 if [ $PART != 1 ]; then
 run bench-wan5b-b4 150 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json

@@ -174,9 +174,9 @@ pub fn bias_add(y: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 /// The Linear `x·Wᵀ + b`, `x (N, in)`, `W (out, in)`, `b (out,)`: candle's
 /// matmul, then [`bias_add`], each profiled apart so a profile tells the
-/// GEMMs from the bias pass. With `NF_LINEAR_LT=1`, on CUDA in bf16: one
-/// cuBLASLt GEMM with the bias in its epilogue (`cuda::gemm::LinearBias`),
-/// opt-in until a device run has checked and timed it (BENCHMARKS.md).
+/// GEMMs from the bias pass. On CUDA in bf16 (unless `NF_LINEAR_LT=0`): one
+/// cuBLASLt GEMM with the bias in its epilogue (`cuda::gemm::LinearBias`;
+/// measured in BENCHMARKS.md).
 pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
     #[cfg(feature = "cuda")]
     if crate::cuda::enabled_for(x) && crate::cuda::linear_lt_enabled() && crate::cuda::gemm::LinearBias::accepts(x, w, b) {

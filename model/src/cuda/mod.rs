@@ -53,11 +53,14 @@ pub fn enabled_for(t: &Tensor) -> bool {
     t.device().is_cuda() && env_switch(&FUSED, "NF_FUSED", true)
 }
 
-/// Whether the Linear goes through [`gemm::LinearBias`]: opt-in with
-/// `NF_LINEAR_LT=1` until a device run has checked and timed it.
+/// Whether the Linear goes through [`gemm::LinearBias`]: on unless
+/// `NF_LINEAR_LT=0` (candle's matmul + the fused bias add, for A/B runs).
+/// Checked and timed on an H100 (2026-12-14, BENCHMARKS.md): its
+/// check-kernels rows pass, twice-run bits equal; the small step 134.3 →
+/// 129.7 ms and 12.2 → 10.2 GiB pool peak, wan5b 230.7 → 225.3 ms.
 pub fn linear_lt_enabled() -> bool {
     static LT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    env_switch(&LT, "NF_LINEAR_LT", false)
+    env_switch(&LT, "NF_LINEAR_LT", true)
 }
 
 /// The stream-ordered memory pool candle allocates from.
