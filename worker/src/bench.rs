@@ -52,6 +52,10 @@ pub struct BenchResult {
     pub median_forward_s: f64,
     pub median_backward_s: f64,
     pub median_optimizer_s: f64,
+    /// The optimizer phase in [`OPTIMIZER_PARTS`] (medians, device-synchronised between).
+    pub median_optimizer_parts_s: Vec<f64>,
+    /// Parameter tensors (each is a kernel launch or more in every part).
+    pub param_tensors: usize,
     pub tokens_per_s: f64,
     pub train_flops_per_step: f64,
     pub matmul_peak_flops: f64,
@@ -70,6 +74,11 @@ pub struct BenchResult {
     /// `vendor/candle-core/NF-PATCH.md`), slowest first.
     pub backward_profile: Vec<(String, u64, f64)>,
 }
+
+/// The parts of the optimizer phase timed apart: the gradients' squared
+/// norm, the AdamW step (with the gradients' release), the master values
+/// written into the parameters.
+pub const OPTIMIZER_PARTS: [&str; 3] = ["norm", "step", "assign"];
 
 /// The points of a step where `memory_at_gib` is read.
 pub const MEMORY_POINTS: [&str; 4] = ["step start", "after forward", "after backward", "after optimizer"];
@@ -152,6 +161,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     let flops = step_flops(cfg, &tok, 1.0).training() * o.batch as f64;
     let peak = measure_peak_flops(device, o.dtype)?;
     let (mut ts, mut tf, mut tb, mut to) = (vec![], vec![], vec![], vec![]);
+    let mut top: [Vec<f64>; 3] = Default::default();
     let mut at = [None::<u64>; MEMORY_POINTS.len()];
     let mut note_mem = |d: &Device, point: usize| {
         if let Some(m) = device_memory_used(d) {
@@ -179,13 +189,19 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         let t2 = Instant::now();
         // as the trainer does at world size 1 (update::apply)
         let norm = index.gradient_sumsq(&g, &layout, device)?.sqrt();
+        let tn = Instant::now(); // the norm is on the host: synchronised
         crate::update::step_from_store(&mut opt, &index, &mut g, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5)?;
         drop(g);
+        device.synchronize()?;
+        let tu = Instant::now();
         index.assign(&opt.master)?;
         device.synchronize()?;
         note_mem(device, 3);
         let t3 = Instant::now();
         if i >= o.warmup {
+            for (v, (a, b)) in top.iter_mut().zip([(t2, tn), (tn, tu), (tu, t3)]) {
+                v.push((b - a).as_secs_f64());
+            }
             ts.push((t3 - t0).as_secs_f64());
             tf.push((t1 - t0).as_secs_f64());
             tb.push((t2 - t1).as_secs_f64());
@@ -225,6 +241,8 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         median_forward_s: median(&tf),
         median_backward_s: median(&tb),
         median_optimizer_s: median(&to),
+        median_optimizer_parts_s: top.iter().map(|v| median(v)).collect(),
+        param_tensors: model.params.len(),
         tokens_per_s: (o.batch * tok.seq_len()) as f64 / med,
         train_flops_per_step: flops,
         matmul_peak_flops: peak,
@@ -352,6 +370,11 @@ mod tests {
         let mm = r.backward_profile.iter().find(|(n, _, _)| n == "matmul").unwrap_or_else(|| panic!("backward: {:?}", r.backward_profile));
         assert!(mm.1 > 0 && mm.2 >= 0.0);
         assert!(r.backward_profile.windows(2).all(|w| w[0].2 >= w[1].2), "slowest first");
+        // the optimizer phase's parts cover it (the rest is the note_mem reads)
+        assert_eq!(r.median_optimizer_parts_s.len(), OPTIMIZER_PARTS.len());
+        let parts: f64 = r.median_optimizer_parts_s.iter().sum();
+        assert!(parts > 0.0 && parts <= r.median_optimizer_s * 1.0001, "{:?} vs {}", r.median_optimizer_parts_s, r.median_optimizer_s);
+        assert_eq!(r.param_tensors, nf_model::WanModel::init(&o.model, 0, DType::F32, &Device::Cpu).unwrap().params.len());
         // off again: a plain backward records nothing
         let x = candle_core::Var::new(&[1f32, 2.0], &Device::Cpu).unwrap();
         let _ = x.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap();

@@ -480,6 +480,11 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         println!("device memory, GiB (MCP {}): {}", if r.mcp { "on" } else { "off" }, pts.join(", "));
     }
     for r in &results {
+        let parts: Vec<String> =
+            nf_worker::bench::OPTIMIZER_PARTS.iter().zip(&r.median_optimizer_parts_s).map(|(p, s)| format!("{p} {:.1}", s * 1e3)).collect();
+        println!("optimizer phase, ms (MCP {}, {} parameter tensors): {}", if r.mcp { "on" } else { "off" }, r.param_tensors, parts.join(", "));
+    }
+    for r in &results {
         if let Some((used, held)) = r.pool_peak_gib {
             println!("memory pool peaks over the timed steps, GiB (MCP {}): in use {used:.1}, held {held:.1}", if r.mcp { "on" } else { "off" });
         }
