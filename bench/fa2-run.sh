@@ -29,11 +29,23 @@ run() { # name timeout cmd...
   echo "rc=$rc" >> $OUT/$n.txt; echo "   rc=$rc ($SECONDS s)" >> $OUT/summary.txt; save; return $rc
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > $OUT/gpu.txt; date -u >> $OUT/gpu.txt
-# NF_PART=1: the checks and the core comparison only (a short call, less
+# NF_PART=3: the list for the call after 14:51Z (below). NF_PART=1: the checks and the core comparison only (a short call, less
 # exposed to a machine taken back mid-call); NF_PART=2: the rest only, with
 # NF_LINEAR_LT as the caller sets it (default 1, as in the code since the
 # 14:5xZ call); unset: everything.
 PART=${NF_PART:-all}
+if [ $PART = 3 ]; then # the call after 14:51Z: where the optimizer phase goes, torch.compile at wan5b
+  run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
+  W=.gpu/worker
+  run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
+  run bench-wan5b-b4 150 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
+  run torch-wan5b-b4-compile 200 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4 --compile
+  run torch-wan5b-compile 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1 --compile
+  run bench-wan5b 150 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b.json
+  run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --compile
+  run bench-wan5b-b8-rc 150 $W bench --preset wan5b --layers 4 --batch 8 --recompute --json $OUT/bench-wan5b-b8-rc.json
+  echo "done" >> $OUT/summary.txt; save; cat $OUT/summary.txt; exit 0
+fi
 if [ $PART != 2 ]; then
 run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
 # The benches run the new build even when a check row fails (the failure is

@@ -38,6 +38,10 @@ pub struct BenchOptions {
     pub profile_ops: bool,
     /// Activation recomputation per block (`objective.recompute = "blocks"`).
     pub recompute: bool,
+    /// The optimizer phase as a world of more than one runs it (gradients
+    /// taken into f32 buckets, norm and AdamW over the buckets) instead of
+    /// the world-of-one path that reads the store in place: an A/B of the two.
+    pub bucket_update: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -76,8 +80,8 @@ pub struct BenchResult {
 }
 
 /// The parts of the optimizer phase timed apart: the gradients' squared
-/// norm, the AdamW step (with the gradients' release), the master values
-/// written into the parameters.
+/// norm (with `bucket_update`, the bucket copies too), the AdamW step (with
+/// the gradients' release), the master values written into the parameters.
 pub const OPTIMIZER_PARTS: [&str; 3] = ["norm", "step", "assign"];
 
 /// The points of a step where `memory_at_gib` is read.
@@ -188,9 +192,25 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         note_mem(device, 2);
         let t2 = Instant::now();
         // as the trainer does at world size 1 (update::apply)
-        let norm = index.gradient_sumsq(&g, &layout, device)?.sqrt();
-        let tn = Instant::now(); // the norm is on the host: synchronised
-        crate::update::step_from_store(&mut opt, &index, &mut g, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5)?;
+        let tn;
+        if o.bucket_update {
+            // as update::apply does after the exchange (a world of one: no exchange)
+            let buckets = index.take_gradient_buckets(&mut g, &layout, device)?;
+            let norm = crate::flat::sumsq_parts(&buckets)?.sqrt();
+            tn = Instant::now();
+            let mut parts = Vec::with_capacity(buckets.len());
+            let mut off = 0;
+            for (b, bk) in buckets.into_iter().enumerate() {
+                let k = layout.buckets[b].len;
+                parts.push((off, bk.narrow(0, 0, k)?));
+                off += k;
+            }
+            opt.step_parts(&parts, clip_scale(norm, 2.0), 1e-5)?;
+        } else {
+            let norm = index.gradient_sumsq(&g, &layout, device)?.sqrt();
+            tn = Instant::now(); // the norm is on the host: synchronised
+            crate::update::step_from_store(&mut opt, &index, &mut g, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5)?;
+        }
         drop(g);
         device.synchronize()?;
         let tu = Instant::now();
@@ -363,6 +383,7 @@ mod tests {
             dtype: DType::F32,
             profile_ops: true,
             recompute: false,
+            bucket_update: false,
         };
         let r = run_bench(&o, &Device::Cpu).unwrap();
         let names = |p: &[(String, u64, f64)]| p.iter().map(|(n, _, _)| n.clone()).collect::<Vec<_>>();
@@ -375,6 +396,9 @@ mod tests {
         let parts: f64 = r.median_optimizer_parts_s.iter().sum();
         assert!(parts > 0.0 && parts <= r.median_optimizer_s * 1.0001, "{:?} vs {}", r.median_optimizer_parts_s, r.median_optimizer_s);
         assert_eq!(r.param_tensors, nf_model::WanModel::init(&o.model, 0, DType::F32, &Device::Cpu).unwrap().params.len());
+        // the bucket path (a world of more than one's) runs the same phase
+        let rb = run_bench(&BenchOptions { bucket_update: true, profile_ops: false, ..o.clone() }, &Device::Cpu).unwrap();
+        assert!(rb.median_optimizer_parts_s.iter().all(|&t| t > 0.0), "{:?}", rb.median_optimizer_parts_s);
         // off again: a plain backward records nothing
         let x = candle_core::Var::new(&[1f32, 2.0], &Device::Cpu).unwrap();
         let _ = x.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap();

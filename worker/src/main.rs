@@ -194,6 +194,10 @@ struct BenchArgs {
     /// Recompute each block's activations in backward (objective.recompute = "blocks").
     #[arg(long)]
     recompute: bool,
+    /// Run the optimizer phase through f32 gradient buckets (the path of a
+    /// world of more than one) instead of reading candle's store in place.
+    #[arg(long)]
+    bucket_update: bool,
     /// cpu or cuda.
     #[arg(long, default_value = "cuda")]
     device: String,
@@ -447,6 +451,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         dtype: parse_dtype(&a.dtype)?,
         profile_ops: a.profile_ops,
         recompute: a.recompute,
+        bucket_update: a.bucket_update,
     };
     let mut results = vec![run_bench(&opts, &device)?];
     if a.compare_mcp && opts.model.mcp_enabled() {
