@@ -76,6 +76,12 @@ impl InplaceOp2 for AdamWStep {
         let (m, v) = rest.split_at_mut(n);
         let (p, m, v) = (&mut p[o..o + k], &mut m[o..o + k], &mut v[o..o + k]);
         let chunk = k.div_ceil(candle_core::utils::get_num_threads().max(1)).max(1 << 16);
+        if k <= chunk {
+            // one chunk: on this thread (a thread spawned per part made a
+            // world of one's step, one part per parameter, 20 ms on tiny)
+            self.update(p, m, v, gs);
+            return Ok(());
+        }
         std::thread::scope(|scope| {
             for (((p, m), v), g) in p.chunks_mut(chunk).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk)).zip(gs.chunks(chunk)) {
                 scope.spawn(move || self.update(p, m, v, g));

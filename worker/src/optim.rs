@@ -265,20 +265,22 @@ mod tests {
     #[test]
     fn fused_cpu_step_matches_the_tensor_op_step() {
         let cfg = OptimizerConfig { lr: 1e-2, weight_decay: 0.05, ..Default::default() };
-        let n = (1 << 16) * 3 + 11; // several slices and a ragged tail
-        let r = |seed: u64| Tensor::from_vec(nf_model::Rng::new(seed).normals_f32(n), n, &Device::Cpu).unwrap();
-        let mut fused = AdamW::new(&cfg, r(1)).unwrap();
-        assert!(fused.packed.is_some(), "CPU state is packed for the fused step");
-        let mut plain = AdamW::new(&cfg, r(1)).unwrap().unfused().unwrap();
-        for step in 0..5u64 {
-            let g = r(10 + step);
-            fused.step(&g, 0.7, 1e-2).unwrap();
-            plain.step(&g, 0.7, 1e-2).unwrap();
-        }
-        for (name, a, b) in [("master", &fused.master, &plain.master), ("exp_avg", &fused.m, &plain.m), ("exp_avg_sq", &fused.v, &plain.v)] {
-            let d = (a - b).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-            let s = b.abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-            assert!(d <= 1e-6 * s.max(1.0), "{name}: max |fused - tensor ops| = {d} (scale {s})");
+        // several slices and a ragged tail (threads), and one slice (this thread)
+        for n in [(1 << 16) * 3 + 11, 1000] {
+            let r = |seed: u64| Tensor::from_vec(nf_model::Rng::new(seed).normals_f32(n), n, &Device::Cpu).unwrap();
+            let mut fused = AdamW::new(&cfg, r(1)).unwrap();
+            assert!(fused.packed.is_some(), "CPU state is packed for the fused step");
+            let mut plain = AdamW::new(&cfg, r(1)).unwrap().unfused().unwrap();
+            for step in 0..5u64 {
+                let g = r(10 + step);
+                fused.step(&g, 0.7, 1e-2).unwrap();
+                plain.step(&g, 0.7, 1e-2).unwrap();
+            }
+            for (name, a, b) in [("master", &fused.master, &plain.master), ("exp_avg", &fused.m, &plain.m), ("exp_avg_sq", &fused.v, &plain.v)] {
+                let d = (a - b).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                let s = b.abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                assert!(d <= 1e-6 * s.max(1.0), "{name}, n = {n}: max |fused - tensor ops| = {d} (scale {s})");
+            }
         }
     }
 
