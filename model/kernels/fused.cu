@@ -222,18 +222,23 @@ __device__ void gelu_bwd(const T* x, const T* dy, T* dx, size_t n) {
 // state = [master | exp_avg | exp_avg_sq], each n values; g the gradient (f32,
 // or bf16 straight from the gradient store: the conversion is exact) of the k
 // elements off..off + k.
+// One element's update: the single definition both entry points use, so a
+// multi-tensor step is the per-part step bit for bit.
+__device__ __forceinline__ void adamw_elem(float* p, float* m, float* v, float gi, float lr, float b1, float b2, float eps,
+                                           float wd, float bc1, float bc2) {
+  float mi = b1 * *m + (1.f - b1) * gi;
+  float vi = b2 * *v + (1.f - b2) * gi * gi;
+  *m = mi; *v = vi;
+  float upd = (mi / bc1) / (sqrtf(vi / bc2) + eps);
+  *p = *p * (1.f - lr * wd) - lr * upd;
+}
 template <typename G>
 __device__ void adamw(float* state, const G* g, size_t n, size_t off, size_t k, float lr, float b1, float b2, float eps,
                       float wd, float bc1, float bc2, float gscale) {
   size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
   if (i >= k) return;
-  float* p = state + off; float* m = state + n + off; float* v = state + 2 * n + off;
-  float gi = tof(g[i]) * gscale;
-  float mi = b1 * m[i] + (1.f - b1) * gi;
-  float vi = b2 * v[i] + (1.f - b2) * gi * gi;
-  m[i] = mi; v[i] = vi;
-  float upd = (mi / bc1) / (sqrtf(vi / bc2) + eps);
-  p[i] = p[i] * (1.f - lr * wd) - lr * upd;
+  size_t j = off + i;
+  adamw_elem(state + j, state + n + j, state + 2 * n + j, tof(g[i]) * gscale, lr, b1, b2, eps, wd, bc1, bc2);
 }
 #define ADAMW_ENTRY(G, S)                                                                                            \
   extern "C" __global__ void nf_adamw_##S(float* state, const G* g, size_t n, size_t off, size_t k, float lr, float b1, \
@@ -243,13 +248,48 @@ __device__ void adamw(float* state, const G* g, size_t n, size_t off, size_t k, 
 ADAMW_ENTRY(float, f32)
 ADAMW_ENTRY(bf16, bf16g)
 
+// ---------------------------------------------------------------- multi-tensor (one launch over many tensors)
+// Parts p = 0..np-1 cover elements off[p]..off[p+1] of one range (off[np] =
+// the range's length), in order; ptr[p] is part p's device address. The part
+// holding element i: found once per block (binary search for the block's
+// first element), then advanced per thread (a block of 256 spans few parts).
+__device__ __forceinline__ int part_of_block(const unsigned long long* off, int np, size_t i0) {
+  __shared__ int sp;
+  if (threadIdx.x == 0) {
+    int lo = 0, hi = np - 1;
+    while (lo < hi) { int mid = (lo + hi + 1) >> 1; if (off[mid] <= i0) lo = mid; else hi = mid - 1; }
+    sp = lo;
+  }
+  __syncthreads();
+  return sp;
+}
+// AdamW over the master's n elements, gradient part p at ptr[p].
+template <typename G>
+__device__ void adamw_multi(float* state, const unsigned long long* ptr, const unsigned long long* off, int np, size_t n,
+                            float lr, float b1, float b2, float eps, float wd, float bc1, float bc2, float gscale) {
+  size_t i0 = (size_t)blockIdx.x * blockDim.x, i = i0 + threadIdx.x;
+  int p = part_of_block(off, np, i0);
+  if (i >= n) return;
+  while (p + 1 < np && i >= off[p + 1]) p++;
+  const G* g = reinterpret_cast<const G*>(ptr[p]);
+  adamw_elem(state + i, state + n + i, state + 2 * n + i, tof(g[i - off[p]]) * gscale, lr, b1, b2, eps, wd, bc1, bc2);
+}
+#define ADAMW_MULTI_ENTRY(G, S)                                                                                        \
+  extern "C" __global__ void nf_adamw_multi_##S(float* state, const unsigned long long* ptr, const unsigned long long* off, \
+                                                int np, size_t n, float lr, float b1, float b2, float eps, float wd,     \
+                                                float bc1, float bc2, float gscale) {                                    \
+    adamw_multi<G>(state, ptr, off, np, n, lr, b1, b2, eps, wd, bc1, bc2, gscale);                                       \
+  }
+ADAMW_MULTI_ENTRY(float, f32)
+ADAMW_MULTI_ENTRY(bf16, bf16g)
+
 // ---------------------------------------------------------------- squared norms
 // out[r] = sum of x[i]^2 over row r of SUMSQ_ROW values (the last row shorter),
 // in f32, one block per row, in a fixed order (the same bits on every run).
 #define SUMSQ_ROW 65536
 template <typename T>
-__device__ void sumsq_rows(const T* x, size_t n, float* out) {
-  const size_t a = (size_t)blockIdx.x * SUMSQ_ROW, e = min(n, a + SUMSQ_ROW);
+__device__ void sumsq_row(const T* x, size_t n, size_t row, float* out) {
+  const size_t a = row * SUMSQ_ROW, e = min(n, a + SUMSQ_ROW);
   float s = 0.f;
   for (size_t i = a + threadIdx.x; i < e; i += blockDim.x) { float v = tof(x[i]); s += v * v; }
   __shared__ float ws[32];
@@ -259,8 +299,26 @@ __device__ void sumsq_rows(const T* x, size_t n, float* out) {
   if (threadIdx.x < 32) {
     s = threadIdx.x < (blockDim.x >> 5) ? ws[threadIdx.x] : 0.f;
     s = warp_sum(s);
-    if (threadIdx.x == 0) out[blockIdx.x] = s;
+    if (threadIdx.x == 0) *out = s;
   }
+}
+template <typename T>
+__device__ void sumsq_rows(const T* x, size_t n, float* out) { sumsq_row<T>(x, n, blockIdx.x, out + blockIdx.x); }
+// One block per row of every part: part p (ptr[p], len[p] values) has rows
+// rowb[p]..rowb[p+1]; the same rows, and bits, as one launch per part.
+template <typename T>
+__device__ void sumsq_rows_multi(const unsigned long long* ptr, const unsigned long long* len, const unsigned long long* rowb,
+                                 int np, float* out) {
+  int p = part_of_block(rowb, np, blockIdx.x);
+  sumsq_row<T>(reinterpret_cast<const T*>(ptr[p]), len[p], blockIdx.x - rowb[p], out + blockIdx.x);
+}
+extern "C" __global__ void nf_sumsq_rows_multi_f32(const unsigned long long* ptr, const unsigned long long* len,
+                                                   const unsigned long long* rowb, int np, float* out) {
+  sumsq_rows_multi<float>(ptr, len, rowb, np, out);
+}
+extern "C" __global__ void nf_sumsq_rows_multi_bf16(const unsigned long long* ptr, const unsigned long long* len,
+                                                    const unsigned long long* rowb, int np, float* out) {
+  sumsq_rows_multi<bf16>(ptr, len, rowb, np, out);
 }
 extern "C" __global__ void nf_sumsq_rows_f32(const float* x, size_t n, float* out) { sumsq_rows<float>(x, n, out); }
 extern "C" __global__ void nf_sumsq_rows_bf16(const bf16* x, size_t n, float* out) { sumsq_rows<bf16>(x, n, out); }
@@ -274,6 +332,24 @@ __device__ void cast_from_f32(T* dst, const float* src, size_t n) {
 }
 extern "C" __global__ void nf_cast_from_f32_f32(float* dst, const float* src, size_t n) { cast_from_f32<float>(dst, src, n); }
 extern "C" __global__ void nf_cast_from_f32_bf16(bf16* dst, const float* src, size_t n) { cast_from_f32<bf16>(dst, src, n); }
+// The master's n values into every parameter at once: parameter p (ptr[p])
+// holds elements off[p]..off[p+1].
+template <typename T>
+__device__ void cast_from_f32_multi(const unsigned long long* ptr, const unsigned long long* off, int np, const float* src, size_t n) {
+  size_t i0 = (size_t)blockIdx.x * blockDim.x, i = i0 + threadIdx.x;
+  int p = part_of_block(off, np, i0);
+  if (i >= n) return;
+  while (p + 1 < np && i >= off[p + 1]) p++;
+  reinterpret_cast<T*>(ptr[p])[i - off[p]] = fromf<T>(src[i]);
+}
+extern "C" __global__ void nf_cast_from_f32_multi_f32(const unsigned long long* ptr, const unsigned long long* off, int np,
+                                                      const float* src, size_t n) {
+  cast_from_f32_multi<float>(ptr, off, np, src, n);
+}
+extern "C" __global__ void nf_cast_from_f32_multi_bf16(const unsigned long long* ptr, const unsigned long long* off, int np,
+                                                       const float* src, size_t n) {
+  cast_from_f32_multi<bf16>(ptr, off, np, src, n);
+}
 
 // ---------------------------------------------------------------- bias add (Linear)
 // y = x + b over rows of D (b broadcast); the sum in f32, rounded once, as candle's add.

@@ -113,7 +113,7 @@ impl ParamIndex {
 
     /// Bucket `b`'s values of the gradients in `grads`, parameter by
     /// parameter in layout order: flat views of the gradients as they are
-    /// (any dtype, nothing copied), f32 zeros for a parameter without one.
+    /// (any dtype, nothing copied), zeros (its dtype) for a parameter without one.
     pub fn gradient_parts(&self, grads: &GradStore, layout: &FlatLayout, b: usize, device: &Device) -> candle_core::Result<Vec<Tensor>> {
         let bk = &layout.buckets[b];
         let (start, end) = (bk.start, bk.start + bk.len);
@@ -123,7 +123,8 @@ impl ParamIndex {
                 let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
                 match grads.get(vars[i].1.as_tensor()) {
                     Some(g) => g.flatten_all()?.narrow(0, a - e.offset, z - a),
-                    None => Tensor::zeros(z - a, DType::F32, device),
+                    // in the parameter's dtype, as a gradient would be: one dtype for the multi-tensor kernels
+                    None => Tensor::zeros(z - a, vars[i].1.dtype(), device),
                 }
             })
             .collect()
@@ -189,6 +190,15 @@ impl ParamIndex {
     pub fn assign(&self, flat: &Tensor) -> candle_core::Result<()> {
         #[cfg(feature = "cuda")]
         if nf_model::cuda::enabled_for(flat) {
+            if nf_model::cuda::multi::enabled() {
+                // one launch for every parameter
+                let vars = self.store.vars();
+                let (params, offs): (Vec<&Tensor>, Vec<usize>) =
+                    vars.iter().zip(&self.entries).filter(|(_, e)| e.numel > 0).map(|((_, v), e)| (v.as_tensor(), e.offset)).unzip();
+                if nf_model::cuda::multi::cast_into_parts(&params, &offs, flat)? {
+                    return Ok(());
+                }
+            }
             // converted in place by one kernel per parameter (to_dtype + set made two passes)
             for ((_, var), e) in self.store.vars().iter().zip(&self.entries) {
                 if e.numel > 0 {
@@ -232,6 +242,11 @@ pub fn sumsq_parts(parts: &[Tensor]) -> candle_core::Result<f64> {
     #[cfg(feature = "cuda")]
     if let Some(p) = parts.first().filter(|p| nf_model::cuda::enabled_for(p)) {
         use nf_model::cuda::fused::SumsqRows;
+        if nf_model::cuda::multi::enabled() {
+            if let Some(s) = nf_model::cuda::multi::sumsq_parts(parts)? {
+                return Ok(s);
+            }
+        }
         let rows: usize = parts.iter().map(|p| SumsqRows::rows(p.elem_count())).sum();
         let acc = Tensor::zeros(rows.max(1), DType::F32, p.device())?;
         let mut at = 0;

@@ -285,6 +285,7 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         let diff = (param.to_dtype(DType::F32)? - want.to_dtype(DType::F32)?)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
         rows.push(Row { what: format!("master into a {dt:?} parameter in place (max abs diff)"), err: diff, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
     }
+    multi_rows(&mut rng, dev, &mut rows)?;
 
     {
         // activation recomputation on the device: a tiny model's gradients, recomputed vs stored
@@ -430,4 +431,68 @@ impl CompositeAdamW {
         o.master = ((&o.master * (1.0 - 1e-4 * c.weight_decay))? - (update * 1e-4)?)?;
         Ok(())
     }
+}
+
+/// The multi-tensor optimizer kernels (one launch over many parts) against
+/// the per-part launches on the same values: the same bits (tol 0), over
+/// parts of odd sizes with an empty one; then both timed over 600 parts of
+/// 600k values (the small preset's count of parameter tensors).
+fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    use nf_model::cuda::multi;
+    let maxdiff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f64> { Ok((a - b)?.abs()?.max_all()?.to_scalar::<f32>()? as f64) };
+    let run_both = |f: &mut dyn FnMut(bool) -> candle_core::Result<Tensor>| -> candle_core::Result<f64> {
+        multi::force(Some(false));
+        let each = f(false);
+        multi::force(Some(true));
+        let one = f(true);
+        multi::force(None);
+        maxdiff(&one?, &each?)
+    };
+    let sizes = [70_001usize, 0, 1, 300, 1 << 16, (1 << 17) + 3, 5];
+    let n: usize = sizes.iter().sum();
+    let cut = |g: &Tensor| -> candle_core::Result<Vec<(usize, Tensor)>> {
+        let mut at = 0;
+        sizes.iter().map(|&k| { let part = (at, g.narrow(0, at, k)?.copy()?); at += k; Ok(part) }).collect()
+    };
+    let cfg = nf_worker_optim_cfg();
+    let p0 = randn(rng, &[n], dev, DType::F32)?;
+    for dt in [DType::F32, DType::BF16] {
+        let grads = (0..3).map(|_| randn(rng, &[n], dev, dt)).collect::<candle_core::Result<Vec<_>>>()?;
+        let diff = run_both(&mut |_| {
+            let mut o = crate::optim::AdamW::new(&cfg, p0.clone())?;
+            for (i, g) in grads.iter().enumerate() {
+                o.step_parts(&cut(g)?, 0.7, 1e-3 * (i + 1) as f64)?;
+            }
+            Tensor::cat(&[&o.master, &o.m, &o.v], 0)
+        })?;
+        rows.push(Row { what: format!("AdamW multi-tensor = per part, {dt:?} gradients, 7 parts (max abs diff)"), err: diff, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+        let parts: Vec<Tensor> = cut(&grads[0])?.into_iter().map(|(_, g)| g).collect();
+        let diff = run_both(&mut |_| Tensor::new(&[crate::flat::sumsq_parts(&parts)?], &Device::Cpu))?;
+        rows.push(Row { what: format!("squared norm multi-tensor = per part, {dt:?}, 7 parts (abs diff)"), err: diff, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+        let params = sizes.iter().filter(|&&k| k > 0).map(|&k| Tensor::zeros(k, dt, dev)).collect::<candle_core::Result<Vec<_>>>()?;
+        let offs: Vec<usize> = sizes.iter().scan(0, |at, &k| { let o = *at; *at += k; Some((o, k)) }).filter(|&(_, k)| k > 0).map(|(o, _)| o).collect();
+        if !multi::cast_into_parts(&params.iter().collect::<Vec<_>>(), &offs, &p0)? {
+            candle_core::bail!("the multi-tensor cast refused parameters of one dtype");
+        }
+        let got = Tensor::cat(&params, 0)?.to_dtype(DType::F32)?;
+        rows.push(Row { what: format!("master into {dt:?} parameters, multi-tensor = to_dtype (max abs diff)"), err: maxdiff(&got, &p0.to_dtype(dt)?.to_dtype(DType::F32)?)?, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    // timing: 600 bf16 gradient parts of 600k values
+    let (np, k) = (600usize, 600_000usize);
+    let g = randn(rng, &[np * k], dev, DType::BF16)?;
+    let parts: Vec<(usize, Tensor)> = (0..np).map(|i| Ok((i * k, g.narrow(0, i * k, k)?.copy()?))).collect::<candle_core::Result<_>>()?;
+    let grads: Vec<Tensor> = parts.iter().map(|(_, g)| g.clone()).collect();
+    let mut o = crate::optim::AdamW::new(&cfg, randn(rng, &[np * k], dev, DType::F32)?)?;
+    let mut timed = |on: bool| -> candle_core::Result<(f64, f64)> {
+        multi::force(Some(on));
+        let step = time_it(dev, || o.step_parts(&parts, 1.0, 1e-5));
+        let norm = time_it(dev, || crate::flat::sumsq_parts(&grads).map(|_| ()));
+        multi::force(None);
+        Ok((step?, norm?))
+    };
+    let (step_each, norm_each) = timed(false)?;
+    let (step_one, norm_one) = timed(true)?;
+    rows.push(Row { what: format!("time: AdamW over {np} bf16 parts of {k}, multi-tensor vs per part"), err: 0.0, tol: 1.0, fused_ms: step_one * 1e3, composite_ms: step_each * 1e3 });
+    rows.push(Row { what: format!("time: squared norm of {np} bf16 parts of {k}, multi-tensor vs per part"), err: 0.0, tol: 1.0, fused_ms: norm_one * 1e3, composite_ms: norm_each * 1e3 });
+    Ok(())
 }

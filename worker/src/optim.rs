@@ -173,18 +173,24 @@ impl AdamW {
         self.t += 1;
         let c = &self.cfg;
         if let Some(p) = &self.packed {
+            let step = |offset: usize| AdamWStep {
+                lr: lr as f32,
+                b1: c.beta1 as f32,
+                b2: c.beta2 as f32,
+                eps: c.eps as f32,
+                wd: c.weight_decay as f32,
+                bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
+                bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
+                gscale: grad_scale as f32,
+                offset,
+            };
+            // a world of one's parts are its parameters' gradients: one launch for all (opt-in)
+            #[cfg(feature = "cuda")]
+            if p.device().is_cuda() && nf_model::cuda::multi::enabled() && nf_model::cuda::multi::adamw_parts(p, parts, &step(0))? {
+                return Ok(());
+            }
             for (offset, g) in parts {
-                let op = AdamWStep {
-                    lr: lr as f32,
-                    b1: c.beta1 as f32,
-                    b2: c.beta2 as f32,
-                    eps: c.eps as f32,
-                    wd: c.weight_decay as f32,
-                    bc1: (1.0 - c.beta1.powi(self.t as i32)) as f32,
-                    bc2: (1.0 - c.beta2.powi(self.t as i32)) as f32,
-                    gscale: grad_scale as f32,
-                    offset: *offset,
-                };
+                let op = step(*offset);
                 // a bf16 gradient on CUDA is read as it is (the kernel converts, exactly)
                 let g = if g.dtype() == DType::BF16 && g.device().is_cuda() { g.clone() } else { g.to_dtype(DType::F32)? };
                 p.inplace_op2(&g.flatten_all()?.contiguous()?, &op)?;

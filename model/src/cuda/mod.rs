@@ -5,10 +5,12 @@
 //! - [`flash`] — block-masked flash attention (self and cross), fwd + bwd
 //! - [`gemm`] — the Linear as one cuBLASLt GEMM with the bias in its epilogue
 //! - [`fused`] — LayerNorm + adaLN modulate, gated residual, RMSNorm + RoPE, GELU(tanh), AdamW
+//! - [`multi`] — the optimizer phase over every parameter tensor in one launch each
 
 pub mod flash;
 pub mod fused;
 pub mod gemm;
+pub mod multi;
 
 use candle_core::cuda_backend::{CudaDevice, CudaStorage};
 use candle_core::op::BackpropOp;

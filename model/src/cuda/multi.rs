@@ -1,0 +1,196 @@
+//! Multi-tensor kernels: one launch over many tensors, for the optimizer
+//! phase of a world of one, which reads candle's gradient store in place —
+//! one part per parameter tensor (~600 on small), where a kernel launch per
+//! part in each of the squared norm, the AdamW step and the write-back made
+//! that phase host-bound (46 ms on small against 3.7 ms for the AdamW kernel
+//! over the same values in one launch; BENCHMARKS.md, 2026-12-14 14:51Z).
+//! PyTorch's fused AdamW (`multi_tensor_apply`) does the same.
+//!
+//! Each launch takes the parts' device addresses and their cumulative
+//! offsets as two small device arrays; a block finds its part by a binary
+//! search over the offsets. Every element's arithmetic (and every row sum's
+//! order) is the per-part kernel's, so the results are the same bits
+//! (`check-kernels` rows). Opt-in with `NF_MULTI_TENSOR=1` until measured.
+
+use candle_core::backend::BackendStorage;
+use candle_core::cuda_backend::cudarc::driver::{CudaSlice, CudaStream, DevicePtr, LaunchConfig, PushKernelArg};
+use candle_core::cuda_backend::{CudaDevice, CudaStorage, WrapErr};
+use candle_core::{CpuStorage, DType, InplaceOp1, Layout, Result, Storage, Tensor};
+use half::bf16;
+
+use super::{cuda_device, FUSED_PTX, THREADS};
+use crate::adamw::AdamWStep;
+
+static FORCED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// Whether the optimizer phase uses these kernels: `NF_MULTI_TENSOR=1`,
+/// unless [`force`]d.
+pub fn enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    match FORCED.load(std::sync::atomic::Ordering::Relaxed) {
+        1 => false,
+        2 => true,
+        _ => super::env_switch(&ON, "NF_MULTI_TENSOR", false),
+    }
+}
+
+/// Overrides the switch for this process (`None`: the environment's), so
+/// `check-kernels` can run both paths on the same values.
+pub fn force(on: Option<bool>) {
+    FORCED.store(on.map_or(0, |b| 1 + b as u8), std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The device address of a contiguous CUDA tensor's first value, and its dtype.
+fn address(t: &Tensor, stream: &CudaStream) -> Result<(u64, DType)> {
+    let (st, l) = t.storage_and_layout();
+    if !l.is_contiguous() {
+        candle_core::bail!("multi-tensor kernels want contiguous tensors, got a {:?} view", t.shape());
+    }
+    let Storage::Cuda(cs) = &*st else { candle_core::bail!("multi-tensor kernels want CUDA tensors") };
+    let (base, size) = match cs.dtype() {
+        DType::F32 => (cs.as_cuda_slice::<f32>()?.device_ptr(stream).0, 4),
+        DType::BF16 => (cs.as_cuda_slice::<bf16>()?.device_ptr(stream).0, 2),
+        d => candle_core::bail!("multi-tensor kernels take f32 or bf16 tensors, not {d:?}"),
+    };
+    Ok((base + (l.start_offset() * size) as u64, cs.dtype()))
+}
+
+/// The parts' addresses and cumulative `ends` (`[0, n0, n0 + n1, …]`) on the
+/// device, and their common dtype; None when the dtypes differ (the caller
+/// then takes the per-part path).
+struct PartList {
+    ptrs: CudaSlice<u64>,
+    offs: CudaSlice<u64>,
+    np: i32,
+    dtype: DType,
+}
+
+impl PartList {
+    fn new(dev: &CudaDevice, parts: &[&Tensor], offs: Vec<u64>) -> Result<Option<Self>> {
+        let stream = dev.cuda_stream();
+        let mut ptrs = Vec::with_capacity(parts.len());
+        let mut dtype = None;
+        for p in parts {
+            let (a, d) = address(p, &stream)?;
+            if *dtype.get_or_insert(d) != d {
+                return Ok(None);
+            }
+            ptrs.push(a);
+        }
+        let Some(dtype) = dtype else { return Ok(None) };
+        Ok(Some(Self { ptrs: stream.clone_htod(&ptrs).w()?, offs: stream.clone_htod(&offs).w()?, np: parts.len() as i32, dtype }))
+    }
+}
+
+fn suffix(dt: DType) -> &'static str {
+    if dt == DType::BF16 {
+        "bf16"
+    } else {
+        "f32"
+    }
+}
+
+fn cfg(blocks: usize, threads: u32) -> LaunchConfig {
+    LaunchConfig { grid_dim: (blocks.max(1) as u32, 1, 1), block_dim: (threads, 1, 1), shared_mem_bytes: 0 }
+}
+
+/// `Σ x²` of every part in one launch: the same row sums, in the same
+/// order, as one [`super::fused::SumsqRows`] launch per part, then summed in
+/// f64 in part order on the host. None when the parts' dtypes differ.
+pub fn sumsq_parts(parts: &[Tensor]) -> Result<Option<f64>> {
+    use super::fused::SumsqRows;
+    let Some(first) = parts.first() else { return Ok(Some(0.0)) };
+    let dev = cuda_device(first)?;
+    let mut rowb = vec![0u64];
+    let mut lens = Vec::with_capacity(parts.len());
+    for p in parts {
+        lens.push(p.elem_count() as u64);
+        rowb.push(rowb.last().copied().unwrap_or(0) + SumsqRows::rows(p.elem_count()) as u64);
+    }
+    let rows = *rowb.last().unwrap_or(&0) as usize;
+    if rows == 0 {
+        return Ok(Some(0.0));
+    }
+    let flat: Vec<Tensor> = parts.iter().map(|p| p.flatten_all()?.contiguous()).collect::<Result<_>>()?;
+    let Some(list) = PartList::new(&dev, &flat.iter().collect::<Vec<_>>(), rowb)? else { return Ok(None) };
+    let stream = dev.cuda_stream();
+    let len = stream.clone_htod(&lens).w()?;
+    let mut out = dev.alloc_zeros::<f32>(rows)?;
+    let f = dev.get_or_load_custom_func(&format!("nf_sumsq_rows_multi_{}", suffix(list.dtype)), "nf_fused", FUSED_PTX)?;
+    let mut b = f.builder();
+    b.arg(&list.ptrs).arg(&len).arg(&list.offs).arg(&list.np).arg(&mut out);
+    // 256 threads, as the per-part launch: the same reduction tree, the same bits
+    unsafe { b.launch(cfg(rows, 256)) }.w()?;
+    let host = stream.clone_dtoh(&out).w()?;
+    Ok(Some(host.iter().map(|&x| x as f64).sum()))
+}
+
+/// The AdamW step over gradient parts `(offset, g)` that cover the packed
+/// state's master `0..n` in order, in one launch (`state.inplace_op1`).
+struct AdamWMulti<'a> {
+    op: &'a AdamWStep,
+    list: PartList,
+    n: usize,
+}
+
+impl InplaceOp1 for AdamWMulti<'_> {
+    fn name(&self) -> &'static str {
+        "nf-adamw-multi"
+    }
+    fn cpu_fwd(&self, _: &mut CpuStorage, _: &Layout) -> Result<()> {
+        candle_core::bail!("the multi-tensor AdamW runs on CUDA only")
+    }
+    fn cuda_fwd(&self, s: &mut CudaStorage, sl: &Layout) -> Result<()> {
+        if !sl.is_contiguous() || s.dtype() != DType::F32 || sl.shape().elem_count() != 3 * self.n {
+            candle_core::bail!("multi-tensor AdamW wants the packed f32 state of 3·{} values, got {:?} {:?}", self.n, sl.shape(), s.dtype());
+        }
+        let dev = s.device().clone();
+        let st = s.as_cuda_slice_mut::<f32>()?;
+        let mut st = st.slice_mut(sl.start_offset()..);
+        let name = if self.list.dtype == DType::BF16 { "nf_adamw_multi_bf16g" } else { "nf_adamw_multi_f32" };
+        let f = dev.get_or_load_custom_func(name, "nf_fused", FUSED_PTX)?;
+        let o = self.op;
+        let mut b = f.builder();
+        b.arg(&mut st).arg(&self.list.ptrs).arg(&self.list.offs).arg(&self.list.np).arg(&self.n);
+        b.arg(&o.lr).arg(&o.b1).arg(&o.b2).arg(&o.eps).arg(&o.wd).arg(&o.bc1).arg(&o.bc2).arg(&o.gscale);
+        unsafe { b.launch(cfg(self.n.div_ceil(THREADS as usize), THREADS)) }.w()?;
+        Ok(())
+    }
+}
+
+/// One AdamW launch over every part (`op.offset` unused: the parts' own
+/// offsets place them). Ok(false) when the parts' dtypes differ or a part
+/// is not contiguous (the caller steps part by part).
+pub fn adamw_parts(state: &Tensor, parts: &[(usize, Tensor)], op: &AdamWStep) -> Result<bool> {
+    let n = state.elem_count() / 3;
+    if parts.is_empty() || parts.iter().any(|(_, g)| !g.is_contiguous()) {
+        return Ok(false);
+    }
+    let mut offs: Vec<u64> = parts.iter().map(|(o, _)| *o as u64).collect();
+    offs.push(n as u64);
+    let dev = cuda_device(state)?;
+    let Some(list) = PartList::new(&dev, &parts.iter().map(|(_, g)| g).collect::<Vec<_>>(), offs)? else { return Ok(false) };
+    state.inplace_op1(&AdamWMulti { op, list, n })?;
+    Ok(true)
+}
+
+/// The master's values `src (N,)` f32 into every parameter in one launch:
+/// `params[i]` (contiguous, one dtype) holds elements `offsets[i]..` of the
+/// master, in order, covering it. Ok(false) when the dtypes differ.
+pub fn cast_into_parts(params: &[&Tensor], offsets: &[usize], src: &Tensor) -> Result<bool> {
+    let n = src.elem_count();
+    if params.is_empty() || src.dtype() != DType::F32 || !src.is_contiguous() {
+        return Ok(false);
+    }
+    let mut offs: Vec<u64> = offsets.iter().map(|&o| o as u64).collect();
+    offs.push(n as u64);
+    let dev = cuda_device(src)?;
+    let Some(list) = PartList::new(&dev, params, offs)? else { return Ok(false) };
+    let stream = dev.cuda_stream();
+    let (sa, _) = address(src, &stream)?;
+    let f = dev.get_or_load_custom_func(&format!("nf_cast_from_f32_multi_{}", suffix(list.dtype)), "nf_fused", FUSED_PTX)?;
+    let mut b = f.builder();
+    b.arg(&list.ptrs).arg(&list.offs).arg(&list.np).arg(&sa).arg(&n);
+    unsafe { b.launch(cfg(n.div_ceil(THREADS as usize), THREADS)) }.w()?;
+    Ok(true)
+}
