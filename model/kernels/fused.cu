@@ -144,14 +144,15 @@ __device__ void rms_rope_fwd(const T* x, const T* w, const float* cs, const floa
   if (lane == 0) rstd_out[r] = rstd;
 }
 
-// dx per row, and dw accumulated per block over its rows, then one atomicAdd
-// per element and block. Block = 4 warps; warp w walks rows r0 + w, r0 + w + 4,
-// ...; each warp has a private dw slice in shared memory (4 * D floats) whose
-// addresses are owned by one lane each (pair p belongs to lane p % 32), so the
-// accumulation needs no atomics.
+// dx per row, and dw's partial over the block's rows written to part[block]
+// (D floats), summed over the blocks in block order by nf_colsum_rows: no
+// atomics, the same bits on every run. Block = 4 warps; warp w walks rows
+// r0 + w, r0 + w + 4, ...; each warp has a private dw slice in shared memory
+// (4 * D floats) whose pairs are owned by one lane each (pair p belongs to
+// lane p % 32, stored as one float2: no bank conflict).
 template <typename T>
 __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const float* sn, const T* dy, const float* rstd_in,
-                             T* dx, float* dw, int N, int L, int D, int Dh, int use_rope, int rows_per_block) {
+                             T* dx, float* part, int N, int L, int D, int Dh, int use_rope, int rows_per_block) {
   extern __shared__ float sdw[];  // [4][D]
   for (int d = threadIdx.x; d < 4 * D; d += blockDim.x) sdw[d] = 0.f;
   __syncthreads();
@@ -175,8 +176,9 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
       }
       float n0 = tof(xr[d0]) * rstd, n1 = tof(xr[d0 + 1]) * rstd;
       dot += du0 * tof(w[d0]) * n0 + du1 * tof(w[d0 + 1]) * n1;
-      my[d0] += du0 * n0;
-      my[d0 + 1] += du1 * n1;
+      float2 a = reinterpret_cast<float2*>(my)[p];
+      a.x += du0 * n0; a.y += du1 * n1;
+      reinterpret_cast<float2*>(my)[p] = a;
     }
     dot = warp_sum(dot) / D;
     T* dxr = dx + (size_t)r * D;
@@ -194,7 +196,25 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
     }
   }
   __syncthreads();
-  for (int d = threadIdx.x; d < D; d += blockDim.x) atomicAdd(&dw[d], sdw[d] + sdw[D + d] + sdw[2 * D + d] + sdw[3 * D + d]);
+  float* pb = part + (size_t)blockIdx.x * D;
+  for (int d = threadIdx.x; d < D; d += blockDim.x) pb[d] = sdw[d] + sdw[D + d] + sdw[2 * D + d] + sdw[3 * D + d];
+}
+// out[d] = sum over the R rows of part (R, D), in a fixed order: thread (x, y)
+// of a 32 x 8 block sums rows y, y + 8, ... of column d, then the 8 sums are
+// added in y order.
+extern "C" __global__ void nf_colsum_rows(const float* part, float* out, int R, int D) {
+  __shared__ float s[8][33];
+  int d = blockIdx.x * 32 + threadIdx.x, y = threadIdx.y;
+  float acc = 0.f;
+  if (d < D)
+    for (int r = y; r < R; r += 8) acc += part[(size_t)r * D + d];
+  s[y][threadIdx.x] = acc;
+  __syncthreads();
+  if (y == 0 && d < D) {
+    float t = 0.f;
+    for (int k = 0; k < 8; k++) t += s[k][threadIdx.x];
+    out[d] = t;
+  }
 }
 
 // ---------------------------------------------------------------- GELU (tanh)

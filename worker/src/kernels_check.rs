@@ -371,6 +371,29 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         y.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
     })?;
     rows.push(Row { what: "time: RMSNorm + RoPE bf16 (fwd+bwd)".into(), err: 0.0, tol: 1.0, fused_ms: fused_rms * 1e3, composite_ms: comp_rms * 1e3 });
+    {
+        // wan5b's q norm at B = 1 (L = 2176, D = 3072, Dh = 128): the backward alone, and its dw run twice (fixed-order sums: the same bits)
+        let (d5, dh5) = (3072usize, 128usize);
+        let x5 = Var::from_tensor(&randn(&mut rng, &[1, l, d5], dev, bf)?)?;
+        let w5 = Var::from_tensor(&randn(&mut rng, &[d5], dev, DType::F32)?.affine(0.2, 1.0)?.to_dtype(bf)?)?;
+        let rope5 = nf_model::layers::RopeTable::new(&pos, dh5, 1e4, dev)?;
+        let dy5 = randn(&mut rng, &[1, l, d5], dev, bf)?;
+        let y5 = x5.as_tensor().apply_op2(w5.as_tensor(), RmsRope::new(1e-6, dh5, l, Some((rope5.cos.clone(), rope5.sin.clone()))))?;
+        let dw = || -> candle_core::Result<Tensor> {
+            let g = (y5.to_dtype(DType::F32)? * dy5.to_dtype(DType::F32)?)?.sum_all()?.backward()?;
+            g.get(w5.as_tensor()).cloned().ok_or_else(|| candle_core::Error::Msg("no dw".into()))
+        };
+        let (a, b2) = (dw()?.to_dtype(DType::F32)?, dw()?.to_dtype(DType::F32)?);
+        let diff = (&a - &b2)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
+        rows.push(Row { what: format!("RMSNorm+RoPE bf16 (1, {l}, {d5}): dw twice, max |diff|"), err: diff, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+        // the op's backward alone (forward once, outside the graph), against its forward
+        use candle_core::CustomOp2;
+        let op = RmsRope::new(1e-6, dh5, l, Some((rope5.cos.clone(), rope5.sin.clone())));
+        let yf = x5.as_tensor().apply_op2_no_bwd(w5.as_tensor(), &op)?;
+        let tb = time_it(dev, || op.bwd(x5.as_tensor(), w5.as_tensor(), &yf, &dy5).map(|_| ()))?;
+        let tf = time_it(dev, || x5.as_tensor().apply_op2_no_bwd(w5.as_tensor(), &op).map(|_| ()))?;
+        rows.push(Row { what: format!("time: RMSNorm + RoPE bf16 (1, {l}, {d5}), backward vs forward"), err: 0.0, tol: 1.0, fused_ms: tb * 1e3, composite_ms: tf * 1e3 });
+    }
     let xf = Var::from_tensor(&randn(&mut rng, &[b, l, 4 * dmod], dev, bf)?)?;
     let fused_gelu = time_it(dev, || xf.as_tensor().apply_op1(Gelu)?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;
     let comp_gelu = time_it(dev, || xf.as_tensor().gelu()?.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ()))?;

@@ -8,8 +8,8 @@
 use std::sync::Mutex;
 
 use candle_core::backend::BackendStorage;
-use candle_core::cuda_backend::cudarc::driver::{LaunchConfig, PushKernelArg};
-use candle_core::cuda_backend::{CudaStorage, WrapErr};
+use candle_core::cuda_backend::cudarc::driver::{CudaSlice, LaunchConfig, PushKernelArg};
+use candle_core::cuda_backend::{CudaDevice, CudaStorage, WrapErr};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
 use half::bf16;
 
@@ -261,10 +261,14 @@ impl RmsRope {
     }
 }
 
-/// Rows per block of the RMSNorm backward (one dw partial per block, merged
-/// with one atomicAdd per weight): 32 rows give the small preset's 4352 rows
-/// 136 blocks, about one per SM.
-const RMS_BWD_ROWS: usize = 32;
+/// Rows per block of the RMSNorm backward: enough blocks to fill the card
+/// (~512, four 4-warp blocks per SM of an H100 at D = 3072's 48 KiB of dw
+/// slices), 4 to 32 rows each. A fixed 32 gave wan5b's 2176 rows of q (B = 1)
+/// 68 blocks on 132 SMs: its backward took 0.29 ms a call against the
+/// forward's 0.04 (`--profile-ops`, H100, 2026-12-14 14:51Z).
+fn rms_bwd_rows(n: usize) -> usize {
+    (n / 512).clamp(4, 32)
+}
 
 impl CustomOp2 for RmsRope {
     fn name(&self) -> &'static str {
@@ -310,8 +314,10 @@ impl CustomOp2 for RmsRope {
         view!(cs, f32, csv);
         view!(sn, f32, snv);
         view!(rstd, f32, rv);
-        let mut dw = dev.alloc_zeros::<f32>(d)?;
-        let (ni, li, di, dhi, rpb) = (n as i32, self.seq as i32, d as i32, self.head_dim as i32, RMS_BWD_ROWS as i32);
+        let rows = rms_bwd_rows(n);
+        let blocks = n.div_ceil(rows);
+        let mut part = unsafe { dev.alloc::<f32>(blocks * d) }?; // every block writes its row
+        let (ni, li, di, dhi, rpb) = (n as i32, self.seq as i32, d as i32, self.head_dim as i32, rows as i32);
         let dx = with_dtype!(x.dtype(), T, {
             view!(x, T, xv);
             view!(w, T, wv);
@@ -319,16 +325,17 @@ impl CustomOp2 for RmsRope {
             let mut dx = unsafe { dev.alloc::<T>(n * d) }?;
             let f = dev.get_or_load_custom_func(&format!("nf_rms_rope_bwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
             let cfg = LaunchConfig {
-                grid_dim: (n.div_ceil(RMS_BWD_ROWS) as u32, 1, 1),
+                grid_dim: (blocks as u32, 1, 1),
                 block_dim: (THREADS, 1, 1),
                 shared_mem_bytes: (4 * d * 4) as u32, // a dw slice per warp
             };
             let mut b = f.builder();
-            b.arg(&xv.0).arg(&wv.0).arg(&csv.0).arg(&snv.0).arg(&dyv.0).arg(&rv.0).arg(&mut dx).arg(&mut dw);
+            b.arg(&xv.0).arg(&wv.0).arg(&csv.0).arg(&snv.0).arg(&dyv.0).arg(&rv.0).arg(&mut dx).arg(&mut part);
             b.arg(&ni).arg(&li).arg(&di).arg(&dhi).arg(&use_rope).arg(&rpb);
             unsafe { b.launch(cfg) }.w()?;
             wrap(dx, &dev, x.shape().clone())
         });
+        let dw = colsum_rows(&dev, &part, blocks, d)?;
         Ok((Some(dx), Some(wrap(dw, &dev, d).to_dtype(w.dtype())?)))
     }
 }
@@ -434,6 +441,18 @@ impl CustomOp2 for BiasAdd {
 /// The gradient of a bias `b (D,)` added to the rows of `y`: the column
 /// sums of `dy (…, D)` in f32, in a fixed order (partial sums of
 /// [`BG_ROWS`] rows, then their sum), in `b`'s dtype.
+/// Column sums of `part (rows, d)` f32, in a fixed order (`nf_colsum_rows`).
+fn colsum_rows(dev: &CudaDevice, part: &CudaSlice<f32>, rows: usize, d: usize) -> Result<CudaSlice<f32>> {
+    let mut out = unsafe { dev.alloc::<f32>(d) }?;
+    let f = dev.get_or_load_custom_func("nf_colsum_rows", "nf_fused", FUSED_PTX)?;
+    let (ri, di) = (rows as i32, d as i32);
+    let mut b = f.builder();
+    b.arg(part).arg(&mut out).arg(&ri).arg(&di);
+    let cfg = LaunchConfig { grid_dim: (d.div_ceil(32) as u32, 1, 1), block_dim: (32, 8, 1), shared_mem_bytes: 0 };
+    unsafe { b.launch(cfg) }.w()?;
+    Ok(out)
+}
+
 pub(crate) fn bias_grad(dy: &Tensor, b: &Tensor) -> Result<Tensor> {
     let dev = cuda_device(dy)?;
     let d = b.elem_count();
