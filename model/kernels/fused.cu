@@ -66,20 +66,39 @@ __device__ void ln_mod_bwd_dx(const T* x, const float* e, const uint32_t* row_gr
   }
 }
 
-// de[b, g, ish, d] = sum_{l in g} dy; de[b, g, isc, d] = sum_{l in g} dy * xhat. de is zero-initialised.
+// Per-group column sums: a (32, 32) block covers 32 columns of one group;
+// thread (x, y) sums the group's tokens y, y + 32, ... in order, then the 32
+// partials are added in y order (a fixed order: the same bits on every run).
+// One thread per column over a whole group gave wan5b's B = 1 only ~400
+// blocks of serial, latency-bound loops, and the one-group LN (cross-attention
+// norm, a 2176-token loop per thread) 24.
+#define GROUP_SLICES 32
+__device__ __forceinline__ float group_total(float (*sh)[33], float v) {
+  sh[threadIdx.y][threadIdx.x] = v;
+  __syncthreads();
+  float t = 0.f;
+  for (int k = 0; k < GROUP_SLICES; k++) t += sh[k][threadIdx.x];
+  return t;
+}
+
+// de[b, g, ish, d] = sum_{l in g} dy; de[b, g, isc, d] = sum_{l in g} dy * xhat.
 template <typename T>
 __device__ void ln_mod_bwd_de(const T* x, const T* dy, const float* mean_in, const float* rstd_in, const uint32_t* group_start,
                               float* de, int L, int G, int D, int ish, int isc) {
-  int d = blockIdx.x * blockDim.x + threadIdx.x, g = blockIdx.y, b = blockIdx.z;
-  if (d >= D) return;
+  int d = blockIdx.x * 32 + threadIdx.x, g = blockIdx.y, b = blockIdx.z;
   float s0 = 0.f, s1 = 0.f;
-  for (uint32_t l = group_start[g]; l < group_start[g + 1]; l++) {
-    size_t r = (size_t)b * L + l;
-    float xh = (tof(x[r * D + d]) - mean_in[r]) * rstd_in[r], g_ = tof(dy[r * D + d]);
-    s0 += g_; s1 += g_ * xh;
+  if (d < D)
+    for (uint32_t l = group_start[g] + threadIdx.y; l < group_start[g + 1]; l += GROUP_SLICES) {
+      size_t r = (size_t)b * L + l;
+      float xh = (tof(x[r * D + d]) - mean_in[r]) * rstd_in[r], g_ = tof(dy[r * D + d]);
+      s0 += g_; s1 += g_ * xh;
+    }
+  __shared__ float sh[2][GROUP_SLICES][33];
+  float t0 = group_total(sh[0], s0), t1 = group_total(sh[1], s1);
+  if (threadIdx.y == 0 && d < D) {
+    de[((size_t)(b * G + g) * 6 + ish) * D + d] = t0;
+    de[((size_t)(b * G + g) * 6 + isc) * D + d] = t1;
   }
-  de[((size_t)(b * G + g) * 6 + ish) * D + d] = s0;
-  de[((size_t)(b * G + g) * 6 + isc) * D + d] = s1;
 }
 
 // ---------------------------------------------------------------- gated residual
@@ -104,14 +123,16 @@ __device__ void gated_bwd_dy(const T* dout, const float* e, const uint32_t* row_
 
 template <typename T>
 __device__ void gated_bwd_de(const T* dout, const T* y, const uint32_t* group_start, float* de, int L, int G, int D, int ig) {
-  int d = blockIdx.x * blockDim.x + threadIdx.x, g = blockIdx.y, b = blockIdx.z;
-  if (d >= D) return;
+  int d = blockIdx.x * 32 + threadIdx.x, g = blockIdx.y, b = blockIdx.z;
   float s = 0.f;
-  for (uint32_t l = group_start[g]; l < group_start[g + 1]; l++) {
-    size_t r = (size_t)b * L + l;
-    s += tof(dout[r * D + d]) * tof(y[r * D + d]);
-  }
-  de[((size_t)(b * G + g) * 6 + ig) * D + d] = s;
+  if (d < D)
+    for (uint32_t l = group_start[g] + threadIdx.y; l < group_start[g + 1]; l += GROUP_SLICES) {
+      size_t r = (size_t)b * L + l;
+      s += tof(dout[r * D + d]) * tof(y[r * D + d]);
+    }
+  __shared__ float sh[GROUP_SLICES][33];
+  float t = group_total(sh, s);
+  if (threadIdx.y == 0 && d < D) de[((size_t)(b * G + g) * 6 + ig) * D + d] = t;
 }
 
 // ---------------------------------------------------------------- RMSNorm (+ RoPE)

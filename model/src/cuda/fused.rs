@@ -43,7 +43,8 @@ fn rows_cfg(rows: usize) -> LaunchConfig {
 
 /// (b, g, d) grid for the per-group reductions.
 fn group_cfg(b: usize, g: usize, d: usize) -> LaunchConfig {
-    LaunchConfig { grid_dim: (d.div_ceil(THREADS as usize) as u32, g as u32, b as u32), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 }
+    // 32 columns x 32 token slices a block (the kernels' GROUP_SLICES)
+    LaunchConfig { grid_dim: (d.div_ceil(32) as u32, g as u32, b as u32), block_dim: (32, 32, 1), shared_mem_bytes: 0 }
 }
 
 /// Device slice of a contiguous tensor, from its start offset.
