@@ -148,6 +148,27 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         rows.push(Row { what: "LN-modulate f32: de".into(), err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
     }
     {
+        // groups longer than a block's 32 token slices, and D = 100 (not a multiple of the block's 32 columns)
+        let runs = [300usize, 77, 1000];
+        let (lg, dg) = (runs.iter().sum::<usize>(), 100usize);
+        let (idx, rg) = groups(&runs, dev)?;
+        let x = Var::from_tensor(&randn(&mut rng, &[1, lg, dg], dev, DType::F32)?)?;
+        let e = Var::from_tensor(&(randn(&mut rng, &[1, runs.len(), 6, dg], dev, DType::F32)? * 0.3)?)?;
+        let r = randn(&mut rng, &[1, lg, dg], dev, DType::F32)?;
+        let y = x.as_tensor().apply_op2(e.as_tensor(), LnMod::new(3, 4, 1e-6, lg, idx.clone()))?;
+        let g = (&y * &r)?.sum_all()?.backward()?;
+        let et = e.as_tensor().index_select(&rg, 1)?;
+        let yr = ops::ln_modulate(x.as_tensor(), &et.narrow(2, 3, 1)?.squeeze(2)?, &et.narrow(2, 4, 1)?.squeeze(2)?, 1e-6)?;
+        let gr = (&yr * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: "LN-modulate f32, groups of 300/77/1000 tokens: de".into(), err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?, tol: 1e-4, fused_ms: 0.0, composite_ms: 0.0 });
+        let yv = Var::from_tensor(&randn(&mut rng, &[1, lg, dg], dev, DType::F32)?)?;
+        let o = x.as_tensor().apply_op3(yv.as_tensor(), e.as_tensor(), Gated { ig: 2, seq: lg, idx })?;
+        let g = (&o * &r)?.sum_all()?.backward()?;
+        let or = ops::gated_residual(x.as_tensor(), yv.as_tensor(), &et.narrow(2, 2, 1)?.squeeze(2)?)?;
+        let gr = (&or * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: "gated residual f32, groups of 300/77/1000 tokens: de".into(), err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?, tol: 1e-5, fused_ms: 0.0, composite_ms: 0.0 });
+    }
+    {
         let yv = Var::from_tensor(&randn(&mut rng, &[b, l, dm], dev, DType::F32)?)?;
         let o = x.as_tensor().apply_op3(yv.as_tensor(), e.as_tensor(), Gated { ig: 2, seq: l, idx: idx.clone() })?;
         let g = (&o * &r)?.sum_all()?.backward()?;
