@@ -70,9 +70,9 @@ fn nf_worker_optim_cfg() -> crate::optim::OptimizerConfig {
     crate::optim::OptimizerConfig { weight_decay: 0.1, ..Default::default() }
 }
 
-pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
+/// Every check and timing, in order, into `rows` (kept when a later one fails).
+pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     let mut rng = Rng::new(2026);
-    let mut rows = vec![];
     let bf = DType::BF16;
 
     // ---- flash attention: masked self-attention (training layout) and unmasked cross-attention
@@ -306,7 +306,7 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         let diff = (param.to_dtype(DType::F32)? - want.to_dtype(DType::F32)?)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
         rows.push(Row { what: format!("master into a {dt:?} parameter in place (max abs diff)"), err: diff, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
     }
-    multi_rows(&mut rng, dev, &mut rows)?;
+    multi_rows(&mut rng, dev, rows)?;
 
     {
         // activation recomputation on the device: a tiny model's gradients, recomputed vs stored
@@ -455,7 +455,7 @@ pub fn run(dev: &Device) -> candle_core::Result<Vec<Row>> {
         rows.push(Row { what: "time: AdamW step, 382M fp32 parameters".into(), err: 0.0, tol: 1.0, fused_ms: t_f * 1e3, composite_ms: t_c * 1e3 });
     }
     let _ = D::Minus1;
-    Ok(rows)
+    Ok(())
 }
 
 /// The tensor-op AdamW update (what runs without the fused kernel), for timing.

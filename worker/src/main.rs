@@ -534,7 +534,9 @@ fn check_device(dtype: &str, tol: Option<f64>) -> anyhow::Result<bool> {
 #[cfg(feature = "cuda")]
 fn check_kernels() -> anyhow::Result<bool> {
     let dev = nf_model::cuda_device(0)?;
-    let rows = nf_worker::kernels_check::run(&dev)?;
+    // the rows gathered before an error are printed too: one failing section must not hide the others' results
+    let mut rows = vec![];
+    let res = nf_worker::kernels_check::run(&dev, &mut rows);
     println!("| kernel check | rel. error | tol | ok | fused ms | composite ms | speed-up |");
     println!("|---|---|---|---|---|---|---|");
     let mut ok = true;
@@ -545,6 +547,7 @@ fn check_kernels() -> anyhow::Result<bool> {
         let t = |v: f64| if v > 0.0 { format!("{v:.3}") } else { String::new() };
         println!("| {} | {:.2e} | {:.0e} | {} | {} | {} | {} |", r.what, r.err, r.tol, if pass { "yes" } else { "NO" }, t(r.fused_ms), t(r.composite_ms), speed);
     }
+    res.map_err(|e| anyhow::anyhow!("check-kernels stopped after {} rows: {e}", rows.len()))?;
     Ok(ok)
 }
 
