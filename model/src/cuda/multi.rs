@@ -56,8 +56,8 @@ fn address(t: &Tensor, stream: &CudaStream) -> Result<(u64, DType)> {
 }
 
 /// The parts' addresses and cumulative `ends` (`[0, n0, n0 + n1, …]`) on the
-/// device, and their common dtype; None when the dtypes differ (the caller
-/// then takes the per-part path).
+/// device, and their common dtype; None when the dtypes differ or one is
+/// neither f32 nor bf16 (the caller then takes the per-part path).
 struct PartList {
     ptrs: CudaSlice<u64>,
     offs: CudaSlice<u64>,
@@ -71,6 +71,9 @@ impl PartList {
         let mut ptrs = Vec::with_capacity(parts.len());
         let mut dtype = None;
         for p in parts {
+            if !matches!(p.dtype(), DType::F32 | DType::BF16) {
+                return Ok(None); // the per-part path converts other dtypes
+            }
             let (a, d) = address(p, &stream)?;
             if *dtype.get_or_insert(d) != d {
                 return Ok(None);
