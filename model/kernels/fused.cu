@@ -22,6 +22,35 @@ __device__ __forceinline__ float warp_sum(float v) {
   return v;
 }
 
+// 8 consecutive values as one 16-byte (bf16) or two 16-byte (f32) accesses:
+// the row kernels take this path when D % 8 == 0 and their base pointers are
+// 16-byte aligned (v8_ok), else the scalar loops. Element arithmetic is the
+// same; only which lane sums which elements (and so a row sum's order) differs.
+__device__ __forceinline__ bool al16(const void* p) { return ((uintptr_t)p & 15) == 0; }
+__device__ __forceinline__ void load8(const bf16* p, float* v) {
+  uint4 u = *reinterpret_cast<const uint4*>(p);
+  const __nv_bfloat162* h = reinterpret_cast<const __nv_bfloat162*>(&u);
+#pragma unroll
+  for (int k = 0; k < 4; k++) { float2 f = __bfloat1622float2(h[k]); v[2 * k] = f.x; v[2 * k + 1] = f.y; }
+}
+__device__ __forceinline__ void load8(const float* p, float* v) {
+  float4 a = *reinterpret_cast<const float4*>(p), b = *reinterpret_cast<const float4*>(p + 4);
+  v[0] = a.x; v[1] = a.y; v[2] = a.z; v[3] = a.w; v[4] = b.x; v[5] = b.y; v[6] = b.z; v[7] = b.w;
+}
+__device__ __forceinline__ void store8(bf16* p, const float* v) {
+  uint4 u;
+  __nv_bfloat162* h = reinterpret_cast<__nv_bfloat162*>(&u);
+#pragma unroll
+  for (int k = 0; k < 4; k++) h[k] = __floats2bfloat162_rn(v[2 * k], v[2 * k + 1]);
+  *reinterpret_cast<uint4*>(p) = u;
+}
+__device__ __forceinline__ void store8(float* p, const float* v) {
+  *reinterpret_cast<float4*>(p) = make_float4(v[0], v[1], v[2], v[3]);
+  *reinterpret_cast<float4*>(p + 4) = make_float4(v[4], v[5], v[6], v[7]);
+}
+// a grid-stride loop: any grid covers n
+#define GRID_STRIDE(i, n) for (size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x; i < (n); i += (size_t)gridDim.x * blockDim.x)
+
 // ---------------------------------------------------------------- LN + modulate
 // y[r, :] = LN(x[r, :]) * (1 + e[b, g, isc, :]) + e[b, g, ish, :], r = b*L + l, g = row_group[l].
 // One warp per row; saves mean and rstd per row.
@@ -31,15 +60,33 @@ __device__ void ln_mod_fwd(const T* x, const float* e, const uint32_t* row_group
   int r = blockIdx.x * 4 + threadIdx.x / 32, lane = threadIdx.x % 32;
   if (r >= N) return;
   const T* xr = x + (size_t)r * D;
+  const bool v8 = (D & 7) == 0 && al16(x) && al16(y) && al16(e);
   float s = 0.f, s2 = 0.f;
-  for (int d = lane; d < D; d += 32) { float v = tof(xr[d]); s += v; s2 += v * v; }
+  if (v8) {
+    for (int d = lane * 8; d < D; d += 256) {
+      float v[8]; load8(xr + d, v);
+#pragma unroll
+      for (int k = 0; k < 8; k++) { s += v[k]; s2 += v[k] * v[k]; }
+    }
+  } else {
+    for (int d = lane; d < D; d += 32) { float v = tof(xr[d]); s += v; s2 += v * v; }
+  }
   s = warp_sum(s); s2 = warp_sum(s2);
   float mean = s / D, var = fmaxf(s2 / D - mean * mean, 0.f), rstd = rsqrtf(var + eps);
   int b = r / L, l = r % L, g = row_group[l];
   const float* es = e + ((size_t)(b * G + g) * 6 + ish) * D;
   const float* ec = e + ((size_t)(b * G + g) * 6 + isc) * D;
   T* yr = y + (size_t)r * D;
-  for (int d = lane; d < D; d += 32) yr[d] = fromf<T>((tof(xr[d]) - mean) * rstd * (1.f + ec[d]) + es[d]);
+  if (v8) {
+    for (int d = lane * 8; d < D; d += 256) {
+      float v[8], sc[8], sh[8]; load8(xr + d, v); load8(ec + d, sc); load8(es + d, sh);
+#pragma unroll
+      for (int k = 0; k < 8; k++) v[k] = (v[k] - mean) * rstd * (1.f + sc[k]) + sh[k];
+      store8(yr + d, v);
+    }
+  } else {
+    for (int d = lane; d < D; d += 32) yr[d] = fromf<T>((tof(xr[d]) - mean) * rstd * (1.f + ec[d]) + es[d]);
+  }
   if (lane == 0) { mean_out[r] = mean; rstd_out[r] = rstd; }
 }
 
@@ -53,16 +100,34 @@ __device__ void ln_mod_bwd_dx(const T* x, const float* e, const uint32_t* row_gr
   const T* xr = x + (size_t)r * D;
   const T* dyr = dy + (size_t)r * D;
   float mean = mean_in[r], rstd = rstd_in[r];
+  const bool v8 = (D & 7) == 0 && al16(x) && al16(dy) && al16(dx) && al16(e);
   float a = 0.f, bsum = 0.f;  // sum(dxhat), sum(dxhat * xhat)
-  for (int d = lane; d < D; d += 32) {
-    float xh = (tof(xr[d]) - mean) * rstd, dxh = tof(dyr[d]) * (1.f + ec[d]);
-    a += dxh; bsum += dxh * xh;
+  if (v8) {
+    for (int d = lane * 8; d < D; d += 256) {
+      float xv[8], gv[8], sc[8]; load8(xr + d, xv); load8(dyr + d, gv); load8(ec + d, sc);
+#pragma unroll
+      for (int k = 0; k < 8; k++) { float xh = (xv[k] - mean) * rstd, dxh = gv[k] * (1.f + sc[k]); a += dxh; bsum += dxh * xh; }
+    }
+  } else {
+    for (int d = lane; d < D; d += 32) {
+      float xh = (tof(xr[d]) - mean) * rstd, dxh = tof(dyr[d]) * (1.f + ec[d]);
+      a += dxh; bsum += dxh * xh;
+    }
   }
   a = warp_sum(a) / D; bsum = warp_sum(bsum) / D;
   T* dxr = dx + (size_t)r * D;
-  for (int d = lane; d < D; d += 32) {
-    float xh = (tof(xr[d]) - mean) * rstd, dxh = tof(dyr[d]) * (1.f + ec[d]);
-    dxr[d] = fromf<T>(rstd * (dxh - a - xh * bsum));
+  if (v8) {
+    for (int d = lane * 8; d < D; d += 256) {
+      float xv[8], gv[8], sc[8]; load8(xr + d, xv); load8(dyr + d, gv); load8(ec + d, sc);
+#pragma unroll
+      for (int k = 0; k < 8; k++) { float xh = (xv[k] - mean) * rstd, dxh = gv[k] * (1.f + sc[k]); xv[k] = rstd * (dxh - a - xh * bsum); }
+      store8(dxr + d, xv);
+    }
+  } else {
+    for (int d = lane; d < D; d += 32) {
+      float xh = (tof(xr[d]) - mean) * rstd, dxh = tof(dyr[d]) * (1.f + ec[d]);
+      dxr[d] = fromf<T>(rstd * (dxh - a - xh * bsum));
+    }
   }
 }
 
@@ -105,20 +170,44 @@ __device__ void ln_mod_bwd_de(const T* x, const T* dy, const float* mean_in, con
 // out = x + y * e[b, g, ig, :]  (f32 arithmetic)
 template <typename T>
 __device__ void gated_fwd(const T* x, const T* y, const float* e, const uint32_t* row_group, T* out, int N, int L, int G, int D, int ig) {
-  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
-  if (i >= (size_t)N * D) return;
-  size_t r = i / D; int d = i % D;
-  int b = r / L, l = r % L, g = row_group[l];
-  out[i] = fromf<T>(tof(x[i]) + tof(y[i]) * e[((size_t)(b * G + g) * 6 + ig) * D + d]);
+  const size_t n = (size_t)N * D;
+  if ((D & 7) == 0 && al16(x) && al16(y) && al16(out) && al16(e)) {
+    GRID_STRIDE(u, n / 8) {
+      size_t i = u * 8, r = i / D; int d = i % D;
+      int b = r / L, l = r % L, g = row_group[l];
+      float xv[8], yv[8], ev[8]; load8(x + i, xv); load8(y + i, yv); load8(e + ((size_t)(b * G + g) * 6 + ig) * D + d, ev);
+#pragma unroll
+      for (int k = 0; k < 8; k++) xv[k] = xv[k] + yv[k] * ev[k];
+      store8(out + i, xv);
+    }
+    return;
+  }
+  GRID_STRIDE(i, n) {
+    size_t r = i / D; int d = i % D;
+    int b = r / L, l = r % L, g = row_group[l];
+    out[i] = fromf<T>(tof(x[i]) + tof(y[i]) * e[((size_t)(b * G + g) * 6 + ig) * D + d]);
+  }
 }
 
 template <typename T>
 __device__ void gated_bwd_dy(const T* dout, const float* e, const uint32_t* row_group, T* dy, int N, int L, int G, int D, int ig) {
-  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
-  if (i >= (size_t)N * D) return;
-  size_t r = i / D; int d = i % D;
-  int b = r / L, l = r % L, g = row_group[l];
-  dy[i] = fromf<T>(tof(dout[i]) * e[((size_t)(b * G + g) * 6 + ig) * D + d]);
+  const size_t n = (size_t)N * D;
+  if ((D & 7) == 0 && al16(dout) && al16(dy) && al16(e)) {
+    GRID_STRIDE(u, n / 8) {
+      size_t i = u * 8, r = i / D; int d = i % D;
+      int b = r / L, l = r % L, g = row_group[l];
+      float gv[8], ev[8]; load8(dout + i, gv); load8(e + ((size_t)(b * G + g) * 6 + ig) * D + d, ev);
+#pragma unroll
+      for (int k = 0; k < 8; k++) gv[k] = gv[k] * ev[k];
+      store8(dy + i, gv);
+    }
+    return;
+  }
+  GRID_STRIDE(i, n) {
+    size_t r = i / D; int d = i % D;
+    int b = r / L, l = r % L, g = row_group[l];
+    dy[i] = fromf<T>(tof(dout[i]) * e[((size_t)(b * G + g) * 6 + ig) * D + d]);
+  }
 }
 
 template <typename T>
@@ -145,11 +234,39 @@ __device__ void rms_rope_fwd(const T* x, const T* w, const float* cs, const floa
   int r = blockIdx.x * 4 + threadIdx.x / 32, lane = threadIdx.x % 32;
   if (r >= N) return;
   const T* xr = x + (size_t)r * D;
+  const bool v8 = (D & 7) == 0 && al16(x) && al16(w) && al16(y);
   float s2 = 0.f;
-  for (int d = lane; d < D; d += 32) { float v = tof(xr[d]); s2 += v * v; }
+  if (v8) {
+    for (int d0 = lane * 8; d0 < D; d0 += 256) {
+      float v[8]; load8(xr + d0, v);
+#pragma unroll
+      for (int k = 0; k < 8; k++) s2 += v[k] * v[k];
+    }
+  } else {
+    for (int d = lane; d < D; d += 32) { float v = tof(xr[d]); s2 += v * v; }
+  }
   float rstd = rsqrtf(warp_sum(s2) / D + eps);
   int l = r % L, half = Dh / 2;
   T* yr = y + (size_t)r * D;
+  if (v8) {
+    for (int d0 = lane * 8; d0 < D; d0 += 256) {
+      float v[8], wv[8]; load8(xr + d0, v); load8(w + d0, wv);
+#pragma unroll
+      for (int k = 0; k < 8; k += 2) {
+        float u0 = v[k] * rstd * wv[k], u1 = v[k + 1] * rstd * wv[k + 1];
+        if (use_rope) {
+          int i = ((d0 + k) >> 1) % half;
+          float c = cs[(size_t)l * half + i], sn_ = sn[(size_t)l * half + i];
+          v[k] = u0 * c - u1 * sn_; v[k + 1] = u0 * sn_ + u1 * c;
+        } else {
+          v[k] = u0; v[k + 1] = u1;
+        }
+      }
+      store8(yr + d0, v);
+    }
+    if (lane == 0) rstd_out[r] = rstd;
+    return;
+  }
   for (int p = lane; p < D / 2; p += 32) {  // pair p = (2p, 2p+1)
     int d0 = 2 * p;
     float u0 = tof(xr[d0]) * rstd * tof(w[d0]), u1 = tof(xr[d0 + 1]) * rstd * tof(w[d0 + 1]);
@@ -180,11 +297,50 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
   int warp = threadIdx.x / 32, lane = threadIdx.x % 32, half = Dh / 2;
   float* my = sdw + warp * D;
   int r0 = blockIdx.x * rows_per_block;
+  const bool v8 = (D & 7) == 0 && al16(x) && al16(w) && al16(dy) && al16(dx);
   for (int r = r0 + warp; r < min(N, r0 + rows_per_block); r += 4) {
     const T* xr = x + (size_t)r * D;
     const T* dyr = dy + (size_t)r * D;
     float rstd = rstd_in[r];
     int l = r % L;
+    if (v8) {
+      // lane-owned runs of 8: du = rope^-1(dy), n = x * rstd, dot = sum(du * w * n), dw slice += du * n
+      float dot = 0.f;
+      for (int d0 = lane * 8; d0 < D; d0 += 256) {
+        float xv[8], gv[8], wv[8], acc[8]; load8(xr + d0, xv); load8(dyr + d0, gv); load8(w + d0, wv); load8(my + d0, acc);
+#pragma unroll
+        for (int k = 0; k < 8; k += 2) {
+          float du0 = gv[k], du1 = gv[k + 1];
+          if (use_rope) {
+            int i = ((d0 + k) >> 1) % half;
+            float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
+            du0 = gv[k] * c + gv[k + 1] * s; du1 = -gv[k] * s + gv[k + 1] * c;
+          }
+          float n0 = xv[k] * rstd, n1 = xv[k + 1] * rstd;
+          dot += du0 * wv[k] * n0 + du1 * wv[k + 1] * n1;
+          acc[k] += du0 * n0; acc[k + 1] += du1 * n1;
+        }
+        store8(my + d0, acc);
+      }
+      dot = warp_sum(dot) / D;
+      T* dxr = dx + (size_t)r * D;
+      for (int d0 = lane * 8; d0 < D; d0 += 256) {
+        float xv[8], gv[8], wv[8]; load8(xr + d0, xv); load8(dyr + d0, gv); load8(w + d0, wv);
+#pragma unroll
+        for (int k = 0; k < 8; k += 2) {
+          float du0 = gv[k], du1 = gv[k + 1];
+          if (use_rope) {
+            int i = ((d0 + k) >> 1) % half;
+            float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
+            du0 = gv[k] * c + gv[k + 1] * s; du1 = -gv[k] * s + gv[k + 1] * c;
+          }
+          float n0 = xv[k] * rstd, n1 = xv[k + 1] * rstd;
+          xv[k] = rstd * (du0 * wv[k] - n0 * dot); xv[k + 1] = rstd * (du1 * wv[k + 1] - n1 * dot);
+        }
+        store8(dxr + d0, xv);
+      }
+      continue;
+    }
     // du = rope^-1(dy); n = x * rstd; dn = du * w; dot = sum(dn * n)
     float dot = 0.f;
     for (int p = lane; p < D / 2; p += 32) {
@@ -250,13 +406,29 @@ __device__ __forceinline__ float gelu_grad(float x) {
 }
 template <typename T>
 __device__ void gelu_fwd(const T* x, T* y, size_t n) {
-  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
-  if (i < n) y[i] = fromf<T>(gelu_f(tof(x[i])));
+  if ((n & 7) == 0 && al16(x) && al16(y)) {
+    GRID_STRIDE(u, n / 8) {
+      float v[8]; load8(x + u * 8, v);
+#pragma unroll
+      for (int k = 0; k < 8; k++) v[k] = gelu_f(v[k]);
+      store8(y + u * 8, v);
+    }
+    return;
+  }
+  GRID_STRIDE(i, n) y[i] = fromf<T>(gelu_f(tof(x[i])));
 }
 template <typename T>
 __device__ void gelu_bwd(const T* x, const T* dy, T* dx, size_t n) {
-  size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
-  if (i < n) dx[i] = fromf<T>(tof(dy[i]) * gelu_grad(tof(x[i])));
+  if ((n & 7) == 0 && al16(x) && al16(dy) && al16(dx)) {
+    GRID_STRIDE(u, n / 8) {
+      float v[8], g[8]; load8(x + u * 8, v); load8(dy + u * 8, g);
+#pragma unroll
+      for (int k = 0; k < 8; k++) v[k] = g[k] * gelu_grad(v[k]);
+      store8(dx + u * 8, v);
+    }
+    return;
+  }
+  GRID_STRIDE(i, n) dx[i] = fromf<T>(tof(dy[i]) * gelu_grad(tof(x[i])));
 }
 
 // ---------------------------------------------------------------- AdamW (in place, flat fp32)

@@ -307,6 +307,7 @@ pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
         rows.push(Row { what: format!("master into a {dt:?} parameter in place (max abs diff)"), err: diff, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
     }
     multi_rows(&mut rng, dev, rows)?;
+    bf16_rows(&mut rng, dev, rows)?;
 
     {
         // activation recomputation on the device: a tiny model's gradients, recomputed vs stored
@@ -539,4 +540,48 @@ fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::
     rows.push(Row { what: format!("time: AdamW over {np} bf16 parts of {k}, multi-tensor vs per part"), err: 0.0, tol: 1.0, fused_ms: step_one * 1e3, composite_ms: step_each * 1e3 });
     rows.push(Row { what: format!("time: squared norm of {np} bf16 parts of {k}, multi-tensor vs per part"), err: 0.0, tol: 1.0, fused_ms: norm_one * 1e3, composite_ms: norm_each * 1e3 });
     Ok(())
+}
+
+/// The bf16 kernels (their 8-wide path: D % 8 == 0, aligned) against the f32
+/// composite on the same values: LN-modulate, RMSNorm + RoPE, gated
+/// residual, GELU; forward and input gradients, tol 1e-2 (bf16 rounding).
+fn bf16_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    let (b, runs, d, heads) = (2usize, [40usize, 90, 30], 256usize, 4usize);
+    let l: usize = runs.iter().sum();
+    let (idx, rg) = groups(&runs, dev)?;
+    let bf = DType::BF16;
+    let x16 = Var::from_tensor(&randn(rng, &[b, l, d], dev, bf)?)?;
+    let x32 = Var::from_tensor(&x16.as_tensor().to_dtype(DType::F32)?)?;
+    let e = (randn(rng, &[b, runs.len(), 6, d], dev, DType::F32)? * 0.3)?;
+    let r = randn(rng, &[b, l, d], dev, DType::F32)?;
+    let et = e.index_select(&rg, 1)?;
+    let mut check = |what: &str, y16: Tensor, y32: Tensor, inputs: &[(&Var, &Var)]| -> candle_core::Result<()> {
+        let g16 = (y16.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
+        let g32 = (&y32 * &r)?.sum_all()?.backward()?;
+        rows.push(Row { what: format!("{what} bf16 (8-wide): out"), err: rel(&y16, &y32)?, tol: 1e-2, fused_ms: 0.0, composite_ms: 0.0 });
+        for (i, (a, c)) in inputs.iter().enumerate() {
+            let (ga, gc) = (g16.get(a.as_tensor()), g32.get(c.as_tensor()));
+            let (Some(ga), Some(gc)) = (ga, gc) else { candle_core::bail!("{what}: input {i} got no gradient") };
+            rows.push(Row { what: format!("{what} bf16 (8-wide): d input {i}"), err: rel(ga, gc)?, tol: 1e-2, fused_ms: 0.0, composite_ms: 0.0 });
+        }
+        Ok(())
+    };
+    let y16 = x16.as_tensor().apply_op2(&e, LnMod::new(0, 1, 1e-6, l, idx.clone()))?;
+    let y32 = ops::ln_modulate(x32.as_tensor(), &et.narrow(2, 0, 1)?.squeeze(2)?, &et.narrow(2, 1, 1)?.squeeze(2)?, 1e-6)?;
+    check("LN-modulate", y16, y32, &[(&x16, &x32)])?;
+    let w32 = randn(rng, &[d], dev, DType::F32)?.affine(0.2, 1.0)?;
+    let w16 = w32.to_dtype(bf)?;
+    let rope = nf_model::layers::RopeTable::new(&nf_model::layers::Positions::video(l, 1, 1, 0.0), d / heads, 1e4, dev)?;
+    let y16 = x16.as_tensor().apply_op2(&w16, RmsRope::new(1e-6, d / heads, l, Some((rope.cos.clone(), rope.sin.clone()))))?;
+    let n32 = ops::rms_norm(x32.as_tensor(), &w16.to_dtype(DType::F32)?, 1e-6)?.reshape((b, l, heads, d / heads))?;
+    let y32 = ops::rope_interleaved(&n32, &rope.cos, &rope.sin)?.reshape((b, l, d))?;
+    check("RMSNorm+RoPE", y16, y32, &[(&x16, &x32)])?;
+    let v16 = Var::from_tensor(&randn(rng, &[b, l, d], dev, bf)?)?;
+    let v32 = Var::from_tensor(&v16.as_tensor().to_dtype(DType::F32)?)?;
+    let y16 = x16.as_tensor().apply_op3(v16.as_tensor(), &e, Gated { ig: 2, seq: l, idx })?;
+    let y32 = ops::gated_residual(x32.as_tensor(), v32.as_tensor(), &et.narrow(2, 2, 1)?.squeeze(2)?)?;
+    check("gated residual", y16, y32, &[(&x16, &x32), (&v16, &v32)])?;
+    let y16 = x16.as_tensor().apply_op1(Gelu)?;
+    let y32 = x32.as_tensor().gelu()?;
+    check("GELU", y16, y32, &[(&x16, &x32)])
 }

@@ -37,6 +37,12 @@ fn cfg1(n: usize) -> LaunchConfig {
     LaunchConfig { grid_dim: (n.div_ceil(THREADS as usize) as u32, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 }
 }
 
+/// A thread per 8 of `n` elements, for the grid-stride elementwise kernels
+/// (their 8-wide path; the scalar fallback strides over the same grid).
+fn cfg8(n: usize) -> LaunchConfig {
+    cfg1(n.div_ceil(8))
+}
+
 fn rows_cfg(rows: usize) -> LaunchConfig {
     LaunchConfig { grid_dim: (rows.div_ceil(4) as u32, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 }
 }
@@ -200,7 +206,7 @@ impl CustomOp3 for Gated {
             let f = dev.get_or_load_custom_func(&format!("nf_gated_fwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
             let mut b = f.builder();
             b.arg(&xs).arg(&ys).arg(&es).arg(&rgv.0).arg(&mut o).arg(&ni).arg(&li).arg(&gi).arg(&di).arg(&self.ig);
-            unsafe { b.launch(cfg1(n * d)) }.w()?;
+            unsafe { b.launch(cfg8(n * d)) }.w()?;
             CudaStorage::wrap_cuda_slice(o, dev.clone())
         });
         Ok((out, xl.shape().clone()))
@@ -225,7 +231,7 @@ impl CustomOp3 for Gated {
             let f = dev.get_or_load_custom_func(&format!("nf_gated_bwd_dy_{sfx}"), "nf_fused", FUSED_PTX)?;
             let mut b = f.builder();
             b.arg(&dv.0).arg(&ev.0).arg(&rgv.0).arg(&mut dy).arg(&ni).arg(&li).arg(&gi).arg(&di).arg(&self.ig);
-            unsafe { b.launch(cfg1(n * d)) }.w()?;
+            unsafe { b.launch(cfg8(n * d)) }.w()?;
             let f = dev.get_or_load_custom_func(&format!("nf_gated_bwd_de_{sfx}"), "nf_fused", FUSED_PTX)?;
             let mut b = f.builder();
             b.arg(&dv.0).arg(&yv.0).arg(&gsv.0).arg(&mut de).arg(&li).arg(&gi).arg(&di).arg(&self.ig);
@@ -364,7 +370,7 @@ impl CustomOp1 for Gelu {
             let f = dev.get_or_load_custom_func(&format!("nf_gelu_fwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
             let mut b = f.builder();
             b.arg(&xs).arg(&mut y).arg(&n);
-            unsafe { b.launch(cfg1(n)) }.w()?;
+            unsafe { b.launch(cfg8(n)) }.w()?;
             CudaStorage::wrap_cuda_slice(y, dev.clone())
         });
         Ok((out, xl.shape().clone()))
@@ -380,7 +386,7 @@ impl CustomOp1 for Gelu {
             let f = dev.get_or_load_custom_func(&format!("nf_gelu_bwd_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
             let mut b = f.builder();
             b.arg(&xv.0).arg(&dyv.0).arg(&mut dx).arg(&n);
-            unsafe { b.launch(cfg1(n)) }.w()?;
+            unsafe { b.launch(cfg8(n)) }.w()?;
             wrap(dx, &dev, x.shape().clone())
         });
         Ok(Some(dx))
