@@ -43,7 +43,7 @@ if [ $PART = 3 ]; then # the call after 14:51Z: the multi-tensor optimizer phase
   run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
   run torch-small 100 python3 bench/torch_ref.py bench --preset small
   run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --compile
-  run bench-wan5b 150 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b.json
+  run bench-wan5b 150 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
   run torch-wan5b 120 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
   run bench-wan5b-b4 150 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
   run torch-wan5b-b4 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4
