@@ -225,6 +225,17 @@ __device__ void gated_bwd_de(const T* dout, const T* y, const uint32_t* group_st
 }
 
 // ---------------------------------------------------------------- RMSNorm (+ RoPE)
+// RoPE on interleaved pair p = (a, b) of a row at position l, in place (inv:
+// its inverse, for the gradient); nothing without RoPE.
+__device__ __forceinline__ void rope_pair(float& a, float& b, const float* cs, const float* sn, int l, int half, int p,
+                                          int use_rope, bool inv) {
+  if (!use_rope) return;
+  int i = p % half;
+  float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
+  if (inv) s = -s;
+  float a0 = a;
+  a = a0 * c - b * s; b = a0 * s + b * c;
+}
 // y = rope(x * rsqrt(mean(x^2) + eps) * w), x (N, D) with D = H * Dh, RoPE on interleaved
 // pairs of each head with cos/sin (L, Dh/2) (skipped when use_rope = 0). y has x's layout,
 // which is (B, L, H, Dh). One warp per row; saves rstd.
@@ -253,14 +264,8 @@ __device__ void rms_rope_fwd(const T* x, const T* w, const float* cs, const floa
       float v[8], wv[8]; load8(xr + d0, v); load8(w + d0, wv);
 #pragma unroll
       for (int k = 0; k < 8; k += 2) {
-        float u0 = v[k] * rstd * wv[k], u1 = v[k + 1] * rstd * wv[k + 1];
-        if (use_rope) {
-          int i = ((d0 + k) >> 1) % half;
-          float c = cs[(size_t)l * half + i], sn_ = sn[(size_t)l * half + i];
-          v[k] = u0 * c - u1 * sn_; v[k + 1] = u0 * sn_ + u1 * c;
-        } else {
-          v[k] = u0; v[k + 1] = u1;
-        }
+        v[k] = v[k] * rstd * wv[k]; v[k + 1] = v[k + 1] * rstd * wv[k + 1];
+        rope_pair(v[k], v[k + 1], cs, sn, l, half, (d0 + k) >> 1, use_rope, false);
       }
       store8(yr + d0, v);
     }
@@ -270,14 +275,8 @@ __device__ void rms_rope_fwd(const T* x, const T* w, const float* cs, const floa
   for (int p = lane; p < D / 2; p += 32) {  // pair p = (2p, 2p+1)
     int d0 = 2 * p;
     float u0 = tof(xr[d0]) * rstd * tof(w[d0]), u1 = tof(xr[d0 + 1]) * rstd * tof(w[d0 + 1]);
-    if (use_rope) {
-      int i = p % half;
-      float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
-      yr[d0] = fromf<T>(u0 * c - u1 * s);
-      yr[d0 + 1] = fromf<T>(u0 * s + u1 * c);
-    } else {
-      yr[d0] = fromf<T>(u0); yr[d0 + 1] = fromf<T>(u1);
-    }
+    rope_pair(u0, u1, cs, sn, l, half, p, use_rope, false);
+    yr[d0] = fromf<T>(u0); yr[d0 + 1] = fromf<T>(u1);
   }
   if (lane == 0) rstd_out[r] = rstd;
 }
@@ -311,11 +310,7 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
 #pragma unroll
         for (int k = 0; k < 8; k += 2) {
           float du0 = gv[k], du1 = gv[k + 1];
-          if (use_rope) {
-            int i = ((d0 + k) >> 1) % half;
-            float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
-            du0 = gv[k] * c + gv[k + 1] * s; du1 = -gv[k] * s + gv[k + 1] * c;
-          }
+          rope_pair(du0, du1, cs, sn, l, half, (d0 + k) >> 1, use_rope, true);
           float n0 = xv[k] * rstd, n1 = xv[k + 1] * rstd;
           dot += du0 * wv[k] * n0 + du1 * wv[k + 1] * n1;
           acc[k] += du0 * n0; acc[k + 1] += du1 * n1;
@@ -329,11 +324,7 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
 #pragma unroll
         for (int k = 0; k < 8; k += 2) {
           float du0 = gv[k], du1 = gv[k + 1];
-          if (use_rope) {
-            int i = ((d0 + k) >> 1) % half;
-            float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
-            du0 = gv[k] * c + gv[k + 1] * s; du1 = -gv[k] * s + gv[k + 1] * c;
-          }
+          rope_pair(du0, du1, cs, sn, l, half, (d0 + k) >> 1, use_rope, true);
           float n0 = xv[k] * rstd, n1 = xv[k + 1] * rstd;
           xv[k] = rstd * (du0 * wv[k] - n0 * dot); xv[k + 1] = rstd * (du1 * wv[k + 1] - n1 * dot);
         }
@@ -345,12 +336,8 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
     float dot = 0.f;
     for (int p = lane; p < D / 2; p += 32) {
       int d0 = 2 * p;
-      float g0 = tof(dyr[d0]), g1 = tof(dyr[d0 + 1]), du0 = g0, du1 = g1;
-      if (use_rope) {
-        int i = p % half;
-        float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
-        du0 = g0 * c + g1 * s; du1 = -g0 * s + g1 * c;
-      }
+      float du0 = tof(dyr[d0]), du1 = tof(dyr[d0 + 1]);
+      rope_pair(du0, du1, cs, sn, l, half, p, use_rope, true);
       float n0 = tof(xr[d0]) * rstd, n1 = tof(xr[d0 + 1]) * rstd;
       dot += du0 * tof(w[d0]) * n0 + du1 * tof(w[d0 + 1]) * n1;
       float2 a = reinterpret_cast<float2*>(my)[p];
@@ -361,12 +348,8 @@ __device__ void rms_rope_bwd(const T* x, const T* w, const float* cs, const floa
     T* dxr = dx + (size_t)r * D;
     for (int p = lane; p < D / 2; p += 32) {
       int d0 = 2 * p;
-      float g0 = tof(dyr[d0]), g1 = tof(dyr[d0 + 1]), du0 = g0, du1 = g1;
-      if (use_rope) {
-        int i = p % half;
-        float c = cs[(size_t)l * half + i], s = sn[(size_t)l * half + i];
-        du0 = g0 * c + g1 * s; du1 = -g0 * s + g1 * c;
-      }
+      float du0 = tof(dyr[d0]), du1 = tof(dyr[d0 + 1]);
+      rope_pair(du0, du1, cs, sn, l, half, p, use_rope, true);
       float n0 = tof(xr[d0]) * rstd, n1 = tof(xr[d0 + 1]) * rstd;
       dxr[d0] = fromf<T>(rstd * (du0 * tof(w[d0]) - n0 * dot));
       dxr[d0 + 1] = fromf<T>(rstd * (du1 * tof(w[d0 + 1]) - n1 * dot));
