@@ -555,7 +555,7 @@ __device__ void bias_add(const T* x, const T* b, T* y, size_t n, unsigned D) {
   if (i < n) y[i] = fromf<T>(tof(x[i]) + tof(b[(unsigned)(i % D)]));
 }
 // db = column sums of dy (N, D) in f32, in a fixed order: partial sums over
-// chunks of BG_ROWS rows (grid.y = chunk), then over the chunks.
+// chunks of BG_ROWS rows (grid.y = chunk), then over the chunks (nf_colsum_rows).
 #define BG_ROWS 64
 template <typename T>
 __device__ void bias_grad_part(const T* dy, float* part, int N, int D) {
@@ -565,13 +565,6 @@ __device__ void bias_grad_part(const T* dy, float* part, int N, int D) {
   float s = 0.f;
   for (int r = r0; r < r1; r++) s += tof(dy[(size_t)r * D + col]);
   part[(size_t)c * D + col] = s;
-}
-extern "C" __global__ void nf_bias_grad_finish(const float* part, float* db, int chunks, int D) {
-  int col = blockIdx.x * blockDim.x + threadIdx.x;
-  if (col >= D) return;
-  float s = 0.f;
-  for (int c = 0; c < chunks; c++) s += part[(size_t)c * D + col];
-  db[col] = s;
 }
 #define BIAS_ENTRIES(T, S)                                                                                  \
   extern "C" __global__ void nf_bias_add_##S(const T* x, const T* b, T* y, size_t n, unsigned D) {           \

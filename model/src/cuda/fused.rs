@@ -25,7 +25,7 @@ pub struct GroupIndex {
     pub groups: usize,
 }
 
-fn suffix(dt: DType) -> Result<&'static str> {
+pub(super) fn suffix(dt: DType) -> Result<&'static str> {
     match dt {
         DType::F32 => Ok("f32"),
         DType::BF16 => Ok("bf16"),
@@ -445,9 +445,6 @@ impl CustomOp2 for BiasAdd {
     }
 }
 
-/// The gradient of a bias `b (D,)` added to the rows of `y`: the column
-/// sums of `dy (…, D)` in f32, in a fixed order (partial sums of
-/// [`BG_ROWS`] rows, then their sum), in `b`'s dtype.
 /// Column sums of `part (rows, d)` f32, in a fixed order (`nf_colsum_rows`).
 fn colsum_rows(dev: &CudaDevice, part: &CudaSlice<f32>, rows: usize, d: usize) -> Result<CudaSlice<f32>> {
     let mut out = unsafe { dev.alloc::<f32>(d) }?;
@@ -460,6 +457,9 @@ fn colsum_rows(dev: &CudaDevice, part: &CudaSlice<f32>, rows: usize, d: usize) -
     Ok(out)
 }
 
+/// The gradient of a bias `b (D,)` added to the rows of `y`: the column
+/// sums of `dy (…, D)` in f32, in a fixed order (partial sums of
+/// [`BG_ROWS`] rows, then their sum), in `b`'s dtype.
 pub(crate) fn bias_grad(dy: &Tensor, b: &Tensor) -> Result<Tensor> {
     let dev = cuda_device(dy)?;
     let d = b.elem_count();
@@ -467,8 +467,7 @@ pub(crate) fn bias_grad(dy: &Tensor, b: &Tensor) -> Result<Tensor> {
     let rows = dyc.elem_count() / d.max(1);
     let chunks = rows.div_ceil(BG_ROWS).max(1);
     let mut part = dev.alloc_zeros::<f32>(chunks * d)?;
-    let mut db = dev.alloc_zeros::<f32>(d)?;
-    let (ni, di, ci) = (rows as i32, d as i32, chunks as i32);
+    let (ni, di) = (rows as i32, d as i32);
     with_dtype!(dyc.dtype(), T, {
         view!(dyc, T, dyv);
         let f = dev.get_or_load_custom_func(&format!("nf_bias_grad_part_{}", suffix(dyc.dtype())?), "nf_fused", FUSED_PTX)?;
@@ -477,11 +476,7 @@ pub(crate) fn bias_grad(dy: &Tensor, b: &Tensor) -> Result<Tensor> {
         let cfg = LaunchConfig { grid_dim: (d.div_ceil(THREADS as usize) as u32, chunks as u32, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 };
         unsafe { bld.launch(cfg) }.w()?;
     });
-    let f = dev.get_or_load_custom_func("nf_bias_grad_finish", "nf_fused", FUSED_PTX)?;
-    let mut bld = f.builder();
-    bld.arg(&part).arg(&mut db).arg(&ci).arg(&di);
-    unsafe { bld.launch(cfg1(d)) }.w()?;
-    wrap(db, &dev, d).to_dtype(b.dtype())
+    wrap(colsum_rows(&dev, &part, chunks, d)?, &dev, d).to_dtype(b.dtype())
 }
 
 // ---------------------------------------------------------------- AdamW

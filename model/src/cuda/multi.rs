@@ -85,14 +85,6 @@ impl PartList {
     }
 }
 
-fn suffix(dt: DType) -> &'static str {
-    if dt == DType::BF16 {
-        "bf16"
-    } else {
-        "f32"
-    }
-}
-
 fn cfg(blocks: usize, threads: u32) -> LaunchConfig {
     LaunchConfig { grid_dim: (blocks.max(1) as u32, 1, 1), block_dim: (threads, 1, 1), shared_mem_bytes: 0 }
 }
@@ -119,7 +111,7 @@ pub fn sumsq_parts(parts: &[Tensor]) -> Result<Option<f64>> {
     let stream = dev.cuda_stream();
     let len = stream.clone_htod(&lens).w()?;
     let mut out = dev.alloc_zeros::<f32>(rows)?;
-    let f = dev.get_or_load_custom_func(&format!("nf_sumsq_rows_multi_{}", suffix(list.dtype)), "nf_fused", FUSED_PTX)?;
+    let f = dev.get_or_load_custom_func(&format!("nf_sumsq_rows_multi_{}", super::fused::suffix(list.dtype)?), "nf_fused", FUSED_PTX)?;
     let mut b = f.builder();
     b.arg(&list.ptrs).arg(&len).arg(&list.offs).arg(&list.np).arg(&mut out);
     // 256 threads, as the per-part launch: the same reduction tree, the same bits
@@ -191,7 +183,7 @@ pub fn cast_into_parts(params: &[&Tensor], offsets: &[usize], src: &Tensor) -> R
     let Some(list) = PartList::new(&dev, params, offs)? else { return Ok(false) };
     let stream = dev.cuda_stream();
     let (sa, _) = address(src, &stream)?;
-    let f = dev.get_or_load_custom_func(&format!("nf_cast_from_f32_multi_{}", suffix(list.dtype)), "nf_fused", FUSED_PTX)?;
+    let f = dev.get_or_load_custom_func(&format!("nf_cast_from_f32_multi_{}", super::fused::suffix(list.dtype)?), "nf_fused", FUSED_PTX)?;
     let mut b = f.builder();
     b.arg(&list.ptrs).arg(&list.offs).arg(&list.np).arg(&sa).arg(&n);
     unsafe { b.launch(cfg(n.div_ceil(THREADS as usize), THREADS)) }.w()?;
