@@ -41,18 +41,18 @@ if [ $PART = 3 ]; then # the call after 14:51Z: the multi-tensor optimizer phase
   grep -q 'AdamW multi-tensor = per part, BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
   echo "check-kernels rc=$NEWOK, NF_MULTI_TENSOR=${NF_MULTI_TENSOR:-0}" >> $OUT/summary.txt
   run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
+  # A/B of the optimizer phase right after each: the per-part launches
+  NF_MULTI_TENSOR=0 run bench-small-each 120 $W bench --preset small --json $OUT/bench-small-each.json
   run torch-small 100 python3 bench/torch_ref.py bench --preset small
   run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --compile
   run bench-wan5b 150 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
+  NF_MULTI_TENSOR=0 run bench-wan5b-each 150 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b-each.json
   run torch-wan5b 120 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
   run bench-wan5b-b4 150 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
   run torch-wan5b-b4 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4
   run torch-wan5b-compile 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1 --compile
   run torch-wan5b-b4-compile 200 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4 --compile
-  # A/B of the optimizer phase: per-part launches, and the f32-bucket path
-  NF_MULTI_TENSOR=0 run bench-small-each 120 $W bench --preset small --json $OUT/bench-small-each.json
   run bench-small-bucket 120 $W bench --preset small --bucket-update --json $OUT/bench-small-bucket.json
-  NF_MULTI_TENSOR=0 run bench-wan5b-each 150 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b-each.json
   run bench-wan5b-b8-rc 150 $W bench --preset wan5b --layers 4 --batch 8 --recompute --json $OUT/bench-wan5b-b8-rc.json
   echo "done" >> $OUT/summary.txt; save; cat $OUT/summary.txt; exit 0
 fi
