@@ -484,7 +484,8 @@ impl CompositeAdamW {
 /// 600k values (the small preset's count of parameter tensors).
 fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     use nf_model::cuda::multi;
-    let maxdiff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f64> { Ok((a - b)?.abs()?.max_all()?.to_scalar::<f32>()? as f64) };
+    // in f64: the squared norms come back as f64 scalars
+    let maxdiff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f64> { (a - b)?.abs()?.max_all()?.to_dtype(DType::F64)?.to_scalar::<f64>() };
     let run_both = |f: &mut dyn FnMut(bool) -> candle_core::Result<Tensor>| -> candle_core::Result<f64> {
         multi::force(Some(false));
         let each = f(false);
