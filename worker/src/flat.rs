@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor, Var};
 use nf_model::ParamStore;
 use sha2::{Digest, Sha256};
 
@@ -23,19 +23,24 @@ pub struct ParamEntry {
 pub struct ParamIndex {
     pub entries: Vec<ParamEntry>,
     pub numel: usize,
-    store: ParamStore,
+    /// The parameters, in `entries` order: handles sharing their storage
+    /// (a model's store only gains parameters while it is built, so these
+    /// stay its parameters). Taken once — listing the store clones every
+    /// name, and the optimizer phase looked parameters up once per bucket.
+    vars: Vec<Var>,
 }
 
 impl ParamIndex {
     pub fn new(store: &ParamStore) -> Self {
-        let mut entries = vec![];
+        let (mut entries, mut vars) = (vec![], vec![]);
         let mut offset = 0;
         for (name, var) in store.vars() {
             let numel = var.elem_count();
             entries.push(ParamEntry { name, shape: var.dims().to_vec(), offset, numel });
+            vars.push(var);
             offset += numel;
         }
-        Self { entries, numel: offset, store: store.clone() }
+        Self { entries, numel: offset, vars }
     }
 
     /// SHA-256 of every name and shape: two runs can share optimizer state iff equal.
@@ -51,10 +56,9 @@ impl ParamIndex {
     /// Current values as one f32 tensor `(N,)` on `device`.
     pub fn values(&self, device: &Device) -> candle_core::Result<Tensor> {
         let parts = self
-            .store
-            .vars()
-            .into_iter()
-            .map(|(_, v)| v.as_tensor().detach().to_dtype(DType::F32)?.flatten_all()?.to_device(device))
+            .vars
+            .iter()
+            .map(|v| v.as_tensor().detach().to_dtype(DType::F32)?.flatten_all()?.to_device(device))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Tensor::cat(&parts, 0)
     }
@@ -76,11 +80,10 @@ impl ParamIndex {
     /// is in a taken bucket.
     pub fn take_gradient_bucket(&self, grads: &mut GradStore, layout: &FlatLayout, b: usize, device: &Device) -> candle_core::Result<Tensor> {
         let (bucket, view) = self.gradient_bucket_view(grads, layout, b, device)?;
-        let vars = self.store.vars();
         let bk = &layout.buckets[b];
         for (i, e) in self.entries_in(bk.start, bk.start + bk.len) {
             if e.offset + e.numel <= bk.start + bk.len {
-                grads.remove(vars[i].1.as_tensor());
+                grads.remove(self.vars[i].as_tensor());
             }
         }
         // the bucket must not alias a gradient
@@ -117,14 +120,13 @@ impl ParamIndex {
     pub fn gradient_parts(&self, grads: &GradStore, layout: &FlatLayout, b: usize, device: &Device) -> candle_core::Result<Vec<Tensor>> {
         let bk = &layout.buckets[b];
         let (start, end) = (bk.start, bk.start + bk.len);
-        let vars = self.store.vars();
         self.entries_in(start, end)
             .map(|(i, e)| {
                 let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
-                match grads.get(vars[i].1.as_tensor()) {
+                match grads.get(self.vars[i].as_tensor()) {
                     Some(g) => g.flatten_all()?.narrow(0, a - e.offset, z - a),
                     // in the parameter's dtype, as a gradient would be: one dtype for the multi-tensor kernels
-                    None => Tensor::zeros(z - a, vars[i].1.dtype(), device),
+                    None => Tensor::zeros(z - a, self.vars[i].dtype(), device),
                 }
             })
             .collect()
@@ -132,7 +134,7 @@ impl ParamIndex {
 
     /// Removes every gradient of these parameters from `grads`.
     pub fn release_gradients(&self, grads: &mut GradStore) {
-        for (_, var) in self.store.vars() {
+        for var in &self.vars {
             grads.remove(var.as_tensor());
         }
     }
@@ -158,8 +160,8 @@ impl ParamIndex {
     /// Writes full-length padded buckets (e.g. all-gathered parameters) into
     /// the parameters, without joining them into one flat tensor first.
     pub fn assign_buckets(&self, buckets: &[Tensor], layout: &FlatLayout) -> candle_core::Result<()> {
-        let (mut b, vars) = (0, self.store.vars());
-        for ((_, var), e) in vars.iter().zip(&self.entries) {
+        let mut b = 0;
+        for (var, e) in self.vars.iter().zip(&self.entries) {
             if e.numel == 0 {
                 continue;
             }
@@ -183,7 +185,7 @@ impl ParamIndex {
     /// Whether every parameter is f32 (then the parameters themselves hold
     /// the master values exactly, and no separate full copy need be kept).
     pub fn all_f32(&self) -> bool {
-        self.store.vars().iter().all(|(_, v)| v.dtype() == DType::F32)
+        self.vars.iter().all(|v| v.dtype() == DType::F32)
     }
 
     /// Writes the flat f32 values `(N,)` into the parameters (cast to their dtype).
@@ -192,22 +194,21 @@ impl ParamIndex {
         if nf_model::cuda::enabled_for(flat) {
             if nf_model::cuda::multi::enabled() {
                 // one launch for every parameter
-                let vars = self.store.vars();
                 let (params, offs): (Vec<&Tensor>, Vec<usize>) =
-                    vars.iter().zip(&self.entries).filter(|(_, e)| e.numel > 0).map(|((_, v), e)| (v.as_tensor(), e.offset)).unzip();
+                    self.vars.iter().zip(&self.entries).filter(|(_, e)| e.numel > 0).map(|(v, e)| (v.as_tensor(), e.offset)).unzip();
                 if nf_model::cuda::multi::cast_into_parts(&params, &offs, flat)? {
                     return Ok(());
                 }
             }
             // converted in place by one kernel per parameter (to_dtype + set made two passes)
-            for ((_, var), e) in self.store.vars().iter().zip(&self.entries) {
+            for (var, e) in self.vars.iter().zip(&self.entries) {
                 if e.numel > 0 {
                     var.as_tensor().inplace_op2(&flat.narrow(0, e.offset, e.numel)?, &nf_model::cuda::fused::CastInto)?;
                 }
             }
             return Ok(());
         }
-        for ((_, var), e) in self.store.vars().iter().zip(&self.entries) {
+        for (var, e) in self.vars.iter().zip(&self.entries) {
             let v = flat.narrow(0, e.offset, e.numel)?.reshape(e.shape.as_slice())?.to_dtype(var.dtype())?;
             var.set(&v)?;
         }
