@@ -34,6 +34,20 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 # NF_LINEAR_LT as the caller sets it (default 1, as in the code since the
 # 14:5xZ call); unset: everything.
 PART=${NF_PART:-all}
+if [ $PART = 4 ]; then # the short call after 18:07Z: the multi-tensor phase (its check fixed) and the gradient norm taken apart
+  run kernels-new 60 .gpu/worker check-kernels; NEWOK=$?
+  W=.gpu/worker
+  grep -q 'AdamW multi-tensor = per part, BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
+  echo "check-kernels rc=$NEWOK, NF_MULTI_TENSOR=${NF_MULTI_TENSOR:-0}" >> $OUT/summary.txt
+  run bench-small 60 $W bench --preset small --profile-ops --json $OUT/bench-small.json
+  NF_MULTI_TENSOR=0 run bench-small-each 60 $W bench --preset small --json $OUT/bench-small-each.json
+  run torch-small 60 python3 bench/torch_ref.py bench --preset small
+  run bench-wan5b 60 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
+  run torch-wan5b 60 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
+  run bench-wan5b-b4 60 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
+  run torch-wan5b-b4 60 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4
+  echo "done" >> $OUT/summary.txt; save; cat $OUT/summary.txt; exit 0
+fi
 if [ $PART = 3 ]; then # the call after 14:51Z: the multi-tensor optimizer phase, torch.compile at wan5b
   run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
   W=.gpu/worker

@@ -77,6 +77,9 @@ pub struct BenchResult {
     /// Backward time per op kind of that step (candle's backprop, patched:
     /// `vendor/candle-core/NF-PATCH.md`), slowest first.
     pub backward_profile: Vec<(String, u64, f64)>,
+    /// The gradient-norm part of the optimizer phase taken apart on that
+    /// step (device-synchronised): labelled values, times in seconds.
+    pub norm_profile: Vec<(String, f64)>,
 }
 
 /// The parts of the optimizer phase timed apart: the gradients' squared
@@ -229,7 +232,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         }
     }
     let pool_peak_gib = pool_peaks(device)?;
-    let (mut forward_profile, mut backward_profile) = (vec![], vec![]);
+    let (mut forward_profile, mut backward_profile, mut norm_profile) = (vec![], vec![], vec![]);
     if o.profile_ops {
         let mut d = obj.sample_draws(&model, &dims, 0, 999, 0)?;
         d.chunk_size = o.chunk_size;
@@ -243,14 +246,17 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         let _ = candle_core::backprop::profile::take();
         let g = l.backward();
         candle_core::backprop::profile::enable(false);
-        drop((g?, l));
+        let g = g?;
+        drop(l);
         backward_profile = candle_core::backprop::profile::take();
         backward_profile.sort_by(|a, b| b.2.total_cmp(&a.2));
+        norm_profile = profile_norm(&index, &g, &layout, device)?;
     }
     let med = median(&ts);
     Ok(BenchResult {
         forward_profile,
         backward_profile,
+        norm_profile,
         preset_layers: cfg.layers,
         mcp: cfg.mcp_enabled(),
         recompute: o.recompute,
@@ -272,6 +278,60 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         pool_peak_gib,
         all_step_s: ts,
     })
+}
+
+/// The gradient norm of the world-1 optimizer phase in its pieces: taking
+/// the parts out of the store, the parts that are strided views (each a
+/// copy before the kernels can read it), those copies, and the squared norm
+/// of the contiguous parts (the kernels alone).
+fn profile_norm(index: &ParamIndex, g: &candle_core::backprop::GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<Vec<(String, f64)>> {
+    device.synchronize()?;
+    let t0 = Instant::now();
+    let mut parts = vec![];
+    for b in 0..layout.buckets.len() {
+        parts.extend(index.gradient_parts(g, layout, b, device)?);
+    }
+    device.synchronize()?;
+    let t1 = Instant::now();
+    let strided: Vec<&Tensor> = parts.iter().filter(|p| !p.is_contiguous()).collect();
+    let strided_values: usize = strided.iter().map(|p| p.elem_count()).sum();
+    let n_strided = strided.len();
+    let dense: Vec<Tensor> = parts.iter().map(|p| p.contiguous()).collect::<candle_core::Result<_>>()?;
+    device.synchronize()?;
+    let t2 = Instant::now();
+    let s = crate::flat::sumsq_parts(&dense)?;
+    let t3 = Instant::now();
+    // the floor: the same number of values in one tensor (one launch)
+    let whole = Tensor::zeros(parts.iter().map(|p| p.elem_count()).sum::<usize>(), parts.first().map_or(DType::F32, |p| p.dtype()), device)?;
+    device.synchronize()?;
+    let t4 = Instant::now();
+    crate::flat::sumsq(&whole)?;
+    let t5 = Instant::now();
+    #[cfg_attr(not(feature = "cuda"), allow(unused_mut))]
+    let mut out = vec![
+        ("parts".into(), parts.len() as f64),
+        ("strided parts".into(), n_strided as f64),
+        ("strided values".into(), strided_values as f64),
+        ("taking the parts (s)".into(), (t1 - t0).as_secs_f64()),
+        ("copying the strided parts (s)".into(), (t2 - t1).as_secs_f64()),
+        ("squared norm of the parts (s)".into(), (t3 - t2).as_secs_f64()),
+        ("squared norm of as many values in one tensor (s)".into(), (t5 - t4).as_secs_f64()),
+        ("squared norm".into(), s),
+    ];
+    // the same parts in one launch, and part by part, whichever the switch says
+    #[cfg(feature = "cuda")]
+    if device.is_cuda() {
+        for (on, what) in [(false, "part by part"), (true, "multi-tensor")] {
+            nf_model::cuda::multi::force(Some(on));
+            let t = Instant::now();
+            let r = crate::flat::sumsq_parts(&dense);
+            let dt = t.elapsed().as_secs_f64();
+            nf_model::cuda::multi::force(None);
+            r?;
+            out.push((format!("squared norm of the parts, {what} (s)"), dt));
+        }
+    }
+    Ok(out)
 }
 
 /// One row of the device check.
@@ -396,6 +456,10 @@ mod tests {
         let parts: f64 = r.median_optimizer_parts_s.iter().sum();
         assert!(parts > 0.0 && parts <= r.median_optimizer_s * 1.0001, "{:?} vs {}", r.median_optimizer_parts_s, r.median_optimizer_s);
         assert_eq!(r.param_tensors, nf_model::WanModel::init(&o.model, 0, DType::F32, &Device::Cpu).unwrap().params.len());
+        // the gradient norm taken apart: every parameter tensor (or more, split at buckets), none strided here, a positive norm
+        let get = |k: &str| r.norm_profile.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap_or_else(|| panic!("{k}: {:?}", r.norm_profile));
+        assert!(get("parts") >= r.param_tensors as f64 && get("strided parts") == 0.0, "{:?}", r.norm_profile);
+        assert!(get("squared norm") > 0.0 && get("squared norm of the parts (s)") > 0.0);
         // the bucket path (a world of more than one's) runs the same phase
         let rb = run_bench(&BenchOptions { bucket_update: true, profile_ops: false, ..o.clone() }, &Device::Cpu).unwrap();
         assert!(rb.median_optimizer_parts_s.iter().all(|&t| t > 0.0), "{:?}", rb.median_optimizer_parts_s);

@@ -501,6 +501,8 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             print_profile(&format!("forward by primitive (MCP {mcp}; device-synchronised, so launch gaps are included):"), "primitive | calls", &fwd);
             let bwd: Vec<_> = r.backward_profile.iter().map(|(n, c, s)| (n.as_str(), *c, *s)).collect();
             print_profile(&format!("backward by op (MCP {mcp}; device-synchronised per node), slowest first:"), "op | nodes", &bwd);
+            let norm: Vec<String> = r.norm_profile.iter().map(|(k, v)| if k.ends_with("(s)") { format!("{} {:.2} ms", &k[..k.len() - 4], v * 1e3) } else { format!("{k} {v}") }).collect();
+            println!("gradient norm taken apart (MCP {mcp}): {}", norm.join(", "));
         }
     }
     if results.len() == 2 {
