@@ -482,12 +482,29 @@ ADAMW_MULTI_ENTRY(bf16, bf16g)
 // ---------------------------------------------------------------- squared norms
 // out[r] = sum of x[i]^2 over row r of SUMSQ_ROW values (the last row shorter),
 // in f32, one block per row, in a fixed order (the same bits on every run).
-#define SUMSQ_ROW 65536
+// Each thread keeps 8 sums and issues 8 independent loads per round: with one
+// sum and one load in flight, a row was 256 dependent global-memory round
+// trips (~0.2 ms a block), so a part's few blocks made the whole gradient
+// norm latency-bound (33 ms on small at world 1, 2026-12-14 18:07Z). Which
+// sum a value joins depends on its index alone, never on the address.
+#define SUMSQ_ROW 8192
 template <typename T>
 __device__ void sumsq_row(const T* x, size_t n, size_t row, float* out) {
-  const size_t a = row * SUMSQ_ROW, e = min(n, a + SUMSQ_ROW);
-  float s = 0.f;
-  for (size_t i = a + threadIdx.x; i < e; i += blockDim.x) { float v = tof(x[i]); s += v * v; }
+  const size_t a = row * SUMSQ_ROW, e = min(n, a + SUMSQ_ROW), st = blockDim.x;
+  float acc[8] = {0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f};
+  size_t i = a + threadIdx.x;
+  for (; i + 7 * st < e; i += 8 * st) {
+    float v[8];
+#pragma unroll
+    for (int k = 0; k < 8; k++) v[k] = tof(x[i + k * st]);
+#pragma unroll
+    for (int k = 0; k < 8; k++) acc[k] += v[k] * v[k];
+  }
+  // the rest: fewer than 8 rounds (the k-th into sum k; unrolled, so the sums stay in registers)
+#pragma unroll
+  for (int k = 0; k < 8; k++)
+    if (i + k * st < e) { float v = tof(x[i + k * st]); acc[k] += v * v; }
+  float s = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
   __shared__ float ws[32];
   s = warp_sum(s);
   if ((threadIdx.x & 31) == 0) ws[threadIdx.x >> 5] = s;

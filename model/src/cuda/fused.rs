@@ -518,8 +518,10 @@ pub(crate) fn adamw_step(op: &crate::adamw::AdamWStep, s: &mut CudaStorage, sl: 
 
 // ---------------------------------------------------------------- squared norms, master -> parameters
 
-/// Values per row of [`sumsq_rows`].
-pub const SUMSQ_ROW: usize = 1 << 16;
+/// Values per row of [`sumsq_rows`] (`SUMSQ_ROW` in `fused.cu`): 32 a
+/// thread, so a part of 10⁶ values is ~120 blocks, not the 16 that rows of
+/// 2¹⁶ made (too few to keep the memory busy, one part after another).
+pub const SUMSQ_ROW: usize = 1 << 13;
 
 /// `Σ x²` of each row of [`SUMSQ_ROW`] values of a contiguous f32 or bf16
 /// tensor (the last row shorter), read in place, into `acc[at..at + rows]`
