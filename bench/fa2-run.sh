@@ -34,7 +34,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 # NF_LINEAR_LT as the caller sets it (default 1, as in the code since the
 # 14:5xZ call); unset: everything.
 PART=${NF_PART:-all}
-if [ $PART = 4 ]; then # the short call after 18:07Z: the multi-tensor phase (its check fixed) and the gradient norm taken apart
+if [ $PART = 4 ]; then # the call after 18:07Z: the multi-tensor phase (its check fixed), the faster squared norm, the norm taken apart (~370 s)
   run kernels-new 60 .gpu/worker check-kernels; NEWOK=$?
   W=.gpu/worker
   grep -q 'AdamW multi-tensor = per part, BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
@@ -42,10 +42,14 @@ if [ $PART = 4 ]; then # the short call after 18:07Z: the multi-tensor phase (it
   run bench-small 60 $W bench --preset small --profile-ops --json $OUT/bench-small.json
   NF_MULTI_TENSOR=0 run bench-small-each 60 $W bench --preset small --json $OUT/bench-small-each.json
   run torch-small 60 python3 bench/torch_ref.py bench --preset small
-  run bench-wan5b 60 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
-  run torch-wan5b 60 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
+  run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --compile
   run bench-wan5b-b4 60 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
   run torch-wan5b-b4 60 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4
+  run torch-wan5b-b4-compile 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4 --compile
+  run bench-wan5b 60 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
+  NF_MULTI_TENSOR=0 run bench-wan5b-each 60 $W bench --preset wan5b --layers 4 --batch 1 --json $OUT/bench-wan5b-each.json
+  run torch-wan5b 60 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1
+  run torch-wan5b-compile 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 1 --compile
   echo "done" >> $OUT/summary.txt; save; cat $OUT/summary.txt; exit 0
 fi
 if [ $PART = 3 ]; then # the call after 14:51Z: the multi-tensor optimizer phase, torch.compile at wan5b
