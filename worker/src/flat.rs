@@ -227,16 +227,17 @@ impl ParamIndex {
 
 /// `Σ t²` over every element of `t` (f32), as f64. Candle's CUDA `sum_all`
 /// reduces with a single thread block (one SM): squared norms of the flat
-/// gradient took ~0.1 s for 2.4 G elements on an H200. Rows of 2¹⁶ are
-/// summed in parallel first, then their sums; the order is fixed, so the
+/// gradient took ~0.1 s for 2.4 G elements on an H200. Rows (2¹⁶ values on
+/// the CPU, `fused::SUMSQ_ROW` on CUDA) are summed in parallel first, then
+/// their sums; the order is fixed, so the
 /// result is the same bit for bit on every run of a shape.
 pub fn sumsq(t: &Tensor) -> candle_core::Result<f64> {
     sumsq_parts(std::slice::from_ref(t))
 }
 
 /// `Σ t²` over every element of every part, as f64, with one transfer to
-/// the host: each part's row sums (f32, on the device; rows of 2¹⁶ values,
-/// then the rest) are summed in f64 in part order, so the result depends
+/// the host: each part's row sums (f32, on the device; rows as in
+/// [`sumsq`], then the rest) are summed in f64 in part order, so the result depends
 /// only on how the values are cut into parts, never on the run. On CUDA one
 /// kernel per part reads it in place (f32 or bf16) into a shared buffer.
 pub fn sumsq_parts(parts: &[Tensor]) -> candle_core::Result<f64> {
