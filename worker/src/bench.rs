@@ -77,9 +77,8 @@ pub struct BenchResult {
     /// Backward time per op kind of that step (candle's backprop, patched:
     /// `vendor/candle-core/NF-PATCH.md`), slowest first.
     pub backward_profile: Vec<(String, u64, f64)>,
-    /// The gradient-norm part of the optimizer phase taken apart on that
-    /// step (device-synchronised): labelled values, times in seconds.
-    pub norm_profile: Vec<(String, f64)>,
+    /// The gradient-norm part of the optimizer phase taken apart on that step.
+    pub norm_profile: Option<NormProfile>,
 }
 
 /// The parts of the optimizer phase timed apart: the gradients' squared
@@ -232,7 +231,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         }
     }
     let pool_peak_gib = pool_peaks(device)?;
-    let (mut forward_profile, mut backward_profile, mut norm_profile) = (vec![], vec![], vec![]);
+    let (mut forward_profile, mut backward_profile, mut norm_profile) = (vec![], vec![], None);
     if o.profile_ops {
         let mut d = obj.sample_draws(&model, &dims, 0, 999, 0)?;
         d.chunk_size = o.chunk_size;
@@ -250,7 +249,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         drop(l);
         backward_profile = candle_core::backprop::profile::take();
         backward_profile.sort_by(|a, b| b.2.total_cmp(&a.2));
-        norm_profile = profile_norm(&index, &g, &layout, device)?;
+        norm_profile = Some(profile_norm(&index, &g, &layout, device)?);
     }
     let med = median(&ts);
     Ok(BenchResult {
@@ -280,58 +279,61 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     })
 }
 
-/// The gradient norm of the world-1 optimizer phase in its pieces: taking
-/// the parts out of the store, the parts that are strided views (each a
-/// copy before the kernels can read it), those copies, and the squared norm
-/// of the contiguous parts (the kernels alone).
-fn profile_norm(index: &ParamIndex, g: &candle_core::backprop::GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<Vec<(String, f64)>> {
-    device.synchronize()?;
-    let t0 = Instant::now();
-    let mut parts = vec![];
-    for b in 0..layout.buckets.len() {
-        parts.extend(index.gradient_parts(g, layout, b, device)?);
-    }
-    device.synchronize()?;
-    let t1 = Instant::now();
-    let strided: Vec<&Tensor> = parts.iter().filter(|p| !p.is_contiguous()).collect();
-    let strided_values: usize = strided.iter().map(|p| p.elem_count()).sum();
-    let n_strided = strided.len();
-    let dense: Vec<Tensor> = parts.iter().map(|p| p.contiguous()).collect::<candle_core::Result<_>>()?;
-    device.synchronize()?;
-    let t2 = Instant::now();
-    let s = crate::flat::sumsq_parts(&dense)?;
-    let t3 = Instant::now();
-    // the floor: the same number of values in one tensor (one launch)
-    let whole = Tensor::zeros(parts.iter().map(|p| p.elem_count()).sum::<usize>(), parts.first().map_or(DType::F32, |p| p.dtype()), device)?;
-    device.synchronize()?;
-    let t4 = Instant::now();
-    crate::flat::sumsq(&whole)?;
-    let t5 = Instant::now();
-    #[cfg_attr(not(feature = "cuda"), allow(unused_mut))]
-    let mut out = vec![
-        ("parts".into(), parts.len() as f64),
-        ("strided parts".into(), n_strided as f64),
-        ("strided values".into(), strided_values as f64),
-        ("taking the parts (s)".into(), (t1 - t0).as_secs_f64()),
-        ("copying the strided parts (s)".into(), (t2 - t1).as_secs_f64()),
-        ("squared norm of the parts (s)".into(), (t3 - t2).as_secs_f64()),
-        ("squared norm of as many values in one tensor (s)".into(), (t5 - t4).as_secs_f64()),
-        ("squared norm".into(), s),
-    ];
-    // the same parts in one launch, and part by part, whichever the switch says
+/// The gradient norm of the world-1 optimizer phase taken apart on one step
+/// (device-synchronised between the pieces).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct NormProfile {
+    /// Gradient parts (parameters, split at bucket ends).
+    pub parts: usize,
+    /// Parts that are strided views, each copied before the kernels read it, and their values.
+    pub strided_parts: usize,
+    pub strided_values: usize,
+    /// The squared norm.
+    pub sumsq: f64,
+    /// Seconds of each piece: taking the parts out of the store, copying the
+    /// strided ones, the parts' squared norm (as the switch says, and on
+    /// CUDA part by part and multi-tensor), and the floor — as many values
+    /// in one tensor.
+    pub times_s: Vec<(String, f64)>,
+}
+
+fn profile_norm(index: &ParamIndex, g: &candle_core::backprop::GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<NormProfile> {
+    let mut times_s = vec![];
+    let mut timed = |what: &str, f: &mut dyn FnMut() -> candle_core::Result<()>| -> candle_core::Result<()> {
+        device.synchronize()?;
+        let t = Instant::now();
+        f()?;
+        device.synchronize()?;
+        times_s.push((what.to_string(), t.elapsed().as_secs_f64()));
+        Ok(())
+    };
+    let (mut parts, mut dense, mut sumsq) = (vec![], vec![], 0.0);
+    timed("taking the parts", &mut || {
+        parts = index.all_gradient_parts(g, layout, device)?;
+        Ok(())
+    })?;
+    timed("copying the strided parts", &mut || {
+        dense = parts.iter().map(|p| p.contiguous()).collect::<candle_core::Result<_>>()?;
+        Ok(())
+    })?;
+    timed("squared norm of the parts", &mut || {
+        sumsq = crate::flat::sumsq_parts(&dense)?;
+        Ok(())
+    })?;
+    // the same parts part by part and in one launch
     #[cfg(feature = "cuda")]
     if device.is_cuda() {
         for (on, what) in [(false, "part by part"), (true, "multi-tensor")] {
             nf_model::cuda::multi::force(Some(on));
-            let t = Instant::now();
-            let r = crate::flat::sumsq_parts(&dense);
-            let dt = t.elapsed().as_secs_f64();
+            let r = timed(&format!("squared norm of the parts, {what}"), &mut || crate::flat::sumsq_parts(&dense).map(|_| ()));
             nf_model::cuda::multi::force(None);
             r?;
-            out.push((format!("squared norm of the parts, {what} (s)"), dt));
         }
     }
-    Ok(out)
+    let whole = Tensor::zeros(parts.iter().map(|p| p.elem_count()).sum::<usize>(), parts.first().map_or(DType::F32, |p| p.dtype()), device)?;
+    timed("squared norm of as many values in one tensor", &mut || crate::flat::sumsq(&whole).map(|_| ()))?;
+    let strided: Vec<&Tensor> = parts.iter().filter(|p| !p.is_contiguous()).collect();
+    Ok(NormProfile { parts: parts.len(), strided_parts: strided.len(), strided_values: strided.iter().map(|p| p.elem_count()).sum(), sumsq, times_s })
 }
 
 /// One row of the device check.
@@ -457,9 +459,10 @@ mod tests {
         assert!(parts > 0.0 && parts <= r.median_optimizer_s * 1.0001, "{:?} vs {}", r.median_optimizer_parts_s, r.median_optimizer_s);
         assert_eq!(r.param_tensors, nf_model::WanModel::init(&o.model, 0, DType::F32, &Device::Cpu).unwrap().params.len());
         // the gradient norm taken apart: every parameter tensor (or more, split at buckets), none strided here, a positive norm
-        let get = |k: &str| r.norm_profile.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap_or_else(|| panic!("{k}: {:?}", r.norm_profile));
-        assert!(get("parts") >= r.param_tensors as f64 && get("strided parts") == 0.0, "{:?}", r.norm_profile);
-        assert!(get("squared norm") > 0.0 && get("squared norm of the parts (s)") > 0.0);
+        let np = r.norm_profile.as_ref().expect("--profile-ops takes the norm apart");
+        assert!(np.parts >= r.param_tensors && np.strided_parts == 0, "{np:?}");
+        let t = |k: &str| np.times_s.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap_or_else(|| panic!("{k}: {np:?}"));
+        assert!(np.sumsq > 0.0 && t("squared norm of the parts") > 0.0);
         // the bucket path (a world of more than one's) runs the same phase
         let rb = run_bench(&BenchOptions { bucket_update: true, profile_ops: false, ..o.clone() }, &Device::Cpu).unwrap();
         assert!(rb.median_optimizer_parts_s.iter().all(|&t| t > 0.0), "{:?}", rb.median_optimizer_parts_s);

@@ -145,16 +145,21 @@ impl ParamIndex {
         self.entries[first..].iter().enumerate().map(move |(i, e)| (first + i, e)).take_while(move |(_, e)| e.offset < end).filter(|(_, e)| e.numel > 0)
     }
 
-    /// The squared L2 norm of the gradients in `grads`, read in place: the
-    /// [`sumsq_parts`] of every bucket's [`Self::gradient_parts`] in order
-    /// (a fixed order, so the same bits on every run; not necessarily the
-    /// bits of the buckets' own norm, whose rows cut across parameters).
-    pub fn gradient_sumsq(&self, grads: &GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<f64> {
+    /// Every bucket's [`Self::gradient_parts`], in order.
+    pub fn all_gradient_parts(&self, grads: &GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<Vec<Tensor>> {
         let mut parts = vec![];
         for b in 0..layout.buckets.len() {
             parts.extend(self.gradient_parts(grads, layout, b, device)?);
         }
-        sumsq_parts(&parts)
+        Ok(parts)
+    }
+
+    /// The squared L2 norm of the gradients in `grads`, read in place: the
+    /// [`sumsq_parts`] of [`Self::all_gradient_parts`] (a fixed order, so
+    /// the same bits on every run; not necessarily the bits of the buckets'
+    /// own norm, whose rows cut across parameters).
+    pub fn gradient_sumsq(&self, grads: &GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<f64> {
+        sumsq_parts(&self.all_gradient_parts(grads, layout, device)?)
     }
 
     /// Writes full-length padded buckets (e.g. all-gathered parameters) into

@@ -501,8 +501,17 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             print_profile(&format!("forward by primitive (MCP {mcp}; device-synchronised, so launch gaps are included):"), "primitive | calls", &fwd);
             let bwd: Vec<_> = r.backward_profile.iter().map(|(n, c, s)| (n.as_str(), *c, *s)).collect();
             print_profile(&format!("backward by op (MCP {mcp}; device-synchronised per node), slowest first:"), "op | nodes", &bwd);
-            let norm: Vec<String> = r.norm_profile.iter().map(|(k, v)| if k.ends_with("(s)") { format!("{} {:.2} ms", &k[..k.len() - 4], v * 1e3) } else { format!("{k} {v}") }).collect();
-            println!("gradient norm taken apart (MCP {mcp}): {}", norm.join(", "));
+            if let Some(np) = &r.norm_profile {
+                let times: Vec<String> = np.times_s.iter().map(|(k, v)| format!("{k} {:.2} ms", v * 1e3)).collect();
+                println!(
+                    "gradient norm taken apart (MCP {mcp}): {} parts ({} strided, {} values), squared norm {}; {}",
+                    np.parts,
+                    np.strided_parts,
+                    np.strided_values,
+                    np.sumsq,
+                    times.join(", ")
+                );
+            }
         }
     }
     if results.len() == 2 {
