@@ -34,11 +34,16 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 # NF_LINEAR_LT as the caller sets it (default 1, as in the code since the
 # 14:5xZ call); unset: everything.
 PART=${NF_PART:-all}
-if [ $PART = 4 ]; then # the call after 18:07Z: the multi-tensor phase (its check fixed), the faster squared norm, the norm taken apart (~370 s)
-  run kernels-new 60 .gpu/worker check-kernels; NEWOK=$?
+# check-kernels (timeout $1), then the multi-tensor optimizer kernels for the
+# benches when their rows passed (bit-equal to the per-part launches)
+check_multi() {
+  run kernels-new "$1" .gpu/worker check-kernels; NEWOK=$?
   W=.gpu/worker
   grep -q 'AdamW multi-tensor = per part, BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
   echo "check-kernels rc=$NEWOK, NF_MULTI_TENSOR=${NF_MULTI_TENSOR:-0}" >> $OUT/summary.txt
+}
+if [ $PART = 4 ]; then # the call after 18:07Z: the multi-tensor phase (its check fixed), the faster squared norm, the norm taken apart (~370 s)
+  check_multi 60
   run bench-small 60 $W bench --preset small --profile-ops --json $OUT/bench-small.json
   NF_MULTI_TENSOR=0 run bench-small-each 60 $W bench --preset small --json $OUT/bench-small-each.json
   run torch-small 60 python3 bench/torch_ref.py bench --preset small
@@ -53,11 +58,7 @@ if [ $PART = 4 ]; then # the call after 18:07Z: the multi-tensor phase (its chec
   echo "done" >> $OUT/summary.txt; save; cat $OUT/summary.txt; exit 0
 fi
 if [ $PART = 3 ]; then # the call after 14:51Z: the multi-tensor optimizer phase, torch.compile at wan5b
-  run kernels-new 150 .gpu/worker check-kernels; NEWOK=$?
-  W=.gpu/worker
-  # the multi-tensor optimizer kernels for the benches when their rows passed (bit-equal to the per-part launches)
-  grep -q 'AdamW multi-tensor = per part, BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
-  echo "check-kernels rc=$NEWOK, NF_MULTI_TENSOR=${NF_MULTI_TENSOR:-0}" >> $OUT/summary.txt
+  check_multi 150
   run bench-small 120 $W bench --preset small --compare-mcp --profile-ops --json $OUT/bench-small.json
   # A/B of the optimizer phase right after each: the per-part launches
   NF_MULTI_TENSOR=0 run bench-small-each 120 $W bench --preset small --json $OUT/bench-small-each.json
