@@ -35,11 +35,12 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 # 14:5xZ call); unset: everything.
 PART=${NF_PART:-all}
 # check-kernels (timeout $1), then the multi-tensor optimizer kernels for the
-# benches when their rows passed (bit-equal to the per-part launches)
+# benches when their rows passed (bit-equal to the per-part launches; the
+# last of them, the step writing bf16 parameters, printed)
 check_multi() {
   run kernels-new "$1" .gpu/worker check-kernels; NEWOK=$?
   W=.gpu/worker
-  grep -q 'AdamW multi-tensor = per part, BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
+  grep -q 'AdamW multi-tensor writing BF16 parameters = AdamW, then the cast (BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
   echo "check-kernels rc=$NEWOK, NF_MULTI_TENSOR=${NF_MULTI_TENSOR:-0}" >> $OUT/summary.txt
 }
 if [ $PART = 4 ]; then # the call after 18:07Z: the multi-tensor phase (its check fixed), the faster squared norm, the norm taken apart (~370 s)

@@ -420,13 +420,16 @@ __device__ void gelu_bwd(const T* x, const T* dy, T* dx, size_t n) {
 // elements off..off + k.
 // One element's update: the single definition both entry points use, so a
 // multi-tensor step is the per-part step bit for bit.
-__device__ __forceinline__ void adamw_elem(float* p, float* m, float* v, float gi, float lr, float b1, float b2, float eps,
-                                           float wd, float bc1, float bc2) {
+// Returns the new master value.
+__device__ __forceinline__ float adamw_elem(float* p, float* m, float* v, float gi, float lr, float b1, float b2, float eps,
+                                            float wd, float bc1, float bc2) {
   float mi = b1 * *m + (1.f - b1) * gi;
   float vi = b2 * *v + (1.f - b2) * gi * gi;
   *m = mi; *v = vi;
   float upd = (mi / bc1) / (sqrtf(vi / bc2) + eps);
-  *p = *p * (1.f - lr * wd) - lr * upd;
+  float pi = *p * (1.f - lr * wd) - lr * upd;
+  *p = pi;
+  return pi;
 }
 template <typename G>
 __device__ void adamw(float* state, const G* g, size_t n, size_t off, size_t k, float lr, float b1, float b2, float eps,
@@ -449,13 +452,14 @@ ADAMW_ENTRY(bf16, bf16g)
 // the range's length), in order; ptr[p] is part p's device address. The part
 // holding element i: found once per block (binary search for the block's
 // first element), then advanced per thread (a block of 256 spans few parts).
+__device__ __forceinline__ int find_part(const unsigned long long* off, int np, size_t i0) {
+  int lo = 0, hi = np - 1;
+  while (lo < hi) { int mid = (lo + hi + 1) >> 1; if (off[mid] <= i0) lo = mid; else hi = mid - 1; }
+  return lo;
+}
 __device__ __forceinline__ int part_of_block(const unsigned long long* off, int np, size_t i0) {
   __shared__ int sp;
-  if (threadIdx.x == 0) {
-    int lo = 0, hi = np - 1;
-    while (lo < hi) { int mid = (lo + hi + 1) >> 1; if (off[mid] <= i0) lo = mid; else hi = mid - 1; }
-    sp = lo;
-  }
+  if (threadIdx.x == 0) sp = find_part(off, np, i0);
   __syncthreads();
   return sp;
 }
@@ -478,6 +482,38 @@ __device__ void adamw_multi(float* state, const unsigned long long* ptr, const u
   }
 ADAMW_MULTI_ENTRY(float, f32)
 ADAMW_MULTI_ENTRY(bf16, bf16g)
+// The same step, and each new master value also written, cast to D, into
+// the parameter that holds it: destination q (dptr[q]) holds elements
+// doff[q]..doff[q + 1], the destinations covering the master. One pass where the step and the
+// write-back (nf_cast_from_f32_multi) read the master twice; the same
+// conversion, so the same parameter bits.
+template <typename G, typename D>
+__device__ void adamw_multi_w(float* state, const unsigned long long* ptr, const unsigned long long* off, int np,
+                              const unsigned long long* dptr, const unsigned long long* doff, int dnp, size_t n, float lr,
+                              float b1, float b2, float eps, float wd, float bc1, float bc2, float gscale) {
+  size_t i0 = (size_t)blockIdx.x * blockDim.x, i = i0 + threadIdx.x;
+  __shared__ int sp[2];
+  if (threadIdx.x == 0) { sp[0] = find_part(off, np, i0); sp[1] = find_part(doff, dnp, i0); }
+  __syncthreads();
+  int p = sp[0], q = sp[1];
+  if (i >= n) return;
+  while (p + 1 < np && i >= off[p + 1]) p++;
+  while (q + 1 < dnp && i >= doff[q + 1]) q++;
+  const G* g = reinterpret_cast<const G*>(ptr[p]);
+  float pi = adamw_elem(state + i, state + n + i, state + 2 * n + i, tof(g[i - off[p]]) * gscale, lr, b1, b2, eps, wd, bc1, bc2);
+  reinterpret_cast<D*>(dptr[q])[i - doff[q]] = fromf<D>(pi);
+}
+#define ADAMW_MULTI_W_ENTRY(G, D, S)                                                                                      \
+  extern "C" __global__ void nf_adamw_multi_w_##S(float* state, const unsigned long long* ptr, const unsigned long long* off, \
+                                                  int np, const unsigned long long* dptr, const unsigned long long* doff,   \
+                                                  int dnp, size_t n, float lr, float b1, float b2, float eps, float wd,     \
+                                                  float bc1, float bc2, float gscale) {                                     \
+    adamw_multi_w<G, D>(state, ptr, off, np, dptr, doff, dnp, n, lr, b1, b2, eps, wd, bc1, bc2, gscale);                   \
+  }
+ADAMW_MULTI_W_ENTRY(float, float, f32_f32)
+ADAMW_MULTI_W_ENTRY(float, bf16, f32_bf16)
+ADAMW_MULTI_W_ENTRY(bf16, float, bf16g_f32)
+ADAMW_MULTI_W_ENTRY(bf16, bf16, bf16g_bf16)
 
 // ---------------------------------------------------------------- squared norms
 // out[r] = sum of x[i]^2 over row r of SUMSQ_ROW values (the last row shorter),

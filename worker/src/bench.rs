@@ -195,6 +195,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         let t2 = Instant::now();
         // as the trainer does at world size 1 (update::apply)
         let tn;
+        let mut written = false; // the step wrote the parameters (then "assign" is empty)
         if o.bucket_update {
             // as update::apply does after the exchange (a world of one: no exchange)
             let buckets = index.take_gradient_buckets(&mut g, &layout, device)?;
@@ -211,12 +212,14 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         } else {
             let norm = index.gradient_sumsq(&g, &layout, device)?.sqrt();
             tn = Instant::now(); // the norm is on the host: synchronised
-            crate::update::step_from_store(&mut opt, &index, &mut g, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5)?;
+            written = crate::update::step_from_store(&mut opt, &index, &mut g, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5, true)?;
         }
         drop(g);
         device.synchronize()?;
         let tu = Instant::now();
-        index.assign(&opt.master)?;
+        if !written {
+            index.assign(&opt.master)?;
+        }
         device.synchronize()?;
         note_mem(device, 3);
         let t3 = Instant::now();

@@ -193,14 +193,18 @@ impl ParamIndex {
         self.vars.iter().all(|v| v.dtype() == DType::F32)
     }
 
+    /// The non-empty parameters and the flat offsets of their values, in order.
+    pub fn slots(&self) -> (Vec<&Tensor>, Vec<usize>) {
+        self.vars.iter().zip(&self.entries).filter(|(_, e)| e.numel > 0).map(|(v, e)| (v.as_tensor(), e.offset)).unzip()
+    }
+
     /// Writes the flat f32 values `(N,)` into the parameters (cast to their dtype).
     pub fn assign(&self, flat: &Tensor) -> candle_core::Result<()> {
         #[cfg(feature = "cuda")]
         if nf_model::cuda::enabled_for(flat) {
             if nf_model::cuda::multi::enabled() {
                 // one launch for every parameter
-                let (params, offs): (Vec<&Tensor>, Vec<usize>) =
-                    self.vars.iter().zip(&self.entries).filter(|(_, e)| e.numel > 0).map(|(v, e)| (v.as_tensor(), e.offset)).unzip();
+                let (params, offs) = self.slots();
                 if nf_model::cuda::multi::cast_into_parts(&params, &offs, flat)? {
                     return Ok(());
                 }
@@ -421,7 +425,7 @@ mod tests {
         assert!(ts.iter().enumerate().all(|(i, t)| (i == 2) == g2.get(t).is_none()), "the norm leaves the gradients in the store");
         let parts: Vec<(usize, Tensor)> = buckets.iter().zip(&layout.buckets).map(|(t, b)| (b.start, t.narrow(0, 0, b.len).unwrap())).collect();
         taken.step_parts(&parts, 0.5, 1e-2).unwrap();
-        crate::update::step_from_store(&mut streamed, &index, &mut g2, &layout, |b| layout.buckets[b].len, 0.5, 1e-2).unwrap();
+        crate::update::step_from_store(&mut streamed, &index, &mut g2, &layout, |b| layout.buckets[b].len, 0.5, 1e-2, true).unwrap();
         assert!(ts.iter().all(|t| g2.get(t).is_none()), "every gradient left the store");
         for (a, b) in [(&taken.master, &streamed.master), (&taken.m, &streamed.m), (&taken.v, &streamed.v)] {
             assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());

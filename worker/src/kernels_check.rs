@@ -522,6 +522,31 @@ fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::
         }
         let got = Tensor::cat(&params, 0)?.to_dtype(DType::F32)?;
         rows.push(Row { what: format!("master into {dt:?} parameters, multi-tensor = to_dtype (max abs diff)"), err: maxdiff(&got, &p0.to_dtype(dt)?.to_dtype(DType::F32)?)?, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+        // the step writing the parameters as it goes = the step, then the cast
+        for pdt in [DType::F32, DType::BF16] {
+            let fresh = || sizes.iter().filter(|&&k| k > 0).map(|&k| Tensor::zeros(k, pdt, dev)).collect::<candle_core::Result<Vec<_>>>();
+            let (pa, pb) = (fresh()?, fresh()?);
+            multi::force(Some(true));
+            let both = (|| -> candle_core::Result<(Tensor, Tensor)> {
+                let (mut a, mut b) = (crate::optim::AdamW::new(&cfg, p0.clone())?, crate::optim::AdamW::new(&cfg, p0.clone())?);
+                for (i, g) in grads.iter().enumerate() {
+                    let lr = 1e-3 * (i + 1) as f64;
+                    a.step_parts(&cut(g)?, 0.7, lr)?;
+                    if !multi::cast_into_parts(&pa.iter().collect::<Vec<_>>(), &offs, &a.master)? {
+                        candle_core::bail!("the multi-tensor cast refused {pdt:?} parameters");
+                    }
+                    if !b.step_parts_into(&cut(g)?, 0.7, lr, Some((&pb.iter().collect::<Vec<_>>(), &offs)))? {
+                        candle_core::bail!("the AdamW step did not write {pdt:?} parameters covering its master");
+                    }
+                }
+                let state = |o: &crate::optim::AdamW| Tensor::cat(&[&o.master, &o.m, &o.v], 0);
+                let params = |p: &[Tensor]| Tensor::cat(p, 0)?.to_dtype(DType::F32);
+                Ok((Tensor::cat(&[state(&a)?, params(&pa)?], 0)?, Tensor::cat(&[state(&b)?, params(&pb)?], 0)?))
+            })();
+            multi::force(None);
+            let (a, b) = both?;
+            rows.push(Row { what: format!("AdamW multi-tensor writing {pdt:?} parameters = AdamW, then the cast ({dt:?} gradients; state and parameters, max abs diff)"), err: maxdiff(&a, &b)?, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+        }
     }
     // timing: 600 bf16 gradient parts of 600k values
     let (np, k) = (600usize, 600_000usize);
@@ -538,6 +563,17 @@ fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::
     };
     let (step_each, norm_each) = timed(false)?;
     let (step_one, norm_one) = timed(true)?;
+    // the step writing 600 bf16 parameters against the step, then the cast
+    let params = (0..np).map(|_| Tensor::zeros(k, DType::BF16, dev)).collect::<candle_core::Result<Vec<_>>>()?;
+    let (pr, offs): (Vec<&Tensor>, Vec<usize>) = params.iter().enumerate().map(|(i, p)| (p, i * k)).unzip();
+    multi::force(Some(true));
+    let then_cast = time_it(dev, || {
+        o.step_parts(&parts, 1.0, 1e-5)?;
+        multi::cast_into_parts(&pr, &offs, &o.master).map(|_| ())
+    });
+    let writing = time_it(dev, || o.step_parts_into(&parts, 1.0, 1e-5, Some((&pr, &offs))).map(|_| ()));
+    multi::force(None);
+    rows.push(Row { what: format!("time: AdamW multi-tensor writing {np} bf16 parameters vs AdamW, then the cast"), err: 0.0, tol: 1.0, fused_ms: writing? * 1e3, composite_ms: then_cast? * 1e3 });
     rows.push(Row { what: format!("time: AdamW over {np} bf16 parts of {k}, multi-tensor vs per part"), err: 0.0, tol: 1.0, fused_ms: step_one * 1e3, composite_ms: step_each * 1e3 });
     rows.push(Row { what: format!("time: squared norm of {np} bf16 parts of {k}, multi-tensor vs per part"), err: 0.0, tol: 1.0, fused_ms: norm_one * 1e3, composite_ms: norm_each * 1e3 });
     Ok(())

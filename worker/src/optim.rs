@@ -159,6 +159,15 @@ impl AdamW {
     /// step updates part by part; elements are independent, so the result is
     /// the same bits as one whole-length step.
     pub fn step_parts(&mut self, parts: &[(usize, Tensor)], grad_scale: f64, lr: f64) -> candle_core::Result<()> {
+        self.step_parts_into(parts, grad_scale, lr, None).map(|_| ())
+    }
+
+    /// [`Self::step_parts`]; with `params` (the parameters and the master
+    /// offsets they hold, covering it: [`crate::flat::ParamIndex::slots`]),
+    /// the new values also go into them in the same pass where the
+    /// multi-tensor kernels run (CUDA, `NF_MULTI_TENSOR`): true when they
+    /// did, and then no write-back is left to do.
+    pub fn step_parts_into(&mut self, parts: &[(usize, Tensor)], grad_scale: f64, lr: f64, params: Option<(&[&Tensor], &[usize])>) -> candle_core::Result<bool> {
         let n = self.master.elem_count();
         let mut next = 0;
         for (off, g) in parts {
@@ -186,8 +195,15 @@ impl AdamW {
             };
             // a world of one's parts are its parameters' gradients: one launch for all (opt-in)
             #[cfg(feature = "cuda")]
-            if p.device().is_cuda() && nf_model::cuda::multi::enabled() && nf_model::cuda::multi::adamw_parts(p, parts, &step(0))? {
-                return Ok(());
+            if p.device().is_cuda() && nf_model::cuda::multi::enabled() {
+                if let Some(ps) = params {
+                    if nf_model::cuda::multi::adamw_parts_into(p, parts, &step(0), Some(ps))? {
+                        return Ok(true);
+                    }
+                }
+                if nf_model::cuda::multi::adamw_parts(p, parts, &step(0))? {
+                    return Ok(false);
+                }
             }
             for (offset, g) in parts {
                 let op = step(*offset);
@@ -195,7 +211,7 @@ impl AdamW {
                 let g = if g.dtype() == DType::BF16 && g.device().is_cuda() { g.clone() } else { g.to_dtype(DType::F32)? };
                 p.inplace_op2(&g.flatten_all()?.contiguous()?, &op)?;
             }
-            return Ok(());
+            return Ok(false);
         }
         // f32 whatever the parts' dtype: a world of one hands over its gradients as they are (bf16 on a GPU)
         let g = match parts {
@@ -211,7 +227,7 @@ impl AdamW {
         let update = ((&self.m / bc1)? / denom)?;
         let decayed = (&self.master * (1.0 - lr * c.weight_decay))?;
         self.master = (decayed - (update * lr)?)?;
-        Ok(())
+        Ok(false)
     }
 
     /// The state as named tensors (for a safetensors shard file).

@@ -49,7 +49,10 @@ pub enum Gradients<'a> {
 /// included, so no f32 bucket is built); part `b` of the master is bucket
 /// `b`'s `len(b)` values (its real values, then zeros: a world-of-one shard
 /// holds the bucket's padding). The same AdamW bits as stepping the taken
-/// buckets; every gradient then leaves the store.
+/// buckets; every gradient then leaves the store. With `write_params` (the
+/// master holds the parameters at their own offsets: `shard = "none"`),
+/// the step also writes the new values into the parameters where it can
+/// in the same pass ([`AdamW::step_parts_into`]): true when it did.
 #[allow(clippy::too_many_arguments)]
 pub fn step_from_store(
     opt: &mut AdamW,
@@ -59,7 +62,8 @@ pub fn step_from_store(
     len: impl Fn(usize) -> usize,
     grad_scale: f64,
     lr: f64,
-) -> candle_core::Result<()> {
+    write_params: bool,
+) -> candle_core::Result<bool> {
     let dev = opt.master.device().clone();
     let mut parts = vec![];
     let mut off = 0;
@@ -79,7 +83,8 @@ pub fn step_from_store(
         }
     }
     index.release_gradients(grads);
-    opt.step_parts(&parts, grad_scale, lr)
+    let slots = index.slots();
+    opt.step_parts_into(&parts, grad_scale, lr, write_params.then_some((slots.0.as_slice(), slots.1.as_slice())))
 }
 
 /// Applies this rank's gradients at rate `lr`.
@@ -111,8 +116,9 @@ pub fn apply(
             }
             let t1 = Instant::now();
             let grad_norm = sumsq.sqrt();
-            step_from_store(opt, index, grads, layout, part_len, clip_scale(grad_norm, grad_clip), lr)?;
-            let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo)?;
+            let own_offsets = par.shard == ShardMode::None;
+            let written = step_from_store(opt, index, grads, layout, part_len, clip_scale(grad_norm, grad_clip), lr, own_offsets)?;
+            let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo, written)?;
             return Ok(Applied { grad_norm, full_params, comm_s: gather_s, opt_s: t1.elapsed().as_secs_f64() - gather_s });
         }
     };
@@ -154,19 +160,22 @@ pub fn apply(
     }
     opt.step_parts(&parts, scale / wf, lr)?; // ÷ 1 is exact: a world of one keeps its bits
     drop(parts);
-    let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo)?;
+    let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo, false)?;
     comm_s += gather_s;
     Ok(Applied { grad_norm, full_params, comm_s, opt_s: t1.elapsed().as_secs_f64() - gather_s })
 }
 
 /// The new values into the model's parameters (all-gathered when sharded):
 /// the full f32 parameters where the model's own do not hold them exactly,
-/// and the seconds spent gathering.
-fn finish(coll: &mut dyn Collective, par: &Parallelism, layout: &FlatLayout, index: &ParamIndex, opt: &AdamW, solo: bool) -> Result<(Option<Tensor>, f64), TrainError> {
+/// and the seconds spent gathering. `written`: the step already wrote them.
+#[allow(clippy::too_many_arguments)]
+fn finish(coll: &mut dyn Collective, par: &Parallelism, layout: &FlatLayout, index: &ParamIndex, opt: &AdamW, solo: bool, written: bool) -> Result<(Option<Tensor>, f64), TrainError> {
     let mut gather_s = 0.0; // the all-gather counts as communication
     let full_params = match par.shard {
         ShardMode::None => {
-            index.assign(&opt.master)?;
+            if !written {
+                index.assign(&opt.master)?;
+            }
             Some(opt.master.clone())
         }
         ShardMode::Optimizer => {

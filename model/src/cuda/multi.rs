@@ -121,10 +121,12 @@ pub fn sumsq_parts(parts: &[Tensor]) -> Result<Option<f64>> {
 }
 
 /// The AdamW step over gradient parts `(offset, g)` that cover the packed
-/// state's master `0..n` in order, in one launch (`state.inplace_op1`).
+/// state's master `0..n` in order, in one launch (`state.inplace_op1`);
+/// with `dst`, each new master value also goes into its parameter.
 struct AdamWMulti<'a> {
     op: &'a AdamWStep,
     list: PartList,
+    dst: Option<PartList>,
     n: usize,
 }
 
@@ -142,11 +144,19 @@ impl InplaceOp1 for AdamWMulti<'_> {
         let dev = s.device().clone();
         let st = s.as_cuda_slice_mut::<f32>()?;
         let mut st = st.slice_mut(sl.start_offset()..);
-        let name = if self.list.dtype == DType::BF16 { "nf_adamw_multi_bf16g" } else { "nf_adamw_multi_f32" };
-        let f = dev.get_or_load_custom_func(name, "nf_fused", FUSED_PTX)?;
+        let g = if self.list.dtype == DType::BF16 { "bf16g" } else { "f32" };
+        let name = match &self.dst {
+            None => format!("nf_adamw_multi_{g}"),
+            Some(d) => format!("nf_adamw_multi_w_{g}_{}", super::fused::suffix(d.dtype)?),
+        };
+        let f = dev.get_or_load_custom_func(&name, "nf_fused", FUSED_PTX)?;
         let o = self.op;
         let mut b = f.builder();
-        b.arg(&mut st).arg(&self.list.ptrs).arg(&self.list.offs).arg(&self.list.np).arg(&self.n);
+        b.arg(&mut st).arg(&self.list.ptrs).arg(&self.list.offs).arg(&self.list.np);
+        if let Some(d) = &self.dst {
+            b.arg(&d.ptrs).arg(&d.offs).arg(&d.np);
+        }
+        b.arg(&self.n);
         b.arg(&o.lr).arg(&o.b1).arg(&o.b2).arg(&o.eps).arg(&o.wd).arg(&o.bc1).arg(&o.bc2).arg(&o.gscale);
         unsafe { b.launch(cfg(self.n.div_ceil(THREADS as usize), THREADS)) }.w()?;
         Ok(())
@@ -157,6 +167,16 @@ impl InplaceOp1 for AdamWMulti<'_> {
 /// offsets place them). Ok(false) when the parts' dtypes differ or a part
 /// is not contiguous (the caller steps part by part).
 pub fn adamw_parts(state: &Tensor, parts: &[(usize, Tensor)], op: &AdamWStep) -> Result<bool> {
+    adamw_parts_into(state, parts, op, None)
+}
+
+/// [`adamw_parts`], and with `params` (the parameters and the master
+/// offsets they hold, covering the master in order: [`cast_into_parts`]'s
+/// arguments) the new values written into them in the same pass, as
+/// `cast_into_parts` would write them. Ok(false), and nothing done, when
+/// either list cannot go in one launch or the parameters do not cover the
+/// master exactly.
+pub fn adamw_parts_into(state: &Tensor, parts: &[(usize, Tensor)], op: &AdamWStep, params: Option<(&[&Tensor], &[usize])>) -> Result<bool> {
     let n = state.elem_count() / 3;
     if parts.is_empty() || parts.iter().any(|(_, g)| !g.is_contiguous()) {
         return Ok(false);
@@ -165,7 +185,28 @@ pub fn adamw_parts(state: &Tensor, parts: &[(usize, Tensor)], op: &AdamWStep) ->
     offs.push(n as u64);
     let dev = cuda_device(state)?;
     let Some(list) = PartList::new(&dev, &parts.iter().map(|(_, g)| g).collect::<Vec<_>>(), offs)? else { return Ok(false) };
-    state.inplace_op1(&AdamWMulti { op, list, n })?;
+    let dst = match params {
+        None => None,
+        Some((ps, at)) => {
+            let mut next = 0;
+            for (p, &o) in ps.iter().zip(at) {
+                if o != next || !p.is_contiguous() {
+                    return Ok(false);
+                }
+                next += p.elem_count();
+            }
+            if ps.is_empty() || ps.len() != at.len() || next != n {
+                return Ok(false);
+            }
+            let mut offs: Vec<u64> = at.iter().map(|&o| o as u64).collect();
+            offs.push(n as u64);
+            match PartList::new(&dev, ps, offs)? {
+                Some(d) => Some(d),
+                None => return Ok(false),
+            }
+        }
+    };
+    state.inplace_op1(&AdamWMulti { op, list, dst, n })?;
     Ok(true)
 }
 
