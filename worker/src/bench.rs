@@ -210,9 +210,10 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
             }
             opt.step_parts(&parts, clip_scale(norm, 2.0), 1e-5)?;
         } else {
-            let norm = index.gradient_sumsq(&g, &layout, device)?.sqrt();
+            let parts = index.take_gradient_parts(&mut g, &layout, device)?;
+            let norm = parts.sumsq()?.sqrt();
             tn = Instant::now(); // the norm is on the host: synchronised
-            written = crate::update::step_from_store(&mut opt, &index, &mut g, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5, true)?;
+            written = crate::update::step_from_parts(&mut opt, &index, parts, &layout, |b| layout.buckets[b].len, clip_scale(norm, 2.0), 1e-5, true)?;
         }
         drop(g);
         device.synchronize()?;
@@ -252,7 +253,8 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         drop(l);
         backward_profile = candle_core::backprop::profile::take();
         backward_profile.sort_by(|a, b| b.2.total_cmp(&a.2));
-        norm_profile = Some(profile_norm(&index, &g, &layout, device)?);
+        let mut g = g;
+        norm_profile = Some(profile_norm(&index, &mut g, &layout, device)?);
     }
     let med = median(&ts);
     Ok(BenchResult {
@@ -288,19 +290,19 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
 pub struct NormProfile {
     /// Gradient parts (parameters, split at bucket ends).
     pub parts: usize,
-    /// Parts that are strided views, each copied before the kernels read it, and their values.
+    /// Gradients that were strided views (each copied as it was taken), and their values.
     pub strided_parts: usize,
     pub strided_values: usize,
     /// The squared norm.
     pub sumsq: f64,
-    /// Seconds of each piece: taking the parts out of the store, copying the
-    /// strided ones, the parts' squared norm (as the switch says, and on
-    /// CUDA part by part and multi-tensor), and the floor — as many values
-    /// in one tensor.
+    /// Seconds of each piece: taking the parts out of the store (the
+    /// strided copies included), the parts' squared norm (as the switch
+    /// says, and on CUDA part by part and multi-tensor), and the floor — as
+    /// many values in one tensor.
     pub times_s: Vec<(String, f64)>,
 }
 
-fn profile_norm(index: &ParamIndex, g: &candle_core::backprop::GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<NormProfile> {
+fn profile_norm(index: &ParamIndex, g: &mut candle_core::backprop::GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<NormProfile> {
     let mut times_s = vec![];
     let mut timed = |what: &str, f: &mut dyn FnMut() -> candle_core::Result<()>| -> candle_core::Result<()> {
         device.synchronize()?;
@@ -310,17 +312,15 @@ fn profile_norm(index: &ParamIndex, g: &candle_core::backprop::GradStore, layout
         times_s.push((what.to_string(), t.elapsed().as_secs_f64()));
         Ok(())
     };
-    let (mut parts, mut dense, mut sumsq) = (vec![], vec![], 0.0);
-    timed("taking the parts", &mut || {
-        parts = index.all_gradient_parts(g, layout, device)?;
+    let (mut taken, mut sumsq) = (None, 0.0);
+    timed("taking the parts (strided copies included)", &mut || {
+        taken = Some(index.take_gradient_parts(g, layout, device)?);
         Ok(())
     })?;
-    timed("copying the strided parts", &mut || {
-        dense = parts.iter().map(|p| p.contiguous()).collect::<candle_core::Result<_>>()?;
-        Ok(())
-    })?;
+    let taken = taken.expect("timed ran the closure");
+    let dense = &taken.parts;
     timed("squared norm of the parts", &mut || {
-        sumsq = crate::flat::sumsq_parts(&dense)?;
+        sumsq = taken.sumsq()?;
         Ok(())
     })?;
     // the same parts part by part and in one launch
@@ -328,15 +328,14 @@ fn profile_norm(index: &ParamIndex, g: &candle_core::backprop::GradStore, layout
     if device.is_cuda() {
         for (on, what) in [(false, "part by part"), (true, "multi-tensor")] {
             nf_model::cuda::multi::force(Some(on));
-            let r = timed(&format!("squared norm of the parts, {what}"), &mut || crate::flat::sumsq_parts(&dense).map(|_| ()));
+            let r = timed(&format!("squared norm of the parts, {what}"), &mut || crate::flat::sumsq_parts(dense).map(|_| ()));
             nf_model::cuda::multi::force(None);
             r?;
         }
     }
-    let whole = Tensor::zeros(parts.iter().map(|p| p.elem_count()).sum::<usize>(), parts.first().map_or(DType::F32, |p| p.dtype()), device)?;
+    let whole = Tensor::zeros(dense.iter().map(|p| p.elem_count()).sum::<usize>(), dense.first().map_or(DType::F32, |p| p.dtype()), device)?;
     timed("squared norm of as many values in one tensor", &mut || crate::flat::sumsq(&whole).map(|_| ()))?;
-    let strided: Vec<&Tensor> = parts.iter().filter(|p| !p.is_contiguous()).collect();
-    Ok(NormProfile { parts: parts.len(), strided_parts: strided.len(), strided_values: strided.iter().map(|p| p.elem_count()).sum(), sumsq, times_s })
+    Ok(NormProfile { parts: dense.len(), strided_parts: taken.strided.0, strided_values: taken.strided.1, sumsq, times_s })
 }
 
 /// One row of the device check.

@@ -132,12 +132,6 @@ impl ParamIndex {
             .collect()
     }
 
-    /// Removes every gradient of these parameters from `grads`.
-    pub fn release_gradients(&self, grads: &mut GradStore) {
-        for var in &self.vars {
-            grads.remove(var.as_tensor());
-        }
-    }
 
     /// The non-empty parameters with values in `start..end`, with their index.
     fn entries_in(&self, start: usize, end: usize) -> impl Iterator<Item = (usize, &ParamEntry)> {
@@ -145,21 +139,38 @@ impl ParamIndex {
         self.entries[first..].iter().enumerate().map(move |(i, e)| (first + i, e)).take_while(move |(_, e)| e.offset < end).filter(|(_, e)| e.numel > 0)
     }
 
-    /// Every bucket's [`Self::gradient_parts`], in order.
-    pub fn all_gradient_parts(&self, grads: &GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<Vec<Tensor>> {
-        let mut parts = vec![];
-        for b in 0..layout.buckets.len() {
-            parts.extend(self.gradient_parts(grads, layout, b, device)?);
+    /// Moves every gradient of these parameters out of `grads` as
+    /// [`GradientParts`]: each bucket's [`Self::gradient_parts`], in order,
+    /// a strided gradient copied once (as it leaves the store, so the
+    /// strided original goes), not once for the norm and again for the step.
+    pub fn take_gradient_parts(&self, grads: &mut GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<GradientParts> {
+        let mut strided = (0, 0);
+        let mut flat = Vec::with_capacity(self.vars.len());
+        for (var, e) in self.vars.iter().zip(&self.entries) {
+            flat.push(match grads.remove(var.as_tensor()) {
+                Some(g) if e.numel > 0 => {
+                    if !g.is_contiguous() {
+                        strided = (strided.0 + 1, strided.1 + e.numel);
+                    }
+                    Some(g.flatten_all()?)
+                }
+                _ => None,
+            });
         }
-        Ok(parts)
-    }
-
-    /// The squared L2 norm of the gradients in `grads`, read in place: the
-    /// [`sumsq_parts`] of [`Self::all_gradient_parts`] (a fixed order, so
-    /// the same bits on every run; not necessarily the bits of the buckets'
-    /// own norm, whose rows cut across parameters).
-    pub fn gradient_sumsq(&self, grads: &GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<f64> {
-        sumsq_parts(&self.all_gradient_parts(grads, layout, device)?)
+        let (mut parts, mut per_bucket) = (vec![], Vec::with_capacity(layout.buckets.len()));
+        for bk in &layout.buckets {
+            let (start, end) = (bk.start, bk.start + bk.len);
+            let before = parts.len();
+            for (i, e) in self.entries_in(start, end) {
+                let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
+                parts.push(match &flat[i] {
+                    Some(g) => g.narrow(0, a - e.offset, z - a)?,
+                    None => Tensor::zeros(z - a, self.vars[i].dtype(), device)?,
+                });
+            }
+            per_bucket.push(parts.len() - before);
+        }
+        Ok(GradientParts { parts, per_bucket, strided })
     }
 
     /// Writes full-length padded buckets (e.g. all-gathered parameters) into
@@ -231,6 +242,38 @@ impl ParamIndex {
             .iter()
             .map(|e| Ok((e.name.clone(), flat.narrow(0, e.offset, e.numel)?.reshape(e.shape.as_slice())?)))
             .collect()
+    }
+}
+
+/// A world of one's gradients out of candle's store, as its optimizer
+/// phase reads them ([`ParamIndex::take_gradient_parts`]): every bucket's
+/// values parameter by parameter (flat, contiguous, in the gradients' own
+/// dtype — no f32 copy — and zeros for a parameter without a gradient),
+/// taken once for both the norm and the step.
+pub struct GradientParts {
+    /// Every bucket's parts, in layout order.
+    pub parts: Vec<Tensor>,
+    /// How many of `parts` each bucket has.
+    pub per_bucket: Vec<usize>,
+    /// The gradients that were strided views (copied when taken), and their values.
+    pub strided: (usize, usize),
+}
+
+impl GradientParts {
+    /// The squared L2 norm: [`sumsq_parts`] of the parts, in order (the same
+    /// bits on every run; not necessarily the bits of the buckets' own norm,
+    /// whose rows cut across parameters).
+    pub fn sumsq(&self) -> candle_core::Result<f64> {
+        sumsq_parts(&self.parts)
+    }
+
+    /// The parts of each bucket, in order.
+    pub fn buckets(&self) -> impl Iterator<Item = &[Tensor]> {
+        self.per_bucket.iter().scan(0, |at, &k| {
+            let b = &self.parts[*at..*at + k];
+            *at += k;
+            Some(b)
+        })
     }
 }
 
@@ -418,15 +461,19 @@ mod tests {
         let buckets = index.take_gradient_buckets(&mut g1, &layout, &dev).unwrap();
         let mut g2 = loss().backward().unwrap();
         let s_taken = sumsq_parts(&buckets).unwrap();
-        let s_store = index.gradient_sumsq(&g2, &layout, &dev).unwrap();
+        let in_place = index.take_gradient_parts(&mut g2, &layout, &dev).unwrap();
+        assert!(ts.iter().all(|t| g2.get(t).is_none()), "every gradient left the store");
+        assert_eq!(in_place.per_bucket.len(), layout.buckets.len());
+        for (bk, parts) in layout.buckets.iter().zip(in_place.buckets()) {
+            assert_eq!(parts.iter().map(|p| p.elem_count()).sum::<usize>(), bk.len, "bucket at {}", bk.start);
+        }
+        let s_store = in_place.sumsq().unwrap();
         // the same values summed in other rows (per parameter, not per bucket)
         assert!((s_taken - s_store).abs() <= 1e-6 * s_taken, "norms {s_taken} vs {s_store}");
-        assert_eq!(s_store.to_bits(), index.gradient_sumsq(&g2, &layout, &dev).unwrap().to_bits(), "the store's norm is the same on every call");
-        assert!(ts.iter().enumerate().all(|(i, t)| (i == 2) == g2.get(t).is_none()), "the norm leaves the gradients in the store");
+        assert_eq!(s_store.to_bits(), in_place.sumsq().unwrap().to_bits(), "the parts' norm is the same on every call");
         let parts: Vec<(usize, Tensor)> = buckets.iter().zip(&layout.buckets).map(|(t, b)| (b.start, t.narrow(0, 0, b.len).unwrap())).collect();
         taken.step_parts(&parts, 0.5, 1e-2).unwrap();
-        crate::update::step_from_store(&mut streamed, &index, &mut g2, &layout, |b| layout.buckets[b].len, 0.5, 1e-2, true).unwrap();
-        assert!(ts.iter().all(|t| g2.get(t).is_none()), "every gradient left the store");
+        crate::update::step_from_parts(&mut streamed, &index, in_place, &layout, |b| layout.buckets[b].len, 0.5, 1e-2, true).unwrap();
         for (a, b) in [(&taken.master, &streamed.master), (&taken.m, &streamed.m), (&taken.v, &streamed.v)] {
             assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
         }

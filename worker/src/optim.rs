@@ -167,6 +167,7 @@ impl AdamW {
     /// the new values also go into them in the same pass where the
     /// multi-tensor kernels run (CUDA, `NF_MULTI_TENSOR`): true when they
     /// did, and then no write-back is left to do.
+    #[cfg_attr(not(feature = "cuda"), allow(unused_variables))] // params: written by the CUDA kernels only
     pub fn step_parts_into(&mut self, parts: &[(usize, Tensor)], grad_scale: f64, lr: f64, params: Option<(&[&Tensor], &[usize])>) -> candle_core::Result<bool> {
         let n = self.master.elem_count();
         let mut next = 0;

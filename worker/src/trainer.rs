@@ -414,13 +414,16 @@ impl Trainer {
         drop(losses); // what the released backward left of the graph goes before the gradients are copied
         // A world of one norms and steps reading candle's store in place (no
         // f32 copy of any gradient); others exchange f32 buckets.
-        let (buckets, local_sumsq) = if world == 1 {
-            (None, self.index.gradient_sumsq(&grads, &self.layout, &dev)?)
+        let (gradients, local_sumsq) = if world == 1 {
+            let parts = self.index.take_gradient_parts(&mut grads, &self.layout, &dev)?;
+            let s = parts.sumsq()?;
+            (crate::update::Gradients::Parts { parts, sumsq: s }, s)
         } else {
             let buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
             let s = crate::flat::sumsq_parts(&buckets)?;
-            (Some(buckets), s)
+            (crate::update::Gradients::Buckets(buckets), s)
         };
+        drop(grads);
         let t_bwd = t2.elapsed().as_secs_f64();
 
         // 3. agree on skipping / stopping, and average the loss values (one small reduction)
@@ -468,10 +471,7 @@ impl Trainer {
             &self.layout,
             &self.index,
             &mut self.opt,
-            match buckets {
-                Some(b) => crate::update::Gradients::Buckets(b),
-                None => crate::update::Gradients::Store { grads: &mut grads, sumsq: local_sumsq },
-            },
+            gradients,
             self.cfg.optimizer.grad_clip,
             lr,
         )?;

@@ -11,11 +11,10 @@
 
 use std::time::Instant;
 
-use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 
 use crate::collective::Collective;
-use crate::flat::{bucket_chunks, join_buckets, sumsq_parts, ParamIndex};
+use crate::flat::{bucket_chunks, join_buckets, sumsq_parts, GradientParts, ParamIndex};
 use crate::optim::{clip_scale, AdamW};
 use crate::parallel::{FlatLayout, Parallelism, ShardMode};
 use crate::trainer::TrainError;
@@ -33,31 +32,30 @@ pub struct Applied {
 }
 
 /// This rank's gradients, as an update takes them.
-pub enum Gradients<'a> {
+pub enum Gradients {
     /// Taken into f32 buckets (padded, in layout order).
     Buckets(Vec<Tensor>),
-    /// Still in candle's store, with their squared norm
-    /// ([`ParamIndex::gradient_sumsq`]): a world of one has nothing to
-    /// exchange and steps from the store, reading each gradient in place, so
-    /// no f32 copy of any gradient is made (with bf16 gradients: 2 bytes a
+    /// Taken out of candle's store as they are, with their squared norm
+    /// ([`GradientParts::sumsq`]): a world of one has nothing to exchange
+    /// and steps from the parts, reading each gradient in place, so no f32
+    /// copy of any gradient is made (with bf16 gradients: 2 bytes a
     /// parameter after backward instead of 4, and no conversion pass).
-    Store { grads: &'a mut GradStore, sumsq: f64 },
+    Parts { parts: GradientParts, sumsq: f64 },
 }
 
-/// AdamW straight from `grads`, parameter part by parameter part
-/// ([`ParamIndex::gradient_parts`]: the gradients read in place, bf16
-/// included, so no f32 bucket is built); part `b` of the master is bucket
-/// `b`'s `len(b)` values (its real values, then zeros: a world-of-one shard
-/// holds the bucket's padding). The same AdamW bits as stepping the taken
-/// buckets; every gradient then leaves the store. With `write_params` (the
-/// master holds the parameters at their own offsets: `shard = "none"`),
-/// the step also writes the new values into the parameters where it can
-/// in the same pass ([`AdamW::step_parts_into`]): true when it did.
+/// AdamW straight from a world of one's gradient parts (the gradients read
+/// in place, bf16 included, so no f32 bucket is built); part `b` of the
+/// master is bucket `b`'s `len(b)` values (its real values, then zeros: a
+/// world-of-one shard holds the bucket's padding). The same AdamW bits as
+/// stepping the taken buckets. With `write_params` (the master holds the
+/// parameters at their own offsets: `shard = "none"`), the step also
+/// writes the new values into the parameters where it can in the same
+/// pass ([`AdamW::step_parts_into`]): true when it did.
 #[allow(clippy::too_many_arguments)]
-pub fn step_from_store(
+pub fn step_from_parts(
     opt: &mut AdamW,
     index: &ParamIndex,
-    grads: &mut GradStore,
+    grads: GradientParts,
     layout: &FlatLayout,
     len: impl Fn(usize) -> usize,
     grad_scale: f64,
@@ -65,16 +63,19 @@ pub fn step_from_store(
     write_params: bool,
 ) -> candle_core::Result<bool> {
     let dev = opt.master.device().clone();
+    if grads.per_bucket.len() != layout.buckets.len() {
+        candle_core::bail!("gradient parts of {} buckets for a layout of {}", grads.per_bucket.len(), layout.buckets.len());
+    }
     let mut parts = vec![];
     let mut off = 0;
-    for (b, bk) in layout.buckets.iter().enumerate() {
+    for (b, (bk, ps)) in layout.buckets.iter().zip(grads.buckets()).enumerate() {
         let k = len(b);
         if k < bk.len {
             candle_core::bail!("part {b} of the master has {k} values, fewer than its bucket's {}", bk.len);
         }
-        for p in index.gradient_parts(grads, layout, b, &dev)? {
+        for p in ps {
             let n = p.elem_count();
-            parts.push((off, p));
+            parts.push((off, p.clone()));
             off += n;
         }
         if k > bk.len {
@@ -82,7 +83,7 @@ pub fn step_from_store(
             off += k - bk.len;
         }
     }
-    index.release_gradients(grads);
+    drop(grads); // the parts hold each gradient now
     let slots = index.slots();
     opt.step_parts_into(&parts, grad_scale, lr, write_params.then_some((slots.0.as_slice(), slots.1.as_slice())))
 }
@@ -110,14 +111,14 @@ pub fn apply(
     let solo = world == 1;
     let mut buckets = match grads {
         Gradients::Buckets(b) => b,
-        Gradients::Store { grads, sumsq } => {
+        Gradients::Parts { parts, sumsq } => {
             if !solo {
-                return Err(candle_core::Error::Msg(format!("gradients left in the store on a world of {world}: they must be exchanged")).into());
+                return Err(candle_core::Error::Msg(format!("unexchanged gradient parts on a world of {world}: they must go as buckets")).into());
             }
             let t1 = Instant::now();
             let grad_norm = sumsq.sqrt();
             let own_offsets = par.shard == ShardMode::None;
-            let written = step_from_store(opt, index, grads, layout, part_len, clip_scale(grad_norm, grad_clip), lr, own_offsets)?;
+            let written = step_from_parts(opt, index, parts, layout, part_len, clip_scale(grad_norm, grad_clip), lr, own_offsets)?;
             let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo, written)?;
             return Ok(Applied { grad_norm, full_params, comm_s: gather_s, opt_s: t1.elapsed().as_secs_f64() - gather_s });
         }
