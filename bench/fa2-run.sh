@@ -43,6 +43,18 @@ check_multi() {
   grep -q 'AdamW multi-tensor writing BF16 parameters = AdamW, then the cast (BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
   echo "check-kernels rc=$NEWOK, NF_MULTI_TENSOR=${NF_MULTI_TENSOR:-0}" >> $OUT/summary.txt
 }
+if [ $PART = 5 ]; then # part 4 for a short call (~250 s): ours and eager first, torch.compile last
+  check_multi 60
+  run bench-small 60 $W bench --preset small --profile-ops --json $OUT/bench-small.json
+  run torch-small 60 python3 bench/torch_ref.py bench --preset small
+  run bench-wan5b-b4 60 $W bench --preset wan5b --layers 4 --batch 4 --json $OUT/bench-wan5b-b4.json
+  run torch-wan5b-b4 60 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4
+  NF_MULTI_TENSOR=0 run bench-small-each 60 $W bench --preset small --json $OUT/bench-small-each.json
+  run bench-wan5b 60 $W bench --preset wan5b --layers 4 --batch 1 --profile-ops --json $OUT/bench-wan5b.json
+  run torch-wan5b-b4-compile 150 python3 bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4 --compile
+  run torch-small-compile 150 python3 bench/torch_ref.py bench --preset small --compile
+  echo "done" >> $OUT/summary.txt; save; cat $OUT/summary.txt; exit 0
+fi
 if [ $PART = 4 ]; then # the call after 18:07Z: the multi-tensor phase (its check fixed), the faster squared norm, the norm taken apart (~370 s)
   check_multi 60
   run bench-small 60 $W bench --preset small --profile-ops --json $OUT/bench-small.json
