@@ -418,18 +418,14 @@ __device__ void gelu_bwd(const T* x, const T* dy, T* dx, size_t n) {
 // state = [master | exp_avg | exp_avg_sq], each n values; g the gradient (f32,
 // or bf16 straight from the gradient store: the conversion is exact) of the k
 // elements off..off + k.
-// One element's update: the single definition both entry points use, so a
-// multi-tensor step is the per-part step bit for bit.
-// Returns the new master value.
-__device__ __forceinline__ float adamw_elem(float* p, float* m, float* v, float gi, float lr, float b1, float b2, float eps,
-                                            float wd, float bc1, float bc2) {
-  float mi = b1 * *m + (1.f - b1) * gi;
-  float vi = b2 * *v + (1.f - b2) * gi * gi;
-  *m = mi; *v = vi;
-  float upd = (mi / bc1) / (sqrtf(vi / bc2) + eps);
-  float pi = *p * (1.f - lr * wd) - lr * upd;
-  *p = pi;
-  return pi;
+// One element's update (p, m, v in registers): the single definition every
+// entry point uses, so a multi-tensor step is the per-part step bit for bit.
+__device__ __forceinline__ void adamw_upd(float& p, float& m, float& v, float gi, float lr, float b1, float b2, float eps,
+                                          float wd, float bc1, float bc2) {
+  m = b1 * m + (1.f - b1) * gi;
+  v = b2 * v + (1.f - b2) * gi * gi;
+  float upd = (m / bc1) / (sqrtf(v / bc2) + eps);
+  p = p * (1.f - lr * wd) - lr * upd;
 }
 template <typename G>
 __device__ void adamw(float* state, const G* g, size_t n, size_t off, size_t k, float lr, float b1, float b2, float eps,
@@ -437,7 +433,9 @@ __device__ void adamw(float* state, const G* g, size_t n, size_t off, size_t k, 
   size_t i = (size_t)blockIdx.x * blockDim.x + threadIdx.x;
   if (i >= k) return;
   size_t j = off + i;
-  adamw_elem(state + j, state + n + j, state + 2 * n + j, tof(g[i]) * gscale, lr, b1, b2, eps, wd, bc1, bc2);
+  float p = state[j], m = state[n + j], v = state[2 * n + j];
+  adamw_upd(p, m, v, tof(g[i]) * gscale, lr, b1, b2, eps, wd, bc1, bc2);
+  state[j] = p; state[n + j] = m; state[2 * n + j] = v;
 }
 #define ADAMW_ENTRY(G, S)                                                                                            \
   extern "C" __global__ void nf_adamw_##S(float* state, const G* g, size_t n, size_t off, size_t k, float lr, float b1, \
@@ -451,7 +449,7 @@ ADAMW_ENTRY(bf16, bf16g)
 // Parts p = 0..np-1 cover elements off[p]..off[p+1] of one range (off[np] =
 // the range's length), in order; ptr[p] is part p's device address. The part
 // holding element i: found once per block (binary search for the block's
-// first element), then advanced per thread (a block of 256 spans few parts).
+// first element, or its tile's), then advanced per thread (a block spans few parts).
 __device__ __forceinline__ int find_part(const unsigned long long* off, int np, size_t i0) {
   int lo = 0, hi = np - 1;
   while (lo < hi) { int mid = (lo + hi + 1) >> 1; if (off[mid] <= i0) lo = mid; else hi = mid - 1; }
@@ -463,52 +461,70 @@ __device__ __forceinline__ int part_of_block(const unsigned long long* off, int 
   __syncthreads();
   return sp;
 }
-// AdamW over the master's n elements, gradient part p at ptr[p].
-template <typename G>
-__device__ void adamw_multi(float* state, const unsigned long long* ptr, const unsigned long long* off, int np, size_t n,
-                            float lr, float b1, float b2, float eps, float wd, float bc1, float bc2, float gscale) {
-  size_t i0 = (size_t)blockIdx.x * blockDim.x, i = i0 + threadIdx.x;
-  int p = part_of_block(off, np, i0);
-  if (i >= n) return;
-  while (p + 1 < np && i >= off[p + 1]) p++;
-  const G* g = reinterpret_cast<const G*>(ptr[p]);
-  adamw_elem(state + i, state + n + i, state + 2 * n + i, tof(g[i - off[p]]) * gscale, lr, b1, b2, eps, wd, bc1, bc2);
+// AdamW over the master's n elements, gradient part p at ptr[p]; with
+// WRITE, each new master value also goes, cast to D, into the parameter
+// that holds it: destination q (dptr[q]) holds elements doff[q]..doff[q + 1],
+// the destinations covering the master — one pass where the step and the
+// write-back (nf_cast_from_f32_multi) read the master twice; the same
+// conversion, so the same parameter bits.
+// A block takes tiles of MULTI_PER · blockDim.x elements, grid-stride (any
+// grid covers the range; the launch sizes it to one tile a block): one part
+// search per tile instead of one per blockDim.x elements, and each thread
+// loads its MULTI_PER elements before it updates any, so their loads are in
+// flight together.
+#define MULTI_PER 8
+template <typename G, typename D, bool WRITE>
+__device__ void adamw_multi(float* state, const unsigned long long* ptr, const unsigned long long* off, int np,
+                            const unsigned long long* dptr, const unsigned long long* doff, int dnp, size_t n, float lr,
+                            float b1, float b2, float eps, float wd, float bc1, float bc2, float gscale) {
+  __shared__ int sp[2];
+  const size_t tile = (size_t)blockDim.x * MULTI_PER;
+  for (size_t t0 = (size_t)blockIdx.x * tile; t0 < n; t0 += (size_t)gridDim.x * tile) {
+    if (threadIdx.x == 0) {
+      sp[0] = find_part(off, np, t0);
+      if (WRITE) sp[1] = find_part(doff, dnp, t0);
+    }
+    __syncthreads();
+    int p = sp[0], q = WRITE ? sp[1] : 0;
+    __syncthreads(); // every thread has read sp before the next tile's search
+    float gv[MULTI_PER], pv[MULTI_PER], mv[MULTI_PER], vv[MULTI_PER];
+#pragma unroll
+    for (int k = 0; k < MULTI_PER; k++) {
+      size_t i = t0 + (size_t)k * blockDim.x + threadIdx.x;
+      if (i < n) {
+        while (p + 1 < np && i >= off[p + 1]) p++;
+        gv[k] = tof(reinterpret_cast<const G*>(ptr[p])[i - off[p]]) * gscale;
+        pv[k] = state[i]; mv[k] = state[n + i]; vv[k] = state[2 * n + i];
+      }
+    }
+#pragma unroll
+    for (int k = 0; k < MULTI_PER; k++) {
+      size_t i = t0 + (size_t)k * blockDim.x + threadIdx.x;
+      if (i < n) {
+        adamw_upd(pv[k], mv[k], vv[k], gv[k], lr, b1, b2, eps, wd, bc1, bc2);
+        state[i] = pv[k]; state[n + i] = mv[k]; state[2 * n + i] = vv[k];
+        if (WRITE) {
+          while (q + 1 < dnp && i >= doff[q + 1]) q++;
+          reinterpret_cast<D*>(dptr[q])[i - doff[q]] = fromf<D>(pv[k]);
+        }
+      }
+    }
+  }
 }
 #define ADAMW_MULTI_ENTRY(G, S)                                                                                        \
   extern "C" __global__ void nf_adamw_multi_##S(float* state, const unsigned long long* ptr, const unsigned long long* off, \
                                                 int np, size_t n, float lr, float b1, float b2, float eps, float wd,     \
                                                 float bc1, float bc2, float gscale) {                                    \
-    adamw_multi<G>(state, ptr, off, np, n, lr, b1, b2, eps, wd, bc1, bc2, gscale);                                       \
+    adamw_multi<G, float, false>(state, ptr, off, np, nullptr, nullptr, 0, n, lr, b1, b2, eps, wd, bc1, bc2, gscale);   \
   }
 ADAMW_MULTI_ENTRY(float, f32)
 ADAMW_MULTI_ENTRY(bf16, bf16g)
-// The same step, and each new master value also written, cast to D, into
-// the parameter that holds it: destination q (dptr[q]) holds elements
-// doff[q]..doff[q + 1], the destinations covering the master. One pass where the step and the
-// write-back (nf_cast_from_f32_multi) read the master twice; the same
-// conversion, so the same parameter bits.
-template <typename G, typename D>
-__device__ void adamw_multi_w(float* state, const unsigned long long* ptr, const unsigned long long* off, int np,
-                              const unsigned long long* dptr, const unsigned long long* doff, int dnp, size_t n, float lr,
-                              float b1, float b2, float eps, float wd, float bc1, float bc2, float gscale) {
-  size_t i0 = (size_t)blockIdx.x * blockDim.x, i = i0 + threadIdx.x;
-  __shared__ int sp[2];
-  if (threadIdx.x == 0) { sp[0] = find_part(off, np, i0); sp[1] = find_part(doff, dnp, i0); }
-  __syncthreads();
-  int p = sp[0], q = sp[1];
-  if (i >= n) return;
-  while (p + 1 < np && i >= off[p + 1]) p++;
-  while (q + 1 < dnp && i >= doff[q + 1]) q++;
-  const G* g = reinterpret_cast<const G*>(ptr[p]);
-  float pi = adamw_elem(state + i, state + n + i, state + 2 * n + i, tof(g[i - off[p]]) * gscale, lr, b1, b2, eps, wd, bc1, bc2);
-  reinterpret_cast<D*>(dptr[q])[i - doff[q]] = fromf<D>(pi);
-}
 #define ADAMW_MULTI_W_ENTRY(G, D, S)                                                                                      \
   extern "C" __global__ void nf_adamw_multi_w_##S(float* state, const unsigned long long* ptr, const unsigned long long* off, \
                                                   int np, const unsigned long long* dptr, const unsigned long long* doff,   \
                                                   int dnp, size_t n, float lr, float b1, float b2, float eps, float wd,     \
                                                   float bc1, float bc2, float gscale) {                                     \
-    adamw_multi_w<G, D>(state, ptr, off, np, dptr, doff, dnp, n, lr, b1, b2, eps, wd, bc1, bc2, gscale);                   \
+    adamw_multi<G, D, true>(state, ptr, off, np, dptr, doff, dnp, n, lr, b1, b2, eps, wd, bc1, bc2, gscale);              \
   }
 ADAMW_MULTI_W_ENTRY(float, float, f32_f32)
 ADAMW_MULTI_W_ENTRY(float, bf16, f32_bf16)

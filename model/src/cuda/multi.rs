@@ -85,6 +85,9 @@ impl PartList {
     }
 }
 
+/// Values per thread in one tile of the multi-tensor AdamW (`MULTI_PER` in `fused.cu`).
+const MULTI_PER: usize = 8;
+
 fn cfg(blocks: usize, threads: u32) -> LaunchConfig {
     LaunchConfig { grid_dim: (blocks.max(1) as u32, 1, 1), block_dim: (threads, 1, 1), shared_mem_bytes: 0 }
 }
@@ -158,7 +161,8 @@ impl InplaceOp1 for AdamWMulti<'_> {
         }
         b.arg(&self.n);
         b.arg(&o.lr).arg(&o.b1).arg(&o.b2).arg(&o.eps).arg(&o.wd).arg(&o.bc1).arg(&o.bc2).arg(&o.gscale);
-        unsafe { b.launch(cfg(self.n.div_ceil(THREADS as usize), THREADS)) }.w()?;
+        // one tile of MULTI_PER values a thread per block (the kernel strides over the grid, so this sizes the work, not the coverage)
+        unsafe { b.launch(cfg(self.n.div_ceil(THREADS as usize * MULTI_PER), THREADS)) }.w()?;
         Ok(())
     }
 }
