@@ -412,8 +412,9 @@ impl Trainer {
         let mut grads = losses.backward()?;
         let mut local = losses.values()?;
         drop(losses); // what the released backward left of the graph goes before the gradients are copied
-        // A world of one norms and steps reading candle's store in place (no
-        // f32 copy of any gradient); others exchange f32 buckets.
+        // A world of one takes its gradients out of candle's store as they are
+        // (no f32 copy of any gradient) for both the norm and the step; others
+        // exchange f32 buckets. The store goes then, with what else it held.
         let (gradients, local_sumsq) = if world == 1 {
             let parts = self.index.take_gradient_parts(&mut grads, &self.layout, &dev)?;
             let s = parts.sumsq()?;
