@@ -141,8 +141,9 @@ impl ParamIndex {
 
     /// Moves every gradient of these parameters out of `grads` as
     /// [`GradientParts`]: each bucket's [`Self::gradient_parts`], in order,
-    /// a strided gradient copied once (as it leaves the store, so the
-    /// strided original goes), not once for the norm and again for the step.
+    /// a strided one copied as it leaves the store (backward stores them
+    /// contiguous — the vendored `accumulate` — so only a gradient put there
+    /// otherwise is), once for both the norm and the step.
     pub fn take_gradient_parts(&self, grads: &mut GradStore, layout: &FlatLayout, device: &Device) -> candle_core::Result<GradientParts> {
         let mut strided = (0, 0);
         let mut flat = Vec::with_capacity(self.vars.len());
@@ -420,6 +421,35 @@ mod tests {
         let index = ParamIndex::new(&store);
         let layout = FlatLayout::new(index.numel, 7, 3).unwrap();
         (index, ts, layout)
+    }
+
+    /// A strided gradient in the store (candle's `accumulate` makes the ones
+    /// backward stores contiguous; this one is put there as a transpose
+    /// view) is taken as its values in row-major order and counted, and the
+    /// parts of every bucket add up to the bucket.
+    #[test]
+    fn taken_gradient_parts_hold_strided_gradients_in_order() {
+        let (index, ts, layout) = toy();
+        let c = Tensor::arange(0f32, 12., &Device::Cpu).unwrap().reshape((4, 3)).unwrap();
+        let mut grads = ts[0].sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let view = c.t().unwrap(); // (3, 4), d's shape, strided
+        assert!(!view.is_contiguous());
+        grads.insert(&ts[3], view);
+        let taken = index.take_gradient_parts(&mut grads, &layout, &Device::Cpu).unwrap();
+        assert!(ts.iter().all(|t| grads.get(t).is_none()), "every gradient left the store");
+        assert_eq!(taken.strided, (1, 12));
+        let flat = Tensor::cat(&taken.parts, 0).unwrap().to_vec1::<f32>().unwrap();
+        let mut want = (ts[0].detach() * 2.0).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(); // a: 2a
+        want.extend([0f32; 5 + 1]); // b, c: no gradient
+        want.extend(c.t().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()); // d: cᵀ, row-major
+        want.extend([0f32; 2]); // e
+        assert_eq!(flat, want);
+        for (bk, parts) in layout.buckets.iter().zip(taken.buckets()) {
+            assert_eq!(parts.iter().map(|p| p.elem_count()).sum::<usize>(), bk.len);
+            assert!(parts.iter().all(|p| p.is_contiguous()));
+        }
+        let exact: f64 = want.iter().map(|&x| (x as f64) * (x as f64)).sum();
+        assert!((taken.sumsq().unwrap() - exact).abs() <= 1e-6 * exact, "{} vs {exact}", taken.sumsq().unwrap()); // f32 row sums
     }
 
     #[test]
