@@ -118,13 +118,19 @@ impl ParamIndex {
     /// parameter in layout order: flat views of the gradients as they are
     /// (any dtype, nothing copied), zeros (its dtype) for a parameter without one.
     pub fn gradient_parts(&self, grads: &GradStore, layout: &FlatLayout, b: usize, device: &Device) -> candle_core::Result<Vec<Tensor>> {
+        self.bucket_parts(layout, b, device, |i| grads.get(self.vars[i].as_tensor()).map(|g| g.flatten_all()).transpose())
+    }
+
+    /// Bucket `b`'s values, parameter by parameter in layout order, cut from
+    /// `flat(i)`, parameter `i`'s flat gradient; zeros for one without.
+    fn bucket_parts(&self, layout: &FlatLayout, b: usize, device: &Device, flat: impl Fn(usize) -> candle_core::Result<Option<Tensor>>) -> candle_core::Result<Vec<Tensor>> {
         let bk = &layout.buckets[b];
         let (start, end) = (bk.start, bk.start + bk.len);
         self.entries_in(start, end)
             .map(|(i, e)| {
                 let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
-                match grads.get(self.vars[i].as_tensor()) {
-                    Some(g) => g.flatten_all()?.narrow(0, a - e.offset, z - a),
+                match flat(i)? {
+                    Some(g) => g.narrow(0, a - e.offset, z - a),
                     // in the parameter's dtype, as a gradient would be: one dtype for the multi-tensor kernels
                     None => Tensor::zeros(z - a, self.vars[i].dtype(), device),
                 }
@@ -159,17 +165,10 @@ impl ParamIndex {
             });
         }
         let (mut parts, mut per_bucket) = (vec![], Vec::with_capacity(layout.buckets.len()));
-        for bk in &layout.buckets {
-            let (start, end) = (bk.start, bk.start + bk.len);
-            let before = parts.len();
-            for (i, e) in self.entries_in(start, end) {
-                let (a, z) = (start.max(e.offset), end.min(e.offset + e.numel));
-                parts.push(match &flat[i] {
-                    Some(g) => g.narrow(0, a - e.offset, z - a)?,
-                    None => Tensor::zeros(z - a, self.vars[i].dtype(), device)?,
-                });
-            }
-            per_bucket.push(parts.len() - before);
+        for b in 0..layout.buckets.len() {
+            let bucket = self.bucket_parts(layout, b, device, |i| Ok(flat[i].clone()))?;
+            per_bucket.push(bucket.len());
+            parts.extend(bucket);
         }
         Ok(GradientParts { parts, per_bucket, strided })
     }
