@@ -197,13 +197,8 @@ impl AdamW {
             // a world of one's parts are its parameters' gradients: one launch for all (opt-in)
             #[cfg(feature = "cuda")]
             if p.device().is_cuda() && nf_model::cuda::multi::enabled() {
-                if let Some(ps) = params {
-                    if nf_model::cuda::multi::adamw_parts_into(p, parts, &step(0), Some(ps))? {
-                        return Ok(true);
-                    }
-                }
-                if nf_model::cuda::multi::adamw_parts(p, parts, &step(0))? {
-                    return Ok(false);
+                if let Some(written) = nf_model::cuda::multi::adamw_parts_into(p, parts, &step(0), params)? {
+                    return Ok(written);
                 }
             }
             for (offset, g) in parts {

@@ -171,47 +171,45 @@ impl InplaceOp1 for AdamWMulti<'_> {
 /// offsets place them). Ok(false) when the parts' dtypes differ or a part
 /// is not contiguous (the caller steps part by part).
 pub fn adamw_parts(state: &Tensor, parts: &[(usize, Tensor)], op: &AdamWStep) -> Result<bool> {
-    adamw_parts_into(state, parts, op, None)
+    Ok(adamw_parts_into(state, parts, op, None)?.is_some())
 }
 
 /// [`adamw_parts`], and with `params` (the parameters and the master
 /// offsets they hold, covering the master in order: [`cast_into_parts`]'s
 /// arguments) the new values written into them in the same pass, as
-/// `cast_into_parts` would write them. Ok(false), and nothing done, when
-/// either list cannot go in one launch or the parameters do not cover the
-/// master exactly.
-pub fn adamw_parts_into(state: &Tensor, parts: &[(usize, Tensor)], op: &AdamWStep, params: Option<(&[&Tensor], &[usize])>) -> Result<bool> {
+/// `cast_into_parts` would write them. None, and nothing done, when the
+/// gradient parts cannot go in one launch; else whether the parameters
+/// were written (not when they are not one contiguous dtype covering the
+/// master exactly: then the step alone).
+pub fn adamw_parts_into(state: &Tensor, parts: &[(usize, Tensor)], op: &AdamWStep, params: Option<(&[&Tensor], &[usize])>) -> Result<Option<bool>> {
     let n = state.elem_count() / 3;
     if parts.is_empty() || parts.iter().any(|(_, g)| !g.is_contiguous()) {
-        return Ok(false);
+        return Ok(None);
     }
     let mut offs: Vec<u64> = parts.iter().map(|(o, _)| *o as u64).collect();
     offs.push(n as u64);
     let dev = cuda_device(state)?;
-    let Some(list) = PartList::new(&dev, &parts.iter().map(|(_, g)| g).collect::<Vec<_>>(), offs)? else { return Ok(false) };
-    let dst = match params {
+    let Some(list) = PartList::new(&dev, &parts.iter().map(|(_, g)| g).collect::<Vec<_>>(), offs)? else { return Ok(None) };
+    let covering = |(ps, at): (&[&Tensor], &[usize])| {
+        let mut next = 0;
+        let ok = ps.len() == at.len() && ps.iter().zip(at).all(|(p, &o)| {
+            let fits = o == next && p.is_contiguous();
+            next += p.elem_count();
+            fits
+        });
+        ok && !ps.is_empty() && next == n
+    };
+    let dst = match params.filter(|&p| covering(p)) {
         None => None,
         Some((ps, at)) => {
-            let mut next = 0;
-            for (p, &o) in ps.iter().zip(at) {
-                if o != next || !p.is_contiguous() {
-                    return Ok(false);
-                }
-                next += p.elem_count();
-            }
-            if ps.is_empty() || ps.len() != at.len() || next != n {
-                return Ok(false);
-            }
             let mut offs: Vec<u64> = at.iter().map(|&o| o as u64).collect();
             offs.push(n as u64);
-            match PartList::new(&dev, ps, offs)? {
-                Some(d) => Some(d),
-                None => return Ok(false),
-            }
+            PartList::new(&dev, ps, offs)?
         }
     };
+    let written = dst.is_some();
     state.inplace_op1(&AdamWMulti { op, list, dst, n })?;
-    Ok(true)
+    Ok(Some(written))
 }
 
 /// The master's values `src (N,)` f32 into every parameter in one launch:
