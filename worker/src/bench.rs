@@ -249,11 +249,10 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         let _ = candle_core::backprop::profile::take();
         let g = l.backward();
         candle_core::backprop::profile::enable(false);
-        let g = g?;
+        let mut g = g?;
         drop(l);
         backward_profile = candle_core::backprop::profile::take();
         backward_profile.sort_by(|a, b| b.2.total_cmp(&a.2));
-        let mut g = g;
         norm_profile = Some(profile_norm(&index, &mut g, &layout, device)?);
     }
     let med = median(&ts);

@@ -138,7 +138,6 @@ impl ParamIndex {
             .collect()
     }
 
-
     /// The non-empty parameters with values in `start..end`, with their index.
     fn entries_in(&self, start: usize, end: usize) -> impl Iterator<Item = (usize, &ParamEntry)> {
         let first = self.entries.partition_point(|e| e.offset + e.numel <= start);
