@@ -419,13 +419,17 @@ __device__ void gelu_bwd(const T* x, const T* dy, T* dx, size_t n) {
 // or bf16 straight from the gradient store: the conversion is exact) of the k
 // elements off..off + k.
 // One element's update (p, m, v in registers): the single definition every
-// entry point uses, so a multi-tensor step is the per-part step bit for bit.
+// entry point uses. Each rounding is spelled out (the _rn intrinsics, which
+// --use_fast_math neither approximates nor contracts into FMAs): with plain
+// operators nvcc fused them differently where the update was inlined into
+// the per-part and the multi-tensor kernels, and the two differed by an ulp
+// (2.4e-7, H100 check-kernels 2026-12-15); now they are the same bits.
 __device__ __forceinline__ void adamw_upd(float& p, float& m, float& v, float gi, float lr, float b1, float b2, float eps,
                                           float wd, float bc1, float bc2) {
-  m = b1 * m + (1.f - b1) * gi;
-  v = b2 * v + (1.f - b2) * gi * gi;
-  float upd = (m / bc1) / (sqrtf(v / bc2) + eps);
-  p = p * (1.f - lr * wd) - lr * upd;
+  m = __fmaf_rn(b1, m, __fmul_rn(__fsub_rn(1.f, b1), gi));
+  v = __fmaf_rn(b2, v, __fmul_rn(__fmul_rn(__fsub_rn(1.f, b2), gi), gi));
+  float upd = __fdiv_rn(__fdiv_rn(m, bc1), __fadd_rn(__fsqrt_rn(__fdiv_rn(v, bc2)), eps));
+  p = __fmaf_rn(-lr, upd, __fmul_rn(p, __fsub_rn(1.f, __fmul_rn(lr, wd))));
 }
 template <typename G>
 __device__ void adamw(float* state, const G* g, size_t n, size_t off, size_t k, float lr, float b1, float b2, float eps,
@@ -434,7 +438,7 @@ __device__ void adamw(float* state, const G* g, size_t n, size_t off, size_t k, 
   if (i >= k) return;
   size_t j = off + i;
   float p = state[j], m = state[n + j], v = state[2 * n + j];
-  adamw_upd(p, m, v, tof(g[i]) * gscale, lr, b1, b2, eps, wd, bc1, bc2);
+  adamw_upd(p, m, v, __fmul_rn(tof(g[i]), gscale), lr, b1, b2, eps, wd, bc1, bc2);
   state[j] = p; state[n + j] = m; state[2 * n + j] = v;
 }
 #define ADAMW_ENTRY(G, S)                                                                                            \
@@ -493,7 +497,7 @@ __device__ void adamw_multi(float* state, const unsigned long long* ptr, const u
       size_t i = t0 + (size_t)k * blockDim.x + threadIdx.x;
       if (i < n) {
         while (p + 1 < np && i >= off[p + 1]) p++;
-        gv[k] = tof(reinterpret_cast<const G*>(ptr[p])[i - off[p]]) * gscale;
+        gv[k] = __fmul_rn(tof(reinterpret_cast<const G*>(ptr[p])[i - off[p]]), gscale);
         pv[k] = state[i]; mv[k] = state[n + i]; vv[k] = state[2 * n + i];
       }
     }
