@@ -162,7 +162,11 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     let dims = batch.dims(cfg)?;
     let index = ParamIndex::new(&model.params);
     let layout = FlatLayout::new(index.numel, 25 * 1024 * 1024 / 4, 1).expect("world 1");
-    let mut opt = AdamW::new(&OptimizerConfig::default(), index.values(device)?)?;
+    let mut opt = AdamW::from_parts(&OptimizerConfig::default(), index.value_parts(), device)?;
+    #[cfg(feature = "cuda")]
+    if let Device::Cuda(d) = device {
+        nf_model::cuda::pool::trim(d)?; // as the trainer does after setup
+    }
     let tok = SampleTokens::new(cfg, o.frames, o.height, o.width);
     let flops = step_flops(cfg, &tok, 1.0).training() * o.batch as f64;
     let peak = measure_peak_flops(device, o.dtype)?;

@@ -55,12 +55,13 @@ impl ParamIndex {
 
     /// Current values as one f32 tensor `(N,)` on `device`.
     pub fn values(&self, device: &Device) -> candle_core::Result<Tensor> {
-        let parts = self
-            .vars
-            .iter()
-            .map(|v| v.as_tensor().detach().to_dtype(DType::F32)?.flatten_all()?.to_device(device))
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        Tensor::cat(&parts, 0)
+        Tensor::cat(&self.value_parts().iter().map(|t| t.to_dtype(DType::F32)?.flatten_all()?.to_device(device)).collect::<candle_core::Result<Vec<_>>>()?, 0)
+    }
+
+    /// The parameters' values in flat order, as they are (no copy): what
+    /// [`crate::optim::AdamW::from_parts`] builds its master from.
+    pub fn value_parts(&self) -> Vec<Tensor> {
+        self.vars.iter().map(|v| v.as_tensor().detach()).collect()
     }
 
     /// Moves the gradients out of `grads` into flat f32 buckets (each padded

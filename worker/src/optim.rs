@@ -93,28 +93,45 @@ pub struct AdamW {
 impl AdamW {
     /// Fresh state over `master` (fp32 master weights, flat).
     pub fn new(cfg: &OptimizerConfig, master: Tensor) -> candle_core::Result<Self> {
-        Self::build(cfg, master, None, 0)
+        let device = master.device().clone();
+        Self::build(cfg, vec![master], &device, None, 0)
+    }
+
+    /// Fresh state over the concatenation of `parts` (each flattened and
+    /// cast to f32, in order: the parameters' values), written straight into
+    /// the packed state on `device`: no full-length master exists besides
+    /// it. Joining the parts first held their f32 copies, the joined master
+    /// and the state at once (a wan5b rank's memory pool kept 9 GiB of those
+    /// holes reserved for the whole run: 2026-12-15, BENCHMARKS.md).
+    pub fn from_parts(cfg: &OptimizerConfig, parts: Vec<Tensor>, device: &Device) -> candle_core::Result<Self> {
+        Self::build(cfg, parts, device, None, 0)
     }
 
     /// State from saved vectors (all `(n,)` f32 on one device).
     pub fn restore(cfg: &OptimizerConfig, master: Tensor, m: Tensor, v: Tensor, t: u64) -> candle_core::Result<Self> {
-        Self::build(cfg, master, Some((m, v)), t)
+        let device = master.device().clone();
+        Self::build(cfg, vec![master], &device, Some((m, v)), t)
     }
 
-    /// The packed state is allocated once and filled in place: building it
-    /// by concatenation held the inputs and the result at once (3 extra
-    /// copies of the master: the peak of a small-preset rank's memory).
-    fn build(cfg: &OptimizerConfig, master: Tensor, moments: Option<(Tensor, Tensor)>, t: u64) -> candle_core::Result<Self> {
+    /// The packed state is allocated once and filled in place, part by part
+    /// (`master`: the master's values in order): building it by
+    /// concatenation held the inputs and the result at once (3 extra copies
+    /// of the master: the peak of a small-preset rank's memory).
+    fn build(cfg: &OptimizerConfig, master: Vec<Tensor>, device: &Device, moments: Option<(Tensor, Tensor)>, t: u64) -> candle_core::Result<Self> {
         #[cfg(feature = "cuda")]
-        let fused = master.device().is_cpu() || nf_model::cuda::enabled_for(&master);
+        let fused = device.is_cpu() || nf_model::cuda::enabled_on(device);
         #[cfg(not(feature = "cuda"))]
-        let fused = master.device().is_cpu();
-        let f32_flat = |t: &Tensor| t.to_dtype(DType::F32)?.flatten_all();
+        let fused = device.is_cpu();
+        let f32_flat = |t: &Tensor| t.to_dtype(DType::F32)?.flatten_all()?.to_device(device);
+        let n: usize = master.iter().map(Tensor::elem_count).sum();
         if fused {
-            let n = master.elem_count();
-            let packed = Tensor::zeros(3 * n, DType::F32, master.device())?; // (3n,)
-            packed.slice_set(&f32_flat(&master)?, 0, 0)?;
-            drop(master);
+            let packed = Tensor::zeros(3 * n, DType::F32, device)?; // (3n,)
+            let mut at = 0;
+            for part in master {
+                let k = part.elem_count();
+                packed.slice_set(&f32_flat(&part)?, 0, at)?;
+                at += k;
+            }
             if let Some((m, v)) = moments {
                 packed.slice_set(&f32_flat(&m)?, 0, n)?;
                 packed.slice_set(&f32_flat(&v)?, 0, 2 * n)?;
@@ -128,7 +145,10 @@ impl AdamW {
                 packed: Some(packed),
             });
         }
-        let master = master.to_dtype(DType::F32)?;
+        let master = match &master[..] {
+            [one] => f32_flat(one)?,
+            parts => Tensor::cat(&parts.iter().map(f32_flat).collect::<candle_core::Result<Vec<_>>>()?, 0)?,
+        };
         let (m, v) = match moments {
             Some((m, v)) => (m.to_dtype(DType::F32)?, v.to_dtype(DType::F32)?),
             None => (master.zeros_like()?, master.zeros_like()?),

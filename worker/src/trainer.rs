@@ -283,14 +283,16 @@ impl Trainer {
         }
         let opt = match opt {
             Some(o) => o,
-            None => AdamW::new(
-                &cfg.optimizer,
-                match par.shard {
-                    ShardMode::None => index.values(&device)?,
-                    ShardMode::Optimizer => crate::flat::shard_of(&index.values(&device)?, &layout, par.rank)?,
-                },
-            )?,
+            None => match par.shard {
+                ShardMode::None => AdamW::from_parts(&cfg.optimizer, index.value_parts(), &device)?,
+                ShardMode::Optimizer => AdamW::new(&cfg.optimizer, crate::flat::shard_of(&index.values(&device)?, &layout, par.rank)?)?,
+            },
         };
+        // setup's transients (the copies the master came from) go back to the driver
+        #[cfg(feature = "cuda")]
+        if let Device::Cuda(d) = &device {
+            nf_model::cuda::pool::trim(d)?;
+        }
         step_counter.store(step, Ordering::SeqCst);
         let full_params = match par.shard {
             ShardMode::None => Some(opt.master.clone()),

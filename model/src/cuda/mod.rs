@@ -51,8 +51,13 @@ fn env_switch(cell: &'static std::sync::OnceLock<bool>, name: &str, default: boo
 /// Whether the fused kernels may be used for this tensor: a CUDA device,
 /// and not switched off by `NF_FUSED=0` (to measure the composite path).
 pub fn enabled_for(t: &Tensor) -> bool {
+    enabled_on(t.device())
+}
+
+/// [`enabled_for`] a tensor on `dev`.
+pub fn enabled_on(dev: &candle_core::Device) -> bool {
     static FUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    t.device().is_cuda() && env_switch(&FUSED, "NF_FUSED", true)
+    dev.is_cuda() && env_switch(&FUSED, "NF_FUSED", true)
 }
 
 /// Whether the Linear goes through [`gemm::LinearBias`]: on unless
@@ -99,6 +104,26 @@ pub mod pool {
     /// Freed memory stays in the pool across synchronisations.
     pub fn retain_freed_memory(dev: &CudaDevice) -> Result<()> {
         attr(default_pool(dev)?, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RELEASE_THRESHOLD, Some(u64::MAX)).map(|_| ())
+    }
+
+    /// Gives the driver back what the pool holds beyond the tensors alive
+    /// now (after the device has synchronised): setup's transients (the
+    /// f32 copies a master is built from) would otherwise stay reserved for
+    /// the whole run, since freed memory is kept ([`retain_freed_memory`]).
+    pub fn trim(dev: &CudaDevice) -> Result<()> {
+        dev.cuda_stream().synchronize().map_err(|e| candle_core::Error::Msg(format!("synchronising before trimming the memory pool: {e}")))?;
+        unsafe { sys::cuMemPoolTrimTo(default_pool(dev)?, 0) }
+            .result()
+            .map_err(|e| candle_core::Error::Msg(format!("trimming the CUDA memory pool: {e}")))
+    }
+
+    /// (bytes in use by tensors, bytes the pool holds) now.
+    pub fn current(dev: &CudaDevice) -> Result<(u64, u64)> {
+        let p = default_pool(dev)?;
+        Ok((
+            attr(p, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_USED_MEM_CURRENT, None)?,
+            attr(p, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RESERVED_MEM_CURRENT, None)?,
+        ))
     }
 
     /// (peak bytes in use by tensors, peak bytes the pool held) since the last [`reset_high_water`].
