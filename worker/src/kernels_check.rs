@@ -548,8 +548,25 @@ fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::
             rows.push(Row { what: format!("AdamW multi-tensor writing {pdt:?} parameters = AdamW, then the cast ({dt:?} gradients; state and parameters, max abs diff)"), err: maxdiff(&a, &b)?, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
         }
     }
-    // timing: 600 bf16 gradient parts of 600k values
+    // timing: 600 bf16 gradient parts of 600k values (~7 GiB with the
+    // state); the earlier sections' freed memory goes back to the driver
+    // first, and an allocation that fails says what the pool held
     let (np, k) = (600usize, 600_000usize);
+    let Device::Cuda(cuda) = dev else { candle_core::bail!("multi-tensor rows need a CUDA device") };
+    nf_model::cuda::pool::trim(cuda)?;
+    let held = nf_model::cuda::pool::current(cuda)?;
+    multi_timing(rng, dev, rows, np, k).map_err(|e| {
+        let now = nf_model::cuda::pool::current(cuda).map_or("unknown".into(), |(u, h)| format!("{:.2} GiB in use, {:.2} held", u as f64 / GIB, h as f64 / GIB));
+        candle_core::Error::Msg(format!("multi-tensor timing over {np} parts of {k} values (pool before: {:.2} GiB in use, {:.2} held; now {now}): {e}", held.0 as f64 / GIB, held.1 as f64 / GIB))
+    })
+}
+
+const GIB: f64 = (1u64 << 30) as f64;
+
+/// Both optimizer paths timed over `np` bf16 gradient parts of `k` values.
+fn multi_timing(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>, np: usize, k: usize) -> candle_core::Result<()> {
+    use nf_model::cuda::multi;
+    let cfg = nf_worker_optim_cfg();
     let g = randn(rng, &[np * k], dev, DType::BF16)?;
     let parts: Vec<(usize, Tensor)> = (0..np).map(|i| Ok((i * k, g.narrow(0, i * k, k)?.copy()?))).collect::<candle_core::Result<_>>()?;
     let grads: Vec<Tensor> = parts.iter().map(|(_, g)| g.clone()).collect();
