@@ -323,6 +323,24 @@ mod tests {
     }
 
     #[test]
+    fn a_state_built_from_parts_is_the_state_over_their_join() {
+        // bf16 and f32 parts of several shapes: the master holds their f32 values in order
+        let cfg = OptimizerConfig::default();
+        let dev = Device::Cpu;
+        let r = |seed: u64, shape: &[usize]| Tensor::from_vec(nf_model::Rng::new(seed).normals_f32(shape.iter().product()), shape, &dev).unwrap();
+        let parts = vec![r(1, &[3, 5]), r(2, &[7]).to_dtype(DType::BF16).unwrap(), r(3, &[2, 2, 2])];
+        let joined = Tensor::cat(&parts.iter().map(|p| p.to_dtype(DType::F32).unwrap().flatten_all().unwrap()).collect::<Vec<_>>(), 0).unwrap();
+        let (mut a, mut b) = (AdamW::from_parts(&cfg, parts, &dev).unwrap(), AdamW::new(&cfg, joined.clone()).unwrap());
+        assert_eq!(a.master.to_vec1::<f32>().unwrap(), joined.to_vec1::<f32>().unwrap());
+        let g = r(9, &[30]);
+        a.step(&g, 1.0, 1e-2).unwrap();
+        b.step(&g, 1.0, 1e-2).unwrap();
+        for (x, y) in [(&a.master, &b.master), (&a.m, &b.m), (&a.v, &b.v)] {
+            assert_eq!(x.to_vec1::<f32>().unwrap(), y.to_vec1::<f32>().unwrap());
+        }
+    }
+
+    #[test]
     fn a_step_in_parts_is_the_whole_step_bit_for_bit() {
         let cfg = OptimizerConfig { lr: 1e-2, weight_decay: 0.05, ..Default::default() };
         let n = 1000;
