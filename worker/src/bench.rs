@@ -71,6 +71,11 @@ pub struct BenchResult {
     /// Peaks of the CUDA memory pool over the timed steps (GiB): in use by
     /// tensors and held by the pool, PyTorch's max allocated / max reserved.
     pub pool_peak_gib: Option<(f64, f64)>,
+    /// The pool before the timed steps (GiB, in use / held): the peaks of
+    /// setup (model and optimizer state built), what is left once setup's
+    /// freed memory is trimmed, and the peaks of the warm-up steps — where
+    /// held bytes over in-use bytes come from.
+    pub pool_stages_gib: Vec<(&'static str, f64, f64)>,
     pub all_step_s: Vec<f64>,
     /// Forward time per primitive of one profiled step: (name, calls, seconds).
     pub forward_profile: Vec<(String, u64, f64)>,
@@ -148,9 +153,23 @@ pub fn synthetic_batch(cfg: &ModelConfig, b: usize, f: usize, h: usize, w: usize
     })
 }
 
+/// The CUDA pool now (in use, held), GiB.
+fn pool_now(device: &Device) -> candle_core::Result<Option<(f64, f64)>> {
+    #[cfg(feature = "cuda")]
+    if let Device::Cuda(d) = device {
+        let (used, held) = nf_model::cuda::pool::current(d)?;
+        let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+        return Ok(Some((gib(used), gib(held))));
+    }
+    let _ = device;
+    Ok(None)
+}
+
 /// Runs the benchmark on `device`.
 pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchResult> {
     let cfg = &o.model;
+    device.synchronize()?;
+    reset_pool_peaks(device)?; // setup's peaks are this run's (--compare-mcp runs two)
     let model = WanModel::init(cfg, 0, o.dtype, device)?;
     let mut oc = ObjectiveConfig::default();
     oc.mcp_loss_weights.truncate(cfg.mcp.depths);
@@ -163,10 +182,16 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     let index = ParamIndex::new(&model.params);
     let layout = FlatLayout::new(index.numel, 25 * 1024 * 1024 / 4, 1).expect("world 1");
     let mut opt = AdamW::from_parts(&OptimizerConfig::default(), index.value_parts(), device)?;
+    let mut pool_stages_gib = vec![];
+    let mut stage = |name: &'static str, read: Option<(f64, f64)>| read.into_iter().for_each(|(u, h)| pool_stages_gib.push((name, u, h)));
+    device.synchronize()?;
+    stage("setup, peak", pool_peaks(device)?);
     #[cfg(feature = "cuda")]
     if let Device::Cuda(d) = device {
         nf_model::cuda::pool::trim(d)?; // as the trainer does after setup
     }
+    stage("after trimming", pool_now(device)?);
+    reset_pool_peaks(device)?;
     let tok = SampleTokens::new(cfg, o.frames, o.height, o.width);
     let flops = step_flops(cfg, &tok, 1.0).training() * o.batch as f64;
     let peak = measure_peak_flops(device, o.dtype)?;
@@ -184,6 +209,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         d.window = 64;
         device.synchronize()?;
         if i == o.warmup {
+            stage("warm-up, peak", pool_peaks(device)?);
             reset_pool_peaks(device)?;
         }
         note_mem(device, 0);
@@ -283,6 +309,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         peak_memory_gib: at.iter().flatten().max().map(|&b| b as f64 / (1u64 << 30) as f64),
         memory_at_gib: at.iter().flatten().map(|&b| b as f64 / (1u64 << 30) as f64).collect(),
         pool_peak_gib,
+        pool_stages_gib,
         all_step_s: ts,
     })
 }

@@ -491,7 +491,8 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     }
     for r in &results {
         if let Some((used, held)) = r.pool_peak_gib {
-            println!("memory pool peaks over the timed steps, GiB (MCP {}): in use {used:.1}, held {held:.1}", if r.mcp { "on" } else { "off" });
+            let stages: Vec<String> = r.pool_stages_gib.iter().map(|(n, u, h)| format!("{n} {u:.1} / {h:.1}")).collect();
+            println!("memory pool peaks over the timed steps, GiB (MCP {}): in use {used:.1}, held {held:.1} (before them, in use / held: {})", if r.mcp { "on" } else { "off" }, stages.join(", "));
         }
     }
     for r in &results {
