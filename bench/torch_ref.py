@@ -367,7 +367,9 @@ def forward_train(model: Model, obj: Obj, batch, draws, sched):
             h_prev = seq[:, :nv]
             pred = unpatchify(model.head(h_prev, temb_k, model.proj_out), C, F_, H, W, ph, pw)
             valid = (torch.arange(F_) + shift < F_)
-            cnt = B * int(valid.sum()) * C * H * W
+            # the frames with a target, counted in Python: int(valid.sum()) was
+            # torch.compile's one graph break (a host read each step)
+            cnt = B * max(F_ - shift, 0) * C * H * W
             mcp.append(((pred.float() - ktg.float()) ** 2 * wts(ids, wmc, True, valid)).sum() / cnt)
     out["mcp"] = mcp
     total = out["video"] + out.get("action", 0.0)
