@@ -175,9 +175,10 @@ pub struct Trainer {
     layout: FlatLayout,
     opt: AdamW,
     /// Full fp32 parameters after the last update (what `model.safetensors`
-    /// holds); `None` when the parameters themselves are f32 and sharded
-    /// (then they hold exactly these values, and a full copy would cost a
-    /// model's worth of memory per rank).
+    /// holds); `None` when sharded and either the parameters themselves are
+    /// f32 (then they hold exactly these values, and a full copy would cost
+    /// a model's worth of memory per rank) or this rank is not the primary
+    /// (the only one that writes `model.safetensors`).
     full_params: Option<Tensor>,
     data: RankData,
     step: u64,
@@ -296,7 +297,7 @@ impl Trainer {
         step_counter.store(step, Ordering::SeqCst);
         let full_params = match par.shard {
             ShardMode::None => Some(opt.master.clone()),
-            ShardMode::Optimizer if index.all_f32() => None,
+            ShardMode::Optimizer if index.all_f32() || !par.is_primary() => None,
             ShardMode::Optimizer => Some(index.values(&device)?),
         };
 

@@ -192,8 +192,10 @@ fn finish(coll: &mut dyn Collective, par: &Parallelism, layout: &FlatLayout, ind
             gather_s = tg.elapsed().as_secs_f64();
             index.assign_buckets(&gathered, layout)?;
             // f32 parameters are the master values exactly; others (bf16 on a
-            // GPU) keep the f32 copy for checkpoints
-            if index.all_f32() {
+            // GPU) keep the f32 copy for checkpoints, on the rank that writes
+            // them: a joined copy of the model on every rank cost a model's
+            // f32 worth of memory and a full-length concatenation each step
+            if index.all_f32() || !par.is_primary() {
                 None
             } else {
                 Some(join_buckets(&gathered, layout)?)

@@ -107,3 +107,26 @@ fn recomputing_block_activations_trains_the_same_parameters() {
     let d = max_abs_diff(&stored, &recomputed);
     assert!(d < 1e-5, "stored vs recomputed activations: max |Δ parameter| = {d}");
 }
+
+#[test]
+fn bf16_parameters_sharded_checkpoint_the_same_f32_master_as_unsharded() {
+    // bf16 parameters keep their f32 master: with shard = "optimizer" only
+    // the primary holds the joined copy that model.safetensors is written from
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, 8, 6);
+    let run = |name: &str, shard: &str| {
+        let out = tmp.path().join(name);
+        let cfg = config(&data, &out, &["job.steps=3", "job.dtype=\"bf16\"", &format!("parallel.shard=\"{shard}\"")]);
+        run_threads(&cfg, 2, stop()).unwrap();
+        final_weights(&out)
+    };
+    let (none, sharded) = (run("none", "none"), run("sharded", "optimizer"));
+    assert_eq!(max_abs_diff(&none, &sharded), 0.0, "the sharded run's checkpoint differs from the unsharded one");
+    // the f32 master, not the bf16 parameters, went into the checkpoint
+    let off_bf16 = sharded.values().any(|t| {
+        let r = t.to_dtype(candle_core::DType::BF16).unwrap().to_dtype(candle_core::DType::F32).unwrap();
+        (t - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0
+    });
+    assert!(off_bf16, "every checkpointed value is a bf16 value: the master was not written");
+}
