@@ -101,8 +101,9 @@ impl AdamW {
     /// cast to f32, in order: the parameters' values), written straight into
     /// the packed state on `device`: no full-length master exists besides
     /// it. Joining the parts first held their f32 copies, the joined master
-    /// and the state at once (a wan5b rank's memory pool kept 9 GiB of those
-    /// holes reserved for the whole run: 2026-12-15, BENCHMARKS.md).
+    /// and the state at once — the likely source of the 9 GiB a wan5b B = 1
+    /// step's pool held over its in-use peak (2026-12-15, BENCHMARKS.md;
+    /// the build with this has not run on a device yet).
     pub fn from_parts(cfg: &OptimizerConfig, parts: Vec<Tensor>, device: &Device) -> candle_core::Result<Self> {
         Self::build(cfg, parts, device, None, 0)
     }
