@@ -455,6 +455,7 @@ pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
         let t_c = time_it(dev, || comp.step(&g))?;
         rows.push(Row { what: "time: AdamW step, 382M fp32 parameters".into(), err: 0.0, tol: 1.0, fused_ms: t_f * 1e3, composite_ms: t_c * 1e3 });
     }
+    multi_timing_rows(&mut rng, dev, rows)?;
     let _ = D::Minus1;
     Ok(())
 }
@@ -548,9 +549,16 @@ fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::
             rows.push(Row { what: format!("AdamW multi-tensor writing {pdt:?} parameters = AdamW, then the cast ({dt:?} gradients; state and parameters, max abs diff)"), err: maxdiff(&a, &b)?, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
         }
     }
-    // timing: 600 bf16 gradient parts of 600k values (~7 GiB with the
-    // state); the earlier sections' freed memory goes back to the driver
-    // first, and an allocation that fails says what the pool held
+    Ok(())
+}
+
+/// The multi-tensor optimizer timed against the per-part launches over 600
+/// bf16 gradient parts of 600k values (~7 GiB with the state): last in
+/// [`run`], so every correctness row has run before it (an out-of-memory
+/// here stopped the command before the bf16 rows at 2026-12-15 00:11Z);
+/// the earlier sections' freed memory goes back to the driver first, and
+/// an allocation that fails says what the pool held.
+fn multi_timing_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     let (np, k) = (600usize, 600_000usize);
     let Device::Cuda(cuda) = dev else { candle_core::bail!("multi-tensor rows need a CUDA device") };
     nf_model::cuda::pool::trim(cuda)?;
