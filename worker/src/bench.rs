@@ -188,7 +188,9 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     stage("setup, peak", pool_peaks(device)?);
     #[cfg(feature = "cuda")]
     if let Device::Cuda(d) = device {
-        nf_model::cuda::pool::trim(d)?; // as the trainer does after setup
+        if let Err(e) = nf_model::cuda::pool::trim(d) {
+            eprintln!("worker bench: {e}; setup's freed memory stays reserved"); // as in the trainer
+        }
     }
     stage("after trimming", pool_now(device)?);
     reset_pool_peaks(device)?;

@@ -289,10 +289,13 @@ impl Trainer {
                 ShardMode::Optimizer => AdamW::new(&cfg.optimizer, crate::flat::shard_of(&index.values(&device)?, &layout, par.rank)?)?,
             },
         };
-        // setup's transients (the copies the master came from) go back to the driver
+        // setup's transients (the copies the master came from) go back to the
+        // driver; a pool that cannot be trimmed only holds more memory
         #[cfg(feature = "cuda")]
         if let Device::Cuda(d) = &device {
-            nf_model::cuda::pool::trim(d)?;
+            if let Err(e) = nf_model::cuda::pool::trim(d) {
+                tracing::warn!("rank {}: {e}; setup's freed memory stays reserved", par.rank);
+            }
         }
         step_counter.store(step, Ordering::SeqCst);
         let full_params = match par.shard {
