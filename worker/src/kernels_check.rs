@@ -455,6 +455,7 @@ pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
         let t_c = time_it(dev, || comp.step(&g))?;
         rows.push(Row { what: "time: AdamW step, 382M fp32 parameters".into(), err: 0.0, tol: 1.0, fused_ms: t_f * 1e3, composite_ms: t_c * 1e3 });
     }
+    pool_rows(dev, rows)?;
     multi_timing_rows(&mut rng, dev, rows)?;
     let _ = D::Minus1;
     Ok(())
@@ -570,6 +571,37 @@ fn multi_timing_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle
 }
 
 const GIB: f64 = (1u64 << 30) as f64;
+
+/// An allocation larger than any freed block while the pool holds most of
+/// the device's memory in freed 256 MiB blocks (kept: the pool retains
+/// freed memory): it must succeed, as in PyTorch's caching allocator — the
+/// vendored candle allocator trims the pool and retries when the driver
+/// reports out of memory (`candle_core::cuda_backend::oom_retries`).
+fn pool_rows(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    let Device::Cuda(cuda) = dev else { candle_core::bail!("pool rows need a CUDA device") };
+    nf_model::cuda::pool::trim(cuda)?;
+    let (free, _) = cuda.cuda_stream().context().mem_get_info().map_err(|e| candle_core::Error::Msg(format!("device memory: {e}")))?;
+    let chunk = 256usize << 20;
+    {
+        let blocks = (0..free / 100 * 85 / chunk).map(|_| Tensor::zeros(chunk, DType::U8, dev)).collect::<candle_core::Result<Vec<_>>>()?;
+        dev.synchronize()?;
+        drop(blocks);
+    }
+    let (_, held) = nf_model::cuda::pool::current(cuda)?;
+    let before = candle_core::cuda_backend::oom_retries();
+    let want = free / 100 * 60;
+    let got = Tensor::zeros(want, DType::U8, dev).and_then(|t| dev.synchronize().map(|_| t));
+    let retried = candle_core::cuda_backend::oom_retries() - before;
+    let what = |outcome: String| format!("allocating {:.1} GiB while the pool holds {:.1} GiB in freed 256 MiB blocks: {outcome} ({retried} allocation retried after trimming the pool)", want as f64 / GIB, held as f64 / GIB);
+    rows.push(match got {
+        Ok(t) => {
+            drop(t);
+            Row { what: what("allocated".into()), err: 0.0, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 }
+        }
+        Err(e) => Row { what: what(format!("failed: {}", e.to_string().lines().next().unwrap_or(""))), err: 1.0, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 },
+    });
+    nf_model::cuda::pool::trim(cuda)
+}
 
 /// Both optimizer paths timed over `np` bf16 gradient parts of `k` values.
 fn multi_timing(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>, np: usize, k: usize) -> candle_core::Result<()> {
