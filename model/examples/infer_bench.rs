@@ -14,7 +14,7 @@
 //!    modes (per-chunk MSE against the ground truth).
 //!
 //! ```text
-//! cargo run -p nf-model --release --example infer_bench -- [--preset tiny|small|deep|all] [--steps N] [--chunks K]
+//! cargo run -p nf-model --release --example infer_bench -- [--preset tiny|small|small-1block|deep|all] [--steps N] [--chunks K]
 //!     [--iters I] [--small-steps N] [--small-chunks K] [--small-iters I] [--rounds R] [--train-steps S] [--skip-quality]
 //! ```
 //! Shapes (CPU-feasible): tiny at 16×16 latents (64 video tokens per frame);
@@ -47,6 +47,13 @@ fn preset(name: &str) -> (ModelConfig, usize, usize) {
     match name {
         "tiny" => (ModelConfig::tiny(), 16, 16),
         "small" => (ModelConfig::small(), 8, 8),
+        // small with one block per MCP depth (the paper's 1-block ablation):
+        // what the parallel speedup would be with r near 0.1 at small's width
+        "small-1block" => {
+            let mut c = ModelConfig::small();
+            c.mcp.blocks_per_depth = 1;
+            (c, 8, 8)
+        }
         // the tiny width with wan5b's depth structure (30 layers, 3 blocks per
         // MCP depth, fusion of layers 3/11/19/29): r near wan5b's 0.1
         "deep" => {
@@ -56,7 +63,7 @@ fn preset(name: &str) -> (ModelConfig, usize, usize) {
             c.mcp.fusion_layers = vec![3, 11, 19, 29];
             (c, 8, 8)
         }
-        o => panic!("unknown preset {o} (tiny, small, deep)"),
+        o => panic!("unknown preset {o} (tiny, small, small-1block, deep)"),
     }
 }
 
@@ -337,7 +344,7 @@ fn main() {
         return;
     }
     // small is ~0.5 s per pass on 2 cores: fewer steps, chunks and repeats by default
-    let shape = |p: &str| if p == "small" { (num("--small-steps", 4), num("--small-chunks", 4), num("--small-iters", 1)) } else { (steps, chunks, iters) };
+    let shape = |p: &str| if p.starts_with("small") { (num("--small-steps", 4), num("--small-chunks", 4), num("--small-iters", 1)) } else { (steps, chunks, iters) };
     let rounds = num("--rounds", 2);
     let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
@@ -351,6 +358,7 @@ fn main() {
         "all" => vec!["tiny", "small", "deep"],
         "tiny" => vec!["tiny"],
         "deep" => vec!["deep"],
+        "small-1block" => vec!["small-1block"],
         _ => vec!["small"],
     };
 
