@@ -121,15 +121,17 @@ fn reset_pool_peaks(device: &Device) -> candle_core::Result<()> {
     Ok(())
 }
 
-/// The CUDA pool's (in use, held) peaks in GiB since the last reset.
-fn pool_peaks(device: &Device) -> candle_core::Result<Option<(f64, f64)>> {
+/// The CUDA pool's (in use, held) in GiB: its peaks since the last reset
+/// (`peaks`), or now. None off CUDA.
+fn pool_gib(device: &Device, peaks: bool) -> candle_core::Result<Option<(f64, f64)>> {
     #[cfg(feature = "cuda")]
     if let Device::Cuda(d) = device {
-        let (used, held) = nf_model::cuda::pool::high_water(d)?;
+        use nf_model::cuda::pool;
+        let (used, held) = if peaks { pool::high_water(d)? } else { pool::current(d)? };
         let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
         return Ok(Some((gib(used), gib(held))));
     }
-    let _ = device;
+    let _ = (device, peaks);
     Ok(None)
 }
 
@@ -153,18 +155,6 @@ pub fn synthetic_batch(cfg: &ModelConfig, b: usize, f: usize, h: usize, w: usize
     })
 }
 
-/// The CUDA pool now (in use, held), GiB.
-fn pool_now(device: &Device) -> candle_core::Result<Option<(f64, f64)>> {
-    #[cfg(feature = "cuda")]
-    if let Device::Cuda(d) = device {
-        let (used, held) = nf_model::cuda::pool::current(d)?;
-        let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
-        return Ok(Some((gib(used), gib(held))));
-    }
-    let _ = device;
-    Ok(None)
-}
-
 /// Runs the benchmark on `device`.
 pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchResult> {
     let cfg = &o.model;
@@ -185,14 +175,14 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     let mut pool_stages_gib = vec![];
     let mut stage = |name: &'static str, read: Option<(f64, f64)>| read.into_iter().for_each(|(u, h)| pool_stages_gib.push((name, u, h)));
     device.synchronize()?;
-    stage("setup, peak", pool_peaks(device)?);
+    stage("setup, peak", pool_gib(device, true)?);
     #[cfg(feature = "cuda")]
     if let Device::Cuda(d) = device {
         if let Err(e) = nf_model::cuda::pool::trim(d) {
             eprintln!("worker bench: {e}; setup's freed memory stays reserved"); // as in the trainer
         }
     }
-    stage("after trimming", pool_now(device)?);
+    stage("after trimming", pool_gib(device, false)?);
     reset_pool_peaks(device)?;
     let tok = SampleTokens::new(cfg, o.frames, o.height, o.width);
     let flops = step_flops(cfg, &tok, 1.0).training() * o.batch as f64;
@@ -211,7 +201,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         d.window = 64;
         device.synchronize()?;
         if i == o.warmup {
-            stage("warm-up, peak", pool_peaks(device)?);
+            stage("warm-up, peak", pool_gib(device, true)?);
             reset_pool_peaks(device)?;
         }
         note_mem(device, 0);
@@ -266,7 +256,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
             to.push((t3 - t2).as_secs_f64());
         }
     }
-    let pool_peak_gib = pool_peaks(device)?;
+    let pool_peak_gib = pool_gib(device, true)?;
     let (mut forward_profile, mut backward_profile, mut norm_profile) = (vec![], vec![], None);
     if o.profile_ops {
         let mut d = obj.sample_draws(&model, &dims, 0, 999, 0)?;
