@@ -75,3 +75,15 @@ pub fn cuda_device(ordinal: usize) -> candle_core::Result<candle_core::Device> {
     }
     Ok(dev)
 }
+
+/// After setup (model and optimizer state built): the CUDA memory pool
+/// gives the driver back what setup freed (`cuda::pool::trim`), which it
+/// would otherwise keep for the whole run. Nothing to do elsewhere.
+pub fn release_setup_memory(dev: &candle_core::Device) -> candle_core::Result<()> {
+    #[cfg(feature = "cuda")]
+    if let candle_core::Device::Cuda(d) = dev {
+        return cuda::pool::trim(d);
+    }
+    let _ = dev;
+    Ok(())
+}

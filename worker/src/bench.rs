@@ -176,11 +176,8 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
     let mut stage = |name: &'static str, read: Option<(f64, f64)>| read.into_iter().for_each(|(u, h)| pool_stages_gib.push((name, u, h)));
     device.synchronize()?;
     stage("setup, peak", pool_gib(device, true)?);
-    #[cfg(feature = "cuda")]
-    if let Device::Cuda(d) = device {
-        if let Err(e) = nf_model::cuda::pool::trim(d) {
-            eprintln!("worker bench: {e}; setup's freed memory stays reserved"); // as in the trainer
-        }
+    if let Err(e) = nf_model::release_setup_memory(device) {
+        eprintln!("worker bench: {e}; setup's freed memory stays reserved"); // as in the trainer
     }
     stage("after trimming", pool_gib(device, false)?);
     reset_pool_peaks(device)?;

@@ -291,11 +291,8 @@ impl Trainer {
         };
         // setup's transients (the copies the master came from) go back to the
         // driver; a pool that cannot be trimmed only holds more memory
-        #[cfg(feature = "cuda")]
-        if let Device::Cuda(d) = &device {
-            if let Err(e) = nf_model::cuda::pool::trim(d) {
-                tracing::warn!("rank {}: {e}; setup's freed memory stays reserved", par.rank);
-            }
+        if let Err(e) = nf_model::release_setup_memory(&device) {
+            tracing::warn!("rank {}: {e}; setup's freed memory stays reserved", par.rank);
         }
         step_counter.store(step, Ordering::SeqCst);
         let full_params = match par.shard {
