@@ -297,8 +297,8 @@ impl Trainer {
         step_counter.store(step, Ordering::SeqCst);
         let full_params = match par.shard {
             ShardMode::None => Some(opt.master.clone()),
-            ShardMode::Optimizer if index.all_f32() || !par.is_primary() => None,
-            ShardMode::Optimizer => Some(index.values(&device)?),
+            ShardMode::Optimizer if crate::update::keeps_joined_master(&par, &index) => Some(index.values(&device)?),
+            ShardMode::Optimizer => None,
         };
 
         // Metrics and console.

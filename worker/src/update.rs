@@ -166,6 +166,15 @@ pub fn apply(
     Ok(Applied { grad_norm, full_params, comm_s, opt_s: t1.elapsed().as_secs_f64() - gather_s })
 }
 
+/// Whether a sharded rank keeps the joined f32 master after each update
+/// (`Trainer::full_params`, what `model.safetensors` holds): f32 parameters
+/// are the master values exactly; others (bf16 on a GPU) need the copy, on
+/// the rank that writes checkpoints only — a joined copy on every rank cost
+/// a model's f32 worth of memory and a full-length concatenation each step.
+pub fn keeps_joined_master(par: &Parallelism, index: &ParamIndex) -> bool {
+    !index.all_f32() && par.is_primary()
+}
+
 /// The new values into the model's parameters (all-gathered when sharded):
 /// the full f32 parameters where the model's own do not hold them exactly,
 /// and the seconds spent gathering. `written`: the step already wrote them.
@@ -191,11 +200,7 @@ fn finish(coll: &mut dyn Collective, par: &Parallelism, layout: &FlatLayout, ind
             }
             gather_s = tg.elapsed().as_secs_f64();
             index.assign_buckets(&gathered, layout)?;
-            // f32 parameters are the master values exactly; others (bf16 on a
-            // GPU) keep the f32 copy for checkpoints, on the rank that writes
-            // them: a joined copy of the model on every rank cost a model's
-            // f32 worth of memory and a full-length concatenation each step
-            if index.all_f32() || !par.is_primary() {
+            if !keeps_joined_master(par, index) {
                 None
             } else {
                 Some(join_buckets(&gathered, layout)?)
