@@ -111,12 +111,7 @@ pub mod pool {
     /// f32 copies a master is built from) would otherwise stay reserved for
     /// the whole run, since freed memory is kept ([`retain_freed_memory`]).
     pub fn trim(dev: &CudaDevice) -> Result<()> {
-        let stream = dev.cuda_stream();
-        stream.context().bind_to_thread().map_err(|e| candle_core::Error::Msg(format!("binding the CUDA context to trim the memory pool: {e}")))?;
-        stream.synchronize().map_err(|e| candle_core::Error::Msg(format!("synchronising before trimming the memory pool: {e}")))?;
-        unsafe { sys::cuMemPoolTrimTo(default_pool(dev)?, 0) }
-            .result()
-            .map_err(|e| candle_core::Error::Msg(format!("trimming the CUDA memory pool: {e}")))
+        dev.trim_memory_pool()
     }
 
     /// (bytes in use by tensors, bytes the pool holds) now.
