@@ -85,12 +85,8 @@ pub mod pool {
     use candle_core::Result;
 
     fn default_pool(dev: &CudaDevice) -> Result<sys::CUmemoryPool> {
-        let cu_dev = dev.cuda_stream().context().cu_device();
-        let mut pool = std::ptr::null_mut();
-        unsafe { sys::cuDeviceGetDefaultMemPool(&mut pool, cu_dev) }
-            .result()
-            .map_err(|e| candle_core::Error::Msg(format!("default memory pool of CUDA device {cu_dev}: {e}")))?;
-        Ok(pool)
+        dev.default_memory_pool()
+            .map_err(|e| candle_core::Error::Msg(format!("default memory pool of CUDA device {}: {e}", dev.cuda_stream().context().cu_device())))
     }
 
     fn attr(pool: sys::CUmemoryPool, a: sys::CUmemPool_attribute, set: Option<u64>) -> Result<u64> {
@@ -111,7 +107,7 @@ pub mod pool {
     /// f32 copies a master is built from) would otherwise stay reserved for
     /// the whole run, since freed memory is kept ([`retain_freed_memory`]).
     pub fn trim(dev: &CudaDevice) -> Result<()> {
-        dev.trim_memory_pool()
+        dev.trim_memory_pool().map_err(|e| candle_core::Error::Msg(format!("trimming the CUDA memory pool: {e}")))
     }
 
     /// (bytes in use by tensors, bytes the pool holds) now.
