@@ -48,6 +48,7 @@ step() {
     torch-wan5b) run torch-wan5b 60 $TR $WAN --batch 1 ;;
     torch-wan5b-compile) run torch-wan5b-compile 150 $TR $WAN --batch 1 --compile ;;
     wan5b-b4) run bench-wan5b-b4 60 $W bench $WAN --batch 4 --json $OUT/bench-wan5b-b4.json ;;
+    wan5b-b4-each) run bench-wan5b-b4-each 60 env NF_MULTI_TENSOR=0 $W bench $WAN --batch 4 --json $OUT/bench-wan5b-b4-each.json ;;
     torch-wan5b-b4) run torch-wan5b-b4 60 $TR $WAN --batch 4 ;;
     torch-wan5b-b4-compile) run torch-wan5b-b4-compile 150 $TR $WAN --batch 4 --compile ;;
     *) echo "unknown step $1" >> $OUT/summary.txt ;;

@@ -87,9 +87,10 @@ impl ParamIndex {
                 grads.remove(self.vars[i].as_tensor());
             }
         }
-        // the bucket must not alias a gradient
+        // the bucket must not alias a gradient; candle's `copy` of a view
+        // clones the whole storage behind it, `force_contiguous` only the view
         if view {
-            bucket.copy()
+            bucket.force_contiguous()
         } else {
             Ok(bucket)
         }
@@ -471,6 +472,34 @@ mod tests {
         assert!(ts.iter().all(|t| grads.get(t).is_none()), "every gradient left the store");
         let whole = sumsq(&Tensor::cat(&want, 0).unwrap()).unwrap();
         assert!((sumsq_parts(&got).unwrap() - whole).abs() <= 1e-6 * whole);
+    }
+
+    /// A bucket that is one piece of a larger f32 gradient owns its values
+    /// alone: a new storage of the bucket's length, not a clone of the whole
+    /// gradient kept behind a narrowed layout (what candle's `copy` of a
+    /// view makes: each of a big gradient's buckets held all of it).
+    #[test]
+    fn a_bucket_cut_from_one_gradient_holds_only_its_values() {
+        use nf_model::params::{Init, ParamBuilder};
+        let store = ParamStore::new();
+        let pb = ParamBuilder::init(&store, 5, DType::F32, &Device::Cpu);
+        let w = pb.get(&[3, 4], "w", Init::Normal(1.0)).unwrap();
+        let index = ParamIndex::new(&store);
+        let layout = FlatLayout::new(index.numel, 4, 1).unwrap();
+        let mut grads = (w.sqr().unwrap() * 0.5).unwrap().sum_all().unwrap().backward().unwrap(); // d/dw = w
+        let got = index.take_gradient_buckets(&mut grads, &layout, &Device::Cpu).unwrap();
+        let want = w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(got.len(), 3);
+        for (b, t) in got.iter().enumerate() {
+            let (st, l) = t.storage_and_layout();
+            let held = match &*st {
+                candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => v.len(),
+                other => panic!("bucket {b}: f32 CPU storage expected, got {:?}", other.dtype()),
+            };
+            assert_eq!((held, l.start_offset()), (4, 0), "bucket {b}: storage length and offset");
+            drop(st);
+            assert_eq!(t.to_vec1::<f32>().unwrap(), want[4 * b..4 * b + 4], "bucket {b}");
+        }
     }
 
     /// A world of one norms and steps straight from the store (no taken

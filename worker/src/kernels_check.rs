@@ -500,7 +500,7 @@ fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::
     let n: usize = sizes.iter().sum();
     let cut = |g: &Tensor| -> candle_core::Result<Vec<(usize, Tensor)>> {
         let mut at = 0;
-        sizes.iter().map(|&k| { let part = (at, g.narrow(0, at, k)?.copy()?); at += k; Ok(part) }).collect()
+        sizes.iter().map(|&k| { let part = (at, g.narrow(0, at, k)?.force_contiguous()?); at += k; Ok(part) }).collect()
     };
     let cfg = nf_worker_optim_cfg();
     let p0 = randn(rng, &[n], dev, DType::F32)?;
@@ -555,10 +555,12 @@ fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::
 
 /// The multi-tensor optimizer timed against the per-part launches over 600
 /// bf16 gradient parts of 600k values (~7 GiB with the state): last in
-/// [`run`], so every correctness row has run before it (an out-of-memory
-/// here stopped the command before the bf16 rows at 2026-12-15 00:11Z);
-/// the earlier sections' freed memory goes back to the driver first, and
-/// an allocation that fails says what the pool held.
+/// [`run`], so every correctness row has run before it; the earlier
+/// sections' freed memory goes back to the driver first, and an
+/// allocation that fails says what the pool held. The parts are cut with
+/// `force_contiguous`: with candle's `copy`, each of the 600 held a clone
+/// of the whole 0.7 GB gradient, which filled the H100 (the out-of-memory
+/// that stopped this section at 2026-12-15 00:11Z and 08:24Z).
 fn multi_timing_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     let (np, k) = (600usize, 600_000usize);
     let Device::Cuda(cuda) = dev else { candle_core::bail!("multi-tensor rows need a CUDA device") };
@@ -608,7 +610,7 @@ fn multi_timing(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>, np: usize, k: 
     use nf_model::cuda::multi;
     let cfg = nf_worker_optim_cfg();
     let g = randn(rng, &[np * k], dev, DType::BF16)?;
-    let parts: Vec<(usize, Tensor)> = (0..np).map(|i| Ok((i * k, g.narrow(0, i * k, k)?.copy()?))).collect::<candle_core::Result<_>>()?;
+    let parts: Vec<(usize, Tensor)> = (0..np).map(|i| Ok((i * k, g.narrow(0, i * k, k)?.force_contiguous()?))).collect::<candle_core::Result<_>>()?;
     let grads: Vec<Tensor> = parts.iter().map(|(_, g)| g.clone()).collect();
     let mut o = crate::optim::AdamW::new(&cfg, randn(rng, &[np * k], dev, DType::F32)?)?;
     let mut timed = |on: bool| -> candle_core::Result<(f64, f64)> {

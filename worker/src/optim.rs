@@ -162,7 +162,7 @@ impl AdamW {
     #[cfg(test)]
     fn unfused(mut self) -> candle_core::Result<Self> {
         if self.packed.take().is_some() {
-            (self.master, self.m, self.v) = (self.master.copy()?, self.m.copy()?, self.v.copy()?);
+            (self.master, self.m, self.v) = (self.master.force_contiguous()?, self.m.force_contiguous()?, self.v.force_contiguous()?);
         }
         Ok(self)
     }
