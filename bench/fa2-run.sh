@@ -23,14 +23,15 @@ run() { # name timeout cmd...
   echo "rc=$rc" >> $OUT/$n.txt; echo "   rc=$rc ($SECONDS s)" >> $OUT/summary.txt; save; return $rc
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > $OUT/gpu.txt; date -u >> $OUT/gpu.txt
-# check-kernels, then the multi-tensor optimizer kernels for the benches
-# when their rows passed (bit-equal to the per-part launches; the last of
-# them, the step writing bf16 parameters, printed)
+# check-kernels, then the multi-tensor optimizer kernels (the worker's
+# default) for the benches only when their rows passed (bit-equal to the
+# per-part launches; the last of them, the step writing bf16 parameters,
+# printed): otherwise NF_MULTI_TENSOR=0
 check_multi() {
   run kernels-new 60 $W check-kernels
   echo "check-kernels rc=$?" >> $OUT/summary.txt
-  grep -q 'AdamW multi-tensor writing BF16 parameters = AdamW, then the cast (BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1
-  echo "NF_MULTI_TENSOR=${NF_MULTI_TENSOR:-0}" >> $OUT/summary.txt
+  grep -q 'AdamW multi-tensor writing BF16 parameters = AdamW, then the cast (BF16' $OUT/kernels-new.txt && ! grep -q 'multi-tensor.*| NO |' $OUT/kernels-new.txt && export NF_MULTI_TENSOR=1 || export NF_MULTI_TENSOR=0
+  echo "NF_MULTI_TENSOR=$NF_MULTI_TENSOR" >> $OUT/summary.txt
 }
 # each step once: ours (the *-each runs: the per-part optimizer launches,
 # for an A/B of the multi-tensor phase), PyTorch eager and torch.compile

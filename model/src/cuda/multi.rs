@@ -10,7 +10,9 @@
 //! offsets as two small device arrays; a block finds its part by a binary
 //! search over the offsets. Every element's arithmetic (and every row sum's
 //! order) is the per-part kernel's, so the results are the same bits
-//! (`check-kernels` rows). Opt-in with `NF_MULTI_TENSOR=1` until measured.
+//! (`check-kernels` rows). On by default since the 2026-12-15 08:24Z and
+//! 08:43Z H100 calls (every row passed; the step was faster at all three
+//! benchmarked shapes, BENCHMARKS.md); `NF_MULTI_TENSOR=0` steps part by part.
 
 use candle_core::backend::BackendStorage;
 use candle_core::cuda_backend::cudarc::driver::{CudaSlice, CudaStream, DevicePtr, LaunchConfig, PushKernelArg};
@@ -23,14 +25,14 @@ use crate::adamw::AdamWStep;
 
 static FORCED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
 
-/// Whether the optimizer phase uses these kernels: `NF_MULTI_TENSOR=1`,
-/// unless [`force`]d.
+/// Whether the optimizer phase uses these kernels: yes unless
+/// `NF_MULTI_TENSOR=0`, or [`force`]d.
 pub fn enabled() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     match FORCED.load(std::sync::atomic::Ordering::Relaxed) {
         1 => false,
         2 => true,
-        _ => super::env_switch(&ON, "NF_MULTI_TENSOR", false),
+        _ => super::env_switch(&ON, "NF_MULTI_TENSOR", true),
     }
 }
 
