@@ -43,15 +43,15 @@ step() {
     small) run bench-small 60 $W bench --preset small --profile-ops --json $OUT/bench-small.json ;;
     small-each) run bench-small-each 60 env NF_MULTI_TENSOR=0 $W bench --preset small --json $OUT/bench-small-each.json ;;
     torch-small) run torch-small 60 $TR --preset small ;;
-    torch-small-compile) run torch-small-compile 150 $TR --preset small --compile ;;
+    torch-small-compile) run torch-small-compile 200 $TR --preset small --compile ;;
     wan5b) run bench-wan5b 60 $W bench $WAN --batch 1 --profile-ops --json $OUT/bench-wan5b.json ;;
     wan5b-each) run bench-wan5b-each 60 env NF_MULTI_TENSOR=0 $W bench $WAN --batch 1 --json $OUT/bench-wan5b-each.json ;;
     torch-wan5b) run torch-wan5b 60 $TR $WAN --batch 1 ;;
-    torch-wan5b-compile) run torch-wan5b-compile 150 $TR $WAN --batch 1 --compile ;;
+    torch-wan5b-compile) run torch-wan5b-compile 200 $TR $WAN --batch 1 --compile ;;
     wan5b-b4) run bench-wan5b-b4 60 $W bench $WAN --batch 4 --json $OUT/bench-wan5b-b4.json ;;
     wan5b-b4-each) run bench-wan5b-b4-each 60 env NF_MULTI_TENSOR=0 $W bench $WAN --batch 4 --json $OUT/bench-wan5b-b4-each.json ;;
     torch-wan5b-b4) run torch-wan5b-b4 60 $TR $WAN --batch 4 ;;
-    torch-wan5b-b4-compile) run torch-wan5b-b4-compile 150 $TR $WAN --batch 4 --compile ;;
+    torch-wan5b-b4-compile) run torch-wan5b-b4-compile 200 $TR $WAN --batch 4 --compile ;;
     *) echo "unknown step $1" >> $OUT/summary.txt ;;
   esac
 }
