@@ -5,21 +5,22 @@ checkpoint's model.safetensors), and serves two purposes:
 
   eval   losses of an explicit batch (weights + batch + every random draw,
          see nf_model::explicit): an independent check of `worker eval-loss`
-  bench  the training-step throughput of an idiomatic PyTorch version of the
-         same architecture (bf16 autocast, SDPA with the boolean block mask,
-         fused AdamW), eager and torch.compile, for BENCHMARKS.md
+  bench  the training-step throughput of an expert PyTorch version of the
+         same architecture and objective (bench/torch_bench.py: GPU-resident
+         step, SDPA or flex_attention, torch.compile per block, activation
+         checkpointing, bf16, fused AdamW), for BENCHMARKS.md
 
     python3 bench/torch_ref.py eval  --config run.toml --weights model.safetensors --batch batch.safetensors
-    python3 bench/torch_ref.py bench --preset small [--layers N] [--no-mcp] [--compile] [--batch 2]
+    python3 bench/torch_ref.py bench --preset small [--layers N] [--no-mcp] [--batch 2] [--attn sdpa|flex]
+        [--compile [none|default|max-autotune-no-cudagraphs]] [--checkpoint] [--precision autocast|bf16-master]
+        [--variants all|ATTN:COMPILE[:OPT],...] [--deadline-s S]
 
 The run config is the TOML `worker train --print-config` prints.
 """
 import argparse
 import json
 import math
-import statistics
 import sys
-import time
 import tomllib
 
 import torch
@@ -410,85 +411,6 @@ def cmd_eval(a):
     print(json.dumps(res, indent=2))
 
 
-def random_draws(c, B, F_, H, W, m, device, T=1000):
-    d = {"chunk_size": m, "window": 64}
-    g = lambda *s: torch.randn(*s, device=device)
-    ids = lambda: torch.randint(0, T, (B, F_))
-    d["video.ids"], d["video.noise"] = ids(), g(B, c.c, F_, H, W)
-    d["history.ids"], d["history.noise"] = torch.randint(500, T, (B, F_)), g(B, c.c, F_, H, W)
-    if c.action_dim > 0:
-        d["action.ids"], d["action.noise"] = ids(), g(B, F_, c.apf, c.action_dim)
-    for k in range(c.depths):
-        d[f"mcp.{k + 1}.ids"], d[f"mcp.{k + 1}.noise"] = ids(), g(B, c.c, F_, H, W)
-    return d
-
-
-def cmd_bench(a):
-    p = dict(PRESETS[a.preset])
-    if a.layers:
-        p["layers"] = a.layers
-        p["fusion_layers"] = [l for l in p["fusion_layers"] if l < a.layers] or [a.layers - 1]
-    if a.no_mcp:
-        p["depths"] = 0
-    c, obj = Cfg(p), Obj({})
-    dev = torch.device("cuda")
-    torch.manual_seed(0)
-    model = Model(c).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=2e-5, betas=(0.9, 0.95), eps=1e-8, weight_decay=0.1, fused=True)
-    B, F_, H, W = a.batch, a.frames, 24, 20
-    batch = {"latents": torch.randn(B, c.c, F_, H, W, device=dev)}
-    if c.text_dim > 0:
-        batch["text"] = torch.randn(B, c.text_len, c.text_dim, device=dev)
-    if c.action_dim > 0:
-        batch["actions"] = torch.randn(B, F_, c.apf, c.action_dim, device=dev)
-    sched = schedules(obj)
-    fwd = torch.compile(forward_train) if a.compile else forward_train
-
-    def step(marks=None):
-        mark = (lambda: (torch.cuda.synchronize(), marks.append(time.perf_counter()))) if marks is not None else (lambda: None)
-        mark()
-        draws = random_draws(c, B, F_, H, W, a.chunk_size, dev)
-        with torch.autocast("cuda", dtype=torch.bfloat16):
-            out = fwd(model, obj, batch, draws, sched)
-        mark()
-        out["total"].backward()
-        mark()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 2.0)
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        mark()
-
-    for _ in range(a.warmup):
-        step()
-    torch.cuda.synchronize()
-    torch.cuda.reset_peak_memory_stats()
-    ts = []
-    for _ in range(a.steps):
-        t0 = time.perf_counter()
-        step()
-        torch.cuda.synchronize()
-        ts.append(time.perf_counter() - t0)
-    # phases (forward / backward / clip + optimizer), synchronised at their
-    # boundaries in steps of their own after the timed ones, as `worker bench`
-    phases = []
-    for _ in range(a.steps):
-        m = []
-        step(m)
-        phases.append([m[i + 1] - m[i] for i in range(3)])
-    L = 2 * (F_ * (H // 2) * (W // 2) + (F_ * c.apf if c.action_dim > 0 else 0))
-    med = statistics.median(ts)
-    fwd_s, bwd_s, opt_s = (statistics.median(p[i] for p in phases) for i in range(3))
-    print(json.dumps({
-        "impl": "torch-compile" if a.compile else "torch-eager", "preset": a.preset, "layers": c.layers,
-        "mcp": c.depths > 0, "batch": B, "seq_len": L, "median_step_s": med, "tokens_per_s": B * L / med,
-        "median_forward_s": fwd_s, "median_backward_s": bwd_s, "median_optimizer_s": opt_s,
-        "params": sum(p.numel() for p in model.parameters()),
-        "peak_allocated_gib": torch.cuda.max_memory_allocated() / 2 ** 30,
-        "peak_reserved_gib": torch.cuda.max_memory_reserved() / 2 ** 30,
-        "steps": a.steps, "all_s": ts,
-    }))
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -496,18 +418,40 @@ def main():
     e.add_argument("--config", required=True)
     e.add_argument("--weights", required=True)
     e.add_argument("--batch", required=True)
-    b = sub.add_parser("bench")
+    b = sub.add_parser("bench", help="training-step throughput (bench/torch_bench.py)")
     b.add_argument("--preset", default="small", choices=PRESETS)
     b.add_argument("--layers", type=int, default=0)
     b.add_argument("--no-mcp", action="store_true")
-    b.add_argument("--compile", action="store_true")
     b.add_argument("--batch", type=int, default=2)
     b.add_argument("--frames", type=int, default=8)
     b.add_argument("--chunk-size", type=int, default=2)
     b.add_argument("--warmup", type=int, default=3)
     b.add_argument("--steps", type=int, default=10)
+    b.add_argument("--phase-steps", type=int, default=None,
+                   help="steps synchronised at the phase boundaries after the timed ones (default: --steps)")
+    b.add_argument("--attn", default="sdpa", choices=["sdpa", "flex"])
+    b.add_argument("--compile", nargs="?", const="default", default="none",
+                   choices=["none", "default", "max-autotune-no-cudagraphs"],
+                   help="torch.compile mode; --compile alone means default")
+    b.add_argument("--compile-scope", default="block", choices=["block", "model"],
+                   help="compile each block (one graph shared by all blocks) or the whole forward")
+    b.add_argument("--checkpoint", action="store_true", help="activation checkpointing of every block")
+    b.add_argument("--precision", default="autocast", choices=["autocast", "bf16-master"])
+    b.add_argument("--variants", default="",
+                   help="'all' (sdpa/flex x none/default/max-autotune-no-cudagraphs) or a comma list of "
+                        "ATTN:COMPILE[:ckpt|nockpt|autocast|bf16-master|block|model...]: one JSON line each, "
+                        "then one naming the fastest")
+    b.add_argument("--deadline-s", type=float, default=0, help="skip the variants that would end past it")
+    b.add_argument("--device", default="auto", help="auto: cuda if available, else cpu")
+    b.add_argument("--no-sync-check", action="store_true", help="skip the profiled step that counts H2D copies")
     a = ap.parse_args()
-    cmd_eval(a) if a.cmd == "eval" else cmd_bench(a)
+    if a.cmd == "eval":
+        cmd_eval(a)
+    else:
+        if a.phase_steps is None:
+            a.phase_steps = a.steps
+        from torch_bench import cmd_bench
+        cmd_bench(a)
 
 
 if __name__ == "__main__":
