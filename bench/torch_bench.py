@@ -334,16 +334,18 @@ def master_optimizer(model, lr_kw):
     """bf16 parameters with fp32 master weights and gradients: fused AdamW on the masters."""
     params = [p for p in model.parameters()]
     master = [p.detach().float().clone().requires_grad_(True) for p in params]
-    for m in master:
-        m.grad = torch.zeros_like(m)
+    bufs = [torch.zeros_like(m) for m in master]
     opt = torch.optim.AdamW(master, fused=True, **lr_kw)
-    mgrads = [m.grad for m in master]
 
+    @torch.no_grad()
     def step():
-        torch._foreach_copy_(mgrads, [p.grad for p in params])
+        live = [i for i, p in enumerate(params) if p.grad is not None]  # unused ones (MCP depths past F) skip, as in AdamW
+        for i, m in enumerate(master):
+            m.grad = bufs[i] if params[i].grad is not None else None
+        torch._foreach_copy_([bufs[i] for i in live], [params[i].grad for i in live])
         torch.nn.utils.clip_grad_norm_(master, 2.0, foreach=True)
         opt.step()
-        torch._foreach_copy_(params, master)
+        torch._foreach_copy_([params[i] for i in live], [master[i] for i in live])
         for p in params:
             p.grad = None
     return step
