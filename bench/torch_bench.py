@@ -524,7 +524,7 @@ def cleanup(device):
 
 
 def cmd_bench(a):
-    start = time.monotonic()
+    start = getattr(a, "t0", None) or time.monotonic()
     device = torch.device(a.device if a.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda":
         torch.set_float32_matmul_precision("high")

@@ -17,6 +17,10 @@ checkpoint's model.safetensors), and serves two purposes:
 
 The run config is the TOML `worker train --print-config` prints.
 """
+import time
+
+_T0 = time.monotonic()  # --deadline-s counts from here, torch's import included
+
 import argparse
 import json
 import math
@@ -451,6 +455,7 @@ def main():
         if a.phase_steps is None:
             a.phase_steps = a.steps
         from torch_bench import cmd_bench
+        a.t0 = _T0
         cmd_bench(a)
 
 
