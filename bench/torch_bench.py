@@ -475,7 +475,8 @@ def parse_variants(a):
             "scope": a.compile_scope}
     if not a.variants:
         return [base]
-    items = [f"{at}:{cm}" for at in ATTNS for cm in COMPILE_MODES] if a.variants == "all" else a.variants.split(",")
+    # 'all': the cheap compiles first, so that a deadline cuts the max-autotune ones
+    items = [f"{at}:{cm}" for cm in COMPILE_MODES for at in ATTNS] if a.variants == "all" else a.variants.split(",")
     out = []
     for it in items:
         v = dict(base)
