@@ -7,12 +7,15 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 tmp=$(mktemp -d)
-cargo run -q -p nf-worker -- train --config configs/tiny-cpu.toml --print-config > "$tmp/cfg.toml"
+# the workspace's feature set (as scripts/test.sh builds it), so nothing is rebuilt for other features
+cargo build -q --workspace --features nf-dataset/aws --bins --examples
+T=${CARGO_TARGET_DIR:-target}/debug
+"$T/worker" train --config configs/tiny-cpu.toml --print-config > "$tmp/cfg.toml"
 echo "[" > model/tests/golden/torch_ref_losses.json
 first=1
 for m in 1 2 4; do for h in no yes; do
   flag=""; [ "$h" = yes ] && flag="--history"
-  cargo run -q -p nf-model --example explicit_batch -- "$tmp/case" $flag --chunk-size $m > /dev/null
+  "$T/examples/explicit_batch" "$tmp/case" $flag --chunk-size $m > /dev/null
   out=$("$PY" bench/torch_ref.py eval --config "$tmp/cfg.toml" --weights "$tmp/case/model.safetensors" --batch "$tmp/case/batch.safetensors" | tr -d '\n ')
   [ $first = 1 ] || echo "," >> model/tests/golden/torch_ref_losses.json
   first=0

@@ -6,7 +6,11 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-const KERNELS: &[&str] = &["flash_attn", "fused"];
+const KERNELS: &[&str] = &["flash_attn", "fused", "rng"];
+
+/// Kernels compiled without `--use_fast_math`: the generator's normals must
+/// match the host's to a few ulps (accurate `logf` / `sincosf`).
+const ACCURATE: &[&str] = &["rng"];
 
 fn main() {
     println!("cargo:rerun-if-changed=build.rs");
@@ -28,8 +32,11 @@ fn main() {
     for k in KERNELS {
         let src = format!("kernels/{k}.cu");
         let dst = out.join(format!("{k}.ptx"));
+        let fast: &[&str] = if ACCURATE.contains(k) { &[] } else { &["--use_fast_math"] };
         let status = Command::new(&nvcc)
-            .args(["-ptx", "-O3", "-std=c++17", "--use_fast_math", &format!("-arch=sm_{cap}"), &src, "-o"])
+            .args(["-ptx", "-O3", "-std=c++17"])
+            .args(fast)
+            .args([&format!("-arch=sm_{cap}"), &src, "-o"])
             .arg(&dst)
             .status()
             .unwrap_or_else(|e| {

@@ -5,7 +5,9 @@
 //! handing it the same draws (`worker eval-loss`). Draws are keyed by
 //! `(seed, step, global sample index, stream)`: a sample gets the same noise
 //! whichever rank holds it, which is what makes world size 2 × batch b equal
-//! world size 1 × batch 2b.
+//! world size 1 × batch 2b. The noise is generated on the device that uses
+//! it ([`crate::philox`]); only the timestep ids (a few per sample) are drawn
+//! on the host.
 
 use std::collections::HashMap;
 
@@ -13,6 +15,7 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::config::{ModelConfig, ObjectiveConfig};
 use crate::error::{expect_shape, ModelError, Result};
+use crate::philox::{stream_key, Span};
 use crate::rng::{stream, Rng};
 use crate::schedule::Schedules;
 
@@ -159,17 +162,6 @@ pub fn text_dropped(seed: u64, step: u64, sample: u64, p: f64) -> bool {
     p > 0.0 && Rng::keyed(seed, &[stream::TEXT_DROP, step, sample]).uniform() < p
 }
 
-fn draw(
-    rng: &mut Rng,
-    sched: &crate::schedule::Schedule,
-    frames: usize,
-    lo: usize,
-    n_noise: usize,
-) -> (Vec<usize>, Vec<f32>) {
-    let ids = sched.sample_ids(rng, frames, lo);
-    (ids, rng.normals_f32(n_noise))
-}
-
 impl StepDraws {
     /// Draws for `step` of a batch whose first sample has global index
     /// `first_sample` (rank · per-rank batch).
@@ -193,17 +185,18 @@ impl StepDraws {
         let video_shape = [b, dims.channels, f, dims.height, dims.width];
         let nv = dims.video_elems();
         let na = f * cfg.actions_per_frame * cfg.action_dim;
+        // Timestep ids: a few per sample, from the host generator keyed by
+        // (stream, step, sample). Noise: the counter-based generator, on the
+        // device (`crate::philox`).
         let collect =
             |tag: u64, sched: &crate::schedule::Schedule, lo: usize, n: usize, shape: &[usize]| -> Result<NoiseDraw> {
                 let mut ids = Vec::with_capacity(b * f);
-                let mut noise = Vec::with_capacity(b * n);
                 for i in 0..b {
                     let mut rng = Rng::keyed(seed, &[tag, step, first_sample + i as u64]);
-                    let (id, eps) = draw(&mut rng, sched, f, lo, n);
-                    ids.extend(id);
-                    noise.extend(eps);
+                    ids.extend(sched.sample_ids(&mut rng, f, lo));
                 }
-                Ok(NoiseDraw { ids, noise: Tensor::from_vec(noise, shape, device)? })
+                let span = Span { key: stream_key(seed, tag, step), first_sample, samples: b, per_sample: n };
+                Ok(NoiseDraw { ids, noise: span.normals(shape, device)? })
             };
         let video = collect(stream::VIDEO, &sched.video, 0, nv, &video_shape)?;
         let history = if history_on {

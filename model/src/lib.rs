@@ -51,6 +51,7 @@ pub mod model;
 pub mod objective;
 pub mod ops;
 pub mod params;
+pub mod philox;
 pub mod recompute;
 pub mod rng;
 pub mod sample;

@@ -6,6 +6,8 @@
 //! - [`gemm`] — the Linear as one cuBLASLt GEMM with the bias in its epilogue
 //! - [`fused`] — LayerNorm + adaLN modulate, gated residual, RMSNorm + RoPE, GELU(tanh), AdamW
 //! - [`multi`] — the optimizer phase over every parameter tensor in one launch each
+//! - [`rng`] — the step's noise generated on the device (`crate::philox`)
+//! - [`upload`] — host batches copied through pinned buffers, without a stall
 //!
 //! # Soundness of the `unsafe` blocks
 //!
@@ -35,6 +37,8 @@ pub mod flash;
 pub mod fused;
 pub mod gemm;
 pub mod multi;
+pub mod rng;
+pub mod upload;
 
 use candle_core::cuda_backend::{CudaDevice, CudaStorage};
 use candle_core::op::BackpropOp;
@@ -42,6 +46,7 @@ use candle_core::{Device, Result, Shape, Storage, Tensor};
 
 pub(crate) const FLASH_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/flash_attn.ptx"));
 pub(crate) const FUSED_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/fused.ptx"));
+pub(crate) const RNG_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/rng.ptx"));
 
 /// Threads per block of every kernel here.
 pub(crate) const THREADS: u32 = 128;
