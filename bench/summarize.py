@@ -56,7 +56,7 @@ def row(d: Path, g: str, label: str) -> str:
     o, e, c, each = ours(d / f"bench-{g}.json"), torch(d / f"torch-{g}.txt"), torch(d / f"torch-{g}-compile.txt"), ours(d / f"bench-{g}-each.json")
     step = o["median_step_s"] if o else None
     phases = f" ({ms(o['median_forward_s'])} / {ms(o['median_backward_s'])} / {ms(o['median_optimizer_s'])})" if o else ""
-    opt_parts = ", ".join(f"{1e3 * s:.1f}" for s in o["median_optimizer_parts_s"]) if o else "—"
+    opt_parts = ", ".join(f"{1e3 * s:.1f}" for s in o.get("median_optimizer_parts_s", [])) if o else "—"
     pool = "—"
     if o and o.get("pool_peak_gib"):
         u, h = o["pool_peak_gib"]

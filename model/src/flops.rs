@@ -95,6 +95,57 @@ pub fn step_flops(cfg: &ModelConfig, t: &SampleTokens, mask_density: f64) -> Ste
     StepFlops { main_forward, mcp_forward }
 }
 
+/// Query × key tile of the flash kernel's forward (`kernels/flash_attn.cu`:
+/// 16 rows a warp × 4 warps, 64 keys): a tile with any allowed pair is
+/// computed whole, one with none is skipped.
+pub const FLASH_TILE: (usize, usize) = (64, 64);
+
+/// The share of `tile`-sized query × key tiles of `mask` that hold at least
+/// one allowed pair: what a kernel that skips dead tiles computes of the
+/// dense attention.
+pub fn live_tile_density(mask: &crate::mask::BlockMask, len: usize, tile: (usize, usize)) -> f64 {
+    let (tq, tk) = (len.div_ceil(tile.0), len.div_ceil(tile.1));
+    let mut live = 0usize;
+    for i in 0..tq {
+        for j in 0..tk {
+            let rows = i * tile.0..((i + 1) * tile.0).min(len);
+            let any = rows.clone().any(|q| (j * tile.1..((j + 1) * tile.1).min(len)).any(|k| mask.get(q, k)));
+            live += any as usize;
+        }
+    }
+    // the covered area over the dense one (edge tiles are partial)
+    live as f64 * (tile.0 * tile.1) as f64 / (len * len) as f64
+}
+
+/// FLOPs the step executes rather than the model's dense count: attention
+/// over the live tiles of the training mask at chunk size `m` and `window`
+/// only (the main sequence's mask, used for the MCP blocks too, whose
+/// sequences have the same length and block structure), and only the MCP
+/// depths that have frames at this M (depth k needs k·M < F; the others are
+/// skipped).
+pub fn executed_step_flops(
+    cfg: &ModelConfig,
+    frames: usize,
+    height: usize,
+    width: usize,
+    m: usize,
+    window: usize,
+) -> StepFlops {
+    let t = SampleTokens::new(cfg, frames, height, width);
+    let hw = (height / cfg.patch[1]) * (width / cfg.patch[2]);
+    let layout = crate::mask::SequenceLayout {
+        frames,
+        video_per_frame: hw,
+        actions_per_frame: if cfg.has_actions() { cfg.actions_per_frame } else { 0 },
+    };
+    let mask = crate::mask::BlockMask::training(&layout, m, window);
+    let density = live_tile_density(&mask, layout.len(), FLASH_TILE).min(1.0);
+    let full = step_flops(cfg, &t, density);
+    let depths = cfg.mcp.depths.max(1);
+    let active = (1..=cfg.mcp.depths).filter(|k| k * m < frames).count();
+    StepFlops { main_forward: full.main_forward, mcp_forward: full.mcp_forward * active as f64 / depths as f64 }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -112,5 +163,23 @@ mod tests {
         off.mcp.depths = 0;
         assert_eq!(step_flops(&off, &t, 1.0).mcp_forward, 0.0);
         assert_eq!(step_flops(&off, &t, 1.0).main_forward, f.main_forward);
+    }
+
+    #[test]
+    fn executed_flops_skip_dead_tiles_and_empty_depths() {
+        let cfg = ModelConfig::preset("small").unwrap();
+        let dense = step_flops(&cfg, &SampleTokens::new(&cfg, 8, 24, 20), 1.0);
+        let e2 = executed_step_flops(&cfg, 8, 24, 20, 2, 64);
+        let e4 = executed_step_flops(&cfg, 8, 24, 20, 4, 64);
+        // block-causal: about half the tiles are dead, so less than dense, more than the FFN-only floor
+        assert!(e2.main_forward < dense.main_forward && e2.main_forward > 0.7 * dense.main_forward, "{e2:?} {dense:?}");
+        // M = 2: all 3 depths have frames (2, 4, 6 < 8); M = 4: only depth 1 (4 < 8, 8 is not)
+        assert!((e2.mcp_forward / dense.mcp_forward - e2.main_forward / dense.main_forward).abs() < 0.05);
+        assert!(e4.mcp_forward < 0.4 * dense.mcp_forward, "{e4:?}");
+        // a fully allowed mask counts every tile
+        let layout = crate::mask::SequenceLayout { frames: 2, video_per_frame: 40, actions_per_frame: 0 };
+        let all = crate::mask::BlockMask::from_tags(&layout.tags(2), &layout.tags(2), 64);
+        let d = live_tile_density(&all, layout.len(), (64, 64));
+        assert!(d >= 1.0 && d < 1.3, "{d}");
     }
 }

@@ -192,7 +192,7 @@ fn a_python_sharded_bf16_checkpoint_warm_starts_worker_processes_and_threads_ali
     candle_core::safetensors::save(&expected, &expected_file).unwrap();
     let share = nf_worker::data::stream_share(cfg.data.streams, 1, 0, 2 * cfg.parallel.batch_size, 1).unwrap();
     let mut data = nf_worker::data::RankData::open(&cfg.data, &cfg.model, cfg.job.seed, share, None).unwrap();
-    let batch = data.next().unwrap().batch;
+    let batch = data.fetch().unwrap().batch;
     let model = WanModel::load(&cfg.model, &expected_file, DType::F32, &Device::Cpu).unwrap();
     let draws = Objective::new(&cfg.objective)
         .sample_draws(&model, &batch.dims(&cfg.model).unwrap(), cfg.job.seed, 0, 0)

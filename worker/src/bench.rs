@@ -2,25 +2,29 @@
 //! of one device (no data loader, no collectives), and the device-vs-CPU
 //! correctness check of loss terms and gradients.
 //!
-//! The benchmark runs the full step the trainer runs on one rank:
-//! forward_train → backward → flat f32 gradient buckets → fp32 AdamW →
-//! parameters back into the model, with a device synchronisation around
-//! each phase; it reports the median over the measured steps, tokens/s, MFU
-//! against the bf16 (or f32) matmul rate measured in the same process, peak
-//! device memory, and — with `--compare-mcp` — the MCP overhead next to its
-//! FLOP share.
+//! The benchmark drives the trainer's own step (`Trainer::train_step`) on
+//! one in-memory batch: the step's draws, the batch upload, forward,
+//! backward, the (world-of-one) reduction, AdamW and the bookkeeping, timed
+//! as the trainer reports them — so the bench and `worker train` cannot
+//! drift apart. It reports the median over the measured steps, tokens/s,
+//! MFU against the card's datasheet peak and against the bf16 (or f32)
+//! matmul rate measured in the same process, peak device memory, and —
+//! with `--compare-mcp` — the MCP overhead next to its FLOP share.
 
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
-use nf_model::flops::{step_flops, SampleTokens};
+use nf_model::flops::{executed_step_flops, step_flops, SampleTokens};
 use nf_model::{Batch, ModelConfig, Objective, ObjectiveConfig, Rng, WanModel};
 use serde::Serialize;
 
+use crate::collective::Solo;
+use crate::config::{ComputeDtype, DeviceKind, RunConfig};
 use crate::flat::ParamIndex;
-use crate::optim::{clip_scale, AdamW, OptimizerConfig};
-use crate::parallel::FlatLayout;
-use crate::trainer::measure_peak_flops;
+use crate::metrics::StepReport;
+use crate::parallel::{FlatLayout, Parallelism, ShardMode};
+use crate::peak::{datasheet_peak_flops, device_name, measure_peak_flops};
+use crate::trainer::{StepOutcome, TrainError, Trainer, WorkerContext};
 
 /// Shapes and options of a benchmark run.
 #[derive(Clone, Debug)]
@@ -38,10 +42,6 @@ pub struct BenchOptions {
     pub profile_ops: bool,
     /// Activation recomputation per block (`objective.recompute = "blocks"`).
     pub recompute: bool,
-    /// The optimizer phase as a world of more than one runs it (gradients
-    /// taken into f32 buckets, norm and AdamW over the buckets) instead of
-    /// the world-of-one path that reads the store in place: an A/B of the two.
-    pub bucket_update: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -50,24 +50,37 @@ pub struct BenchResult {
     pub mcp: bool,
     pub recompute: bool,
     pub batch: usize,
+    pub chunk_size: usize,
     pub seq_len: usize,
     pub params: usize,
+    /// Medians of the trainer's own step report: the whole step, and its phases.
     pub median_step_s: f64,
     pub median_forward_s: f64,
     pub median_backward_s: f64,
+    /// The gradient exchange (none in a world of one), clipping and AdamW.
     pub median_optimizer_s: f64,
-    /// The optimizer phase in [`OPTIMIZER_PARTS`] (medians, device-synchronised between).
-    pub median_optimizer_parts_s: Vec<f64>,
+    /// Waiting for the batch on the device (data wait as the trainer reports it).
+    pub median_data_wait_s: f64,
     /// Parameter tensors (each is a kernel launch or more in every part).
     pub param_tensors: usize,
     pub tokens_per_s: f64,
     pub train_flops_per_step: f64,
+    /// The bf16 (or f32) matmul rate measured in this process: the practical ceiling.
     pub matmul_peak_flops: f64,
+    /// Model FLOPs over the measured matmul rate.
     pub mfu: f64,
+    pub device_name: String,
+    /// The card's datasheet dense peak, where known ([`datasheet_peak_flops`]).
+    pub datasheet_peak_flops: Option<f64>,
+    /// Model FLOPs over the datasheet peak: the MFU other trainers report.
+    pub mfu_datasheet: Option<f64>,
+    /// What the kernels compute of those FLOPs: attention over live tiles
+    /// only, MCP depths with frames at this M only (`flops::executed_step_flops`).
+    pub executed_flops_per_step: f64,
+    /// Executed FLOPs over the datasheet peak.
+    pub mfu_executed_datasheet: Option<f64>,
+    /// Device memory in use after the timed steps (driver's view, CUDA).
     pub peak_memory_gib: Option<f64>,
-    /// Device memory in use (GiB, max over steps) at the phase boundaries
-    /// [`MEMORY_POINTS`], where the driver can report it (CUDA).
-    pub memory_at_gib: Vec<f64>,
     /// Peaks of the CUDA memory pool over the timed steps (GiB): in use by
     /// tensors and held by the pool, PyTorch's max allocated / max reserved.
     pub pool_peak_gib: Option<(f64, f64)>,
@@ -85,14 +98,6 @@ pub struct BenchResult {
     /// The gradient-norm part of the optimizer phase taken apart on that step.
     pub norm_profile: Option<NormProfile>,
 }
-
-/// The parts of the optimizer phase timed apart: the gradients' squared
-/// norm (with `bucket_update`, the bucket copies too), the AdamW step (with
-/// the gradients' release), the master values written into the parameters.
-pub const OPTIMIZER_PARTS: [&str; 3] = ["norm", "step", "assign"];
-
-/// The points of a step where `memory_at_gib` is read.
-pub const MEMORY_POINTS: [&str; 4] = ["step start", "after forward", "after backward", "after optimizer"];
 
 fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
@@ -168,124 +173,95 @@ pub fn synthetic_batch(
     })
 }
 
-/// Runs the benchmark on `device`.
-pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchResult> {
+/// The run config the benchmark's trainer runs: the options' model and
+/// shapes, M and the window fixed, a world of one, no data, no checkpoints.
+pub fn bench_run_config(o: &BenchOptions, device: &Device) -> RunConfig {
+    let mut cfg = RunConfig::default();
+    cfg.model = o.model.clone();
+    cfg.objective.mcp_loss_weights.truncate(o.model.mcp.depths);
+    (cfg.objective.chunk_size_min, cfg.objective.chunk_size_max) = (o.chunk_size, o.chunk_size);
+    (cfg.objective.window_min, cfg.objective.window_max) = (BENCH_WINDOW, BENCH_WINDOW);
+    if o.recompute {
+        cfg.objective.recompute = nf_model::Recompute::Blocks;
+    }
+    cfg.parallel.batch_size = o.batch;
+    cfg.job.seed = 0;
+    cfg.job.steps = (o.warmup + o.steps) as u64;
+    cfg.job.log_every = u64::MAX;
+    cfg.job.metrics_log = false;
+    cfg.job.dtype = if o.dtype == DType::F32 { ComputeDtype::F32 } else { ComputeDtype::Bf16 };
+    cfg.job.device = if device.is_cpu() { DeviceKind::Cpu } else { DeviceKind::Cuda };
+    cfg.job.out_dir = std::env::temp_dir().join(format!("nf-bench-{}", std::process::id())).display().to_string();
+    cfg.checkpoint.resume = crate::checkpoint::Resume::None;
+    cfg.checkpoint.save_final = false;
+    cfg.metrics.port = 0;
+    cfg
+}
+
+/// The attention window (block-id units) of every benchmark step: wide
+/// enough to cover every sequence the presets make (no window cut).
+pub const BENCH_WINDOW: usize = 64;
+
+/// Runs the benchmark on `device`: the trainer's own `train_step` (draws,
+/// upload, forward, backward, reduction, AdamW, bookkeeping) on one
+/// in-memory batch, timed step by step as the trainer reports it.
+pub fn run_bench(o: &BenchOptions, device: &Device) -> Result<BenchResult, TrainError> {
     let cfg = &o.model;
     device.synchronize()?;
     reset_pool_peaks(device)?; // setup's peaks are this run's (--compare-mcp runs two)
-    let model = WanModel::init(cfg, 0, o.dtype, device)?;
-    let mut oc = ObjectiveConfig::default();
-    oc.mcp_loss_weights.truncate(cfg.mcp.depths);
-    if o.recompute {
-        oc.recompute = nf_model::Recompute::Blocks;
-    }
-    let obj = Objective::new(&oc);
-    let batch = synthetic_batch(cfg, o.batch, o.frames, o.height, o.width, device)?;
-    let dims = batch.dims(cfg)?;
-    let index = ParamIndex::new(&model.params);
-    let layout = FlatLayout::new(index.numel, 25 * 1024 * 1024 / 4, 1).expect("world 1");
-    let mut opt = AdamW::from_parts(&OptimizerConfig::default(), index.value_parts(), device)?;
+    let run = bench_run_config(o, device);
+    let batch = synthetic_batch(cfg, o.batch, o.frames, o.height, o.width, &Device::Cpu)?;
+    let ctx = WorkerContext {
+        parallel: Parallelism::new(0, 1, 0, ShardMode::None).map_err(|e| TrainError::Config(e.to_string()))?,
+        collective: Box::new(Solo),
+        device: device.clone(),
+        step_counter: Default::default(),
+        stop: Default::default(),
+    };
     let mut pool_stages_gib = vec![];
     let mut stage = |name: &'static str, read: Option<(f64, f64)>| {
         read.into_iter().for_each(|(u, h)| pool_stages_gib.push((name, u, h)))
     };
+    let mut trainer = Trainer::on_fixed_batch(&run, ctx, batch.clone())?;
     device.synchronize()?;
     stage("setup, peak", pool_gib(device, true)?);
-    if let Err(e) = nf_model::release_setup_memory(device) {
-        eprintln!("worker bench: {e}; setup's freed memory stays reserved"); // as in the trainer
-    }
     stage("after trimming", pool_gib(device, false)?);
     reset_pool_peaks(device)?;
     let tok = SampleTokens::new(cfg, o.frames, o.height, o.width);
     let flops = step_flops(cfg, &tok, 1.0).training() * o.batch as f64;
+    let executed =
+        executed_step_flops(cfg, o.frames, o.height, o.width, o.chunk_size, BENCH_WINDOW).training() * o.batch as f64;
     let peak = measure_peak_flops(device, o.dtype)?;
-    let (mut ts, mut tf, mut tb, mut to) = (vec![], vec![], vec![], vec![]);
-    let mut top: [Vec<f64>; 3] = Default::default();
-    let mut at = [None::<u64>; MEMORY_POINTS.len()];
-    let mut note_mem = |d: &Device, point: usize| {
-        if let Some(m) = device_memory_used(d) {
-            at[point] = Some(at[point].map_or(m, |p| p.max(m)));
-        }
-    };
+    let mut reports = vec![];
     for i in 0..o.warmup + o.steps {
-        let mut d = obj.sample_draws(&model, &dims, 0, i as u64, 0)?;
-        d.chunk_size = o.chunk_size;
-        d.window = 64;
-        device.synchronize()?;
         if i == o.warmup {
+            device.synchronize()?;
             stage("warm-up, peak", pool_gib(device, true)?);
             reset_pool_peaks(device)?;
         }
-        note_mem(device, 0);
-        let t0 = Instant::now();
-        let l = obj.forward_train(&model, &batch, &d)?;
-        device.synchronize()?;
-        note_mem(device, 1);
-        let t1 = Instant::now();
-        let mut g = l.backward()?;
-        drop(l);
-        device.synchronize()?;
-        note_mem(device, 2);
-        let t2 = Instant::now();
-        // as the trainer does at world size 1 (update::apply)
-        let tn;
-        let mut written = false; // the step wrote the parameters (then "assign" is empty)
-        if o.bucket_update {
-            // as update::apply does after the exchange (a world of one: no exchange)
-            let buckets = index.take_gradient_buckets(&mut g, &layout, device)?;
-            let norm = crate::flat::sumsq_parts(&buckets)?.sqrt();
-            tn = Instant::now();
-            let mut parts = Vec::with_capacity(buckets.len());
-            let mut off = 0;
-            for (b, bk) in buckets.into_iter().enumerate() {
-                let k = layout.buckets[b].len;
-                parts.push((off, bk.narrow(0, 0, k)?));
-                off += k;
+        match trainer.train_step()? {
+            (StepOutcome::Trained(r), _) if i >= o.warmup => reports.push(*r),
+            (StepOutcome::Trained(_), _) => {}
+            (StepOutcome::SkippedNonFinite, _) => {
+                return Err(TrainError::Data(format!("bench step {i}: non-finite loss or gradient")))
             }
-            opt.step_parts(&parts, clip_scale(norm, 2.0), 1e-5)?;
-        } else {
-            let parts = index.take_gradient_parts(&mut g, &layout, device)?;
-            let norm = parts.sumsq()?.sqrt();
-            tn = Instant::now(); // the norm is on the host: synchronised
-            written = crate::update::step_from_parts(
-                &mut opt,
-                &index,
-                parts,
-                &layout,
-                |b| layout.buckets[b].len,
-                clip_scale(norm, 2.0),
-                1e-5,
-                true,
-            )?;
-        }
-        drop(g);
-        device.synchronize()?;
-        let tu = Instant::now();
-        if !written {
-            index.assign(&opt.master)?;
-        }
-        device.synchronize()?;
-        note_mem(device, 3);
-        let t3 = Instant::now();
-        if i >= o.warmup {
-            for (v, (a, b)) in top.iter_mut().zip([(t2, tn), (tn, tu), (tu, t3)]) {
-                v.push((b - a).as_secs_f64());
-            }
-            ts.push((t3 - t0).as_secs_f64());
-            tf.push((t1 - t0).as_secs_f64());
-            tb.push((t2 - t1).as_secs_f64());
-            to.push((t3 - t2).as_secs_f64());
         }
     }
     let pool_peak_gib = pool_gib(device, true)?;
     let (mut forward_profile, mut backward_profile, mut norm_profile) = (vec![], vec![], None);
     if o.profile_ops {
-        let mut d = obj.sample_draws(&model, &dims, 0, 999, 0)?;
-        d.chunk_size = o.chunk_size;
-        d.window = 64;
+        let model = trainer.model();
+        let obj = Objective::new(&run.objective);
+        let dev_batch = Batch {
+            latents: batch.latents.to_device(device)?,
+            text: batch.text.as_ref().map(|t| t.to_device(device)).transpose()?,
+            actions: batch.actions.as_ref().map(|t| t.to_device(device)).transpose()?,
+        };
+        let dims = dev_batch.dims(cfg)?;
+        let d = obj.sample_draws(model, &dims, 0, 999, 0)?;
         nf_model::ops::profile::enable(true);
         let _ = nf_model::ops::profile::take();
-        let l = obj.forward_train(&model, &batch, &d)?;
+        let l = obj.forward_train(model, &dev_batch, &d)?;
         nf_model::ops::profile::enable(false);
         forward_profile = nf_model::ops::profile::take().into_iter().map(|(n, c, s)| (n.to_string(), c, s)).collect();
         candle_core::backprop::profile::enable(true);
@@ -296,9 +272,15 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         drop(l);
         backward_profile = candle_core::backprop::profile::take();
         backward_profile.sort_by(|a, b| b.2.total_cmp(&a.2));
+        let index = ParamIndex::new(&model.params);
+        let layout = FlatLayout::new(index.numel, 25 * 1024 * 1024 / 4, 1).expect("world 1");
         norm_profile = Some(profile_norm(&index, &mut g, &layout, device)?);
     }
+    let col = |f: fn(&StepReport) -> f64| reports.iter().map(f).collect::<Vec<_>>();
+    let ts = col(|r| r.step_seconds);
     let med = median(&ts);
+    let model = trainer.model();
+    let datasheet = datasheet_peak_flops(device, o.dtype);
     Ok(BenchResult {
         forward_profile,
         backward_profile,
@@ -307,20 +289,25 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> nf_model::Result<BenchRes
         mcp: cfg.mcp_enabled(),
         recompute: o.recompute,
         batch: o.batch,
+        chunk_size: o.chunk_size,
         seq_len: tok.seq_len(),
         params: model.params.num_elements(),
         median_step_s: med,
-        median_forward_s: median(&tf),
-        median_backward_s: median(&tb),
-        median_optimizer_s: median(&to),
-        median_optimizer_parts_s: top.iter().map(|v| median(v)).collect(),
+        median_forward_s: median(&col(|r| r.forward_seconds)),
+        median_backward_s: median(&col(|r| r.backward_seconds)),
+        median_optimizer_s: median(&col(|r| r.optimizer_seconds + r.allreduce_seconds)),
+        median_data_wait_s: median(&col(|r| r.data_wait_seconds)),
         param_tensors: model.params.len(),
         tokens_per_s: (o.batch * tok.seq_len()) as f64 / med,
         train_flops_per_step: flops,
         matmul_peak_flops: peak,
         mfu: flops / med / peak,
-        peak_memory_gib: at.iter().flatten().max().map(|&b| b as f64 / (1u64 << 30) as f64),
-        memory_at_gib: at.iter().flatten().map(|&b| b as f64 / (1u64 << 30) as f64).collect(),
+        device_name: device_name(device),
+        datasheet_peak_flops: datasheet,
+        mfu_datasheet: datasheet.map(|p| flops / med / p),
+        executed_flops_per_step: executed,
+        mfu_executed_datasheet: datasheet.map(|p| executed / med / p),
+        peak_memory_gib: device_memory_used(device).map(|b| b as f64 / (1u64 << 30) as f64),
         pool_peak_gib,
         pool_stages_gib,
         all_step_s: ts,
@@ -503,7 +490,8 @@ mod tests {
     use super::*;
 
     /// `--profile-ops` times the forward by primitive and the backward by op
-    /// kind, and leaves both profilers off afterwards.
+    /// kind, and leaves both profilers off afterwards; the timed steps are
+    /// the trainer's, and their phases fit inside the step.
     #[test]
     fn profiled_step_names_forward_primitives_and_backward_ops() {
         let o = BenchOptions {
@@ -514,11 +502,10 @@ mod tests {
             width: 4,
             chunk_size: 2,
             warmup: 0,
-            steps: 1,
+            steps: 2,
             dtype: DType::F32,
             profile_ops: true,
             recompute: false,
-            bucket_update: false,
         };
         let r = run_bench(&o, &Device::Cpu).unwrap();
         let names = |p: &[(String, u64, f64)]| p.iter().map(|(n, _, _)| n.clone()).collect::<Vec<_>>();
@@ -530,15 +517,11 @@ mod tests {
             .unwrap_or_else(|| panic!("backward: {:?}", r.backward_profile));
         assert!(mm.1 > 0 && mm.2 >= 0.0);
         assert!(r.backward_profile.windows(2).all(|w| w[0].2 >= w[1].2), "slowest first");
-        // the optimizer phase's parts cover it (the rest is the note_mem reads)
-        assert_eq!(r.median_optimizer_parts_s.len(), OPTIMIZER_PARTS.len());
-        let parts: f64 = r.median_optimizer_parts_s.iter().sum();
-        assert!(
-            parts > 0.0 && parts <= r.median_optimizer_s * 1.0001,
-            "{:?} vs {}",
-            r.median_optimizer_parts_s,
-            r.median_optimizer_s
-        );
+        assert_eq!(r.all_step_s.len(), 2);
+        let phases = r.median_forward_s + r.median_backward_s + r.median_optimizer_s;
+        assert!(phases > 0.0 && r.median_forward_s <= r.median_step_s, "{r:?}");
+        assert_eq!(r.chunk_size, 2);
+        assert_eq!((r.device_name.as_str(), r.datasheet_peak_flops), ("cpu", None));
         assert_eq!(
             r.param_tensors,
             nf_model::WanModel::init(&o.model, 0, DType::F32, &Device::Cpu).unwrap().params.len()
@@ -549,10 +532,6 @@ mod tests {
         let t =
             |k: &str| np.times_s.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap_or_else(|| panic!("{k}: {np:?}"));
         assert!(np.sumsq > 0.0 && t("squared norm of the parts") > 0.0);
-        // the bucket path (a world of more than one's) runs the same phase
-        let rb =
-            run_bench(&BenchOptions { bucket_update: true, profile_ops: false, ..o.clone() }, &Device::Cpu).unwrap();
-        assert!(rb.median_optimizer_parts_s.iter().all(|&t| t > 0.0), "{:?}", rb.median_optimizer_parts_s);
         // off again: a plain backward records nothing
         let x = candle_core::Var::new(&[1f32, 2.0], &Device::Cpu).unwrap();
         let _ = x.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap();

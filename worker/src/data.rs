@@ -8,7 +8,7 @@
 //! depend on the world size (W must divide V), and a cursor saved at one
 //! world size resumes at another.
 
-use nf_dataset::{DataConfig, DataCursor, Expect, LoadedBatch, Loader};
+use nf_dataset::{DataConfig, DataCursor, DataStats, Expect, Loader};
 use nf_model::ModelConfig;
 
 use crate::collective::Collective;
@@ -64,10 +64,30 @@ pub fn stream_share(
     })
 }
 
-/// This rank's loader.
+/// Where this rank's batches come from: its Parquet streams, or one batch
+/// in memory served every step (`worker bench` drives the trainer's own
+/// step with it).
+enum Source {
+    Loader(Loader),
+    Fixed(nf_model::Batch),
+}
+
+/// One batch as fetched, with the loader state as of it (the trainer may
+/// fetch the next batch before the current step is done: the cursor a
+/// checkpoint records is the one of the batch the step trained on).
+pub struct Fetched {
+    pub batch: nf_model::Batch,
+    /// Time blocked on the loader (I/O and decode not ready).
+    pub loader_wait: std::time::Duration,
+    state: Option<(DataCursor, DataStats)>,
+}
+
+/// This rank's data.
 pub struct RankData {
-    pub loader: Loader,
+    source: Source,
     pub share: StreamShare,
+    /// Loader state as of the last batch a step consumed.
+    consumed: Option<(DataCursor, DataStats)>,
 }
 
 impl RankData {
@@ -88,16 +108,52 @@ impl RankData {
             cursor,
         )
         .map_err(|e| TrainError::Data(e.to_string()))?;
-        Ok(Self { loader, share })
+        Ok(Self { source: Source::Loader(loader), share, consumed: None })
     }
 
-    pub fn next(&mut self) -> Result<LoadedBatch, TrainError> {
-        self.loader.next_batch().map_err(|e| TrainError::Data(e.to_string()))
+    /// `batch` (host tensors) served every step; no cursor to save.
+    pub fn fixed(batch: nf_model::Batch) -> Self {
+        let share = StreamShare { num_streams: 1, streams: 0..1, per_stream_batch: batch.latents.dims()[0] };
+        Self { source: Source::Fixed(batch), share, consumed: None }
+    }
+
+    /// The next batch (host tensors).
+    pub fn fetch(&mut self) -> Result<Fetched, TrainError> {
+        match &mut self.source {
+            Source::Loader(l) => {
+                let lb = l.next_batch().map_err(|e| TrainError::Data(e.to_string()))?;
+                Ok(Fetched { batch: lb.batch, loader_wait: lb.wait, state: Some((l.cursor(), l.stats())) })
+            }
+            Source::Fixed(b) => Ok(Fetched { batch: b.clone(), loader_wait: Default::default(), state: None }),
+        }
+    }
+
+    /// Marks `f` as the batch a step trains on.
+    pub fn consume(&mut self, f: &mut Fetched) {
+        if let Some(s) = f.state.take() {
+            self.consumed = Some(s);
+        }
+    }
+
+    /// Skipped rows by reason, as of the last consumed batch.
+    pub fn skipped_rows(&self) -> std::collections::BTreeMap<String, u64> {
+        self.consumed.as_ref().map(|(_, s)| s.skipped_rows.clone()).unwrap_or_default()
+    }
+
+    /// This rank's cursor: after the last consumed batch (before any, where the loader starts).
+    fn cursor(&self) -> Result<DataCursor, TrainError> {
+        match (&self.consumed, &self.source) {
+            (Some((c, _)), _) => Ok(c.clone()),
+            (None, Source::Loader(l)) => Ok(l.cursor()),
+            (None, Source::Fixed(_)) => {
+                Err(TrainError::Data("an in-memory batch source has no data cursor to checkpoint".into()))
+            }
+        }
     }
 
     /// The global cursor: every rank's streams, gathered (collective call).
     pub fn global_cursor(&self, coll: &mut dyn Collective) -> Result<DataCursor, TrainError> {
-        let mine = serde_json::to_vec(&self.loader.cursor()).expect("cursor serialises");
+        let mine = serde_json::to_vec(&self.cursor()?).expect("cursor serialises");
         let all = coll.all_gather_bytes(&mine)?;
         let parts = all
             .iter()

@@ -49,10 +49,13 @@ pub mod metrics;
 pub mod optim;
 pub mod outdir_lock;
 pub mod parallel;
+pub mod peak;
 pub mod plot;
 pub mod progress;
 pub mod protocol;
 pub mod rdzv;
+#[cfg(feature = "cuda")]
+pub mod rng_check;
 pub mod synth;
 pub mod trainer;
 pub mod update;

@@ -196,10 +196,6 @@ struct BenchArgs {
     /// Recompute each block's activations in backward (objective.recompute = "blocks").
     #[arg(long)]
     recompute: bool,
-    /// Run the optimizer phase through f32 gradient buckets (the path of a
-    /// world of more than one) instead of reading candle's store in place.
-    #[arg(long)]
-    bucket_update: bool,
     /// cpu or cuda.
     #[arg(long, default_value = "cuda")]
     device: String,
@@ -466,7 +462,6 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         dtype: parse_dtype(&a.dtype)?,
         profile_ops: a.profile_ops,
         recompute: a.recompute,
-        bucket_update: a.bucket_update,
     };
     let mut results = vec![run_bench(&opts, &device)?];
     if a.compare_mcp && opts.model.mcp_enabled() {
@@ -495,22 +490,24 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         );
     }
     println!("matmul peak measured in this run: {:.1} TFLOP/s ({})", results[0].matmul_peak_flops / 1e12, a.dtype);
-    for r in results.iter().filter(|r| r.memory_at_gib.len() == nf_worker::bench::MEMORY_POINTS.len()) {
-        let pts: Vec<String> =
-            nf_worker::bench::MEMORY_POINTS.iter().zip(&r.memory_at_gib).map(|(p, g)| format!("{p} {g:.1}")).collect();
-        println!("device memory, GiB (MCP {}): {}", if r.mcp { "on" } else { "off" }, pts.join(", "));
-    }
     for r in &results {
-        let parts: Vec<String> = nf_worker::bench::OPTIMIZER_PARTS
-            .iter()
-            .zip(&r.median_optimizer_parts_s)
-            .map(|(p, s)| format!("{p} {:.1}", s * 1e3))
-            .collect();
+        let ds = match (r.datasheet_peak_flops, r.mfu_datasheet, r.mfu_executed_datasheet) {
+            (Some(p), Some(m), Some(x)) => format!(
+                "{:.1}% of the datasheet peak {:.1} TFLOP/s (executed FLOPs: {:.1}%)",
+                m * 100.0,
+                p / 1e12,
+                x * 100.0
+            ),
+            _ => format!("no datasheet peak known for {:?}", r.device_name),
+        };
         println!(
-            "optimizer phase, ms (MCP {}, {} parameter tensors): {}",
+            "{} (MCP {}, M = {}): step {:.1} ms, data wait {:.2} ms; MFU {ds}, {:.1}% of the measured matmul rate",
+            r.device_name,
             if r.mcp { "on" } else { "off" },
-            r.param_tensors,
-            parts.join(", ")
+            r.chunk_size,
+            r.median_step_s * 1e3,
+            r.median_data_wait_s * 1e3,
+            r.mfu * 100.0
         );
     }
     for r in &results {
@@ -582,7 +579,7 @@ fn check_kernels() -> anyhow::Result<bool> {
     let dev = nf_model::cuda_device(0)?;
     // the rows gathered before an error are printed too: one failing section must not hide the others' results
     let mut rows = vec![];
-    let res = nf_worker::kernels_check::run(&dev, &mut rows);
+    let res = nf_worker::kernels_check::run(&dev, &mut rows).and_then(|()| nf_worker::rng_check::run(&dev, &mut rows));
     println!("| kernel check | rel. error | tol | ok | fused ms | composite ms | speed-up |");
     println!("|---|---|---|---|---|---|---|");
     let mut ok = true;

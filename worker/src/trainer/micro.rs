@@ -83,12 +83,23 @@ impl Trainer {
             }
             let first = ((rank * k + m) * d.batch) as u64;
             let dr = self.objective.sample_draws(&self.model, &d, self.cfg.job.seed, self.step, first)?;
+            let what = |phase: &str| {
+                let tokens = SampleTokens::new(&self.model.cfg, d.frames, d.height, d.width).seq_len();
+                format!("step {}, {phase} of micro-batch {m} ({} samples × {tokens} tokens)", self.step + 1, d.batch)
+            };
             let t1 = Instant::now();
-            let losses = self.objective.forward_train(&self.model, &b, &dr)?;
-            dev.synchronize()?;
+            let losses = self
+                .objective
+                .forward_train(&self.model, &b, &dr)
+                .and_then(|l| Ok(dev.synchronize().map(|()| l)?))
+                .map_err(|e| TrainError::from(e).during(what("forward")))?;
             t_fwd += t1.elapsed().as_secs_f64();
             let t2 = Instant::now();
-            let mut grads = losses.backward()?;
+            let mut grads = losses.backward().map_err(|e| TrainError::from(e).during(what("backward")))?;
+            if m + 1 == k {
+                // the backward is queued: the next batch's fetch and upload overlap it
+                self.prefetch()?;
+            }
             let values = losses.values()?;
             drop(losses); // what the released backward left of the graph goes before the gradients are copied
                           // A world of one without accumulation takes its gradients out of

@@ -80,6 +80,20 @@ impl TrainError {
     }
 }
 
+impl TrainError {
+    /// The error with `what` the step was doing when a tensor operation
+    /// failed ("step 12, backward of micro-batch 0 (4 samples × 2176
+    /// tokens)"), so an out-of-memory names the phase as well as the
+    /// allocation; other errors are returned as they are.
+    pub fn during(self, what: impl std::fmt::Display + Send + Sync + 'static) -> Self {
+        match self {
+            TrainError::Tensor(e) => TrainError::Tensor(e.context(what)),
+            TrainError::Model(ModelError::Candle(e)) => TrainError::Model(ModelError::Candle(e.context(what))),
+            other => other,
+        }
+    }
+}
+
 /// Why the job should stop at the next step boundary.
 #[derive(Debug, Default)]
 pub struct StopFlag {
@@ -140,23 +154,6 @@ fn unix_now() -> f64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
 
-/// Measured dense matmul rate of `device` (FLOP/s), the MFU denominator
-/// when `metrics.peak_flops` is 0.
-pub fn measure_peak_flops(device: &Device, dtype: DType) -> candle_core::Result<f64> {
-    let n = if device.is_cpu() { 512 } else { 8192 };
-    // random operands: zeros (and to a lesser degree constants) can run faster than real data
-    let a = Tensor::randn(0f32, 1.0, (n, n), device)?.to_dtype(dtype)?;
-    let _ = a.matmul(&a)?; // warm-up
-    device.synchronize()?;
-    let reps = if device.is_cpu() { 3 } else { 10 };
-    let t0 = Instant::now();
-    for _ in 0..reps {
-        let _ = a.matmul(&a)?;
-    }
-    device.synchronize()?;
-    Ok(2.0 * (n as f64).powi(3) * reps as f64 / t0.elapsed().as_secs_f64())
-}
-
 /// Fault injection for the fault-tolerance tests (docs/fault-tolerance.md);
 /// nothing happens unless the variable is set.
 /// `NF_FAULT_NONFINITE=<rank>:<attempt>[,<attempt>...]` makes rank `<rank>`'s
@@ -195,6 +192,12 @@ pub struct Trainer {
     /// (the only one that writes `model.safetensors`).
     full_params: Option<Tensor>,
     data: RankData,
+    /// The next step's batch, already on the device (fetched and uploaded
+    /// while this step's backward ran).
+    next: Option<crate::data::Fetched>,
+    /// Pinned buffers the batches are uploaded through (CUDA).
+    #[cfg(feature = "cuda")]
+    uploader: nf_model::cuda::upload::Uploader,
     step: u64,
     samples_seen: u64,
     tokens_seen: u64,
@@ -216,6 +219,17 @@ impl Trainer {
     /// The recipe: rendezvous (done by the launcher) → data → model →
     /// parallelize → optimizer → resume.
     pub fn new(cfg: &RunConfig, ctx: WorkerContext) -> Result<Self, TrainError> {
+        Self::build(cfg, ctx, None)
+    }
+
+    /// A trainer whose every step trains on `batch` (host tensors) instead
+    /// of the configured data: `worker bench` runs the trainer's own step
+    /// this way. The run cannot checkpoint (there is no data cursor).
+    pub fn on_fixed_batch(cfg: &RunConfig, ctx: WorkerContext, batch: nf_model::Batch) -> Result<Self, TrainError> {
+        Self::build(cfg, ctx, Some(batch))
+    }
+
+    fn build(cfg: &RunConfig, ctx: WorkerContext, fixed: Option<nf_model::Batch>) -> Result<Self, TrainError> {
         let WorkerContext { parallel: par, collective: mut coll, device, step_counter, stop } = ctx;
         cfg.validate().map_err(|e| TrainError::Config(e.to_string()))?;
         coll.set_reduce_dtype(cfg.parallel.reduce_dtype).map_err(|e| TrainError::Config(e.to_string()))?;
@@ -245,7 +259,9 @@ impl Trainer {
         }
 
         // Data: this rank's streams (the `[synth]` set is made on first use).
-        ensure_synthetic(cfg.synth.as_ref(), &cfg.data.urls, coll.as_mut())?;
+        if fixed.is_none() {
+            ensure_synthetic(cfg.synth.as_ref(), &cfg.data.urls, coll.as_mut())?;
+        }
         let cursor: Option<nf_dataset::DataCursor> = resumed
             .as_ref()
             .map(|s| serde_json::from_value(s.data_cursor.clone()))
@@ -258,12 +274,20 @@ impl Trainer {
         };
         let share = stream_share(num_streams, par.world, par.rank, cfg.parallel.batch_size, cfg.parallel.accumulate)
             .map_err(TrainError::Config)?;
-        let data = RankData::open(&cfg.data, &cfg.model, cfg.job.seed, share, cursor.as_ref())?;
+        let data = match fixed {
+            Some(b) => RankData::fixed(b),
+            None => RankData::open(&cfg.data, &cfg.model, cfg.job.seed, share, cursor.as_ref())?,
+        };
 
         // Model: the same seeded init on every rank; then the null text
         // embedding and, unless this run resumes (the resume below sets the
         // weights), the pretrained backbone of `[init] from` (crate::init).
-        let model = WanModel::init(&cfg.model, cfg.job.seed, dtype, &device)?;
+        let model = WanModel::init(&cfg.model, cfg.job.seed, dtype, &device).map_err(|e| {
+            TrainError::from(e).during(format!(
+                "building the model ({} layers of width {} and {} MCP depths, {dtype:?}) on {device:?}",
+                cfg.model.layers, cfg.model.dim, cfg.model.mcp.depths
+            ))
+        })?;
         let model = crate::init::prepare_model(cfg, model, resume_dir.as_deref(), par.is_primary(), coll.as_mut())?;
         let objective = Objective::new(&cfg.objective);
 
@@ -308,11 +332,18 @@ impl Trainer {
         let opt = match opt {
             Some(o) => o,
             None => match par.shard {
-                ShardMode::None => AdamW::from_parts(&cfg.optimizer, index.value_parts(), &device)?,
-                ShardMode::Optimizer => {
-                    AdamW::new(&cfg.optimizer, crate::flat::shard_of(&index.values(&device)?, &layout, par.rank)?)?
-                }
-            },
+                ShardMode::None => AdamW::from_parts(&cfg.optimizer, index.value_parts(), &device),
+                ShardMode::Optimizer => crate::flat::shard_of(&index.values(&device)?, &layout, par.rank)
+                    .and_then(|shard| AdamW::new(&cfg.optimizer, shard)),
+            }
+            .map_err(|e| {
+                TrainError::from(e).during(format!(
+                    "allocating the optimizer state (f32 master, first and second moments: {:.2} GiB on this rank)",
+                    12.0 * index.numel as f64
+                        / (1u64 << 30) as f64
+                        / if par.shard == ShardMode::None { 1.0 } else { par.world as f64 }
+                ))
+            })?,
         };
         // setup's transients (the copies the master came from) go back to the
         // driver; a pool that cannot be trimmed only holds more memory
@@ -356,8 +387,11 @@ impl Trainer {
         } else {
             None
         };
-        let peak_flops =
-            if cfg.metrics.peak_flops > 0.0 { cfg.metrics.peak_flops } else { measure_peak_flops(&device, dtype)? };
+        let peak_flops = match (cfg.metrics.peak_flops, crate::peak::datasheet_peak_flops(&device, dtype)) {
+            (p, _) if p > 0.0 => p,
+            (_, Some(p)) => p,
+            _ => crate::peak::measure_peak_flops(&device, dtype)?,
+        };
         let progress = Progress::new(par.is_primary(), step, cfg.job.steps, cfg.job.log_every);
         if par.is_primary() {
             progress.note(&format!(
@@ -385,6 +419,9 @@ impl Trainer {
             opt,
             full_params,
             data,
+            next: None,
+            #[cfg(feature = "cuda")]
+            uploader: Default::default(),
             step,
             samples_seen,
             tokens_seen,
@@ -407,24 +444,64 @@ impl Trainer {
         self.step
     }
 
+    /// The next batch from this rank's data, its tensors on the device
+    /// (through pinned buffers on CUDA, so the copy is queued without a stall).
+    fn fetch_to_device(&mut self) -> Result<crate::data::Fetched, TrainError> {
+        let mut f = self.data.fetch()?;
+        let b = f.batch;
+        f.batch = match &self.device {
+            #[cfg(feature = "cuda")]
+            Device::Cuda(d) => {
+                let up = &mut self.uploader;
+                nf_model::Batch {
+                    latents: up.upload(0, &b.latents, d)?,
+                    text: b.text.map(|t| up.upload(1, &t, d)).transpose()?,
+                    actions: b.actions.map(|t| up.upload(2, &t, d)).transpose()?,
+                }
+            }
+            dev => nf_model::Batch {
+                latents: b.latents.to_device(dev)?,
+                text: b.text.map(|t| t.to_device(dev)).transpose()?,
+                actions: b.actions.map(|t| t.to_device(dev)).transpose()?,
+            },
+        };
+        Ok(f)
+    }
+
+    /// Fetches and uploads the next step's batch now (called once this
+    /// step's work is queued on the device, so it overlaps that work).
+    pub(super) fn prefetch(&mut self) -> Result<(), TrainError> {
+        if self.next.is_none() {
+            self.next = Some(self.fetch_to_device()?);
+        }
+        Ok(())
+    }
+
     pub fn model(&self) -> &WanModel {
         &self.model
+    }
+
+    /// The FLOP/s MFU is reported against: `metrics.peak_flops`, or the
+    /// matmul rate measured at start-up.
+    pub fn peak_flops(&self) -> f64 {
+        self.peak_flops
     }
 
     /// One training step (see the module docs of `optim` and `parallel`).
     pub fn train_step(&mut self) -> Result<(StepOutcome, bool), TrainError> {
         let t0 = Instant::now();
-        let dev = self.device.clone();
         let (rank, world) = (self.par.rank, self.par.world);
 
-        // 1. this rank's batch: `accumulate` micro-batches, stream-major
-        let lb = self.data.next()?;
-        let full = nf_model::Batch {
-            latents: lb.batch.latents.to_device(&dev)?,
-            text: lb.batch.text.map(|t| t.to_device(&dev)).transpose()?,
-            actions: lb.batch.actions.map(|t| t.to_device(&dev)).transpose()?,
+        // 1. this rank's batch (`accumulate` micro-batches, stream-major),
+        // on the device: fetched and uploaded during the last step's
+        // backward, or now (the first step)
+        let mut fetched = match self.next.take() {
+            Some(f) => f,
+            None => self.fetch_to_device()?,
         };
-        let t_data = t0.elapsed().as_secs_f64();
+        self.data.consume(&mut fetched);
+        let t_data = t0.elapsed().as_secs_f64() + fetched.loader_wait.as_secs_f64();
+        let full = fetched.batch;
 
         // 2. forward and backward of each micro-batch, gradients summed
         let k = self.cfg.parallel.accumulate;
@@ -490,7 +567,8 @@ impl Trainer {
             gradients,
             self.cfg.optimizer.grad_clip,
             lr,
-        )?;
+        )
+        .map_err(|e| e.during(format!("step {}, gradient exchange and optimizer", self.step + 1)))?;
         self.full_params = up.full_params;
         let (grad_norm, t_comm, t_opt) = (up.grad_norm, agree_s + up.comm_s, up.opt_s);
 
@@ -520,7 +598,7 @@ impl Trainer {
             chunk_size: draws.chunk_size,
         };
         self.metrics.step(&report);
-        self.metrics.data_skipped(&self.data.loader.stats().skipped_rows);
+        self.metrics.data_skipped(&self.data.skipped_rows());
         self.progress.update(self.step, &losses, report.tokens as f64 / step_seconds, draws.chunk_size);
         if let Some(f) = &mut self.metrics_log {
             let line = serde_json::json!({
