@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Ours against the fastest PyTorch in one device call, at one or more
+# geometries: `worker bench` (the trainer's own step) and
+# bench/torch_ref.py bench with every variant (SDPA / flex attention ×
+# eager / torch.compile default / max-autotune-no-cudagraphs, one process,
+# one JSON line each), under a deadline. Everything written to $OUT is
+# packed into $OUT/r.tgz after each step (the device tool returns few files).
+#
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] NF_GEOMETRIES="small wan5b4 | wan5b30" bash bench/torch-vs-ours.sh
+#
+# wan5b30 is the 30-layer model with activation recomputation (ours) and
+# checkpointing (PyTorch) at NF_B30 samples (default 2), on an H200.
+set -u
+R=${OUT:?set OUT}
+S=${NF_BENCH_SCRATCH:-/tmp/nf-bench}/tvo; rm -rf "$S"; mkdir -p "$S"
+SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
+export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}
+gunzip -kf .gpu/worker.gz && chmod +x .gpu/worker
+W=.gpu/worker; PY=${PYTHON:-python3}
+END=$((SECONDS + ${NF_DEADLINE:-540}))
+save() { tar czf "$R/r.tgz" -C "$S" . ; }
+log() { echo "$*" >> "$S/summary.txt"; }
+left() { echo $((END - SECONDS)); }
+run() { # name timeout cmd...
+  local n=$1 t=$2; shift 2
+  local l; l=$(left); [ "$l" -lt 20 ] && { log "skip $n"; return 1; }
+  [ "$t" -gt "$l" ] && t=$l
+  log "== $n $(date -u +%T) (timeout $t s)"
+  timeout "$t" "$@" > "$S/$n.txt" 2>&1; local rc=$?
+  log "   rc=$rc ($SECONDS s)"; save; return $rc
+}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$S/gpu.txt"; date -u >> "$S/gpu.txt"
+G=(${NF_GEOMETRIES:-small wan5b4}); n=${#G[@]}; i=0
+for g in "${G[@]}"; do
+  case $g in
+    small) OURS=(--preset small --batch 2); TORCH=(--preset small --batch 2 --variants all) ;;
+    wan5b4) OURS=(--preset wan5b --layers 4 --batch 4); TORCH=(--preset wan5b --layers 4 --batch 4 --variants all) ;;
+    wan5b30) B=${NF_B30:-2}; OURS=(--preset wan5b --batch "$B" --recompute --warmup 2 --steps 5)
+      TORCH=(--preset wan5b --layers 30 --batch "$B" --checkpoint --steps 5 --warmup 2 --phase-steps 2
+        --variants "${NF_TORCH30_VARIANTS:-sdpa:default,flex:default}") ;;
+    *) log "unknown geometry $g"; continue ;;
+  esac
+  run "ours-$g" 120 "$W" bench "${OURS[@]}" --json "$S/ours-$g.json"
+  grep -E "^\| |MFU|pool" "$S/ours-$g.txt" >> "$S/summary.txt"
+  i=$((i + 1)); share=$(( $(left) / (n - i + 1) - 10 ))
+  run "torch-$g" $((share + 10)) "$PY" bench/torch_ref.py bench "${TORCH[@]}" --deadline-s "$share"
+  grep -v "^\s*$" "$S/torch-$g.txt" | grep "^{" | python3 -c 'import json,sys
+for l in sys.stdin:
+    r=json.loads(l)
+    if "median_step_s" in r: print("torch {attn} {compile} ckpt={checkpoint} {precision}: {ms:.1f} ms, peak alloc {pa:.1f} GiB".format(ms=1e3*r["median_step_s"], pa=r.get("peak_allocated_gib",0), **{k:r.get(k) for k in ("attn","compile","checkpoint","precision")}))
+    else: print("torch:", l.strip()[:300])' >> "$S/summary.txt" 2>&1
+done
+log "done"; save; cat "$S/summary.txt"
