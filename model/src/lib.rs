@@ -90,3 +90,12 @@ pub fn release_setup_memory(dev: &candle_core::Device) -> candle_core::Result<()
     let _ = dev;
     Ok(())
 }
+
+/// [`cuda::pool::trace`] for a CUDA device (`NF_MEM_TRACE=1`); nothing elsewhere.
+pub fn memtrace(device: &candle_core::Device, label: &str) {
+    #[cfg(feature = "cuda")]
+    if let candle_core::Device::Cuda(d) = device {
+        cuda::pool::trace(d, label);
+    }
+    let _ = (device, label);
+}

@@ -265,6 +265,27 @@ fn recomputed_blocks_give_the_stored_activation_losses_and_gradients() {
     }
 }
 
+/// The inner backward of a recomputed block leaves only parameter
+/// gradients behind: the activations' gradients it also computes are
+/// dropped with the block's store (RecomputeGrads used to keep every one of
+/// them until the outer backward ended).
+#[test]
+fn recomputation_keeps_only_parameter_gradients() {
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 4);
+    let mut oc = objective(&cfg).cfg.clone();
+    oc.recompute = nf_model::Recompute::Blocks;
+    let ckpt = nf_model::Objective::new(&oc);
+    let b = batch(&cfg, 2, 5, 4, 4, 9);
+    let dims = b.dims(&cfg).unwrap();
+    let d = draws(&m, &ckpt, &dims, 3, 1, false);
+    let l = ckpt.forward_train(&m, &b, &d).unwrap();
+    let _outer = l.total.backward_release().unwrap(); // the outer backward alone: the store is not merged yet
+    let kept = l.recomputed.as_ref().expect("recompute on").len();
+    let block_params = m.params.names().iter().filter(|n| n.contains("blocks.")).count();
+    assert!(kept > 0 && kept <= block_params, "{kept} gradients kept, {block_params} block parameters");
+}
+
 /// `Losses::backward` releases the graph as it goes (vendored candle's
 /// `backward_release`): the same gradients as the stock backward, bit for
 /// bit; the loss terms' ops are dropped (only the caller's handle is left

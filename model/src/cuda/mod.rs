@@ -178,6 +178,22 @@ pub mod pool {
         ))
     }
 
+    /// With `NF_MEM_TRACE=1`: synchronises and prints the pool's use now
+    /// and its peak since the last trace, labelled (a diagnostic: where in a
+    /// step the memory goes). Otherwise nothing.
+    pub fn trace(dev: &CudaDevice, label: &str) {
+        static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        if !*ON.get_or_init(|| std::env::var("NF_MEM_TRACE").is_ok_and(|v| v == "1")) {
+            return;
+        }
+        let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+        let _ = dev.cuda_stream().synchronize();
+        if let (Ok((u, _)), Ok((hu, _))) = (current(dev), high_water(dev)) {
+            eprintln!("memtrace {label}: in use {:.3} GiB, peak since last {:.3} GiB", gib(u), gib(hu));
+            let _ = reset_high_water(dev);
+        }
+    }
+
     /// Restarts both peaks from the current use.
     pub fn reset_high_water(dev: &CudaDevice) -> Result<()> {
         let p = default_pool(dev)?;

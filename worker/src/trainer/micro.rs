@@ -94,8 +94,10 @@ impl Trainer {
                 .and_then(|l| Ok(dev.synchronize().map(|()| l)?))
                 .map_err(|e| TrainError::from(e).during(what("forward")))?;
             t_fwd += t1.elapsed().as_secs_f64();
+            nf_model::memtrace(&dev, "after forward");
             let t2 = Instant::now();
             let mut grads = losses.backward().map_err(|e| TrainError::from(e).during(what("backward")))?;
+            nf_model::memtrace(&dev, "after backward (gradient store)");
             if m + 1 == k {
                 // the backward is queued: the next batch's fetch and upload overlap it
                 self.prefetch()?;
@@ -122,6 +124,7 @@ impl Trainer {
             });
             drop(grads);
             t_bwd += t2.elapsed().as_secs_f64();
+            nf_model::memtrace(&dev, "after backward (gradients taken)");
             local = Some(match local.take() {
                 None => values,
                 Some(acc) => sum_values(acc, &values),

@@ -569,6 +569,7 @@ impl Trainer {
             lr,
         )
         .map_err(|e| e.during(format!("step {}, gradient exchange and optimizer", self.step + 1)))?;
+        nf_model::memtrace(&self.device, "after the optimizer");
         self.full_params = up.full_params;
         let (grad_norm, t_comm, t_opt) = (up.grad_norm, agree_s + up.comm_s, up.opt_s);
 
