@@ -124,7 +124,7 @@ impl StudyConfig {
         if c.fps.is_empty() || c.seeds.is_empty() || c.method.is_empty() {
             bail!("study: fps, seeds and method must each have at least one entry");
         }
-        if c.eval_every == 0 || c.steps % c.eval_every != 0 {
+        if c.eval_every == 0 || !c.steps.is_multiple_of(c.eval_every) {
             bail!("study: steps {} must be a positive multiple of eval_every {}", c.steps, c.eval_every);
         }
         Ok(c)
@@ -351,7 +351,8 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
         c.rollout.clips,
         c.rollout.steps
     );
-    let metrics: [(&str, &dyn Fn(&EvalRecord) -> Option<f64>); 3] = [
+    type Metric<'a> = (&'a str, &'a dyn Fn(&EvalRecord) -> Option<f64>);
+    let metrics: [Metric; 3] = [
         ("rollout MSE", &|r| Some(r.rollout_mse)),
         ("validation loss (video term)", &|r| Some(r.val_loss)),
         ("abnormal ratio", &|r| r.abnormal_ratio),

@@ -197,11 +197,11 @@ impl ModelConfig {
                 self.dim, self.heads, self.layers, self.ffn_dim
             ));
         }
-        if self.dim % self.heads != 0 {
+        if !self.dim.is_multiple_of(self.heads) {
             return bad(format!("dim {} is not divisible by heads {}", self.dim, self.heads));
         }
         let hd = self.head_dim();
-        if hd % 2 != 0 || hd < 6 {
+        if !hd.is_multiple_of(2) || hd < 6 {
             return bad(format!(
                 "head width dim/heads = {hd} must be even and at least 6 (3D RoPE splits it in three rotated parts)"
             ));
@@ -212,7 +212,7 @@ impl ModelConfig {
         if self.latent_channels == 0 {
             return bad("latent_channels must be positive".into());
         }
-        if self.freq_dim == 0 || self.freq_dim % 2 != 0 {
+        if self.freq_dim == 0 || !self.freq_dim.is_multiple_of(2) {
             return bad(format!("freq_dim {} must be positive and even", self.freq_dim));
         }
         if self.has_text() && self.text_len == 0 {
@@ -435,8 +435,7 @@ mod tests {
         assert!(e.contains("layer 9"), "{e}");
         let e = ModelConfig::preset("huge").unwrap_err().to_string();
         assert!(e.contains("huge"), "{e}");
-        let mut o = ObjectiveConfig::default();
-        o.mcp_loss_weights = vec![1.0];
+        let o = ObjectiveConfig { mcp_loss_weights: vec![1.0], ..Default::default() };
         let e = o.validate(&ModelConfig::tiny()).unwrap_err().to_string();
         assert!(e.contains("1 entries") && e.contains("3 MCP"), "{e}");
     }

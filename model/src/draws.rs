@@ -72,7 +72,7 @@ impl Batch {
                 actual: format!("{d:?}"),
             });
         }
-        if dims.height % ph != 0 || dims.width % pw != 0 {
+        if !dims.height.is_multiple_of(ph) || !dims.width.is_multiple_of(pw) {
             return Err(ModelError::Shape {
                 tensor: "batch.latents".into(),
                 expected: format!("H divisible by {ph} and W by {pw} (patch {:?})", cfg.patch),

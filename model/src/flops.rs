@@ -180,6 +180,6 @@ mod tests {
         let layout = crate::mask::SequenceLayout { frames: 2, video_per_frame: 40, actions_per_frame: 0 };
         let all = crate::mask::BlockMask::from_tags(&layout.tags(2), &layout.tags(2), 64);
         let d = live_tile_density(&all, layout.len(), (64, 64));
-        assert!(d >= 1.0 && d < 1.3, "{d}");
+        assert!((1.0..1.3).contains(&d), "{d}");
     }
 }

@@ -205,6 +205,7 @@ impl WanModel {
     /// that order), the output of that block. With `recompute`, each block's
     /// activations are recomputed in backward (its parameters' gradients
     /// land in that store: see [`crate::recompute`]).
+    #[allow(clippy::too_many_arguments)] // issue 32/31: one block path with an argument struct
     pub fn run_blocks(
         blocks: &[WanBlock],
         x: &Tensor,
@@ -260,6 +261,7 @@ impl WanModel {
     /// Like [`Self::run_blocks`] over the main blocks, but each block's
     /// self-attention also sees `past[i]` and the new keys/values are returned
     /// per block (inference with a KV cache).
+    #[allow(clippy::too_many_arguments)] // issue 32/31: one block path with an argument struct
     pub fn run_blocks_cached(
         &self,
         x: &Tensor,

@@ -232,60 +232,6 @@ pub fn weighted_mse(pred: &Tensor, target: &Tensor, weight: &Tensor, count: f64)
     })
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::{Device, Var};
-
-    fn t(v: &[f32], shape: &[usize]) -> Tensor {
-        Tensor::from_vec(v.to_vec(), shape, &Device::Cpu).unwrap()
-    }
-
-    #[test]
-    fn layer_norm_has_zero_mean_unit_var() {
-        let x = t(&[1., 2., 3., 4., 10., 20., 30., 40.], &[2, 4]);
-        let y = layer_norm(&x, 1e-6).unwrap().to_vec2::<f32>().unwrap();
-        for row in y {
-            let m: f32 = row.iter().sum::<f32>() / 4.0;
-            let v: f32 = row.iter().map(|a| (a - m).powi(2)).sum::<f32>() / 4.0;
-            assert!(m.abs() < 1e-5 && (v - 1.0).abs() < 1e-3, "{m} {v}");
-        }
-    }
-
-    #[test]
-    fn rope_rotates_pairs() {
-        // One pair (1, 0) rotated by angle a is (cos a, sin a).
-        let x = t(&[1.0, 0.0], &[1, 1, 1, 2]);
-        let a = 0.3f32;
-        let y = rope_interleaved(&x, &t(&[a.cos()], &[1, 1]), &t(&[a.sin()], &[1, 1])).unwrap();
-        let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert!((y[0] - a.cos()).abs() < 1e-6 && (y[1] - a.sin()).abs() < 1e-6, "{y:?}");
-    }
-
-    #[test]
-    fn softmax_and_masked_attention_have_gradients() {
-        let q = Var::from_tensor(&t(&[0.1, 0.2, 0.3, 0.4], &[1, 1, 2, 2])).unwrap();
-        let mask = t(&[0.0, f32::NEG_INFINITY, 0.0, 0.0], &[2, 2]);
-        let out = attention(q.as_tensor(), q.as_tensor(), q.as_tensor(), Some(&mask)).unwrap();
-        // Row 0 may only see key 0, so it equals v[0].
-        let o = out.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert!((o[0] - 0.1).abs() < 1e-6 && (o[1] - 0.2).abs() < 1e-6, "{o:?}");
-        let g = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        let gq = g.get(q.as_tensor()).expect("gradient reaches q");
-        let gv = gq.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert!(gv.iter().all(|x| x.is_finite()) && gv.iter().any(|x| *x != 0.0), "{gv:?}");
-    }
-
-    #[test]
-    fn rms_norm_gradient_reaches_weight() {
-        let x = t(&[1., 2., 3., 4.], &[1, 4]);
-        let w = Var::from_tensor(&t(&[1., 1., 1., 1.], &[4])).unwrap();
-        let y = rms_norm(&x, w.as_tensor(), 1e-6).unwrap();
-        let g = (y * t(&[1., 2., 3., 4.], &[1, 4])).unwrap().sum_all().unwrap().backward().unwrap();
-        assert!(g.get(w.as_tensor()).is_some());
-    }
-}
-
 // ---------------------------------------------------------------- fused-first primitives
 // The training path calls these: on CUDA they run the fused kernels of
 // `crate::cuda` (unless NF_FUSED=0), elsewhere the composites above.
@@ -363,4 +309,58 @@ pub fn attention_blhd(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&AttnMask
     let add = mask.map(|m| m.additive()).transpose()?;
     let o = attention(&q.transpose(1, 2)?, &k.transpose(1, 2)?, &v.transpose(1, 2)?, add)?; // (B, H, Lq, Dh)
     o.transpose(1, 2) // (B, Lq, H, Dh)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn t(v: &[f32], shape: &[usize]) -> Tensor {
+        Tensor::from_vec(v.to_vec(), shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn layer_norm_has_zero_mean_unit_var() {
+        let x = t(&[1., 2., 3., 4., 10., 20., 30., 40.], &[2, 4]);
+        let y = layer_norm(&x, 1e-6).unwrap().to_vec2::<f32>().unwrap();
+        for row in y {
+            let m: f32 = row.iter().sum::<f32>() / 4.0;
+            let v: f32 = row.iter().map(|a| (a - m).powi(2)).sum::<f32>() / 4.0;
+            assert!(m.abs() < 1e-5 && (v - 1.0).abs() < 1e-3, "{m} {v}");
+        }
+    }
+
+    #[test]
+    fn rope_rotates_pairs() {
+        // One pair (1, 0) rotated by angle a is (cos a, sin a).
+        let x = t(&[1.0, 0.0], &[1, 1, 1, 2]);
+        let a = 0.3f32;
+        let y = rope_interleaved(&x, &t(&[a.cos()], &[1, 1]), &t(&[a.sin()], &[1, 1])).unwrap();
+        let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!((y[0] - a.cos()).abs() < 1e-6 && (y[1] - a.sin()).abs() < 1e-6, "{y:?}");
+    }
+
+    #[test]
+    fn softmax_and_masked_attention_have_gradients() {
+        let q = Var::from_tensor(&t(&[0.1, 0.2, 0.3, 0.4], &[1, 1, 2, 2])).unwrap();
+        let mask = t(&[0.0, f32::NEG_INFINITY, 0.0, 0.0], &[2, 2]);
+        let out = attention(q.as_tensor(), q.as_tensor(), q.as_tensor(), Some(&mask)).unwrap();
+        // Row 0 may only see key 0, so it equals v[0].
+        let o = out.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!((o[0] - 0.1).abs() < 1e-6 && (o[1] - 0.2).abs() < 1e-6, "{o:?}");
+        let g = out.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let gq = g.get(q.as_tensor()).expect("gradient reaches q");
+        let gv = gq.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(gv.iter().all(|x| x.is_finite()) && gv.iter().any(|x| *x != 0.0), "{gv:?}");
+    }
+
+    #[test]
+    fn rms_norm_gradient_reaches_weight() {
+        let x = t(&[1., 2., 3., 4.], &[1, 4]);
+        let w = Var::from_tensor(&t(&[1., 1., 1., 1.], &[4])).unwrap();
+        let y = rms_norm(&x, w.as_tensor(), 1e-6).unwrap();
+        let g = (y * t(&[1., 2., 3., 4.], &[1, 4])).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g.get(w.as_tensor()).is_some());
+    }
 }

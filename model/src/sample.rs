@@ -180,7 +180,7 @@ impl<'a> Rollout<'a> {
         let mc = &model.cfg;
         cfg.validate(mc)?;
         let (ph, pw) = (mc.patch[1], mc.patch[2]);
-        if batch == 0 || height == 0 || width == 0 || height % ph != 0 || width % pw != 0 {
+        if batch == 0 || height == 0 || width == 0 || !height.is_multiple_of(ph) || !width.is_multiple_of(pw) {
             return Err(ModelError::Input(format!(
                 "latent grid {height}×{width} (batch {batch}) must be non-empty and divisible by the patch {ph}×{pw}"
             )));
@@ -329,7 +329,7 @@ impl<'a> Rollout<'a> {
             || d[3] != self.height
             || d[4] != self.width
             || d[2] == 0
-            || d[2] % m != 0
+            || !d[2].is_multiple_of(m)
         {
             return Err(ModelError::Shape {
                 tensor: "committed chunks".into(),
@@ -540,7 +540,7 @@ fn check_context(cfg: &ModelConfig, m: usize, context: &Tensor) -> Result<()> {
             d[2]
         )));
     }
-    if d[2] % m != 0 {
+    if !d[2].is_multiple_of(m) {
         return Err(ModelError::Input(format!(
             "the context has {} latent frames, not a whole number of chunks of M = {m}",
             d[2]

@@ -321,6 +321,6 @@ fn the_released_backward_gives_the_same_gradients_frees_the_graph_and_refuses_a_
     assert!(stock.video.handle_count() >= 2, "stock: {}", stock.video.handle_count());
     assert_eq!(released.video.handle_count(), 1, "released: the graph still holds the video loss");
     assert_eq!(released.values().unwrap(), stock.values().unwrap());
-    let again = released.backward().err().expect("a second backward through a released graph must fail").to_string();
+    let again = released.backward().expect_err("a second backward through a released graph must fail").to_string();
     assert!(again.contains("backward_release"), "{again}");
 }

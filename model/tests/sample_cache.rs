@@ -45,6 +45,7 @@ fn expand(t: &Tensor, b: usize, n: usize) -> Tensor {
 /// One branch of the full recomputation: noisy chunk i = clean frames / M,
 /// sequence of F = (i+1)·M frames in the training layout. Frames the noisy
 /// chunk cannot see (other noisy frames, the clean copy of chunk i) hold zeros.
+#[allow(clippy::too_many_arguments)]
 fn reference_branch(
     model: &WanModel,
     m: usize,

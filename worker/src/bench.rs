@@ -176,8 +176,7 @@ pub fn synthetic_batch(
 /// The run config the benchmark's trainer runs: the options' model and
 /// shapes, M and the window fixed, a world of one, no data, no checkpoints.
 pub fn bench_run_config(o: &BenchOptions, device: &Device) -> RunConfig {
-    let mut cfg = RunConfig::default();
-    cfg.model = o.model.clone();
+    let mut cfg = RunConfig { model: o.model.clone(), ..RunConfig::default() };
     cfg.objective.mcp_loss_weights.truncate(o.model.mcp.depths);
     (cfg.objective.chunk_size_min, cfg.objective.chunk_size_max) = (o.chunk_size, o.chunk_size);
     (cfg.objective.window_min, cfg.objective.window_max) = (BENCH_WINDOW, BENCH_WINDOW);

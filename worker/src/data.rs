@@ -36,13 +36,13 @@ pub fn stream_share(
     batch_size: usize,
     accumulate: usize,
 ) -> Result<StreamShare, String> {
-    if num_streams == 0 || num_streams % world != 0 {
+    if num_streams == 0 || !num_streams.is_multiple_of(world) {
         return Err(format!(
             "data.streams = {num_streams} virtual streams cannot be split over world size {world} (it must be a positive multiple of it)"
         ));
     }
     let per_rank = num_streams / world;
-    if per_rank % accumulate != 0 {
+    if !per_rank.is_multiple_of(accumulate) {
         return Err(format!(
             "data.streams = {num_streams} over world size {world} gives each rank {per_rank} streams, which do not split into \
              parallel.accumulate = {accumulate} micro-batches (each micro-batch reads whole streams): use a multiple of \
@@ -51,7 +51,7 @@ pub fn stream_share(
         ));
     }
     let per_micro = per_rank / accumulate;
-    if batch_size % per_micro != 0 {
+    if !batch_size.is_multiple_of(per_micro) {
         return Err(format!(
             "parallel.batch_size = {batch_size} samples per micro-batch cannot be split over its {per_micro} data streams \
              ({num_streams} streams / world {world} / accumulate {accumulate}); use a multiple of {per_micro}"
@@ -68,7 +68,7 @@ pub fn stream_share(
 /// in memory served every step (`worker bench` drives the trainer's own
 /// step with it).
 enum Source {
-    Loader(Loader),
+    Loader(Box<Loader>),
     Fixed(nf_model::Batch),
 }
 
@@ -108,7 +108,7 @@ impl RankData {
             cursor,
         )
         .map_err(|e| TrainError::Data(e.to_string()))?;
-        Ok(Self { source: Source::Loader(loader), share, consumed: None })
+        Ok(Self { source: Source::Loader(Box::new(loader)), share, consumed: None })
     }
 
     /// `batch` (host tensors) served every step; no cursor to save.

@@ -476,7 +476,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             "| {} | {} | {} | {} | {} | {:.1}M | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.1}% | {} |",
             a.preset,
             r.preset_layers,
-            format!("{}{}", if r.mcp { "on" } else { "off" }, if r.recompute { ", recompute" } else { "" }),
+            [if r.mcp { "on" } else { "off" }, if r.recompute { ", recompute" } else { "" }].concat(),
             r.batch,
             r.seq_len,
             r.params as f64 / 1e6,

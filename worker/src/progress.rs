@@ -65,7 +65,7 @@ impl Progress {
         if let Some(b) = &self.bar {
             b.set_position(step);
             b.set_message(msg);
-        } else if self.log_every > 0 && (step % self.log_every == 0 || step == self.total) {
+        } else if self.log_every > 0 && (step.is_multiple_of(self.log_every) || step == self.total) {
             let done = step.saturating_sub(self.start_step).max(1) as f64;
             let per = self.start.elapsed().as_secs_f64() / done;
             let eta = Duration::from_secs_f64(per * self.total.saturating_sub(step) as f64);

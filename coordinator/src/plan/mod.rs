@@ -267,7 +267,7 @@ impl Cluster {
         if gpus <= g {
             return Ok(Link { gpus, nodes: 1, busbw_gbps: self.intra_gbps, latency_us: self.latency_us });
         }
-        if gpus % g != 0 {
+        if !gpus.is_multiple_of(g) {
             return Err(PlanError::PartialNode { gpus, per_node: g });
         }
         let busbw = self.intra_gbps.min(g as f64 * self.inter_gbps_per_gpu);

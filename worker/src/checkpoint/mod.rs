@@ -189,8 +189,11 @@ pub fn write_tensors(
     File::open(path).and_then(|f| f.sync_all()).map_err(io(path))
 }
 
+/// A safetensors file's tensors by name, and its metadata.
+pub type TensorsAndMeta = (HashMap<String, Tensor>, HashMap<String, String>);
+
 /// Reads all tensors of a safetensors file (and its metadata).
-pub fn read_tensors(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>), CheckpointError> {
+pub fn read_tensors(path: &Path) -> Result<TensorsAndMeta, CheckpointError> {
     let bytes = fs::read(path).map_err(io(path))?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| invalid(path, e.to_string()))?;
     let meta = meta.metadata().clone().unwrap_or_default();
@@ -369,7 +372,7 @@ pub fn load_optimizer(
         ShardMode::Optimizer => saved.world,
     };
     let same = saved.shard == shard && saved_world == layout.world && saved.bucket_elems == layout.bucket_elems;
-    let read = |r: usize| -> Result<(HashMap<String, Tensor>, HashMap<String, String>), CheckpointError> {
+    let read = |r: usize| -> Result<TensorsAndMeta, CheckpointError> {
         read_tensors(&dir.join(optimizer_file(r, saved_world)))
     };
     let pick = |t: &HashMap<String, Tensor>, k: &str, p: &Path| -> Result<Tensor, CheckpointError> {

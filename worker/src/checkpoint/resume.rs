@@ -92,13 +92,17 @@ pub fn choose(root: &Path, resume: &Resume) -> Result<Option<Chosen>, ResumeErro
     }
 }
 
+/// Verifies one candidate checkpoint: `Ok(verdict)`, or `Err` when the
+/// verification itself failed (a collective).
+pub type CheckFn<'a, E> = dyn FnMut(&Path) -> Result<Result<Verified, CheckpointError>, E> + 'a;
+
 /// [`choose`] with `check` verifying each candidate (a job spreads the
 /// hashing over its ranks); an `Err` of `check` (a failed collective) ends
 /// the choice.
 pub fn choose_with<E>(
     root: &Path,
     resume: &Resume,
-    check: &mut dyn FnMut(&Path) -> Result<Result<Verified, CheckpointError>, E>,
+    check: &mut CheckFn<'_, E>,
 ) -> Result<Result<Option<Chosen>, ResumeError>, E> {
     match resume {
         Resume::None => Ok(Ok(None)),

@@ -622,7 +622,7 @@ impl Trainer {
         let mut last_saved = self.step;
         while self.step < self.cfg.job.steps {
             let (_, stop) = self.train_step()?;
-            if every > 0 && self.step % every == 0 && self.step != last_saved {
+            if every > 0 && self.step.is_multiple_of(every) && self.step != last_saved {
                 self.save_checkpoint()?;
                 last_saved = self.step;
             }
