@@ -272,9 +272,8 @@ impl Objective {
 
         // --- main pass
         let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
-        let recomputed = (self.cfg.recompute == crate::config::Recompute::Blocks).then(|| {
-            crate::recompute::RecomputeGrads::for_params(model.params.vars().iter().map(|(_, v)| v.as_tensor().id()))
-        });
+        let recomputed =
+            (self.cfg.recompute == crate::config::Recompute::Blocks).then(crate::recompute::RecomputeGrads::default);
         let rc = recomputed.as_ref();
         let (h, collected) =
             WanModel::run_blocks(&model.blocks, &x, text.as_ref(), &mods, &rope, Some(&mask), &collect, rc)?;

@@ -17,7 +17,7 @@
 //! the gradients equal the stored-activation ones up to the order in which
 //! candle sums a gradient's contributions (tested within float tolerance).
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use candle_core::backend::{BackendDevice, BackendStorage};
@@ -28,33 +28,21 @@ use crate::layers::{GroupMap, RopeTable, TokenMod, WanBlock};
 use crate::mask::AttnMask;
 
 /// Gradients of checkpointed blocks' parameters, filled during backward.
-/// Only the gradients of `params` are kept: the inner backward of a block
-/// also leaves the gradient of every activation inside it in its store, and
-/// those are not needed once the block's backward is done.
+/// The released inner backward of a block removes each activation's
+/// gradient as it goes, so what its store is left with (and what is kept
+/// here) is the block's parameters' gradients only (tested).
 ///
 /// Open (issue 30): on CUDA the recomputed backward still grows by about a
 /// block's activations per block (`NF_MEM_TRACE=1`, bench/results/h200-2235
-/// and h200-2254), so recomputation saves no GPU memory yet; on the CPU it
-/// halves the peak. Something on the fused path keeps the recomputed
-/// forward's tensors alive after the inner backward.
+/// and h200-2254), so recomputation saves no GPU memory yet, where on the
+/// CPU it halves the peak: something on the fused path keeps the
+/// recomputed forward's tensors alive after the inner backward.
 #[derive(Clone, Debug, Default)]
-pub struct RecomputeGrads {
-    grads: Arc<Mutex<HashMap<TensorId, Tensor>>>,
-    /// The parameters whose gradients are kept (empty: every id, for tests).
-    params: Arc<HashSet<TensorId>>,
-}
+pub struct RecomputeGrads(Arc<Mutex<HashMap<TensorId, Tensor>>>);
 
 impl RecomputeGrads {
-    /// A store for the gradients of `params` (the model's parameter tensors).
-    pub fn for_params(params: impl IntoIterator<Item = TensorId>) -> Self {
-        Self { grads: Default::default(), params: Arc::new(params.into_iter().collect()) }
-    }
-
     fn add(&self, id: TensorId, g: &Tensor) -> Result<()> {
-        if !self.params.is_empty() && !self.params.contains(&id) {
-            return Ok(()); // an activation's gradient: not needed once the block's backward is done
-        }
-        let mut m = self.grads.lock().expect("recompute grads poisoned");
+        let mut m = self.0.lock().expect("recompute grads poisoned");
         let g = match m.remove(&id) {
             Some(prev) => (prev + g)?,
             None => g.clone(),
@@ -63,9 +51,9 @@ impl RecomputeGrads {
         Ok(())
     }
 
-    /// Gradients held now (tests: only parameters are kept).
+    /// Gradients held now.
     pub fn len(&self) -> usize {
-        self.grads.lock().expect("recompute grads poisoned").len()
+        self.0.lock().expect("recompute grads poisoned").len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -74,7 +62,7 @@ impl RecomputeGrads {
 
     /// Adds every collected gradient into `grads` (and empties this store).
     pub fn merge_into(&self, grads: &mut GradStore) -> Result<()> {
-        let taken = std::mem::take(&mut *self.grads.lock().expect("recompute grads poisoned"));
+        let taken = std::mem::take(&mut *self.0.lock().expect("recompute grads poisoned"));
         for (id, g) in taken {
             let g = match grads.get_id(id) {
                 Some(prev) => (prev + &g)?,
@@ -186,7 +174,7 @@ impl CustomOp3 for BlockRecompute {
         let gx = g.remove(x.as_tensor());
         let gm = g.remove(m.as_tensor());
         let gt = text.as_ref().and_then(|t| g.remove(t.as_tensor()));
-        // the block's parameters (the activations' gradients are dropped with `g`)
+        // what is left are the block's parameters
         for &id in g.get_ids() {
             self.grads.add(id, g.get_id(id).expect("an id the store listed"))?;
         }

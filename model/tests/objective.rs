@@ -266,9 +266,9 @@ fn recomputed_blocks_give_the_stored_activation_losses_and_gradients() {
 }
 
 /// The inner backward of a recomputed block leaves only parameter
-/// gradients behind: the activations' gradients it also computes are
-/// dropped with the block's store (RecomputeGrads used to keep every one of
-/// them until the outer backward ended).
+/// gradients behind (the released backward removes each activation's
+/// gradient as it goes), so the recompute store holds no activation-sized
+/// tensor until the outer backward ends.
 #[test]
 fn recomputation_keeps_only_parameter_gradients() {
     let cfg = ModelConfig::tiny();
