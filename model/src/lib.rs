@@ -44,6 +44,7 @@ pub mod draws;
 pub mod error;
 pub mod explicit;
 pub mod flops;
+pub mod kernels;
 pub mod layers;
 pub mod mask;
 pub mod mcp;
@@ -60,6 +61,7 @@ pub mod schedule;
 pub use config::{McpConfig, ModelConfig, ObjectiveConfig, Recompute};
 pub use draws::{Batch, BatchDims, NoiseDraw, StepDraws};
 pub use error::{ModelError, Result};
+pub use kernels::KernelConfig;
 pub use model::WanModel;
 pub use objective::{LossValues, Losses, Objective};
 pub use params::{Init, ParamBuilder, ParamStore};
@@ -68,12 +70,12 @@ pub use rng::Rng;
 /// CUDA device `ordinal` as training and inference use it: with the `cuda`
 /// feature, its memory pool keeps freed memory across synchronisations
 /// (`cuda::pool`), as PyTorch's caching allocator does, unless
-/// `NF_POOL_RETAIN=0` (to measure the driver's default). Without CUDA
-/// support, candle's error.
+/// `kernels.pool_retain` is off (to measure the driver's default). Without
+/// CUDA support, candle's error.
 pub fn cuda_device(ordinal: usize) -> candle_core::Result<candle_core::Device> {
     let dev = candle_core::Device::new_cuda(ordinal)?;
     #[cfg(feature = "cuda")]
-    if let (candle_core::Device::Cuda(d), false) = (&dev, std::env::var("NF_POOL_RETAIN").is_ok_and(|v| v == "0")) {
+    if let (candle_core::Device::Cuda(d), true) = (&dev, kernels::current().pool_retain) {
         cuda::pool::retain_freed_memory(d)?;
     }
     Ok(dev)

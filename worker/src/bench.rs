@@ -70,6 +70,8 @@ pub struct BenchResult {
     /// Model FLOPs over the measured matmul rate.
     pub mfu: f64,
     pub device_name: String,
+    /// The kernel switches the step ran with (`[kernels]`).
+    pub kernels: nf_model::KernelConfig,
     /// The card's datasheet dense peak, where known ([`datasheet_peak_flops`]).
     pub datasheet_peak_flops: Option<f64>,
     /// Model FLOPs over the datasheet peak: the MFU other trainers report.
@@ -194,6 +196,7 @@ pub fn bench_run_config(o: &BenchOptions, device: &Device) -> RunConfig {
     cfg.checkpoint.resume = crate::checkpoint::Resume::None;
     cfg.checkpoint.save_final = false;
     cfg.metrics.port = 0;
+    cfg.kernels = nf_model::kernels::current();
     cfg
 }
 
@@ -302,6 +305,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> Result<BenchResult, Train
         matmul_peak_flops: peak,
         mfu: flops / med / peak,
         device_name: device_name(device),
+        kernels: run.kernels,
         datasheet_peak_flops: datasheet,
         mfu_datasheet: datasheet.map(|p| flops / med / p),
         executed_flops_per_step: executed,

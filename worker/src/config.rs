@@ -126,6 +126,10 @@ pub struct ParallelConfig {
     pub collective_timeout_ms: u64,
     /// Heartbeat period to the coordinator, ms.
     pub heartbeat_interval_ms: u64,
+    /// The address rank 0 advertises for the TCP collective when the job
+    /// spans hosts (a name or IP the other hosts reach it by); unset: this
+    /// host's name. Local jobs use loopback.
+    pub collective_host: Option<String>,
 }
 
 impl Default for ParallelConfig {
@@ -139,6 +143,7 @@ impl Default for ParallelConfig {
             backend: Backend::Auto,
             collective_timeout_ms: 120_000,
             heartbeat_interval_ms: 1000,
+            collective_host: None,
         }
     }
 }
@@ -186,6 +191,10 @@ pub struct RunConfig {
     pub metrics: MetricsConfig,
     /// Warm start from pretrained weights (post-training); see `crate::init`.
     pub init: crate::init::InitConfig,
+    /// Which CUDA kernels run (all on by default; off for A/B runs); the
+    /// default honours `NF_FUSED=0` and the other variables of
+    /// `nf_model::kernels::ENV_VARS`. See `nf_model::kernels`.
+    pub kernels: nf_model::KernelConfig,
 }
 
 impl Default for RunConfig {
@@ -201,6 +210,7 @@ impl Default for RunConfig {
             checkpoint: CheckpointConfig::default(),
             metrics: MetricsConfig::default(),
             init: crate::init::InitConfig::default(),
+            kernels: nf_model::KernelConfig::from_env(),
         }
     }
 }
@@ -385,6 +395,25 @@ mod tests {
         assert_eq!(c.model.mcp.fusion_layers, vec![0, 1]);
         let back = RunConfig::from_toml_str(&c.to_toml(), "printed", &[]).unwrap();
         assert_eq!(back, c);
+    }
+
+    /// The kernel switches and the collective host are config: shown by
+    /// `--print-config` (the TOML round trip), set by `--set`, checked.
+    #[test]
+    fn kernel_switches_and_collective_host_are_config() {
+        let cfg = RunConfig::from_toml_str(
+            "",
+            "test",
+            &["kernels.fused=false".into(), "parallel.collective_host=\"10.0.0.7\"".into()],
+        )
+        .unwrap();
+        assert!(!cfg.kernels.fused && cfg.kernels.linear_lt && cfg.kernels.multi_tensor && cfg.kernels.pool_retain);
+        assert_eq!(cfg.parallel.collective_host.as_deref(), Some("10.0.0.7"));
+        let text = toml::to_string(&cfg).unwrap();
+        assert!(text.contains("[kernels]") && text.contains("fused = false"), "{text}");
+        assert_eq!(RunConfig::from_toml_str(&text, "printed", &[]).unwrap(), cfg);
+        let e = RunConfig::from_toml_str("[kernels]\nflash = true\n", "test", &[]).unwrap_err().to_string();
+        assert!(e.contains("flash"), "{e}");
     }
 
     #[test]

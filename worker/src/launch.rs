@@ -24,6 +24,12 @@ use crate::trainer::{RunSummary, StopFlag, TrainError, Trainer, WorkerContext};
 /// recursively, and a deep MCP chain makes a deep graph.
 pub const RANK_STACK_BYTES: usize = 256 * 1024 * 1024;
 
+/// Applies the run's `[kernels]` switches to this process, before its
+/// device is opened (the memory pool's setting is taken then).
+pub fn apply_kernels(cfg: &RunConfig) {
+    nf_model::kernels::configure(&cfg.kernels);
+}
+
 /// The compute device of local rank `local_rank` under `kind`.
 pub fn device_for(kind: DeviceKind, local_rank: usize) -> Result<Device, TrainError> {
     match kind {
@@ -59,6 +65,7 @@ pub fn share_cpu_threads(ranks: usize) {
 pub fn run_threads(cfg: &RunConfig, world: usize, stop: Arc<StopFlag>) -> Result<Vec<RunSummary>, TrainError> {
     let _lock = outdir_lock::acquire(&cfg.out_dir(), &outdir_lock::Holder::this_process(None, false))?;
     share_cpu_threads(world);
+    apply_kernels(cfg);
     let group = ThreadGroup::new(world, Duration::from_millis(cfg.parallel.collective_timeout_ms));
     let mut handles = Vec::with_capacity(world);
     for rank in 0..world {
@@ -108,7 +115,10 @@ pub fn run_single(cfg: &RunConfig, stop: Arc<StopFlag>) -> Result<RunSummary, Tr
     let ctx = WorkerContext {
         parallel: Parallelism::new(0, 1, 0, cfg.parallel.shard).map_err(|e| TrainError::Config(e.to_string()))?,
         collective: Box::new(Solo),
-        device: device_for(cfg.job.device, 0)?,
+        device: {
+            apply_kernels(cfg);
+            device_for(cfg.job.device, 0)?
+        },
         step_counter: Arc::new(AtomicU64::new(0)),
         stop,
     };
@@ -117,8 +127,8 @@ pub fn run_single(cfg: &RunConfig, stop: Arc<StopFlag>) -> Result<RunSummary, Tr
 
 /// The address rank 0's TCP collective binds and advertises: loopback when
 /// the rendezvous is on loopback (local launches), else all interfaces and
-/// `NF_COLLECTIVE_HOST` or this host's name.
-fn tcp_root_addr(env: &LaunchEnv) -> (String, String) {
+/// `parallel.collective_host` or this host's name.
+fn tcp_root_addr(env: &LaunchEnv, host: Option<&str>) -> (String, String) {
     let loopback = env
         .rdzv_endpoint
         .as_deref()
@@ -126,7 +136,7 @@ fn tcp_root_addr(env: &LaunchEnv) -> (String, String) {
     if loopback {
         ("127.0.0.1:0".into(), "127.0.0.1".into())
     } else {
-        let host = std::env::var("NF_COLLECTIVE_HOST").unwrap_or_else(|_| env.host.clone());
+        let host = host.map(str::to_string).unwrap_or_else(|| env.host.clone());
         ("0.0.0.0:0".into(), host)
     }
 }
@@ -154,7 +164,7 @@ fn job_collective(
     match backend {
         Backend::Tcp => {
             let root = if rank == 0 {
-                let (bind, host) = tcp_root_addr(env);
+                let (bind, host) = tcp_root_addr(env, run.parallel.collective_host.as_deref());
                 let root = TcpRoot::bind(&bind)
                     .map_err(|e| TrainError::Collective(CollectiveError::Bootstrap(format!("binding {bind}: {e}"))))?;
                 let port = root
@@ -196,6 +206,7 @@ pub fn run_in_job(
         )?,
         _ => None,
     };
+    apply_kernels(run);
     let device = device_for(run.job.device, env.local_rank)?;
     if device.is_cpu() {
         // the ranks of this host share its cores, as rank threads do (else

@@ -72,36 +72,24 @@ pub(crate) fn wrap<T: candle_core::cuda_backend::CudaDType>(
     )
 }
 
-/// A process-wide switch from the environment, read once (the benches set
-/// these per process; the primitives ask on every call).
-fn env_switch(cell: &'static std::sync::OnceLock<bool>, name: &str, default: bool) -> bool {
-    *cell.get_or_init(|| match std::env::var(name) {
-        Ok(v) if default => v != "0",
-        Ok(v) => v == "1",
-        Err(_) => default,
-    })
-}
-
 /// Whether the fused kernels may be used for this tensor: a CUDA device,
-/// and not switched off by `NF_FUSED=0` (to measure the composite path).
+/// and `kernels.fused` on (off: the composite path, for A/B runs).
 pub fn enabled_for(t: &Tensor) -> bool {
     enabled_on(t.device())
 }
 
 /// [`enabled_for`] a tensor on `dev`.
 pub fn enabled_on(dev: &candle_core::Device) -> bool {
-    static FUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    dev.is_cuda() && env_switch(&FUSED, "NF_FUSED", true)
+    dev.is_cuda() && crate::kernels::current().fused
 }
 
 /// Whether the Linear goes through [`gemm::LinearBias`]: on unless
-/// `NF_LINEAR_LT=0` (candle's matmul + the fused bias add, for A/B runs).
+/// `kernels.linear_lt = false` (candle's matmul + the fused bias add, for A/B runs).
 /// On by default because its check-kernels rows pass on a device (run
-/// twice, the same bits) and, against `NF_LINEAR_LT=0`, it made the step
+/// twice, the same bits) and, against it off, it made the step
 /// faster and the pool's peak smaller (bench/results/LOG.md).
 pub fn linear_lt_enabled() -> bool {
-    static LT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    env_switch(&LT, "NF_LINEAR_LT", true)
+    crate::kernels::current().linear_lt
 }
 
 /// The stream-ordered memory pool candle allocates from.

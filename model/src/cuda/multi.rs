@@ -25,18 +25,17 @@ use crate::adamw::AdamWStep;
 
 static FORCED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
 
-/// Whether the optimizer phase uses these kernels: yes unless
-/// `NF_MULTI_TENSOR=0`, or [`force`]d.
+/// Whether the optimizer phase uses these kernels: `kernels.multi_tensor`,
+/// unless [`force`]d.
 pub fn enabled() -> bool {
-    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     match FORCED.load(std::sync::atomic::Ordering::Relaxed) {
         1 => false,
         2 => true,
-        _ => super::env_switch(&ON, "NF_MULTI_TENSOR", true),
+        _ => crate::kernels::current().multi_tensor,
     }
 }
 
-/// Overrides the switch for this process (`None`: the environment's), so
+/// Overrides the switch for this process (`None`: the configured one), so
 /// `check-kernels` can run both paths on the same values.
 pub fn force(on: Option<bool>) {
     FORCED.store(on.map_or(0, |b| 1 + b as u8), std::sync::atomic::Ordering::Relaxed);

@@ -232,6 +232,9 @@ impl Trainer {
     fn build(cfg: &RunConfig, ctx: WorkerContext, fixed: Option<nf_model::Batch>) -> Result<Self, TrainError> {
         let WorkerContext { parallel: par, collective: mut coll, device, step_counter, stop } = ctx;
         cfg.validate().map_err(|e| TrainError::Config(e.to_string()))?;
+        // the launch applied them before opening the device (crate::launch::apply_kernels); a trainer
+        // built directly (the bench, tests) gets them here
+        nf_model::kernels::configure(&cfg.kernels);
         coll.set_reduce_dtype(cfg.parallel.reduce_dtype).map_err(|e| TrainError::Config(e.to_string()))?;
         let dtype = match (cfg.job.dtype, device.is_cpu()) {
             (ComputeDtype::F32, _) | (ComputeDtype::Auto, true) => DType::F32,

@@ -1,0 +1,120 @@
+//! Which kernels the CUDA path uses: the `[kernels]` section of a run
+//! config, applied once per process ([`configure`]) before the device is
+//! opened. The switches exist to A/B a kernel against the path it replaced
+//! (composite candle ops, candle's matmul, per-tensor launches, the driver's
+//! default pool); every one is on by default, and each run prints and
+//! records the values it ran with (`--print-config`, the bench's JSON).
+//!
+//! A process that configures nothing (the examples, `worker bench`, the
+//! device checks) takes [`KernelConfig::from_env`]: the defaults with
+//! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR` and `NF_POOL_RETAIN`
+//! applied ("0" turns a switch off), as the device scripts set them.
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+use serde::{Deserialize, Serialize};
+
+/// The kernel switches. Off means the slower reference path, for A/B runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct KernelConfig {
+    /// The fused CUDA kernels (flash attention, LayerNorm + modulate, gated
+    /// residual, RMSNorm + RoPE, GELU); off: candle's composite ops.
+    pub fused: bool,
+    /// Each Linear as one cuBLASLt GEMM with the bias in its epilogue; off:
+    /// candle's matmul and the fused bias add.
+    pub linear_lt: bool,
+    /// The optimizer phase (norm, AdamW, parameter write-back) in one
+    /// launch over every tensor; off: a launch per parameter tensor.
+    pub multi_tensor: bool,
+    /// The CUDA memory pool keeps freed memory across synchronisations (as
+    /// PyTorch's caching allocator does); off: the driver's default, which
+    /// gives it back at every synchronisation.
+    pub pool_retain: bool,
+}
+
+impl Default for KernelConfig {
+    fn default() -> Self {
+        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true }
+    }
+}
+
+/// The environment variable of each switch, in field order.
+pub const ENV_VARS: [&str; 4] = ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN"];
+
+impl KernelConfig {
+    /// The defaults with [`ENV_VARS`] applied: a variable set to "0" turns
+    /// its switch off, any other value leaves it on.
+    pub fn from_env() -> Self {
+        Self::from_vars(|name| std::env::var(name).ok())
+    }
+
+    /// [`Self::from_env`] over any source of variables.
+    pub fn from_vars(get: impl Fn(&str) -> Option<String>) -> Self {
+        let on = |name: &str| get(name).is_none_or(|v| v != "0");
+        Self {
+            fused: on(ENV_VARS[0]),
+            linear_lt: on(ENV_VARS[1]),
+            multi_tensor: on(ENV_VARS[2]),
+            pool_retain: on(ENV_VARS[3]),
+        }
+    }
+
+    fn as_array(&self) -> [bool; 4] {
+        [self.fused, self.linear_lt, self.multi_tensor, self.pool_retain]
+    }
+}
+
+/// 0: not configured; 1: off; 2: on.
+static SWITCHES: [AtomicU8; 4] = [AtomicU8::new(0), AtomicU8::new(0), AtomicU8::new(0), AtomicU8::new(0)];
+
+/// Sets the switches for this process (the kernels are chosen per process:
+/// every rank of a job and every op of a step use the same ones).
+pub fn configure(k: &KernelConfig) {
+    for (s, on) in SWITCHES.iter().zip(k.as_array()) {
+        s.store(1 + on as u8, Ordering::Relaxed);
+    }
+}
+
+/// The switches in effect: those [`configure`]d, else [`KernelConfig::from_env`].
+pub fn current() -> KernelConfig {
+    static ENV: std::sync::OnceLock<KernelConfig> = std::sync::OnceLock::new();
+    let env = ENV.get_or_init(KernelConfig::from_env).as_array();
+    let v: Vec<bool> = SWITCHES
+        .iter()
+        .zip(env)
+        .map(|(s, e)| match s.load(Ordering::Relaxed) {
+            1 => false,
+            2 => true,
+            _ => e,
+        })
+        .collect();
+    KernelConfig { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3] }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn variables_turn_switches_off_only_with_zero() {
+        assert_eq!(KernelConfig::from_vars(|_| None), KernelConfig::default());
+        let k = KernelConfig::from_vars(|n| (n == "NF_MULTI_TENSOR").then(|| "0".to_string()));
+        assert_eq!(k, KernelConfig { multi_tensor: false, ..Default::default() });
+        let k = KernelConfig::from_vars(|n| (n == "NF_FUSED").then(|| "1".to_string()));
+        assert_eq!(k, KernelConfig::default());
+    }
+
+    #[test]
+    fn configured_switches_win_and_round_trip() {
+        let k = KernelConfig { fused: false, pool_retain: false, ..Default::default() };
+        configure(&k);
+        assert_eq!(current(), k);
+        configure(&KernelConfig::default());
+        assert_eq!(current(), KernelConfig::default());
+        let text = serde_json::to_string(&k).unwrap();
+        assert_eq!(serde_json::from_str::<KernelConfig>(&text).unwrap(), k);
+        let e = serde_json::from_str::<KernelConfig>(r#"{"fused": false, "flash": true}"#).unwrap_err().to_string();
+        assert!(e.contains("flash"), "{e}");
+    }
+}
