@@ -32,11 +32,12 @@ use crate::mask::AttnMask;
 /// gradient as it goes, so what its store is left with (and what is kept
 /// here) is the block's parameters' gradients only (tested).
 ///
-/// Open (issue 30): on CUDA the recomputed backward still grows by about a
-/// block's activations per block (`NF_MEM_TRACE=1`, bench/results/h200-2235
-/// and h200-2254), so recomputation saves no GPU memory yet, where on the
-/// CPU it halves the peak: something on the fused path keeps the
-/// recomputed forward's tensors alive after the inner backward.
+/// On CUDA the recomputed backward used to grow by about a block's
+/// activations per block (`NF_MEM_TRACE=1`, bench/results/h200-2235 and
+/// h200-2254): the fused Linear's weight gradient `dyᵀ·x` was stored with
+/// its op, holding `x` and `dy` of every Linear until the optimizer took
+/// it. Vendored candle now detaches stored gradients
+/// (`model/tests/leaf_gradients.rs`); not yet measured on a GPU.
 #[derive(Clone, Debug, Default)]
 pub struct RecomputeGrads(Arc<Mutex<HashMap<TensorId, Tensor>>>);
 
