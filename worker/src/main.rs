@@ -31,7 +31,7 @@ use clap::{Parser, Subcommand};
 use nf_worker::env::LaunchEnv;
 use nf_worker::exit::Exit;
 use nf_worker::rdzv::Session;
-use nf_worker::{RunConfig, StopFlag, TrainError};
+use nf_worker::{RunConfig, StopFlag};
 
 #[derive(Parser)]
 #[command(name = "worker", version, about = "One rank of a Next Forcing training job")]
@@ -233,138 +233,112 @@ fn install_signals(stop: Arc<StopFlag>) {
     });
 }
 
-fn exit_for(e: &TrainError) -> ExitCode {
-    ExitCode::from(e.exit().code() as u8)
+/// A command that failed: the message `main` prints (after the command's
+/// name) and the exit code it returns — the one place errors become codes.
+struct Failed {
+    cmd: &'static str,
+    msg: String,
+    exit: Exit,
+}
+
+impl Failed {
+    fn new(cmd: &'static str, exit: Exit) -> impl FnOnce(String) -> Self {
+        move |msg| Self { cmd, msg, exit }
+    }
+}
+
+/// What a command's `Ok` prints, then its exit code.
+enum Done {
+    Quiet(ExitCode),
+    Print(String),
 }
 
 fn main() -> ExitCode {
     init_tracing();
-    let cli = Cli::parse();
+    match run(Cli::parse()) {
+        Ok(Done::Quiet(code)) => code,
+        Ok(Done::Print(text)) => {
+            println!("{text}");
+            ExitCode::SUCCESS
+        }
+        Err(f) => {
+            eprintln!("{}: {}", f.cmd, f.msg);
+            ExitCode::from(f.exit.code() as u8)
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<Done, Failed> {
+    let ok = || Ok(Done::Quiet(ExitCode::SUCCESS));
+    let checked =
+        |pass: bool| Done::Quiet(if pass { ExitCode::SUCCESS } else { ExitCode::from(Exit::Failure.code() as u8) });
     match cli.cmd {
         Cmd::Train { cfg, print_config } => {
-            let run = match RunConfig::load(cfg.config.as_deref(), &cfg.set) {
-                Ok(r) => r,
-                Err(e) => {
-                    eprintln!("worker: {e}");
-                    return ExitCode::from(Exit::Usage.code() as u8);
-                }
-            };
+            let run = RunConfig::load(cfg.config.as_deref(), &cfg.set)
+                .map_err(|e| Failed::new("worker", Exit::Usage)(e.to_string()))?;
             if print_config {
                 print!("{}", run.to_toml());
-                return ExitCode::SUCCESS;
+                return ok();
             }
             let stop = Arc::new(StopFlag::default());
             install_signals(stop.clone());
-            let env = match LaunchEnv::from_process() {
-                Ok(e) => e,
-                Err(e) => {
-                    eprintln!("worker: launch environment: {e}");
-                    return ExitCode::from(Exit::Usage.code() as u8);
-                }
-            };
+            let env = LaunchEnv::from_process()
+                .map_err(|e| Failed::new("worker", Exit::Usage)(format!("launch environment: {e}")))?;
             if env.needs_rendezvous() {
-                return train_in_job(&run, &env, stop);
+                return Ok(Done::Quiet(train_in_job(&run, &env, stop)));
             }
-            match nf_worker::launch::run_single(&run, stop) {
-                Ok(s) => {
-                    tracing::info!("finished {} steps", s.steps);
-                    ExitCode::SUCCESS
-                }
-                Err(e) => {
-                    eprintln!("worker: {e}");
-                    exit_for(&e)
-                }
-            }
+            let s = nf_worker::launch::run_single(&run, stop)
+                .map_err(|e| Failed::new("worker", e.exit())(e.to_string()))?;
+            tracing::info!("finished {} steps", s.steps);
+            ok()
         }
-        Cmd::Bench(a) => match bench(&a) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("worker bench: {e:#}");
-                ExitCode::from(Exit::Failure.code() as u8)
-            }
-        },
-        Cmd::CheckKernels => match check_kernels() {
-            Ok(true) => ExitCode::SUCCESS,
-            Ok(false) => ExitCode::from(Exit::Failure.code() as u8),
-            Err(e) => {
-                eprintln!("worker check-kernels: {e:#}");
-                ExitCode::from(Exit::Failure.code() as u8)
-            }
-        },
-        Cmd::CheckDevice { dtype, tol } => match check_device(&dtype, tol) {
-            Ok(true) => ExitCode::SUCCESS,
-            Ok(false) => ExitCode::from(Exit::Failure.code() as u8),
-            Err(e) => {
-                eprintln!("worker check-device: {e:#}");
-                ExitCode::from(Exit::Failure.code() as u8)
-            }
-        },
+        Cmd::Bench(a) => bench(&a)
+            .map(|()| Done::Quiet(ExitCode::SUCCESS))
+            .map_err(|e| Failed::new("worker bench", Exit::Failure)(format!("{e:#}"))),
+        Cmd::CheckKernels => check_kernels()
+            .map(checked)
+            .map_err(|e| Failed::new("worker check-kernels", Exit::Failure)(format!("{e:#}"))),
+        Cmd::CheckDevice { dtype, tol } => check_device(&dtype, tol)
+            .map(checked)
+            .map_err(|e| Failed::new("worker check-device", Exit::Failure)(format!("{e:#}"))),
         Cmd::Plot { run, out, smooth, size, title } => {
             let opts = nf_worker::plot::PlotOptions { size, smooth, title };
-            match nf_worker::plot::run(&run, out.as_deref(), &opts) {
-                Ok(png) => {
-                    println!("{}", png.display());
-                    ExitCode::SUCCESS
-                }
-                Err(e) => {
-                    eprintln!("worker plot: {e}");
-                    ExitCode::from(e.exit().code() as u8)
-                }
-            }
+            nf_worker::plot::run(&run, out.as_deref(), &opts)
+                .map(|png| Done::Print(png.display().to_string()))
+                .map_err(|e| Failed::new("worker plot", e.exit())(e.to_string()))
         }
-        Cmd::EvalLoss { cfg, weights, batch } => match eval_loss(&cfg, &weights, &batch) {
-            Ok(json) => {
-                println!("{json}");
-                ExitCode::SUCCESS
-            }
-            Err(e) => {
-                eprintln!("worker eval-loss: {e:#}");
-                ExitCode::from(Exit::Usage.code() as u8)
-            }
-        },
+        Cmd::EvalLoss { cfg, weights, batch } => eval_loss(&cfg, &weights, &batch)
+            .map(Done::Print)
+            .map_err(|e| Failed::new("worker eval-loss", Exit::Usage)(format!("{e:#}"))),
         Cmd::Generate { cfg, checkpoint, data, clip_index, all, rollout, chunks, mode, out } => {
-            let result = nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set).and_then(|run| {
-                let urls = if data.is_empty() { run.data.urls.clone() } else { data };
-                let index = if all { None } else { clip_index };
-                nf_worker::generate::run(&run, &checkpoint, &urls, index, &rollout, chunks, mode, &out)
-            });
-            match result {
-                Ok(summary) => {
-                    println!("{}", serde_json::to_string_pretty(&summary).expect("summary serialises"));
-                    ExitCode::SUCCESS
-                }
-                Err(e) => {
-                    eprintln!("worker generate: {e}");
-                    ExitCode::from(e.exit().code() as u8)
-                }
-            }
+            nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set)
+                .and_then(|run| {
+                    let urls = if data.is_empty() { run.data.urls.clone() } else { data };
+                    let index = if all { None } else { clip_index };
+                    nf_worker::generate::run(&run, &checkpoint, &urls, index, &rollout, chunks, mode, &out)
+                })
+                .map(|summary| Done::Print(serde_json::to_string_pretty(&summary).expect("summary serialises")))
+                .map_err(|e| Failed::new("worker generate", e.exit())(e.to_string()))
         }
         Cmd::RolloutEval { cfg, checkpoint, data, clips, rollout, chunks, mode, tolerance, json, png } => {
-            let result = nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set).and_then(|run| {
-                let urls = if data.is_empty() { run.data.urls.clone() } else { data };
-                nf_worker::eval::run(
-                    &run,
-                    &checkpoint,
-                    &urls,
-                    clips,
-                    &rollout,
-                    chunks,
-                    mode,
-                    tolerance,
-                    &json,
-                    png.as_deref(),
-                )
-            });
-            match result {
-                Ok(text) => {
-                    println!("{text}");
-                    ExitCode::SUCCESS
-                }
-                Err(e) => {
-                    eprintln!("worker rollout-eval: {e}");
-                    ExitCode::from(e.exit().code() as u8)
-                }
-            }
+            nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set)
+                .and_then(|run| {
+                    let urls = if data.is_empty() { run.data.urls.clone() } else { data };
+                    nf_worker::eval::run(
+                        &run,
+                        &checkpoint,
+                        &urls,
+                        clips,
+                        &rollout,
+                        chunks,
+                        mode,
+                        tolerance,
+                        &json,
+                        png.as_deref(),
+                    )
+                })
+                .map(Done::Print)
+                .map_err(|e| Failed::new("worker rollout-eval", e.exit())(e.to_string()))
         }
     }
 }
