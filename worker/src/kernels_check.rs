@@ -27,7 +27,8 @@ fn rel(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
     Ok((num / den.max(1e-300)).sqrt())
 }
 
-fn time_it(dev: &Device, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<f64> {
+/// Median seconds of `f` over 10 device-synchronised runs after 3 warm-up runs.
+pub(crate) fn time_it(dev: &Device, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<f64> {
     for _ in 0..3 {
         f()?;
     }

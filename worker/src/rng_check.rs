@@ -8,7 +8,7 @@ use std::time::Instant;
 use candle_core::Device;
 use nf_model::philox::{stream_key, Span};
 
-use crate::kernels_check::Row;
+use crate::kernels_check::{time_it, Row};
 
 /// Distance in units in the last place between two finite f32 values.
 fn ulps(a: f32, b: f32) -> u64 {
@@ -29,8 +29,8 @@ pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     // wan5b 4 layers B = 4, one noised stream: 4 samples of 48·8·24·20 values, odd sizes too
     for (samples, per) in [(4usize, 48 * 8 * 24 * 20), (3, 1001), (1, 3)] {
         let span = Span { key: stream_key(7, 2, 11), first_sample: 5, samples, per_sample: per };
-        let t0 = Instant::now();
         let bits_host = span.bits_host();
+        let t0 = Instant::now();
         let host = span.normals_host();
         let host_ms = t0.elapsed().as_secs_f64() * 1e3;
         let bits_dev = nf_model::cuda::rng::bits(&span, cd)?.to_vec1::<u32>()?;
@@ -43,18 +43,7 @@ pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
             fused_ms: 0.0,
             composite_ms: 0.0,
         });
-        let dev_ms = {
-            for _ in 0..3 {
-                nf_model::cuda::rng::normals(&span, cd)?;
-            }
-            dev.synchronize()?;
-            let t = Instant::now();
-            for _ in 0..10 {
-                nf_model::cuda::rng::normals(&span, cd)?;
-            }
-            dev.synchronize()?;
-            t.elapsed().as_secs_f64() * 1e2
-        };
+        let dev_ms = 1e3 * time_it(dev, || nf_model::cuda::rng::normals(&span, cd).map(|_| ()))?;
         let d = nf_model::cuda::rng::normals(&span, cd)?.to_vec1::<f32>()?;
         let worst = host.iter().zip(&d).map(|(a, b)| ulps(*a, *b)).max().unwrap_or(0);
         rows.push(Row {
