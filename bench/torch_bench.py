@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint as _checkpoint
 
-from torch_ref import PRESETS, Cfg, Obj, Model, ln, rms, rope, rope_table, schedule, sinusoid, video_pos, \
+from torch_ref import PRESETS, Cfg, Obj, Model, ln, rope_table, schedule, sinusoid, video_pos, \
     action_pos, patchify, unpatchify
 
 COMPILE_MODES = ("none", "default", "max-autotune-no-cudagraphs")
@@ -138,19 +138,7 @@ def flex_fn(compiled):
 
 def attention(a, x, ctx, cos, sin, mask, flex):
     """torch_ref.Attention.forward with the mask (additive tensor, BlockMask or None) built once."""
-    ctx = x if ctx is None else ctx
-    B, L, D = x.shape
-    q = rms(a.to_q(x), a.norm_q.weight, a.eps).view(B, L, a.heads, -1)
-    k = rms(a.to_k(ctx), a.norm_k.weight, a.eps).view(B, ctx.shape[1], a.heads, -1)
-    v = a.to_v(ctx).view(B, ctx.shape[1], a.heads, -1)
-    if cos is not None:
-        q, k = rope(q, cos, sin), rope(k, cos, sin)
-    q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
-    if mask is None or not flex:
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-    else:
-        o = flex(q, k, v, block_mask=mask)
-    return a.to_out[0](o.transpose(1, 2).reshape(B, L, D))
+    return a(x, ctx, None if cos is None else (cos, sin), mask, flex or None)
 
 
 def make_block(st: Static, flex, checkpoint):

@@ -158,7 +158,9 @@ class Attention(nn.Module):
         self.norm_q, self.norm_k = RMSNorm(d), RMSNorm(d)
         self.heads, self.eps = heads, eps
 
-    def forward(self, x, ctx=None, rope_cs=None, mask=None):
+    def forward(self, x, ctx=None, rope_cs=None, mask=None, flex=None):
+        """`mask`: an additive / boolean tensor for SDPA, or, with `flex` (a flex_attention
+        function, bench/torch_bench.py), a BlockMask."""
         ctx = x if ctx is None else ctx
         B, L, D = x.shape
         q = rms(self.to_q(x), self.norm_q.weight, self.eps).view(B, L, self.heads, -1)
@@ -166,7 +168,11 @@ class Attention(nn.Module):
         v = self.to_v(ctx).view(B, ctx.shape[1], self.heads, -1)
         if rope_cs is not None:
             q, k = rope(q, *rope_cs), rope(k, *rope_cs)
-        o = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=mask)
+        q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
+        if mask is not None and flex is not None:
+            o = flex(q, k, v, block_mask=mask)
+        else:
+            o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.to_out[0](o.transpose(1, 2).reshape(B, L, D))
 
 
