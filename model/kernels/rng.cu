@@ -30,6 +30,15 @@ __device__ __forceinline__ uint4 nf_block(uint2 key, unsigned long long sample, 
     return philox4x32_10(make_uint4((unsigned)g, (unsigned)(g >> 32), (unsigned)sample, (unsigned)(sample >> 32)), key);
 }
 
+// One Box–Muller pair from two words (philox.rs `block_normals`): the cosine branch, then the sine.
+__device__ __forceinline__ void nf_box_muller(unsigned a, unsigned b, float& c, float& s) {
+    const float r = sqrtf(-2.0f * logf(nf_uniform(a)));
+    float sn, cs;
+    sincosf(6.28318548202514648f * nf_uniform(b), &sn, &cs);
+    c = r * cs;
+    s = r * sn;
+}
+
 // out[s·per_sample + j] for s < samples, j < per_sample: a thread per
 // Philox block (4 values), grid-stride.
 extern "C" __global__ void nf_philox_normal_f32(float* out, unsigned key_lo, unsigned key_hi,
@@ -42,20 +51,8 @@ extern "C" __global__ void nf_philox_normal_f32(float* out, unsigned key_lo, uns
         const unsigned long long s = i / groups, g = i % groups;
         const uint4 x = nf_block(key, first_sample + s, g);
         float v[4];
-        {
-            float r = sqrtf(-2.0f * logf(nf_uniform(x.x)));
-            float sn, cs;
-            sincosf(6.28318548202514648f * nf_uniform(x.y), &sn, &cs);
-            v[0] = r * cs;
-            v[1] = r * sn;
-        }
-        {
-            float r = sqrtf(-2.0f * logf(nf_uniform(x.z)));
-            float sn, cs;
-            sincosf(6.28318548202514648f * nf_uniform(x.w), &sn, &cs);
-            v[2] = r * cs;
-            v[3] = r * sn;
-        }
+        nf_box_muller(x.x, x.y, v[0], v[1]);
+        nf_box_muller(x.z, x.w, v[2], v[3]);
         float* o = out + s * per_sample + 4 * g;
         const unsigned long long left = per_sample - 4 * g;
 #pragma unroll
