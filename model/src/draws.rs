@@ -116,10 +116,20 @@ impl Batch {
 
     /// Sample `i..i+n` of the batch.
     pub fn narrow(&self, i: usize, n: usize) -> Result<Batch> {
+        self.map_tensors(|_, t| t.narrow(0, i, n))
+    }
+
+    /// The batch on `device`.
+    pub fn to_device(&self, device: &Device) -> Result<Batch> {
+        self.map_tensors(|_, t| t.to_device(device))
+    }
+
+    /// `f` applied to each tensor with its slot (0 latents, 1 text, 2 actions).
+    pub fn map_tensors(&self, mut f: impl FnMut(usize, &Tensor) -> candle_core::Result<Tensor>) -> Result<Batch> {
         Ok(Batch {
-            latents: self.latents.narrow(0, i, n)?,
-            text: self.text.as_ref().map(|t| t.narrow(0, i, n)).transpose()?,
-            actions: self.actions.as_ref().map(|t| t.narrow(0, i, n)).transpose()?,
+            latents: f(0, &self.latents)?,
+            text: self.text.as_ref().map(|t| f(1, t)).transpose()?,
+            actions: self.actions.as_ref().map(|t| f(2, t)).transpose()?,
         })
     }
 }

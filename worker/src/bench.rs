@@ -254,11 +254,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> Result<BenchResult, Train
     if o.profile_ops {
         let model = trainer.model();
         let obj = Objective::new(&run.objective);
-        let dev_batch = Batch {
-            latents: batch.latents.to_device(device)?,
-            text: batch.text.as_ref().map(|t| t.to_device(device)).transpose()?,
-            actions: batch.actions.as_ref().map(|t| t.to_device(device)).transpose()?,
-        };
+        let dev_batch = batch.to_device(device)?;
         let dims = dev_batch.dims(cfg)?;
         let d = obj.sample_draws(model, &dims, 0, 999, 0)?;
         nf_model::ops::profile::enable(true);
@@ -405,12 +401,7 @@ pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result
     let (cpu_model, batch, draws) = nf_model::explicit::reference_case(1, true, 5)?;
     let cfg = cpu_model.cfg.clone();
     let dev_model = WanModel::init(&cfg, 3, dtype, device)?;
-    let to_dev = |t: &Tensor| t.to_device(device);
-    let dbatch = Batch {
-        latents: to_dev(&batch.latents)?,
-        text: batch.text.as_ref().map(to_dev).transpose()?,
-        actions: batch.actions.as_ref().map(to_dev).transpose()?,
-    };
+    let dbatch = batch.to_device(device)?;
     let mut ddraws = draws.clone();
     let mv = |d: &mut nf_model::NoiseDraw| -> candle_core::Result<()> {
         d.noise = d.noise.to_device(device)?;

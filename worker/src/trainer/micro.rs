@@ -9,7 +9,6 @@
 
 use std::time::Instant;
 
-use candle_core::Tensor;
 use nf_model::flops::{step_flops, SampleTokens};
 use nf_model::{BatchDims, LossValues, StepDraws};
 
@@ -66,16 +65,7 @@ impl Trainer {
         let mut gradients = None;
         let mut last = None;
         for m in 0..k {
-            let micro = |t: &Tensor| t.narrow(0, m * b_micro, b_micro);
-            let b = if k == 1 {
-                full.clone()
-            } else {
-                nf_model::Batch {
-                    latents: micro(&full.latents)?,                         // (b, C, F, H, W)
-                    text: full.text.as_ref().map(micro).transpose()?,       // (b, L, D)
-                    actions: full.actions.as_ref().map(micro).transpose()?, // (b, F, A, action_dim)
-                }
-            };
+            let b = if k == 1 { full.clone() } else { full.narrow(m * b_micro, b_micro)? };
             let d = b.dims(&self.model.cfg)?;
             if self.train_flops_per_sample == 0.0 {
                 let tok = SampleTokens::new(&self.model.cfg, d.frames, d.height, d.width);

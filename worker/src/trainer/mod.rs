@@ -451,22 +451,10 @@ impl Trainer {
     /// (through pinned buffers on CUDA, so the copy is queued without a stall).
     fn fetch_to_device(&mut self) -> Result<crate::data::Fetched, TrainError> {
         let mut f = self.data.fetch()?;
-        let b = f.batch;
         f.batch = match &self.device {
             #[cfg(feature = "cuda")]
-            Device::Cuda(d) => {
-                let up = &mut self.uploader;
-                nf_model::Batch {
-                    latents: up.upload(0, &b.latents, d)?,
-                    text: b.text.map(|t| up.upload(1, &t, d)).transpose()?,
-                    actions: b.actions.map(|t| up.upload(2, &t, d)).transpose()?,
-                }
-            }
-            dev => nf_model::Batch {
-                latents: b.latents.to_device(dev)?,
-                text: b.text.map(|t| t.to_device(dev)).transpose()?,
-                actions: b.actions.map(|t| t.to_device(dev)).transpose()?,
-            },
+            Device::Cuda(d) => f.batch.map_tensors(|slot, t| self.uploader.upload(slot, t, d))?,
+            dev => f.batch.to_device(dev)?,
         };
         Ok(f)
     }
