@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint as _checkpoint
 
 from torch_ref import PRESETS, Cfg, Obj, Model, ln, rope_table, schedule, sinusoid, video_pos, \
-    action_pos, patchify, unpatchify
+    action_pos, patchify, unpatchify, with_total
 
 COMPILE_MODES = ("none", "default", "max-autotune-no-cudagraphs")
 ATTNS = ("sdpa", "flex")
@@ -271,12 +271,7 @@ def forward_fast(model: Model, obj: Obj, st: Static, batch, d, block):
             ktg = targets[j]
             mcp.append(((pred.float() - ktg.float()) ** 2 * wts(d[f"mcp.{k + 1}.ids"], wmc, True, valid)).sum() / cnt)
         mcp += [st.zero] * (c.depths - len(depths))  # depths with no target frame (F <= (k+1) M)
-    out["mcp"] = mcp
-    total = out["video"] + out.get("action", 0.0)
-    for l, w in zip(mcp, obj.w):
-        total = total + w * l
-    out["total"] = total
-    return out
+    return with_total(out, mcp, obj)
 
 
 def device_draws(c: Cfg, st: Static, gen, device):

@@ -382,6 +382,11 @@ def forward_train(model: Model, obj: Obj, batch, draws, sched):
             # torch.compile's one graph break (a host read each step)
             cnt = B * max(F_ - shift, 0) * C * H * W
             mcp.append(((pred.float() - ktg.float()) ** 2 * wts(ids, wmc, True, valid)).sum() / cnt)
+    return with_total(out, mcp, obj)
+
+
+def with_total(out, mcp, obj):
+    """`out` with the MCP terms and the weighted total (video + action + Σ w_k · mcp_k)."""
     out["mcp"] = mcp
     total = out["video"] + out.get("action", 0.0)
     for l, w in zip(mcp, obj.w):
