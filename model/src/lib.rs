@@ -96,8 +96,14 @@ pub fn release_setup_memory(dev: &candle_core::Device) -> candle_core::Result<()
 /// [`cuda::pool::trace`] for a CUDA device (`NF_MEM_TRACE=1`); nothing elsewhere.
 pub fn memtrace(device: &candle_core::Device, label: &str) {
     #[cfg(feature = "cuda")]
-    if let candle_core::Device::Cuda(d) = device {
+    if let (candle_core::Device::Cuda(d), true) = (device, memtrace_on()) {
         cuda::pool::trace(d, label);
     }
     let _ = (device, label);
+}
+
+/// Whether `NF_MEM_TRACE=1` (read once): callers that build a label test it first.
+pub fn memtrace_on() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("NF_MEM_TRACE").is_ok_and(|v| v == "1"))
 }

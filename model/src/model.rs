@@ -223,7 +223,9 @@ impl WanModel {
                 Some(g) => crate::recompute::checkpointed_block(block, &h, text, m, rope, mask, g)?,
                 None => block.forward_fused(&h, text, m, rope, mask)?,
             };
-            crate::memtrace(h.device(), &format!("forward, after block {i}"));
+            if crate::memtrace_on() {
+                crate::memtrace(h.device(), &format!("forward, after block {i}"));
+            }
             for (slot, &l) in collect.iter().enumerate() {
                 if l == i {
                     collected[slot] = Some(h.clone());

@@ -170,8 +170,7 @@ pub mod pool {
     /// and its peak since the last trace, labelled (a diagnostic: where in a
     /// step the memory goes). Otherwise nothing.
     pub fn trace(dev: &CudaDevice, label: &str) {
-        static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        if !*ON.get_or_init(|| std::env::var("NF_MEM_TRACE").is_ok_and(|v| v == "1")) {
+        if !crate::memtrace_on() {
             return;
         }
         let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
