@@ -9,11 +9,15 @@ checkpoint's model.safetensors), and serves two purposes:
          same architecture and objective (bench/torch_bench.py: GPU-resident
          step, SDPA or flex_attention, torch.compile per block, activation
          checkpointing, bf16, fused AdamW), for BENCHMARKS.md
+  sample the standard-mode rollout throughput of an expert PyTorch version of
+         our sampler (bench/torch_sample.py: KV cache, torch.compile, CFG)
 
     python3 bench/torch_ref.py eval  --config run.toml --weights model.safetensors --batch batch.safetensors
     python3 bench/torch_ref.py bench --preset small [--layers N] [--no-mcp] [--batch 2] [--attn sdpa|flex]
         [--compile [none|default|max-autotune-no-cudagraphs]] [--checkpoint] [--precision autocast|bf16-master]
         [--variants all|ATTN:COMPILE[:OPT],...] [--deadline-s S]
+    python3 bench/torch_ref.py sample --preset small [--chunks 4] [--steps 25] [--cfg-scale 5] [--actions]
+        [--compile none|default|max-autotune-no-cudagraphs|reduce-overhead] [--variants ...] [--json out.json]
 
 The run config is the TOML `worker train --print-config` prints.
 """
@@ -459,9 +463,15 @@ def main():
     b.add_argument("--deadline-s", type=float, default=0, help="skip the variants that would end past it")
     b.add_argument("--device", default="auto", help="auto: cuda if available, else cpu")
     b.add_argument("--no-sync-check", action="store_true", help="skip the profiled step that counts H2D copies")
+    from torch_sample import add_args as sample_args
+    sample_args(sub.add_parser("sample", help="standard-mode rollout throughput (bench/torch_sample.py)"))
     a = ap.parse_args()
     if a.cmd == "eval":
         cmd_eval(a)
+    elif a.cmd == "sample":
+        from torch_sample import cmd_sample
+        a.t0 = _T0
+        cmd_sample(a)
     else:
         if a.phase_steps is None:
             a.phase_steps = a.steps

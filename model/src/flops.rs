@@ -95,6 +95,61 @@ pub fn step_flops(cfg: &ModelConfig, t: &SampleTokens, mask_density: f64) -> Ste
     StepFlops { main_forward, mcp_forward }
 }
 
+/// Forward FLOPs of one block over `lq` new tokens attending `lk` keys
+/// (cache and themselves) with `lt` text tokens: an inference pass.
+pub fn block_forward_cached(cfg: &ModelConfig, lq: usize, lk: usize, lt: usize) -> f64 {
+    let (lq, lk, d) = (lq as f64, lk as f64, cfg.dim as f64);
+    // as block_forward at l = lq, with the attention products over lk keys;
+    // the text keys/values are projected once per rollout, not per pass
+    let dense = block_forward(cfg, lq as usize, lt, 0.0);
+    let text_kv = if cfg.has_text() { 2.0 * 2.0 * lt as f64 * d * d } else { 0.0 };
+    dense - text_kv + 4.0 * lq * lk * d
+}
+
+/// FLOPs of a rollout's denoising passes: the main model's per video chunk
+/// and, in parallel mode, the depth-1 MCP module's beside it, with `cache`
+/// tokens in view.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct PassFlops {
+    pub main: f64,
+    pub mcp: f64,
+}
+
+impl PassFlops {
+    /// r = MCP pass / main pass.
+    pub fn ratio(&self) -> f64 {
+        self.mcp / self.main
+    }
+
+    /// The parallel-over-standard speedup FLOPs allow: two chunks for
+    /// (1 + r) of one chunk's passes, `2/(1 + r)` (commits left out).
+    pub fn parallel_bound(&self) -> f64 {
+        2.0 / (1.0 + self.ratio())
+    }
+}
+
+/// [`PassFlops`] of one sample's denoising pass over a chunk of `chunk_tokens`
+/// video tokens with `cache_tokens` cached.
+pub fn denoise_pass_flops(cfg: &ModelConfig, chunk_tokens: usize, cache_tokens: usize) -> PassFlops {
+    let d = cfg.dim as f64;
+    let n = chunk_tokens as f64;
+    let lt = if cfg.has_text() { cfg.text_len } else { 0 };
+    let lin = |rows: f64, i: f64, o: f64| 2.0 * rows * i * o;
+    let pd = cfg.patch_dim() as f64;
+    let block = block_forward_cached(cfg, chunk_tokens, cache_tokens + chunk_tokens, lt);
+    let main = lin(n, pd, d) + cfg.layers as f64 * block + lin(n, d, pd);
+    let mcp = if cfg.mcp_enabled() {
+        let nf = cfg.mcp.fusion_layers.len() as f64;
+        lin(n, nf * d, d) + lin(n, d, d) // fuser
+            + lin(n, pd, d) + lin(n, 2.0 * d, d) // embed, W_1
+            + cfg.mcp.blocks_per_depth as f64 * block
+            + lin(n, d, pd)
+    } else {
+        0.0
+    };
+    PassFlops { main, mcp }
+}
+
 /// Query × key tile of the flash kernel's forward (`kernels/flash_attn.cu`:
 /// 16 rows a warp × 4 warps, 64 keys): a tile with any allowed pair is
 /// computed whole, one with none is skipped.

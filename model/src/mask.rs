@@ -21,10 +21,28 @@ pub struct TokenTag {
 }
 
 impl TokenTag {
+    /// The tag of a token of latent frame `frame` at chunk size `m`: block
+    /// `2c` for video, `2c + 1` for actions, with chunk `c = frame / m`.
+    pub fn of_frame(frame: usize, m: usize, action: bool, noisy: bool) -> Self {
+        Self { block: 2 * (frame / m) as i64 + action as i64, noisy }
+    }
+
     /// One u32 per token for the fused attention kernel: `block·2 + noisy`.
     pub fn code(&self) -> u32 {
         (self.block as u32) * 2 + self.noisy as u32
     }
+}
+
+/// Tags of `per_frame` tokens of each latent frame of `frames`, frame-major
+/// (a stream's tokens in sequence order).
+pub fn frame_tags(
+    frames: std::ops::Range<usize>,
+    per_frame: usize,
+    m: usize,
+    action: bool,
+    noisy: bool,
+) -> Vec<TokenTag> {
+    frames.flat_map(|f| std::iter::repeat_n(TokenTag::of_frame(f, m, action, noisy), per_frame)).collect()
 }
 
 /// The mask rule for one (query, key) pair.
@@ -70,16 +88,9 @@ impl SequenceLayout {
     /// Tags of every token in sequence order, for chunk size `m`.
     pub fn tags(&self, m: usize) -> Vec<TokenTag> {
         let mut tags = Vec::with_capacity(self.len());
-        for noisy in [true, false] {
-            for f in 0..self.frames {
-                let t = TokenTag { block: 2 * (f / m) as i64, noisy };
-                tags.extend(std::iter::repeat_n(t, self.video_per_frame));
-            }
-        }
-        for noisy in [true, false] {
-            for f in 0..self.frames {
-                let t = TokenTag { block: 2 * (f / m) as i64 + 1, noisy };
-                tags.extend(std::iter::repeat_n(t, self.actions_per_frame));
+        for (action, per_frame) in [(false, self.video_per_frame), (true, self.actions_per_frame)] {
+            for noisy in [true, false] {
+                tags.extend(frame_tags(0..self.frames, per_frame, m, action, noisy));
             }
         }
         tags

@@ -4,12 +4,13 @@
 //! Checkpoint names follow Next Forcing's `_build_mcp_modules`:
 //! `mcp_hidden_fuser.{0,2}`, `mcp_input_projections.{k}`, `mcp_blocks.{k}.{j}`.
 
-use candle_core::{Result as CResult, Tensor};
+use candle_core::{Device, Result as CResult, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::Result;
-use crate::layers::{Linear, WanBlock};
+use crate::layers::{run_blocks, BlockInputs, Linear, Positions, RopeTable, StackRun, TokenMod, WanBlock};
 use crate::params::{Init, ParamBuilder};
+use crate::recompute::RecomputeGrads;
 
 /// Std of the normal init of the fusion MLP and the W_k (`_initialize_mcp_projection_weights`).
 pub const MCP_PROJ_INIT_STD: f64 = 0.02;
@@ -90,6 +91,55 @@ impl McpDepth {
     pub fn fuse_input(&self, h_prev: &Tensor, embedded: &Tensor) -> CResult<Tensor> {
         self.w_k.forward(&Tensor::cat(&[h_prev, embedded], 2)?)
     }
+
+    /// The depth's input sequence: its future tokens `z = W_k[h_prev ;
+    /// Embed(x_t^[k])]` (Eq. 6), then the context it attends (see
+    /// [`McpChain::context`]). Training passes the context; inference has it
+    /// in the depth's KV cache and passes none.
+    pub fn sequence(&self, h_prev: &Tensor, embedded: &Tensor, context: Option<&Tensor>) -> CResult<Tensor> {
+        let z = self.fuse_input(h_prev, embedded)?; // (B, N, D)
+        match context {
+            Some(c) => Tensor::cat(&[&z, c], 1),
+            None => Ok(z),
+        }
+    }
+}
+
+/// RoPE of an MCP depth's future tokens: the video positions of `frames`
+/// frames from `first_frame`, offset by `shift = k·M` frames (the depth
+/// predicts frame j + k·M in the slot of frame j).
+pub fn future_rope(
+    cfg: &ModelConfig,
+    frames: usize,
+    grid: (usize, usize),
+    first_frame: usize,
+    shift: usize,
+    device: &Device,
+) -> CResult<RopeTable> {
+    let pos = Positions::video(frames, grid.0, grid.1, (first_frame + shift) as f64);
+    RopeTable::new(&pos, cfg.head_dim(), cfg.rope_theta, device)
+}
+
+/// What every depth of a training chain shares: the text, the context's
+/// modulation and RoPE (after the future tokens), the mask and recomputation.
+#[derive(Clone, Copy, Debug)]
+pub struct ChainInputs<'a> {
+    pub text: crate::layers::BlocksText<'a>,
+    /// The context `(B, L_ctx, D)` ([`McpChain::context`]).
+    pub context: &'a Tensor,
+    pub m_context: &'a TokenMod,
+    pub rope_context: &'a RopeTable,
+    pub mask: Option<&'a crate::mask::AttnMask>,
+    pub recompute: Option<&'a RecomputeGrads>,
+}
+
+/// One depth's own inputs: its embedded noisy target `(B, N, D)`, their
+/// modulation and their RoPE ([`future_rope`]).
+#[derive(Clone, Debug)]
+pub struct DepthInput {
+    pub embedded: Tensor,
+    pub m: TokenMod,
+    pub rope: RopeTable,
 }
 
 /// The fusion MLP and the chain of depths.
@@ -118,6 +168,43 @@ impl McpChain {
             depths.push(McpDepth { w_k, blocks });
         }
         Ok(Self { fuser, depths, fusion_layers: cfg.mcp.fusion_layers.clone() })
+    }
+
+    /// The context the depths attend after their future tokens, in the
+    /// training sequence and in the inference cache alike: the fused clean
+    /// video features (Eq. 5 over the clean video positions), then the
+    /// backbone's final-layer action states (either may be absent: a commit
+    /// of actions alone, a video-only model, but not both).
+    pub fn context(fused_clean_video: Option<&Tensor>, final_actions: Option<&Tensor>) -> CResult<Tensor> {
+        match (fused_clean_video, final_actions) {
+            (Some(v), Some(a)) => Tensor::cat(&[v, a], 1),
+            (Some(t), None) | (None, Some(t)) => Ok(t.clone()),
+            (None, None) => candle_core::bail!("MCP context: neither video features nor action states"),
+        }
+    }
+
+    /// The causal chain (Eq. 6–7) over the first `inputs.len()` depths:
+    /// depth k runs its blocks over `[W_k[h^(k−1) ; Embed(x_t^[k])] | context]`
+    /// and hands its outputs at the future positions, h^k, to depth k+1;
+    /// `h0` is the fused main-model features of the noisy video (h^0).
+    /// Returns h^1, h^2, … `(B, N, D)`, one per input.
+    pub fn forward(&self, h0: &Tensor, inputs: &[DepthInput], shared: &ChainInputs<'_>) -> CResult<Vec<Tensor>> {
+        if inputs.len() > self.depths.len() {
+            candle_core::bail!("MCP chain: {} depth inputs for {} depths", inputs.len(), self.depths.len());
+        }
+        let mut h_prev = h0.clone();
+        let mut out = Vec::with_capacity(inputs.len());
+        for (depth, input) in self.depths.iter().zip(inputs) {
+            let n = input.embedded.dims()[1];
+            let seq = depth.sequence(&h_prev, &input.embedded, Some(shared.context))?;
+            let m = TokenMod::cat(&[&input.m, shared.m_context])?;
+            let rope = RopeTable::cat(&[&input.rope, shared.rope_context])?;
+            let inp = BlockInputs { text: shared.text, m: &m, rope: &rope, mask: shared.mask };
+            let run = StackRun { recompute: shared.recompute, ..StackRun::default() };
+            h_prev = run_blocks(&depth.blocks, &seq, &inp, &run)?.hidden.narrow(1, 0, n)?;
+            out.push(h_prev.clone());
+        }
+        Ok(out)
     }
 }
 

@@ -9,10 +9,7 @@ use candle_core::{DType, Device, Result as CResult, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{
-    patchify, BlocksText, ConditionEmbedder, CrossText, Head, KeyValue, Linear, RopeTable, TokenMod, WanBlock,
-};
-use crate::mask::AttnMask;
+use crate::layers::{patchify, ConditionEmbedder, Head, Linear, WanBlock};
 use crate::mcp::McpChain;
 use crate::params::{ParamBuilder, ParamStore};
 
@@ -198,95 +195,5 @@ impl WanModel {
             )),
             (None, None) => Ok(None),
         }
-    }
-
-    /// Runs `blocks` over `x (B, L, D)` with the compact modulation `m` (the training path);
-    /// returns the final hidden states and, for each index of `collect` (in
-    /// that order), the output of that block. With `recompute`, each block's
-    /// activations are recomputed in backward (its parameters' gradients
-    /// land in that store: see [`crate::recompute`]).
-    #[allow(clippy::too_many_arguments)] // issue 32/31: one block path with an argument struct
-    pub fn run_blocks(
-        blocks: &[WanBlock],
-        x: &Tensor,
-        text: Option<&Tensor>,
-        m: &TokenMod,
-        rope: &RopeTable,
-        mask: Option<&AttnMask>,
-        collect: &[usize],
-        recompute: Option<&crate::recompute::RecomputeGrads>,
-    ) -> CResult<(Tensor, Vec<Tensor>)> {
-        let mut h = x.clone();
-        let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
-        for (i, block) in blocks.iter().enumerate() {
-            h = match recompute {
-                Some(g) => crate::recompute::checkpointed_block(block, &h, text, m, rope, mask, g)?,
-                None => block.forward_fused(&h, text, m, rope, mask)?,
-            };
-            if crate::memtrace_on() {
-                crate::memtrace(h.device(), &format!("forward, after block {i}"));
-            }
-            for (slot, &l) in collect.iter().enumerate() {
-                if l == i {
-                    collected[slot] = Some(h.clone());
-                }
-            }
-        }
-        Ok((h, collected.into_iter().map(|c| c.expect("collected layer exists (validated)")).collect()))
-    }
-
-    /// [`Self::run_blocks`] with per-token modulation `m (B, L, 6, D)` and an
-    /// additive mask (the composite reference path; inference builds its
-    /// sequences this way).
-    pub fn run_blocks_per_token(
-        blocks: &[WanBlock],
-        x: &Tensor,
-        text: Option<&Tensor>,
-        m: &Tensor,
-        rope: &RopeTable,
-        mask: Option<&Tensor>,
-        collect: &[usize],
-    ) -> CResult<(Tensor, Vec<Tensor>)> {
-        let mut h = x.clone();
-        let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
-        for (i, block) in blocks.iter().enumerate() {
-            h = block.forward(&h, text.map(CrossText::Raw), m, rope, mask, None)?.0;
-            for (slot, &l) in collect.iter().enumerate() {
-                if l == i {
-                    collected[slot] = Some(h.clone());
-                }
-            }
-        }
-        Ok((h, collected.into_iter().map(|c| c.expect("collected layer exists (validated)")).collect()))
-    }
-
-    /// Like [`Self::run_blocks`] over the main blocks, but each block's
-    /// self-attention also sees `past[i]` and the new keys/values are returned
-    /// per block (inference with a KV cache).
-    #[allow(clippy::too_many_arguments)] // issue 32/31: one block path with an argument struct
-    pub fn run_blocks_cached(
-        &self,
-        x: &Tensor,
-        text: BlocksText<'_>,
-        m: &Tensor,
-        rope: &RopeTable,
-        mask: Option<&Tensor>,
-        past: Option<&[KeyValue]>,
-        collect: &[usize],
-    ) -> CResult<(Tensor, Vec<KeyValue>, Vec<Tensor>)> {
-        let mut h = x.clone();
-        let mut kvs = Vec::with_capacity(self.blocks.len());
-        let mut collected: Vec<Option<Tensor>> = vec![None; collect.len()];
-        for (i, block) in self.blocks.iter().enumerate() {
-            let (out, kv) = block.forward(&h, text.block(i), m, rope, mask, past.map(|p| &p[i]))?;
-            h = out;
-            kvs.push(kv);
-            for (slot, &l) in collect.iter().enumerate() {
-                if l == i {
-                    collected[slot] = Some(h.clone());
-                }
-            }
-        }
-        Ok((h, kvs, collected.into_iter().map(|c| c.expect("collected layer exists")).collect()))
     }
 }

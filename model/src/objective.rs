@@ -21,9 +21,11 @@ use serde::{Deserialize, Serialize};
 use crate::config::ObjectiveConfig;
 use crate::draws::{Batch, BatchDims, NoiseDraw, StepDraws};
 use crate::error::Result;
-use crate::layers::{unpatchify, ConditionEmbedder, Positions, RopeTable, TokenMod};
+use crate::layers::{
+    run_blocks, unpatchify, BlockInputs, BlocksText, ConditionEmbedder, Positions, RopeTable, StackRun, TokenMod,
+};
 use crate::mask::{AttnMask, SequenceLayout};
-use crate::mcp::ChunkShift;
+use crate::mcp::{future_rope, ChainInputs, ChunkShift, DepthInput, McpChain};
 use crate::model::WanModel;
 use crate::ops;
 use crate::schedule::{Schedule, Schedules};
@@ -275,8 +277,11 @@ impl Objective {
         let recomputed =
             (self.cfg.recompute == crate::config::Recompute::Blocks).then(crate::recompute::RecomputeGrads::default);
         let rc = recomputed.as_ref();
-        let (h, collected) =
-            WanModel::run_blocks(&model.blocks, &x, text.as_ref(), &mods, &rope, Some(&mask), &collect, rc)?;
+        let text = text.as_ref().map_or(BlocksText::None, BlocksText::Shared);
+        let inp = BlockInputs { text, m: &mods, rope: &rope, mask: Some(&mask) };
+        let main =
+            run_blocks(&model.blocks, &x, &inp, &StackRun { collect: &collect, recompute: rc, ..Default::default() })?;
+        let h = &main.hidden;
 
         let v_pred = model.head.video(&h.narrow(1, 0, nv)?, &temb_nv)?; // (B, Nv, C·ph·pw)
         let v_pred = unpatchify(&v_pred, dims.channels, f, dims.height, dims.width, ph, pw)?;
@@ -302,57 +307,52 @@ impl Objective {
             None => None,
         };
 
-        // --- MCP chain
+        // --- MCP chain (Eq. 5–7): depths with valid frames at this M; the rest contribute 0
         let mut mcp_losses = Vec::with_capacity(cfg.mcp.depths);
         if let Some(chain) = &model.mcp {
             let video_len = 2 * nv;
             let fused = chain
                 .fuser
-                .forward(&collected.iter().map(|c| c.narrow(1, 0, video_len)).collect::<CResult<Vec<_>>>()?)?; // (B, 2Nv, D)
-            let mut h_prev = fused.narrow(1, 0, nv)?;
-            let rest_len = x.dims()[1] - nv;
-            // context after the future tokens: fused clean video, backbone final-layer actions
-            let mut ctx = vec![fused.narrow(1, nv, nv)?];
-            if na > 0 {
-                ctx.push(h.narrow(1, video_len, 2 * na)?);
-            }
-            let m_rest = mods.narrow_groups(f, mods.groups.groups() - f)?; // clean video + actions
-            let rope_rest = rope.narrow(nv, rest_len)?;
-            for (k, depth) in chain.depths.iter().enumerate() {
-                let shift = ChunkShift { depth: k + 1, chunk_size: m, frames: f };
-                if shift.valid_frames() == 0 {
-                    // every frame is padding: this depth and all later ones contribute 0
-                    for _ in k..chain.depths.len() {
-                        mcp_losses.push(Tensor::zeros((), DType::F32, &dev)?);
-                    }
-                    break;
-                }
-                let d = &draws.mcp[k];
-                let xk0 = shift.apply(&x0)?;
-                let (xkt, k_target) = noise(&xk0, d, &s.mcp, &dims, true)?;
+                .forward(&main.collected.iter().map(|c| c.narrow(1, 0, video_len)).collect::<CResult<Vec<_>>>()?)?; // (B, 2Nv, D)
+            let actions_final = (na > 0).then(|| h.narrow(1, video_len, 2 * na)).transpose()?;
+            let context = McpChain::context(Some(&fused.narrow(1, nv, nv)?), actions_final.as_ref())?;
+            let m_context = mods.narrow_groups(f, mods.groups.groups() - f)?; // clean video + actions
+            let rope_context = rope.narrow(nv, x.dims()[1] - nv)?;
+            let active: Vec<ChunkShift> = (1..=chain.depths.len())
+                .map(|k| ChunkShift { depth: k, chunk_size: m, frames: f })
+                .take_while(|shift| shift.valid_frames() > 0)
+                .collect();
+            let mut targets = Vec::with_capacity(active.len());
+            let mut inputs = Vec::with_capacity(active.len());
+            for shift in &active {
+                let d = &draws.mcp[shift.depth - 1];
+                let (xkt, k_target) = noise(&shift.apply(&x0)?, d, &s.mcp, &dims, true)?;
                 let t_k: Vec<f64> = d.ids.iter().map(|&i| s.mcp.timestep(i)).collect();
                 let (temb_k, m_k) = stream_time(ce, &t_k, &dims, hw)?;
-                let z = depth.fuse_input(&h_prev, &model.embed_video(&xkt)?)?; // Eq. 6, (B, Nv, D)
-                let mut seq = vec![z];
-                seq.extend(ctx.iter().cloned());
-                let seq = Tensor::cat(&seq, 1)?; // (B, L, D)
-                let mk = TokenMod::cat(&[&m_k, &m_rest])?;
-                let rope_future = RopeTable::new(
-                    &Positions::video(f, gh, gw, shift.shift() as f64),
-                    cfg.head_dim(),
-                    cfg.rope_theta,
-                    &dev,
-                )?;
-                let rope_k = RopeTable::cat(&[&rope_future, &rope_rest])?;
-                let (out, _) =
-                    WanModel::run_blocks(&depth.blocks, &seq, text.as_ref(), &mk, &rope_k, Some(&mask), &[], rc)?;
-                h_prev = out.narrow(1, 0, nv)?;
-                let pred = model.head.video(&h_prev, &temb_k)?;
+                let rope_k = future_rope(cfg, f, (gh, gw), 0, shift.shift(), &dev)?;
+                inputs.push(DepthInput { embedded: model.embed_video(&xkt)?, m: m_k, rope: rope_k });
+                targets.push((k_target, temb_k));
+            }
+            let shared = ChainInputs {
+                text,
+                context: &context,
+                m_context: &m_context,
+                rope_context: &rope_context,
+                mask: Some(&mask),
+                recompute: rc,
+            };
+            let outs = chain.forward(&fused.narrow(1, 0, nv)?, &inputs, &shared)?;
+            for ((shift, h_k), (k_target, temb_k)) in active.iter().zip(&outs).zip(&targets) {
+                let d = &draws.mcp[shift.depth - 1];
+                let pred = model.head.video(h_k, temb_k)?;
                 let pred = unpatchify(&pred, dims.channels, f, dims.height, dims.width, ph, pw)?;
-                let valid = shift.valid();
-                let w_k = weights(d, &s.mcp, &dims, true, Some(&valid), &dev)?;
+                let w_k = weights(d, &s.mcp, &dims, true, Some(&shift.valid()), &dev)?;
                 let count = (b * shift.valid_frames() * dims.channels * dims.height * dims.width) as f64;
-                mcp_losses.push(ops::weighted_mse(&pred, &k_target, &w_k, count)?);
+                mcp_losses.push(ops::weighted_mse(&pred, k_target, &w_k, count)?);
+            }
+            // a depth whose every frame is padding (k·M ≥ F), and every later one, contributes 0
+            for _ in active.len()..chain.depths.len() {
+                mcp_losses.push(Tensor::zeros((), DType::F32, &dev)?);
             }
         }
 

@@ -24,7 +24,7 @@ use candle_core::backend::{BackendDevice, BackendStorage};
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, TensorId, Var};
 
-use crate::layers::{GroupMap, RopeTable, TokenMod, WanBlock};
+use crate::layers::{CrossText, GroupMap, RopeTable, TokenMod, WanBlock};
 use crate::mask::AttnMask;
 
 /// Gradients of checkpointed blocks' parameters, filled during backward.
@@ -159,22 +159,17 @@ impl CustomOp3 for BlockRecompute {
         crate::memtrace(x.device(), "recompute backward, start");
         let x = Var::from_tensor(&x.detach())?;
         let m = Var::from_tensor(&m.detach())?;
-        let text = if self.has_text { Some(Var::from_tensor(&text.detach())?) } else { None };
+        let text_var = if self.has_text { Some(Var::from_tensor(&text.detach())?) } else { None };
         let tm = TokenMod { m: m.as_tensor().clone(), groups: self.groups.clone() };
-        let y = self.block.forward_fused(
-            x.as_tensor(),
-            text.as_ref().map(|t| t.as_tensor()),
-            &tm,
-            &self.rope,
-            self.mask.as_ref(),
-        )?;
+        let text = text_var.as_ref().map(|t| CrossText::Raw(t.as_tensor()));
+        let (y, _) = self.block.forward(x.as_tensor(), text, &tm, &self.rope, self.mask.as_ref(), None)?;
         // d/dy Σ(y ⊙ grad) = grad exactly: the block's backward sees the outer gradient
         crate::memtrace(x.device(), "recompute backward, block forward again");
         let mut g = (y * grad.detach())?.sum_all()?.backward_release()?;
         crate::memtrace(x.device(), "recompute backward, block backward");
         let gx = g.remove(x.as_tensor());
         let gm = g.remove(m.as_tensor());
-        let gt = text.as_ref().and_then(|t| g.remove(t.as_tensor()));
+        let gt = text_var.as_ref().and_then(|t| g.remove(t.as_tensor()));
         // what is left are the block's parameters
         for &id in g.get_ids() {
             self.grads.add(id, g.get_id(id).expect("an id the store listed"))?;
@@ -194,15 +189,16 @@ pub fn checkpointed_block(
     mask: Option<&AttnMask>,
     grads: &RecomputeGrads,
 ) -> Result<Tensor> {
-    let out = block
-        .forward_fused(
-            &x.detach(),
-            text.map(|t| t.detach()).as_ref(),
-            &TokenMod { m: m.m.detach(), groups: m.groups.clone() },
-            rope,
-            mask,
-        )?
-        .detach();
+    let detached_text = text.map(|t| t.detach());
+    let (out, _) = block.forward(
+        &x.detach(),
+        detached_text.as_ref().map(CrossText::Raw),
+        &TokenMod { m: m.m.detach(), groups: m.groups.clone() },
+        rope,
+        mask,
+        None,
+    )?;
+    let out = out.detach();
     let dummy;
     let t3 = match text {
         Some(t) => t,

@@ -21,6 +21,20 @@
 //!   then the shared head. Both chunks are committed, so one main-model
 //!   trajectory advances two chunks.
 //!
+//! World-action mode: when the model has an action stream and no actions
+//! are given, the actions are generated too, as a world action model does
+//! (paper §3.4, two stages: video dynamics, then actions by inverse
+//! dynamics). After each chunk's video is committed, its noisy action tokens
+//! (block `2c+1`, which see the clean video of chunk c) are denoised by the
+//! main model in a trajectory of their own on the action schedule
+//! (`action_shift`), then committed, so later chunks see them as context;
+//! the context's actions are decoded the same way, chunk by chunk.
+//!
+//! Every pass goes through the training path ([`run_blocks`]: the fused
+//! kernels and the flash attention on CUDA), with the new tokens' queries
+//! attending `[cache ; themselves]` under the training mask rules; the cache
+//! holds `(B, L, H, Dh)` keys/values in the model's dtype on its device.
+//!
 //! Text CFG (optional): `v = v_u + s·(v_c − v_u)`, the unconditional branch
 //! seeing the model's null text embedding ([`WanModel::null_text`]: zeros
 //! unless one is given; training's text dropout uses the same one),
@@ -47,15 +61,19 @@ use candle_core::{DType, Device, Result as CResult, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{unpatchify, BlocksText, KeyValue, Positions, RopeTable, TimeCond, WanBlock};
-use crate::mask::{BlockMask, TokenTag};
+use crate::layers::{
+    run_blocks, unpatchify, BlockInputs, BlocksText, KeyValue, Positions, RopeTable, StackRun, TimeCond, TokenMod,
+    WanBlock,
+};
+use crate::mask::{frame_tags, AttnMask, TokenTag};
+use crate::mcp::{future_rope, McpChain};
 use crate::model::WanModel;
 use crate::params::{ParamBuilder, ParamStore};
 use crate::rng::Rng;
 use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
 
 mod settings;
-pub use settings::{Conditioning, Generated, Mode, PassCounts, SampleConfig, SAMPLE_NOISE};
+pub use settings::{Conditioning, Generated, Mode, PassCounts, SampleConfig, SAMPLE_ACTION_NOISE, SAMPLE_NOISE};
 
 /// Keys/values of cached clean tokens, one entry per block, and their tags.
 #[derive(Clone, Debug, Default)]
@@ -69,11 +87,17 @@ impl Cache {
         (!self.tags.is_empty()).then_some(self.kv.as_slice())
     }
 
+    /// The mask of new tokens `tags` over `[cache ; themselves]`.
+    fn mask(&self, tags: &[TokenTag], window: usize, dev: &Device) -> AttnMask {
+        let keys: Vec<TokenTag> = self.tags.iter().chain(tags).copied().collect();
+        AttnMask::new(tags.to_vec(), keys, window, dev)
+    }
+
     /// Appends new keys/values, detached: the parameters are `Var`s, so
     /// every output records its graph, and a cache holding that graph would
     /// keep every intermediate of every pass alive.
     fn append(&mut self, kv: Vec<KeyValue>, tags: Vec<TokenTag>) -> CResult<()> {
-        let kv: Vec<KeyValue> = kv.into_iter().map(|p| KeyValue { k: p.k.detach(), v: p.v.detach() }).collect();
+        let kv: Vec<KeyValue> = kv.iter().map(KeyValue::detach).collect();
         if self.tags.is_empty() {
             self.kv = kv;
         } else {
@@ -94,12 +118,13 @@ impl Cache {
         }
         let dev = self.kv[0].k.device().clone();
         let idx = Tensor::new(keep.as_slice(), &dev)?;
-        for kv in &mut self.kv {
-            *kv =
-                KeyValue { k: kv.k.contiguous()?.index_select(&idx, 2)?, v: kv.v.contiguous()?.index_select(&idx, 2)? };
-        }
+        self.kv = self.kv.iter().map(|kv| kv.select(&idx)).collect::<CResult<_>>()?;
         self.tags = keep.iter().map(|&j| self.tags[j as usize]).collect();
         Ok(())
+    }
+
+    fn bytes(&self) -> usize {
+        self.kv.iter().map(KeyValue::bytes).sum()
     }
 }
 
@@ -113,26 +138,11 @@ fn text_of(kv: &Option<(Vec<KeyValue>, Vec<KeyValue>)>, mcp: bool) -> BlocksText
     }
 }
 
-/// `blocks` over `x` with each block's self-attention also seeing `past[i]`;
-/// returns the output and each block's new keys/values (the MCP depth's
-/// counterpart of [`WanModel::run_blocks_cached`]).
-fn run_blocks_past(
-    blocks: &[WanBlock],
-    x: &Tensor,
-    text: BlocksText<'_>,
-    m: &Tensor,
-    rope: &RopeTable,
-    mask: &Tensor,
-    past: Option<&[KeyValue]>,
-) -> CResult<(Tensor, Vec<KeyValue>)> {
-    let mut h = x.clone();
-    let mut kvs = Vec::with_capacity(blocks.len());
-    for (i, block) in blocks.iter().enumerate() {
-        let (out, kv) = block.forward(&h, text.block(i), m, rope, Some(mask), past.map(|p| &p[i]))?;
-        h = out;
-        kvs.push(kv);
-    }
-    Ok((h, kvs))
+/// One time conditioning `(1, 6, D)` as the compact modulation of `n`
+/// tokens in each of `bx` rows: one group.
+fn one_group(proj: &Tensor, bx: usize, n: usize) -> CResult<TokenMod> {
+    let (_, six, d) = proj.dims3()?;
+    TokenMod::uniform(proj.unsqueeze(1)?.broadcast_as((bx, 1, six, d))?.contiguous()?, n)
 }
 
 /// Broadcasts per-row conditioning `(1, …)` over `(bx, n, …)` tokens.
@@ -142,7 +152,30 @@ fn expand(t: &Tensor, bx: usize, n: usize) -> CResult<Tensor> {
     t.unsqueeze(1)?.broadcast_as(shape)?.contiguous()
 }
 
-/// The state of one rollout: caches, committed chunks, pass counters.
+/// What every denoising pass of a trajectory shares: the noisy chunk's RoPE
+/// and mask over the cache, and the MCP depth's (parallel mode); built once
+/// per trajectory, not per Euler step.
+#[derive(Debug)]
+struct PassInputs {
+    /// (committed video frames, main cache tokens) it was built for.
+    at: (usize, usize),
+    rope: RopeTable,
+    mask: AttnMask,
+    mcp: Option<(RopeTable, AttnMask)>,
+}
+
+/// Where a rollout's actions come from.
+#[derive(Debug)]
+enum Actions {
+    /// A video-only model.
+    None,
+    /// Given `(B, F_a, A, action_dim)` for every committed frame (action-conditioned rollout).
+    Given(Tensor),
+    /// Generated chunk by chunk (world-action mode).
+    Generated,
+}
+
+/// The state of one rollout: caches, committed frames, pass counters.
 #[derive(Debug)]
 pub struct Rollout<'a> {
     model: &'a WanModel,
@@ -152,17 +185,21 @@ pub struct Rollout<'a> {
     bx: usize,
     height: usize,
     width: usize,
-    /// The projected text's cross-attention keys/values `(bx, H, L_text, Dh)`
+    /// The projected text's cross-attention keys/values `(bx, L_text, H, Dh)`
     /// (`[cond ; uncond]` with CFG), once per main block and per depth-1 MCP
     /// block (parallel mode): the text is the same in every pass.
     text_kv: Option<(Vec<KeyValue>, Vec<KeyValue>)>,
-    /// Given actions `(B, F_a, A, action_dim)`.
-    actions: Option<Tensor>,
+    actions: Actions,
     main: Cache,
     /// The depth-1 MCP blocks' cache of the context (parallel mode only).
     mcp: Option<Cache>,
-    committed: usize,
+    /// Latent frames of video committed, and of actions (they differ only
+    /// inside a world-action step, between a chunk's video and its actions).
+    video_frames: usize,
+    action_frames: usize,
     counts: PassCounts,
+    peak_cache_bytes: usize,
+    pass_inputs: Option<PassInputs>,
     clean_video: TimeCond,
     clean_action: Option<TimeCond>,
 }
@@ -205,7 +242,7 @@ impl<'a> Rollout<'a> {
             Some(t) => {
                 let per = |blocks: &[WanBlock]| -> Result<Vec<KeyValue>> {
                     let kvs = blocks.iter().map(|b| b.text_keys_values(t)).collect::<CResult<Vec<_>>>()?;
-                    Ok(kvs.into_iter().flatten().map(|kv| KeyValue { k: kv.k.detach(), v: kv.v.detach() }).collect())
+                    Ok(kvs.into_iter().flatten().map(|kv| kv.detach()).collect())
                 };
                 let mcp = match (&model.mcp, cfg.mode) {
                     (Some(chain), Mode::Parallel) => per(&chain.depths[0].blocks)?,
@@ -224,18 +261,13 @@ impl<'a> Rollout<'a> {
                         actual: format!("{d:?}"),
                     });
                 }
-                Some(a.to_device(model.device())?)
+                Actions::Given(a.to_device(model.device())?)
             }
-            (None, true) => {
-                return Err(ModelError::Input(format!(
-                    "the model has an action stream [F, {}, {}] but no actions were given",
-                    mc.actions_per_frame, mc.action_dim
-                )))
-            }
+            (None, true) => Actions::Generated,
             (Some(_), false) => {
                 return Err(ModelError::Input("actions given but the model is video-only (action_dim = 0)".into()))
             }
-            (None, false) => None,
+            (None, false) => Actions::None,
         };
         let detach = |t: TimeCond| TimeCond { temb: t.temb.detach(), proj: t.proj.detach() };
         let clean_video = detach(model.condition_embedder.time(&[0.0])?);
@@ -251,8 +283,11 @@ impl<'a> Rollout<'a> {
             actions,
             main: Cache::default(),
             mcp: (cfg.mode == Mode::Parallel).then(Cache::default),
-            committed: 0,
+            video_frames: 0,
+            action_frames: 0,
             counts: PassCounts::default(),
+            peak_cache_bytes: 0,
+            pass_inputs: None,
             clean_video,
             clean_action,
         })
@@ -262,14 +297,34 @@ impl<'a> Rollout<'a> {
         self.counts
     }
 
-    /// Chunks in the cache (context and committed generated chunks).
+    /// Chunks of video in the cache (context and committed generated chunks).
     pub fn committed_chunks(&self) -> usize {
-        self.committed
+        self.video_frames / self.cfg.chunk_size
     }
 
     /// Tokens in the main cache (after window eviction).
     pub fn cache_tokens(&self) -> usize {
         self.main.tags.len()
+    }
+
+    /// Bytes of keys/values held now (main and MCP caches, text excluded).
+    pub fn cache_bytes(&self) -> usize {
+        self.main.bytes() + self.mcp.as_ref().map_or(0, Cache::bytes)
+    }
+
+    /// The most [`Self::cache_bytes`] held after any commit so far.
+    pub fn peak_cache_bytes(&self) -> usize {
+        self.peak_cache_bytes
+    }
+
+    /// Bytes of the text's cached cross-attention keys/values.
+    pub fn text_cache_bytes(&self) -> usize {
+        self.text_kv.as_ref().map_or(0, |(a, b)| a.iter().chain(b).map(KeyValue::bytes).sum())
+    }
+
+    /// Whether the actions are generated (world-action mode).
+    pub fn generates_actions(&self) -> bool {
+        matches!(self.actions, Actions::Generated)
     }
 
     fn grid(&self) -> (usize, usize) {
@@ -279,6 +334,11 @@ impl<'a> Rollout<'a> {
 
     fn chunk_shape(&self, frames: usize) -> [usize; 5] {
         [self.batch, self.model.cfg.latent_channels, frames, self.height, self.width]
+    }
+
+    fn action_chunk_shape(&self) -> [usize; 4] {
+        let mc = &self.model.cfg;
+        [self.batch, self.cfg.chunk_size, mc.actions_per_frame, mc.action_dim]
     }
 
     /// Both CFG branches see the same latents.
@@ -301,26 +361,33 @@ impl<'a> Rollout<'a> {
         }
     }
 
-    /// Initial noise `(B, C, M, H, W)` of chunk `chunk`, keyed by sample and chunk.
-    pub fn initial_noise(&self, chunk: usize) -> Result<Tensor> {
-        let shape = self.chunk_shape(self.cfg.chunk_size);
+    /// Keyed standard normals of `shape` (`[B, …]`): sample b draws with key
+    /// `[tag, first_sample + b, chunk]`.
+    fn keyed_noise(&self, tag: u64, chunk: usize, shape: &[usize]) -> Result<Tensor> {
         let per: usize = shape[1..].iter().product();
         let mut v = Vec::with_capacity(self.batch * per);
         for b in 0..self.batch {
-            let mut rng = Rng::keyed(self.cfg.seed, &[SAMPLE_NOISE, self.cfg.first_sample + b as u64, chunk as u64]);
+            let mut rng = Rng::keyed(self.cfg.seed, &[tag, self.cfg.first_sample + b as u64, chunk as u64]);
             v.extend(rng.normals_f32(per));
         }
-        Ok(Tensor::from_vec(v, shape.as_slice(), self.model.device())?)
+        Ok(Tensor::from_vec(v, shape, self.model.device())?)
     }
 
-    /// Commits clean chunks `x0 (B, C, n·M, H, W)` after the committed ones:
-    /// one clean pass (t = 0) of their video and given actions through the
-    /// main blocks, whose keys/values join the cache; in parallel mode also
-    /// through the depth-1 MCP blocks (fused clean-video features and
-    /// final-layer action states), for the MCP cache.
+    /// Initial noise `(B, C, M, H, W)` of chunk `chunk`, keyed by sample and chunk.
+    pub fn initial_noise(&self, chunk: usize) -> Result<Tensor> {
+        self.keyed_noise(SAMPLE_NOISE, chunk, &self.chunk_shape(self.cfg.chunk_size))
+    }
+
+    /// Initial noise `(B, M, A, action_dim)` of chunk `chunk`'s actions (world-action mode).
+    pub fn initial_action_noise(&self, chunk: usize) -> Result<Tensor> {
+        self.keyed_noise(SAMPLE_ACTION_NOISE, chunk, &self.action_chunk_shape())
+    }
+
+    /// Commits clean chunks `x0 (B, C, n·M, H, W)` after the committed ones,
+    /// with their given actions (action-conditioned rollout); in world-action
+    /// mode the video only (its actions follow by [`Self::commit_actions`]).
     pub fn commit(&mut self, x0: &Tensor) -> Result<()> {
-        let model = self.model;
-        let mc = &model.cfg;
+        let mc = &self.model.cfg;
         let m = self.cfg.chunk_size;
         let d = x0.dims();
         if d.len() != 5
@@ -340,21 +407,15 @@ impl<'a> Rollout<'a> {
                 actual: format!("{d:?}"),
             });
         }
-        let (f, f0) = (d[2], self.committed * m);
-        let (gh, gw) = self.grid();
-        let hw = gh * gw;
-        let (bx, dev) = (self.bx, model.device().clone());
-        let block = |frame: usize, action: bool| 2 * (frame / m) as i64 + action as i64;
-
-        let mut hidden = vec![model.embed_video(&self.dup(x0)?)?]; // (bx, f·hw, D)
-        let mut mods = vec![expand(&self.clean_video.proj, bx, f * hw)?];
-        let mut pos = vec![Positions::video(f, gh, gw, f0 as f64)];
-        let mut tags: Vec<TokenTag> = (f0..f0 + f)
-            .flat_map(|fr| std::iter::repeat_n(TokenTag { block: block(fr, false), noisy: false }, hw))
-            .collect();
-        let na = match (&self.actions, &self.clean_action) {
-            (Some(a), Some(ca)) => {
-                let a_pf = mc.actions_per_frame;
+        if self.action_frames != self.video_frames {
+            return Err(ModelError::Input(format!(
+                "committing video frames {}.. before the actions of frames {}..{} (world-action mode commits a chunk's actions first)",
+                self.video_frames, self.action_frames, self.video_frames
+            )));
+        }
+        let (f, f0) = (d[2], self.video_frames);
+        let given = match &self.actions {
+            Actions::Given(a) => {
                 if a.dims()[1] < f0 + f {
                     return Err(ModelError::Input(format!(
                         "actions cover {} frames but committing frames {f0}..{} needs them (action-conditioned rollout)",
@@ -362,61 +423,112 @@ impl<'a> Rollout<'a> {
                         f0 + f
                     )));
                 }
-                hidden.push(model.embed_actions(&self.dup(&a.narrow(1, f0, f)?)?)?); // (bx, f·A, D)
-                mods.push(expand(&ca.proj, bx, f * a_pf)?);
-                pos.push(Positions::actions(f, a_pf, f0 as f64));
-                tags.extend(
-                    (f0..f0 + f)
-                        .flat_map(|fr| std::iter::repeat_n(TokenTag { block: block(fr, true), noisy: false }, a_pf)),
-                );
-                f * a_pf
+                Some(a.narrow(1, f0, f)?)
             }
-            _ => 0,
+            _ => None,
         };
+        self.commit_tokens(Some(x0), given.as_ref())
+    }
+
+    /// Commits the generated actions `a0 (B, M, A, action_dim)` of the last
+    /// committed video chunk (world-action mode).
+    pub fn commit_actions(&mut self, a0: &Tensor) -> Result<()> {
+        if !self.generates_actions() {
+            return Err(ModelError::Input(
+                "commit_actions outside world-action mode (actions are given or absent)".into(),
+            ));
+        }
+        expect_shape("committed actions", a0.dims(), &self.action_chunk_shape())?;
+        if self.action_frames + self.cfg.chunk_size != self.video_frames {
+            return Err(ModelError::Input(format!(
+                "actions of frames {}..{} committed, but the video is committed up to frame {}",
+                self.action_frames,
+                self.action_frames + self.cfg.chunk_size,
+                self.video_frames
+            )));
+        }
+        self.commit_tokens(None, Some(a0))
+    }
+
+    /// One clean pass (t = 0) of video `x0` (frames from the committed
+    /// video's end) and actions `a0` (frames from the committed actions'
+    /// end) through the main blocks, whose keys/values join the cache; in
+    /// parallel mode also through the depth-1 MCP blocks (the context of
+    /// [`McpChain::context`]: fused clean-video features, final-layer action
+    /// states), for the MCP cache.
+    fn commit_tokens(&mut self, x0: Option<&Tensor>, a0: Option<&Tensor>) -> Result<()> {
+        let model = self.model;
+        let mc = &model.cfg;
+        let m = self.cfg.chunk_size;
+        let (gh, gw) = self.grid();
+        let hw = gh * gw;
+        let (bx, dev) = (self.bx, model.device().clone());
+
+        let (mut hidden, mut mods, mut pos, mut tags) = (vec![], vec![], vec![], vec![]);
+        let (f0, fa0) = (self.video_frames, self.action_frames);
+        let fv = x0.map_or(0, |x| x.dims()[2]);
+        if let Some(x0) = x0 {
+            hidden.push(model.embed_video(&self.dup(x0)?)?); // (bx, fv·hw, D)
+            mods.push(one_group(&self.clean_video.proj, bx, fv * hw)?);
+            pos.push(Positions::video(fv, gh, gw, f0 as f64));
+            tags.extend(frame_tags(f0..f0 + fv, hw, m, false, false));
+        }
+        let fa = a0.map_or(0, |a| a.dims()[1]);
+        let na = fa * mc.actions_per_frame;
+        if let (Some(a0), Some(ca)) = (a0, &self.clean_action) {
+            hidden.push(model.embed_actions(&self.dup(a0)?)?); // (bx, fa·A, D)
+            mods.push(one_group(&ca.proj, bx, na)?);
+            pos.push(Positions::actions(fa, mc.actions_per_frame, fa0 as f64));
+            tags.extend(frame_tags(fa0..fa0 + fa, mc.actions_per_frame, m, true, false));
+        }
         let x = Tensor::cat(&hidden, 1)?; // (bx, L_new, D)
-        let mods = Tensor::cat(&mods, 1)?; // (bx, L_new, 6, D)
+        let mods = TokenMod::cat(&mods.iter().collect::<Vec<_>>())?;
         let pos = Positions::concat(&pos.iter().collect::<Vec<_>>());
         let rope = RopeTable::new(&pos, mc.head_dim(), mc.rope_theta, &dev)?;
-        let keys: Vec<TokenTag> = self.main.tags.iter().chain(&tags).copied().collect();
-        let mask = BlockMask::from_tags(&tags, &keys, self.cfg.window).additive(&dev)?;
+        let mask = self.main.mask(&tags, self.cfg.window, &dev);
         let chain = model.mcp.as_ref().filter(|_| self.mcp.is_some());
-        let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
-        let (h, kvs, collected) = model.run_blocks_cached(
-            &x,
-            text_of(&self.text_kv, false),
-            &mods,
-            &rope,
-            Some(&mask),
-            self.main.past(),
-            &collect,
-        )?;
+        let collect = match (chain, x0) {
+            (Some(c), Some(_)) => c.fusion_layers.clone(),
+            _ => vec![],
+        };
+        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &rope, mask: Some(&mask) };
+        let run = StackRun { past: self.main.past(), collect: &collect, keep_kv: true, ..Default::default() };
+        let out = run_blocks(&model.blocks, &x, &inp, &run)?;
         self.counts.main_commit += 1;
 
         if let (Some(chain), Some(cache)) = (chain, self.mcp.as_mut()) {
-            let nv = f * hw;
-            let fused =
-                chain.fuser.forward(&collected.iter().map(|c| c.narrow(1, 0, nv)).collect::<CResult<Vec<_>>>()?)?; // (bx, nv, D)
-            let mut ctx = vec![fused];
-            if na > 0 {
-                ctx.push(h.narrow(1, nv, na)?); // final-layer action states (bx, na, D)
-            }
-            let ctx = Tensor::cat(&ctx, 1)?;
-            let mkeys: Vec<TokenTag> = cache.tags.iter().chain(&tags).copied().collect();
-            let mmask = BlockMask::from_tags(&tags, &mkeys, self.cfg.window).additive(&dev)?;
-            let blocks = &chain.depths[0].blocks;
-            let (_, mkv) =
-                run_blocks_past(blocks, &ctx, text_of(&self.text_kv, true), &mods, &rope, &mmask, cache.past())?;
-            cache.append(mkv, tags.clone())?;
+            let nv = fv * hw;
+            let fused = match x0 {
+                Some(_) => Some(
+                    chain
+                        .fuser
+                        .forward(&out.collected.iter().map(|c| c.narrow(1, 0, nv)).collect::<CResult<Vec<_>>>()?)?,
+                ),
+                None => None,
+            };
+            let final_actions = (na > 0).then(|| out.hidden.narrow(1, nv, na)).transpose()?;
+            let ctx = McpChain::context(fused.as_ref(), final_actions.as_ref())?;
+            let mmask = cache.mask(&tags, self.cfg.window, &dev);
+            let inp = BlockInputs { text: text_of(&self.text_kv, true), m: &mods, rope: &rope, mask: Some(&mmask) };
+            let run = StackRun { past: cache.past(), keep_kv: true, ..Default::default() };
+            let mout = run_blocks(&chain.depths[0].blocks, &ctx, &inp, &run)?;
+            cache.append(mout.kv, tags.clone())?;
             self.counts.mcp_commit += 1;
         }
-        self.main.append(kvs, tags)?;
-        self.committed += f / m;
-        // Every later query (noisy chunk `committed`, its MCP tokens, later commits) has block ≥ 2·committed.
-        let next = 2 * self.committed as i64;
+        self.main.append(out.kv, tags)?;
+        self.video_frames += fv;
+        self.action_frames += fa;
+        if !self.generates_actions() {
+            self.action_frames = self.video_frames; // given with the video, or none
+        }
+        // Every later query (the next noisy video or actions, its MCP tokens, later commits) has
+        // block ≥ 2·(first chunk without committed actions).
+        let next = 2 * (self.action_frames / m) as i64;
         self.main.evict(next, self.cfg.window)?;
         if let Some(c) = self.mcp.as_mut() {
             c.evict(next, self.cfg.window)?;
         }
+        self.peak_cache_bytes = self.peak_cache_bytes.max(self.cache_bytes());
         Ok(())
     }
 
@@ -438,7 +550,13 @@ impl<'a> Rollout<'a> {
             }
             _ => return Err(ModelError::Input("a next chunk (MCP) was given outside parallel mode".into())),
         };
-        let i = self.committed;
+        if self.action_frames != self.video_frames {
+            return Err(ModelError::Input(format!(
+                "denoising the video of frames {}.. before the actions of frames {}..{} are committed",
+                self.video_frames, self.action_frames, self.video_frames
+            )));
+        }
+        let f0 = self.video_frames;
         let (gh, gw) = self.grid();
         let n = m * gh * gw;
         let (bx, dev) = (self.bx, model.device().clone());
@@ -446,67 +564,104 @@ impl<'a> Rollout<'a> {
         let (ph, pw) = (mc.patch[1], mc.patch[2]);
 
         let tc = model.condition_embedder.time(&[TIMESTEP_SCALE * sigma])?;
-        let mods = expand(&tc.proj, bx, n)?; // (bx, n, 6, D)
+        let mods = one_group(&tc.proj, bx, n)?;
         let temb = expand(&tc.temb, bx, n)?; // (bx, n, D)
-        let tags = vec![TokenTag { block: 2 * i as i64, noisy: true }; n];
-        let mask_for = |cache: &Cache| -> CResult<Tensor> {
-            let keys: Vec<TokenTag> = cache.tags.iter().chain(&tags).copied().collect();
-            BlockMask::from_tags(&tags, &keys, self.cfg.window).additive(&dev)
-        };
+        let at = (f0, self.main.tags.len());
+        if self.pass_inputs.as_ref().is_none_or(|p| p.at != at || (chain.is_some() && p.mcp.is_none())) {
+            let tags = frame_tags(f0..f0 + m, gh * gw, m, false, true);
+            let rope = RopeTable::new(&Positions::video(m, gh, gw, f0 as f64), mc.head_dim(), mc.rope_theta, &dev)?;
+            let mcp = match (&self.mcp, chain) {
+                (Some(cache), Some(_)) => Some((
+                    future_rope(mc, m, (gh, gw), f0, m, &dev)?, // depth 1: the chunk after, +M frames
+                    cache.mask(&tags, self.cfg.window, &dev),
+                )),
+                _ => None,
+            };
+            let mask = self.main.mask(&tags, self.cfg.window, &dev);
+            self.pass_inputs = Some(PassInputs { at, rope, mask, mcp });
+        }
+        let p = self.pass_inputs.as_ref().expect("built above");
 
         // --- main model on chunk i
-        let rope = RopeTable::new(&Positions::video(m, gh, gw, (i * m) as f64), mc.head_dim(), mc.rope_theta, &dev)?;
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
         let tokens = model.embed_video(&self.dup(x)?)?; // (bx, n, D)
-        let (hid, _, collected) = model.run_blocks_cached(
-            &tokens,
-            text_of(&self.text_kv, false),
-            &mods,
-            &rope,
-            Some(&mask_for(&self.main)?),
-            self.main.past(),
-            &collect,
-        )?;
-        self.counts.main_denoise += 1;
-        let v = unpatchify(&model.head.video(&hid, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
-        let v = self.guide(v)?;
+        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &p.rope, mask: Some(&p.mask) };
+        let run = StackRun { past: self.main.past(), collect: &collect, ..Default::default() };
+        let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
+        let v = unpatchify(&model.head.video(&out.hidden, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
 
         // --- depth-1 MCP on chunk i+1, from the fused features of chunk i (Eq. 5–6)
-        let v_next = match (chain, x_next, &self.mcp) {
-            (Some(chain), Some(xn), Some(cache)) => {
-                let fused = chain.fuser.forward(&collected)?; // h_prev^0 (bx, n, D)
+        let v_next = match (chain, x_next, &self.mcp, &p.mcp) {
+            (Some(chain), Some(xn), Some(cache), Some((rope_z, mmask))) => {
+                let fused = chain.fuser.forward(&out.collected)?; // h^0 (bx, n, D)
                 let depth = &chain.depths[0];
-                let z = depth.fuse_input(&fused, &model.embed_video(&self.dup(xn)?)?)?; // (bx, n, D)
-                let rope_z = RopeTable::new(
-                    &Positions::video(m, gh, gw, ((i + 1) * m) as f64),
-                    mc.head_dim(),
-                    mc.rope_theta,
-                    &dev,
-                )?;
-                let (out, _) = run_blocks_past(
-                    &depth.blocks,
-                    &z,
-                    text_of(&self.text_kv, true),
-                    &mods,
-                    &rope_z,
-                    &mask_for(cache)?,
-                    cache.past(),
-                )?;
-                self.counts.mcp_denoise += 1;
-                let vn =
-                    unpatchify(&model.head.video(&out, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
-                Some(self.guide(vn)?)
+                let z = depth.sequence(&fused, &model.embed_video(&self.dup(xn)?)?, None)?; // (bx, n, D)
+                let inp = BlockInputs { text: text_of(&self.text_kv, true), m: &mods, rope: rope_z, mask: Some(mmask) };
+                let run = StackRun { past: cache.past(), ..Default::default() };
+                let mout = run_blocks(&depth.blocks, &z, &inp, &run)?;
+                let vn = unpatchify(&model.head.video(&mout.hidden, &temb)?, c, m, h, w, ph, pw)?
+                    .to_dtype(DType::F32)?
+                    .detach();
+                Some(vn)
             }
             _ => None,
         };
+        self.counts.main_denoise += 1;
+        self.counts.mcp_denoise += v_next.is_some() as usize;
+        let v_next = v_next.map(|vn| self.guide(vn)).transpose()?;
+        let v = self.guide(v)?;
         Ok((v, v_next))
+    }
+
+    /// The velocity of the actions of the last committed video chunk (world-
+    /// action mode) at noise level `sigma` from their noisy values
+    /// `a (B, M, A, action_dim)`: noisy action tokens of block `2c+1`, which
+    /// see the clean video of chunk c (inverse dynamics). f32, CFG applied.
+    pub fn action_velocity(&mut self, a: &Tensor, sigma: f64) -> Result<Tensor> {
+        let model = self.model;
+        let mc = &model.cfg;
+        let m = self.cfg.chunk_size;
+        expect_shape("noisy actions", a.dims(), &self.action_chunk_shape())?;
+        let ace = match (&self.actions, &model.condition_embedder_action) {
+            (Actions::Generated, Some(ace)) => ace,
+            _ => return Err(ModelError::Input("action velocity outside world-action mode".into())),
+        };
+        if self.action_frames + m != self.video_frames {
+            return Err(ModelError::Input(format!(
+                "denoising the actions of frames {}..{} needs that chunk's video committed (committed up to frame {})",
+                self.action_frames,
+                self.action_frames + m,
+                self.video_frames
+            )));
+        }
+        let fa0 = self.action_frames;
+        let (bx, dev) = (self.bx, model.device().clone());
+        let n = m * mc.actions_per_frame;
+        let tc = ace.time(&[TIMESTEP_SCALE * sigma])?;
+        let mods = one_group(&tc.proj, bx, n)?;
+        let temb = expand(&tc.temb, bx, n)?;
+        let tags = frame_tags(fa0..fa0 + m, mc.actions_per_frame, m, true, true);
+        let rope = RopeTable::new(
+            &Positions::actions(m, mc.actions_per_frame, fa0 as f64),
+            mc.head_dim(),
+            mc.rope_theta,
+            &dev,
+        )?;
+        let tokens = model.embed_actions(&self.dup(a)?)?; // (bx, n, D)
+        let mask = self.main.mask(&tags, self.cfg.window, &dev);
+        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &rope, mask: Some(&mask) };
+        let run = StackRun { past: self.main.past(), ..Default::default() };
+        let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
+        self.counts.action_denoise += 1;
+        let v = model.head.action(&out.hidden, &temb)?.reshape((bx, m, mc.actions_per_frame, mc.action_dim))?;
+        Ok(self.guide(v.to_dtype(DType::F32)?.detach())?)
     }
 
     /// One denoising trajectory from the keyed initial noise: chunk i (=
     /// committed chunks) and, when `two`, chunk i+1 by the MCP. Euler on the
     /// s_main sigmas, `x += v·(σ_next − σ)`. Nothing is committed.
     pub fn denoise(&mut self, two: bool) -> Result<(Tensor, Option<Tensor>)> {
-        let i = self.committed;
+        let i = self.committed_chunks();
         let mut x = self.initial_noise(i)?;
         let mut xn = if two { Some(self.initial_noise(i + 1)?) } else { None };
         let sig = euler_sigmas(self.cfg.shift, self.cfg.steps);
@@ -521,6 +676,54 @@ impl<'a> Rollout<'a> {
         self.counts.trajectories += 1;
         self.counts.chunks += 1 + two as usize;
         Ok((x, xn))
+    }
+
+    /// The actions of the last committed video chunk (world-action mode):
+    /// one trajectory of `steps` Euler steps on the action sigmas
+    /// (`action_shift`) from the keyed action noise. Nothing is committed.
+    pub fn denoise_actions(&mut self) -> Result<Tensor> {
+        let chunk = self.action_frames / self.cfg.chunk_size;
+        let mut a = self.initial_action_noise(chunk)?;
+        let sig = euler_sigmas(self.cfg.action_shift, self.cfg.steps);
+        for s in 0..self.cfg.steps {
+            let v = self.action_velocity(&a, sig[s])?;
+            a = (a + (v * (sig[s + 1] - sig[s]))?)?;
+        }
+        Ok(a)
+    }
+
+    /// Commits video chunks `x0 (B, C, n·M, H, W)`; in world-action mode
+    /// chunk by chunk, each followed by its decoded actions (committed
+    /// unless `last_actions_pending`, for the final chunk of a rollout,
+    /// whose actions nothing follows). Returns the decoded actions
+    /// `(B, n·M, A, action_dim)` (world-action mode).
+    fn advance(&mut self, x0: &Tensor, commit_last_actions: bool) -> Result<Option<Tensor>> {
+        if !self.generates_actions() {
+            self.commit(x0)?;
+            return Ok(None);
+        }
+        let m = self.cfg.chunk_size;
+        let n = x0.dims()[2] / m;
+        let mut decoded = Vec::with_capacity(n);
+        for j in 0..n {
+            self.commit(&x0.narrow(2, j * m, m)?)?;
+            let a = self.denoise_actions()?;
+            if j + 1 < n || commit_last_actions {
+                self.commit_actions(&a)?;
+            }
+            decoded.push(a);
+        }
+        Ok(Some(Tensor::cat(&decoded, 1)?))
+    }
+
+    /// The last chunk's video is committed only to decode its actions
+    /// (world-action mode); without actions to decode nothing is committed.
+    fn finish(&mut self, x0: &Tensor) -> Result<Option<Tensor>> {
+        if self.generates_actions() {
+            self.advance(x0, false)
+        } else {
+            Ok(None)
+        }
     }
 }
 
@@ -559,6 +762,38 @@ pub fn generate(
     cond: &Conditioning,
     chunks: usize,
 ) -> Result<Generated> {
+    Ok(rollout(model, cfg, context, cond, chunks, false)?.0)
+}
+
+/// Wall times of a rollout, the device synchronised at each boundary.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RolloutTimes {
+    /// The context's commit (and its decoded actions in world-action mode).
+    pub prefill_s: f64,
+    /// Each trajectory with the commits that follow it, in plan order.
+    pub trajectories_s: Vec<f64>,
+}
+
+/// [`generate`] with the time of the prefill and of each trajectory (the
+/// device synchronised after each, so a time is the chunk's latency).
+pub fn generate_timed(
+    model: &WanModel,
+    cfg: &SampleConfig,
+    context: &Tensor,
+    cond: &Conditioning,
+    chunks: usize,
+) -> Result<(Generated, RolloutTimes)> {
+    rollout(model, cfg, context, cond, chunks, true)
+}
+
+fn rollout(
+    model: &WanModel,
+    cfg: &SampleConfig,
+    context: &Tensor,
+    cond: &Conditioning,
+    chunks: usize,
+    timed: bool,
+) -> Result<(Generated, RolloutTimes)> {
     cfg.validate(&model.cfg)?;
     if chunks == 0 {
         return Err(ModelError::Input("chunks K = 0: nothing to generate (ask for at least one chunk)".into()));
@@ -578,8 +813,21 @@ pub fn generate(
             )));
         }
     }
+    cfg.check_cache(d[2] / m, chunks)?;
+    let mut times = RolloutTimes::default();
+    let mut clock = std::time::Instant::now();
+    let mut lap = |acc: &mut f64| -> Result<()> {
+        if timed {
+            model.device().synchronize()?;
+            *acc = clock.elapsed().as_secs_f64();
+            clock = std::time::Instant::now();
+        }
+        Ok(())
+    };
     let mut r = Rollout::new(model, cfg, cond, d[0], d[3], d[4])?;
-    r.commit(&context.to_dtype(DType::F32)?.to_device(model.device())?)?;
+    let mut actions = Vec::with_capacity(chunks + 1);
+    actions.extend(r.advance(&context.to_dtype(DType::F32)?.to_device(model.device())?, true)?);
+    lap(&mut times.prefill_s)?;
     let mut out = Vec::with_capacity(chunks);
     for (t, &n) in plan.iter().enumerate() {
         let (x, xn) = r.denoise(n == 2)?;
@@ -587,12 +835,24 @@ pub fn generate(
             Some(xn) => Tensor::cat(&[&x, &xn], 2)?, // (B, C, 2M, H, W)
             None => x,
         };
-        if t + 1 < plan.len() {
-            r.commit(&new)?;
-        }
+        let decoded = if t + 1 < plan.len() { r.advance(&new, true)? } else { r.finish(&new)? };
+        actions.extend(decoded);
         out.push(new);
+        let mut dt = 0.0;
+        lap(&mut dt)?;
+        if timed {
+            times.trajectories_s.push(dt);
+        }
     }
-    Ok(Generated { latents: Tensor::cat(&out, 2)?, counts: r.counts() })
+    let actions = if actions.is_empty() { None } else { Some(Tensor::cat(&actions, 1)?) };
+    let generated = Generated {
+        latents: Tensor::cat(&out, 2)?,
+        actions,
+        counts: r.counts(),
+        peak_cache_bytes: r.peak_cache_bytes(),
+        text_cache_bytes: r.text_cache_bytes(),
+    };
+    Ok((generated, times))
 }
 
 /// The model without its MCP modules (the zero-overhead deployment): the
@@ -684,6 +944,7 @@ mod tests {
         let dev = Device::Cpu;
         let tags: Vec<TokenTag> = [0, 1, 2, 3, 4, 5].iter().map(|&b| TokenTag { block: b, noisy: false }).collect();
         let k = Tensor::arange(0f32, 6.0, &dev).unwrap().reshape((1, 1, 6, 1)).unwrap();
+        let k = k.transpose(1, 2).unwrap(); // (B, L, H, Dh)
         let mut c = Cache { kv: vec![KeyValue { k: k.clone(), v: k }], tags };
         c.evict(6, 3).unwrap(); // queries at block ≥ 6 see blocks ≥ 3
         assert_eq!(c.tags.iter().map(|t| t.block).collect::<Vec<_>>(), vec![3, 4, 5]);

@@ -104,9 +104,11 @@ fn text_and_action_shapes() {
     c.cond.actions = Some(zeros(&[1, 8, 2, 5]));
     let e = c.err();
     assert!(e.contains("actions") && e.contains("[1, F, 2, 4]") && e.contains("[1, 8, 2, 5]"), "{e}");
+    // no actions for an action model: world-action mode, which generates them (tests/sample_world_action.rs)
     let mut c = Case::good();
     c.cond.actions = None;
-    assert!(c.err().contains("no actions were given"));
+    let g = generate(&model(&c.cfg, 0), &c.sc, &c.context, &c.cond, c.chunks).unwrap();
+    assert_eq!(g.actions.unwrap().dims(), &[1, 2 + 2 * 2, 2, 4]);
     // 2 context frames + 1 committed chunk of 2 need 4 frames of actions
     let mut c = Case::good();
     c.cond.actions = Some(zeros(&[1, 3, 2, 4]));
@@ -170,4 +172,20 @@ fn conditioning_the_model_does_not_take() {
     c.cfg.action_dim = 0;
     let e = c.err();
     assert!(e.contains("video-only"), "{e}");
+}
+
+#[test]
+fn more_chunks_than_the_cache_may_hold() {
+    // 1 context + 4 chunks of M = 2 with an unlimited window keep 10 frames
+    let mut c = Case { chunks: 4, ..Case::good() };
+    c.cond.actions = Some(zeros(&[1, 10, 2, 4]));
+    c.sc.max_cache_frames = Some(6);
+    let e = c.err();
+    assert!(e.contains("1 context + 4 generated chunks") && e.contains("10 latent frames"), "{e}");
+    assert!(e.contains("max_cache_frames = 6"), "{e}");
+    // a window of 4 blocks keeps 3 chunks in view: 6 frames fit
+    c.sc.window = 4;
+    generate(&model(&c.cfg, 0), &c.sc, &c.context, &c.cond, c.chunks).unwrap();
+    c.sc.max_cache_frames = Some(0);
+    assert!(c.err().contains("max_cache_frames = 0"), "{}", c.err());
 }

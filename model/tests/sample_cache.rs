@@ -10,8 +10,8 @@ mod common;
 
 use candle_core::{DType, Tensor};
 use common::*;
-use nf_model::layers::{unpatchify, Positions, RopeTable};
-use nf_model::mask::{BlockMask, SequenceLayout};
+use nf_model::layers::{run_blocks, unpatchify, BlockInputs, BlocksText, Positions, RopeTable, StackRun, TokenMod};
+use nf_model::mask::{AttnMask, SequenceLayout};
 use nf_model::rng::Rng;
 use nf_model::sample::{generate, Conditioning, Mode, Rollout, SampleConfig, SAMPLE_NOISE};
 use nf_model::schedule::{euler_sigmas, TIMESTEP_SCALE};
@@ -91,11 +91,15 @@ fn reference_branch(
     let mods = Tensor::cat(&mods, 1).unwrap();
     let pos = Positions::concat(&pos.iter().collect::<Vec<_>>());
     let rope = RopeTable::new(&pos, cfg.head_dim(), cfg.rope_theta, &dev()).unwrap();
-    let mask = BlockMask::training(&layout, m, window).additive(&dev()).unwrap();
+    let mask = AttnMask::training(&layout, m, window, &dev());
     let text = model.project_text(text).unwrap();
+    let text = text.as_ref().map_or(BlocksText::None, BlocksText::Shared);
     let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
-    let (hid, collected) =
-        WanModel::run_blocks_per_token(&model.blocks, &xs, text.as_ref(), &mods, &rope, Some(&mask), &collect).unwrap();
+    // per-token modulation: one group per token
+    let tm = TokenMod::uniform(mods.clone(), 1).unwrap();
+    let inp = BlockInputs { text, m: &tm, rope: &rope, mask: Some(&mask) };
+    let main = run_blocks(&model.blocks, &xs, &inp, &StackRun { collect: &collect, ..Default::default() }).unwrap();
+    let (hid, collected) = (main.hidden, main.collected);
     let at = i * m * hw;
     let n = m * hw;
     let v = model.head.video(&hid.narrow(1, at, n).unwrap(), &expand(&tn.temb, b, n)).unwrap();
@@ -123,8 +127,9 @@ fn reference_branch(
         let rope_future =
             RopeTable::new(&Positions::video(f, gh, gw, m as f64), cfg.head_dim(), cfg.rope_theta, &dev()).unwrap();
         let rope_k = RopeTable::cat(&[&rope_future, &rope.narrow(nv, rest).unwrap()]).unwrap();
-        let (out, _) =
-            WanModel::run_blocks_per_token(&depth.blocks, &seq, text.as_ref(), &mk, &rope_k, Some(&mask), &[]).unwrap();
+        let mk = TokenMod::uniform(mk, 1).unwrap();
+        let inp = BlockInputs { text, m: &mk, rope: &rope_k, mask: Some(&mask) };
+        let out = run_blocks(&depth.blocks, &seq, &inp, &StackRun::default()).unwrap().hidden;
         let vn = model.head.video(&out.narrow(1, at, n).unwrap(), &expand(&tn.temb, b, n)).unwrap();
         unpatchify(&vn, c, m, h, w, 2, 2).unwrap()
     });

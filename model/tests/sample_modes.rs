@@ -40,18 +40,42 @@ fn parallel_mode_advances_two_chunks_per_main_trajectory() {
         (
             Mode::Standard,
             4,
-            PassCounts { main_denoise: 12, main_commit: 4, mcp_denoise: 0, mcp_commit: 0, trajectories: 4, chunks: 4 },
+            PassCounts {
+                main_denoise: 12,
+                main_commit: 4,
+                action_denoise: 0,
+                mcp_denoise: 0,
+                mcp_commit: 0,
+                trajectories: 4,
+                chunks: 4,
+            },
         ),
         (
             Mode::Parallel,
             4,
-            PassCounts { main_denoise: 6, main_commit: 2, mcp_denoise: 6, mcp_commit: 2, trajectories: 2, chunks: 4 },
+            PassCounts {
+                main_denoise: 6,
+                main_commit: 2,
+                action_denoise: 0,
+                mcp_denoise: 6,
+                mcp_commit: 2,
+                trajectories: 2,
+                chunks: 4,
+            },
         ),
         // odd K: the last chunk is a main-only trajectory
         (
             Mode::Parallel,
             5,
-            PassCounts { main_denoise: 9, main_commit: 3, mcp_denoise: 6, mcp_commit: 3, trajectories: 3, chunks: 5 },
+            PassCounts {
+                main_denoise: 9,
+                main_commit: 3,
+                action_denoise: 0,
+                mcp_denoise: 6,
+                mcp_commit: 3,
+                trajectories: 3,
+                chunks: 5,
+            },
         ),
     ] {
         let sc = SampleConfig { chunk_size: 2, steps, mode, ..SampleConfig::default() };

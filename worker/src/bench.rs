@@ -476,7 +476,69 @@ pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result
             ok: false,
         });
     }
+    out.extend(check_rollouts(&cfg, device, dtype, tol)?);
     Ok(out)
+}
+
+/// Relative L2 error of `a` against `b`.
+fn rel_l2(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
+    let a = a.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+    let b = b.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+    let num = (&a - &b)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+    let den = b.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+    Ok((num / den.max(1e-30)).sqrt())
+}
+
+/// KV-cached rollouts on the device (the fused blocks, flash attention over
+/// `[cache ; chunk]`, the cache in the model's dtype) against the same
+/// rollouts on the CPU in f32, whose cached path equals a full recomputation
+/// (`model/tests/sample_cache.rs`): standard and parallel mode with CFG, and
+/// world-action mode. A rollout chains its Euler steps and commits, so its
+/// tolerance is 3× the step's.
+fn check_rollouts(
+    cfg: &nf_model::ModelConfig,
+    device: &Device,
+    dtype: DType,
+    tol: f64,
+) -> nf_model::Result<Vec<CheckRow>> {
+    use nf_model::sample::{generate, Conditioning, Mode, SampleConfig};
+    let cpu = WanModel::init(cfg, 3, DType::F32, &Device::Cpu)?;
+    let dev = WanModel::init(cfg, 3, dtype, device)?;
+    let randn = |shape: &[usize], seed: u64| {
+        let n = shape.iter().product();
+        Tensor::from_vec(nf_model::rng::Rng::new(seed).normals_f32(n), shape, &Device::Cpu)
+    };
+    let (b, h, w, m) = (2, 8, 8, 2);
+    let context = randn(&[b, cfg.latent_channels, 2 * m, h, w], 70)?;
+    let text = cfg.has_text().then(|| randn(&[b, cfg.text_len, cfg.text_dim], 71)).transpose()?;
+    let actions =
+        cfg.has_actions().then(|| randn(&[b, 8 * m, cfg.actions_per_frame, cfg.action_dim], 72)).transpose()?;
+    let on = |t: &Option<Tensor>| t.as_ref().map(|t| t.to_device(device)).transpose();
+    let mut rows = vec![];
+    for (what, mode, given) in [
+        ("standard", Mode::Standard, true),
+        ("parallel", Mode::Parallel, true),
+        ("world-action", Mode::Parallel, false),
+    ] {
+        let sc = SampleConfig { chunk_size: m, steps: 4, mode, cfg_scale: Some(3.0), ..SampleConfig::default() };
+        let acts = if given { actions.clone() } else { None };
+        let cc = Conditioning { text: text.clone(), actions: acts.clone() };
+        let cd = Conditioning { text: on(&text)?, actions: on(&acts)? };
+        let want = generate(&cpu, &sc, &context, &cc, 3)?;
+        let got = generate(&dev, &sc, &context.to_device(device)?, &cd, 3)?;
+        let mut err = rel_l2(&got.latents, &want.latents)?;
+        if let (Some(a), Some(b)) = (&got.actions, &want.actions) {
+            err = err.max(rel_l2(a, b)?);
+        }
+        let rtol = 3.0 * tol;
+        rows.push(CheckRow {
+            what: format!("cached rollout, {what} mode with CFG, 3 chunks (device vs CPU f32)"),
+            rel_err: err,
+            tol: rtol,
+            ok: err <= rtol,
+        });
+    }
+    Ok(rows)
 }
 
 #[cfg(test)]

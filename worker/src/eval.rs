@@ -229,7 +229,7 @@ pub fn rollout_eval_keep(
                 clip.clip_id, opts.context_chunks
             )));
         }
-        let g = generate_clip(model, sc, *index, clip, opts.context_chunks, k)?;
+        let g = generate_clip(model, sc, *index, clip, opts.context_chunks, k, false)?; // scored against the clip: its actions condition the rollout
         add_counts(&mut counts, &g.counts);
         seconds += g.seconds;
         chunks_done += k;

@@ -92,6 +92,14 @@ pub struct RolloutArgs {
     /// Seed of the initial noise (clip i draws with sample index i).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// World-action mode: ignore the clips' actions and generate them with
+    /// the video (each chunk's actions decoded from its video, as a world
+    /// action model does); written beside the video.
+    #[arg(long)]
+    pub generate_actions: bool,
+    /// The most latent frames the KV cache may hold; a longer rollout is refused before it starts.
+    #[arg(long)]
+    pub max_cache_frames: Option<usize>,
 }
 
 impl RolloutArgs {
@@ -104,6 +112,7 @@ impl RolloutArgs {
             cfg_scale: self.cfg_scale,
             window: self.window.unwrap_or(base.window),
             seed: self.seed,
+            max_cache_frames: self.max_cache_frames,
             mode,
             ..base
         }
@@ -210,12 +219,14 @@ pub fn read_clips(
     }
 }
 
-/// One clip's rollout inputs: context `(1, C, c0·M, H, W)` and conditioning.
+/// One clip's rollout inputs: context `(1, C, c0·M, H, W)` and conditioning
+/// (the clip's actions unless `generate_actions`).
 pub fn clip_inputs(
     clip: &Clip,
     model: &WanModel,
     context_chunks: usize,
     m: usize,
+    generate_actions: bool,
 ) -> Result<(Tensor, Conditioning), GenerateError> {
     let dev = model.device();
     let (_, f, _, _) = clip.latents.dims4()?;
@@ -240,11 +251,16 @@ pub fn clip_inputs(
         }
         (_, false) => None,
     };
+    if generate_actions && !model.cfg.has_actions() {
+        return Err(GenerateError::Usage("--generate-actions: the model has no action stream (action_dim = 0)".into()));
+    }
     let actions = match (&clip.actions, model.cfg.has_actions()) {
+        _ if generate_actions => None,
         (Some(a), true) => Some(a.unsqueeze(0)?.to_device(dev)?),
         (None, true) => {
             return Err(GenerateError::Usage(format!(
-                "clip {} has no actions but the model has an action stream (action-conditioned rollout needs them)",
+                "clip {} has no actions but the model has an action stream: an action-conditioned rollout needs \
+                 them (or pass --generate-actions to generate them)",
                 clip.clip_id
             )))
         }
@@ -262,7 +278,12 @@ pub struct GeneratedClip {
     pub context: Tensor,
     /// `(C, K·M, H, W)`, f32 on CPU.
     pub generated: Tensor,
+    /// `((c0 + K)·M, A, action_dim)`, f32 on CPU: the decoded actions of
+    /// every frame (world-action mode).
+    pub actions: Option<Tensor>,
     pub counts: PassCounts,
+    /// The most bytes the KV caches held (text cache apart).
+    pub peak_cache_bytes: usize,
     pub seconds: f64,
 }
 
@@ -274,17 +295,21 @@ pub fn generate_clip(
     clip: &Clip,
     context_chunks: usize,
     chunks: usize,
+    generate_actions: bool,
 ) -> Result<GeneratedClip, GenerateError> {
-    let (context, cond) = clip_inputs(clip, model, context_chunks, sc.chunk_size)?;
+    let (context, cond) = clip_inputs(clip, model, context_chunks, sc.chunk_size, generate_actions)?;
     let sc = SampleConfig { first_sample: index as u64, ..sc.clone() };
     let t0 = std::time::Instant::now();
-    let Generated { latents, counts } = sample::generate(model, &sc, &context, &cond, chunks)?;
+    let Generated { latents, actions, counts, peak_cache_bytes, .. } =
+        sample::generate(model, &sc, &context, &cond, chunks)?;
     Ok(GeneratedClip {
         index,
         clip_id: clip.clip_id.clone(),
         context: context.squeeze(0)?.to_device(&Device::Cpu)?.to_dtype(DType::F32)?,
         generated: latents.squeeze(0)?.to_device(&Device::Cpu)?,
+        actions: actions.map(|a| a.squeeze(0)?.to_device(&Device::Cpu)).transpose()?,
         counts,
+        peak_cache_bytes,
         seconds: t0.elapsed().as_secs_f64(),
     })
 }
@@ -316,7 +341,11 @@ pub fn write_output(
                     let (l, d) = t.dims2()?;
                     rec = rec.with_text(t.flatten_all()?.to_vec1::<f32>()?, [l, d]);
                 }
-                if let Some(a) = &clip.actions {
+                if let Some(a) = &g.actions {
+                    // world-action mode: the decoded actions of every frame
+                    let (fa, n, ad) = a.dims3()?;
+                    rec = rec.with_actions(a.flatten_all()?.to_vec1::<f32>()?, [fa, n, ad]);
+                } else if let Some(a) = &clip.actions {
                     let (fa, n, ad) = a.dims3()?;
                     // the actions the rollout was conditioned on; frames past the clip's end are zeros
                     let a = if fa >= f {
@@ -336,6 +365,11 @@ pub fn write_output(
             let mut tensors = HashMap::new();
             tensors.insert("generated".to_string(), stack(&|g| &g.generated)?);
             tensors.insert("context".to_string(), stack(&|g| &g.context)?);
+            if gens.iter().all(|g| g.actions.is_some()) && !gens.is_empty() {
+                // world-action mode: (N, (c0 + K)·M, A, action_dim)
+                let a: Vec<&Tensor> = gens.iter().filter_map(|g| g.actions.as_ref()).collect();
+                tensors.insert("actions".to_string(), Tensor::stack(&a, 0)?);
+            }
             let mut meta = HashMap::new();
             meta.insert(
                 "clip_ids".to_string(),
@@ -398,7 +432,7 @@ pub fn run(
     let mut gens = Vec::with_capacity(clips.len());
     let mut counts = PassCounts::default();
     for (i, clip) in &clips {
-        let g = generate_clip(&model, &sc, *i, clip, rollout.context_chunks, chunks)?;
+        let g = generate_clip(&model, &sc, *i, clip, rollout.context_chunks, chunks, rollout.generate_actions)?;
         tracing::info!("clip {} ({}): {chunks} chunks in {:.2} s", i, g.clip_id, g.seconds);
         add_counts(&mut counts, &g.counts);
         gens.push(g);
@@ -421,6 +455,7 @@ pub fn run(
 pub fn add_counts(a: &mut PassCounts, b: &PassCounts) {
     a.main_denoise += b.main_denoise;
     a.main_commit += b.main_commit;
+    a.action_denoise += b.action_denoise;
     a.mcp_denoise += b.mcp_denoise;
     a.mcp_commit += b.mcp_commit;
     a.trajectories += b.trajectories;
@@ -487,7 +522,7 @@ mod tests {
         assert_eq!(clips.len(), 2);
         let sc = SampleConfig { steps: 2, mode: Mode::Parallel, ..SampleConfig::default() };
         let gens: Vec<GeneratedClip> =
-            clips.iter().map(|(i, c)| generate_clip(&model, &sc, *i, c, 1, 3).unwrap()).collect();
+            clips.iter().map(|(i, c)| generate_clip(&model, &sc, *i, c, 1, 3, false).unwrap()).collect();
         assert_eq!(gens[0].generated.dims(), &[4, 6, 8, 8]);
         assert_eq!(gens[0].counts.trajectories, 2);
         let pq = tmp.path().join("out/gen.parquet");
@@ -519,14 +554,14 @@ mod tests {
         let clips = read_clips(&urls, None, None).unwrap();
         let sc = SampleConfig { steps: 1, ..SampleConfig::default() };
         let (i, clip) = &clips[0];
-        let e = generate_clip(&model, &sc, *i, clip, 9, 1).unwrap_err();
+        let e = generate_clip(&model, &sc, *i, clip, 9, 1, false).unwrap_err();
         assert_eq!(e.exit(), Exit::Usage);
         assert!(e.to_string().contains("16 latent frames") && e.to_string().contains("18"), "{e}");
-        let e = generate_clip(&model, &sc, *i, clip, 1, 0).unwrap_err();
+        let e = generate_clip(&model, &sc, *i, clip, 1, 0, false).unwrap_err();
         assert!(e.to_string().contains("K = 0") && e.exit() == Exit::Usage, "{e}");
         let e = read_clips(&urls, Some(5), None).unwrap_err();
         assert!(e.to_string().contains("only 1 clips"), "{e}");
-        let e = generate_clip(&model, &SampleConfig { chunk_size: 6, ..sc }, *i, clip, 1, 1).unwrap_err();
+        let e = generate_clip(&model, &SampleConfig { chunk_size: 6, ..sc }, *i, clip, 1, 1, false).unwrap_err();
         assert!(e.to_string().contains("M = 6"), "{e}");
     }
 }

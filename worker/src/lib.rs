@@ -40,6 +40,7 @@ pub mod env;
 pub mod eval;
 pub mod exit;
 pub mod flat;
+pub mod gen_bench;
 pub mod generate;
 pub mod init;
 #[cfg(feature = "cuda")]

@@ -149,6 +149,9 @@ enum Cmd {
     },
     /// Training-step benchmark of one device (no data loader, no collectives).
     Bench(BenchArgs),
+    /// Generation benchmark of one device: the KV-cached rollout of `worker
+    /// generate` in standard and parallel mode, CFG off and on (random weights).
+    BenchGenerate(GenBenchArgs),
     /// Each fused CUDA kernel vs the composite ops (errors, fwd+bwd times); needs `--features cuda`.
     CheckKernels,
     /// Loss terms and gradients on the device vs the CPU f32 path (tiny preset).
@@ -205,6 +208,54 @@ struct BenchArgs {
     /// Also time each primitive of one forward pass (device-synchronised).
     #[arg(long)]
     profile_ops: bool,
+}
+
+#[derive(clap::Args)]
+struct GenBenchArgs {
+    /// Model preset: tiny, small, wan5b.
+    #[arg(long, default_value = "small")]
+    preset: String,
+    /// Override the number of main-model layers (fusion layers are clipped to it).
+    #[arg(long)]
+    layers: Option<usize>,
+    /// Override the MCP blocks per depth (the paper's ablation: 1 or 3).
+    #[arg(long)]
+    mcp_blocks: Option<usize>,
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    #[arg(long, default_value_t = 24)]
+    height: usize,
+    #[arg(long, default_value_t = 20)]
+    width: usize,
+    #[arg(long, default_value_t = 2)]
+    chunk_size: usize,
+    #[arg(long, default_value_t = 1)]
+    context_chunks: usize,
+    #[arg(long, default_value_t = 4)]
+    chunks: usize,
+    /// Euler steps per trajectory.
+    #[arg(long, default_value_t = 25)]
+    steps: usize,
+    /// Modes to run (comma-separated): standard, parallel.
+    #[arg(long, default_value = "standard,parallel", value_delimiter = ',')]
+    modes: Vec<nf_model::sample::Mode>,
+    /// CFG scales to run (comma-separated; `off` = no CFG).
+    #[arg(long, default_value = "off,5", value_delimiter = ',')]
+    cfg: Vec<String>,
+    /// Actions given for every frame, or generated (world-action mode).
+    #[arg(long, value_enum, default_value = "given")]
+    actions: nf_worker::gen_bench::BenchActions,
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// bf16 or f32.
+    #[arg(long, default_value = "bf16")]
+    dtype: String,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cuda")]
+    device: String,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 fn init_tracing() {
@@ -295,6 +346,9 @@ fn run(cli: Cli) -> Result<Done, Failed> {
         Cmd::Bench(a) => bench(&a)
             .map(|()| Done::Quiet(ExitCode::SUCCESS))
             .map_err(|e| Failed::new("worker bench", Exit::Failure)(format!("{e:#}"))),
+        Cmd::BenchGenerate(a) => bench_generate(&a)
+            .map(|()| Done::Quiet(ExitCode::SUCCESS))
+            .map_err(|e| Failed::new("worker bench-generate", Exit::Failure)(format!("{e:#}"))),
         Cmd::CheckKernels => check_kernels()
             .map(checked)
             .map_err(|e| Failed::new("worker check-kernels", Exit::Failure)(format!("{e:#}"))),
@@ -409,10 +463,10 @@ fn print_profile(title: &str, head: &str, rows: &[(&str, u64, f64)]) {
     }
 }
 
-fn bench(a: &BenchArgs) -> anyhow::Result<()> {
-    use nf_worker::bench::{run_bench, BenchOptions};
-    let mut model = nf_model::ModelConfig::preset(&a.preset)?;
-    if let Some(l) = a.layers {
+/// A preset with `layers` main layers (fusion layers clipped to them).
+fn bench_model(preset: &str, layers: Option<usize>) -> anyhow::Result<nf_model::ModelConfig> {
+    let mut model = nf_model::ModelConfig::preset(preset)?;
+    if let Some(l) = layers {
         model.layers = l;
         model.mcp.fusion_layers.retain(|&x| x < l);
         if model.mcp.fusion_layers.is_empty() {
@@ -420,6 +474,79 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         }
         model.mcp.blocks_per_depth = model.mcp.blocks_per_depth.min(l);
     }
+    Ok(model)
+}
+
+fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
+    use nf_worker::gen_bench::{run_gen_bench, GenBenchOptions};
+    let mut model = bench_model(&a.preset, a.layers)?;
+    if let Some(n) = a.mcp_blocks {
+        model.mcp.blocks_per_depth = n;
+    }
+    let cfg_scales = a
+        .cfg
+        .iter()
+        .map(|c| match c.as_str() {
+            "off" | "none" => Ok(None),
+            s => s.parse::<f64>().map(Some).map_err(|_| anyhow::anyhow!("--cfg {s:?}: a number or `off`")),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let opts = GenBenchOptions {
+        model,
+        batch: a.batch,
+        chunk_size: a.chunk_size,
+        height: a.height,
+        width: a.width,
+        context_chunks: a.context_chunks,
+        chunks: a.chunks,
+        steps: a.steps,
+        modes: a.modes.clone(),
+        cfg_scales,
+        actions: a.actions,
+        repeats: a.repeats.max(1),
+        dtype: parse_dtype(&a.dtype)?,
+    };
+    let r = run_gen_bench(&opts, &bench_device(&a.device)?)?;
+    println!(
+        "| preset | layers | MCP blocks | mode | CFG | chunks/s | per-chunk (ms) | trajectory (ms) | step (ms) | prefill (ms) | KV cache (MiB) |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    for x in &r.results {
+        println!(
+            "| {} | {} | {} | {} | {} | {:.2} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
+            a.preset,
+            opts.model.layers,
+            opts.model.mcp.blocks_per_depth,
+            x.mode.name(),
+            x.cfg_scale.map(|s| s.to_string()).unwrap_or_else(|| "off".into()),
+            x.chunks_per_s,
+            x.per_chunk_s * 1e3,
+            x.trajectory_s * 1e3,
+            x.pass_s * 1e3,
+            x.prefill_s * 1e3,
+            x.peak_cache_bytes as f64 / (1u64 << 20) as f64
+        );
+    }
+    for cfg in &opts.cfg_scales {
+        if let Some(s) = r.speedup(*cfg) {
+            println!(
+                "parallel ÷ standard (CFG {}): {s:.2}×; FLOP bound 2/(1 + r) = {:.2}× (r = {:.3}), {:.0}% of it",
+                cfg.map(|c| c.to_string()).unwrap_or_else(|| "off".into()),
+                r.parallel_flop_bound,
+                r.mcp_pass_ratio,
+                100.0 * s / r.parallel_flop_bound
+            );
+        }
+    }
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&r)?)?;
+    }
+    Ok(())
+}
+
+fn bench(a: &BenchArgs) -> anyhow::Result<()> {
+    use nf_worker::bench::{run_bench, BenchOptions};
+    let mut model = bench_model(&a.preset, a.layers)?;
     if a.no_mcp {
         model.mcp.depths = 0;
     }

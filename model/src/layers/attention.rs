@@ -1,16 +1,22 @@
 //! Wan attention: q/k/v/o projections with bias, RMSNorm on q and k over the
 //! full width, 3D RoPE on q and k (self-attention only).
+//!
+//! One path for training and inference: tensors stay `(B, L, H, Dh)` (no
+//! layout copies), the primitives are `ops`' fused-first ones (the flash
+//! kernel and fused RMSNorm+RoPE on CUDA), and a self-attention may also see
+//! cached keys/values placed before its own (a KV-cached rollout).
 
 use candle_core::{Result as CResult, Tensor};
 
 use super::linear::Linear;
 use super::rope3d::RopeTable;
 use crate::error::Result;
+use crate::mask::AttnMask;
 use crate::ops;
 use crate::params::{Init, ParamBuilder};
 
-/// Keys and values of a sequence, `(B, H, L, Dh)` each, post-RoPE: what a KV
-/// cache keeps.
+/// Keys and values of a sequence, `(B, L, H, Dh)` each in the model's dtype,
+/// keys RMS-normed and (self-attention) rotated: what a KV cache keeps.
 #[derive(Clone, Debug)]
 pub struct KeyValue {
     pub k: Tensor,
@@ -18,19 +24,46 @@ pub struct KeyValue {
 }
 
 impl KeyValue {
+    /// Tokens L.
     pub fn len(&self) -> usize {
-        self.k.dims()[2]
+        self.k.dims()[1]
     }
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
 
+    /// Concatenation along the tokens, in order.
     pub fn cat(parts: &[&KeyValue]) -> CResult<Self> {
         let k: Vec<Tensor> = parts.iter().map(|p| p.k.clone()).collect();
         let v: Vec<Tensor> = parts.iter().map(|p| p.v.clone()).collect();
-        Ok(Self { k: Tensor::cat(&k, 2)?, v: Tensor::cat(&v, 2)? })
+        Ok(Self { k: Tensor::cat(&k, 1)?, v: Tensor::cat(&v, 1)? })
     }
+
+    /// The same values without their autograd graph (a cache must not keep
+    /// every intermediate of the pass that made it alive).
+    pub fn detach(&self) -> Self {
+        Self { k: self.k.detach(), v: self.v.detach() }
+    }
+
+    /// Tokens `idx` (u32 indices, on the tensors' device), contiguous.
+    pub fn select(&self, idx: &Tensor) -> CResult<Self> {
+        Ok(Self { k: self.k.contiguous()?.index_select(idx, 1)?, v: self.v.contiguous()?.index_select(idx, 1)? })
+    }
+
+    /// Bytes held by the keys and values.
+    pub fn bytes(&self) -> usize {
+        (self.k.elem_count() + self.v.elem_count()) * self.k.dtype().size_in_bytes()
+    }
+}
+
+/// What a cross-attention reads: the projected text, or its keys/values
+/// computed once ([`Attention::keys_values`] without RoPE; inference projects
+/// the text once per rollout instead of in every pass).
+#[derive(Clone, Copy, Debug)]
+pub enum CrossText<'a> {
+    Raw(&'a Tensor),
+    Cached(&'a KeyValue),
 }
 
 #[derive(Clone, Debug)]
@@ -62,48 +95,34 @@ impl Attention {
         })
     }
 
-    /// `(B, L, D)` → `(B, L, H, Dh)`.
-    fn split_heads(&self, x: &Tensor) -> CResult<Tensor> {
-        let (b, l, d) = x.dims3()?;
-        x.reshape((b, l, self.heads, d / self.heads))
-    }
-
-    /// `(B, H, L, Dh)` → `(B, L, D)` → output projection.
-    fn merge_out(&self, o: &Tensor) -> CResult<Tensor> {
-        let (b, h, l, dh) = o.dims4()?;
-        let o = o.transpose(1, 2)?.reshape((b, l, h * dh))?; // (B, L, D)
-        self.to_out.forward(&o)
-    }
-
-    /// Queries of `x`: projected, RMS-normed, optionally rotated; `(B, H, L, Dh)`.
+    /// Queries of `x (B, L, D)`: projected, RMS-normed, optionally rotated; `(B, L, H, Dh)`.
     fn queries(&self, x: &Tensor, rope: Option<&RopeTable>) -> CResult<Tensor> {
-        let q = ops::rms_norm(&self.to_q.forward(x)?, &self.norm_q, self.eps)?;
-        let mut q = self.split_heads(&q)?; // (B, L, H, Dh)
-        if let Some(r) = rope {
-            q = ops::rope_interleaved(&q, &r.cos, &r.sin)?;
-        }
-        q.transpose(1, 2) // (B, H, L, Dh)
+        ops::rms_norm_heads(&self.to_q.forward(x)?, &self.norm_q, self.eps, self.heads, rope)
     }
 
-    /// Keys and values of `x`; keys RMS-normed and optionally rotated.
+    /// Keys and values of `x (B, L, D)`; keys RMS-normed and optionally rotated.
     pub fn keys_values(&self, x: &Tensor, rope: Option<&RopeTable>) -> CResult<KeyValue> {
-        let k = ops::rms_norm(&self.to_k.forward(x)?, &self.norm_k, self.eps)?;
-        let mut k = self.split_heads(&k)?; // (B, L, H, Dh)
-        if let Some(r) = rope {
-            k = ops::rope_interleaved(&k, &r.cos, &r.sin)?;
-        }
-        let v = self.split_heads(&self.to_v.forward(x)?)?;
-        Ok(KeyValue { k: k.transpose(1, 2)?, v: v.transpose(1, 2)? })
+        let (b, l, d) = x.dims3()?;
+        let k = ops::rms_norm_heads(&self.to_k.forward(x)?, &self.norm_k, self.eps, self.heads, rope)?;
+        let v = self.to_v.forward(x)?.reshape((b, l, self.heads, d / self.heads))?; // (B, L, H, Dh)
+        Ok(KeyValue { k, v })
+    }
+
+    /// `o (B, L, H, Dh)` → `(B, L, D)` → output projection.
+    fn out(&self, o: &Tensor) -> CResult<Tensor> {
+        let (b, l, h, dh) = o.dims4()?;
+        self.to_out.forward(&o.reshape((b, l, h * dh))?)
     }
 
     /// Masked self-attention of `x (B, L, D)`. With `past`, the queries also
-    /// attend to cached keys/values placed before this sequence (the mask is
-    /// then `(L, L_past + L)`). Returns the output and this call's keys/values.
+    /// attend to cached keys/values placed before this sequence's (the
+    /// mask's keys are then `[past ; this sequence]`). Returns the output and
+    /// this call's keys/values.
     pub fn self_attention(
         &self,
         x: &Tensor,
         rope: &RopeTable,
-        mask: Option<&Tensor>,
+        mask: Option<&AttnMask>,
         past: Option<&KeyValue>,
     ) -> CResult<(Tensor, KeyValue)> {
         let q = self.queries(x, Some(rope))?;
@@ -111,50 +130,23 @@ impl Attention {
         let o = match past {
             Some(p) => {
                 let all = KeyValue::cat(&[p, &kv])?;
-                ops::attention(&q, &all.k, &all.v, mask)?
+                ops::attention_blhd(&q, &all.k, &all.v, mask)?
             }
-            None => ops::attention(&q, &kv.k, &kv.v, mask)?,
+            None => ops::attention_blhd(&q, &kv.k, &kv.v, mask)?,
         };
-        Ok((self.merge_out(&o)?, kv))
+        Ok((self.out(&o)?, kv))
     }
 
-    /// Masked self-attention of the training path: fused-first primitives,
-    /// `(B, L, H, Dh)` throughout (no layout copies), no cache.
-    pub fn self_attention_fused(
-        &self,
-        x: &Tensor,
-        rope: &RopeTable,
-        mask: Option<&crate::mask::AttnMask>,
-    ) -> CResult<Tensor> {
-        let (b, l, d) = x.dims3()?;
-        let q = ops::rms_norm_heads(&self.to_q.forward(x)?, &self.norm_q, self.eps, self.heads, Some(rope))?;
-        let k = ops::rms_norm_heads(&self.to_k.forward(x)?, &self.norm_k, self.eps, self.heads, Some(rope))?;
-        let v = self.to_v.forward(x)?.reshape((b, l, self.heads, d / self.heads))?; // (B, L, H, Dh)
-        let o = ops::attention_blhd(&q, &k, &v, mask)?.reshape((b, l, d))?; // (B, L, D)
-        self.to_out.forward(&o)
-    }
-
-    /// Cross-attention of the training path (see [`Self::self_attention_fused`]).
-    pub fn cross_attention_fused(&self, x: &Tensor, ctx: &Tensor) -> CResult<Tensor> {
-        let (b, l, d) = x.dims3()?;
-        let lt = ctx.dims()[1];
-        let q = ops::rms_norm_heads(&self.to_q.forward(x)?, &self.norm_q, self.eps, self.heads, None)?;
-        let k = ops::rms_norm_heads(&self.to_k.forward(ctx)?, &self.norm_k, self.eps, self.heads, None)?;
-        let v = self.to_v.forward(ctx)?.reshape((b, lt, self.heads, d / self.heads))?;
-        let o = ops::attention_blhd(&q, &k, &v, None)?.reshape((b, l, d))?;
-        self.to_out.forward(&o)
-    }
-
-    /// Unmasked cross-attention of `x (B, L, D)` to `ctx (B, L_text, D)`, no RoPE.
-    pub fn cross_attention(&self, x: &Tensor, ctx: &Tensor) -> CResult<Tensor> {
-        self.cross_attention_cached(x, &self.keys_values(ctx, None)?)
-    }
-
-    /// [`Self::cross_attention`] with the context's keys/values already
-    /// computed ([`Self::keys_values`] of it, no RoPE): inference projects the
-    /// text once per rollout instead of in every pass.
-    pub fn cross_attention_cached(&self, x: &Tensor, kv: &KeyValue) -> CResult<Tensor> {
+    /// Unmasked cross-attention of `x (B, L, D)` to the text, no RoPE.
+    pub fn cross_attention(&self, x: &Tensor, text: CrossText<'_>) -> CResult<Tensor> {
         let q = self.queries(x, None)?;
-        self.merge_out(&ops::attention(&q, &kv.k, &kv.v, None)?)
+        let o = match text {
+            CrossText::Raw(t) => {
+                let kv = self.keys_values(t, None)?;
+                ops::attention_blhd(&q, &kv.k, &kv.v, None)?
+            }
+            CrossText::Cached(kv) => ops::attention_blhd(&q, &kv.k, &kv.v, None)?,
+        };
+        self.out(&o)
     }
 }

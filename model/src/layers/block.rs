@@ -8,25 +8,17 @@
 //! x += c_gate · FFN(LN(x)·(1+c_scale)+c_shift)         (Linear–GELU(tanh)–Linear)
 //! ```
 
-use candle_core::{DType, Result as CResult, Tensor};
+use candle_core::{Result as CResult, Tensor};
 
-use super::attention::{Attention, KeyValue};
+use super::attention::{Attention, CrossText, KeyValue};
 use super::linear::Linear;
+use super::modulation::{BlockMod, TokenMod};
 use super::rope3d::RopeTable;
 use crate::error::Result;
+use crate::mask::AttnMask;
 use crate::ops;
 use crate::params::{Init, ParamBuilder};
-
-/// The six modulation vectors of a block, each `(B, L, D)` in f32.
-#[derive(Clone, Debug)]
-pub struct Modulation {
-    pub shift: Tensor,
-    pub scale: Tensor,
-    pub gate: Tensor,
-    pub c_shift: Tensor,
-    pub c_scale: Tensor,
-    pub c_gate: Tensor,
-}
+use crate::recompute::RecomputeGrads;
 
 /// `FeedForward` (diffusers names: `net.0.proj`, `net.2`).
 #[derive(Clone, Debug)]
@@ -56,19 +48,13 @@ pub struct AffineNorm {
     pub bias: Tensor,
 }
 
-/// What a block's cross-attention reads: the projected text, or the text's
-/// keys/values for this block computed once ([`WanBlock::text_keys_values`]).
-#[derive(Clone, Copy, Debug)]
-pub enum CrossText<'a> {
-    Raw(&'a Tensor),
-    Cached(&'a KeyValue),
-}
-
-/// The text of a cached stack of blocks (inference): none, or one
-/// [`CrossText::Cached`] per block (in block order).
+/// The text a stack of blocks reads: none, the projected text (the same for
+/// every block: training), or each block's cached text keys/values
+/// (inference, in block order).
 #[derive(Clone, Copy, Debug)]
 pub enum BlocksText<'a> {
     None,
+    Shared(&'a Tensor),
     PerBlock(&'a [KeyValue]),
 }
 
@@ -77,9 +63,92 @@ impl<'a> BlocksText<'a> {
     pub fn block(&self, i: usize) -> Option<CrossText<'a>> {
         match *self {
             Self::None => None,
+            Self::Shared(t) => Some(CrossText::Raw(t)),
             Self::PerBlock(kv) => kv.get(i).map(CrossText::Cached),
         }
     }
+}
+
+/// What a stack of blocks reads besides its hidden states: the text, the
+/// compact time modulation of the sequence, its RoPE table and its mask.
+#[derive(Clone, Copy, Debug)]
+pub struct BlockInputs<'a> {
+    pub text: BlocksText<'a>,
+    pub m: &'a TokenMod,
+    pub rope: &'a RopeTable,
+    pub mask: Option<&'a AttnMask>,
+}
+
+/// How a stack runs: keys/values cached before each block's own (`past[i]`
+/// for block i), block outputs to collect (indices, in the order wanted),
+/// per-block activation recomputation (training), and whether each block's
+/// new keys/values are returned (inference).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StackRun<'a> {
+    pub past: Option<&'a [KeyValue]>,
+    pub collect: &'a [usize],
+    pub recompute: Option<&'a RecomputeGrads>,
+    pub keep_kv: bool,
+}
+
+/// The output of a stack: the final hidden states, each block's new
+/// keys/values (with `keep_kv`) and the collected block outputs.
+#[derive(Clone, Debug)]
+pub struct StackOut {
+    pub hidden: Tensor,
+    pub kv: Vec<KeyValue>,
+    pub collected: Vec<Tensor>,
+}
+
+/// Runs `blocks` over `x (B, L, D)`: the one block loop of training (main
+/// model and every MCP depth) and inference (commits and denoising passes).
+pub fn run_blocks(blocks: &[WanBlock], x: &Tensor, inp: &BlockInputs<'_>, run: &StackRun<'_>) -> CResult<StackOut> {
+    if run.recompute.is_some() && (run.keep_kv || run.past.is_some()) {
+        candle_core::bail!("run_blocks: a recomputed (checkpointed) block neither reads nor returns a KV cache");
+    }
+    if let Some(p) = run.past {
+        if p.len() != blocks.len() {
+            candle_core::bail!("run_blocks: {} cached key/value entries for {} blocks", p.len(), blocks.len());
+        }
+    }
+    if let Some(&l) = run.collect.iter().find(|&&l| l >= blocks.len()) {
+        candle_core::bail!("run_blocks: block {l} to collect, but the stack has {} blocks", blocks.len());
+    }
+    let mut h = x.clone();
+    let mut kv = Vec::with_capacity(if run.keep_kv { blocks.len() } else { 0 });
+    let mut collected: Vec<Option<Tensor>> = vec![None; run.collect.len()];
+    for (i, block) in blocks.iter().enumerate() {
+        let text = inp.text.block(i);
+        h = match run.recompute {
+            Some(g) => {
+                let raw = match text {
+                    Some(CrossText::Raw(t)) => Some(t),
+                    None => None,
+                    Some(CrossText::Cached(_)) => {
+                        candle_core::bail!("run_blocks: a recomputed block reads the raw text, not cached keys/values")
+                    }
+                };
+                crate::recompute::checkpointed_block(block, &h, raw, inp.m, inp.rope, inp.mask, g)?
+            }
+            None => {
+                let (out, new) = block.forward(&h, text, inp.m, inp.rope, inp.mask, run.past.map(|p| &p[i]))?;
+                if run.keep_kv {
+                    kv.push(new);
+                }
+                out
+            }
+        };
+        if crate::memtrace_on() {
+            crate::memtrace(h.device(), &format!("forward, after block {i}"));
+        }
+        for (slot, &l) in run.collect.iter().enumerate() {
+            if l == i {
+                collected[slot] = Some(h.clone());
+            }
+        }
+    }
+    let collected = collected.into_iter().map(|c| c.expect("every collected index is below the block count")).collect();
+    Ok(StackOut { hidden: h, kv, collected })
 }
 
 #[derive(Clone, Debug)]
@@ -118,84 +187,39 @@ impl WanBlock {
         })
     }
 
-    /// The training-path block: compact per-group modulation, fused-first
-    /// primitives, no cache. Same function as [`Self::forward`].
-    pub fn forward_fused(
-        &self,
-        x: &Tensor,
-        text: Option<&Tensor>,
-        m: &super::TokenMod,
-        rope: &RopeTable,
-        mask: Option<&crate::mask::AttnMask>,
-    ) -> CResult<Tensor> {
-        let e = super::BlockMod::new(m, &self.scale_shift_table)?;
-        // 1. self-attention
-        let h = ops::ln_modulate_mod(x, &e, 0, 1, self.eps)?;
-        let a = self.attn1.self_attention_fused(&h, rope, mask)?;
-        let mut x = ops::gated_residual_mod(x, &a, &e, 2)?;
-        // 2. cross-attention (ungated)
-        if let (Some(attn2), Some(n), Some(text)) = (&self.attn2, &self.norm2, text) {
-            let h = ops::layer_norm_affine(&x, &n.weight, &n.bias, self.eps)?;
-            x = (x + attn2.cross_attention_fused(&h, text)?)?;
-        }
-        // 3. feed-forward
-        let h = ops::ln_modulate_mod(&x, &e, 3, 4, self.eps)?;
-        let y = self.ffn.forward(&h)?;
-        ops::gated_residual_mod(&x, &y, &e, 5)
-    }
-
-    /// `e = table + m`, split into the six vectors. `m`: `(B, L, 6, D)`.
-    pub fn modulation(&self, m: &Tensor) -> CResult<Modulation> {
-        let (_, _, six, d) = m.dims4()?;
-        let table = self.scale_shift_table.to_dtype(DType::F32)?.reshape((1, 1, six, d))?;
-        let e = m.to_dtype(DType::F32)?.broadcast_add(&table)?; // (B, L, 6, D)
-        let part = |i: usize| e.narrow(2, i, 1)?.squeeze(2); // (B, L, D)
-        Ok(Modulation {
-            shift: part(0)?,
-            scale: part(1)?,
-            gate: part(2)?,
-            c_shift: part(3)?,
-            c_scale: part(4)?,
-            c_gate: part(5)?,
-        })
-    }
-
     /// The cross-attention keys/values of the projected `text (B, L_text, D)`
     /// (`None` for a block without text).
     pub fn text_keys_values(&self, text: &Tensor) -> CResult<Option<KeyValue>> {
         self.attn2.as_ref().map(|a| a.keys_values(text, None)).transpose()
     }
 
-    /// One block over `x (B, L, D)`; `m (B, L, 6, D)` is the per-token time
-    /// projection; `text (B, L_text, D)` the projected text (if the model has
-    /// text). `past` are cached keys/values the self-attention also sees.
-    /// Returns the new hidden states and this call's self-attention keys/values.
+    /// One block over `x (B, L, D)` with the compact time modulation `m` of
+    /// its sequence; `text` what its cross-attention reads (a model with
+    /// text); `past` keys/values cached before this sequence, which its
+    /// self-attention also sees (the mask's keys are `[past ; x]`). Returns
+    /// the new hidden states and this call's self-attention keys/values.
     pub fn forward(
         &self,
         x: &Tensor,
         text: Option<CrossText<'_>>,
-        m: &Tensor,
+        m: &TokenMod,
         rope: &RopeTable,
-        mask: Option<&Tensor>,
+        mask: Option<&AttnMask>,
         past: Option<&KeyValue>,
     ) -> CResult<(Tensor, KeyValue)> {
-        let e = self.modulation(m)?;
+        let e = BlockMod::new(m, &self.scale_shift_table)?;
         // 1. self-attention
-        let h = ops::ln_modulate(x, &e.shift, &e.scale, self.eps)?;
+        let h = ops::ln_modulate_mod(x, &e, 0, 1, self.eps)?;
         let (a, kv) = self.attn1.self_attention(&h, rope, mask, past)?;
-        let mut x = ops::gated_residual(x, &a, &e.gate)?;
+        let mut x = ops::gated_residual_mod(x, &a, &e, 2)?;
         // 2. cross-attention (ungated)
         if let (Some(attn2), Some(n), Some(text)) = (&self.attn2, &self.norm2, text) {
             let h = ops::layer_norm_affine(&x, &n.weight, &n.bias, self.eps)?;
-            let c = match text {
-                CrossText::Raw(t) => attn2.cross_attention(&h, t)?,
-                CrossText::Cached(kv) => attn2.cross_attention_cached(&h, kv)?,
-            };
-            x = (x + c)?;
+            x = (x + attn2.cross_attention(&h, text)?)?;
         }
         // 3. feed-forward
-        let h = ops::ln_modulate(&x, &e.c_shift, &e.c_scale, self.eps)?;
+        let h = ops::ln_modulate_mod(&x, &e, 3, 4, self.eps)?;
         let y = self.ffn.forward(&h)?;
-        Ok((ops::gated_residual(&x, &y, &e.c_gate)?, kv))
+        Ok((ops::gated_residual_mod(&x, &y, &e, 5)?, kv))
     }
 }

@@ -5,7 +5,7 @@
 //! - `rope3d`     — 3D rotary positions (frame/height/width), fractional action frames
 //! - `attention`  — q/k/v/o with q/k RMSNorm and RoPE; self (masked, cacheable) and cross
 //! - `modulation` — compact per-group adaLN modulation and the token → group map
-//! - `block`      — the Wan block with per-token adaLN modulation
+//! - `block`      — the Wan block with per-token adaLN modulation, and the one loop over a stack of blocks
 //! - `head`       — the shared modulated output heads
 
 pub mod attention;
@@ -16,8 +16,8 @@ pub mod linear;
 pub mod modulation;
 pub mod rope3d;
 
-pub use attention::{Attention, KeyValue};
-pub use block::{BlocksText, CrossText, Modulation, WanBlock};
+pub use attention::{Attention, CrossText, KeyValue};
+pub use block::{run_blocks, BlockInputs, BlocksText, StackOut, StackRun, WanBlock};
 pub use embeddings::{patchify, sinusoidal, unpatchify, ConditionEmbedder, TimeCond};
 pub use head::Head;
 pub use linear::Linear;

@@ -11,6 +11,10 @@ use crate::error::{ModelError, Result};
 /// noise never repeats a training draw.
 pub const SAMPLE_NOISE: u64 = 0x5A;
 
+/// Key tag of the initial noise of a chunk's generated actions (world-action
+/// mode): `[SAMPLE_ACTION_NOISE, sample, chunk]`.
+pub const SAMPLE_ACTION_NOISE: u64 = 0x5B;
+
 /// Which inference mode (paper §3.5).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -56,6 +60,13 @@ pub struct SampleConfig {
     pub window: usize,
     /// Timestep shift of the Euler sigmas (s_main, `objective.shift_video`).
     pub shift: f64,
+    /// Timestep shift of the actions' Euler sigmas in world-action mode (`objective.shift_action`).
+    pub action_shift: f64,
+    /// The most latent frames the KV cache may hold (a memory bound, as an
+    /// LLM server's maximum context); None = unbounded. A rollout that would
+    /// keep more (context and generated chunks within the window) is refused
+    /// before it starts.
+    pub max_cache_frames: Option<usize>,
     /// Text classifier-free guidance scale s; None = no CFG (one branch).
     pub cfg_scale: Option<f64>,
     pub mode: Mode,
@@ -74,6 +85,8 @@ impl Default for SampleConfig {
             steps: 8,
             window: 64,
             shift: 5.0,
+            action_shift: 1.0,
+            max_cache_frames: None,
             cfg_scale: None,
             mode: Mode::Standard,
             seed: 0,
@@ -88,6 +101,7 @@ impl SampleConfig {
         Self {
             trained_chunk_sizes: [obj.chunk_size_min, obj.chunk_size_max],
             shift: obj.shift_video,
+            action_shift: obj.shift_action,
             window: obj.window_max,
             ..Self::default()
         }
@@ -109,6 +123,12 @@ impl SampleConfig {
         if !(self.shift.is_finite() && self.shift > 0.0) {
             return bad(format!("shift {} must be a positive number", self.shift));
         }
+        if !(self.action_shift.is_finite() && self.action_shift > 0.0) {
+            return bad(format!("action shift {} must be a positive number", self.action_shift));
+        }
+        if self.max_cache_frames == Some(0) {
+            return bad("max_cache_frames = 0: the KV cache must hold at least one chunk".into());
+        }
         match self.cfg_scale {
             Some(s) if !s.is_finite() => return bad(format!("cfg scale {s} is not finite")),
             Some(_) if !model.has_text() => {
@@ -120,6 +140,29 @@ impl SampleConfig {
             return bad("parallel mode needs the depth-1 MCP module, but the model has mcp.depths = 0".into());
         }
         Ok(())
+    }
+
+    /// Latent frames the KV cache holds at most in a rollout of `chunks`
+    /// chunks after `context_chunks`: every committed chunk, up to the
+    /// ⌊window/2⌋ + 1 chunks the window keeps in view.
+    pub fn cache_frames(&self, context_chunks: usize, chunks: usize) -> usize {
+        (context_chunks + chunks).min(self.window / 2 + 1) * self.chunk_size
+    }
+
+    /// Refuses a rollout whose KV cache would exceed `max_cache_frames`,
+    /// naming the numbers.
+    pub fn check_cache(&self, context_chunks: usize, chunks: usize) -> Result<()> {
+        match self.max_cache_frames {
+            Some(limit) if self.cache_frames(context_chunks, chunks) > limit => Err(ModelError::Input(format!(
+                "a rollout of {context_chunks} context + {chunks} generated chunks of M = {} keeps up to {} latent \
+                 frames in the KV cache (window {} blocks), more than max_cache_frames = {limit}: generate fewer \
+                 chunks, narrow the window or raise the limit",
+                self.chunk_size,
+                self.cache_frames(context_chunks, chunks),
+                self.window
+            ))),
+            _ => Ok(()),
+        }
     }
 
     /// Chunks produced by each trajectory of a rollout of `chunks` chunks:
@@ -156,6 +199,9 @@ pub struct PassCounts {
     pub main_denoise: usize,
     /// Main-model passes over clean tokens (context prefill and commits).
     pub main_commit: usize,
+    /// Main-model passes over a chunk's noisy actions (world-action mode).
+    #[serde(default)]
+    pub action_denoise: usize,
     /// Depth-1 MCP passes over the next noisy chunk.
     pub mcp_denoise: usize,
     /// Depth-1 MCP passes over clean context tokens (its KV cache).
@@ -168,7 +214,7 @@ pub struct PassCounts {
 
 impl PassCounts {
     pub fn main_forward(&self) -> usize {
-        self.main_denoise + self.main_commit
+        self.main_denoise + self.main_commit + self.action_denoise
     }
 }
 
@@ -177,5 +223,13 @@ impl PassCounts {
 pub struct Generated {
     /// `(B, C, K·M, H, W)`, f32: the generated chunks (without the context).
     pub latents: Tensor,
+    /// `(B, (c0 + K)·M, A, action_dim)`, f32: the actions of the context's
+    /// and the generated chunks, all decoded (world-action mode; None when
+    /// actions were given or the model has none).
+    pub actions: Option<Tensor>,
     pub counts: PassCounts,
+    /// The most bytes the KV caches (main and MCP) held.
+    pub peak_cache_bytes: usize,
+    /// Bytes of the text's cached cross-attention keys/values.
+    pub text_cache_bytes: usize,
 }

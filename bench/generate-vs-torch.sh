@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# Generation on one GPU, ours against PyTorch, in one device call under a
+# deadline: `worker bench-generate` (the rollout `worker generate` runs:
+# standard and parallel mode, CFG off and on) and bench/torch_sample.py (a
+# KV-cached standard-mode rollout, SDPA, eager and torch.compile) on the same
+# shapes, then `worker check-device --dtype bf16` (cached rollouts on the
+# device vs the CPU). Results are packed into $OUT/r.tgz after each step.
+#
+#   OUT=DIR [NF_DEADLINE=S] NF_GEN="small wan5b30 wan5b30b1" [NF_TORCH=1] [NF_TRAIN="4l 30l"] bash bench/generate-vs-torch.sh
+#
+# small: the small preset (12 layers); wan5b30: the 30-layer wan5b structure
+# (3 MCP blocks per depth); wan5b30b1: the same with 1 block per depth (the
+# paper's ablation). NF_TRAIN first runs training memory checks of issue 30:
+# 4l = wan5b 4 layers B = 4 with and without recomputation, 30l = 30 layers
+# B = 4 with it (an H200).
+set -u
+R=${OUT:?set OUT}
+S=${NF_BENCH_SCRATCH:-/tmp/nf-bench}/gen; rm -rf "$S"; mkdir -p "$S"
+SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
+export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}
+gunzip -kf .gpu/worker.gz && chmod +x .gpu/worker
+W=.gpu/worker; PY=${PYTHON:-python3}
+END=$((SECONDS + ${NF_DEADLINE:-540}))
+save() { tar czf "$R/r.tgz" -C "$S" . ; }
+log() { echo "$*" >> "$S/summary.txt"; }
+left() { echo $((END - SECONDS)); }
+run() { # name timeout cmd...
+  local n=$1 t=$2; shift 2
+  local l; l=$(left); [ "$l" -lt 15 ] && { log "skip $n"; return 1; }
+  [ "$t" -gt "$l" ] && t=$l
+  log "== $n $(date -u +%T) (timeout $t s)"
+  timeout "$t" "$@" > "$S/$n.txt" 2>&1; local rc=$?
+  log "   rc=$rc ($SECONDS s)"; grep -E "^\| |×|MFU|GiB|error|Error" "$S/$n.txt" | head -30 >> "$S/summary.txt"; save; return $rc
+}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$S/gpu.txt"; date -u >> "$S/gpu.txt"
+case " ${NF_TRAIN:-} " in *" 4l "*)
+  run train-4l-b4 90 "$W" bench --preset wan5b --layers 4 --batch 4 --json "$S/train-4l-b4.json"
+  run train-4l-b4-rc 90 "$W" bench --preset wan5b --layers 4 --batch 4 --recompute --json "$S/train-4l-b4-rc.json" ;;
+esac
+case " ${NF_TRAIN:-} " in *" 30l "*)
+  run train-30l-b4-rc 150 "$W" bench --preset wan5b --batch 4 --recompute --warmup 2 --steps 5 --json "$S/train-30l-b4-rc.json" ;;
+esac
+for g in ${NF_GEN:-small wan5b30b1 wan5b30}; do
+  case $g in
+    small) A=(--preset small) ;;
+    wan5b30) A=(--preset wan5b) ;;
+    wan5b30b1) A=(--preset wan5b --mcp-blocks 1) ;;
+    *) log "unknown geometry $g"; continue ;;
+  esac
+  run "ours-$g" 150 "$W" bench-generate "${A[@]}" --json "$S/ours-$g.json"
+  if [ "${NF_TORCH:-0}" = 1 ] && [ "$g" != wan5b30b1 ]; then
+    # the fastest PyTorch sampler at these launch-bound shapes is CUDA-graphed (reduce-overhead); its
+    # whole-pass graph compiles in ~2 min at 12 layers, so the 30-layer model gets the per-block one
+    case $g in small) V=none,reduce-overhead:pass ;; *) V=${NF_TORCH30_VARIANTS:-reduce-overhead:block} ;; esac
+    case $g in small) share=$(( ($(left) - 40) / 2 )) ;; *) share=$(( $(left) - 40 )) ;; esac
+    run "torch-$g" $((share + 10)) "$PY" bench/torch_sample.py "${A[@]}" --actions --variants "$V" \
+      --json "$S/torch-$g.json" --deadline-s "$share"
+  fi
+done
+run check-device 90 "$W" check-device --dtype bf16
+log "done"; save; cat "$S/summary.txt"
