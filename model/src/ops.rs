@@ -85,24 +85,42 @@ pub fn layer_norm_affine(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -
             let (b, l, d) = x.dims3()?;
             let dev = x.device();
             let w1 = (weight.to_dtype(DType::F32)? - 1.0)?;
-            let bb = bias.to_dtype(DType::F32)?;
-            let z = Tensor::zeros(d, DType::F32, dev)?;
-            let e = Tensor::stack(&[&bb, &w1, &z, &z, &z, &z], 0)?
+            let z = Tensor::zeros(4 * d, DType::F32, dev)?;
+            let e = Tensor::cat(&[&bias.to_dtype(DType::F32)?, &w1, &z], 0)?
                 .reshape((1, 1, 6, d))?
                 .broadcast_as((b, 1, 6, d))?
                 .contiguous()?;
-            let groups = crate::layers::GroupMap::new(vec![l], dev);
-            let idx = crate::cuda::fused::GroupIndex {
-                row_group: groups.row_group()?.clone(),
-                group_start: groups.group_start()?.clone(),
-                groups: 1,
-            };
-            return x.contiguous()?.apply_op2(&e, crate::cuda::fused::LnMod::new(0, 1, eps, l, idx));
+            let op = crate::cuda::fused::LnMod::new(0, 1, eps, l, one_group_index(dev, l)?);
+            return x.contiguous()?.apply_op2(&e, op);
         }
         let y = layer_norm(x, eps)?;
         let y = y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.broadcast_add(&bias.to_dtype(DType::F32)?)?;
         y.to_dtype(x.dtype())
     })
+}
+
+/// The group index of one group spanning `l` tokens on `dev`, uploaded once
+/// per (device, length) and shared afterwards (the affine LayerNorm of every
+/// block of every pass reads it).
+#[cfg(feature = "cuda")]
+fn one_group_index(dev: &candle_core::Device, l: usize) -> Result<crate::cuda::fused::GroupIndex> {
+    use std::sync::Mutex;
+    static CACHE: Mutex<Vec<(candle_core::Device, usize, crate::cuda::fused::GroupIndex)>> = Mutex::new(Vec::new());
+    let mut c = CACHE.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some((_, _, idx)) = c.iter().find(|(d, n, _)| *n == l && d.same_device(dev)) {
+        return Ok(idx.clone());
+    }
+    let groups = crate::layers::GroupMap::new(vec![l], dev);
+    let idx = crate::cuda::fused::GroupIndex {
+        row_group: groups.row_group()?.clone(),
+        group_start: groups.group_start()?.clone(),
+        groups: 1,
+    };
+    if c.len() >= 64 {
+        c.remove(0); // a bounded cache: sequence lengths of one run are few
+    }
+    c.push((dev.clone(), l, idx.clone()));
+    Ok(idx)
 }
 
 /// adaLN modulation: `LN(x)·(1+scale)+shift`, LN in f32, result in x's dtype.

@@ -46,6 +46,10 @@ pub struct GenBenchOptions {
     pub cfg_scales: Vec<Option<f64>>,
     pub actions: BenchActions,
     pub repeats: usize,
+    /// After the timed runs, one more standard rollout with every primitive
+    /// timed (device-synchronised around each: slower, but it shows where a
+    /// pass goes).
+    pub profile_ops: bool,
     #[serde(skip)]
     pub dtype: DType,
 }
@@ -85,6 +89,8 @@ pub struct GenBenchReport {
     pub mcp_pass_ratio: f64,
     pub parallel_flop_bound: f64,
     pub results: Vec<GenBenchResult>,
+    /// (primitive, calls, seconds) of the profiled rollout, slowest first.
+    pub profile: Vec<(String, u64, f64)>,
 }
 
 impl GenBenchReport {
@@ -182,7 +188,24 @@ pub fn run_gen_bench(o: &GenBenchOptions, device: &Device) -> nf_model::Result<G
             });
         }
     }
+    let mut profile = Vec::new();
+    if o.profile_ops {
+        let sc = SampleConfig {
+            chunk_size: m,
+            trained_chunk_sizes: [1, 4.max(m)],
+            steps: o.steps,
+            ..SampleConfig::default()
+        };
+        nf_model::ops::profile::enable(true);
+        let _ = nf_model::ops::profile::take();
+        let r = generate_timed(&model, &sc, &context, &cond, o.chunks);
+        nf_model::ops::profile::enable(false);
+        r?;
+        profile = nf_model::ops::profile::take().into_iter().map(|(n, c, s)| (n.to_string(), c, s)).collect();
+        profile.sort_by(|a, b| b.2.total_cmp(&a.2));
+    }
     Ok(GenBenchReport {
+        profile,
         options: o.clone(),
         params: model.params.num_elements(),
         mcp_pass_ratio: flops.ratio(),
@@ -210,6 +233,7 @@ mod tests {
             cfg_scales: vec![None, Some(3.0)],
             actions: BenchActions::Generate,
             repeats: 1,
+            profile_ops: true,
             dtype: DType::F32,
         };
         let r = run_gen_bench(&o, &Device::Cpu).unwrap();
@@ -224,5 +248,7 @@ mod tests {
         }
         assert!(r.mcp_pass_ratio > 0.0 && r.parallel_flop_bound > 1.0 && r.parallel_flop_bound < 2.0, "{r:?}");
         assert!(r.speedup(None).is_some());
+        assert!(r.profile.iter().any(|p| p.0 == "attention" && p.1 > 0), "{:?}", r.profile);
+        assert!(!nf_model::ops::profile::enabled());
     }
 }

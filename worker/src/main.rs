@@ -256,6 +256,9 @@ struct GenBenchArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Also time each primitive of one standard rollout (device-synchronised).
+    #[arg(long)]
+    profile_ops: bool,
 }
 
 fn init_tracing() {
@@ -504,9 +507,14 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
         cfg_scales,
         actions: a.actions,
         repeats: a.repeats.max(1),
+        profile_ops: a.profile_ops,
         dtype: parse_dtype(&a.dtype)?,
     };
     let r = run_gen_bench(&opts, &bench_device(&a.device)?)?;
+    if !r.profile.is_empty() {
+        let rows: Vec<(&str, u64, f64)> = r.profile.iter().map(|(n, c, s)| (n.as_str(), *c, *s)).collect();
+        print_profile("primitives of one standard rollout (device-synchronised)", "primitive | calls", &rows);
+    }
     println!(
         "| preset | layers | MCP blocks | mode | CFG | chunks/s | per-chunk (ms) | trajectory (ms) | step (ms) | prefill (ms) | KV cache (MiB) |"
     );
