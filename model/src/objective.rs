@@ -22,7 +22,8 @@ use crate::config::ObjectiveConfig;
 use crate::draws::{Batch, BatchDims, NoiseDraw, StepDraws};
 use crate::error::Result;
 use crate::layers::{
-    run_blocks, unpatchify, BlockInputs, BlocksText, ConditionEmbedder, Positions, RopeTable, StackRun, TokenMod,
+    run_blocks, unpatchify, BlockInputs, BlocksText, ConditionEmbedder, Positions, RopeTable, StackOut, StackRun,
+    TokenMod,
 };
 use crate::mask::{AttnMask, SequenceLayout};
 use crate::mcp::{future_rope, ChainInputs, ChunkShift, DepthInput, McpChain};
@@ -154,6 +155,35 @@ fn stream_time(emb: &ConditionEmbedder, t: &[f64], dims: &BatchDims, per_frame: 
     Ok((temb, proj))
 }
 
+/// The action stream of a training sequence: its head's time embedding, the
+/// velocity target, the draw (for the loss weights) and the real-channel mask.
+struct ActionStream {
+    temb: Tensor,
+    target: Tensor,
+    draw: NoiseDraw,
+    channel_mask: Option<Tensor>,
+}
+
+/// A step's teacher-forced sequence and what its losses read.
+struct TrainSequence {
+    dims: BatchDims,
+    layout: SequenceLayout,
+    /// Token grid (h, w) of a latent frame.
+    grid: (usize, usize),
+    /// The clean latents, f32.
+    x0: Tensor,
+    /// `(B, L, D)` embedded tokens.
+    x: Tensor,
+    mods: TokenMod,
+    rope: RopeTable,
+    mask: AttnMask,
+    /// The projected text (with text dropout applied).
+    text: Option<Tensor>,
+    temb_video: Tensor,
+    video_target: Tensor,
+    actions: Option<ActionStream>,
+}
+
 /// The objective: its config and schedules.
 #[derive(Clone, Debug)]
 pub struct Objective {
@@ -203,43 +233,84 @@ impl Objective {
         StepDraws::sample(&model.cfg, &self.cfg, &self.schedules, dims, seed, step, first_sample, model.device())
     }
 
-    /// Every loss term for one batch and its draws.
+    /// Every loss term for one batch and its draws: Eq. 11,
+    /// `L = L_video + L_action + Σ_k w_k · L_k^MCP`.
     pub fn forward_train(&self, model: &WanModel, batch: &Batch, draws: &StepDraws) -> Result<Losses> {
+        self.cfg.validate(&model.cfg)?;
+        let dims = batch.dims(&model.cfg)?;
+        draws.validate(&model.cfg, &self.cfg, &dims)?;
+        let seq = self.sequence(model, batch, draws, &dims)?;
+        let recomputed =
+            (self.cfg.recompute == crate::config::Recompute::Blocks).then(crate::recompute::RecomputeGrads::default);
+
+        // the main pass, under the teacher-forcing mask
+        let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
+        let text = seq.text.as_ref().map_or(BlocksText::None, BlocksText::Shared);
+        let inp = BlockInputs { text, m: &seq.mods, rope: &seq.rope, mask: Some(&seq.mask) };
+        let run = StackRun { collect: &collect, recompute: recomputed.as_ref(), ..Default::default() };
+        let main = run_blocks(&model.blocks, &seq.x, &inp, &run)?;
+
+        let video = self.video_loss(model, &seq, &main.hidden, draws)?;
+        let action = seq.actions.as_ref().map(|a| self.action_loss(model, &seq, a, &main.hidden)).transpose()?;
+        let mcp = match &model.mcp {
+            Some(chain) => self.mcp_losses(model, chain, &seq, &main, draws, recomputed.as_ref())?,
+            None => vec![],
+        };
+
+        let mut total = video.clone();
+        if let Some(a) = &action {
+            total = (total + a)?;
+        }
+        for (l, w) in mcp.iter().zip(&self.cfg.mcp_loss_weights) {
+            total = (total + (l * *w)?)?;
+        }
+        let mcp_active = (1..=mcp.len()).map(|k| k * draws.chunk_size < dims.frames).collect();
+        Ok(Losses { video, action, mcp, mcp_active, total, recomputed })
+    }
+
+    /// The clean copy of the video the main model sees as history: the
+    /// ground truth at t = 0, or — noisy-history augmentation (DESIGN §8,
+    /// drawn with probability `objective.history_prob` in [`StepDraws`]) —
+    /// the latents re-noised at the history draw's timesteps. Returns the
+    /// copy and its per-(sample, frame) timesteps.
+    fn history(&self, x0: &Tensor, draws: &StepDraws, dims: &BatchDims) -> CResult<(Tensor, Vec<f64>)> {
+        let sched = &self.schedules.video;
+        Ok(match &draws.history {
+            Some(h) => (noise(x0, h, sched, dims, true)?.0, h.ids.iter().map(|&i| sched.timestep(i)).collect()),
+            None => (x0.clone(), vec![0.0; dims.batch * dims.frames]),
+        })
+    }
+
+    /// The teacher-forced sequence `[noisy video | clean video | noisy
+    /// action | clean action]` with its modulation, RoPE, mask and text, and
+    /// the targets of its streams.
+    fn sequence(&self, model: &WanModel, batch: &Batch, draws: &StepDraws, dims: &BatchDims) -> Result<TrainSequence> {
         let cfg = &model.cfg;
-        self.cfg.validate(cfg)?;
-        let dims = batch.dims(cfg)?;
-        draws.validate(cfg, &self.cfg, &dims)?;
         let dev = model.device().clone();
         let s = &self.schedules;
         let (b, f) = (dims.batch, dims.frames);
-        let (ph, pw) = (cfg.patch[1], cfg.patch[2]);
-        let (gh, gw) = (dims.height / ph, dims.width / pw);
-        let hw = gh * gw;
+        let grid = (dims.height / cfg.patch[1], dims.width / cfg.patch[2]);
+        let hw = grid.0 * grid.1;
         let a_pf = if cfg.has_actions() { cfg.actions_per_frame } else { 0 };
         let layout = SequenceLayout { frames: f, video_per_frame: hw, actions_per_frame: a_pf };
-        let (nv, na) = (layout.video_tokens(), layout.action_tokens());
-        let m = draws.chunk_size;
 
-        // --- video: noisy current copy and (optionally re-noised) clean copy
-        // Noising, targets and losses stay in f32 whatever the compute dtype;
-        // the embedders cast their inputs to the model's dtype.
+        // video: noisy current copy and the history copy. Noising, targets and
+        // losses stay in f32 whatever the compute dtype; the embedders cast
+        // their inputs to the model's dtype.
         let x0 = batch.latents.to_dtype(DType::F32)?;
-        let (xt, v_target) = noise(&x0, &draws.video, &s.video, &dims, true)?;
+        let (xt, v_target) = noise(&x0, &draws.video, &s.video, dims, true)?;
         let t_noisy: Vec<f64> = draws.video.ids.iter().map(|&i| s.video.timestep(i)).collect();
-        let (x_clean, t_clean): (Tensor, Vec<f64>) = match &draws.history {
-            Some(h) => (noise(&x0, h, &s.video, &dims, true)?.0, h.ids.iter().map(|&i| s.video.timestep(i)).collect()),
-            None => (x0.clone(), vec![0.0; b * f]),
-        };
+        let (x_clean, t_clean) = self.history(&x0, draws, dims)?;
         let ce = &model.condition_embedder;
-        let (temb_nv, m_nv) = stream_time(ce, &t_noisy, &dims, hw)?;
-        let (_, m_cv) = stream_time(ce, &t_clean, &dims, hw)?;
+        let (temb_nv, m_nv) = stream_time(ce, &t_noisy, dims, hw)?;
+        let (_, m_cv) = stream_time(ce, &t_clean, dims, hw)?;
         let mut hidden = vec![model.embed_video(&xt)?, model.embed_video(&x_clean)?];
         let mut mods = vec![m_nv, m_cv];
-        let pos_v = Positions::video(f, gh, gw, 0.0);
+        let pos_v = Positions::video(f, grid.0, grid.1, 0.0);
         let mut pos = vec![pos_v.clone(), pos_v.clone()];
 
-        // --- actions: noisy and clean copies (actions get no history augmentation)
-        let mut action_parts = None;
+        // actions: noisy and clean copies (actions get no history augmentation)
+        let mut actions = None;
         let channel_mask = self.action_channel_mask(cfg.action_dim, &dev)?;
         if let (Some(a0), Some(ad), Some(ace)) = (&batch.actions, &draws.action, &model.condition_embedder_action) {
             let a0 = a0.to_dtype(DType::F32)?;
@@ -249,10 +320,10 @@ impl Objective {
                 Some(mask) => mask.broadcast_as(a0.shape())?.where_cond(&a0, &a0.zeros_like()?)?,
                 None => a0,
             };
-            let (at, a_target) = noise(&a0, ad, &s.action, &dims, false)?;
+            let (at, target) = noise(&a0, ad, &s.action, dims, false)?;
             let t_a: Vec<f64> = ad.ids.iter().map(|&i| s.action.timestep(i)).collect();
-            let (temb_na, m_na) = stream_time(ace, &t_a, &dims, a_pf)?;
-            let (_, m_ca) = stream_time(ace, &vec![0.0; b * f], &dims, a_pf)?;
+            let (temb, m_na) = stream_time(ace, &t_a, dims, a_pf)?;
+            let (_, m_ca) = stream_time(ace, &vec![0.0; b * f], dims, a_pf)?;
             hidden.push(model.embed_actions(&at)?);
             hidden.push(model.embed_actions(&a0)?);
             mods.push(m_na);
@@ -260,110 +331,123 @@ impl Objective {
             let pos_a = Positions::actions(f, a_pf, 0.0);
             pos.push(pos_a.clone());
             pos.push(pos_a);
-            action_parts = Some((temb_na, a_target, ad));
+            actions = Some(ActionStream { temb, target, draw: ad.clone(), channel_mask });
         }
         let x = Tensor::cat(&hidden, 1)?; // (B, L, D)
         let mods = TokenMod::cat(&mods.iter().collect::<Vec<_>>())?; // (B, G, 6, D), G = 2F (+ 2F with actions)
         let pos = Positions::concat(&pos.iter().collect::<Vec<_>>());
         let rope = RopeTable::new(&pos, cfg.head_dim(), cfg.rope_theta, &dev)?;
-        let mask = AttnMask::training(&layout, m, draws.window, &dev);
+        let mask = AttnMask::training(&layout, draws.chunk_size, draws.window, &dev);
         let text = match (&batch.text, draws.text_drop.iter().any(|&d| d)) {
             (Some(t), true) => model.project_text(Some(&Self::dropped_text(model, t, &draws.text_drop)?))?,
             (t, _) => model.project_text(t.as_ref())?,
         };
+        Ok(TrainSequence {
+            dims: *dims,
+            layout,
+            grid,
+            x0,
+            x,
+            mods,
+            rope,
+            mask,
+            text,
+            temb_video: temb_nv,
+            video_target: v_target,
+            actions,
+        })
+    }
 
-        // --- main pass
-        let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
-        let recomputed =
-            (self.cfg.recompute == crate::config::Recompute::Blocks).then(crate::recompute::RecomputeGrads::default);
-        let rc = recomputed.as_ref();
-        let text = text.as_ref().map_or(BlocksText::None, BlocksText::Shared);
-        let inp = BlockInputs { text, m: &mods, rope: &rope, mask: Some(&mask) };
-        let main =
-            run_blocks(&model.blocks, &x, &inp, &StackRun { collect: &collect, recompute: rc, ..Default::default() })?;
-        let h = &main.hidden;
+    /// `L_video`: the noisy video positions' velocity against `ε − x0`.
+    fn video_loss(&self, model: &WanModel, seq: &TrainSequence, h: &Tensor, draws: &StepDraws) -> Result<Tensor> {
+        let (cfg, dims) = (&model.cfg, &seq.dims);
+        let nv = seq.layout.video_tokens();
+        let v_pred = model.head.video(&h.narrow(1, 0, nv)?, &seq.temb_video)?; // (B, Nv, C·ph·pw)
+        let v_pred =
+            unpatchify(&v_pred, dims.channels, dims.frames, dims.height, dims.width, cfg.patch[1], cfg.patch[2])?;
+        let w_v = weights(&draws.video, &self.schedules.video, dims, true, None, model.device())?;
+        Ok(ops::weighted_mse(&v_pred, &seq.video_target, &w_v, (dims.batch * dims.video_elems()) as f64)?)
+    }
 
-        let v_pred = model.head.video(&h.narrow(1, 0, nv)?, &temb_nv)?; // (B, Nv, C·ph·pw)
-        let v_pred = unpatchify(&v_pred, dims.channels, f, dims.height, dims.width, ph, pw)?;
-        let w_v = weights(&draws.video, &s.video, &dims, true, None, &dev)?;
-        let video = ops::weighted_mse(&v_pred, &v_target, &w_v, (b * dims.video_elems()) as f64)?;
-
-        let action = match &action_parts {
-            Some((temb_na, a_target, ad)) => {
-                let a_pred = model.head.action(&h.narrow(1, 2 * nv, na)?, temb_na)?; // (B, Na, action_dim)
-                let a_pred = a_pred.reshape(a_target.dims())?;
-                let w_a = weights(ad, &s.action, &dims, false, None, &dev)?;
-                Some(match &channel_mask {
-                    None => ops::weighted_mse(&a_pred, a_target, &w_a, a_target.elem_count() as f64)?,
-                    // mean over the real channels only: Σ w·m·(p−t)² / (B·F·A·c)
-                    Some(mask) => {
-                        let real = self.cfg.action_channels.len();
-                        let count = (a_target.elem_count() / cfg.action_dim * real) as f64;
-                        let w_m = w_a.broadcast_mul(&mask.to_dtype(DType::F32)?)?; // (B, F, 1, action_dim)
-                        ops::weighted_mse(&a_pred, a_target, &w_m, count)?
-                    }
-                })
+    /// `L_action`: the noisy action positions (inverse dynamics), over the
+    /// real channels only when `action_channels` marks them.
+    fn action_loss(&self, model: &WanModel, seq: &TrainSequence, a: &ActionStream, h: &Tensor) -> Result<Tensor> {
+        let (nv, na) = (seq.layout.video_tokens(), seq.layout.action_tokens());
+        let a_pred = model.head.action(&h.narrow(1, 2 * nv, na)?, &a.temb)?; // (B, Na, action_dim)
+        let a_pred = a_pred.reshape(a.target.dims())?;
+        let w_a = weights(&a.draw, &self.schedules.action, &seq.dims, false, None, model.device())?;
+        Ok(match &a.channel_mask {
+            None => ops::weighted_mse(&a_pred, &a.target, &w_a, a.target.elem_count() as f64)?,
+            // mean over the real channels only: Σ w·m·(p−t)² / (B·F·A·c)
+            Some(mask) => {
+                let real = self.cfg.action_channels.len();
+                let count = (a.target.elem_count() / model.cfg.action_dim * real) as f64;
+                let w_m = w_a.broadcast_mul(&mask.to_dtype(DType::F32)?)?; // (B, F, 1, action_dim)
+                ops::weighted_mse(&a_pred, &a.target, &w_m, count)?
             }
-            None => None,
+        })
+    }
+
+    /// `L_k^MCP`, k = 1..K (Eq. 5–7): the chain over the depths with valid
+    /// frames at this M (k·M < F), from the main pass's fused features;
+    /// a depth whose every frame is padding, and every later one, gives 0.
+    fn mcp_losses(
+        &self,
+        model: &WanModel,
+        chain: &McpChain,
+        seq: &TrainSequence,
+        main: &StackOut,
+        draws: &StepDraws,
+        recompute: Option<&crate::recompute::RecomputeGrads>,
+    ) -> Result<Vec<Tensor>> {
+        let (cfg, dims, dev) = (&model.cfg, &seq.dims, model.device());
+        let s = &self.schedules;
+        let (f, hw) = (dims.frames, seq.layout.video_per_frame);
+        let (nv, na) = (seq.layout.video_tokens(), seq.layout.action_tokens());
+        let video_len = 2 * nv;
+        let fused = chain
+            .fuser
+            .forward(&main.collected.iter().map(|c| c.narrow(1, 0, video_len)).collect::<CResult<Vec<_>>>()?)?; // (B, 2Nv, D)
+        let actions_final = (na > 0).then(|| main.hidden.narrow(1, video_len, 2 * na)).transpose()?;
+        let context = McpChain::context(Some(&fused.narrow(1, nv, nv)?), actions_final.as_ref())?;
+        let m_context = seq.mods.narrow_groups(f, seq.mods.groups.groups() - f)?; // clean video + actions
+        let rope_context = seq.rope.narrow(nv, seq.x.dims()[1] - nv)?;
+        let active: Vec<ChunkShift> = (1..=chain.depths.len())
+            .map(|k| ChunkShift { depth: k, chunk_size: draws.chunk_size, frames: f })
+            .take_while(|shift| shift.valid_frames() > 0)
+            .collect();
+        let mut targets = Vec::with_capacity(active.len());
+        let mut inputs = Vec::with_capacity(active.len());
+        for shift in &active {
+            let d = &draws.mcp[shift.depth - 1];
+            let (xkt, k_target) = noise(&shift.apply(&seq.x0)?, d, &s.mcp, dims, true)?;
+            let t_k: Vec<f64> = d.ids.iter().map(|&i| s.mcp.timestep(i)).collect();
+            let (temb_k, m_k) = stream_time(&model.condition_embedder, &t_k, dims, hw)?;
+            let rope_k = future_rope(cfg, f, seq.grid, 0, shift.shift(), dev)?;
+            inputs.push(DepthInput { embedded: model.embed_video(&xkt)?, m: m_k, rope: rope_k });
+            targets.push((k_target, temb_k));
+        }
+        let shared = ChainInputs {
+            text: seq.text.as_ref().map_or(BlocksText::None, BlocksText::Shared),
+            context: &context,
+            m_context: &m_context,
+            rope_context: &rope_context,
+            mask: Some(&seq.mask),
+            recompute,
         };
-
-        // --- MCP chain (Eq. 5–7): depths with valid frames at this M; the rest contribute 0
-        let mut mcp_losses = Vec::with_capacity(cfg.mcp.depths);
-        if let Some(chain) = &model.mcp {
-            let video_len = 2 * nv;
-            let fused = chain
-                .fuser
-                .forward(&main.collected.iter().map(|c| c.narrow(1, 0, video_len)).collect::<CResult<Vec<_>>>()?)?; // (B, 2Nv, D)
-            let actions_final = (na > 0).then(|| h.narrow(1, video_len, 2 * na)).transpose()?;
-            let context = McpChain::context(Some(&fused.narrow(1, nv, nv)?), actions_final.as_ref())?;
-            let m_context = mods.narrow_groups(f, mods.groups.groups() - f)?; // clean video + actions
-            let rope_context = rope.narrow(nv, x.dims()[1] - nv)?;
-            let active: Vec<ChunkShift> = (1..=chain.depths.len())
-                .map(|k| ChunkShift { depth: k, chunk_size: m, frames: f })
-                .take_while(|shift| shift.valid_frames() > 0)
-                .collect();
-            let mut targets = Vec::with_capacity(active.len());
-            let mut inputs = Vec::with_capacity(active.len());
-            for shift in &active {
-                let d = &draws.mcp[shift.depth - 1];
-                let (xkt, k_target) = noise(&shift.apply(&x0)?, d, &s.mcp, &dims, true)?;
-                let t_k: Vec<f64> = d.ids.iter().map(|&i| s.mcp.timestep(i)).collect();
-                let (temb_k, m_k) = stream_time(ce, &t_k, &dims, hw)?;
-                let rope_k = future_rope(cfg, f, (gh, gw), 0, shift.shift(), &dev)?;
-                inputs.push(DepthInput { embedded: model.embed_video(&xkt)?, m: m_k, rope: rope_k });
-                targets.push((k_target, temb_k));
-            }
-            let shared = ChainInputs {
-                text,
-                context: &context,
-                m_context: &m_context,
-                rope_context: &rope_context,
-                mask: Some(&mask),
-                recompute: rc,
-            };
-            let outs = chain.forward(&fused.narrow(1, 0, nv)?, &inputs, &shared)?;
-            for ((shift, h_k), (k_target, temb_k)) in active.iter().zip(&outs).zip(&targets) {
-                let d = &draws.mcp[shift.depth - 1];
-                let pred = model.head.video(h_k, temb_k)?;
-                let pred = unpatchify(&pred, dims.channels, f, dims.height, dims.width, ph, pw)?;
-                let w_k = weights(d, &s.mcp, &dims, true, Some(&shift.valid()), &dev)?;
-                let count = (b * shift.valid_frames() * dims.channels * dims.height * dims.width) as f64;
-                mcp_losses.push(ops::weighted_mse(&pred, k_target, &w_k, count)?);
-            }
-            // a depth whose every frame is padding (k·M ≥ F), and every later one, contributes 0
-            for _ in active.len()..chain.depths.len() {
-                mcp_losses.push(Tensor::zeros((), DType::F32, &dev)?);
-            }
+        let outs = chain.forward(&fused.narrow(1, 0, nv)?, &inputs, &shared)?;
+        let mut losses = Vec::with_capacity(chain.depths.len());
+        for ((shift, h_k), (k_target, temb_k)) in active.iter().zip(&outs).zip(&targets) {
+            let d = &draws.mcp[shift.depth - 1];
+            let pred = model.head.video(h_k, temb_k)?;
+            let pred = unpatchify(&pred, dims.channels, f, dims.height, dims.width, cfg.patch[1], cfg.patch[2])?;
+            let w_k = weights(d, &s.mcp, dims, true, Some(&shift.valid()), dev)?;
+            let count = (dims.batch * shift.valid_frames() * dims.channels * dims.height * dims.width) as f64;
+            losses.push(ops::weighted_mse(&pred, k_target, &w_k, count)?);
         }
-
-        let mut total = video.clone();
-        if let Some(a) = &action {
-            total = (total + a)?;
+        for _ in active.len()..chain.depths.len() {
+            losses.push(Tensor::zeros((), DType::F32, dev)?);
         }
-        for (l, w) in mcp_losses.iter().zip(&self.cfg.mcp_loss_weights) {
-            total = (total + (l * *w)?)?;
-        }
-        let mcp_active = (1..=mcp_losses.len()).map(|k| k * m < f).collect();
-        Ok(Losses { video, action, mcp: mcp_losses, mcp_active, total, recomputed })
+        Ok(losses)
     }
 }
