@@ -23,7 +23,7 @@
 //! convergence study can call it every N training steps.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
 use nf_dataset::physics::{extract_positions, fit_law, LawParams};
@@ -453,21 +453,41 @@ impl BothReport {
     }
 }
 
-/// `worker rollout-eval`: evaluates `clips` clips of `data` in `mode`,
-/// writes the JSON report and the PNG of the first clip; returns the JSON.
-#[allow(clippy::too_many_arguments)]
-pub fn run(
-    run: &crate::RunConfig,
-    checkpoint: &str,
-    data: &[String],
-    clips: usize,
-    rollout: &crate::generate::RolloutArgs,
-    chunks: Option<usize>,
-    mode: EvalMode,
-    tolerance_cells: f64,
-    json: &Path,
-    png: Option<&Path>,
-) -> Result<String, GenerateError> {
+/// What `worker rollout-eval` is asked, beside the run config.
+#[derive(clap::Args, Clone, Debug)]
+pub struct RolloutEvalArgs {
+    #[arg(long)]
+    pub checkpoint: String,
+    /// Held-out clips (e.g. `dataset synth --seed 7`); default: the config's data.urls.
+    #[arg(long)]
+    pub data: Vec<String>,
+    /// Clips to evaluate (the first n, dataset order).
+    #[arg(long, default_value_t = 16)]
+    pub clips: usize,
+    #[command(flatten)]
+    pub rollout: crate::generate::RolloutArgs,
+    /// Chunks per clip (default: every whole chunk after the context).
+    #[arg(long)]
+    pub chunks: Option<usize>,
+    #[arg(long, value_enum, default_value = "standard")]
+    pub mode: EvalMode,
+    /// Abnormal when the rollout's law-fit RMS exceeds the ground truth's by more than this, cells.
+    #[arg(long, default_value_t = DEFAULT_TOLERANCE_CELLS)]
+    pub tolerance: f64,
+    #[arg(long)]
+    pub json: PathBuf,
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+}
+
+/// `worker rollout-eval`: evaluates `args.clips` clips of the data in
+/// `args.mode`, writes the JSON report and the PNG of the first clip;
+/// returns the JSON.
+pub fn run(run: &crate::RunConfig, args: &RolloutEvalArgs) -> Result<String, GenerateError> {
+    let RolloutEvalArgs { checkpoint, clips, rollout, chunks, mode, tolerance, .. } = args;
+    let (clips, chunks, mode, tolerance_cells) = (*clips, *chunks, *mode, *tolerance);
+    let (json, png) = (args.json.as_path(), args.png.as_deref());
+    let data = if args.data.is_empty() { &run.data.urls } else { &args.data };
     let modes: Vec<Mode> = match mode {
         EvalMode::Standard => vec![Mode::Standard],
         EvalMode::Parallel => vec![Mode::Parallel],

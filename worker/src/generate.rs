@@ -71,6 +71,34 @@ impl From<candle_core::Error> for GenerateError {
     }
 }
 
+/// What `worker generate` is asked, beside the run config.
+#[derive(clap::Args, Clone, Debug)]
+pub struct GenerateArgs {
+    /// Checkpoint: a step-N/ directory, a checkpoint root (its latest), step-N, or a .safetensors file.
+    #[arg(long)]
+    pub checkpoint: String,
+    /// Clips to take the context (and text, actions) from; default: the config's data.urls.
+    #[arg(long)]
+    pub data: Vec<String>,
+    /// Which clip (0-based, dataset order).
+    #[arg(long, conflicts_with = "all", required_unless_present = "all")]
+    pub clip_index: Option<usize>,
+    /// Every clip of the data.
+    #[arg(long)]
+    pub all: bool,
+    #[command(flatten)]
+    pub rollout: RolloutArgs,
+    /// Chunks K to generate per clip.
+    #[arg(long)]
+    pub chunks: usize,
+    /// standard (MCP unused) or parallel (depth-1 MCP denoises the next chunk).
+    #[arg(long, default_value = "standard")]
+    pub mode: Mode,
+    /// Output file: .parquet (dataset schema) or .safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
 /// The rollout settings shared by `generate` and `rollout-eval`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct RolloutArgs {
@@ -401,18 +429,13 @@ pub struct GenerateSummary {
     pub chunks_per_second: f64,
 }
 
-/// `worker generate`.
-#[allow(clippy::too_many_arguments)]
-pub fn run(
-    run: &RunConfig,
-    checkpoint: &str,
-    data: &[String],
-    clip_index: Option<usize>,
-    rollout: &RolloutArgs,
-    chunks: usize,
-    mode: Mode,
-    out: &Path,
-) -> Result<GenerateSummary, GenerateError> {
+/// `worker generate`: the clips `args` names (default: the run's data), each
+/// rolled out and written to `args.out`.
+pub fn run(run: &RunConfig, args: &GenerateArgs) -> Result<GenerateSummary, GenerateError> {
+    let GenerateArgs { checkpoint, rollout, chunks, mode, .. } = args;
+    let (chunks, mode, out) = (*chunks, *mode, args.out.as_path());
+    let data = if args.data.is_empty() { &run.data.urls } else { &args.data };
+    let clip_index = if args.all { None } else { args.clip_index };
     if chunks == 0 {
         return Err(GenerateError::Usage("--chunks 0: nothing to generate (ask for at least one chunk)".into()));
     }

@@ -77,57 +77,16 @@ enum Cmd {
     Generate {
         #[command(flatten)]
         cfg: ConfigArgs,
-        /// Checkpoint: a step-N/ directory, a checkpoint root (its latest), step-N, or a .safetensors file.
-        #[arg(long)]
-        checkpoint: String,
-        /// Clips to take the context (and text, actions) from; default: the config's data.urls.
-        #[arg(long)]
-        data: Vec<String>,
-        /// Which clip (0-based, dataset order).
-        #[arg(long, conflicts_with = "all", required_unless_present = "all")]
-        clip_index: Option<usize>,
-        /// Every clip of the data.
-        #[arg(long)]
-        all: bool,
         #[command(flatten)]
-        rollout: nf_worker::generate::RolloutArgs,
-        /// Chunks K to generate per clip.
-        #[arg(long)]
-        chunks: usize,
-        /// standard (MCP unused) or parallel (depth-1 MCP denoises the next chunk).
-        #[arg(long, default_value = "standard")]
-        mode: nf_model::sample::Mode,
-        /// Output file: .parquet (dataset schema) or .safetensors.
-        #[arg(long)]
-        out: PathBuf,
+        args: nf_worker::generate::GenerateArgs,
     },
     /// Roll out held-out clips and report per-chunk MSE and the physics
     /// abnormal ratio as JSON, plus a PNG of one rollout beside its ground truth.
     RolloutEval {
         #[command(flatten)]
         cfg: ConfigArgs,
-        #[arg(long)]
-        checkpoint: String,
-        /// Held-out clips (e.g. `dataset synth --seed 7`); default: the config's data.urls.
-        #[arg(long)]
-        data: Vec<String>,
-        /// Clips to evaluate (the first n, dataset order).
-        #[arg(long, default_value_t = 16)]
-        clips: usize,
         #[command(flatten)]
-        rollout: nf_worker::generate::RolloutArgs,
-        /// Chunks per clip (default: every whole chunk after the context).
-        #[arg(long)]
-        chunks: Option<usize>,
-        #[arg(long, value_enum, default_value = "standard")]
-        mode: nf_worker::eval::EvalMode,
-        /// Abnormal when the rollout's law-fit RMS exceeds the ground truth's by more than this, cells.
-        #[arg(long, default_value_t = nf_worker::eval::DEFAULT_TOLERANCE_CELLS)]
-        tolerance: f64,
-        #[arg(long)]
-        json: PathBuf,
-        #[arg(long)]
-        png: Option<PathBuf>,
+        args: nf_worker::eval::RolloutEvalArgs,
     },
     /// Per-depth loss curves of a run (`<run>/metrics.jsonl`) as a PNG, without Grafana.
     Plot {
@@ -367,36 +326,14 @@ fn run(cli: Cli) -> Result<Done, Failed> {
         Cmd::EvalLoss { cfg, weights, batch } => eval_loss(&cfg, &weights, &batch)
             .map(Done::Print)
             .map_err(|e| Failed::new("worker eval-loss", Exit::Usage)(format!("{e:#}"))),
-        Cmd::Generate { cfg, checkpoint, data, clip_index, all, rollout, chunks, mode, out } => {
-            nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set)
-                .and_then(|run| {
-                    let urls = if data.is_empty() { run.data.urls.clone() } else { data };
-                    let index = if all { None } else { clip_index };
-                    nf_worker::generate::run(&run, &checkpoint, &urls, index, &rollout, chunks, mode, &out)
-                })
-                .map(|summary| Done::Print(serde_json::to_string_pretty(&summary).expect("summary serialises")))
-                .map_err(|e| Failed::new("worker generate", e.exit())(e.to_string()))
-        }
-        Cmd::RolloutEval { cfg, checkpoint, data, clips, rollout, chunks, mode, tolerance, json, png } => {
-            nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set)
-                .and_then(|run| {
-                    let urls = if data.is_empty() { run.data.urls.clone() } else { data };
-                    nf_worker::eval::run(
-                        &run,
-                        &checkpoint,
-                        &urls,
-                        clips,
-                        &rollout,
-                        chunks,
-                        mode,
-                        tolerance,
-                        &json,
-                        png.as_deref(),
-                    )
-                })
-                .map(Done::Print)
-                .map_err(|e| Failed::new("worker rollout-eval", e.exit())(e.to_string()))
-        }
+        Cmd::Generate { cfg, args } => nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set)
+            .and_then(|run| nf_worker::generate::run(&run, &args))
+            .map(|summary| Done::Print(serde_json::to_string_pretty(&summary).expect("summary serialises")))
+            .map_err(|e| Failed::new("worker generate", e.exit())(e.to_string())),
+        Cmd::RolloutEval { cfg, args } => nf_worker::generate::load_run_config(cfg.config.as_deref(), &cfg.set)
+            .and_then(|run| nf_worker::eval::run(&run, &args))
+            .map(Done::Print)
+            .map_err(|e| Failed::new("worker rollout-eval", e.exit())(e.to_string())),
     }
 }
 
