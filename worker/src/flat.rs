@@ -598,17 +598,9 @@ mod tests {
         let parts: Vec<(usize, Tensor)> =
             buckets.iter().zip(&layout.buckets).map(|(t, b)| (b.start, t.narrow(0, 0, b.len).unwrap())).collect();
         taken.step_parts(&parts, 0.5, 1e-2).unwrap();
-        crate::update::step_from_parts(
-            &mut streamed,
-            &index,
-            in_place,
-            &layout,
-            |b| layout.buckets[b].len,
-            0.5,
-            1e-2,
-            true,
-        )
-        .unwrap();
+        let step = crate::update::PartsStep { grad_scale: 0.5, lr: 1e-2, write_params: true };
+        crate::update::step_from_parts(&mut streamed, &index, in_place, &layout, |b| layout.buckets[b].len, step)
+            .unwrap();
         for (a, b) in [(&taken.master, &streamed.master), (&taken.m, &streamed.m), (&taken.v, &streamed.v)] {
             assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
         }

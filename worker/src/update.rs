@@ -46,6 +46,26 @@ pub enum Gradients {
     Parts { parts: GradientParts, sumsq: f64 },
 }
 
+/// The scalars of [`step_from_parts`]: the gradient's scale (clipping and
+/// the mean's divisor), the learning rate, and whether the step may write
+/// the parameters in the same pass.
+#[derive(Clone, Copy, Debug)]
+pub struct PartsStep {
+    pub grad_scale: f64,
+    pub lr: f64,
+    pub write_params: bool,
+}
+
+/// What an update reads besides the gradients and the optimizer: the
+/// collective, the parallel settings, the flat layout of the buckets and
+/// the parameter index.
+pub struct UpdateCtx<'a> {
+    pub coll: &'a mut dyn Collective,
+    pub par: &'a Parallelism,
+    pub layout: &'a FlatLayout,
+    pub index: &'a ParamIndex,
+}
+
 /// AdamW straight from a world of one's gradient parts (the gradients read
 /// in place, bf16 included, so no f32 bucket is built); part `b` of the
 /// master is bucket `b`'s `len(b)` values (its real values, then zeros: a
@@ -54,17 +74,15 @@ pub enum Gradients {
 /// parameters at their own offsets: `shard = "none"`), the step also
 /// writes the new values into the parameters where it can in the same
 /// pass ([`AdamW::step_parts_into`]): true when it did.
-#[allow(clippy::too_many_arguments)]
 pub fn step_from_parts(
     opt: &mut AdamW,
     index: &ParamIndex,
     grads: GradientParts,
     layout: &FlatLayout,
     len: impl Fn(usize) -> usize,
-    grad_scale: f64,
-    lr: f64,
-    write_params: bool,
+    step: PartsStep,
 ) -> candle_core::Result<bool> {
+    let PartsStep { grad_scale, lr, write_params } = step;
     let dev = opt.master.device().clone();
     if grads.per_bucket.len() != layout.buckets.len() {
         candle_core::bail!(
@@ -96,17 +114,14 @@ pub fn step_from_parts(
 }
 
 /// Applies this rank's gradients at rate `lr`.
-#[allow(clippy::too_many_arguments)]
 pub fn apply(
-    coll: &mut dyn Collective,
-    par: &Parallelism,
-    layout: &FlatLayout,
-    index: &ParamIndex,
+    ctx: &mut UpdateCtx<'_>,
     opt: &mut AdamW,
     grads: Gradients,
     grad_clip: f64,
     lr: f64,
 ) -> Result<Applied, TrainError> {
+    let (par, layout, index) = (ctx.par, ctx.layout, ctx.index);
     let t0 = Instant::now();
     let world = par.world;
     // the number of micro-batch gradients summed into each value: the mean's divisor
@@ -133,17 +148,9 @@ pub fn apply(
             let t1 = Instant::now();
             let grad_norm = sumsq.sqrt();
             let own_offsets = par.shard == ShardMode::None;
-            let written = step_from_parts(
-                opt,
-                index,
-                parts,
-                layout,
-                part_len,
-                clip_scale(grad_norm, grad_clip),
-                lr,
-                own_offsets,
-            )?;
-            let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo, written)?;
+            let step = PartsStep { grad_scale: clip_scale(grad_norm, grad_clip), lr, write_params: own_offsets };
+            let written = step_from_parts(opt, index, parts, layout, part_len, step)?;
+            let (full_params, gather_s) = finish(ctx, opt, solo, written)?;
             return Ok(Applied {
                 grad_norm,
                 full_params,
@@ -157,8 +164,8 @@ pub fn apply(
     if !solo {
         for bk in buckets.iter_mut() {
             *bk = match par.shard {
-                ShardMode::None => coll.all_reduce_sum(bk)?,
-                ShardMode::Optimizer => coll.reduce_scatter_sum(bk)?,
+                ShardMode::None => ctx.coll.all_reduce_sum(bk)?,
+                ShardMode::Optimizer => ctx.coll.reduce_scatter_sum(bk)?,
             };
         }
     }
@@ -174,7 +181,7 @@ pub fn apply(
             s
         }
         ShardMode::Optimizer if solo => sumsq_parts(&buckets)?,
-        ShardMode::Optimizer => coll.all_reduce_f64(&[sumsq_parts(&buckets)?])?[0],
+        ShardMode::Optimizer => ctx.coll.all_reduce_f64(&[sumsq_parts(&buckets)?])?[0],
     } / (wf * wf);
     let mut comm_s = t0.elapsed().as_secs_f64();
 
@@ -190,7 +197,7 @@ pub fn apply(
     }
     opt.step_parts(&parts, scale / wf, lr)?; // ÷ 1 is exact: a world of one keeps its bits
     drop(parts);
-    let (full_params, gather_s) = finish(coll, par, layout, index, opt, solo, false)?;
+    let (full_params, gather_s) = finish(ctx, opt, solo, false)?;
     comm_s += gather_s;
     Ok(Applied { grad_norm, full_params, comm_s, opt_s: t1.elapsed().as_secs_f64() - gather_s })
 }
@@ -207,16 +214,13 @@ pub fn keeps_joined_master(par: &Parallelism, index: &ParamIndex) -> bool {
 /// The new values into the model's parameters (all-gathered when sharded):
 /// the full f32 parameters where the model's own do not hold them exactly,
 /// and the seconds spent gathering. `written`: the step already wrote them.
-#[allow(clippy::too_many_arguments)]
 fn finish(
-    coll: &mut dyn Collective,
-    par: &Parallelism,
-    layout: &FlatLayout,
-    index: &ParamIndex,
+    ctx: &mut UpdateCtx<'_>,
     opt: &AdamW,
     solo: bool,
     written: bool,
 ) -> Result<(Option<Tensor>, f64), TrainError> {
+    let (par, layout, index) = (ctx.par, ctx.layout, ctx.index);
     let mut gather_s = 0.0; // the all-gather counts as communication
     let full_params = match par.shard {
         ShardMode::None => {
@@ -232,7 +236,7 @@ fn finish(
             for b in 0..layout.buckets.len() {
                 let k = layout.chunk(b);
                 let mine = opt.master.narrow(0, off, k)?;
-                gathered.push(if solo { mine } else { coll.all_gather(&mine)? });
+                gathered.push(if solo { mine } else { ctx.coll.all_gather(&mine)? });
                 off += k;
             }
             gather_s = tg.elapsed().as_secs_f64();

@@ -372,7 +372,8 @@ impl Trainer {
             let render = pm.clone();
             let srv = MetricsServer::start(&addr, Arc::new(move || render.render()))
                 .map_err(|e| TrainError::Config(format!("metrics endpoint {addr}: {e}")))?;
-            tracing::info!("rank {} serves metrics at http://{}/metrics", par.rank, srv.addr());
+            // A stable line, whatever RUST_LOG says (docs/observability.md).
+            eprintln!("rank {}: metrics listening on {}", par.rank, srv.addr());
             (pm, Some(srv))
         } else {
             (Arc::new(NoMetrics), None)
@@ -549,17 +550,14 @@ impl Trainer {
         // 4–5. gradients exchanged, clipped, AdamW, parameters back into the model
         let lr = self.cfg.optimizer.lr_at(self.step);
         let agree_s = t3.elapsed().as_secs_f64();
-        let up = crate::update::apply(
-            &mut *self.coll,
-            &self.par,
-            &self.layout,
-            &self.index,
-            &mut self.opt,
-            gradients,
-            self.cfg.optimizer.grad_clip,
-            lr,
-        )
-        .map_err(|e| e.during(format!("step {}, gradient exchange and optimizer", self.step + 1)))?;
+        let mut ctx = crate::update::UpdateCtx {
+            coll: &mut *self.coll,
+            par: &self.par,
+            layout: &self.layout,
+            index: &self.index,
+        };
+        let up = crate::update::apply(&mut ctx, &mut self.opt, gradients, self.cfg.optimizer.grad_clip, lr)
+            .map_err(|e| e.during(format!("step {}, gradient exchange and optimizer", self.step + 1)))?;
         nf_model::memtrace(&self.device, "after the optimizer");
         self.full_params = up.full_params;
         let (grad_norm, t_comm, t_opt) = (up.grad_norm, agree_s + up.comm_s, up.opt_s);
