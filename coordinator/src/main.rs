@@ -35,7 +35,10 @@
 //! process's stdout, prefixed `[rank r]`. `serve` prints the exact
 //! variables workers need at start. Job-level metrics are served on
 //! `--metrics-port` and the workers' scrape targets are written to
-//! `<job.out_dir>/prometheus-targets.json`.
+//! `<job.out_dir>/prometheus-targets.json`. The addresses bound are printed
+//! on stderr, one stable line each: `coordinator: rendezvous listening on
+//! HOST:PORT` and `coordinator: metrics listening on HOST:PORT`
+//! (docs/observability.md).
 //!
 //! One job per out_dir: `launch` holds an `flock` on
 //! `<job.out_dir>/nf-train.lock` for the job's life (with `--cpu
@@ -315,7 +318,10 @@ fn start_metrics(
         let bind = format!("{}:{}", bracket(host), a.metrics_port);
         match metrics.serve(&bind) {
             Ok(s) => {
-                tracing::info!("job metrics on http://{}/metrics", s.addr());
+                // A stable line (no log prefix, whatever RUST_LOG says): the
+                // address actually bound, for scripts and the tests
+                // (docs/observability.md).
+                eprintln!("coordinator: metrics listening on {}", s.addr());
                 Some(s)
             }
             // Training matters more than its job-level metrics: say so and go on.
@@ -408,6 +414,8 @@ async fn launch(a: LaunchArgs) -> anyhow::Result<i32> {
     let bind = format!("{}:{}", bracket(&host), a.sup.rdzv_port);
     let listener = bind_rendezvous(&bind).await?;
     let local = listener.local_addr()?;
+    // The address bound (port 0 picks one), as a stable line (docs/observability.md).
+    eprintln!("coordinator: rendezvous listening on {local}");
     let endpoint = match local.ip() {
         ip if ip.is_unspecified() && ip.is_ipv4() => format!("127.0.0.1:{}", local.port()),
         ip if ip.is_unspecified() => format!("[::1]:{}", local.port()),
@@ -453,6 +461,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<i32> {
     let bind = format!("{}:{}", bracket(&host), a.sup.rdzv_port);
     let listener = bind_rendezvous(&bind).await?;
     let local = listener.local_addr()?;
+    eprintln!("coordinator: rendezvous listening on {local}");
     if local.ip().is_unspecified() && a.sup.rdzv_host.is_none() {
         tracing::warn!(
             "the rendezvous listens on every interface ({local}): --rdzv-host was not given. Anyone who reaches this port can \

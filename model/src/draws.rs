@@ -172,20 +172,27 @@ pub fn text_dropped(seed: u64, step: u64, sample: u64, p: f64) -> bool {
     p > 0.0 && Rng::keyed(seed, &[stream::TEXT_DROP, step, sample]).uniform() < p
 }
 
+/// What keys a step's draws: the run seed, the step, and the global index of
+/// the batch's first sample (rank · per-rank batch).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DrawKey {
+    pub seed: u64,
+    pub step: u64,
+    pub first_sample: u64,
+}
+
 impl StepDraws {
-    /// Draws for `step` of a batch whose first sample has global index
-    /// `first_sample` (rank · per-rank batch).
-    #[allow(clippy::too_many_arguments)]
+    /// Draws for `key.step` of a batch whose first sample has global index
+    /// `key.first_sample`.
     pub fn sample(
         cfg: &ModelConfig,
         obj: &ObjectiveConfig,
         sched: &Schedules,
         dims: &BatchDims,
-        seed: u64,
-        step: u64,
-        first_sample: u64,
+        key: DrawKey,
         device: &Device,
     ) -> Result<Self> {
+        let DrawKey { seed, step, first_sample } = key;
         let mut srng = Rng::keyed(seed, &[stream::STEP, step]);
         let chunk_size = srng.range_inclusive(obj.chunk_size_min as u64, obj.chunk_size_max as u64) as usize;
         let window = srng.range_inclusive(obj.window_min as u64, obj.window_max as u64) as usize;

@@ -230,7 +230,8 @@ impl Objective {
         step: u64,
         first_sample: u64,
     ) -> Result<StepDraws> {
-        StepDraws::sample(&model.cfg, &self.cfg, &self.schedules, dims, seed, step, first_sample, model.device())
+        let key = crate::draws::DrawKey { seed, step, first_sample };
+        StepDraws::sample(&model.cfg, &self.cfg, &self.schedules, dims, key, model.device())
     }
 
     /// Every loss term for one batch and its draws: Eq. 11,
