@@ -11,8 +11,8 @@
 //!   damaged file, nothing moved; `checkpoint.resume = { path = ... }` to a
 //!   damaged one: exit 8 naming the file.
 //!
-//! Needs the `worker` binary next to `coordinator` (`cargo nextest run
-//! --workspace` builds it).
+//! The `worker` and `coordinator` binaries come from `nf_testkit::bin`
+//! (`NF_TEST_BIN_DIR`, or built with the cargo that built the test).
 
 mod common;
 
@@ -40,25 +40,26 @@ fn size(p: &Path) -> u64 {
 
 /// `coordinator launch --cpu --world-size 2` (ranks as threads of the
 /// coordinator) on the tiny config, writing to `out`.
-fn launch_threads(job: &TrainJob, out: &Path, steps: u64, every: u64) -> Coord {
-    let sets = job.sets(out, steps, every);
-    let mut args: Vec<&str> = vec!["launch", "--cpu", "--world-size", "2", "--config", CONFIG, "--metrics-port", "0"];
+fn launch_threads(job: &TrainJob, out: &Path, steps: u64, every: u64) -> Proc {
+    let (sets, config) = (job.sets(out, steps, every), config());
+    let mut args: Vec<&str> = vec!["launch", "--cpu", "--world-size", "2", "--config", &config, "--metrics-port", "0"];
     for s in &sets {
         args.extend(["--set", s.as_str()]);
     }
-    Coord::start(&args, &[])
+    coordinator(&args, &[])
 }
 
 /// The real `worker train` on its own (world 1) writing to `out`; (exit
 /// code, stderr). Only `RUST_LOG` is in its environment.
 fn worker_train(job: &TrainJob, out: &Path, steps: u64, every: u64, extra: &[String]) -> (i32, String) {
     let mut cmd = Command::new(worker_bin());
-    cmd.args(["train", "--config", CONFIG]);
+    cmd.args(["train", "--config"]).arg(tiny_config());
     for s in job.sets(out, steps, every).iter().chain(extra).chain([&"job.device=\"cpu\"".to_string()]) {
         cmd.args(["--set", s]);
     }
     cmd.env_clear().env("RUST_LOG", "info");
-    let (code, shown, stderr) = run_captured(&mut cmd);
+    let shown = format!("{cmd:?}");
+    let (code, _, stderr) = run(&mut cmd, T);
     (code, format!("command: {shown}\n{stderr}"))
 }
 
@@ -117,7 +118,7 @@ fn a_truncated_latest_checkpoint_falls_back_to_the_previous_one_instead_of_faili
 
     let mut c2 = launch_threads(&job, &job.out(), 6, 2);
     assert_eq!(c2.wait_exit(T), 0, "a truncated checkpoint must not stop the job\n{}", c2.dump());
-    let err = c2.stderr_text();
+    let err = c2.stderr();
     let warning = format!(
         "checkpoint {} is invalid, skipped: checkpoint {}: {} bytes, the manifest says {full}",
         job.checkpoint(4).display(),

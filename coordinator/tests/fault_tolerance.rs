@@ -23,9 +23,8 @@
 //!   not start (exit 2), the coordinator logs the refusal, and the job still
 //!   completes with the right worker.
 //!
-//! Needs the `worker` binary next to `coordinator` (`cargo nextest run
-//! --workspace` and `cargo build` build it; `cargo test -p nf-coordinator`
-//! alone does not).
+//! The `worker` and `coordinator` binaries come from `nf_testkit::bin`
+//! (`NF_TEST_BIN_DIR`, or built with the cargo that built the test).
 
 mod common;
 
@@ -64,7 +63,7 @@ fn a_crash_between_the_checkpoint_files_and_the_pointer_keeps_the_previous_check
     let dump = || format!("{}\n--- rank 0 ---\n{}", c.dump(), job.log(0));
     assert_ne!(code, 0, "{}", dump());
     assert!(job.log(0).contains("NF_FAULT_CRASH_BEFORE_COMMIT: aborting at step 4"), "{}", dump());
-    assert!(c.stderr_text().contains("exited with 134 (killed by signal 6)"), "{}", dump());
+    assert!(c.stderr().contains("exited with 134 (killed by signal 6)"), "{}", dump());
 
     // The partial directory holds the data files but no marker; `latest` was not moved.
     let partial = job.checkpoints().join("step-00000004.partial");
@@ -90,17 +89,22 @@ fn a_crash_between_the_checkpoint_files_and_the_pointer_keeps_the_previous_check
 
 #[test]
 fn failed_checkpoint_saves_are_logged_and_counted_and_training_continues() {
-    let job = TrainJob::new();
-    // The checkpoint directory's parent is a regular file: creating it fails
-    // with ENOTDIR for every user, root included (CI runs as root, which a
-    // chmod 0555 directory would not stop).
-    let blocker = job.dir.path().join("blocked");
-    std::fs::write(&blocker, b"a file where a directory should be").unwrap();
-    let ckpt = blocker.join("checkpoints");
-    let port = free_ports(2);
-    let sets = [format!("checkpoint.dir={}", ckpt.display()), format!("metrics.port={port}")];
-    let mut c = job.launch(8, 1, &["--set", &sets[0], "--set", &sets[1]]);
-    let failures = |r: u16| scrape(&format!("127.0.0.1:{}", port + r), "nf_checkpoint_failures_total");
+    // Both ranks serve /metrics (their port 0 would mean "off": reserved
+    // ports, the job started again on others if one is taken).
+    let ((job, blocker, ckpt, mut c, addrs), _ports) = retry_in_use(2, |ports| {
+        let job = TrainJob::new();
+        // The checkpoint directory's parent is a regular file: creating it fails
+        // with ENOTDIR for every user, root included (CI runs as root, which a
+        // chmod 0555 directory would not stop).
+        let blocker = job.dir.path().join("blocked");
+        std::fs::write(&blocker, b"a file where a directory should be").unwrap();
+        let ckpt = blocker.join("checkpoints");
+        let sets = [format!("checkpoint.dir={}", ckpt.display()), format!("metrics.port={}", ports.base())];
+        let mut c = job.launch(8, 1, &["--set", &sets[0], "--set", &sets[1]]);
+        let addrs = job.metrics_addrs(&mut c)?;
+        Ok((job, blocker, ckpt, c, addrs))
+    });
+    let failures = |r: usize| scrape(&addrs[r].to_string(), "nf_checkpoint_failures_total");
     job.wait_for("two failed saves counted on both ranks", &c, || {
         (0..2).all(|r| failures(r).is_some_and(|n| n >= 2.0))
     });
@@ -134,13 +138,18 @@ fn failed_checkpoint_saves_are_logged_and_counted_and_training_continues() {
 
 #[test]
 fn isolated_nonfinite_steps_on_one_rank_are_skipped_on_every_rank() {
-    let job = TrainJob::new();
-    let port = free_ports(2);
-    let mport = format!("metrics.port={port}");
     let shard = "parallel.shard=\"optimizer\""; // each rank then saves its own optimizer shard
-                                                // Rank 1's loss is NaN in step attempts 1 and 3: steps 1 and 2 are each skipped once.
-    let mut c = job.launch_env(6, 3, &["--set", shard, "--set", &mport], &[(FAULT_NONFINITE, "1:1,3")]);
-    let nonfinite = |r: u16| scrape(&format!("127.0.0.1:{}", port + r), "nf_nonfinite_steps_total");
+
+    // Both ranks serve /metrics on reserved ports (see above).
+    let ((job, mut c, addrs), _ports) = retry_in_use(2, |ports| {
+        let job = TrainJob::new();
+        let mport = format!("metrics.port={}", ports.base());
+        // Rank 1's loss is NaN in step attempts 1 and 3: steps 1 and 2 are each skipped once.
+        let mut c = job.launch_env(6, 3, &["--set", shard, "--set", &mport], &[(FAULT_NONFINITE, "1:1,3")]);
+        let addrs = job.metrics_addrs(&mut c)?;
+        Ok((job, c, addrs))
+    });
+    let nonfinite = |r: usize| scrape(&addrs[r].to_string(), "nf_nonfinite_steps_total");
     job.wait_for("both ranks to count 2 non-finite steps", &c, || (0..2).all(|r| nonfinite(r) == Some(2.0)));
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
 
@@ -189,7 +198,7 @@ fn consecutive_nonfinite_steps_stop_the_job_with_exit_5() {
     for r in 0..2 {
         assert!(job.log(r).contains(&format!("worker rank {r}: {msg}")), "rank {r}:\n{}", job.log(r));
     }
-    let err = c.stderr_text();
+    let err = c.stderr();
     assert!(err.contains(msg), "{}", c.dump());
     assert!(err.contains("exit code 5 is not retryable"), "{}", c.dump());
     assert!(!err.contains("generation 1"), "restarted a fatal failure\n{}", c.dump());
@@ -229,9 +238,8 @@ fn environ_var(pid: u32, name: &str) -> Option<String> {
 fn hostile_rendezvous_clients_are_refused_and_logged_while_a_launched_job_trains_on() {
     let job = TrainJob::new();
     let mut c = job.launch(4, 4, &[]);
-    let line = c.wait_stderr("rendezvous on ", T);
-    let ep = line.split("rendezvous on ").nth(1).unwrap().split(';').next().unwrap().trim().to_string();
-    assert!(ep.starts_with("127.0.0.1:"), "a local launch must bind loopback: {line}");
+    let ep = rendezvous_addr(&mut c, T);
+    assert!(ep.starts_with("127.0.0.1:"), "a local launch must bind loopback: {ep}");
     let pids = worker_pids(&c, 0);
     c.wait_stderr("Start sent to all 2 workers", T);
 
@@ -271,8 +279,8 @@ fn hostile_rendezvous_clients_are_refused_and_logged_while_a_launched_job_trains
     // The job is unaffected.
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
     assert!(job.checkpoint(4).is_dir(), "{}", c.dump());
-    assert!(!c.stderr_text().contains("generation 1"), "{}", c.dump());
-    let err = c.stderr_text();
+    assert!(!c.stderr().contains("generation 1"), "{}", c.dump());
+    let err = c.stderr();
     for needle in [
         "wrong job token",
         "protocol version",
@@ -286,7 +294,7 @@ fn hostile_rendezvous_clients_are_refused_and_logged_while_a_launched_job_trains
         assert!(err.contains(needle), "no log line with {needle:?}\n{}", c.dump());
     }
     for (what, text) in [
-        ("coordinator stdout", c.stdout_text()),
+        ("coordinator stdout", c.stdout()),
         ("coordinator stderr", err),
         ("rank 0 log", job.log(0)),
         ("rank 1 log", job.log(1)),
@@ -299,7 +307,7 @@ fn hostile_rendezvous_clients_are_refused_and_logged_while_a_launched_job_trains
 /// only `envs` in its environment; (exit code, stderr).
 fn worker_train(envs: &[(&str, &str)], dir: &std::path::Path) -> (i32, String) {
     let mut cmd = std::process::Command::new(worker_bin());
-    cmd.args(["train", "--config", CONFIG]);
+    cmd.args(["train", "--config"]).arg(tiny_config());
     let data = format!("data.urls=[\"{}\"]", dir.join("data").display());
     let synth = format!("synth.out={:?}", dir.join("data").display().to_string());
     for s in [
@@ -313,7 +321,7 @@ fn worker_train(envs: &[(&str, &str)], dir: &std::path::Path) -> (i32, String) {
         cmd.args(["--set", s]);
     }
     cmd.env_clear().envs(envs.iter().copied());
-    let (code, _, stderr) = run_captured(&mut cmd);
+    let (code, _, stderr) = run(&mut cmd, T);
     (code, stderr)
 }
 
@@ -321,7 +329,7 @@ fn worker_train(envs: &[(&str, &str)], dir: &std::path::Path) -> (i32, String) {
 fn a_worker_without_the_right_token_does_not_join() {
     let tmp = tempfile::tempdir().unwrap();
     let (dir, out) = (tmp.path(), tmp.path().join("out"));
-    let (mut c, ep) = Coord::serve(1, &[]);
+    let (mut c, ep) = serve(1, &[]);
     // No token at all: the worker refuses to start.
     let (code, err) = worker_train(&[("NF_RDZV_ENDPOINT", &ep), ("NF_RANK", "0"), ("NF_WORLD_SIZE", "1")], dir);
     assert_eq!(code, Exit::Usage.code(), "{err}");

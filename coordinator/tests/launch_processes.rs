@@ -39,11 +39,11 @@ impl Job {
 
     /// `coordinator launch --workers N` with this job's script, a free port,
     /// no metrics endpoint, output under the temp dir, and `extra`.
-    fn launch(&self, workers: usize, extra: &[&str]) -> Coord {
+    fn launch(&self, workers: usize, extra: &[&str]) -> Proc {
         self.launch_env(workers, extra, &[])
     }
 
-    fn launch_env(&self, workers: usize, extra: &[&str], envs: &[(&str, &str)]) -> Coord {
+    fn launch_env(&self, workers: usize, extra: &[&str], envs: &[(&str, &str)]) -> Proc {
         let bin: PathBuf = self.path().join("fake-worker");
         let out = format!("job.out_dir={}", self.path().display());
         let logs = self.path().join("logs");
@@ -64,7 +64,7 @@ impl Job {
             logs.to_str().unwrap(),
         ];
         args.extend_from_slice(extra);
-        Coord::start(&args, envs)
+        coordinator(&args, envs)
     }
 }
 
@@ -85,7 +85,7 @@ exit 0"#,
         assert!(log.contains("to stderr"), "{log}");
         assert!(log.starts_with("=== generation 0 (restart 0), rank"), "{log}");
     }
-    let out = c.stdout_text();
+    let out = c.stdout();
     assert!(out.contains("[rank 0] env rank=0"), "{}", c.dump());
     assert!(!out.contains("[rank 1]"), "only rank 0 is teed by default\n{}", c.dump());
     assert!(
@@ -101,13 +101,13 @@ fn tee_all_and_none() {
     let mut c = job.launch(2, &["--tee", "all"]);
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
     assert!(
-        c.stdout_text().contains("[rank 0] hello from 0") && c.stdout_text().contains("[rank 1] hello from 1"),
+        c.stdout().contains("[rank 0] hello from 0") && c.stdout().contains("[rank 1] hello from 1"),
         "{}",
         c.dump()
     );
     let mut c = job.launch(2, &["--tee", "none"]);
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
-    assert!(!c.stdout_text().contains("[rank"), "{}", c.dump());
+    assert!(!c.stdout().contains("[rank"), "{}", c.dump());
     assert_eq!(job.log(1).matches("hello from 1").count(), 2, "logs append across runs");
 }
 
@@ -119,8 +119,8 @@ fn a_fatal_exit_code_is_the_jobs_and_is_not_retried() {
     let t = Instant::now();
     assert_eq!(c.wait_exit(T), Exit::Data.code(), "{}", c.dump());
     assert!(t.elapsed() < Duration::from_secs(10), "{:?}", t.elapsed());
-    assert!(c.stderr_text().contains("rank 1 exited with 3 (no usable data or wrong schema)"), "{}", c.dump());
-    assert!(c.stderr_text().contains("not retryable"), "{}", c.dump());
+    assert!(c.stderr().contains("rank 1 exited with 3 (no usable data or wrong schema)"), "{}", c.dump());
+    assert!(c.stderr().contains("not retryable"), "{}", c.dump());
     assert_eq!(job.log(0).matches("=== generation").count(), 1, "no restart");
 }
 
@@ -129,7 +129,7 @@ fn retryable_failures_restart_up_to_max_restarts_with_the_restart_count() {
     let job = Job::new(r#"echo "restart=$NF_RESTART_COUNT"; exit 4"#);
     let mut c = job.launch(2, &["--max-restarts", "2"]);
     assert_eq!(c.wait_exit(T), Exit::Peer.code(), "{}", c.dump());
-    let err = c.stderr_text();
+    let err = c.stderr();
     assert!(err.contains("restart 1 of 2") && err.contains("restart 2 of 2"), "{}", c.dump());
     assert!(err.contains("no restarts left (2 of 2 used)"), "{}", c.dump());
     let log = job.log(0);
@@ -144,7 +144,7 @@ fn a_signal_death_is_128_plus_the_signal_and_retryable() {
     let job = Job::new(r#"if [ "$NF_RESTART_COUNT" = 0 ] && [ "$NF_RANK" = 0 ]; then kill -9 $$; fi; exit 0"#);
     let mut c = job.launch(2, &["--max-restarts", "1"]);
     assert_eq!(c.wait_exit(T), 0, "restarted once, then everyone exited 0\n{}", c.dump());
-    assert!(c.stderr_text().contains("exited with 137 (killed by signal 9)"), "{}", c.dump());
+    assert!(c.stderr().contains("exited with 137 (killed by signal 9)"), "{}", c.dump());
     let mut c = job.launch(2, &["--max-restarts", "0"]);
     assert_eq!(c.wait_exit(T), 137, "{}", c.dump());
 }
@@ -177,7 +177,7 @@ fn stuck_and_stopped_workers_are_escalated_to_sigkill() {
     let t = Instant::now();
     assert_eq!(c.wait_exit(T), Exit::Peer.code(), "{}", c.dump());
     assert!(t.elapsed() < Duration::from_secs(8), "{:?}\n{}", t.elapsed(), c.dump());
-    let err = c.stderr_text();
+    let err = c.stderr();
     assert!(err.contains("rendezvous timed out: 0 of 2"), "{}", c.dump());
     assert!(err.contains("SIGTERM") && err.contains("SIGKILL"), "{}", c.dump());
     assert!(err.contains("exited with 137"), "{}", c.dump());
@@ -185,12 +185,12 @@ fn stuck_and_stopped_workers_are_escalated_to_sigkill() {
 
 #[test]
 fn a_missing_worker_binary_is_a_usage_error() {
-    let mut c = Coord::start(
+    let mut c = coordinator(
         &["launch", "--workers", "1", "--worker-bin", "/nonexistent/worker", "--metrics-port", "0", "--rdzv-port", "0"],
         &[],
     );
     assert_eq!(c.wait_exit(T), Exit::Usage.code(), "{}", c.dump());
-    assert!(c.stderr_text().contains("/nonexistent/worker"), "{}", c.dump());
+    assert!(c.stderr().contains("/nonexistent/worker"), "{}", c.dump());
 }
 
 #[test]
@@ -199,15 +199,15 @@ fn a_bad_config_is_a_usage_error_before_anything_starts() {
     let mut c = job.launch(1, &["--set", "job.no_such_field=1"]);
     assert_eq!(c.wait_exit(T), Exit::Usage.code(), "{}", c.dump());
     assert!(job.log(0).is_empty());
-    let mut c = Coord::start(&["launch", "--metrics-port", "0"], &[]);
+    let mut c = coordinator(&["launch", "--metrics-port", "0"], &[]);
     assert_eq!(c.wait_exit(T), Exit::Usage.code(), "{}", c.dump());
-    assert!(c.stderr_text().contains("--workers N"), "{}", c.dump());
+    assert!(c.stderr().contains("--workers N"), "{}", c.dump());
 }
 
 #[test]
 fn print_config_shows_the_resolved_config() {
-    let mut c = Coord::start(&["launch", "--cpu", "--world-size", "2", "--set", "job.steps=7", "--print-config"], &[]);
+    let mut c = coordinator(&["launch", "--cpu", "--world-size", "2", "--set", "job.steps=7", "--print-config"], &[]);
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
-    let out = c.stdout_text();
+    let out = c.stdout();
     assert!(out.contains("steps = 7") && out.contains("device = \"cpu\""), "{}", c.dump());
 }

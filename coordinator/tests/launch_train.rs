@@ -8,9 +8,8 @@
 //! (a crash mid-checkpoint, failed saves, non-finite losses, preemption and
 //! resume, hostile rendezvous clients) are in `fault_tolerance.rs`.
 //!
-//! Needs the `worker` binary next to `coordinator` (`cargo nextest run
-//! --workspace` and `cargo build` build it; `cargo test -p nf-coordinator`
-//! alone does not).
+//! The `worker` and `coordinator` binaries come from `nf_testkit::bin`
+//! (`NF_TEST_BIN_DIR`, or built with the cargo that built the test).
 
 mod common;
 
@@ -22,18 +21,25 @@ use nf_worker::exit::Exit;
 
 #[test]
 fn launch_two_workers_end_to_end() {
-    let job = TrainJob::new();
-    let mport = free_ports(2); // rank r serves metrics on mport + r
-    let mset = format!("metrics.port={mport}");
-    let mut c = job.launch(4, 2, &["--set", &mset, "--tee", "all"]);
+    // Rank r serves metrics on mport + r, and the coordinator's targets file
+    // says so before either binds: the port is picked in advance (reserved;
+    // the job started again on others if one is taken).
+    let ((job, mut c), ports) = retry_in_use(2, |ports| {
+        let job = TrainJob::new();
+        let mset = format!("metrics.port={}", ports.base());
+        let mut c = job.launch(4, 2, &["--set", &mset, "--tee", "all"]);
+        job.metrics_addrs(&mut c)?;
+        Ok((job, c))
+    });
+    let mport = ports.base();
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
     assert!(job.checkpoint(4).is_dir(), "{}", c.dump());
     for r in 0..2 {
         assert!(job.log(r).contains("=== generation 0 (restart 0), rank"), "{}", job.log(r));
     }
-    let out = c.stdout_text();
+    let out = c.stdout();
     assert!(out.contains("[rank 0] ") && out.contains("[rank 1] "), "{}", c.dump());
-    assert!(c.stderr_text().contains("all 2 workers finished"), "{}", c.dump());
+    assert!(c.stderr().contains("all 2 workers finished"), "{}", c.dump());
     let targets: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(job.out().join("prometheus-targets.json")).unwrap()).unwrap();
     let groups = targets.as_array().unwrap();
@@ -56,7 +62,7 @@ fn kill_9_of_a_worker_restarts_from_the_checkpoint_and_the_run_completes() {
     // well within the default heartbeat timeout (10 s): the exit itself is the signal
     assert!(killed_at.elapsed() < Duration::from_secs(10), "noticed after {:?}\n{}", killed_at.elapsed(), c.dump());
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
-    let err = c.stderr_text();
+    let err = c.stderr();
     assert!(err.contains(&format!("rank 1 (pid {}) exited with 137 (killed by signal 9)", pids[1])), "{}", c.dump());
     assert!(err.contains("restart 1 of 1"), "{}", c.dump());
     let log = job.log(0);
@@ -81,7 +87,7 @@ fn a_sigstopped_worker_is_caught_by_the_heartbeat_timeout_and_the_job_restarts()
     let detected = stopped_at.elapsed();
     assert!(detected < Duration::from_millis(timeout_ms + 3_000), "detected after {detected:?}: {line}\n{}", c.dump());
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
-    let err = c.stderr_text();
+    let err = c.stderr();
     assert!(err.contains(&format!("SIGKILL to silent rank 1 (pid {})", pids[1])), "{}", c.dump());
     assert!(err.contains("restart 1 of 1"), "{}", c.dump());
     assert!(job.checkpoint(8).is_dir(), "{}", c.dump());
@@ -151,14 +157,15 @@ fn threads_mode_runs_the_whole_job_in_one_process() {
         "checkpoint.every=2".to_string(),
         "metrics.port=0".to_string(),
     ];
-    let mut args = vec!["launch", "--cpu", "--world-size", "2", "--config", CONFIG];
+    let config = config();
+    let mut args = vec!["launch", "--cpu", "--world-size", "2", "--config", &config];
     for s in &sets {
         args.extend(["--set", s.as_str()]);
     }
-    let mut c = Coord::start(&args, &[]);
+    let mut c = coordinator(&args, &[]);
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
     assert!(job.checkpoint(2).is_dir(), "{}", c.dump());
-    assert!(c.stderr_text().contains("running 2 ranks as threads"), "{}", c.dump());
+    assert!(c.stderr().contains("running 2 ranks as threads"), "{}", c.dump());
 }
 
 #[test]
@@ -180,6 +187,6 @@ fn sigterm_to_the_coordinator_makes_workers_checkpoint_and_the_job_exit_6() {
         .unwrap_or_default();
     assert!(!ckpts.is_empty(), "no checkpoint written on preemption\n{}\n{}", job.log(0), c.dump());
     for r in 0..2 {
-        assert!(c.stderr_text().contains(&format!("rank {r} done with exit code 6")), "{}", c.dump());
+        assert!(c.stderr().contains(&format!("rank {r} done with exit code 6")), "{}", c.dump());
     }
 }

@@ -21,7 +21,7 @@ use nf_worker::exit::Exit;
 /// (and `RUST_LOG`) in its environment; stdout and stderr go to `log`.
 fn spawn_worker(job: &TrainJob, out: &Path, steps: u64, envs: &[(&str, &str)], log: &Path) -> (Child, String) {
     let mut cmd = Command::new(worker_bin());
-    cmd.args(["train", "--config", CONFIG]);
+    cmd.args(["train", "--config"]).arg(tiny_config());
     for s in job.sets(out, steps, 1_000).iter().chain([&"job.device=\"cpu\"".to_string()]) {
         cmd.args(["--set", s]);
     }
@@ -71,20 +71,20 @@ fn a_second_job_on_the_same_out_dir_exits_2_naming_the_holder_and_the_first_is_u
     // another coordinator with worker processes: refused before it starts any
     let mut second = job.launch(6, 2, &[]);
     assert_eq!(second.wait_exit(T), Exit::Usage.code(), "{}", second.dump());
-    let err = second.stderr_text();
+    let err = second.stderr();
     assert!(err.contains(&holder) && err.contains("coordinator launch --workers 2"), "{}", second.dump());
     assert!(err.contains(&format!("(lock {})", lock.display())), "{}", second.dump());
     assert!(!err.contains("started 2 workers"), "{}", second.dump());
 
     // ranks as threads of one process
-    let sets = job.sets(&job.out(), 6, 2);
-    let mut args: Vec<&str> = vec!["launch", "--cpu", "--world-size", "1", "--config", CONFIG, "--metrics-port", "0"];
+    let (sets, config) = (job.sets(&job.out(), 6, 2), config());
+    let mut args: Vec<&str> = vec!["launch", "--cpu", "--world-size", "1", "--config", &config, "--metrics-port", "0"];
     for s in &sets {
         args.extend(["--set", s.as_str()]);
     }
-    let mut threads = Coord::start(&args, &[]);
+    let mut threads = coordinator(&args, &[]);
     assert_eq!(threads.wait_exit(T), Exit::Usage.code(), "{}", threads.dump());
-    assert!(threads.stderr_text().contains(&holder), "{}", threads.dump());
+    assert!(threads.stderr().contains(&holder), "{}", threads.dump());
 
     // a standalone worker
     let (code, out) = worker_train(&job, &job.out(), 6, "standalone");
@@ -105,7 +105,7 @@ fn a_second_job_on_the_same_out_dir_exits_2_naming_the_holder_and_the_first_is_u
 #[test]
 fn under_serve_rank_0_holds_the_lock_and_a_kill_9_frees_it() {
     let job = TrainJob::new();
-    let (_serve, ep) = Coord::serve(1, &[]);
+    let (_serve, ep) = serve(1, &[]);
     let log = job.dir.path().join("rank0.log");
     let env = [("NF_RDZV_ENDPOINT", ep.as_str()), ("NF_JOB_TOKEN", TOKEN), ("NF_RANK", "0"), ("NF_WORLD_SIZE", "1")];
     let (mut rank0, shown) = spawn_worker(&job, &job.out(), 1_000, &env, &log);

@@ -37,7 +37,7 @@ fn good_worker(endpoint: &str, rank: Option<usize>, world: usize, run: Duration)
 
 #[test]
 fn bad_peers_are_refused_and_logged_while_a_good_worker_is_assigned() {
-    let (mut c, ep) = Coord::serve(1, &[]);
+    let (mut c, ep) = serve(1, &[]);
 
     // wrong token: refused with a reason
     let r = send_first(&ep, &join_msg("not-the-token", Some(0)));
@@ -68,7 +68,7 @@ fn bad_peers_are_refused_and_logged_while_a_good_worker_is_assigned() {
     assert_eq!((s.rank(), s.world(), s.generation()), (0, 1, 0));
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
 
-    let log = c.stderr_text();
+    let log = c.stderr();
     for needle in [
         "wrong job token",
         "protocol version",
@@ -85,7 +85,7 @@ fn bad_peers_are_refused_and_logged_while_a_good_worker_is_assigned() {
 
 #[test]
 fn duplicate_rank_is_refused() {
-    let (mut c, ep) = Coord::serve(2, &[]);
+    let (mut c, ep) = serve(2, &[]);
     let w1 = good_worker(&ep, Some(1), 2, Duration::from_millis(200));
     c.wait_stderr("1 of 2", T);
     // A second claimant of rank 1 is refused, the first keeps its seat.
@@ -100,12 +100,12 @@ fn duplicate_rank_is_refused() {
     assert_eq!(w0.join().unwrap().rank(), 0);
     assert_eq!(w1.join().unwrap().rank(), 1);
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
-    assert!(c.stderr_text().contains("already taken"), "{}", c.dump());
+    assert!(c.stderr().contains("already taken"), "{}", c.dump());
 }
 
 #[test]
 fn unranked_workers_get_ranks_while_an_idle_peer_waits() {
-    let (mut c, ep) = Coord::serve(2, &[]);
+    let (mut c, ep) = serve(2, &[]);
     // A peer that connects and says nothing does not hold up the job.
     let mut idle = connect(&ep);
     let a = good_worker(&ep, None, 2, Duration::from_millis(100));
@@ -119,7 +119,7 @@ fn unranked_workers_get_ranks_while_an_idle_peer_waits() {
 
 #[test]
 fn heartbeat_silence_fails_the_job_with_4_and_stops_the_others() {
-    let (mut c, ep) = Coord::serve(2, &["--heartbeat-timeout-ms", "600"]);
+    let (mut c, ep) = serve(2, &["--heartbeat-timeout-ms", "600"]);
     let silent = {
         let ep = ep.clone();
         std::thread::spawn(move || {
@@ -146,32 +146,13 @@ fn heartbeat_silence_fails_the_job_with_4_and_stops_the_others() {
     assert!(t.elapsed() < Duration::from_secs(10), "took {:?}", t.elapsed());
     let reason = healthy.join().unwrap().expect("the healthy worker was told to stop");
     assert!(reason.contains("rank 0 sent no heartbeat"), "{reason}");
-    assert!(c.stderr_text().contains("rank 0 sent no heartbeat"), "{}", c.dump());
+    assert!(c.stderr().contains("rank 0 sent no heartbeat"), "{}", c.dump());
     drop(silent.join());
 }
 
 #[test]
 fn serve_restarts_when_a_worker_is_lost_and_workers_rejoin() {
-    let mport = free_port().to_string();
-    let w = 2.to_string();
-    let mut c = Coord::start(
-        &[
-            "serve",
-            "--world-size",
-            &w,
-            "--rdzv-host",
-            "127.0.0.1",
-            "--rdzv-port",
-            "0",
-            "--metrics-port",
-            &mport,
-            "--max-restarts",
-            "1",
-        ],
-        &[("NF_JOB_TOKEN", TOKEN)],
-    );
-    let line = c.wait_stdout("NF_RDZV_ENDPOINT=", T);
-    let ep = line.split("NF_RDZV_ENDPOINT=").nth(1).unwrap().trim().to_string();
+    let (mut c, ep, metrics, _ports) = serve_with_metrics(2, &["--max-restarts", "1"], T);
 
     // Generation 0: rank 1 vanishes (its process died) after Start.
     let ep0 = ep.clone();
@@ -201,29 +182,29 @@ fn serve_restarts_when_a_worker_is_lost_and_workers_rejoin() {
     assert_eq!(a.join().unwrap().generation(), 1);
     assert_eq!(b.join().unwrap().generation(), 1);
 
-    let (code, body) = nf_worker::metrics::http::http_get(&format!("127.0.0.1:{mport}"), "/metrics").unwrap();
+    let (code, body) = http_get(&metrics, "/metrics").unwrap();
     assert_eq!(code, 200);
     assert!(body.contains("nf_restarts_total 1"), "{body}");
     assert!(body.contains("# HELP nf_workers_alive"), "{body}");
     assert!(body.contains("nf_build_info{version="), "{body}");
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
-    assert!(c.stderr_text().contains("restart 1 of 1"), "{}", c.dump());
+    assert!(c.stderr().contains("restart 1 of 1"), "{}", c.dump());
 }
 
 #[test]
 fn a_fatal_worker_exit_code_is_the_jobs_exit_code() {
-    let (mut c, ep) = Coord::serve(1, &["--max-restarts", "3"]);
+    let (mut c, ep) = serve(1, &["--max-restarts", "3"]);
     let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
     s.send_bootstrap(b"").unwrap();
     s.wait_start(T).unwrap();
     s.done(Exit::Data.code(), "no usable data").unwrap();
     assert_eq!(c.wait_exit(T), Exit::Data.code(), "{}", c.dump());
-    assert!(c.stderr_text().contains("not retryable"), "{}", c.dump());
+    assert!(c.stderr().contains("not retryable"), "{}", c.dump());
 }
 
 #[test]
 fn rendezvous_timeout_fails_with_4() {
-    let (mut c, ep) = Coord::serve(2, &["--rdzv-timeout-ms", "400"]);
+    let (mut c, ep) = serve(2, &["--rdzv-timeout-ms", "400"]);
     let lonely = std::thread::spawn(move || Session::join(&ep, TOKEN, 0, None, None, T));
     assert_eq!(c.wait_exit(T), Exit::Peer.code(), "{}", c.dump());
     let e = lonely.join().unwrap().unwrap_err();
@@ -234,7 +215,7 @@ fn rendezvous_timeout_fails_with_4() {
 fn sigterm_waits_for_the_schedulers_workers_then_closes_and_exits_6() {
     // serve: the scheduler signals the workers itself; the coordinator sends
     // no Stop (it would race their checkpoint), waits kill_grace_ms, then closes.
-    let (mut c, ep) = Coord::serve(2, &["--kill-grace-ms", "800"]);
+    let (mut c, ep) = serve(2, &["--kill-grace-ms", "800"]);
     let ep1 = ep.clone();
     let lingering = std::thread::spawn(move || {
         let s = Session::join(&ep1, TOKEN, 1, Some(1), None, T).unwrap();
@@ -266,7 +247,7 @@ fn sigterm_waits_for_the_schedulers_workers_then_closes_and_exits_6() {
 
 #[test]
 fn a_killed_coordinator_is_noticed_by_its_workers() {
-    let (mut c, ep) = Coord::serve(1, &[]);
+    let (mut c, ep) = serve(1, &[]);
     let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
     s.send_bootstrap(b"").unwrap();
     s.wait_start(T).unwrap();
@@ -283,7 +264,7 @@ fn a_killed_coordinator_is_noticed_by_its_workers() {
 
 #[test]
 fn a_frozen_coordinator_is_noticed_by_its_workers() {
-    let (c, ep) = Coord::serve(1, &[]);
+    let (c, ep) = serve(1, &[]);
     let s = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
     s.send_bootstrap(b"").unwrap();
     s.wait_start(T).unwrap();
@@ -303,7 +284,7 @@ fn a_frozen_coordinator_is_noticed_by_its_workers() {
 /// Join frames sent byte by byte still parse (the server buffers partial frames).
 #[test]
 fn a_join_split_across_packets_is_assembled() {
-    let (mut c, ep) = Coord::serve(1, &[]);
+    let (mut c, ep) = serve(1, &[]);
     let mut s = connect(&ep);
     s.set_nodelay(true).unwrap();
     for b in encode(&join_msg(TOKEN, Some(0))) {
@@ -318,46 +299,20 @@ fn a_join_split_across_packets_is_assembled() {
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
 }
 
-/// `promtool` from PATH (Debian's prometheus package; scripts/test.sh installs it).
-fn promtool() -> std::path::PathBuf {
-    std::env::var_os("PATH")
-        .and_then(|p| std::env::split_paths(&p).map(|d| d.join("promtool")).find(|p| p.is_file()))
-        .expect("promtool is not on PATH: install Debian's prometheus package (scripts/test.sh does)")
-}
-
 #[test]
 fn job_metrics_pass_promtool_check_metrics() {
-    let mport = free_port().to_string();
-    let c = Coord::start(
-        &["serve", "--world-size", "1", "--rdzv-host", "127.0.0.1", "--rdzv-port", "0", "--metrics-port", &mport],
-        &[("NF_JOB_TOKEN", TOKEN)],
-    );
-    let line = c.wait_stdout("NF_RDZV_ENDPOINT=", T);
-    let ep = line.split("NF_RDZV_ENDPOINT=").nth(1).unwrap().trim().to_string();
+    let (_c, ep, metrics, _ports) = serve_with_metrics(1, &[], T);
     assert!(matches!(send_first(&ep, &join_msg("wrong", Some(0))), Some(CoordMsg::Refused { .. })));
-    let (code, body) = nf_worker::metrics::http::http_get(&format!("127.0.0.1:{mport}"), "/metrics").unwrap();
+    let (code, body) = http_get(&metrics, "/metrics").unwrap();
     assert_eq!(code, 200);
     assert!(body.contains("nf_rdzv_refused_total{reason=\"token\"} 1"), "{body}");
-    let mut check = std::process::Command::new(promtool())
-        .args(["check", "metrics"])
-        .stdin(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    check.stdin.take().unwrap().write_all(body.as_bytes()).unwrap();
-    let out = check.wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "promtool check metrics failed:\n{}{}\n--- metrics ---\n{body}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (ok, out) = promtool_check(&body);
+    assert!(ok, "promtool check metrics failed:\n{out}\n--- metrics ---\n{body}");
 }
 
 #[test]
 fn a_restarted_worker_joining_a_running_job_waits_for_the_next_generation() {
-    let (mut c, ep) = Coord::serve(2, &["--heartbeat-timeout-ms", "800", "--max-restarts", "1"]);
+    let (mut c, ep) = serve(2, &["--heartbeat-timeout-ms", "800", "--max-restarts", "1"]);
     // Generation 0: rank 0 healthy; rank 1's node froze (connection open, no heartbeats).
     let ep0 = ep.clone();
     let survivor = std::thread::spawn(move || {

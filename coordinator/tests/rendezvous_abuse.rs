@@ -4,8 +4,8 @@
 //! coordinator itself frozen and resumed, and a rendezvous port that is
 //! already taken. Real processes and sockets on loopback throughout.
 //!
-//! Needs the `worker` binary next to `coordinator` for the launched job
-//! (`cargo nextest run --workspace` builds it).
+//! The `worker` and `coordinator` binaries come from `nf_testkit::bin`
+//! (`NF_TEST_BIN_DIR`, or built with the cargo that built the test).
 
 mod common;
 
@@ -40,8 +40,7 @@ fn idle_connections_flooding_the_rendezvous_do_not_keep_workers_out() {
     // The workers wait for the gate, so the flood is in place before they dial.
     let gate = job.dir.path().join("flood-is-open");
     let mut c = job.launch_gated(&gate, 2, 2, &[]);
-    let line = c.wait_stderr("rendezvous on ", TRAIN_T);
-    let ep = line.split("rendezvous on ").nth(1).unwrap().split(';').next().unwrap().trim().to_string();
+    let ep = rendezvous_addr(&mut c, TRAIN_T);
     let mut flood = Vec::with_capacity(FLOOD);
     let mut failed = 0;
     for _ in 0..FLOOD {
@@ -55,7 +54,7 @@ fn idle_connections_flooding_the_rendezvous_do_not_keep_workers_out() {
 
     assert_eq!(c.wait_exit(TRAIN_T), 0, "{}", c.dump());
     assert!(job.checkpoint(2).is_dir(), "{}", c.dump());
-    let err = c.stderr_text();
+    let err = c.stderr();
     assert!(err.contains("all 2 workers finished") && !err.contains("generation 1"), "{}", c.dump());
     // The flood was seen and shed...
     assert!(err.contains("connections from this address are already waiting to join"), "{}", c.dump());
@@ -84,7 +83,7 @@ fn join_from(host: &str, rank: usize) -> WorkerMsg {
 fn a_newline_in_peer_text_cannot_forge_log_lines() {
     // The bug: a Join's host name (and a Done message) went into the log as
     // is, so a newline in it started a line of the peer's choosing.
-    let (mut c, ep) = Coord::serve(1, &[]);
+    let (mut c, ep) = serve(1, &[]);
     let r = send_first(&ep, &join_from("n1\nFORGED generation 0: all 1 workers finished", 0));
     assert!(
         matches!(&r, Some(CoordMsg::Refused { reason }) if reason.contains("control characters")),
@@ -105,7 +104,7 @@ fn a_newline_in_peer_text_cannot_forge_log_lines() {
     .unwrap();
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
 
-    let err = c.stderr_text();
+    let err = c.stderr();
     let forged: Vec<&str> = err.lines().filter(|l| l.starts_with("FORGED")).collect();
     assert!(forged.is_empty(), "forged log lines: {forged:?}\n{}", c.dump());
     assert!(err.contains(r#"refused join from "n1\nFORGED"#), "the refusal shows the name escaped\n{}", c.dump());
@@ -117,7 +116,7 @@ fn a_frozen_then_resumed_coordinator_does_not_blame_a_worker() {
     // The bug: SIGSTOP + SIGCONT of the coordinator made every worker look
     // silent for the length of the stop; the first one checked was failed
     // (exit 4) although the silence was the coordinator's.
-    let (mut c, ep) = Coord::serve(2, &["--heartbeat-timeout-ms", "1000"]);
+    let (mut c, ep) = serve(2, &["--heartbeat-timeout-ms", "1000"]);
     // Heartbeats every 400 ms: a worker gives up on a coordinator silent for
     // 10 intervals (4 s), well beyond the 2 s freeze below.
     let worker = |rank: usize, ep: String| {
@@ -148,7 +147,7 @@ fn a_frozen_then_resumed_coordinator_does_not_blame_a_worker() {
         assert_eq!(w.join().unwrap(), None, "rank {r} was stopped\n{}", c.dump());
     }
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
-    let err = c.stderr_text();
+    let err = c.stderr();
     assert!(!err.contains("sent no heartbeat"), "{}", c.dump());
     assert!(err.contains("the coordinator itself was not running for"), "{}", c.dump());
 }
@@ -160,18 +159,18 @@ fn a_taken_rendezvous_port_exits_2_naming_the_address_and_the_flag() {
     let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let port = taken.local_addr().unwrap().port().to_string();
     let addr = format!("127.0.0.1:{port}");
-    let mut serve = Coord::start(
+    let mut serve = coordinator(
         &["serve", "--world-size", "1", "--rdzv-host", "127.0.0.1", "--rdzv-port", &port, "--metrics-port", "0"],
         &[("NF_JOB_TOKEN", TOKEN)],
     );
     assert_eq!(serve.wait_exit(T), Exit::Usage.code(), "{}", serve.dump());
-    let err = serve.stderr_text();
+    let err = serve.stderr();
     assert!(err.contains(&addr) && err.contains("already in use") && err.contains("--rdzv-port"), "{}", serve.dump());
 
     let tmp = tempfile::tempdir().unwrap();
     let out = format!("job.out_dir={}", tmp.path().display());
     let bin = common::train::worker_bin();
-    let mut launch = Coord::start(
+    let mut launch = coordinator(
         &[
             "launch",
             "--workers",
@@ -188,7 +187,7 @@ fn a_taken_rendezvous_port_exits_2_naming_the_address_and_the_flag() {
         &[],
     );
     assert_eq!(launch.wait_exit(T), Exit::Usage.code(), "{}", launch.dump());
-    let err = launch.stderr_text();
+    let err = launch.stderr();
     assert!(err.contains(&addr) && err.contains("--rdzv-port"), "{}", launch.dump());
     assert!(!err.contains("started 1 workers"), "no worker may start\n{}", launch.dump());
     drop(taken);
@@ -205,7 +204,7 @@ fn restarts_back_off_instead_of_burning_out_in_milliseconds() {
     std::fs::set_permissions(&bin, std::fs::Permissions::from_mode(0o755)).unwrap();
     let out = format!("job.out_dir={}", tmp.path().display());
     let t = Instant::now();
-    let mut c = Coord::start(
+    let mut c = coordinator(
         &[
             "launch",
             "--workers",
@@ -226,7 +225,7 @@ fn restarts_back_off_instead_of_burning_out_in_milliseconds() {
     assert_eq!(c.wait_exit(T), Exit::Peer.code(), "{}", c.dump());
     // 1 s before the first restart, 2 s before the second.
     assert!(t.elapsed() >= Duration::from_secs(3), "two restarts in {:?}\n{}", t.elapsed(), c.dump());
-    let err = c.stderr_text();
+    let err = c.stderr();
     assert!(err.contains("restart 1 of 2 in 1000 ms") && err.contains("restart 2 of 2 in 2000 ms"), "{}", c.dump());
     assert!(err.contains("no restarts left (2 of 2 used)"), "{}", c.dump());
 }

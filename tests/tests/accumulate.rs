@@ -6,13 +6,11 @@
 //! `coordinator` / `worker` binaries, tiny preset, f32, 5 steps.
 
 mod common;
-#[path = "common/train.rs"]
-mod train;
 
 use std::process::Command;
 use std::time::Duration;
 
-use train::*;
+use common::*;
 
 /// As ddp_tcp.rs: parameters after 5 steps, losses and grad norms per step.
 const PARAM_TOL: f64 = 1e-5;

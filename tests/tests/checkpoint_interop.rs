@@ -11,8 +11,6 @@
 //! them); the test fails without them.
 
 mod common;
-#[path = "common/train.rs"]
-mod train;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
@@ -24,7 +22,9 @@ use nf_model::WanModel;
 use nf_worker::checkpoint::optimizer_file;
 use nf_worker::parallel::FlatLayout;
 use serde_json::Value;
-use train::*;
+
+/// The scripts and runs here take no longer than a tiny job.
+const T: std::time::Duration = JOB_TIMEOUT;
 
 /// Prints, for each file named on the command line, its metadata and per
 /// tensor: dtype, shape, the f64 sum, the first and the last value.

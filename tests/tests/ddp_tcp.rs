@@ -16,10 +16,8 @@
 //!   and losses of steps 6..10. About 10 s.
 
 mod common;
-#[path = "common/train.rs"]
-mod train;
 
-use train::*;
+use common::*;
 
 /// World 1 vs world 2 parameters after 5 steps (the bound).
 const PARAM_TOL: f64 = 1e-5;

@@ -283,16 +283,6 @@ fn kubernetes_manifests_agree_with_the_run_config() {
     }
 }
 
-/// A linter that is missing: skipped with a note on a developer machine,
-/// a failure where `NF_REQUIRE_TOOLS` is set (scripts/test.sh, CI), so CI
-/// cannot pass without running it.
-fn missing_tool(what: &str) {
-    if std::env::var_os("NF_REQUIRE_TOOLS").is_some() {
-        panic!("{what} is required (NF_REQUIRE_TOOLS is set) but not installed");
-    }
-    eprintln!("SKIPPED: {what} is not installed");
-}
-
 #[test]
 fn kubernetes_manifests_validate_against_the_api_schemas() {
     let Some(kv) = find_tool("kubernetes-validate") else {

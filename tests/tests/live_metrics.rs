@@ -50,18 +50,12 @@ const WORKER_METRICS: &[&str] = &[
     "nf_build_info",
 ];
 
-/// The value of an unlabelled sample `name` in an exposition text.
-fn sample(text: &str, name: &str) -> Option<f64> {
-    text.lines()
-        .find_map(|l| l.strip_prefix(name).and_then(|r| r.strip_prefix(' ')).and_then(|v| v.trim().parse().ok()))
-}
-
-/// Metrics text of `addr`, or "" while it is not up.
-fn scrape(addr: &str) -> String {
-    match http_get(addr, "/metrics") {
-        Ok((200, body)) => body,
-        _ => String::new(),
-    }
+/// The `--set`s of job `name` with its data and outputs under `dir`:
+/// `steps` steps, the ranks serving `/metrics` on `port + rank`.
+fn job_sets(dir: &Path, name: &str, steps: u64, port: u16) -> Vec<String> {
+    let mut sets = tiny_sets(&dir.join("data"), &dir.join("out"));
+    sets.extend([format!("job.name={name}"), format!("job.steps={steps}"), format!("metrics.port={port}")]);
+    sets
 }
 
 /// promtool, help text on every family, and the names of `required`.
@@ -92,26 +86,31 @@ fn check_depths(what: &str, text: &str) {
 
 #[test]
 fn threads_job_endpoints_pass_promtool_and_plot() {
-    let dir = tempfile::tempdir().unwrap();
-    let port = free_ports(2);
-    let mut sets = tiny_sets(dir.path(), "nf-obs-threads", 8, port);
-    sets.push("checkpoint.every=4".into());
-    let mut cmd = Command::new(bin("coordinator"));
-    cmd.args(["launch", "--cpu", "--world-size", "2", "--config"]).arg(tiny_config());
-    for s in &sets {
-        cmd.args(["--set", s]);
-    }
-    let shown = format!("{cmd:?}");
-    let mut job = Proc::spawn(&mut cmd, &shown);
+    // Port 0 would turn the ranks' endpoints off: reserved ports, the job
+    // started again on others if one is taken; each rank's address as it printed it.
+    let ((dir, mut job, addrs), _ports) = retry_in_use(2, |ports| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut sets = job_sets(dir.path(), "nf-obs-threads", 8, ports.base());
+        sets.push("checkpoint.every=4".into());
+        let mut cmd = Command::new(bin("coordinator"));
+        cmd.args(["launch", "--cpu", "--world-size", "2", "--config"]).arg(tiny_config());
+        for s in &sets {
+            cmd.args(["--set", s]);
+        }
+        let shown = format!("{cmd:?}");
+        let mut job = Proc::spawn(&mut cmd, &shown);
+        let addrs = [job.listening("rank 0: metrics", T)?, job.listening("rank 1: metrics", T)?];
+        Ok((dir, job, addrs))
+    });
     for rank in 0..2u16 {
-        let addr = format!("127.0.0.1:{}", port + rank);
+        let addr = addrs[rank as usize].to_string();
         let mut text = String::new();
         wait_for(
             &format!("rank {rank} at {addr} to report 2 steps"),
             T,
             || job.dump(),
             || {
-                text = scrape(&addr);
+                text = metrics_text(&addr);
                 sample(&text, "nf_train_steps_total").is_some_and(|s| s >= 2.0)
             },
         );
@@ -144,15 +143,17 @@ impl Prometheus {
     /// Starts `prometheus` on `config` with its data in `dir`, and waits until ready.
     fn start(config: &Path, dir: &Path) -> Prometheus {
         let exe = require_tool("prometheus", "apt-get install prometheus");
-        let port = free_ports(1);
-        let addr = format!("127.0.0.1:{port}");
         let mut cmd = Command::new(exe);
         cmd.arg(format!("--config.file={}", config.display()))
             .arg(format!("--storage.tsdb.path={}", dir.join("tsdb").display()))
-            .arg(format!("--web.listen-address={addr}"))
+            .arg("--web.listen-address=127.0.0.1:0")
             .arg("--storage.tsdb.retention.time=1h");
         let shown = format!("{cmd:?}");
         let proc = Proc::spawn(&mut cmd, &shown);
+        // the port it bound: `... msg="Listening on" address=127.0.0.1:PORT` on stderr
+        let line = proc.wait_stderr("msg=\"Listening on\"", Duration::from_secs(60));
+        let addr = line.split(" address=").nth(1).and_then(|a| a.split_whitespace().next());
+        let addr = addr.unwrap_or_else(|| panic!("no address in {line:?}\n{}", proc.dump())).to_string();
         let p = Prometheus { proc, addr };
         wait_for(
             "Prometheus to be ready",
@@ -204,25 +205,34 @@ fn parse_label_values(q: &str) -> (String, String) {
 
 #[test]
 fn prometheus_scrapes_a_live_job() {
-    let dir = tempfile::tempdir().unwrap();
     let job_name = format!("nf-obs-{}", std::process::id());
-    let wport = free_ports(2);
-    let cport = free_ports(1);
-    let mut sets = tiny_sets(dir.path(), &job_name, 200, wport);
-    sets.extend(["checkpoint.every=3".to_string(), "parallel.collective_timeout_ms=60000".to_string()]);
-
-    // the job: a coordinator and two worker processes
-    let mut cmd = Command::new(bin("coordinator"));
-    cmd.args(["launch", "--cpu", "--workers", "2", "--config"])
-        .arg(tiny_config())
-        .arg("--worker-bin")
-        .arg(bin("worker"))
-        .args(["--rdzv-port", "0", "--metrics-port", &cport.to_string(), "--tee", "all"]);
-    for s in &sets {
-        cmd.args(["--set", s]);
-    }
-    let shown = format!("{cmd:?}");
-    let mut job = Proc::spawn(&mut cmd, &shown);
+    // The job: a coordinator and two worker processes. Port 0 would turn
+    // their endpoints off, and the coordinator's targets file names the
+    // workers' ports before they bind them: reserved ports (the
+    // coordinator's, then the workers' base), the job started again on
+    // others if one is taken.
+    let ((dir, mut job, coord_addr), _ports) = retry_in_use(3, |ports| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut sets = job_sets(dir.path(), &job_name, 200, ports.port(1));
+        sets.extend(["checkpoint.every=3".to_string(), "parallel.collective_timeout_ms=60000".to_string()]);
+        let mut cmd = Command::new(bin("coordinator"));
+        cmd.args(["launch", "--cpu", "--workers", "2", "--config"])
+            .arg(tiny_config())
+            .arg("--worker-bin")
+            .arg(bin("worker"))
+            .args(["--rdzv-port", "0", "--metrics-port", &ports.port(0).to_string(), "--tee", "all"]);
+        for s in &sets {
+            cmd.args(["--set", s]);
+        }
+        let shown = format!("{cmd:?}");
+        let mut job = Proc::spawn(&mut cmd, &shown);
+        let coord_addr = job.listening("coordinator: metrics", T)?.to_string();
+        // the workers' lines come teed, `[rank r] rank r: metrics listening on ...`
+        for r in 0..2 {
+            job.listening(&format!("rank {r}: metrics"), T)?;
+        }
+        Ok((dir, job, coord_addr))
+    });
 
     // file_sd, as deploy/slurm/train.sbatch publishes it: the coordinator's
     // targets file linked into targets/, the coordinator's own target beside it
@@ -231,7 +241,6 @@ fn prometheus_scrapes_a_live_job() {
     let tdir = dir.path().join("prom/targets");
     std::fs::create_dir_all(&tdir).unwrap();
     std::os::unix::fs::symlink(&targets_file, tdir.join("workers.json")).unwrap();
-    let coord_addr = format!("127.0.0.1:{cport}");
     std::fs::write(
         tdir.join("coordinator.json"),
         serde_json::json!([{"targets": [coord_addr], "labels": {"job": job_name, "role": "coordinator"}}]).to_string(),
@@ -258,14 +267,14 @@ fn prometheus_scrapes_a_live_job() {
     assert_eq!(worker_addrs.len(), 2, "targets file: {targets}");
     let mut text = String::new();
     wait_for("the coordinator's /metrics", T, dump, || {
-        text = scrape(&coord_addr);
+        text = metrics_text(&coord_addr);
         sample(&text, "nf_workers_alive").is_some_and(|n| n == 2.0)
     });
     check_exposition("coordinator /metrics", &text, &["nf_workers_alive", "nf_restarts_total", "nf_build_info"], &dump);
     for (rank, addr) in worker_addrs.iter().enumerate() {
         let addr = addr.replace("localhost", "127.0.0.1");
         wait_for(&format!("rank {rank} at {addr} (file_sd target) to report a step"), T, dump, || {
-            text = scrape(&addr);
+            text = metrics_text(&addr);
             sample(&text, "nf_train_steps_total").is_some_and(|s| s >= 1.0)
         });
         check_exposition(&format!("rank {rank} /metrics"), &text, WORKER_METRICS, &dump);

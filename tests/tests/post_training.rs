@@ -13,8 +13,6 @@
 //! them); the test fails without them. About 30 s on 2 cores.
 
 mod common;
-#[path = "common/train.rs"]
-mod train;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -24,7 +22,9 @@ use candle_core::{DType, Device, Tensor};
 use common::*;
 use nf_model::{Objective, WanModel};
 use nf_worker::RunConfig;
-use train::*;
+
+/// The scripts and runs here take no longer than a tiny job.
+const T: std::time::Duration = JOB_TIMEOUT;
 
 /// Re-saves a safetensors file (argv[1]) as bf16 (round to nearest even, as
 /// torch's `.to(torch.bfloat16)`) in `argv[3]` shards + the diffusers index

@@ -5,10 +5,8 @@
 //! bf16 as they do in f32. The real binaries, tiny preset, world 2.
 
 mod common;
-#[path = "common/train.rs"]
-mod train;
 
-use train::*;
+use common::*;
 
 /// The largest relative loss difference tolerated between the f32- and
 /// bf16-reduced runs over 20 steps. bf16 keeps 8 mantissa bits (relative

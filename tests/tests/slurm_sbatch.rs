@@ -80,58 +80,82 @@ fn write_exe(p: &Path, text: &str) {
     std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o755)).unwrap();
 }
 
+/// Waits for the listening lines of the coordinator and both ranks in
+/// their logs under `logs`; `Err` if one found its port taken, once the
+/// script has been stopped.
+fn wait_listening(job: &mut Proc, logs: &Path) -> Result<(), InUse> {
+    let all = || {
+        ["coordinator.log", "rank-0.log", "rank-1.log"]
+            .map(|f| std::fs::read_to_string(logs.join(f)).unwrap_or_default())
+            .join("\n")
+    };
+    for prefix in ["coordinator: rendezvous", "coordinator: metrics", "rank 0: metrics", "rank 1: metrics"] {
+        if let Err(e) = job.listening_in(prefix, T, all) {
+            job.signal(libc::SIGTERM);
+            job.wait_exit(T);
+            return Err(e);
+        }
+    }
+    Ok(())
+}
+
 #[test]
 fn sigterm_checkpoints_and_requeues() {
-    let dir = tempfile::tempdir().unwrap();
+    // The script derives the rendezvous endpoint and the coordinator's
+    // file_sd target from its ports, and the workers' targets are
+    // `NF_METRICS_PORT + local rank`: all are known before anything starts,
+    // so they are reserved here (the rendezvous, the coordinator's metrics,
+    // then the workers'), and the job started again on others if one is taken.
+    let ((dir, mut job), ports) = retry_in_use(4, |ports| {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let shims = d.join("bin");
+        std::fs::create_dir_all(&shims).unwrap();
+        write_exe(&shims.join("srun"), SRUN);
+        write_exe(&shims.join("scontrol"), SCONTROL);
+        let bin_dir = bin("worker").parent().unwrap().to_path_buf();
+        assert!(bin("coordinator").is_file());
+        let nf_set = [
+            format!("data.urls=[\"{}\"]", d.join("data").display()),
+            format!("synth.out={:?}", d.join("data").display().to_string()),
+            "job.steps=200".into(),
+            "checkpoint.every=100".into(),
+            "synth.height=8".into(),
+            "synth.width=8".into(),
+            "metrics.bind=127.0.0.1".into(),
+        ]
+        .join(" ");
+        let path = format!("{}:{}", shims.display(), std::env::var("PATH").unwrap_or_default());
+        let mut cmd = Command::new("bash");
+        cmd.arg(repo("deploy/slurm/train.sbatch"))
+            .current_dir(d)
+            .env("PATH", path)
+            .env("SLURM_JOB_ID", "4242")
+            .env("SLURM_JOB_NAME", "nf-sbatch-test")
+            .env("SLURM_JOB_NODELIST", "node[01]")
+            .env("SLURM_NTASKS", "2")
+            .env("SLURM_NTASKS_PER_NODE", "2")
+            .env("SLURM_RESTART_COUNT", "0")
+            .env("NF_CONFIG", tiny_config())
+            .env("NF_BIN_DIR", &bin_dir)
+            .env("NF_OUT_DIR", d.join("out"))
+            .env("NF_RDZV_HOST", "127.0.0.1")
+            .env("NF_RDZV_PORT", ports.port(0).to_string())
+            .env("NF_METRICS_PORT", ports.port(2).to_string())
+            .env("NF_METRICS_BIND", "127.0.0.1")
+            .env("NF_COORD_METRICS_PORT", ports.port(1).to_string())
+            .env("NF_PROM_TARGETS_DIR", d.join("targets"))
+            .env("NF_JOB_NAME", "tiny-cpu")
+            .env("NF_SET", nf_set)
+            .env("NF_SHIM_LOG", d.join("scontrol.log"));
+        let shown = format!("{cmd:?}");
+        let mut job = Proc::spawn(&mut cmd, &shown);
+        wait_listening(&mut job, &d.join("out/logs"))?;
+        Ok((dir, job))
+    });
     let d = dir.path();
-    let shims = d.join("bin");
-    std::fs::create_dir_all(&shims).unwrap();
-    write_exe(&shims.join("srun"), SRUN);
-    write_exe(&shims.join("scontrol"), SCONTROL);
-    let bin_dir = bin("worker").parent().unwrap().to_path_buf();
-    assert!(bin("coordinator").is_file());
-
-    let wport = free_ports(2);
-    let cport = free_ports(1);
-    let rport = free_ports(1);
-    let out_dir = d.join("out");
-    let targets = d.join("targets");
-    let log = d.join("scontrol.log");
-    let nf_set = [
-        format!("data.urls=[\"{}\"]", d.join("data").display()),
-        format!("synth.out={:?}", d.join("data").display().to_string()),
-        "job.steps=200".into(),
-        "checkpoint.every=100".into(),
-        "synth.height=8".into(),
-        "synth.width=8".into(),
-        "metrics.bind=127.0.0.1".into(),
-    ]
-    .join(" ");
-    let path = format!("{}:{}", shims.display(), std::env::var("PATH").unwrap_or_default());
-    let mut cmd = Command::new("bash");
-    cmd.arg(repo("deploy/slurm/train.sbatch"))
-        .current_dir(d)
-        .env("PATH", path)
-        .env("SLURM_JOB_ID", "4242")
-        .env("SLURM_JOB_NAME", "nf-sbatch-test")
-        .env("SLURM_JOB_NODELIST", "node[01]")
-        .env("SLURM_NTASKS", "2")
-        .env("SLURM_NTASKS_PER_NODE", "2")
-        .env("SLURM_RESTART_COUNT", "0")
-        .env("NF_CONFIG", tiny_config())
-        .env("NF_BIN_DIR", &bin_dir)
-        .env("NF_OUT_DIR", &out_dir)
-        .env("NF_RDZV_HOST", "127.0.0.1")
-        .env("NF_RDZV_PORT", rport.to_string())
-        .env("NF_METRICS_PORT", wport.to_string())
-        .env("NF_METRICS_BIND", "127.0.0.1")
-        .env("NF_COORD_METRICS_PORT", cport.to_string())
-        .env("NF_PROM_TARGETS_DIR", &targets)
-        .env("NF_JOB_NAME", "tiny-cpu")
-        .env("NF_SET", nf_set)
-        .env("NF_SHIM_LOG", &log);
-    let shown = format!("{cmd:?}");
-    let mut job = Proc::spawn(&mut cmd, &shown);
+    let (wport, cport) = (ports.port(2), ports.port(1));
+    let (out_dir, targets, log) = (d.join("out"), d.join("targets"), d.join("scontrol.log"));
     let logs = out_dir.join("logs");
     let dump = |job: &Proc| dump_all(job, &logs);
 

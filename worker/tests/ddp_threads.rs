@@ -30,16 +30,17 @@ fn world_two_equals_world_one_with_the_same_global_batch() {
     // alone would hide an averaging bug: the losses and the gradient norm
     // of every step must agree too.
     for ((a, b), c) in log1.iter().zip(&log2).zip(&log2s) {
-        for key in ["total", "grad_norm"] {
-            let (x, y, z) = (a[key], b[key], c[key]);
-            assert!((x - y).abs() <= 1e-5 * x.abs(), "step {}: {key} {x} (world 1) vs {y} (world 2)", a["step"]);
-            assert_eq!(y, z, "step {}: {key} differs between shard none and optimizer", a["step"]);
+        for (key, x, y, z) in
+            [("total", a.total, b.total, c.total), ("grad_norm", a.grad_norm, b.grad_norm, c.grad_norm)]
+        {
+            assert!((x - y).abs() <= 1e-5 * x.abs(), "step {}: {key} {x} (world 1) vs {y} (world 2)", a.step);
+            assert_eq!(y, z, "step {}: {key} differs between shard none and optimizer", a.step);
         }
     }
     assert_eq!(log1.len(), 5);
-    let d = max_abs_diff(&one, &two);
-    let ds = max_abs_diff(&one, &two_sharded);
-    let dn = max_abs_diff(&two, &two_sharded);
+    let (d, _) = max_abs_diff(&one, &two);
+    let (ds, _) = max_abs_diff(&one, &two_sharded);
+    let (dn, _) = max_abs_diff(&two, &two_sharded);
     eprintln!("worst: {:?}", worst_tensors(&one, &two, 6));
     eprintln!("max |Δ| world1 vs world2: {d:e}; vs world2 sharded: {ds:e}; world2 none vs sharded: {dn:e}");
     assert!(d < 1e-5, "world 1 vs world 2: {d}");
@@ -51,7 +52,7 @@ fn world_two_equals_world_one_with_the_same_global_batch() {
             .unwrap()
             .params
             .tensors();
-    assert!(max_abs_diff(&init, &one) > 1e-4);
+    assert!(max_abs_diff(&init, &one).0 > 1e-4);
 }
 
 #[test]
@@ -68,7 +69,7 @@ fn resume_after_five_steps_equals_ten_straight() {
     let cfg10 = config(&data, &resumed, &["job.steps=10", "parallel.shard=\"optimizer\""]);
     run_threads(&cfg10, 2, stop()).unwrap();
     let (a, b) = (final_weights(&straight), final_weights(&resumed));
-    assert_eq!(max_abs_diff(&a, &b), 0.0, "resumed parameters must equal the straight run bit for bit");
+    assert_eq!(max_abs_diff(&a, &b).0, 0.0, "resumed parameters must equal the straight run bit for bit");
     // optimizer state too
     let ls = nf_worker::checkpoint::latest(&straight.join("checkpoints")).unwrap();
     let lr = nf_worker::checkpoint::latest(&resumed.join("checkpoints")).unwrap();
@@ -100,18 +101,12 @@ fn recomputing_block_activations_trains_the_same_parameters() {
     };
     let ((stored, log_s), (recomputed, log_r)) = (run("stored", "none"), run("recomputed", "blocks"));
     for (a, b) in log_s.iter().zip(&log_r) {
-        for key in ["total", "grad_norm"] {
-            assert!(
-                (a[key] - b[key]).abs() <= 1e-5 * a[key].abs(),
-                "step {}: {key} {} (stored) vs {} (recomputed)",
-                a["step"],
-                a[key],
-                b[key]
-            );
+        for (key, x, y) in [("total", a.total, b.total), ("grad_norm", a.grad_norm, b.grad_norm)] {
+            assert!((x - y).abs() <= 1e-5 * x.abs(), "step {}: {key} {x} (stored) vs {y} (recomputed)", a.step);
         }
     }
     assert_eq!(log_s.len(), 5);
-    let d = max_abs_diff(&stored, &recomputed);
+    let (d, _) = max_abs_diff(&stored, &recomputed);
     assert!(d < 1e-5, "stored vs recomputed activations: max |Δ parameter| = {d}");
 }
 
@@ -129,7 +124,7 @@ fn bf16_parameters_sharded_checkpoint_the_same_f32_master_as_unsharded() {
         final_weights(&out)
     };
     let (none, sharded) = (run("none", "none"), run("sharded", "optimizer"));
-    assert_eq!(max_abs_diff(&none, &sharded), 0.0, "the sharded run's checkpoint differs from the unsharded one");
+    assert_eq!(max_abs_diff(&none, &sharded).0, 0.0, "the sharded run's checkpoint differs from the unsharded one");
     // the f32 master, not the bf16 parameters, went into the checkpoint
     let off_bf16 = sharded.values().any(|t| {
         let r = t.to_dtype(candle_core::DType::BF16).unwrap().to_dtype(candle_core::DType::F32).unwrap();

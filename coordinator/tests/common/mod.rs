@@ -1,14 +1,14 @@
-//! Fixtures for the integration tests: the real `coordinator` binary as a
-//! child process with its output captured, and raw rendezvous clients.
-//! On failure every assertion prints the command, its stdout and stderr.
+//! Fixtures of the coordinator's integration tests: the shared harness
+//! (nf-testkit, re-exported), the real `coordinator` binary started with
+//! its output captured, and raw rendezvous clients. On failure every
+//! assertion prints the command, its stdout and stderr.
 #![allow(dead_code)]
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::Write;
 use std::net::TcpStream;
-use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
+pub use nf_testkit::*;
 use nf_worker::protocol::{encode, read_message, CoordMsg, WorkerMsg, MAX_MESSAGE_BYTES, PROTOCOL_VERSION};
 
 /// Real training jobs (`coordinator launch` + `worker train`) and their checkpoints.
@@ -17,131 +17,47 @@ pub mod train;
 /// The job token the tests give `serve` (via `NF_JOB_TOKEN`).
 pub const TOKEN: &str = "test-token-0123456789abcdef";
 
-/// A running `coordinator` with its output collected by threads.
-pub struct Coord {
-    child: Child,
-    pub cmdline: String,
-    stdout: Arc<Mutex<Vec<String>>>,
-    stderr: Arc<Mutex<Vec<String>>>,
-    code: Option<i32>,
+/// Starts `coordinator <args>` with `envs` (and `RUST_LOG=info`).
+pub fn coordinator(args: &[&str], envs: &[(&str, &str)]) -> Proc {
+    Proc::start(&bin("coordinator"), args, envs)
 }
 
-fn collect<R: Read + Send + 'static>(r: R, into: Arc<Mutex<Vec<String>>>) {
-    std::thread::spawn(move || {
-        for line in BufReader::new(r).lines().map_while(Result::ok) {
-            into.lock().unwrap().push(line);
-        }
-    });
+/// `coordinator serve --world-size N` on a loopback port it picks (port 0),
+/// no metrics, plus `extra` arguments; returns it and the rendezvous
+/// address it printed.
+pub fn serve(world: usize, extra: &[&str]) -> (Proc, String) {
+    let w = world.to_string();
+    let mut args =
+        vec!["serve", "--world-size", &w, "--rdzv-host", "127.0.0.1", "--rdzv-port", "0", "--metrics-port", "0"];
+    args.extend_from_slice(extra);
+    let mut c = coordinator(&args, &[("NF_JOB_TOKEN", TOKEN)]);
+    let endpoint = rendezvous_addr(&mut c, Duration::from_secs(20));
+    (c, endpoint)
 }
 
-impl Coord {
-    /// Starts `coordinator <args>` with `envs`.
-    pub fn start(args: &[&str], envs: &[(&str, &str)]) -> Coord {
-        let bin = env!("CARGO_BIN_EXE_coordinator");
-        let mut cmd = Command::new(bin);
-        cmd.args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).env("RUST_LOG", "info");
-        for (k, v) in envs {
-            cmd.env(k, v);
-        }
-        let env_names: Vec<String> = envs.iter().map(|(k, _)| format!("{k}=…")).collect();
-        let cmdline = format!("{} {bin} {}", env_names.join(" "), args.join(" "));
-        let mut child = cmd.spawn().unwrap_or_else(|e| panic!("spawning {cmdline}: {e}"));
-        let (stdout, stderr) = (Arc::new(Mutex::new(vec![])), Arc::new(Mutex::new(vec![])));
-        collect(child.stdout.take().unwrap(), stdout.clone());
-        collect(child.stderr.take().unwrap(), stderr.clone());
-        Coord { child, cmdline, stdout, stderr, code: None }
-    }
+/// The rendezvous address a `coordinator launch` or `serve` printed.
+pub fn rendezvous_addr(c: &mut Proc, within: Duration) -> String {
+    // port 0 cannot be taken: an "in use" here is a failure like any other
+    let addr = c.listening("coordinator: rendezvous", within);
+    addr.unwrap_or_else(|e| panic!("{e:?}\n{}", c.dump())).to_string()
+}
 
-    /// `coordinator serve --world-size N` on a free loopback port, no metrics,
-    /// plus `extra` arguments; returns it and the endpoint it printed.
-    pub fn serve(world: usize, extra: &[&str]) -> (Coord, String) {
-        let w = world.to_string();
+/// `coordinator serve --world-size N` (rendezvous on port 0) serving job
+/// metrics on a reserved port, plus `extra` arguments: the coordinator, the
+/// rendezvous address and the metrics address, each as it printed them.
+/// Started again on another port while the metrics port is taken.
+pub fn serve_with_metrics(world: usize, extra: &[&str], within: Duration) -> (Proc, String, String, Ports) {
+    let ((c, ep, metrics), ports) = retry_in_use(1, |ports| {
+        let (w, mport) = (world.to_string(), ports.base().to_string());
         let mut args =
-            vec!["serve", "--world-size", &w, "--rdzv-host", "127.0.0.1", "--rdzv-port", "0", "--metrics-port", "0"];
+            vec!["serve", "--world-size", &w, "--rdzv-host", "127.0.0.1", "--rdzv-port", "0", "--metrics-port", &mport];
         args.extend_from_slice(extra);
-        let c = Coord::start(&args, &[("NF_JOB_TOKEN", TOKEN)]);
-        let line = c.wait_stdout("NF_RDZV_ENDPOINT=", Duration::from_secs(20));
-        let endpoint = line.split("NF_RDZV_ENDPOINT=").nth(1).unwrap().trim().to_string();
-        (c, endpoint)
-    }
-
-    pub fn pid(&self) -> u32 {
-        self.child.id()
-    }
-
-    /// The command, its stdout and stderr so far.
-    pub fn dump(&self) -> String {
-        format!(
-            "command: {}\n--- stdout ---\n{}\n--- stderr ---\n{}",
-            self.cmdline,
-            self.stdout.lock().unwrap().join("\n"),
-            self.stderr.lock().unwrap().join("\n")
-        )
-    }
-
-    pub fn stderr_text(&self) -> String {
-        self.stderr.lock().unwrap().join("\n")
-    }
-
-    pub fn stdout_text(&self) -> String {
-        self.stdout.lock().unwrap().join("\n")
-    }
-
-    fn wait_in(&self, which: &Arc<Mutex<Vec<String>>>, needle: &str, within: Duration) -> String {
-        let t = Instant::now();
-        loop {
-            if let Some(l) = which.lock().unwrap().iter().find(|l| l.contains(needle)) {
-                return l.clone();
-            }
-            if t.elapsed() > within {
-                panic!("no output line containing {needle:?} within {within:?}\n{}", self.dump());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    pub fn wait_stdout(&self, needle: &str, within: Duration) -> String {
-        self.wait_in(&self.stdout, needle, within)
-    }
-
-    pub fn wait_stderr(&self, needle: &str, within: Duration) -> String {
-        self.wait_in(&self.stderr, needle, within)
-    }
-
-    /// Waits for the exit code (panics with the dump after `within`).
-    pub fn wait_exit(&mut self, within: Duration) -> i32 {
-        if let Some(c) = self.code {
-            return c;
-        }
-        let t = Instant::now();
-        loop {
-            if let Some(st) = self.child.try_wait().unwrap() {
-                std::thread::sleep(Duration::from_millis(100)); // let the readers drain
-                let code = st.code().unwrap_or(-1);
-                self.code = Some(code);
-                return code;
-            }
-            if t.elapsed() > within {
-                let _ = self.child.kill();
-                panic!("coordinator did not exit within {within:?}\n{}", self.dump());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    pub fn signal(&self, sig: i32) {
-        // SAFETY: kill(2) on our own child.
-        unsafe { libc::kill(self.child.id() as i32, sig) };
-    }
-}
-
-impl Drop for Coord {
-    fn drop(&mut self) {
-        if self.code.is_none() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
+        let mut c = coordinator(&args, &[("NF_JOB_TOKEN", TOKEN)]);
+        let ep = rendezvous_addr(&mut c, within);
+        let metrics = c.listening("coordinator: metrics", within)?.to_string();
+        Ok((c, ep, metrics))
+    });
+    (c, ep, metrics, ports)
 }
 
 /// A valid Join for `rank` (None = let the coordinator assign).
@@ -194,9 +110,4 @@ pub fn assert_bad_frames_get_no_answer(endpoint: &str) {
         None,
         "a first frame that is not a Join"
     );
-}
-
-/// A free TCP port on loopback (bound and released; fine for tests).
-pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }

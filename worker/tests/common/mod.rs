@@ -1,14 +1,18 @@
-//! Fixtures for the trainer's integration tests: a real Parquet set and run configs.
+//! Fixtures for the trainer's in-process integration tests: a real Parquet
+//! set and run configs; the readers of a finished run come from the shared
+//! harness (nf-testkit, re-exported).
 #![allow(dead_code)]
 
-use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use candle_core::Tensor;
 use nf_dataset::{ClipRecord, WriterOptions};
 use nf_model::Rng;
 use nf_worker::{RunConfig, StopFlag};
+
+// Not every test here reads runs back (bench_step does not).
+#[allow(unused_imports)]
+pub use nf_testkit::*;
 
 /// Writes `clips` random clips (tiny preset shapes: 4 channels, `frames`
 /// frames of 4×4 latents, text 4×16, 2 actions of 4 per frame) as two shards.
@@ -54,51 +58,4 @@ pub fn config(data: &Path, out: &Path, extra: &[&str]) -> RunConfig {
 
 pub fn stop() -> Arc<StopFlag> {
     Arc::new(StopFlag::default())
-}
-
-/// The final weights of a run.
-pub fn final_weights(out: &Path) -> HashMap<String, Tensor> {
-    let ckpt = nf_worker::checkpoint::latest(&out.join("checkpoints")).expect("a checkpoint");
-    nf_worker::checkpoint::read_tensors(&ckpt.join("model.safetensors")).unwrap().0
-}
-
-/// Largest absolute difference over all tensors (names must match).
-pub fn max_abs_diff(a: &HashMap<String, Tensor>, b: &HashMap<String, Tensor>) -> f32 {
-    assert_eq!(a.len(), b.len());
-    let mut worst = 0f32;
-    for (k, x) in a {
-        let y = b.get(k).unwrap_or_else(|| panic!("missing {k}"));
-        let d = (x - y).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        worst = worst.max(d);
-    }
-    worst
-}
-
-/// The `n` tensors that differ most (name, max |Δ|, max |a|).
-pub fn worst_tensors(a: &HashMap<String, Tensor>, b: &HashMap<String, Tensor>, n: usize) -> Vec<(String, f32, f32)> {
-    let mut v: Vec<(String, f32, f32)> = a
-        .iter()
-        .map(|(k, x)| {
-            let d = (x - &b[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            (k.clone(), d, x.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap())
-        })
-        .collect();
-    v.sort_by(|x, y| y.1.total_cmp(&x.1));
-    v.truncate(n);
-    v
-}
-
-/// Per-step values of a run's metrics log: step, total loss, grad norm.
-pub fn step_log(out: &Path) -> Vec<HashMap<&'static str, f64>> {
-    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
-    text.lines()
-        .map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).unwrap();
-            let mut m = HashMap::new();
-            m.insert("step", v["step"].as_f64().unwrap());
-            m.insert("total", v["losses"]["total"].as_f64().unwrap());
-            m.insert("grad_norm", v["grad_norm"].as_f64().unwrap());
-            m
-        })
-        .collect()
 }
