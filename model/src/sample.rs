@@ -54,79 +54,26 @@
 //! # Ok(()) }
 //! ```
 
-use std::collections::HashMap;
-use std::path::Path;
+use candle_core::{DType, Result as CResult, Tensor};
 
-use candle_core::{DType, Device, Result as CResult, Tensor};
-
-use crate::config::ModelConfig;
 use crate::error::{expect_shape, ModelError, Result};
 use crate::layers::{
     run_blocks, unpatchify, BlockInputs, BlocksText, KeyValue, Positions, RopeTable, StackRun, TimeCond, TokenMod,
     WanBlock,
 };
-use crate::mask::{frame_tags, AttnMask, TokenTag};
+use crate::mask::{frame_tags, AttnMask};
 use crate::mcp::{future_rope, McpChain};
 use crate::model::WanModel;
-use crate::params::{ParamBuilder, ParamStore};
 use crate::rng::Rng;
 use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
 
+mod cache;
+mod generate;
 mod settings;
+mod world_action;
+use cache::Cache;
+pub use generate::{generate, generate_timed, load_for_inference, strip_mcp, RolloutTimes};
 pub use settings::{Conditioning, Generated, Mode, PassCounts, SampleConfig, SAMPLE_ACTION_NOISE, SAMPLE_NOISE};
-
-/// Keys/values of cached clean tokens, one entry per block, and their tags.
-#[derive(Clone, Debug, Default)]
-struct Cache {
-    kv: Vec<KeyValue>,
-    tags: Vec<TokenTag>,
-}
-
-impl Cache {
-    fn past(&self) -> Option<&[KeyValue]> {
-        (!self.tags.is_empty()).then_some(self.kv.as_slice())
-    }
-
-    /// The mask of new tokens `tags` over `[cache ; themselves]`.
-    fn mask(&self, tags: &[TokenTag], window: usize, dev: &Device) -> AttnMask {
-        let keys: Vec<TokenTag> = self.tags.iter().chain(tags).copied().collect();
-        AttnMask::new(tags.to_vec(), keys, window, dev)
-    }
-
-    /// Appends new keys/values, detached: the parameters are `Var`s, so
-    /// every output records its graph, and a cache holding that graph would
-    /// keep every intermediate of every pass alive.
-    fn append(&mut self, kv: Vec<KeyValue>, tags: Vec<TokenTag>) -> CResult<()> {
-        let kv: Vec<KeyValue> = kv.iter().map(KeyValue::detach).collect();
-        if self.tags.is_empty() {
-            self.kv = kv;
-        } else {
-            self.kv = self.kv.iter().zip(&kv).map(|(a, b)| KeyValue::cat(&[a, b])).collect::<CResult<_>>()?;
-        }
-        self.tags.extend(tags);
-        Ok(())
-    }
-
-    /// Drops tokens no future query can see: every later query has block
-    /// ≥ `min_query_block`, and the window hides keys more than `window` below it.
-    fn evict(&mut self, min_query_block: i64, window: usize) -> CResult<()> {
-        let keep: Vec<u32> = (0..self.tags.len() as u32)
-            .filter(|&j| min_query_block - self.tags[j as usize].block <= window as i64)
-            .collect();
-        if keep.len() == self.tags.len() {
-            return Ok(());
-        }
-        let dev = self.kv[0].k.device().clone();
-        let idx = Tensor::new(keep.as_slice(), &dev)?;
-        self.kv = self.kv.iter().map(|kv| kv.select(&idx)).collect::<CResult<_>>()?;
-        self.tags = keep.iter().map(|&j| self.tags[j as usize]).collect();
-        Ok(())
-    }
-
-    fn bytes(&self) -> usize {
-        self.kv.iter().map(KeyValue::bytes).sum()
-    }
-}
 
 /// The cached text keys/values of a rollout (`Rollout::text_kv`) for the
 /// main blocks or, with `mcp`, the depth-1 MCP blocks. A free function over
@@ -430,26 +377,6 @@ impl<'a> Rollout<'a> {
         self.commit_tokens(Some(x0), given.as_ref())
     }
 
-    /// Commits the generated actions `a0 (B, M, A, action_dim)` of the last
-    /// committed video chunk (world-action mode).
-    pub fn commit_actions(&mut self, a0: &Tensor) -> Result<()> {
-        if !self.generates_actions() {
-            return Err(ModelError::Input(
-                "commit_actions outside world-action mode (actions are given or absent)".into(),
-            ));
-        }
-        expect_shape("committed actions", a0.dims(), &self.action_chunk_shape())?;
-        if self.action_frames + self.cfg.chunk_size != self.video_frames {
-            return Err(ModelError::Input(format!(
-                "actions of frames {}..{} committed, but the video is committed up to frame {}",
-                self.action_frames,
-                self.action_frames + self.cfg.chunk_size,
-                self.video_frames
-            )));
-        }
-        self.commit_tokens(None, Some(a0))
-    }
-
     /// One clean pass (t = 0) of video `x0` (frames from the committed
     /// video's end) and actions `a0` (frames from the committed actions'
     /// end) through the main blocks, whose keys/values join the cache; in
@@ -613,50 +540,6 @@ impl<'a> Rollout<'a> {
         Ok((v, v_next))
     }
 
-    /// The velocity of the actions of the last committed video chunk (world-
-    /// action mode) at noise level `sigma` from their noisy values
-    /// `a (B, M, A, action_dim)`: noisy action tokens of block `2c+1`, which
-    /// see the clean video of chunk c (inverse dynamics). f32, CFG applied.
-    pub fn action_velocity(&mut self, a: &Tensor, sigma: f64) -> Result<Tensor> {
-        let model = self.model;
-        let mc = &model.cfg;
-        let m = self.cfg.chunk_size;
-        expect_shape("noisy actions", a.dims(), &self.action_chunk_shape())?;
-        let ace = match (&self.actions, &model.condition_embedder_action) {
-            (Actions::Generated, Some(ace)) => ace,
-            _ => return Err(ModelError::Input("action velocity outside world-action mode".into())),
-        };
-        if self.action_frames + m != self.video_frames {
-            return Err(ModelError::Input(format!(
-                "denoising the actions of frames {}..{} needs that chunk's video committed (committed up to frame {})",
-                self.action_frames,
-                self.action_frames + m,
-                self.video_frames
-            )));
-        }
-        let fa0 = self.action_frames;
-        let (bx, dev) = (self.bx, model.device().clone());
-        let n = m * mc.actions_per_frame;
-        let tc = ace.time(&[TIMESTEP_SCALE * sigma])?;
-        let mods = one_group(&tc.proj, bx, n)?;
-        let temb = expand(&tc.temb, bx, n)?;
-        let tags = frame_tags(fa0..fa0 + m, mc.actions_per_frame, m, true, true);
-        let rope = RopeTable::new(
-            &Positions::actions(m, mc.actions_per_frame, fa0 as f64),
-            mc.head_dim(),
-            mc.rope_theta,
-            &dev,
-        )?;
-        let tokens = model.embed_actions(&self.dup(a)?)?; // (bx, n, D)
-        let mask = self.main.mask(&tags, self.cfg.window, &dev);
-        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &rope, mask: Some(&mask) };
-        let run = StackRun { past: self.main.past(), ..Default::default() };
-        let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
-        self.counts.action_denoise += 1;
-        let v = model.head.action(&out.hidden, &temb)?.reshape((bx, m, mc.actions_per_frame, mc.action_dim))?;
-        Ok(self.guide(v.to_dtype(DType::F32)?.detach())?)
-    }
-
     /// One denoising trajectory from the keyed initial noise: chunk i (=
     /// committed chunks) and, when `two`, chunk i+1 by the MCP. Euler on the
     /// s_main sigmas, `x += v·(σ_next − σ)`. Nothing is committed.
@@ -677,228 +560,13 @@ impl<'a> Rollout<'a> {
         self.counts.chunks += 1 + two as usize;
         Ok((x, xn))
     }
-
-    /// The actions of the last committed video chunk (world-action mode):
-    /// one trajectory of `steps` Euler steps on the action sigmas
-    /// (`action_shift`) from the keyed action noise. Nothing is committed.
-    pub fn denoise_actions(&mut self) -> Result<Tensor> {
-        let chunk = self.action_frames / self.cfg.chunk_size;
-        let mut a = self.initial_action_noise(chunk)?;
-        let sig = euler_sigmas(self.cfg.action_shift, self.cfg.steps);
-        for s in 0..self.cfg.steps {
-            let v = self.action_velocity(&a, sig[s])?;
-            a = (a + (v * (sig[s + 1] - sig[s]))?)?;
-        }
-        Ok(a)
-    }
-
-    /// Commits video chunks `x0 (B, C, n·M, H, W)`; in world-action mode
-    /// chunk by chunk, each followed by its decoded actions (committed
-    /// unless `last_actions_pending`, for the final chunk of a rollout,
-    /// whose actions nothing follows). Returns the decoded actions
-    /// `(B, n·M, A, action_dim)` (world-action mode).
-    fn advance(&mut self, x0: &Tensor, commit_last_actions: bool) -> Result<Option<Tensor>> {
-        if !self.generates_actions() {
-            self.commit(x0)?;
-            return Ok(None);
-        }
-        let m = self.cfg.chunk_size;
-        let n = x0.dims()[2] / m;
-        let mut decoded = Vec::with_capacity(n);
-        for j in 0..n {
-            self.commit(&x0.narrow(2, j * m, m)?)?;
-            let a = self.denoise_actions()?;
-            if j + 1 < n || commit_last_actions {
-                self.commit_actions(&a)?;
-            }
-            decoded.push(a);
-        }
-        Ok(Some(Tensor::cat(&decoded, 1)?))
-    }
-
-    /// The last chunk's video is committed only to decode its actions
-    /// (world-action mode); without actions to decode nothing is committed.
-    fn finish(&mut self, x0: &Tensor) -> Result<Option<Tensor>> {
-        if self.generates_actions() {
-            self.advance(x0, false)
-        } else {
-            Ok(None)
-        }
-    }
-}
-
-/// Checks the context `(B, C, F_ctx, H, W)`: whole chunks, at least one.
-fn check_context(cfg: &ModelConfig, m: usize, context: &Tensor) -> Result<()> {
-    let d = context.dims();
-    if d.len() != 5 || d[1] != cfg.latent_channels {
-        return Err(ModelError::Shape {
-            tensor: "context".into(),
-            expected: format!("[B, C={}, F, H, W]", cfg.latent_channels),
-            actual: format!("{d:?}"),
-        });
-    }
-    if d[2] < m {
-        return Err(ModelError::Input(format!(
-            "the context has {} latent frames, shorter than one chunk of M = {m}",
-            d[2]
-        )));
-    }
-    if !d[2].is_multiple_of(m) {
-        return Err(ModelError::Input(format!(
-            "the context has {} latent frames, not a whole number of chunks of M = {m}",
-            d[2]
-        )));
-    }
-    Ok(())
-}
-
-/// Generates `chunks` chunks after `context (B, C, c0·M, H, W)`: prefill the
-/// context, then trajectories as [`SampleConfig::plan`] says, committing each
-/// result except the last (nothing follows it).
-pub fn generate(
-    model: &WanModel,
-    cfg: &SampleConfig,
-    context: &Tensor,
-    cond: &Conditioning,
-    chunks: usize,
-) -> Result<Generated> {
-    Ok(rollout(model, cfg, context, cond, chunks, false)?.0)
-}
-
-/// Wall times of a rollout, the device synchronised at each boundary.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct RolloutTimes {
-    /// The context's commit (and its decoded actions in world-action mode).
-    pub prefill_s: f64,
-    /// Each trajectory with the commits that follow it, in plan order.
-    pub trajectories_s: Vec<f64>,
-}
-
-/// [`generate`] with the time of the prefill and of each trajectory (the
-/// device synchronised after each, so a time is the chunk's latency).
-pub fn generate_timed(
-    model: &WanModel,
-    cfg: &SampleConfig,
-    context: &Tensor,
-    cond: &Conditioning,
-    chunks: usize,
-) -> Result<(Generated, RolloutTimes)> {
-    rollout(model, cfg, context, cond, chunks, true)
-}
-
-fn rollout(
-    model: &WanModel,
-    cfg: &SampleConfig,
-    context: &Tensor,
-    cond: &Conditioning,
-    chunks: usize,
-    timed: bool,
-) -> Result<(Generated, RolloutTimes)> {
-    cfg.validate(&model.cfg)?;
-    if chunks == 0 {
-        return Err(ModelError::Input("chunks K = 0: nothing to generate (ask for at least one chunk)".into()));
-    }
-    let m = cfg.chunk_size;
-    check_context(&model.cfg, m, context)?;
-    let d = context.dims();
-    let plan = cfg.plan(chunks);
-    if let Some(a) = &cond.actions {
-        // Frames whose actions are committed: the context and every chunk but the last trajectory's.
-        let need = d[2] + (chunks - plan.last().copied().unwrap_or(0)) * m;
-        if a.dims().len() == 4 && a.dims()[1] < need {
-            return Err(ModelError::Input(format!(
-                "actions cover {} frames; a rollout of {chunks} chunks of M = {m} after {} context frames commits {need}",
-                a.dims()[1],
-                d[2]
-            )));
-        }
-    }
-    cfg.check_cache(d[2] / m, chunks)?;
-    let mut times = RolloutTimes::default();
-    let mut clock = std::time::Instant::now();
-    let mut lap = |acc: &mut f64| -> Result<()> {
-        if timed {
-            model.device().synchronize()?;
-            *acc = clock.elapsed().as_secs_f64();
-            clock = std::time::Instant::now();
-        }
-        Ok(())
-    };
-    let mut r = Rollout::new(model, cfg, cond, d[0], d[3], d[4])?;
-    let mut actions = Vec::with_capacity(chunks + 1);
-    actions.extend(r.advance(&context.to_dtype(DType::F32)?.to_device(model.device())?, true)?);
-    lap(&mut times.prefill_s)?;
-    let mut out = Vec::with_capacity(chunks);
-    for (t, &n) in plan.iter().enumerate() {
-        let (x, xn) = r.denoise(n == 2)?;
-        let new = match xn {
-            Some(xn) => Tensor::cat(&[&x, &xn], 2)?, // (B, C, 2M, H, W)
-            None => x,
-        };
-        let decoded = if t + 1 < plan.len() { r.advance(&new, true)? } else { r.finish(&new)? };
-        actions.extend(decoded);
-        out.push(new);
-        let mut dt = 0.0;
-        lap(&mut dt)?;
-        if timed {
-            times.trajectories_s.push(dt);
-        }
-    }
-    let actions = if actions.is_empty() { None } else { Some(Tensor::cat(&actions, 1)?) };
-    let generated = Generated {
-        latents: Tensor::cat(&out, 2)?,
-        actions,
-        counts: r.counts(),
-        peak_cache_bytes: r.peak_cache_bytes(),
-        text_cache_bytes: r.text_cache_bytes(),
-    };
-    Ok((generated, times))
-}
-
-/// The model without its MCP modules (the zero-overhead deployment): the
-/// same tensors (shared, not copied) minus every `mcp_*` one, under the
-/// config with `mcp.depths = 0`. Dropping the original frees the MCP weights.
-pub fn strip_mcp(model: &WanModel) -> Result<WanModel> {
-    let mut cfg = model.cfg.clone();
-    cfg.mcp.depths = 0;
-    let tensors: HashMap<String, Tensor> = model
-        .params
-        .vars()
-        .into_iter()
-        .filter(|(n, _)| !n.starts_with("mcp_"))
-        .map(|(n, v)| (n, v.as_tensor().clone()))
-        .collect();
-    let store = ParamStore::new();
-    let vb = ParamBuilder::load(&store, tensors, model.dtype(), model.device());
-    let mut out = WanModel::new(&cfg, &vb, &store)?;
-    let unused = vb.unused_tensors();
-    if !unused.is_empty() {
-        return Err(ModelError::UnexpectedTensors(unused));
-    }
-    out.null_text = model.null_text.clone();
-    Ok(out)
-}
-
-/// Loads weights for inference in `mode`: strictly against `cfg` (a missing,
-/// mis-shaped or unexpected tensor is an error naming it), then, in standard
-/// mode, without the MCP modules ([`strip_mcp`]).
-pub fn load_for_inference(
-    cfg: &ModelConfig,
-    path: &Path,
-    mode: Mode,
-    dtype: DType,
-    device: &Device,
-) -> Result<WanModel> {
-    let full = WanModel::load(cfg, path, dtype, device)?;
-    match mode {
-        Mode::Standard if full.mcp.is_some() => strip_mcp(&full),
-        _ => Ok(full),
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mask::TokenTag;
+    use candle_core::Device;
 
     #[test]
     fn plans_cover_the_chunks() {
@@ -914,7 +582,7 @@ mod tests {
     fn cache_and_velocities_hold_no_graph() {
         // Regression: the cache kept each pass's autograd graph alive (the
         // weights are Vars), so memory grew by every intermediate of every pass.
-        let cfg = ModelConfig::tiny();
+        let cfg = crate::ModelConfig::tiny();
         let model = WanModel::init(&cfg, 0, DType::F32, &Device::Cpu).unwrap();
         let dev = Device::Cpu;
         let cond = Conditioning {
