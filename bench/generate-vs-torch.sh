@@ -13,26 +13,9 @@
 # paper's ablation). NF_TRAIN first runs training memory checks of issue 30:
 # 4l = wan5b 4 layers B = 4 with and without recomputation, 30l = 30 layers
 # B = 4 with it (an H200).
-set -u
-R=${OUT:?set OUT}
-S=${NF_BENCH_SCRATCH:-/tmp/nf-bench}/gen; rm -rf "$S"; mkdir -p "$S"
-SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
-export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}
-gunzip -kf .gpu/worker.gz && chmod +x .gpu/worker
-W=.gpu/worker; PY=${PYTHON:-python3}
-END=$((SECONDS + ${NF_DEADLINE:-540}))
-save() { tar czf "$R/r.tgz" -C "$S" . ; }
-log() { echo "$*" >> "$S/summary.txt"; }
-left() { echo $((END - SECONDS)); }
-run() { # name timeout cmd...
-  local n=$1 t=$2; shift 2
-  local l; l=$(left); [ "$l" -lt 15 ] && { log "skip $n"; return 1; }
-  [ "$t" -gt "$l" ] && t=$l
-  log "== $n $(date -u +%T) (timeout $t s)"
-  timeout "$t" "$@" > "$S/$n.txt" 2>&1; local rc=$?
-  log "   rc=$rc ($SECONDS s)"; grep -E "^\| |×|MFU|GiB|error|Error" "$S/$n.txt" | head -30 >> "$S/summary.txt"; save; return $rc
-}
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$S/gpu.txt"; date -u >> "$S/gpu.txt"
+NF_SUMMARY_LINES="^\| |×|MFU|GiB|error|Error"; NF_MIN_STEP_S=15; NF_SCRATCH_NAME=gen
+# shellcheck source=bench/device-lib.sh
+. "$(dirname "$0")/device-lib.sh"
 args() { case $1 in
   small) A=(--preset small) ;;
   wan5b30) A=(--preset wan5b) ;;

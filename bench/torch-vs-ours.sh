@@ -10,26 +10,9 @@
 #
 # wan5b30 is the 30-layer model with activation recomputation (ours) and
 # checkpointing (PyTorch) at NF_B30 samples (default 2), on an H200.
-set -u
-R=${OUT:?set OUT}
-S=${NF_BENCH_SCRATCH:-/tmp/nf-bench}/tvo; rm -rf "$S"; mkdir -p "$S"
-SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
-export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}
-gunzip -kf .gpu/worker.gz && chmod +x .gpu/worker
-W=.gpu/worker; PY=${PYTHON:-python3}
-END=$((SECONDS + ${NF_DEADLINE:-540}))
-save() { tar czf "$R/r.tgz" -C "$S" . ; }
-log() { echo "$*" >> "$S/summary.txt"; }
-left() { echo $((END - SECONDS)); }
-run() { # name timeout cmd...
-  local n=$1 t=$2; shift 2
-  local l; l=$(left); [ "$l" -lt 20 ] && { log "skip $n"; return 1; }
-  [ "$t" -gt "$l" ] && t=$l
-  log "== $n $(date -u +%T) (timeout $t s)"
-  timeout "$t" "$@" > "$S/$n.txt" 2>&1; local rc=$?
-  log "   rc=$rc ($SECONDS s)"; save; return $rc
-}
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$S/gpu.txt"; date -u >> "$S/gpu.txt"
+NF_MIN_STEP_S=20; NF_SCRATCH_NAME=tvo
+# shellcheck source=bench/device-lib.sh
+. "$(dirname "$0")/device-lib.sh"
 G=(${NF_GEOMETRIES:-small wan5b4}); n=${#G[@]}; i=0
 for g in "${G[@]}"; do
   case $g in

@@ -8,10 +8,6 @@ use common::*;
 use nf_model::sample::{generate, load_for_inference, Conditioning, Mode, SampleConfig};
 use nf_model::ModelConfig;
 
-fn zeros(shape: &[usize]) -> Tensor {
-    Tensor::zeros(shape, DType::F32, &dev()).unwrap()
-}
-
 struct Case {
     cfg: ModelConfig,
     sc: SampleConfig,

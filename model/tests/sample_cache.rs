@@ -8,7 +8,7 @@
 
 mod common;
 
-use candle_core::{DType, Tensor};
+use candle_core::Tensor;
 use common::*;
 use nf_model::layers::{run_blocks, unpatchify, BlockInputs, BlocksText, Positions, RopeTable, StackRun, TokenMod};
 use nf_model::mask::{AttnMask, SequenceLayout};
@@ -21,26 +21,6 @@ const TOL: f32 = 1e-4;
 const B: usize = 2;
 const H: usize = 4;
 const W: usize = 4;
-
-fn randn(shape: &[usize], seed: u64) -> Tensor {
-    let n = shape.iter().product();
-    Tensor::from_vec(Rng::new(seed).normals_f32(n), shape, &dev()).unwrap()
-}
-
-fn zeros(shape: &[usize]) -> Tensor {
-    Tensor::zeros(shape, DType::F32, &dev()).unwrap()
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
-}
-
-/// `(1, …)` conditioning over `(b, n, …)` tokens.
-fn expand(t: &Tensor, b: usize, n: usize) -> Tensor {
-    let mut shape = vec![b, n];
-    shape.extend(&t.dims()[1..]);
-    t.unsqueeze(1).unwrap().broadcast_as(shape).unwrap().contiguous().unwrap()
-}
 
 /// One branch of the full recomputation: noisy chunk i = clean frames / M,
 /// sequence of F = (i+1)·M frames in the training layout. Frames the noisy

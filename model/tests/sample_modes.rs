@@ -7,14 +7,8 @@ mod common;
 
 use candle_core::{DType, Tensor};
 use common::*;
-use nf_model::rng::Rng;
 use nf_model::sample::{generate, load_for_inference, strip_mcp, Conditioning, Mode, PassCounts, SampleConfig};
 use nf_model::ModelConfig;
-
-fn randn(shape: &[usize], seed: u64) -> Tensor {
-    let n = shape.iter().product();
-    Tensor::from_vec(Rng::new(seed).normals_f32(n), shape, &dev()).unwrap()
-}
 
 fn inputs(cfg: &ModelConfig, frames: usize) -> (Tensor, Conditioning) {
     let context = randn(&[1, cfg.latent_channels, 2, 4, 4], 1);
@@ -23,10 +17,6 @@ fn inputs(cfg: &ModelConfig, frames: usize) -> (Tensor, Conditioning) {
         actions: cfg.has_actions().then(|| randn(&[1, frames, cfg.actions_per_frame, cfg.action_dim], 3)),
     };
     (context, cond)
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
 }
 
 #[test]

@@ -8,7 +8,6 @@ use candle_core::{DType, Tensor};
 use common::*;
 use nf_model::layers::{run_blocks, BlockInputs, BlocksText, Positions, RopeTable, StackRun, TokenMod};
 use nf_model::mask::{AttnMask, SequenceLayout};
-use nf_model::rng::Rng;
 use nf_model::sample::{generate, Conditioning, Mode, Rollout, SampleConfig};
 use nf_model::schedule::TIMESTEP_SCALE;
 use nf_model::{ModelConfig, WanModel};
@@ -16,25 +15,6 @@ use nf_model::{ModelConfig, WanModel};
 const B: usize = 2;
 const H: usize = 4;
 const W: usize = 4;
-
-fn randn(shape: &[usize], seed: u64) -> Tensor {
-    let n = shape.iter().product();
-    Tensor::from_vec(Rng::new(seed).normals_f32(n), shape, &dev()).unwrap()
-}
-
-fn zeros(shape: &[usize]) -> Tensor {
-    Tensor::zeros(shape, DType::F32, &dev()).unwrap()
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
-}
-
-fn expand(t: &Tensor, b: usize, n: usize) -> Tensor {
-    let mut shape = vec![b, n];
-    shape.extend(&t.dims()[1..]);
-    t.unsqueeze(1).unwrap().broadcast_as(shape).unwrap().contiguous().unwrap()
-}
 
 /// The action velocity of chunk c = frames/M − 1 recomputed in the training
 /// layout over F = (c+1)·M frames: clean video of every frame, clean actions

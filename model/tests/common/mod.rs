@@ -51,3 +51,23 @@ pub fn objective(cfg: &ModelConfig) -> Objective {
 pub fn scalar(t: &Tensor) -> f64 {
     t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
 }
+
+pub fn randn(shape: &[usize], seed: u64) -> Tensor {
+    let n = shape.iter().product();
+    Tensor::from_vec(Rng::new(seed).normals_f32(n), shape, &dev()).unwrap()
+}
+
+pub fn zeros(shape: &[usize]) -> Tensor {
+    Tensor::zeros(shape, DType::F32, &dev()).unwrap()
+}
+
+pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+/// `(1, …)` conditioning over `(b, n, …)` tokens.
+pub fn expand(t: &Tensor, b: usize, n: usize) -> Tensor {
+    let mut shape = vec![b, n];
+    shape.extend(&t.dims()[1..]);
+    t.unsqueeze(1).unwrap().broadcast_as(shape).unwrap().contiguous().unwrap()
+}
