@@ -413,6 +413,17 @@ fn pretrain(c: &StudyConfig, p: &Pretrain, stop: std::sync::Arc<nf_worker::StopF
     Ok(weights)
 }
 
+/// The smallest difference of two arms' means that a two-sided test at 5%
+/// detects with 80% power when each arm has `n` seeds of spread `sd`:
+/// (z_0.975 + z_0.8)·√(2/n)·sd = 2.8·√(2/n)·sd (a normal approximation; with
+/// one seed nothing is detectable: infinite).
+pub fn min_detectable_difference(sd: f64, n: usize) -> f64 {
+    if n < 2 {
+        return f64::INFINITY;
+    }
+    2.8 * (2.0 / n as f64).sqrt() * sd
+}
+
 fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len().max(1) as f64;
     let m = v.iter().sum::<f64>() / n;
@@ -509,16 +520,35 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
         }
     }
     let mut refs = String::from("## Trivial references (held-out rollout frames)\n\n| fps | repeat last context frame | zeros |\n|---|---|---|\n");
+    let mut power = String::from(
+        "## Can this study tell the arms apart?\n\nAt the last step: does the baseline beat repeating the last context frame, and the smallest difference between two arms' mean rollout MSE that the seeds' spread lets a two-sided test at 5% detect with 80% power, relative to the baseline's mean (`min_detectable_difference`: 2.8·√(2/n)·σ).\n\n| fps | baseline rollout MSE | repeat last frame | baseline beats it | largest seed std | seeds | detectable difference | a 10% difference detectable |\n|---|---|---|---|---|---|---|---|\n",
+    );
     for &fps in &c.fps {
         let heldout = c.data_dir(fps, "heldout");
         if let Ok(cl) = nf_dataset::read_clips(&[heldout.display().to_string()], Some(c.rollout.clips)) {
             let cl: Vec<(usize, Clip)> = cl.into_iter().enumerate().collect();
             if let Ok((copy, zero)) = reference_mse(c, &cl) {
                 refs += &format!("| {fps} | {copy:.5} | {zero:.5} |\n");
+                if let Some((b, _, n)) = stat(fps, base, c.steps, &|r| Some(r.rollout_mse)) {
+                    let sd = c
+                        .method
+                        .iter()
+                        .filter_map(|m| stat(fps, &m.name, c.steps, &|r| Some(r.rollout_mse)).map(|v| v.1))
+                        .fold(0.0, f64::max);
+                    let mdd = min_detectable_difference(sd, n) / b;
+                    power += &format!(
+                        "| {fps} | {b:.5} | {copy:.5} | {} | {sd:.5} | {n} | {:.1}% | {} |\n",
+                        if b < copy { "yes" } else { "**no**" },
+                        100.0 * mdd,
+                        if n > 1 && mdd <= 0.10 { "yes" } else { "**no**" }
+                    );
+                }
             }
         }
     }
     md += &refs;
+    md += "\n";
+    md += &power;
     std::fs::write(c.out_dir.join("summary.md"), &md)?;
     for (name, f) in &metrics[..2] {
         let file = name.split_whitespace().next().unwrap_or("metric").to_string();
@@ -629,9 +659,19 @@ mod tests {
         assert!(diff(&post[name], &init) > 10.0 * from_backbone, "{name} did not start from the backbone");
         let md = std::fs::read_to_string(c.out_dir.join("summary.md")).unwrap();
         assert!(md.contains("Protocol: a backbone pretrained 2 steps") && md.contains("fps / 4"), "{md}");
+        // one seed: no difference is detectable, and the summary says so
+        assert!(md.contains("Can this study tell the arms apart?") && md.contains("| inf% | **no** |"), "{md}");
         // a second run reuses the backbone and every evaluation
         run(&c).unwrap();
         assert_eq!(read_records(&c.out_dir.join("results.jsonl")).len(), 4);
+    }
+
+    #[test]
+    fn detectable_difference_follows_the_normal_approximation() {
+        // 3 seeds of spread 0.01: 2.8 · √(2/3) · 0.01 = 0.022862
+        assert!((min_detectable_difference(0.01, 3) - 0.022_862).abs() < 1e-6);
+        assert!((min_detectable_difference(0.02, 8) - 0.028).abs() < 1e-12);
+        assert!(min_detectable_difference(0.01, 1).is_infinite());
     }
 
     /// configs/study-gpu.toml is the protocol issue 34 asks for: two stages,
