@@ -124,14 +124,31 @@ enum Cmd {
     },
 }
 
+/// What a benchmark runs on: the model preset (optionally fewer layers), the
+/// compute dtype and device, and where its JSON goes.
 #[derive(clap::Args)]
-struct BenchArgs {
+struct BenchTarget {
     /// Model preset: tiny, small, wan5b.
     #[arg(long, default_value = "small")]
     preset: String,
     /// Override the number of main-model layers (fusion layers are clipped to it).
     #[arg(long)]
     layers: Option<usize>,
+    /// bf16 or f32 compute.
+    #[arg(long, default_value = "bf16")]
+    dtype: String,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cuda")]
+    device: String,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    #[command(flatten)]
+    target: BenchTarget,
     /// Disable the MCP chain.
     #[arg(long)]
     no_mcp: bool,
@@ -152,18 +169,9 @@ struct BenchArgs {
     warmup: usize,
     #[arg(long, default_value_t = 10)]
     steps: usize,
-    /// bf16 or f32 compute.
-    #[arg(long, default_value = "bf16")]
-    dtype: String,
     /// Recompute each block's activations in backward (objective.recompute = "blocks").
     #[arg(long)]
     recompute: bool,
-    /// cpu or cuda.
-    #[arg(long, default_value = "cuda")]
-    device: String,
-    /// Write the results as JSON here.
-    #[arg(long)]
-    json: Option<PathBuf>,
     /// Also time each primitive of one forward pass (device-synchronised).
     #[arg(long)]
     profile_ops: bool,
@@ -171,12 +179,8 @@ struct BenchArgs {
 
 #[derive(clap::Args)]
 struct GenBenchArgs {
-    /// Model preset: tiny, small, wan5b.
-    #[arg(long, default_value = "small")]
-    preset: String,
-    /// Override the number of main-model layers (fusion layers are clipped to it).
-    #[arg(long)]
-    layers: Option<usize>,
+    #[command(flatten)]
+    target: BenchTarget,
     /// Override the MCP blocks per depth (the paper's ablation: 1 or 3).
     #[arg(long)]
     mcp_blocks: Option<usize>,
@@ -206,15 +210,6 @@ struct GenBenchArgs {
     actions: nf_worker::gen_bench::BenchActions,
     #[arg(long, default_value_t = 3)]
     repeats: usize,
-    /// bf16 or f32.
-    #[arg(long, default_value = "bf16")]
-    dtype: String,
-    /// cpu or cuda.
-    #[arg(long, default_value = "cuda")]
-    device: String,
-    /// Write the report as JSON here.
-    #[arg(long)]
-    json: Option<PathBuf>,
     /// Also time each primitive of one standard rollout (device-synchronised).
     #[arg(long)]
     profile_ops: bool,
@@ -419,7 +414,7 @@ fn bench_model(preset: &str, layers: Option<usize>) -> anyhow::Result<nf_model::
 
 fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
     use nf_worker::gen_bench::{run_gen_bench, GenBenchOptions};
-    let mut model = bench_model(&a.preset, a.layers)?;
+    let mut model = bench_model(&a.target.preset, a.target.layers)?;
     if let Some(n) = a.mcp_blocks {
         model.mcp.blocks_per_depth = n;
     }
@@ -445,9 +440,9 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
         actions: a.actions,
         repeats: a.repeats.max(1),
         profile_ops: a.profile_ops,
-        dtype: parse_dtype(&a.dtype)?,
+        dtype: parse_dtype(&a.target.dtype)?,
     };
-    let r = run_gen_bench(&opts, &bench_device(&a.device)?)?;
+    let r = run_gen_bench(&opts, &bench_device(&a.target.device)?)?;
     if !r.profile.is_empty() {
         let rows: Vec<(&str, u64, f64)> = r.profile.iter().map(|(n, c, s)| (n.as_str(), *c, *s)).collect();
         print_profile("primitives of one standard rollout (device-synchronised)", "primitive | calls", &rows);
@@ -459,7 +454,7 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
     for x in &r.results {
         println!(
             "| {} | {} | {} | {} | {} | {:.2} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
-            a.preset,
+            a.target.preset,
             opts.model.layers,
             opts.model.mcp.blocks_per_depth,
             x.mode.name(),
@@ -483,7 +478,7 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
             );
         }
     }
-    if let Some(p) = &a.json {
+    if let Some(p) = &a.target.json {
         std::fs::write(p, serde_json::to_string_pretty(&r)?)?;
     }
     Ok(())
@@ -491,11 +486,11 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
 
 fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     use nf_worker::bench::{run_bench, BenchOptions};
-    let mut model = bench_model(&a.preset, a.layers)?;
+    let mut model = bench_model(&a.target.preset, a.target.layers)?;
     if a.no_mcp {
         model.mcp.depths = 0;
     }
-    let device = bench_device(&a.device)?;
+    let device = bench_device(&a.target.device)?;
     let opts = BenchOptions {
         model,
         batch: a.batch,
@@ -505,7 +500,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         chunk_size: a.chunk_size,
         warmup: a.warmup,
         steps: a.steps.max(1),
-        dtype: parse_dtype(&a.dtype)?,
+        dtype: parse_dtype(&a.target.dtype)?,
         profile_ops: a.profile_ops,
         recompute: a.recompute,
     };
@@ -520,7 +515,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     for r in &results {
         println!(
             "| {} | {} | {} | {} | {} | {:.1}M | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.1}% | {} |",
-            a.preset,
+            a.target.preset,
             r.preset_layers,
             [if r.mcp { "on" } else { "off" }, if r.recompute { ", recompute" } else { "" }].concat(),
             r.batch,
@@ -535,7 +530,11 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             r.peak_memory_gib.map(|g| format!("{g:.1}")).unwrap_or_else(|| "-".into())
         );
     }
-    println!("matmul peak measured in this run: {:.1} TFLOP/s ({})", results[0].matmul_peak_flops / 1e12, a.dtype);
+    println!(
+        "matmul peak measured in this run: {:.1} TFLOP/s ({})",
+        results[0].matmul_peak_flops / 1e12,
+        a.target.dtype
+    );
     for r in &results {
         let ds = match (r.datasheet_peak_flops, r.mfu_datasheet, r.mfu_executed_datasheet) {
             (Some(p), Some(m), Some(x)) => format!(
@@ -599,7 +598,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             (time_ratio - 1.0) / (flop_ratio - 1.0)
         );
     }
-    if let Some(p) = &a.json {
+    if let Some(p) = &a.target.json {
         std::fs::write(p, serde_json::to_string_pretty(&results)?)?;
     }
     Ok(())
