@@ -1,0 +1,92 @@
+//! Flash attention against the composite: masked self-attention (training layout) and unmasked cross-attention.
+#![allow(unused_imports)] // each section uses part of the shared imports
+
+use super::*;
+
+/// Flash attention against the composite: masked self-attention (training layout) and unmasked cross-attention.
+pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    let bf = DType::BF16;
+    let _ = bf;
+    // ---- flash attention: masked self-attention (training layout) and unmasked cross-attention
+    for (d, heads, frames, hw, apf, m, window) in [
+        (16usize, 4usize, 4usize, 16usize, 2usize, 2usize, 64usize),
+        (64, 4, 8, 30, 4, 2, 3),
+        (128, 2, 5, 24, 0, 1, 64),
+    ] {
+        let layout = SequenceLayout { frames, video_per_frame: hw, actions_per_frame: apf };
+        let l = layout.len();
+        let tags = layout.tags(m);
+        let codes: Vec<u32> = tags.iter().map(|t| (t.block as u32) * 2 + t.noisy as u32).collect();
+        let tq = Tensor::from_vec(codes.clone(), l, dev)?;
+        let mask = FlashMask { q_tags: tq.clone(), k_tags: tq, window };
+        let additive = BlockMask::from_tags(&tags, &tags, window).additive(dev)?;
+        let b = 2;
+        let q = Var::from_tensor(&randn(rng, &[b, l, heads, d], dev, bf)?)?;
+        let k = Var::from_tensor(&randn(rng, &[b, l, heads, d], dev, bf)?)?;
+        let v = Var::from_tensor(&randn(rng, &[b, l, heads, d], dev, bf)?)?;
+        let r = randn(rng, &[b, l, heads, d], dev, DType::F32)?;
+        let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&mask))?;
+        let g = (out.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
+        // reference in f32 from the same bf16 inputs
+        let (qf, kf, vf) = (
+            q.as_tensor().to_dtype(DType::F32)?,
+            k.as_tensor().to_dtype(DType::F32)?,
+            v.as_tensor().to_dtype(DType::F32)?,
+        );
+        let (qv, kv, vv) = (Var::from_tensor(&qf)?, Var::from_tensor(&kf)?, Var::from_tensor(&vf)?);
+        let tr = |x: &Tensor| x.transpose(1, 2);
+        let reff = ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, Some(&additive))?
+            .transpose(1, 2)?;
+        let gr = (&reff * &r)?.sum_all()?.backward()?;
+        let e_out = rel(&out, &reff)?;
+        let e_dq = rel(g.get(q.as_tensor()).unwrap(), gr.get(qv.as_tensor()).unwrap())?;
+        let e_dk = rel(g.get(k.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap())?;
+        let e_dv = rel(g.get(v.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap())?;
+        for (what, e) in [("out", e_out), ("dq", e_dq), ("dk", e_dk), ("dv", e_dv)] {
+            rows.push(Row {
+                what: format!("flash self-attn D={d} L={l} M={m} w={window}: {what}"),
+                err: e,
+                tol: 2e-2,
+                fused_ms: 0.0,
+                composite_ms: 0.0,
+            });
+        }
+    }
+    {
+        let (b, lq, lk, h, d) = (2, 150, 77, 4, 64);
+        let q = Var::from_tensor(&randn(rng, &[b, lq, h, d], dev, bf)?)?;
+        let k = Var::from_tensor(&randn(rng, &[b, lk, h, d], dev, bf)?)?;
+        let v = Var::from_tensor(&randn(rng, &[b, lk, h, d], dev, bf)?)?;
+        let r = randn(rng, &[b, lq, h, d], dev, DType::F32)?;
+        let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), None)?;
+        let g = (out.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
+        let (qv, kv, vv) = (
+            Var::from_tensor(&q.as_tensor().to_dtype(DType::F32)?)?,
+            Var::from_tensor(&k.as_tensor().to_dtype(DType::F32)?)?,
+            Var::from_tensor(&v.as_tensor().to_dtype(DType::F32)?)?,
+        );
+        let tr = |x: &Tensor| x.transpose(1, 2);
+        let reff =
+            ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, None)?.transpose(1, 2)?;
+        let gr = (&reff * &r)?.sum_all()?.backward()?;
+        rows.push(Row {
+            what: "flash cross-attn Lq=150 Lk=77: out".into(),
+            err: rel(&out, &reff)?,
+            tol: 2e-2,
+            fused_ms: 0.0,
+            composite_ms: 0.0,
+        });
+        for (what, a, r) in [("dq", &q, &qv), ("dk", &k, &kv), ("dv", &v, &vv)] {
+            let e = rel(g.get(a.as_tensor()).unwrap(), gr.get(r.as_tensor()).unwrap())?;
+            rows.push(Row {
+                what: format!("flash cross-attn: {what}"),
+                err: e,
+                tol: 2e-2,
+                fused_ms: 0.0,
+                composite_ms: 0.0,
+            });
+        }
+    }
+
+    Ok(())
+}

@@ -1,0 +1,103 @@
+//! `worker check-kernels` (feature `cuda`): each fused CUDA kernel against
+//! the composite candle implementation of the same function, forward and
+//! backward, on fresh random inputs — relative errors ‖a − b‖/‖b‖ — and
+//! the time of both (fwd+bwd, median of 10 after warm-up) at the small
+//! preset's shapes.
+//!
+//! One row type ([`Row`]) and one runner ([`run`]) over a table of
+//! sections, each a file: attention, norms (and the other fused ops),
+//! timings, and the optimizer and pool.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use nf_model::cuda::flash::{flash_attention, FlashMask};
+use nf_model::cuda::fused::{BiasAdd, Gated, Gelu, GroupIndex, LnMod, RmsRope};
+use nf_model::cuda::gemm::LinearBias;
+use nf_model::mask::{BlockMask, SequenceLayout};
+use nf_model::ops;
+use nf_model::Rng;
+
+pub(super) fn randn(rng: &mut Rng, shape: &[usize], dev: &Device, dt: DType) -> candle_core::Result<Tensor> {
+    let n: usize = shape.iter().product();
+    Tensor::from_vec(rng.normals_f32(n), shape, dev)?.to_dtype(dt)
+}
+
+pub(super) fn rel(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
+    let a = a.to_dtype(DType::F64)?;
+    let b = b.to_dtype(DType::F64)?;
+    let num = (&a - &b)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+    let den = b.sqr()?.sum_all()?.to_scalar::<f64>()?;
+    Ok((num / den.max(1e-300)).sqrt())
+}
+
+/// Median seconds of `f` over 10 device-synchronised runs after 3 warm-up runs.
+pub(crate) fn time_it(dev: &Device, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<f64> {
+    for _ in 0..3 {
+        f()?;
+    }
+    dev.synchronize()?;
+    let mut ts = vec![];
+    for _ in 0..10 {
+        let t0 = Instant::now();
+        f()?;
+        dev.synchronize()?;
+        ts.push(t0.elapsed().as_secs_f64());
+    }
+    ts.sort_by(f64::total_cmp);
+    Ok(ts[ts.len() / 2])
+}
+
+/// A row of the report.
+pub struct Row {
+    pub what: String,
+    pub err: f64,
+    pub tol: f64,
+    pub fused_ms: f64,
+    pub composite_ms: f64,
+}
+
+/// Token → group map for `runs` consecutive groups of `run` tokens.
+pub(super) fn groups(runs: &[usize], dev: &Device) -> candle_core::Result<(GroupIndex, Tensor)> {
+    let mut rg = vec![];
+    let mut gs = vec![0u32];
+    for (g, &r) in runs.iter().enumerate() {
+        rg.extend(std::iter::repeat_n(g as u32, r));
+        gs.push(rg.len() as u32);
+    }
+    let l = rg.len();
+    let row_group = Tensor::from_vec(rg, l, dev)?;
+    let group_start = Tensor::from_vec(gs, runs.len() + 1, dev)?;
+    Ok((GroupIndex { row_group: row_group.clone(), group_start, groups: runs.len() }, row_group))
+}
+
+pub(super) fn nf_worker_optim_cfg() -> crate::optim::OptimizerConfig {
+    crate::optim::OptimizerConfig { weight_decay: 0.1, ..Default::default() }
+}
+
+/// Every check and timing, in order, into `rows` (kept when a later one fails).
+mod attention;
+mod norms;
+mod optim;
+mod timings;
+
+/// A section of the report: its rows appended to `rows`, drawing its inputs from `rng`.
+type Section = fn(&mut Rng, &Device, &mut Vec<Row>) -> candle_core::Result<()>;
+
+/// The sections, in report order (they draw from one generator in this order).
+const SECTIONS: [(&str, Section); 5] = [
+    ("flash attention", attention::rows),
+    ("fused norms, modulation, linear, recompute, multi-tensor optimizer, bf16", norms::rows),
+    ("timings at the small preset's shapes", timings::rows),
+    ("memory pool", optim::pool_section),
+    ("multi-tensor optimizer timings", optim::multi_timing_rows),
+];
+
+/// Every check and timing, in order, into `rows` (kept when a later one fails).
+pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    let mut rng = Rng::new(2026);
+    for (name, section) in SECTIONS {
+        section(&mut rng, dev, rows).map_err(|e| candle_core::Error::Msg(format!("check-kernels, {name}: {e}")))?;
+    }
+    Ok(())
+}
