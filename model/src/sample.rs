@@ -99,13 +99,13 @@ fn expand(t: &Tensor, bx: usize, n: usize) -> CResult<Tensor> {
     t.unsqueeze(1)?.broadcast_as(shape)?.contiguous()
 }
 
-/// What every denoising pass of a trajectory shares: the noisy chunk's RoPE
-/// and mask over the cache, and the MCP depth's (parallel mode); built once
-/// per trajectory, not per Euler step.
+/// What every denoising pass of a trajectory shares: the noisy chunk's (or,
+/// world-action mode, its actions') RoPE and mask over the cache, and the
+/// MCP depth's (parallel mode); built once per trajectory, not per Euler step.
 #[derive(Debug)]
 struct PassInputs {
-    /// (committed video frames, main cache tokens) it was built for.
-    at: (usize, usize),
+    /// (committed video frames, main cache tokens, actions) it was built for.
+    at: (usize, usize, bool),
     rope: RopeTable,
     mask: AttnMask,
     mcp: Option<(RopeTable, AttnMask)>,
@@ -493,7 +493,7 @@ impl<'a> Rollout<'a> {
         let tc = model.condition_embedder.time(&[TIMESTEP_SCALE * sigma])?;
         let mods = one_group(&tc.proj, bx, n)?;
         let temb = expand(&tc.temb, bx, n)?; // (bx, n, D)
-        let at = (f0, self.main.tags.len());
+        let at = (f0, self.main.tags.len(), false);
         if self.pass_inputs.as_ref().is_none_or(|p| p.at != at || (chain.is_some() && p.mcp.is_none())) {
             let tags = frame_tags(f0..f0 + m, gh * gw, m, false, true);
             let rope = RopeTable::new(&Positions::video(m, gh, gw, f0 as f64), mc.head_dim(), mc.rope_theta, &dev)?;

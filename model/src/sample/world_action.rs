@@ -3,7 +3,7 @@
 
 use candle_core::{DType, Tensor};
 
-use super::{expand, frame_tags, one_group, text_of, Actions, Rollout};
+use super::{expand, frame_tags, one_group, text_of, Actions, PassInputs, Rollout};
 use crate::error::{expect_shape, ModelError, Result};
 use crate::layers::{run_blocks, BlockInputs, Positions, RopeTable, StackRun};
 use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
@@ -56,16 +56,17 @@ impl Rollout<'_> {
         let tc = ace.time(&[TIMESTEP_SCALE * sigma])?;
         let mods = one_group(&tc.proj, bx, n)?;
         let temb = expand(&tc.temb, bx, n)?;
-        let tags = frame_tags(fa0..fa0 + m, mc.actions_per_frame, m, true, true);
-        let rope = RopeTable::new(
-            &Positions::actions(m, mc.actions_per_frame, fa0 as f64),
-            mc.head_dim(),
-            mc.rope_theta,
-            &dev,
-        )?;
+        let at = (self.video_frames, self.main.tags.len(), true);
+        if self.pass_inputs.as_ref().is_none_or(|p| p.at != at) {
+            let tags = frame_tags(fa0..fa0 + m, mc.actions_per_frame, m, true, true);
+            let pos = Positions::actions(m, mc.actions_per_frame, fa0 as f64);
+            let rope = RopeTable::new(&pos, mc.head_dim(), mc.rope_theta, &dev)?;
+            let mask = self.main.mask(&tags, self.cfg.window, &dev);
+            self.pass_inputs = Some(PassInputs { at, rope, mask, mcp: None });
+        }
+        let p = self.pass_inputs.as_ref().expect("built above");
         let tokens = model.embed_actions(&self.dup(a)?)?; // (bx, n, D)
-        let mask = self.main.mask(&tags, self.cfg.window, &dev);
-        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &rope, mask: Some(&mask) };
+        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &p.rope, mask: Some(&p.mask) };
         let run = StackRun { past: self.main.past(), ..Default::default() };
         let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
         self.counts.action_denoise += 1;
