@@ -110,8 +110,8 @@ fn median(v: &[f64]) -> f64 {
     s[s.len() / 2]
 }
 
-/// Seeded standard normals on `device`.
-fn randn(shape: &[usize], seed: u64, device: &Device) -> candle_core::Result<Tensor> {
+/// Seeded standard normals on `device` (drawn on the host).
+pub(crate) fn randn(shape: &[usize], seed: u64, device: &Device) -> candle_core::Result<Tensor> {
     let n = shape.iter().product();
     Tensor::from_vec(nf_model::rng::Rng::new(seed).normals_f32(n), shape, &Device::Cpu)?.to_device(device)
 }

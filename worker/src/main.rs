@@ -125,7 +125,7 @@ enum Cmd {
 }
 
 /// What a benchmark runs on: the model preset (optionally fewer layers), the
-/// compute dtype and device, and where its JSON goes.
+/// compute dtype and device, the latent geometry, and where its JSON goes.
 #[derive(clap::Args)]
 struct BenchTarget {
     /// Model preset: tiny, small, wan5b.
@@ -143,6 +143,14 @@ struct BenchTarget {
     /// Write the results as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Latent height and width of a frame (the RoboTwin-like 24×20 by default).
+    #[arg(long, default_value_t = 24)]
+    height: usize,
+    #[arg(long, default_value_t = 20)]
+    width: usize,
+    /// Chunk size M (latent frames per chunk).
+    #[arg(long, default_value_t = 2)]
+    chunk_size: usize,
 }
 
 #[derive(clap::Args)]
@@ -159,12 +167,6 @@ struct BenchArgs {
     batch: usize,
     #[arg(long, default_value_t = 8)]
     frames: usize,
-    #[arg(long, default_value_t = 24)]
-    height: usize,
-    #[arg(long, default_value_t = 20)]
-    width: usize,
-    #[arg(long, default_value_t = 2)]
-    chunk_size: usize,
     #[arg(long, default_value_t = 3)]
     warmup: usize,
     #[arg(long, default_value_t = 10)]
@@ -186,12 +188,6 @@ struct GenBenchArgs {
     mcp_blocks: Option<usize>,
     #[arg(long, default_value_t = 1)]
     batch: usize,
-    #[arg(long, default_value_t = 24)]
-    height: usize,
-    #[arg(long, default_value_t = 20)]
-    width: usize,
-    #[arg(long, default_value_t = 2)]
-    chunk_size: usize,
     #[arg(long, default_value_t = 1)]
     context_chunks: usize,
     #[arg(long, default_value_t = 4)]
@@ -429,9 +425,9 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
     let opts = GenBenchOptions {
         model,
         batch: a.batch,
-        chunk_size: a.chunk_size,
-        height: a.height,
-        width: a.width,
+        chunk_size: a.target.chunk_size,
+        height: a.target.height,
+        width: a.target.width,
         context_chunks: a.context_chunks,
         chunks: a.chunks,
         steps: a.steps,
@@ -495,9 +491,9 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         model,
         batch: a.batch,
         frames: a.frames,
-        height: a.height,
-        width: a.width,
-        chunk_size: a.chunk_size,
+        height: a.target.height,
+        width: a.target.width,
+        chunk_size: a.target.chunk_size,
         warmup: a.warmup,
         steps: a.steps.max(1),
         dtype: parse_dtype(&a.target.dtype)?,
