@@ -10,9 +10,15 @@
 #
 # wan5b30 is the 30-layer model with activation recomputation (ours) and
 # checkpointing (PyTorch) at NF_B30 samples (default 2), on an H200.
+# NF_CHECKS=1 runs `worker check-kernels` and `worker check-device --dtype
+# bf16` first (the kernels against their references on this card).
 NF_MIN_STEP_S=20; NF_SCRATCH_NAME=tvo
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
+if [ "${NF_CHECKS:-0}" = 1 ]; then
+  run kernels 120 "$W" check-kernels; grep -E "NO \||passed|failed" "$S/kernels.txt" | head -20 >> "$S/summary.txt"
+  run check-device 90 "$W" check-device --dtype bf16; tail -4 "$S/check-device.txt" >> "$S/summary.txt"
+fi
 G=(${NF_GEOMETRIES:-small wan5b4}); n=${#G[@]}; i=0
 for g in "${G[@]}"; do
   case $g in

@@ -61,6 +61,31 @@ impl Losses {
         }
         Ok(g)
     }
+
+    /// [`Self::backward`] that reports each variable's gradient as soon as
+    /// it is final (vendored candle's `backward_release_with`), with the
+    /// gradient in the store: `on_final(id, store)` may take it out. A
+    /// checkpointed block's parameters are reported after the block's
+    /// recomputed backward, their gradients moved into the store first.
+    /// The same gradients, bit for bit, as [`Self::backward`]; what
+    /// `on_final` leaves in the store is returned.
+    pub fn backward_with(
+        &self,
+        on_final: &mut dyn FnMut(candle_core::TensorId, &mut candle_core::backprop::GradStore) -> CResult<()>,
+    ) -> CResult<candle_core::backprop::GradStore> {
+        let recomputed = self.recomputed.clone();
+        let mut report = |id, g: &mut candle_core::backprop::GradStore| {
+            if let Some(r) = &recomputed {
+                r.move_into(id, g)?;
+            }
+            on_final(id, g)
+        };
+        let mut g = self.total.backward_release_with(&mut report)?;
+        if let Some(r) = &self.recomputed {
+            r.merge_into(&mut g)?; // a gradient no node reported (none, when every block's tensors are listed)
+        }
+        Ok(g)
+    }
 }
 
 /// The loss terms as numbers.

@@ -61,6 +61,21 @@ impl RecomputeGrads {
         self.len() == 0
     }
 
+    /// Moves the collected gradient of `id`, if any, into `grads` (added to
+    /// what `grads` holds for it, as [`Self::merge_into`] adds it): what
+    /// a backward reporting final gradients does before reporting `id`.
+    pub fn move_into(&self, id: TensorId, grads: &mut GradStore) -> Result<()> {
+        let taken = self.0.lock().expect("recompute grads poisoned").remove(&id);
+        if let Some(g) = taken {
+            let g = match grads.get_id(id) {
+                Some(prev) => (prev + &g)?,
+                None => g,
+            };
+            grads.insert_id(id, g);
+        }
+        Ok(())
+    }
+
     /// Adds every collected gradient into `grads` (and empties this store).
     pub fn merge_into(&self, grads: &mut GradStore) -> Result<()> {
         let taken = std::mem::take(&mut *self.0.lock().expect("recompute grads poisoned"));
@@ -146,6 +161,10 @@ impl CustomOp3 for BlockRecompute {
             Storage::Cuda(s) => Ok((copy_out(s, l)?, l.shape().clone())),
             _ => candle_core::bail!("block recompute: output is not on the GPU"),
         }
+    }
+
+    fn hidden_vars(&self) -> Vec<TensorId> {
+        self.block.tensors().into_iter().map(Tensor::id).collect()
     }
 
     fn bwd(

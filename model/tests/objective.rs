@@ -324,3 +324,58 @@ fn the_released_backward_gives_the_same_gradients_frees_the_graph_and_refuses_a_
     let again = released.backward().expect_err("a second backward through a released graph must fail").to_string();
     assert!(again.contains("backward_release"), "{again}");
 }
+
+/// `Losses::backward_with` reports each parameter once, as soon as its
+/// gradient is final, and the gradient it reports is the one `backward`
+/// gives, bit for bit, with stored activations and with recomputed blocks
+/// (whose parameters the outer graph does not see: `hidden_vars`). Each
+/// report takes its gradient out of the store, as a data-parallel trainer
+/// does, so a gradient that were still to change would miss the rest.
+#[test]
+fn final_gradients_are_reported_once_each_as_backward_computes_them() {
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 5);
+    let b = batch(&cfg, 2, 5, 4, 4, 11);
+    let dims = b.dims(&cfg).unwrap();
+    for recompute in [nf_model::Recompute::None, nf_model::Recompute::Blocks] {
+        let mut oc = objective(&cfg).cfg.clone();
+        oc.recompute = recompute;
+        let obj = nf_model::Objective::new(&oc);
+        let d = draws(&m, &obj, &dims, 2, 1, true);
+        let reference = obj.forward_train(&m, &b, &d).unwrap().backward().unwrap();
+        let losses = obj.forward_train(&m, &b, &d).unwrap();
+        let mut reported: Vec<(candle_core::TensorId, Option<Tensor>)> = vec![];
+        let left = losses
+            .backward_with(&mut |id, g| {
+                reported.push((id, g.remove_id(id)));
+                Ok(())
+            })
+            .unwrap();
+        let mut seen = std::collections::HashSet::new();
+        assert!(reported.iter().all(|(id, _)| seen.insert(*id)), "{recompute:?}: a variable was reported twice");
+        let at_report: std::collections::HashMap<_, _> = reported.into_iter().collect();
+        let mut compared = 0;
+        for (name, var) in m.params.vars() {
+            let id = var.as_tensor().id();
+            assert!(left.get_id(id).is_none(), "{recompute:?} {name}: a gradient was left unreported");
+            match (reference.get_id(id), at_report.get(&id).cloned().flatten()) {
+                (None, None) => {}
+                (Some(r), Some(g)) => {
+                    let (r, g) = (
+                        r.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                        g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                    );
+                    assert!(
+                        r.iter().zip(&g).all(|(x, y)| x.to_bits() == y.to_bits()),
+                        "{recompute:?} {name}: gradients differ"
+                    );
+                    compared += 1;
+                }
+                (r, g) => {
+                    panic!("{recompute:?} {name}: gradient by backward {}, as reported {}", r.is_some(), g.is_some())
+                }
+            }
+        }
+        assert!(compared > m.params.vars().len() / 2, "{recompute:?}: only {compared} gradients compared");
+    }
+}

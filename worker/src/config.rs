@@ -121,6 +121,11 @@ pub struct ParallelConfig {
     pub shard: ShardMode,
     /// Gradient bucket size in MiB of f32 (PyTorch DDP's default is 25).
     pub bucket_mb: f64,
+    /// Reduce each gradient bucket as soon as its gradients are final, on a
+    /// communication thread while the backward goes on (threads and TCP
+    /// backends; NCCL reduces after the backward). The same parameters, bit
+    /// for bit, as without.
+    pub overlap: bool,
     pub backend: Backend,
     /// Deadline of every collective operation, ms.
     pub collective_timeout_ms: u64,
@@ -140,6 +145,7 @@ impl Default for ParallelConfig {
             reduce_dtype: crate::collective::ReduceDtype::F32,
             shard: ShardMode::None,
             bucket_mb: 25.0,
+            overlap: true,
             backend: Backend::Auto,
             collective_timeout_ms: 120_000,
             heartbeat_interval_ms: 1000,

@@ -98,13 +98,26 @@ impl ParamIndex {
         b: usize,
         device: &Device,
     ) -> candle_core::Result<Tensor> {
-        let (bucket, view) = self.gradient_bucket_view(grads, layout, b, device)?;
+        let bucket = self.gradient_bucket(grads, layout, b, device)?;
         let bk = &layout.buckets[b];
         for (i, e) in self.entries_in(bk.start, bk.start + bk.len) {
             if e.offset + e.numel <= bk.start + bk.len {
                 grads.remove(self.vars[i].as_tensor());
             }
         }
+        Ok(bucket)
+    }
+
+    /// Bucket `b` of the gradients in `grads` as a new flat f32 tensor
+    /// (padded with zeros), leaving the store as it is.
+    pub fn gradient_bucket(
+        &self,
+        grads: &GradStore,
+        layout: &FlatLayout,
+        b: usize,
+        device: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let (bucket, view) = self.gradient_bucket_view(grads, layout, b, device)?;
         // the bucket must not alias a gradient; candle's `copy` of a view
         // clones the whole storage behind it, `force_contiguous` only the view
         if view {
@@ -112,6 +125,18 @@ impl ParamIndex {
         } else {
             Ok(bucket)
         }
+    }
+
+    /// For each non-empty parameter, in layout order: its tensor id and the
+    /// buckets its values fall in (`first..=last`).
+    pub fn bucket_spans(&self, layout: &FlatLayout) -> Vec<(candle_core::TensorId, usize, usize)> {
+        let be = layout.bucket_elems;
+        self.entries
+            .iter()
+            .zip(&self.vars)
+            .filter(|(e, _)| e.numel > 0)
+            .map(|(e, v)| (v.as_tensor().id(), e.offset / be, (e.offset + e.numel - 1) / be))
+            .collect()
     }
 
     /// Bucket `b` of the gradients in `grads`, flat f32 and padded with zeros

@@ -18,6 +18,7 @@
 //! - [`weights`]    — pretrained weights: one file, a `step-N/`, or diffusers-style shards + index
 //! - [`init`]       — `[init]`: warm start of a fresh run from a pretrained backbone
 //! - [`trainer`]    — `Trainer::new` (the recipe) and `train_step`
+//! - [`overlap`]    — gradient buckets reduced on a communication thread while the backward runs
 //! - [`update`]     — one step's data-parallel update: reduce buckets, clip, AdamW, gather
 //! - [`generate`]   — `worker generate`: checkpoint → autoregressive rollouts (standard / parallel) → Parquet or safetensors
 //! - [`eval`]       — rollout evaluation: per-chunk MSE, physics abnormal ratio, PNG figure
@@ -49,6 +50,7 @@ pub mod launch;
 pub mod metrics;
 pub mod optim;
 pub mod outdir_lock;
+pub mod overlap;
 pub mod parallel;
 pub mod peak;
 pub mod plot;

@@ -38,6 +38,10 @@ pub enum Gradients {
     /// accumulation; 1 without). The mean over every micro-batch of every
     /// rank rides in the AdamW step's gradient scale.
     Buckets { sums: Vec<Tensor>, micro_batches: usize },
+    /// The buckets already summed over ranks by the overlapped reduction
+    /// (`crate::overlap`): what the exchange below would have made of
+    /// `Buckets`, bit for bit.
+    Reduced { buckets: Vec<Tensor>, micro_batches: usize },
     /// Taken out of candle's store as they are, with their squared norm
     /// ([`GradientParts::sumsq`]): a world of one has nothing to exchange
     /// and steps from the parts, reading each gradient in place, so no f32
@@ -133,10 +137,16 @@ pub fn apply(
         ShardMode::Optimizer => layout.chunk(b),
     };
     let solo = world == 1;
+    let mut reduced = false;
     let mut buckets = match grads {
         Gradients::Buckets { sums, micro_batches } => {
             wf *= micro_batches.max(1) as f64;
             sums
+        }
+        Gradients::Reduced { buckets, micro_batches } => {
+            wf *= micro_batches.max(1) as f64;
+            reduced = true;
+            buckets
         }
         Gradients::Parts { parts, sumsq } => {
             if !solo {
@@ -161,7 +171,7 @@ pub fn apply(
     };
     // Summed over ranks bucket by bucket (full buckets, or this rank's chunk
     // of each); the mean's 1/world rides in the AdamW step's gradient scale.
-    if !solo {
+    if !solo && !reduced {
         for bk in buckets.iter_mut() {
             *bk = match par.shard {
                 ShardMode::None => ctx.coll.all_reduce_sum(bk)?,

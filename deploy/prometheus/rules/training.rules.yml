@@ -48,14 +48,16 @@ groups:
   - name: nf-training-alerts
     rules:
       # Seconds per step a rank is busy on its own work: the step minus the
-      # time it waited in collectives. In a synchronous step every rank's
-      # step time is the same (the fast ones wait in the all-reduce), so
-      # this, not the step time, is what singles out a straggler.
+      # time it waited for communication (nf_comm_wait_seconds: with
+      # parallel.overlap the collectives run during the backward, and only
+      # what the backward did not hide is waited for). In a synchronous step
+      # every rank's step time is the same (the fast ones wait for the
+      # all-reduce), so this, not the step time, singles out a straggler.
       - record: rank:nf_busy_seconds_per_step:rate5m
         expr: |
           (
               rate(nf_step_duration_seconds_sum[5m])
-            - rate(nf_allreduce_duration_seconds_sum[5m])
+            - rate(nf_comm_wait_seconds_sum[5m])
           ) / rate(nf_step_duration_seconds_count[5m])
       - record: job:nf_busy_seconds_per_step:median5m
         expr: quantile by (job) (0.5, rank:nf_busy_seconds_per_step:rate5m)

@@ -59,7 +59,7 @@ tests:
         exp_alerts: []
 
   # --- straggler --------------------------------------------------------
-  # Four ranks, 1 s steps. Ranks 0-2 work 0.5 s and wait 0.5 s in the
+  # Four ranks, 1 s steps. Ranks 0-2 work 0.5 s and wait 0.5 s for the
   # all-reduce; rank 3 works 0.95 s and waits 0.05 s.
   - name: a rank busy well above the median is a straggler
     interval: 1m
@@ -68,25 +68,25 @@ tests:
         values: '0+60x30'
       - series: 'nf_step_duration_seconds_count{job="j", rank="0", instance="a:9400"}'
         values: '0+60x30'
-      - series: 'nf_allreduce_duration_seconds_sum{job="j", rank="0", instance="a:9400"}'
+      - series: 'nf_comm_wait_seconds_sum{job="j", rank="0", instance="a:9400"}'
         values: '0+30x30'
       - series: 'nf_step_duration_seconds_sum{job="j", rank="1", instance="a:9401"}'
         values: '0+60x30'
       - series: 'nf_step_duration_seconds_count{job="j", rank="1", instance="a:9401"}'
         values: '0+60x30'
-      - series: 'nf_allreduce_duration_seconds_sum{job="j", rank="1", instance="a:9401"}'
+      - series: 'nf_comm_wait_seconds_sum{job="j", rank="1", instance="a:9401"}'
         values: '0+30x30'
       - series: 'nf_step_duration_seconds_sum{job="j", rank="2", instance="b:9400"}'
         values: '0+60x30'
       - series: 'nf_step_duration_seconds_count{job="j", rank="2", instance="b:9400"}'
         values: '0+60x30'
-      - series: 'nf_allreduce_duration_seconds_sum{job="j", rank="2", instance="b:9400"}'
+      - series: 'nf_comm_wait_seconds_sum{job="j", rank="2", instance="b:9400"}'
         values: '0+30x30'
       - series: 'nf_step_duration_seconds_sum{job="j", rank="3", instance="b:9401"}'
         values: '0+60x30'
       - series: 'nf_step_duration_seconds_count{job="j", rank="3", instance="b:9401"}'
         values: '0+60x30'
-      - series: 'nf_allreduce_duration_seconds_sum{job="j", rank="3", instance="b:9401"}'
+      - series: 'nf_comm_wait_seconds_sum{job="j", rank="3", instance="b:9401"}'
         values: '0+3x30'
     promql_expr_test:
       - expr: rank:nf_busy_seconds_per_step:rate5m{rank="3"}
@@ -121,13 +121,13 @@ tests:
         values: '0+60x30'
       - series: 'nf_step_duration_seconds_count{job="j", rank="0"}'
         values: '0+60x30'
-      - series: 'nf_allreduce_duration_seconds_sum{job="j", rank="0"}'
+      - series: 'nf_comm_wait_seconds_sum{job="j", rank="0"}'
         values: '0+20x30'
       - series: 'nf_step_duration_seconds_sum{job="j", rank="1"}'
         values: '0+60x30'
       - series: 'nf_step_duration_seconds_count{job="j", rank="1"}'
         values: '0+60x30'
-      - series: 'nf_allreduce_duration_seconds_sum{job="j", rank="1"}'
+      - series: 'nf_comm_wait_seconds_sum{job="j", rank="1"}'
         values: '0+22x30'
     alert_rule_test:
       - eval_time: 25m

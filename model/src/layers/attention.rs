@@ -80,6 +80,16 @@ pub struct Attention {
 }
 
 impl Attention {
+    /// The four projections' weights and biases, then the q/k norms' weights.
+    pub fn tensors(&self) -> Vec<&Tensor> {
+        let mut out = vec![];
+        for l in [&self.to_q, &self.to_k, &self.to_v, &self.to_out] {
+            out.extend(l.tensors());
+        }
+        out.extend([&self.norm_q, &self.norm_k]);
+        out
+    }
+
     /// `kv_dim`: width of the key/value input (D for self-attention and for
     /// cross-attention to the projected text).
     pub fn new(dim: usize, kv_dim: usize, heads: usize, eps: f64, vb: &ParamBuilder) -> Result<Self> {

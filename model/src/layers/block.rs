@@ -187,6 +187,22 @@ impl WanBlock {
         })
     }
 
+    /// Every parameter tensor of the block (for a checkpointed block, the
+    /// variables its recomputed backward reads: `CustomOp3::hidden_vars`).
+    pub fn tensors(&self) -> Vec<&Tensor> {
+        let mut out = self.attn1.tensors();
+        if let Some(a) = &self.attn2 {
+            out.extend(a.tensors());
+        }
+        if let Some(n) = &self.norm2 {
+            out.extend([&n.weight, &n.bias]);
+        }
+        out.extend(self.ffn.proj_in.tensors());
+        out.extend(self.ffn.proj_out.tensors());
+        out.push(&self.scale_shift_table);
+        out
+    }
+
     /// The cross-attention keys/values of the projected `text (B, L_text, D)`
     /// (`None` for a block without text).
     pub fn text_keys_values(&self, text: &Tensor) -> CResult<Option<KeyValue>> {

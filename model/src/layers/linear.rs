@@ -13,6 +13,11 @@ pub struct Linear {
 }
 
 impl Linear {
+    /// The weight and the bias.
+    pub fn tensors(&self) -> [&Tensor; 2] {
+        [&self.weight, &self.bias]
+    }
+
     /// Xavier-uniform weight, zero bias.
     pub fn new(in_dim: usize, out_dim: usize, vb: &ParamBuilder) -> Result<Self> {
         Self::with_init(in_dim, out_dim, Init::XavierUniform, vb)

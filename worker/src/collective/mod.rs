@@ -102,6 +102,12 @@ pub trait Collective {
             }),
         }
     }
+    /// This collective as one a communication thread may drive while the
+    /// backward goes on (`parallel.overlap`, [`crate::overlap`]); `None`: the
+    /// buckets are reduced after the backward.
+    fn overlappable(&mut self) -> Option<&mut (dyn Collective + Send)> {
+        None
+    }
     /// Blocks until every rank has arrived.
     fn barrier(&mut self) -> CResult<()> {
         self.all_gather_bytes(&[]).map(|_| ())

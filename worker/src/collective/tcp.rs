@@ -306,6 +306,9 @@ impl Collective for TcpCollective {
     fn backend(&self) -> &'static str {
         "tcp"
     }
+    fn overlappable(&mut self) -> Option<&mut (dyn Collective + Send)> {
+        Some(self)
+    }
 
     fn set_reduce_dtype(&mut self, dtype: ReduceDtype) -> CResult<()> {
         self.reduce = dtype;

@@ -208,6 +208,9 @@ impl Collective for ThreadCollective {
     fn backend(&self) -> &'static str {
         "threads"
     }
+    fn overlappable(&mut self) -> Option<&mut (dyn Collective + Send)> {
+        Some(self)
+    }
 
     fn set_reduce_dtype(&mut self, dtype: ReduceDtype) -> CResult<()> {
         self.reduce = dtype;

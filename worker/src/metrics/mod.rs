@@ -29,7 +29,12 @@ pub struct StepReport {
     pub data_wait_seconds: f64,
     pub forward_seconds: f64,
     pub backward_seconds: f64,
+    /// Seconds in gradient collectives (with `parallel.overlap`, most of
+    /// them while the backward ran).
     pub allreduce_seconds: f64,
+    /// Seconds the step waited for communication: what of it the backward
+    /// did not hide (all of it without overlap).
+    pub comm_wait_seconds: f64,
     pub optimizer_seconds: f64,
     pub grad_norm: f64,
     pub learning_rate: f64,

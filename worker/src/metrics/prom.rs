@@ -22,6 +22,7 @@ pub struct PromMetrics {
     step_duration: Histogram,
     phase_duration: HistogramVec,
     allreduce: Histogram,
+    comm_wait: Histogram,
     data_wait: Histogram,
     grad_norm: Gauge,
     lr: Gauge,
@@ -73,6 +74,13 @@ impl PromMetrics {
             )
             .buckets(seconds_buckets()),
         )?;
+        let comm_wait = Histogram::with_opts(
+            HistogramOpts::new(
+                "nf_comm_wait_seconds",
+                "Time a step waited for gradient communication on this rank: what the backward did not hide (parallel.overlap).",
+            )
+            .buckets(seconds_buckets()),
+        )?;
         let data_wait = Histogram::with_opts(
             HistogramOpts::new(
                 "nf_data_wait_seconds",
@@ -114,6 +122,7 @@ impl PromMetrics {
             Box::new(step_duration.clone()),
             Box::new(phase_duration.clone()),
             Box::new(allreduce.clone()),
+            Box::new(comm_wait.clone()),
             Box::new(data_wait.clone()),
             Box::new(grad_norm.clone()),
             Box::new(lr.clone()),
@@ -156,6 +165,7 @@ impl PromMetrics {
             step_duration,
             phase_duration,
             allreduce,
+            comm_wait,
             data_wait,
             grad_norm,
             lr,
@@ -201,12 +211,14 @@ impl Metrics for PromMetrics {
             ("data", r.data_wait_seconds),
             ("forward", r.forward_seconds),
             ("backward", r.backward_seconds),
-            ("allreduce", r.allreduce_seconds),
+            // the time the step spent on communication beyond its backward, so the phases add up
+            ("allreduce", r.comm_wait_seconds),
             ("optimizer", r.optimizer_seconds),
         ] {
             self.phase_duration.with_label_values(&[p]).observe(v);
         }
         self.allreduce.observe(r.allreduce_seconds);
+        self.comm_wait.observe(r.comm_wait_seconds);
         self.data_wait.observe(r.data_wait_seconds);
         self.grad_norm.set(r.grad_norm);
         self.lr.set(r.learning_rate);

@@ -27,6 +27,18 @@ pub(super) struct Micro {
     pub dims: BatchDims,
     pub t_fwd: f64,
     pub t_bwd: f64,
+    /// The overlapped reduction's times (`parallel.overlap`), if it ran.
+    pub comm: Option<CommTimes>,
+}
+
+/// Seconds the communication thread spent in collectives during and after
+/// the backward, the seconds the step then waited for it, and how many
+/// buckets went while the backward was still running.
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct CommTimes {
+    pub busy_s: f64,
+    pub wait_s: f64,
+    pub early: usize,
 }
 
 /// Loss values of two micro-batches of one step, summed (same M, so the
@@ -64,6 +76,7 @@ impl Trainer {
         let mut local: Option<LossValues> = None;
         let mut gradients = None;
         let mut last = None;
+        let mut comm = None;
         for m in 0..k {
             let b = if k == 1 { full.clone() } else { full.narrow(m * b_micro, b_micro)? };
             let d = b.dims(&self.model.cfg)?;
@@ -86,13 +99,43 @@ impl Trainer {
             t_fwd += t1.elapsed().as_secs_f64();
             nf_model::memtrace(&dev, "after forward");
             let t2 = Instant::now();
+            let values = losses.values()?;
+            if m + 1 == k && world > 1 && self.cfg.parallel.overlap {
+                if let Some(coll) = self.coll.overlappable() {
+                    // the last micro-batch's buckets reduced while its backward runs
+                    let earlier = match gradients.take() {
+                        Some(Gradients::Buckets { sums, .. }) => Some(sums),
+                        _ => None,
+                    };
+                    let inp = crate::overlap::OverlapInputs {
+                        index: &self.index,
+                        layout: &self.layout,
+                        plan: &self.plan,
+                        device: &dev,
+                        shard: self.par.shard,
+                        earlier,
+                    };
+                    let r = crate::overlap::backward_reduced(&losses, inp, coll)
+                        .map_err(|e| e.during(what("backward and overlapped reduction")))?;
+                    drop(losses);
+                    t_bwd += t2.elapsed().as_secs_f64() - r.wait_s;
+                    comm = Some(CommTimes { busy_s: r.comm_s, wait_s: r.wait_s, early: r.early });
+                    gradients = Some(Gradients::Reduced { buckets: r.buckets, micro_batches: m + 1 });
+                    self.prefetch()?;
+                    local = Some(match local.take() {
+                        None => values,
+                        Some(acc) => sum_values(acc, &values),
+                    });
+                    last = Some((dr, d));
+                    continue;
+                }
+            }
             let mut grads = losses.backward().map_err(|e| TrainError::from(e).during(what("backward")))?;
             nf_model::memtrace(&dev, "after backward (gradient store)");
             if m + 1 == k {
                 // the backward is queued: the next batch's fetch and upload overlap it
                 self.prefetch()?;
             }
-            let values = losses.values()?;
             drop(losses); // what the released backward left of the graph goes before the gradients are copied
                           // A world of one without accumulation takes its gradients out of
                           // candle's store as they are (no f32 copy of any gradient) for both
@@ -125,6 +168,8 @@ impl Trainer {
         let local_sumsq = match &gradients {
             Gradients::Parts { sumsq, .. } => *sumsq,
             Gradients::Buckets { sums, .. } => crate::flat::sumsq_parts(sums)?,
+            // already summed over ranks: finite exactly when every rank's was
+            Gradients::Reduced { buckets, .. } => crate::flat::sumsq_parts(buckets)?,
         };
         Ok(Micro {
             gradients,
@@ -134,6 +179,7 @@ impl Trainer {
             dims,
             t_fwd,
             t_bwd,
+            comm,
         })
     }
 }

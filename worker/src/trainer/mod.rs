@@ -184,6 +184,8 @@ pub struct Trainer {
     objective: Objective,
     index: ParamIndex,
     layout: FlatLayout,
+    /// Which buckets each parameter fills (`parallel.overlap`).
+    plan: crate::overlap::BucketPlan,
     opt: AdamW,
     /// Full fp32 parameters after the last update (what `model.safetensors`
     /// holds); `None` when sharded and either the parameters themselves are
@@ -418,6 +420,7 @@ impl Trainer {
             device,
             model,
             objective,
+            plan: crate::overlap::BucketPlan::new(&index, &layout),
             index,
             layout,
             opt,
@@ -497,7 +500,8 @@ impl Trainer {
 
         // 2. forward and backward of each micro-batch, gradients summed
         let k = self.cfg.parallel.accumulate;
-        let Micro { gradients, mut local, local_sumsq, draws, dims, t_fwd, t_bwd } = self.forward_backward(&full)?;
+        let Micro { gradients, mut local, local_sumsq, draws, dims, t_fwd, t_bwd, comm } =
+            self.forward_backward(&full)?;
         let tokens_per_sample =
             SampleTokens::new(&self.model.cfg, dims.frames, dims.height, dims.width).seq_len() as u64;
 
@@ -560,7 +564,12 @@ impl Trainer {
             .map_err(|e| e.during(format!("step {}, gradient exchange and optimizer", self.step + 1)))?;
         nf_model::memtrace(&self.device, "after the optimizer");
         self.full_params = up.full_params;
-        let (grad_norm, t_comm, t_opt) = (up.grad_norm, agree_s + up.comm_s, up.opt_s);
+        // communication: the collectives' time (the overlapped ones ran
+        // during the backward), and what the step waited for it
+        let comm = comm.unwrap_or_default();
+        let (grad_norm, t_opt) = (up.grad_norm, up.opt_s);
+        let t_comm = agree_s + up.comm_s + comm.busy_s;
+        let t_comm_wait = agree_s + up.comm_s + comm.wait_s;
 
         // 6. bookkeeping
         self.step += 1;
@@ -581,6 +590,7 @@ impl Trainer {
             forward_seconds: t_fwd,
             backward_seconds: t_bwd,
             allreduce_seconds: t_comm,
+            comm_wait_seconds: t_comm_wait,
             optimizer_seconds: t_opt,
             grad_norm,
             learning_rate: lr,
@@ -596,6 +606,7 @@ impl Trainer {
                 "chunk_size": draws.chunk_size, "window": draws.window, "samples": self.samples_seen,
                 "tokens": self.tokens_seen, "step_seconds": step_seconds, "data_wait_seconds": t_data,
                 "forward_seconds": t_fwd, "backward_seconds": t_bwd, "allreduce_seconds": t_comm,
+                "comm_wait_seconds": t_comm_wait, "overlapped_buckets": comm.early,
                 "optimizer_seconds": t_opt, "mfu": mfu, "unix": unix_now(),
                 "rss_bytes": proc_status_bytes("VmRSS:"), "peak_rss_bytes": proc_status_bytes("VmHWM:"),
             });
