@@ -121,10 +121,10 @@ pub struct ParallelConfig {
     pub shard: ShardMode,
     /// Gradient bucket size in MiB of f32 (PyTorch DDP's default is 25).
     pub bucket_mb: f64,
-    /// Reduce each gradient bucket as soon as its gradients are final, on a
-    /// communication thread while the backward goes on (threads and TCP
-    /// backends; NCCL reduces after the backward). The same parameters, bit
-    /// for bit, as without.
+    /// Reduce each gradient bucket as soon as its gradients are final, while
+    /// the backward goes on: on NCCL's communication stream, or on a
+    /// communication thread (threads and TCP). The same parameters, bit for
+    /// bit, as without (CPU backends).
     pub overlap: bool,
     pub backend: Backend,
     /// Deadline of every collective operation, ms.

@@ -645,6 +645,13 @@ fn check_kernels() -> anyhow::Result<bool> {
         );
     }
     res.map_err(|e| anyhow::anyhow!("check-kernels stopped after {} rows: {e}", rows.len()))?;
+    // NCCL's communication stream, ordered against candle's (a communicator of one rank)
+    println!("| NCCL stream check | ok | detail |");
+    println!("|---|---|---|");
+    for (what, pass, detail) in nf_worker::collective::nccl::check_stream_ordering(&dev)? {
+        ok &= pass;
+        println!("| {what} | {} | {detail} |", if pass { "yes" } else { "NO" });
+    }
     Ok(ok)
 }
 

@@ -1,9 +1,11 @@
 //! Gradient buckets reduced while the backward runs (`parallel.overlap`),
 //! as PyTorch DDP does: the backward reports each parameter's gradient as
 //! soon as it is final (`Losses::backward_with`); once every parameter with
-//! values in a bucket has been reported, the bucket is built and handed to
-//! a communication thread, which sums it over ranks (all-reduce, or
-//! reduce-scatter with `shard = "optimizer"`) while the backward goes on.
+//! values in a bucket has been reported, the bucket is built and its sum
+//! over ranks (all-reduce, or reduce-scatter with `shard = "optimizer"`)
+//! starts while the backward goes on: on NCCL's communication stream
+//! (`collective::StreamReduce`), or on a communication thread that drives
+//! the threads and TCP backends.
 //! Buckets nobody reported (parameters without a gradient this step: an
 //! MCP depth with no valid frame) go after the backward, in bucket order.
 //!
@@ -77,72 +79,111 @@ pub struct OverlapInputs<'a> {
     pub earlier: Option<Vec<Tensor>>,
 }
 
-/// The backward of `losses` with every bucket reduced by `coll` on a
-/// communication thread as soon as its gradients are final.
+/// Whether `coll` can reduce while the backward runs: on a stream of its
+/// own (NCCL) or from a communication thread (threads, TCP).
+pub fn can_overlap(coll: &mut dyn Collective) -> bool {
+    coll.stream_reduce().is_some() || coll.overlappable().is_some()
+}
+
+/// The backward of `losses` with every bucket reduced by `coll` as soon as
+/// its gradients are final: started on the collective's own stream (NCCL),
+/// or handed to a communication thread (threads, TCP). `coll` must
+/// [`can_overlap`].
 pub fn backward_reduced(
     losses: &Losses,
     inp: OverlapInputs<'_>,
-    coll: &mut (dyn Collective + Send),
+    coll: &mut dyn Collective,
 ) -> Result<Reduced, TrainError> {
-    let OverlapInputs { index, layout, plan, device, shard, mut earlier } = inp;
-    let n = layout.buckets.len();
     let rank = coll.rank();
+    let n = inp.layout.buckets.len();
+    let scatter = inp.shard == ShardMode::Optimizer;
+    if coll.stream_reduce().is_some() {
+        let sr = coll.stream_reduce().expect("checked above");
+        let mut failed = None;
+        let early = buckets_as_final(losses, inp, &mut |b, t| {
+            if failed.is_none() {
+                failed = sr.start(b, &t, scatter).err();
+            }
+        })?;
+        if let Some(e) = failed {
+            return Err(e.into());
+        }
+        let t_wait = Instant::now();
+        let buckets = sr.finish(n)?;
+        let wait_s = t_wait.elapsed().as_secs_f64();
+        // the host sees only what it waited: the collectives' own time is on the device
+        return Ok(Reduced { buckets, early, comm_s: wait_s, wait_s });
+    }
+    let Some(coll) = coll.overlappable() else {
+        return Err(aborted(rank, format!("the {} backend cannot reduce during the backward", coll.backend())).into());
+    };
     let (tx, rx) = mpsc::channel::<(usize, Tensor)>();
     std::thread::scope(|s| {
         let comm = std::thread::Builder::new()
             .name("nf-comm".into())
-            .spawn_scoped(s, move || communicate(coll, shard, n, rx))
+            .spawn_scoped(s, move || communicate(coll, scatter, n, rx))
             .map_err(|e| aborted(rank, format!("starting the communication thread: {e}")))?;
-        let mut pending: Vec<usize> = plan.members.iter().map(Vec::len).collect();
-        let mut sent = vec![false; n];
-        let mut early = 0;
-        // a bucket with every member reported: built, added to the earlier
-        // micro-batches' sum, handed over; a member's gradient leaves the
-        // store once every bucket it spans has been built
-        let mut send = move |b: usize, g: &mut GradStore, sent: &mut [bool]| -> candle_core::Result<()> {
-            let mut bucket = index.gradient_bucket(g, layout, b, device)?;
-            if let Some(e) = earlier.as_mut() {
-                bucket = (&e[b] + &bucket)?;
-                e[b] = Tensor::zeros(0, candle_core::DType::F32, device)?; // its memory goes now
-            }
-            sent[b] = true;
-            for id in &plan.members[b] {
-                let (first, last) = plan.spans[id];
-                if sent[first..=last].iter().all(|&x| x) {
-                    g.remove_id(*id);
-                }
-            }
-            // a closed channel means the thread failed: its error comes at the join
-            let _ = tx.send((b, bucket));
-            Ok(())
-        };
-        let bwd = losses.backward_with(&mut |id, g| {
-            let Some(&(first, last)) = plan.spans.get(&id) else { return Ok(()) };
-            for (b, left) in pending.iter_mut().enumerate().take(last + 1).skip(first) {
-                *left -= 1;
-                if *left == 0 {
-                    send(b, g, &mut sent)?;
-                    early += 1;
-                }
-            }
-            Ok(())
+        // a closed channel means the thread failed: its error comes at the join
+        let early = buckets_as_final(losses, inp, &mut |b, t| {
+            let _ = tx.send((b, t));
         });
-        let outcome = bwd.and_then(|mut g| {
-            for b in 0..n {
-                if !sent[b] {
-                    send(b, &mut g, &mut sent)?;
-                }
-            }
-            Ok(())
-        });
-        drop(send); // it owns the sender: the channel closes, the thread ends after the last bucket
+        drop(tx); // the thread ends after the last bucket
         let t_wait = Instant::now();
         let joined = comm.join().unwrap_or_else(|_| Err(aborted(rank, "the communication thread panicked".into())));
         let wait_s = t_wait.elapsed().as_secs_f64();
-        outcome?;
+        let early = early?;
         let (buckets, comm_s) = joined?;
         Ok(Reduced { buckets, early, comm_s, wait_s })
     })
+}
+
+/// Runs the backward of `losses`, passing each bucket to `submit` as soon
+/// as every parameter with values in it has its final gradient (built, and
+/// added to the earlier micro-batches' sum), then the buckets nobody
+/// reported, in bucket order. A parameter's gradient leaves the store once
+/// every bucket it spans is built. Returns how many went during the backward.
+fn buckets_as_final(
+    losses: &Losses,
+    inp: OverlapInputs<'_>,
+    submit: &mut dyn FnMut(usize, Tensor),
+) -> Result<usize, TrainError> {
+    let OverlapInputs { index, layout, plan, device, shard: _, mut earlier } = inp;
+    let n = layout.buckets.len();
+    let mut pending: Vec<usize> = plan.members.iter().map(Vec::len).collect();
+    let mut sent = vec![false; n];
+    let mut build = |b: usize, g: &mut GradStore, sent: &mut [bool]| -> candle_core::Result<Tensor> {
+        let mut bucket = index.gradient_bucket(g, layout, b, device)?;
+        if let Some(e) = earlier.as_mut() {
+            bucket = (&e[b] + &bucket)?;
+            e[b] = Tensor::zeros(0, candle_core::DType::F32, device)?; // its memory goes now
+        }
+        sent[b] = true;
+        for id in &plan.members[b] {
+            let (first, last) = plan.spans[id];
+            if sent[first..=last].iter().all(|&x| x) {
+                g.remove_id(*id);
+            }
+        }
+        Ok(bucket)
+    };
+    let mut early = 0;
+    let mut g = losses.backward_with(&mut |id, g| {
+        let Some(&(first, last)) = plan.spans.get(&id) else { return Ok(()) };
+        for (b, left) in pending.iter_mut().enumerate().take(last + 1).skip(first) {
+            *left -= 1;
+            if *left == 0 {
+                submit(b, build(b, g, &mut sent)?);
+                early += 1;
+            }
+        }
+        Ok(())
+    })?;
+    for b in 0..n {
+        if !sent[b] {
+            submit(b, build(b, &mut g, &mut sent)?);
+        }
+    }
+    Ok(early)
 }
 
 fn aborted(rank: usize, reason: String) -> CollectiveError {
@@ -153,7 +194,7 @@ fn aborted(rank: usize, reason: String) -> CollectiveError {
 /// received, until the channel closes; then every bucket must have come.
 fn communicate(
     coll: &mut (dyn Collective + Send),
-    shard: ShardMode,
+    scatter: bool,
     n: usize,
     rx: mpsc::Receiver<(usize, Tensor)>,
 ) -> CResult<(Vec<Tensor>, f64)> {
@@ -161,10 +202,7 @@ fn communicate(
     let mut busy = 0.0;
     for (b, bucket) in rx {
         let t = Instant::now();
-        out[b] = Some(match shard {
-            ShardMode::None => coll.all_reduce_sum(&bucket)?,
-            ShardMode::Optimizer => coll.reduce_scatter_sum(&bucket)?,
-        });
+        out[b] = Some(if scatter { coll.reduce_scatter_sum(&bucket)? } else { coll.all_reduce_sum(&bucket)? });
         busy += t.elapsed().as_secs_f64();
     }
     let rank = coll.rank();

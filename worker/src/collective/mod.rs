@@ -108,6 +108,11 @@ pub trait Collective {
     fn overlappable(&mut self) -> Option<&mut (dyn Collective + Send)> {
         None
     }
+    /// This collective as one that starts reductions on a stream of its own
+    /// and joins them later (NCCL), for `parallel.overlap` without a thread.
+    fn stream_reduce(&mut self) -> Option<&mut dyn StreamReduce> {
+        None
+    }
     /// Blocks until every rank has arrived.
     fn barrier(&mut self) -> CResult<()> {
         self.all_gather_bytes(&[]).map(|_| ())
@@ -133,6 +138,19 @@ pub trait Collective {
         }
         Ok(out)
     }
+}
+
+/// Reductions started now and joined later, on a device stream of the
+/// collective's own (NCCL's communication stream): how `parallel.overlap`
+/// runs on GPUs, where the collective is queued work, not a thread's.
+pub trait StreamReduce {
+    /// Starts summing gradient bucket `bucket` (`x`, 1-D) over ranks after
+    /// the work queued so far: all-reduce, or reduce-scatter (`scatter`)
+    /// into this rank's chunk. Returns without waiting for it.
+    fn start(&mut self, bucket: usize, x: &Tensor, scatter: bool) -> CResult<()>;
+    /// Joins every started reduction (with the collective's deadline) and
+    /// returns the `buckets` results in bucket order; each must have been started.
+    fn finish(&mut self, buckets: usize) -> CResult<Vec<Tensor>>;
 }
 
 /// A 1-D f32 tensor's values on the host.

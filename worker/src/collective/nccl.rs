@@ -1,19 +1,27 @@
 //! NCCL collectives through cudarc (feature `cuda`; NCCL 2.28 bindings).
 //!
-//! Each operation is enqueued on candle's CUDA stream of this rank, so it
-//! is ordered with the compute around it, then waited for with a deadline:
-//! an event is recorded after the collective and polled. If a peer dies or
+//! Each operation runs on this rank's communication stream, ordered with
+//! the compute around it by events: the communication stream waits for
+//! what candle's stream has queued (the buffer's producer), and candle's
+//! stream waits for the collective before anything reads its result. A
+//! blocking operation is then waited for with a deadline: an event is
+//! recorded after it and polled. The overlapped reduction
+//! ([`super::StreamReduce`], `parallel.overlap`) starts each gradient
+//! bucket's collective as soon as the bucket is built, while candle's
+//! stream goes on with the backward, and joins them all after it. If a peer dies or
 //! hangs, the deadline passes, the communicator is aborted
 //! (`ncclCommAbort`, cudarc's `Drop`) and the operation fails with a
 //! [`CollectiveError::Timeout`] naming the operation and its sequence number
 //! — the process then exits with the retryable code instead of hanging in
 //! NCCL forever (PyTorch's default is a 30-minute hang).
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use candle_core::cuda_backend::{CudaDevice, CudaStorage};
 use candle_core::op::BackpropOp;
 use candle_core::{DType, Device, Storage, Tensor};
+use cudarc::driver::{CudaSlice, CudaStream};
 use cudarc::nccl::safe::{Comm, Id, ReduceOp};
 
 use super::{CResult, Collective, CollectiveError};
@@ -24,10 +32,16 @@ pub const ID_BYTES: usize = 128;
 pub struct NcclCollective {
     comm: Option<Comm>,
     dev: CudaDevice,
+    /// The stream the collectives run on (the communicator's).
+    comm_stream: Arc<CudaStream>,
     rank: usize,
     world: usize,
     timeout: Duration,
     seq: u64,
+    /// Started overlapped reductions: bucket, its input (kept alive until
+    /// the join: it is freed on candle's stream, which must not reuse it
+    /// while the communication stream reads it), its result, length.
+    inflight: Vec<(usize, Tensor, CudaSlice<f32>, usize)>,
 }
 
 /// A fresh unique id and its bytes (rank 0).
@@ -60,9 +74,22 @@ impl NcclCollective {
     /// Joins the communicator (blocks until every rank has called this).
     pub fn new(device: &Device, rank: usize, world: usize, id: Id, timeout: Duration) -> CResult<Self> {
         let dev = cuda_dev(device)?;
-        let comm = Comm::from_rank(dev.cuda_stream(), rank, world, id)
+        // SAFETY: a second stream turns on cudarc's per-buffer event
+        // tracking for every buffer allocated after it (an event recorded at
+        // each use of each tensor). We keep it off and order the two streams
+        // by hand: every buffer the communication stream reads or writes is
+        // made on candle's stream before a `join` that the communication
+        // stream waits on; candle's stream `join`s the communication stream
+        // before it reads a result; and an input stays alive (in `inflight`
+        // or on the caller's stack) until that join, so candle's stream
+        // cannot free and reuse it while a collective reads it. Buffers made
+        // before this call track nothing either (one stream: no events).
+        unsafe { dev.disable_event_tracking() };
+        let comm_stream =
+            dev.cuda_stream().fork().map_err(|e| CollectiveError::Bootstrap(format!("communication stream: {e:?}")))?;
+        let comm = Comm::from_rank(comm_stream.clone(), rank, world, id)
             .map_err(|e| CollectiveError::Bootstrap(format!("ncclCommInitRank(rank {rank}, world {world}): {e:?}")))?;
-        Ok(Self { comm: Some(comm), dev, rank, world, timeout, seq: 0 })
+        Ok(Self { comm: Some(comm), dev, comm_stream, rank, world, timeout, seq: 0, inflight: vec![] })
     }
 
     fn comm(&self, op: &'static str) -> CResult<&Comm> {
@@ -115,19 +142,23 @@ impl NcclCollective {
         Tensor::from_storage(Storage::Cuda(st), n, BackpropOp::none(), false)
     }
 
-    /// Runs `f(comm, src view, dst)` on the f32 contents of `x` into a new
-    /// buffer of `out_len` values.
-    fn run(
+    /// Enqueues `f(comm, src view, dst)` on the communication stream, on
+    /// the f32 contents of `x` into a new buffer of `out_len` values, after
+    /// what candle's stream has queued; returns the f32 input (to keep
+    /// alive until candle's stream has joined) and the result buffer.
+    fn enqueue(
         &mut self,
         op: &'static str,
         x: &Tensor,
         out_len: usize,
-        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, f32>, &mut cudarc::driver::CudaSlice<f32>) -> Result<(), String>,
-    ) -> CResult<Tensor> {
+        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, f32>, &mut CudaSlice<f32>) -> Result<(), String>,
+    ) -> CResult<(Tensor, CudaSlice<f32>)> {
         self.seq += 1;
         let x = x.to_dtype(DType::F32)?.flatten_all()?.contiguous()?;
         let n = x.elem_count();
         let mut out = self.dev.alloc_zeros::<f32>(out_len)?;
+        // the input's producer and the result's allocation are queued on candle's stream
+        self.comm_stream.join(&self.dev.cuda_stream()).map_err(|e| self.fail(op, format!("stream join: {e:?}")))?;
         {
             let (storage, layout) = x.storage_and_layout();
             let Storage::Cuda(cs) = &*storage else {
@@ -143,8 +174,74 @@ impl NcclCollective {
                 reason: e,
             })?;
         }
-        self.wait(op)?;
+        Ok((x, out))
+    }
+
+    /// Candle's stream waits for everything queued on the communication
+    /// stream, and this thread for both, with the deadline.
+    fn join(&mut self, op: &'static str) -> CResult<()> {
+        self.dev.cuda_stream().join(&self.comm_stream).map_err(|e| self.fail(op, format!("stream join: {e:?}")))?;
+        self.wait(op)
+    }
+
+    /// A blocking collective: [`Self::enqueue`], then [`Self::join`].
+    fn run(
+        &mut self,
+        op: &'static str,
+        x: &Tensor,
+        out_len: usize,
+        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, f32>, &mut CudaSlice<f32>) -> Result<(), String>,
+    ) -> CResult<Tensor> {
+        let (input, out) = self.enqueue(op, x, out_len, f)?;
+        self.join(op)?;
+        drop(input);
         Ok(self.wrap(out, out_len))
+    }
+
+    fn reduce_op(&mut self, op: &'static str, x: &Tensor, scatter: bool) -> CResult<(Tensor, CudaSlice<f32>, usize)> {
+        let (n, w) = (x.elem_count(), self.world);
+        if scatter {
+            if n % w != 0 {
+                return Err(CollectiveError::Indivisible { rank: self.rank, op, len: n, world: w });
+            }
+            let (i, o) = self.enqueue(op, x, n / w, |c, src, dst| {
+                c.reduce_scatter(src, dst, &ReduceOp::Sum).map(|_| ()).map_err(|e| format!("{e:?}"))
+            })?;
+            Ok((i, o, n / w))
+        } else {
+            let (i, o) = self.enqueue(op, x, n, |c, src, dst| {
+                c.all_reduce(src, dst, &ReduceOp::Sum).map(|_| ()).map_err(|e| format!("{e:?}"))
+            })?;
+            Ok((i, o, n))
+        }
+    }
+}
+
+impl super::StreamReduce for NcclCollective {
+    fn start(&mut self, bucket: usize, x: &Tensor, scatter: bool) -> CResult<()> {
+        let (input, out, n) = self.reduce_op("overlapped reduction", x, scatter)?;
+        self.inflight.push((bucket, input, out, n));
+        Ok(())
+    }
+
+    fn finish(&mut self, buckets: usize) -> CResult<Vec<Tensor>> {
+        self.join("overlapped reduction")?;
+        let mut out: Vec<Option<Tensor>> = vec![None; buckets];
+        for (b, input, slice, n) in std::mem::take(&mut self.inflight) {
+            drop(input); // candle's stream has joined: its reuse of the input comes after the collective
+            out[b] = Some(self.wrap(slice, n));
+        }
+        out.into_iter()
+            .enumerate()
+            .map(|(b, t)| {
+                t.ok_or_else(|| CollectiveError::Aborted {
+                    rank: self.rank,
+                    op: "overlapped reduction",
+                    seq: self.seq,
+                    reason: format!("bucket {b} of {buckets} was never started"),
+                })
+            })
+            .collect()
     }
 }
 
@@ -160,20 +257,21 @@ impl Collective for NcclCollective {
     }
 
     fn all_reduce_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
-        let n = x.elem_count();
-        self.run("all_reduce", x, n, |c, src, dst| {
-            c.all_reduce(src, dst, &ReduceOp::Sum).map(|_| ()).map_err(|e| format!("{e:?}"))
-        })
+        let (input, out, n) = self.reduce_op("all_reduce", x, false)?;
+        self.join("all_reduce")?;
+        drop(input);
+        Ok(self.wrap(out, n))
     }
 
     fn reduce_scatter_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
-        let (n, w) = (x.elem_count(), self.world);
-        if n % w != 0 {
-            return Err(CollectiveError::Indivisible { rank: self.rank, op: "reduce_scatter", len: n, world: w });
-        }
-        self.run("reduce_scatter", x, n / w, |c, src, dst| {
-            c.reduce_scatter(src, dst, &ReduceOp::Sum).map(|_| ()).map_err(|e| format!("{e:?}"))
-        })
+        let (input, out, n) = self.reduce_op("reduce_scatter", x, true)?;
+        self.join("reduce_scatter")?;
+        drop(input);
+        Ok(self.wrap(out, n))
+    }
+
+    fn stream_reduce(&mut self) -> Option<&mut dyn super::StreamReduce> {
+        Some(self)
     }
 
     fn all_gather(&mut self, x: &Tensor) -> CResult<Tensor> {
@@ -193,4 +291,53 @@ impl Collective for NcclCollective {
         let all = self.all_gather(&Tensor::new(padded, &dev)?)?.to_vec1::<f32>()?;
         Ok((0..self.world).map(|r| all[r * max..r * max + lens[r]].iter().map(|&x| x as u8).collect()).collect())
     }
+}
+
+/// The communication stream's ordering on one GPU (`worker check-kernels`):
+/// a communicator of one rank, whose sum is its input, so a collective that
+/// ran before its input was computed, or read an input that candle's stream
+/// had freed and reused, returns other values. Each bucket is the result of
+/// a chain of large matmuls still queued when its reduction starts; more
+/// work is queued (allocating and freeing) before the join. Rows: name,
+/// pass, detail.
+pub fn check_stream_ordering(device: &Device) -> CResult<Vec<(String, bool, String)>> {
+    use super::StreamReduce;
+    let (id, _) = new_id()?;
+    let mut c = NcclCollective::new(device, 0, 1, id, Duration::from_secs(60))?;
+    let n = 2048;
+    let a = (Tensor::randn(0f32, 1.0, (n, n), device)? / (n as f64).sqrt())?;
+    let slow = |seed: f64| -> CResult<Tensor> {
+        let mut x = (Tensor::ones((n, n), DType::F32, device)? * seed)?;
+        for _ in 0..24 {
+            x = a.matmul(&x)?;
+        }
+        Ok(x.flatten_all()?)
+    };
+    let mut rows = vec![];
+    let mut row = |name: &str, got: &Tensor, want: &Tensor| -> CResult<()> {
+        let d = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        rows.push((name.to_string(), d == 0.0, format!("max |Δ| {d:e} over {} values", want.elem_count())));
+        Ok(())
+    };
+    // overlapped: three buckets started right behind their producers
+    let mut want = vec![];
+    for b in 0..3 {
+        let x = slow(b as f64 + 1.0)?;
+        c.start(b, &x, false)?;
+        want.push(x.copy()?); // a copy made after the start: the same values, computed on candle's stream
+        drop(x); // the reduction keeps its input alive
+        let _churn = slow(7.0)?; // allocations that could reuse a freed input
+    }
+    let got = c.finish(3)?;
+    for (b, (g, w)) in got.iter().zip(&want).enumerate() {
+        row(&format!("overlapped all-reduce, bucket {b}"), g, w)?;
+    }
+    // blocking collectives right behind their producers
+    let x = slow(3.0)?;
+    row("all-reduce", &c.all_reduce_sum(&x)?, &x)?;
+    row("reduce-scatter", &c.reduce_scatter_sum(&x)?, &x)?;
+    row("all-gather", &c.all_gather(&x)?, &x)?;
+    let bytes = c.all_gather_bytes(b"nf")?;
+    rows.push(("all-gather of bytes".into(), bytes == vec![b"nf".to_vec()], format!("{bytes:?}")));
+    Ok(rows)
 }

@@ -100,35 +100,34 @@ impl Trainer {
             nf_model::memtrace(&dev, "after forward");
             let t2 = Instant::now();
             let values = losses.values()?;
-            if m + 1 == k && world > 1 && self.cfg.parallel.overlap {
-                if let Some(coll) = self.coll.overlappable() {
-                    // the last micro-batch's buckets reduced while its backward runs
-                    let earlier = match gradients.take() {
-                        Some(Gradients::Buckets { sums, .. }) => Some(sums),
-                        _ => None,
-                    };
-                    let inp = crate::overlap::OverlapInputs {
-                        index: &self.index,
-                        layout: &self.layout,
-                        plan: &self.plan,
-                        device: &dev,
-                        shard: self.par.shard,
-                        earlier,
-                    };
-                    let r = crate::overlap::backward_reduced(&losses, inp, coll)
-                        .map_err(|e| e.during(what("backward and overlapped reduction")))?;
-                    drop(losses);
-                    t_bwd += t2.elapsed().as_secs_f64() - r.wait_s;
-                    comm = Some(CommTimes { busy_s: r.comm_s, wait_s: r.wait_s, early: r.early });
-                    gradients = Some(Gradients::Reduced { buckets: r.buckets, micro_batches: m + 1 });
-                    self.prefetch()?;
-                    local = Some(match local.take() {
-                        None => values,
-                        Some(acc) => sum_values(acc, &values),
-                    });
-                    last = Some((dr, d));
-                    continue;
-                }
+            if m + 1 == k && world > 1 && self.cfg.parallel.overlap && crate::overlap::can_overlap(&mut *self.coll) {
+                let coll = &mut *self.coll;
+                // the last micro-batch's buckets reduced while its backward runs
+                let earlier = match gradients.take() {
+                    Some(Gradients::Buckets { sums, .. }) => Some(sums),
+                    _ => None,
+                };
+                let inp = crate::overlap::OverlapInputs {
+                    index: &self.index,
+                    layout: &self.layout,
+                    plan: &self.plan,
+                    device: &dev,
+                    shard: self.par.shard,
+                    earlier,
+                };
+                let r = crate::overlap::backward_reduced(&losses, inp, coll)
+                    .map_err(|e| e.during(what("backward and overlapped reduction")))?;
+                drop(losses);
+                t_bwd += t2.elapsed().as_secs_f64() - r.wait_s;
+                comm = Some(CommTimes { busy_s: r.comm_s, wait_s: r.wait_s, early: r.early });
+                gradients = Some(Gradients::Reduced { buckets: r.buckets, micro_batches: m + 1 });
+                self.prefetch()?;
+                local = Some(match local.take() {
+                    None => values,
+                    Some(acc) => sum_values(acc, &values),
+                });
+                last = Some((dr, d));
+                continue;
             }
             let mut grads = losses.backward().map_err(|e| TrainError::from(e).during(what("backward")))?;
             nf_model::memtrace(&dev, "after backward (gradient store)");
