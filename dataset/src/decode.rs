@@ -137,26 +137,30 @@ pub fn check_row(row: &RowRef<'_>, rules: &RowRules) -> Result<RowInfo, Skip> {
     let text = check_side(
         row.text(),
         rules.text,
-        "text_emb",
-        TextMismatch,
-        |s: &[i64]| {
-            let d: [usize; 2] = dims(s)?;
-            Some((d, d[0] * d[1]))
+        &Side {
+            name: "text_emb",
+            reason: TextMismatch,
+            parse: |s: &[i64]| {
+                let d: [usize; 2] = dims(s)?;
+                Some((d, d[0] * d[1]))
+            },
+            matches: |d: &[usize; 2], (l, dd)| d == &[l, dd],
+            describe: |(l, d)| format!("[{l}, {d}]"),
         },
-        |d: &[usize; 2], (l, dd)| d == &[l, dd],
-        |(l, d)| format!("[{l}, {d}]"),
     )?;
     let actions = check_side(
         row.actions(),
         rules.actions,
-        "actions",
-        ActionMismatch,
-        |s: &[i64]| {
-            let d: [usize; 3] = dims(s)?;
-            (d[0] == f).then_some((d, d[0] * d[1] * d[2]))
+        &Side {
+            name: "actions",
+            reason: ActionMismatch,
+            parse: |s: &[i64]| {
+                let d: [usize; 3] = dims(s)?;
+                (d[0] == f).then_some((d, d[0] * d[1] * d[2]))
+            },
+            matches: |d: &[usize; 3], (a, ad)| d[1] == a && d[2] == ad,
+            describe: |(a, d)| format!("[{f}, {a}, {d}]"),
         },
-        |d: &[usize; 3], (a, ad)| d[1] == a && d[2] == ad,
-        |(a, d)| format!("[{f}, {a}, {d}]"),
     )?;
     if rules.scan_latent {
         if let Some(i) = first_nonfinite(latent, dtype) {
@@ -167,22 +171,36 @@ pub fn check_row(row: &RowRef<'_>, rules: &RowRules) -> Result<RowInfo, Skip> {
 }
 
 /// Checks an optional f32 stream (text or actions) against what is wanted.
-#[allow(clippy::too_many_arguments)]
-fn check_side<D: std::fmt::Debug>(
+/// What a side column (text embeddings, actions) is checked against: its
+/// name and skip reason, `parse` (its shape → dims and value count),
+/// `matches` (dims against the model's `(a, b)`), `describe` (the expected
+/// shape, for the message).
+struct Side<P, M, S> {
+    name: &'static str,
+    reason: SkipReason,
+    parse: P,
+    matches: M,
+    describe: S,
+}
+
+fn check_side<D: std::fmt::Debug, P, M, S>(
     col: crate::rowgroup::SideCol<'_>,
     want: Want,
-    name: &str,
-    reason: SkipReason,
-    parse: impl Fn(&[i64]) -> Option<(D, usize)>,
-    matches: impl Fn(&D, (usize, usize)) -> bool,
-    describe: impl Fn((usize, usize)) -> String,
-) -> Result<Option<D>, Skip> {
+    side: &Side<P, M, S>,
+) -> Result<Option<D>, Skip>
+where
+    P: Fn(&[i64]) -> Option<(D, usize)>,
+    M: Fn(&D, (usize, usize)) -> bool,
+    S: Fn((usize, usize)) -> String,
+{
+    let Side { name, reason, parse, matches, describe } = side;
+    let (name, reason) = (*name, *reason);
     let required = match want {
         Want::Ignore => return Ok(None),
         Want::IfPresent => None,
         Want::Exactly(a, b) => Some((a, b)),
     };
-    let expected = || required.map(&describe).unwrap_or_else(|| "a shape matching its bytes".into());
+    let expected = || required.map(describe).unwrap_or_else(|| "a shape matching its bytes".into());
     let (blob, shape) = match col {
         Some((Some(b), Some(s))) => (b, s),
         Some((None, None)) | None => {
