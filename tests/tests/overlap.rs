@@ -2,9 +2,9 @@
 //! while the backward runs. Correct by construction (worker/src/overlap.rs):
 //! the parameters, optimizer state and data cursor after a run are
 //! bit-identical with and without overlap, with ranks as threads and as
-//! worker processes over TCP, shard = none and shard = optimizer, with
-//! gradient accumulation and with recomputed blocks (whose parameters the
-//! outer graph does not see). Small buckets, so most go during the
+//! worker processes over TCP, world 2 and 4, shard = none and shard =
+//! optimizer, with gradient accumulation and with recomputed blocks (whose
+//! parameters the outer graph does not see). Small buckets, so most go during the
 //! backward; metrics.jsonl says how many did and what the step waited.
 //! The real `coordinator` / `worker` binaries, tiny preset, f32, 5 steps.
 
@@ -51,10 +51,13 @@ fn overlapped_reduction_gives_the_same_run_bit_for_bit() {
             .set(&["optimizer.lr=2e-4", "parallel.bucket_mb=0.02", &format!("parallel.overlap={overlap}")])
             .set(extra)
     };
-    // threads, world 2, shard none
+    // threads, world 2, shard none; world 4, shard optimizer
     let on = job("threads-on", Ranks::Threads(2), true, &[]).run();
     let off = job("threads-off", Ranks::Threads(2), false, &[]).run();
     assert_same_run("threads, world 2", &on, &off);
+    let on = job("threads4-on", Ranks::Threads(4), true, &["data.streams=4"]).shard("optimizer").run();
+    let off = job("threads4-off", Ranks::Threads(4), false, &["data.streams=4"]).shard("optimizer").run();
+    assert_same_run("threads, world 4, shard optimizer", &on, &off);
 
     // TCP processes, world 2, shard optimizer, 2 micro-batches, recomputed blocks
     let extra = ["parallel.accumulate=2", "data.streams=4", "objective.recompute=\"blocks\""];
