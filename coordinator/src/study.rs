@@ -10,7 +10,7 @@
 //! - main-chunk validation loss: the video loss term with fixed draws,
 //!   averaged over chunk sizes 1..=4;
 //! - autoregressive rollout MSE over K chunks (standard mode, KV cache);
-//! - the physics abnormal ratio of the rollouts (`nf_worker::eval`).
+//! - the physics abnormal ratio of the rollouts (`nf_worker::tools::eval`).
 //!
 //! With a `[pretrain]` section the study follows the paper's protocol:
 //! stage 1 pretrains one backbone with teacher forcing (MCP off) on the
@@ -31,7 +31,7 @@ use candle_core::{DType, Device, Tensor};
 use nf_dataset::synth::SynthConfig;
 use nf_dataset::Clip;
 use nf_model::{Batch, Objective, WanModel};
-use nf_worker::eval::{rollout_eval, EvalOptions};
+use nf_worker::tools::eval::{rollout_eval, EvalOptions};
 use nf_worker::RunConfig;
 use serde::{Deserialize, Serialize};
 

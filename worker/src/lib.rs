@@ -5,7 +5,6 @@
 //! of the fp32 optimizer state, checkpoints, and serves `/metrics`.
 //!
 //! Modules (the table of contents):
-//! - [`bench`]      — one-device training-step benchmark and device-vs-CPU check
 //! - [`config`]     — the run config (TOML + `--set` overrides), one struct per concern
 //! - [`parallel`]   — world/rank/shard as a validated value; buckets and shards of the flat space
 //! - [`flat`]       — parameters and gradients as one flat f32 space in sorted-name order
@@ -20,32 +19,26 @@
 //! - [`trainer`]    — `Trainer::new` (the recipe) and `train_step`
 //! - [`overlap`]    — gradient buckets reduced on a communication thread while the backward runs
 //! - [`update`]     — one step's data-parallel update: reduce buckets, clip, AdamW, gather
-//! - [`generate`]   — `worker generate`: checkpoint → autoregressive rollouts (standard / parallel) → Parquet or safetensors
-//! - [`eval`]       — rollout evaluation: per-chunk MSE, physics abnormal ratio, PNG figure
-//! - [`plot`]       — `worker plot`: a run's per-depth loss curves (metrics.jsonl) as a PNG
-//! - `kernels_check` — (feature `cuda`) fused kernels vs composite ops: errors and times
+//! - [`command`]    — what every subcommand shares: `--config`/`--set`, its outcome (`Done` / `Failed`)
+//! - [`tools`]      — generate, rollout-eval, plot, benches, device checks: the tool commands and their CLI
 //! - [`launch`]     — ranks as threads (`launch --cpu`), single-rank runs
 //! - [`metrics`]    — metrics interface, Prometheus registry, `/metrics` server
+//! - [`peak`]       — the FLOP/s MFU is reported against: the card's datasheet peak, the measured matmul rate
 //! - [`progress`]   — console progress on rank 0
 //! - [`env`]        — launcher environment detection (torchrun, Slurm, Kubernetes, coordinator)
 //! - [`exit`]       — documented process exit codes (retry vs fatal)
 //! - [`protocol`]   — worker ⇄ coordinator messages and framing
 //! - [`rdzv`]       — rendezvous client: join, bootstrap, heartbeats, done
 
-pub mod bench;
 pub mod checkpoint;
 pub mod collective;
+pub mod command;
 pub mod config;
 pub mod data;
 pub mod env;
-pub mod eval;
 pub mod exit;
 pub mod flat;
-pub mod gen_bench;
-pub mod generate;
 pub mod init;
-#[cfg(feature = "cuda")]
-pub mod kernels_check;
 pub mod launch;
 pub mod metrics;
 pub mod optim;
@@ -53,13 +46,11 @@ pub mod outdir_lock;
 pub mod overlap;
 pub mod parallel;
 pub mod peak;
-pub mod plot;
 pub mod progress;
 pub mod protocol;
 pub mod rdzv;
-#[cfg(feature = "cuda")]
-pub mod rng_check;
 pub mod synth;
+pub mod tools;
 pub mod trainer;
 pub mod update;
 pub mod weights;

@@ -128,7 +128,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     std::fs::write(c.out_dir.join("summary.md"), &md)?;
     for (name, f) in &metrics[..2] {
         let file = name.split_whitespace().next().unwrap_or("metric").to_string();
-        let panels: Vec<nf_worker::plot::Panel> = c
+        let panels: Vec<nf_worker::tools::plot::Panel> = c
             .fps
             .iter()
             .map(|&fps| {
@@ -145,7 +145,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
             })
             .collect();
         let out = c.out_dir.join(format!("{file}.png"));
-        nf_worker::plot::render_panels(
+        nf_worker::tools::plot::render_panels(
             &out,
             &format!("{name}: Next Forcing vs teacher forcing"),
             (1100, 330 * c.fps.len() as u32),

@@ -33,7 +33,7 @@ use serde::Deserialize;
 use thiserror::Error;
 
 /// The embedded font (see `worker/assets/fonts/LICENSE.txt`).
-const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans-subset.ttf");
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans-subset.ttf");
 /// The family name the charts ask plotters for.
 const FAMILY: &str = "sans-serif";
 

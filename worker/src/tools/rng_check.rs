@@ -8,7 +8,7 @@ use std::time::Instant;
 use candle_core::Device;
 use nf_model::philox::{stream_key, Span};
 
-use crate::kernels_check::{time_it, Row};
+use crate::tools::kernels_check::{time_it, Row};
 
 /// Distance in units in the last place between two finite f32 values.
 fn ulps(a: f32, b: f32) -> u64 {

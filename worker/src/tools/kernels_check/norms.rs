@@ -387,7 +387,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         // activation recomputation on the device: a tiny model's gradients, recomputed vs stored
         let cfg = nf_model::ModelConfig::tiny();
         let model = nf_model::WanModel::init(&cfg, 5, DType::F32, dev).map_err(candle_core::Error::wrap)?;
-        let batch = crate::bench::synthetic_batch(&cfg, 2, 5, 4, 4, dev)?;
+        let batch = crate::tools::bench::synthetic_batch(&cfg, 2, 5, 4, 4, dev)?;
         let dims = batch.dims(&cfg).map_err(candle_core::Error::wrap)?;
         let mut oc = nf_model::ObjectiveConfig::default();
         oc.mcp_loss_weights.truncate(cfg.mcp.depths);

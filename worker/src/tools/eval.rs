@@ -33,7 +33,7 @@ use nf_model::sample::{Mode, PassCounts, SampleConfig};
 use nf_model::WanModel;
 use serde::{Deserialize, Serialize};
 
-use crate::generate::{add_counts, generate_clip, GenerateError};
+use crate::tools::generate::{add_counts, generate_clip, GenerateError};
 
 /// Default tolerance of the abnormal test, latent cells of RMS law deviation
 /// beyond the ground truth's own. The law fits of nf-dataset are calibrated so
@@ -465,7 +465,7 @@ pub struct RolloutEvalArgs {
     #[arg(long, default_value_t = 16)]
     pub clips: usize,
     #[command(flatten)]
-    pub rollout: crate::generate::RolloutArgs,
+    pub rollout: crate::tools::generate::RolloutArgs,
     /// Chunks per clip (default: every whole chunk after the context).
     #[arg(long)]
     pub chunks: Option<usize>,
@@ -496,11 +496,11 @@ pub fn run(run: &crate::RunConfig, args: &RolloutEvalArgs) -> Result<String, Gen
     for &m in &modes {
         rollout.sample_config(run, m).validate(&run.model)?;
     }
-    let data = crate::generate::read_clips(data, None, Some(clips))?;
+    let data = crate::tools::generate::read_clips(data, None, Some(clips))?;
     let mut reports = Vec::new();
     let mut videos: Vec<RolloutVideo> = Vec::new();
     for &m in &modes {
-        let (model, path) = crate::generate::load_model(run, checkpoint, m)?;
+        let (model, path) = crate::tools::generate::load_model(run, checkpoint, m)?;
         tracing::info!("evaluating {} clips in {} mode with {}", data.len(), m.name(), path.display());
         let opts = EvalOptions {
             sample: rollout.sample_config(run, m),
@@ -548,7 +548,7 @@ mod tests {
         let synth =
             SynthConfig { clips: 4, fps: 25.0, duration_s: 0.64, height: 8, width: 8, seed: 9, ..Default::default() };
         write_synth(tmp.path(), &synth).unwrap();
-        let clips = crate::generate::read_clips(&[tmp.path().display().to_string()], None, None).unwrap();
+        let clips = crate::tools::generate::read_clips(&[tmp.path().display().to_string()], None, None).unwrap();
         let model = WanModel::init(&nf_model::ModelConfig::tiny(), 0, DType::F32, &Device::Cpu).unwrap();
         let opts = EvalOptions {
             sample: SampleConfig { steps: 2, mode: Mode::Parallel, ..SampleConfig::default() },
@@ -586,7 +586,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let synth = SynthConfig { clips: 1, fps: 25.0, duration_s: 0.64, height: 8, width: 8, ..Default::default() };
         write_synth(tmp.path(), &synth).unwrap();
-        let clips = crate::generate::read_clips(&[tmp.path().display().to_string()], None, None).unwrap();
+        let clips = crate::tools::generate::read_clips(&[tmp.path().display().to_string()], None, None).unwrap();
         let model = WanModel::init(&nf_model::ModelConfig::tiny(), 0, DType::F32, &Device::Cpu).unwrap();
         let opts = EvalOptions { chunks: Some(8), ..EvalOptions::default() };
         let e = rollout_eval(&model, &clips, &opts).unwrap_err().to_string();

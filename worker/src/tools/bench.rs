@@ -504,7 +504,7 @@ fn check_rollouts(
     use nf_model::sample::{generate, Conditioning, Mode, SampleConfig};
     let cpu = WanModel::init(cfg, 3, DType::F32, &Device::Cpu)?;
     let dev = WanModel::init(cfg, 3, dtype, device)?;
-    let randn = |shape: &[usize], seed: u64| crate::gen_bench::randn(shape, seed, &Device::Cpu);
+    let randn = |shape: &[usize], seed: u64| crate::tools::gen_bench::randn(shape, seed, &Device::Cpu);
     let (b, h, w, m) = (2, 8, 8, 2);
     let context = randn(&[b, cfg.latent_channels, 2 * m, h, w], 70)?;
     let text = cfg.has_text().then(|| randn(&[b, cfg.text_len, cfg.text_dim], 71)).transpose()?;
