@@ -99,6 +99,9 @@ struct Driver {
     /// Refusal warnings, at most one per reason per second.
     refusals_log: WarnLimiter,
     events: mpsc::UnboundedSender<Event>,
+    /// This generation's scrape targets, by rank, as their ranks report the
+    /// port their `/metrics` bound: (host, port once reported).
+    targets: BTreeMap<usize, (String, Option<u16>)>,
 }
 
 /// Runs the job on `listener` until it finishes; returns the exit code.
@@ -118,6 +121,7 @@ pub async fn run(listener: TcpListener, plan: Plan) -> i32 {
         last_wake_ms: 0,
         refusals_log: WarnLimiter::new(WARN_INTERVAL),
         events: tx,
+        targets: BTreeMap::new(),
         plan,
     };
     d.begin_generation();
@@ -290,7 +294,7 @@ impl Driver {
         let now = self.now_ms();
         let ranks = assign_ranks(&self.rdzv.seats, self.world());
         let generation = self.rdzv.generation;
-        let mut targets = Vec::new();
+        self.targets.clear();
         for (seat, &rank) in self.rdzv.seats.iter().zip(&ranks) {
             if let Some(c) = self.conns.get_mut(&seat.conn) {
                 c.rank = Some(rank);
@@ -301,19 +305,32 @@ impl Driver {
                     job_id: self.plan.job_id.clone(),
                 }));
                 let bind = self.plan.targets.as_ref().map_or("", |t| t.bind.as_str());
-                targets.push(Target { rank, host: target_host(bind, &seat.host), local_rank: seat.local_rank });
+                self.targets.insert(rank, (target_host(bind, &seat.host), None));
             }
         }
         if self.plan.launch.is_none() {
             self.state.workers = vec![WorkerState::started(now); self.world()];
         }
         tracing::info!("generation {generation}: all {} workers joined; ranks assigned", ranks.len());
-        if let Some(t) = &self.plan.targets {
-            if t.port > 0 {
-                if let Err(e) = write_atomic(&t.path, &targets_json(&targets, t.port, &t.job)) {
-                    tracing::warn!("writing Prometheus targets {}: {e}", t.path.display());
-                }
-            }
+    }
+
+    /// Rank `rank` serves `/metrics` on `port`: (re)writes the targets file
+    /// with every rank of this generation that reported.
+    fn on_metrics_port(&mut self, rank: usize, port: u16) {
+        let Some(entry) = self.targets.get_mut(&rank) else { return };
+        if port == 0 || entry.1.is_some() {
+            tracing::warn!("ignoring a Metrics report of port {port} from rank {rank} (0, or a second report)");
+            return;
+        }
+        entry.1 = Some(port);
+        let Some(t) = &self.plan.targets else { return };
+        let targets: Vec<Target> = self
+            .targets
+            .iter()
+            .filter_map(|(&rank, (host, port))| port.map(|port| Target { rank, host: host.clone(), port }))
+            .collect();
+        if let Err(e) = write_atomic(&t.path, &targets_json(&targets, &t.job)) {
+            tracing::warn!("writing Prometheus targets {}: {e}", t.path.display());
         }
     }
 
@@ -360,6 +377,14 @@ impl Driver {
                     w.step = step;
                 }
                 self.send_to_rank(rank, CoordMsg::Ack { step });
+            }
+            WorkerMsg::Metrics { rank: claimed, port } => {
+                if claimed != rank {
+                    tracing::warn!(
+                        "rank {rank} sent a Metrics report claiming rank {claimed}; counted for rank {rank}"
+                    );
+                }
+                self.on_metrics_port(rank, port);
             }
             WorkerMsg::Done { exit_code, message, .. } => {
                 let message = escape_control(&message);

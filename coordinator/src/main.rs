@@ -81,7 +81,8 @@ use nf_coordinator::metrics::{JobMetrics, TargetsPlan, DEFAULT_METRICS_PORT};
 use nf_coordinator::spawn::{default_worker_bin, Tee, WorkerCommand};
 use nf_coordinator::supervise::SupervisorConfig;
 use nf_coordinator::{server, threads, token};
-use nf_worker::env::DEFAULT_RDZV_PORT;
+use nf_worker::config::MetricsPort;
+use nf_worker::env::{bracket_v6, DEFAULT_RDZV_PORT};
 use nf_worker::exit::Exit;
 use nf_worker::RunConfig;
 
@@ -138,9 +139,10 @@ struct SuperviseArgs {
     #[arg(long, default_value_t = 30_000)]
     kill_grace_ms: u64,
     /// Port of the coordinator's job-level /metrics, bound on the rendezvous
-    /// host (0 = off).
-    #[arg(long, default_value_t = DEFAULT_METRICS_PORT)]
-    metrics_port: u16,
+    /// host: a port, `any` (the kernel picks; the bound address is printed)
+    /// or 0 = off.
+    #[arg(long, default_value_t = MetricsPort::Base(DEFAULT_METRICS_PORT))]
+    metrics_port: MetricsPort,
 }
 
 #[derive(Args)]
@@ -312,10 +314,8 @@ fn start_metrics(
     host: &str,
 ) -> anyhow::Result<(JobMetrics, Option<nf_worker::metrics::http::MetricsServer>)> {
     let metrics = JobMetrics::new().context("creating the metrics registry")?;
-    let server = if a.metrics_port == 0 {
-        None
-    } else {
-        let bind = format!("{}:{}", bracket(host), a.metrics_port);
+    let server = if let Some(port) = a.metrics_port.for_local_rank(0).map_err(usage)? {
+        let bind = format!("{}:{port}", bracket_v6(host));
         match metrics.serve(&bind) {
             Ok(s) => {
                 // A stable line (no log prefix, whatever RUST_LOG says): the
@@ -330,6 +330,8 @@ fn start_metrics(
                 None
             }
         }
+    } else {
+        None
     };
     Ok((metrics, server))
 }
@@ -354,14 +356,6 @@ async fn bind_rendezvous(bind: &str) -> anyhow::Result<tokio::net::TcpListener> 
             Err(usage(format!("cannot bind the rendezvous server on {bind}: {e}; change --rdzv-host or --rdzv-port")))
         }
         Err(e) => Err(anyhow::Error::new(e).context(format!("binding the rendezvous server on {bind}"))),
-    }
-}
-
-fn bracket(host: &str) -> String {
-    if host.contains(':') && !host.starts_with('[') {
-        format!("[{host}]")
-    } else {
-        host.to_string()
     }
 }
 
@@ -411,7 +405,7 @@ async fn launch(a: LaunchArgs) -> anyhow::Result<i32> {
     }
 
     let host = a.sup.rdzv_host.clone().unwrap_or_else(|| "127.0.0.1".into());
-    let bind = format!("{}:{}", bracket(&host), a.sup.rdzv_port);
+    let bind = format!("{}:{}", bracket_v6(&host), a.sup.rdzv_port);
     let listener = bind_rendezvous(&bind).await?;
     let local = listener.local_addr()?;
     // The address bound (port 0 picks one), as a stable line (docs/observability.md).
@@ -431,7 +425,6 @@ async fn launch(a: LaunchArgs) -> anyhow::Result<i32> {
         launch: Some((WorkerCommand { bin, args, log_dir, tee: a.tee }, endpoint)),
         targets: Some(TargetsPlan {
             path: out_dir.join("prometheus-targets.json"),
-            port: cfg.metrics.port,
             job: cfg.job.name.clone(),
             bind: cfg.metrics.bind.clone(),
         }),
@@ -458,7 +451,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<i32> {
         bail!(usage("the job token must be at least 16 characters (use the generated one: omit --token)"));
     }
     let host = a.sup.rdzv_host.clone().unwrap_or_else(|| "0.0.0.0".into());
-    let bind = format!("{}:{}", bracket(&host), a.sup.rdzv_port);
+    let bind = format!("{}:{}", bracket_v6(&host), a.sup.rdzv_port);
     let listener = bind_rendezvous(&bind).await?;
     let local = listener.local_addr()?;
     eprintln!("coordinator: rendezvous listening on {local}");
@@ -478,14 +471,14 @@ async fn serve(a: ServeArgs) -> anyhow::Result<i32> {
     let out_dir = a.out_dir.clone().or_else(|| cfg.as_ref().map(|c| c.out_dir()));
     // Without a config, assume what multi-node workers need: /metrics on all
     // interfaces at the default port, scraped by host name.
-    let (port, job, bind) = match &cfg {
-        Some(c) => (c.metrics.port, c.job.name.clone(), c.metrics.bind.clone()),
-        None => (9400, "nf-train".to_string(), "0.0.0.0".to_string()),
+    let (serving, job, bind) = match &cfg {
+        Some(c) => (c.metrics.port.is_on(), c.job.name.clone(), c.metrics.bind.clone()),
+        None => (true, "nf-train".to_string(), "0.0.0.0".to_string()),
     };
-    if port > 0 && bind.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback()) {
+    if serving && bind.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback()) {
         tracing::warn!("workers bind /metrics on {bind} (metrics.bind): Prometheus on another host cannot scrape them; set metrics.bind = \"0.0.0.0\"");
     }
-    let targets = out_dir.map(|d| TargetsPlan { path: d.join("prometheus-targets.json"), port, job, bind });
+    let targets = out_dir.map(|d| TargetsPlan { path: d.join("prometheus-targets.json"), job, bind });
     println!("coordinator serve: job {job_id}, waiting for {} workers (rendezvous bound on {local})", a.world_size);
     println!("join with, on every worker:");
     println!("  export NF_RDZV_ENDPOINT={public}");

@@ -11,7 +11,10 @@
 //! Targets (`<out_dir>/prometheus-targets.json`), one group per rank so the
 //! `rank` label rides along:
 //! `[{"targets":["host:9400"],"labels":{"job":"nf-train","rank":"0"}}, ...]`,
-//! written atomically (temp file + rename: Prometheus watches the file).
+//! written atomically (temp file + rename: Prometheus watches the file) each
+//! time a rank of the current generation reports the port it bound, so it
+//! lists the ranks that serve, at the ports they serve (`metrics.port = "any"`
+//! included).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -79,8 +82,6 @@ impl JobMetrics {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TargetsPlan {
     pub path: std::path::PathBuf,
-    /// The workers' base metrics port (`metrics.port`); 0 = they serve none, no file.
-    pub port: u16,
     /// The `job` label (`job.name`).
     pub job: String,
     /// The address workers bind `/metrics` on (`metrics.bind`).
@@ -101,24 +102,25 @@ pub fn target_host(bind: &str, join_host: &str) -> String {
     }
 }
 
-/// One worker's scrape target.
+/// One worker's scrape target: the port is the one it reported binding
+/// (`WorkerMsg::Metrics`), so `metrics.port = "any"` and a base port read
+/// the same.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Target {
     pub rank: usize,
     pub host: String,
-    pub local_rank: usize,
+    pub port: u16,
 }
 
-/// The file_sd JSON for `targets` (sorted by rank); workers serve on
-/// `metrics_port + local_rank`.
-pub fn targets_json(targets: &[Target], metrics_port: u16, job: &str) -> String {
+/// The file_sd JSON for `targets` (sorted by rank).
+pub fn targets_json(targets: &[Target], job: &str) -> String {
     let mut sorted = targets.to_vec();
     sorted.sort_by_key(|t| t.rank);
     let groups: Vec<serde_json::Value> = sorted
         .iter()
         .map(|t| {
             serde_json::json!({
-                "targets": [format!("{}:{}", t.host, metrics_port as usize + t.local_rank)],
+                "targets": [format!("{}:{}", t.host, t.port)],
                 "labels": {"job": job, "rank": t.rank.to_string()},
             })
         })
@@ -169,8 +171,8 @@ mod tests {
 
     #[test]
     fn targets_file_format() {
-        let t = |rank, host: &str, local_rank| Target { rank, host: host.into(), local_rank };
-        let json = targets_json(&[t(1, "n1", 1), t(0, "n1", 0), t(2, "n2", 0)], 9400, "nf-train");
+        let t = |rank, host: &str, port| Target { rank, host: host.into(), port };
+        let json = targets_json(&[t(1, "n1", 9401), t(0, "n1", 9400), t(2, "n2", 9400)], "nf-train");
         let v: serde_json::Value = serde_json::from_str(&json).unwrap();
         assert_eq!(
             v,

@@ -233,6 +233,7 @@ fn kind(m: &WorkerMsg) -> &'static str {
         WorkerMsg::Join { .. } => "Join",
         WorkerMsg::Bootstrap { .. } => "Bootstrap",
         WorkerMsg::Heartbeat { .. } => "Heartbeat",
+        WorkerMsg::Metrics { .. } => "Metrics",
         WorkerMsg::Done { .. } => "Done",
     }
 }

@@ -89,21 +89,17 @@ fn a_crash_between_the_checkpoint_files_and_the_pointer_keeps_the_previous_check
 
 #[test]
 fn failed_checkpoint_saves_are_logged_and_counted_and_training_continues() {
-    // Both ranks serve /metrics (their port 0 would mean "off": reserved
-    // ports, the job started again on others if one is taken).
-    let ((job, blocker, ckpt, mut c, addrs), _ports) = retry_in_use(2, |ports| {
-        let job = TrainJob::new();
-        // The checkpoint directory's parent is a regular file: creating it fails
-        // with ENOTDIR for every user, root included (CI runs as root, which a
-        // chmod 0555 directory would not stop).
-        let blocker = job.dir.path().join("blocked");
-        std::fs::write(&blocker, b"a file where a directory should be").unwrap();
-        let ckpt = blocker.join("checkpoints");
-        let sets = [format!("checkpoint.dir={}", ckpt.display()), format!("metrics.port={}", ports.base())];
-        let mut c = job.launch(8, 1, &["--set", &sets[0], "--set", &sets[1]]);
-        let addrs = job.metrics_addrs(&mut c)?;
-        Ok((job, blocker, ckpt, c, addrs))
-    });
+    // Both ranks serve /metrics on ports the kernel picks.
+    let job = TrainJob::new();
+    // The checkpoint directory's parent is a regular file: creating it fails
+    // with ENOTDIR for every user, root included (CI runs as root, which a
+    // chmod 0555 directory would not stop).
+    let blocker = job.dir.path().join("blocked");
+    std::fs::write(&blocker, b"a file where a directory should be").unwrap();
+    let ckpt = blocker.join("checkpoints");
+    let set = format!("checkpoint.dir={}", ckpt.display());
+    let mut c = job.launch(8, 1, &["--set", &set, "--set", "metrics.port=any"]);
+    let addrs = job.metrics_addrs(&mut c).unwrap_or_else(|e| panic!("{e:?}\n{}", c.dump()));
     let failures = |r: usize| scrape(&addrs[r].to_string(), "nf_checkpoint_failures_total");
     job.wait_for("two failed saves counted on both ranks", &c, || {
         (0..2).all(|r| failures(r).is_some_and(|n| n >= 2.0))
@@ -140,15 +136,11 @@ fn failed_checkpoint_saves_are_logged_and_counted_and_training_continues() {
 fn isolated_nonfinite_steps_on_one_rank_are_skipped_on_every_rank() {
     let shard = "parallel.shard=\"optimizer\""; // each rank then saves its own optimizer shard
 
-    // Both ranks serve /metrics on reserved ports (see above).
-    let ((job, mut c, addrs), _ports) = retry_in_use(2, |ports| {
-        let job = TrainJob::new();
-        let mport = format!("metrics.port={}", ports.base());
-        // Rank 1's loss is NaN in step attempts 1 and 3: steps 1 and 2 are each skipped once.
-        let mut c = job.launch_env(6, 3, &["--set", shard, "--set", &mport], &[(FAULT_NONFINITE, "1:1,3")]);
-        let addrs = job.metrics_addrs(&mut c)?;
-        Ok((job, c, addrs))
-    });
+    // Both ranks serve /metrics on ports the kernel picks.
+    let job = TrainJob::new();
+    // Rank 1's loss is NaN in step attempts 1 and 3: steps 1 and 2 are each skipped once.
+    let mut c = job.launch_env(6, 3, &["--set", shard, "--set", "metrics.port=any"], &[(FAULT_NONFINITE, "1:1,3")]);
+    let addrs = job.metrics_addrs(&mut c).unwrap_or_else(|e| panic!("{e:?}\n{}", c.dump()));
     let nonfinite = |r: usize| scrape(&addrs[r].to_string(), "nf_nonfinite_steps_total");
     job.wait_for("both ranks to count 2 non-finite steps", &c, || (0..2).all(|r| nonfinite(r) == Some(2.0)));
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());

@@ -21,17 +21,11 @@ use nf_worker::exit::Exit;
 
 #[test]
 fn launch_two_workers_end_to_end() {
-    // Rank r serves metrics on mport + r, and the coordinator's targets file
-    // says so before either binds: the port is picked in advance (reserved;
-    // the job started again on others if one is taken).
-    let ((job, mut c), ports) = retry_in_use(2, |ports| {
-        let job = TrainJob::new();
-        let mset = format!("metrics.port={}", ports.base());
-        let mut c = job.launch(4, 2, &["--set", &mset, "--tee", "all"]);
-        job.metrics_addrs(&mut c)?;
-        Ok((job, c))
-    });
-    let mport = ports.base();
+    // Each rank binds a port the kernel picks (metrics.port = "any") and
+    // reports it: the coordinator's targets file lists what each bound.
+    let job = TrainJob::new();
+    let mut c = job.launch(4, 2, &["--set", "metrics.port=any", "--tee", "all"]);
+    let addrs = job.metrics_addrs(&mut c).unwrap_or_else(|e| panic!("{e:?}\n{}", c.dump()));
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
     assert!(job.checkpoint(4).is_dir(), "{}", c.dump());
     for r in 0..2 {
@@ -46,7 +40,7 @@ fn launch_two_workers_end_to_end() {
     assert_eq!(groups.len(), 2);
     for (r, g) in groups.iter().enumerate() {
         assert_eq!(g["labels"]["rank"], r.to_string());
-        assert!(g["targets"][0].as_str().unwrap().ends_with(&format!(":{}", mport as usize + r)), "{targets}");
+        assert_eq!(g["targets"][0].as_str().unwrap(), addrs[r].to_string(), "{targets}");
     }
 }
 

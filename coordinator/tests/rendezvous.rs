@@ -152,7 +152,7 @@ fn heartbeat_silence_fails_the_job_with_4_and_stops_the_others() {
 
 #[test]
 fn serve_restarts_when_a_worker_is_lost_and_workers_rejoin() {
-    let (mut c, ep, metrics, _ports) = serve_with_metrics(2, &["--max-restarts", "1"], T);
+    let (mut c, ep, metrics) = serve_with_metrics(2, &["--max-restarts", "1"], T);
 
     // Generation 0: rank 1 vanishes (its process died) after Start.
     let ep0 = ep.clone();
@@ -301,7 +301,7 @@ fn a_join_split_across_packets_is_assembled() {
 
 #[test]
 fn job_metrics_pass_promtool_check_metrics() {
-    let (_c, ep, metrics, _ports) = serve_with_metrics(1, &[], T);
+    let (_c, ep, metrics) = serve_with_metrics(1, &[], T);
     assert!(matches!(send_first(&ep, &join_msg("wrong", Some(0))), Some(CoordMsg::Refused { .. })));
     let (code, body) = http_get(&metrics, "/metrics").unwrap();
     assert_eq!(code, 200);
@@ -340,4 +340,52 @@ fn a_restarted_worker_joining_a_running_job_waits_for_the_next_generation() {
     assert_eq!(rank0.join().unwrap().generation(), 1);
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
     drop(frozen);
+}
+
+/// Each rank reports the port its `/metrics` bound; the targets file lists
+/// the ranks that reported, at those ports, rewritten at each report; a
+/// second report and port 0 are ignored.
+#[test]
+fn reported_metrics_ports_become_the_prometheus_targets() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap().to_string();
+    let (mut c, ep) = serve(2, &["--out-dir", &out]);
+    let file = dir.path().join("prometheus-targets.json");
+    let ep1 = ep.clone();
+    let other = std::thread::spawn(move || {
+        let s = Session::join(&ep1, TOKEN, 1, Some(1), None, T).unwrap();
+        s.wait_start(T).unwrap();
+        s
+    });
+    let s0 = Session::join(&ep, TOKEN, 0, Some(0), None, T).unwrap();
+    s0.send_bootstrap(b"x").unwrap();
+    s0.wait_start(T).unwrap();
+    let s1 = other.join().unwrap();
+    let host = nf_worker::env::local_hostname().unwrap_or_else(|| "localhost".into());
+    let listed = || -> Vec<(String, String)> {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&file).unwrap_or_default()).unwrap_or_default();
+        let groups = v.as_array().cloned().unwrap_or_default();
+        groups.iter().map(|g| (g["labels"]["rank"].to_string(), g["targets"][0].to_string())).collect()
+    };
+    let wait = |want: Vec<(String, String)>| {
+        let t = Instant::now();
+        while listed() != want {
+            assert!(t.elapsed() < T, "targets {:?}, want {want:?}\n{}", listed(), c.dump());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    let entry = |rank: usize, port: u16| (format!("\"{rank}\""), format!("\"{host}:{port}\""));
+    assert!(!file.exists(), "no rank has reported yet");
+    s1.reporter().metrics_port(41001).unwrap();
+    wait(vec![entry(1, 41001)]);
+    s0.reporter().metrics_port(0).unwrap();
+    s0.reporter().metrics_port(41000).unwrap();
+    s1.reporter().metrics_port(41999).unwrap();
+    wait(vec![entry(0, 41000), entry(1, 41001)]);
+    c.wait_stderr("ignoring a Metrics report of port 41999 from rank 1", T);
+    c.wait_stderr("ignoring a Metrics report of port 0 from rank 0", T);
+    s0.done(0, "ok").unwrap();
+    s1.done(0, "ok").unwrap();
+    assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
 }

@@ -11,15 +11,15 @@
 //! the fault-injection job of coordinator/tests, the in-process Parquet
 //! fixtures of worker/tests, the dashboard readers of tests/tests.
 //!
-//! **Ports.** A child that can bind port 0 is given 0 and its address is
-//! read back from the line it prints (`coordinator: rendezvous listening on
+//! **Ports.** Every child binds a port the kernel picks (`--rdzv-port 0`,
+//! `--metrics-port any`, `metrics.port = "any"`) and its address is read
+//! back from the line it prints (`coordinator: rendezvous listening on
 //! 127.0.0.1:PORT`, `rank R: metrics listening on ...`, see
-//! docs/observability.md): [`Proc::listening`]. A metrics endpoint's port 0
-//! means "off", and in a launched job the coordinator (writing the
-//! Prometheus targets) and every rank agree on `metrics.port + local_rank`
-//! before any of them starts; those ports are picked by [`Ports::reserve`]
-//! (below the ephemeral range, held against other tests) and a child that
-//! still finds one taken is started again on others ([`retry_in_use`]).
+//! docs/observability.md): [`Proc::listening`]. The one exception, the
+//! Slurm script that derives endpoints from given ports, takes ports from
+//! [`Ports::reserve`] (below the ephemeral range, held against other tests)
+//! and a child that still finds one taken is started again on others
+//! ([`retry_in_use`]).
 //!
 //! Modules:
 //! - [`bins`] — the repository, and the built binaries (`NF_TEST_BIN_DIR`).

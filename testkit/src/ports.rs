@@ -1,29 +1,30 @@
 //! The ports the tests' children listen on.
 //!
-//! Port 0 wherever the child can take it: the coordinator's rendezvous
-//! (`--rdzv-port 0`) and Prometheus (`--web.listen-address=127.0.0.1:0`)
-//! bind a port the kernel picks and print it; [`listening_addr`] reads our
-//! binaries' stable line, `<who>: <what> listening on <addr>`:
+//! Port 0 (or `any`) wherever the child takes it, which is everywhere but
+//! one script: the coordinator's rendezvous (`--rdzv-port 0`), its job
+//! metrics (`--metrics-port any`), the workers' `/metrics`
+//! (`metrics.port = "any"`: each rank reports the port it bound to the
+//! coordinator, whose `prometheus-targets.json` lists them) and Prometheus
+//! (`--web.listen-address=127.0.0.1:0`) bind a port the kernel picks and
+//! print it; [`listening_addr`] reads our binaries' stable line,
+//! `<who>: <what> listening on <addr>`:
 //!
 //! ```text
 //! coordinator: rendezvous listening on 127.0.0.1:41234
-//! coordinator: metrics listening on 127.0.0.1:9399
-//! rank 1: metrics listening on 127.0.0.1:9401
+//! coordinator: metrics listening on 127.0.0.1:39399
+//! rank 1: metrics listening on 127.0.0.1:40401
 //! ```
 //!
-//! Picked in advance where it cannot: for both metrics endpoints port 0
-//! means "off" (`metrics.port`, `--metrics-port`), and in a launched job the
-//! coordinator's `prometheus-targets.json` and every rank compute
-//! `metrics.port + local_rank` from the config before any rank binds (under
-//! deploy/slurm/train.sbatch the script also derives the rendezvous
-//! endpoint and the coordinator's target from its ports). Bind-and-release
-//! races: another test's pick or an outgoing connection's ephemeral port
-//! can take the port before the child binds it. [`Ports::reserve`] narrows
-//! that to nothing the tests do: ports below the kernel's ephemeral range
-//! (no outgoing connection is given one), each held by an OFD lock on a
-//! file that every test process of this host shares, until dropped. A child
-//! that still finds one taken (a process outside the tests) says "already
-//! in use"; [`retry_in_use`] then starts it again on other ports.
+//! Picked in advance where it cannot: deploy/slurm/train.sbatch derives the
+//! rendezvous endpoint and the coordinator's target from the ports it is
+//! given. Bind-and-release races: another test's pick or an outgoing
+//! connection's ephemeral port can take the port before the child binds
+//! it. [`Ports::reserve`] narrows that to nothing the tests do: ports below
+//! the kernel's ephemeral range (no outgoing connection is given one), each
+//! held by an OFD lock on a file that every test process of this host
+//! shares, until dropped. A child that still finds one taken (a process
+//! outside the tests) says "already in use"; [`retry_in_use`] then starts
+//! it again on other ports.
 
 use std::fs::File;
 use std::net::SocketAddr;

@@ -51,10 +51,10 @@ const WORKER_METRICS: &[&str] = &[
 ];
 
 /// The `--set`s of job `name` with its data and outputs under `dir`:
-/// `steps` steps, the ranks serving `/metrics` on `port + rank`.
-fn job_sets(dir: &Path, name: &str, steps: u64, port: u16) -> Vec<String> {
+/// `steps` steps, each rank serving `/metrics` on a port the kernel picks.
+fn job_sets(dir: &Path, name: &str, steps: u64) -> Vec<String> {
     let mut sets = tiny_sets(&dir.join("data"), &dir.join("out"));
-    sets.extend([format!("job.name={name}"), format!("job.steps={steps}"), format!("metrics.port={port}")]);
+    sets.extend([format!("job.name={name}"), format!("job.steps={steps}"), "metrics.port=any".into()]);
     sets
 }
 
@@ -86,22 +86,19 @@ fn check_depths(what: &str, text: &str) {
 
 #[test]
 fn threads_job_endpoints_pass_promtool_and_plot() {
-    // Port 0 would turn the ranks' endpoints off: reserved ports, the job
-    // started again on others if one is taken; each rank's address as it printed it.
-    let ((dir, mut job, addrs), _ports) = retry_in_use(2, |ports| {
-        let dir = tempfile::tempdir().unwrap();
-        let mut sets = job_sets(dir.path(), "nf-obs-threads", 8, ports.base());
-        sets.push("checkpoint.every=4".into());
-        let mut cmd = Command::new(bin("coordinator"));
-        cmd.args(["launch", "--cpu", "--world-size", "2", "--config"]).arg(tiny_config());
-        for s in &sets {
-            cmd.args(["--set", s]);
-        }
-        let shown = format!("{cmd:?}");
-        let mut job = Proc::spawn(&mut cmd, &shown);
-        let addrs = [job.listening("rank 0: metrics", T)?, job.listening("rank 1: metrics", T)?];
-        Ok((dir, job, addrs))
-    });
+    // Each rank's address as it printed it (metrics.port = "any").
+    let dir = tempfile::tempdir().unwrap();
+    let mut sets = job_sets(dir.path(), "nf-obs-threads", 8);
+    sets.push("checkpoint.every=4".into());
+    let mut cmd = Command::new(bin("coordinator"));
+    cmd.args(["launch", "--cpu", "--world-size", "2", "--config"]).arg(tiny_config());
+    for s in &sets {
+        cmd.args(["--set", s]);
+    }
+    let shown = format!("{cmd:?}");
+    let mut job = Proc::spawn(&mut cmd, &shown);
+    let addrs = [0, 1]
+        .map(|r| job.listening(&format!("rank {r}: metrics"), T).unwrap_or_else(|e| panic!("{e:?}\n{}", job.dump())));
     for rank in 0..2u16 {
         let addr = addrs[rank as usize].to_string();
         let mut text = String::new();
@@ -206,38 +203,40 @@ fn parse_label_values(q: &str) -> (String, String) {
 #[test]
 fn prometheus_scrapes_a_live_job() {
     let job_name = format!("nf-obs-{}", std::process::id());
-    // The job: a coordinator and two worker processes. Port 0 would turn
-    // their endpoints off, and the coordinator's targets file names the
-    // workers' ports before they bind them: reserved ports (the
-    // coordinator's, then the workers' base), the job started again on
-    // others if one is taken.
-    let ((dir, mut job, coord_addr), _ports) = retry_in_use(3, |ports| {
-        let dir = tempfile::tempdir().unwrap();
-        let mut sets = job_sets(dir.path(), &job_name, 200, ports.port(1));
-        sets.extend(["checkpoint.every=3".to_string(), "parallel.collective_timeout_ms=60000".to_string()]);
-        let mut cmd = Command::new(bin("coordinator"));
-        cmd.args(["launch", "--cpu", "--workers", "2", "--config"])
-            .arg(tiny_config())
-            .arg("--worker-bin")
-            .arg(bin("worker"))
-            .args(["--rdzv-port", "0", "--metrics-port", &ports.port(0).to_string(), "--tee", "all"]);
-        for s in &sets {
-            cmd.args(["--set", s]);
-        }
-        let shown = format!("{cmd:?}");
-        let mut job = Proc::spawn(&mut cmd, &shown);
-        let coord_addr = job.listening("coordinator: metrics", T)?.to_string();
-        // the workers' lines come teed, `[rank r] rank r: metrics listening on ...`
-        for r in 0..2 {
-            job.listening(&format!("rank {r}: metrics"), T)?;
-        }
-        Ok((dir, job, coord_addr))
-    });
+    // The job: a coordinator and two worker processes, every endpoint on a
+    // port the kernel picks; the workers report theirs to the coordinator,
+    // whose targets file lists them.
+    let dir = tempfile::tempdir().unwrap();
+    let mut sets = job_sets(dir.path(), &job_name, 200);
+    sets.extend(["checkpoint.every=3".to_string(), "parallel.collective_timeout_ms=60000".to_string()]);
+    let mut cmd = Command::new(bin("coordinator"));
+    cmd.args(["launch", "--cpu", "--workers", "2", "--config"])
+        .arg(tiny_config())
+        .arg("--worker-bin")
+        .arg(bin("worker"))
+        .args(["--rdzv-port", "0", "--metrics-port", "any", "--tee", "all"]);
+    for s in &sets {
+        cmd.args(["--set", s]);
+    }
+    let shown = format!("{cmd:?}");
+    let mut job = Proc::spawn(&mut cmd, &shown);
+    let listening = |job: &mut Proc, who: &str| {
+        job.listening(who, T).unwrap_or_else(|e| panic!("{e:?}\n{}", job.dump())).to_string()
+    };
+    let coord_addr = listening(&mut job, "coordinator: metrics");
+    // the workers' lines come teed, `[rank r] rank r: metrics listening on ...`
+    let printed: Vec<String> = (0..2).map(|r| listening(&mut job, &format!("rank {r}: metrics"))).collect();
 
     // file_sd, as deploy/slurm/train.sbatch publishes it: the coordinator's
     // targets file linked into targets/, the coordinator's own target beside it
     let targets_file = dir.path().join("out/prometheus-targets.json");
-    wait_for("the coordinator's prometheus-targets.json", T, || job.dump(), || targets_file.is_file());
+    // rewritten as each rank reports the port it bound: wait for both
+    let listed = || -> Vec<String> {
+        let text = std::fs::read_to_string(&targets_file).unwrap_or_default();
+        let v: Value = serde_json::from_str(&text).unwrap_or(Value::Null);
+        v.as_array().into_iter().flatten().filter_map(|g| g["targets"][0].as_str().map(String::from)).collect()
+    };
+    wait_for("prometheus-targets.json to list both ranks", T, || job.dump(), || listed().len() == 2);
     let tdir = dir.path().join("prom/targets");
     std::fs::create_dir_all(&tdir).unwrap();
     std::os::unix::fs::symlink(&targets_file, tdir.join("workers.json")).unwrap();
@@ -261,10 +260,8 @@ fn prometheus_scrapes_a_live_job() {
     let dump = || format!("{}\n--- prometheus ---\n{}", job.dump(), prom.proc.dump());
 
     // promtool on every live endpoint: the coordinator's and the workers' (from the targets file)
-    let targets: Value = serde_json::from_str(&std::fs::read_to_string(&targets_file).unwrap()).unwrap();
-    let worker_addrs: Vec<String> =
-        targets.as_array().unwrap().iter().map(|g| g["targets"][0].as_str().unwrap().to_string()).collect();
-    assert_eq!(worker_addrs.len(), 2, "targets file: {targets}");
+    let worker_addrs = listed();
+    assert_eq!(worker_addrs, printed, "the targets file lists what each rank bound, in rank order");
     let mut text = String::new();
     wait_for("the coordinator's /metrics", T, dump, || {
         text = metrics_text(&coord_addr);

@@ -161,12 +161,102 @@ impl ParallelConfig {
     }
 }
 
+/// `metrics.port`: written as a number (0 = off) or `"any"`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MetricsPort {
+    Off,
+    /// Rank r of a host serves `base + local_rank`.
+    Base(u16),
+    /// Each rank binds a port the kernel picks and reports it (its log line,
+    /// the coordinator's Prometheus targets file).
+    Any,
+}
+
+impl MetricsPort {
+    pub fn is_on(self) -> bool {
+        self != MetricsPort::Off
+    }
+
+    /// The port a rank binds (0: the kernel picks), or None when metrics are
+    /// off; an error names a base port whose ranks run past 65535.
+    pub fn for_local_rank(self, local_rank: usize) -> Result<Option<u16>, String> {
+        match self {
+            MetricsPort::Off => Ok(None),
+            MetricsPort::Any => Ok(Some(0)),
+            MetricsPort::Base(b) => u16::try_from(b as usize + local_rank).map(Some).map_err(|_| {
+                format!(
+                    "metrics.port = {b}: local rank {local_rank} would serve port {}, past 65535",
+                    b as usize + local_rank
+                )
+            }),
+        }
+    }
+}
+
+impl std::fmt::Display for MetricsPort {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            MetricsPort::Off => f.write_str("0"),
+            MetricsPort::Base(p) => write!(f, "{p}"),
+            MetricsPort::Any => f.write_str("any"),
+        }
+    }
+}
+
+/// `--metrics-port`-style text: a port, 0 (off) or `any`.
+impl std::str::FromStr for MetricsPort {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "any" => Ok(MetricsPort::Any),
+            "0" => Ok(MetricsPort::Off),
+            t => t
+                .parse::<u16>()
+                .map(MetricsPort::Base)
+                .map_err(|_| format!("expected a port 1..=65535, 0 (off) or \"any\", got {t:?}")),
+        }
+    }
+}
+
+impl Serialize for MetricsPort {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            MetricsPort::Off => s.serialize_u16(0),
+            MetricsPort::Base(p) => s.serialize_u16(*p),
+            MetricsPort::Any => s.serialize_str("any"),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for MetricsPort {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Num(i64),
+            Text(String),
+        }
+        let bad = |what: String| {
+            serde::de::Error::custom(format!("expected a port 1..=65535, 0 (off) or \"any\", got {what}"))
+        };
+        match Raw::deserialize(d).map_err(|_| bad("another type".into()))? {
+            Raw::Num(0) => Ok(MetricsPort::Off),
+            Raw::Num(n) => u16::try_from(n).map(MetricsPort::Base).map_err(|_| bad(n.to_string())),
+            Raw::Text(t) if t == "any" => Ok(MetricsPort::Any),
+            Raw::Text(t) => Err(bad(format!("{t:?}"))),
+        }
+    }
+}
+
 /// `[metrics]`
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MetricsConfig {
-    /// Base port of `/metrics`; rank r of a host serves `port + local_rank`; 0 = off.
-    pub port: u16,
+    /// Where `/metrics` is served: a base port (rank r of a host serves
+    /// `port + local_rank`), `"any"` (each rank binds a port the kernel
+    /// picks, for jobs sharing a host), or 0 = off.
+    pub port: MetricsPort,
     /// Address to bind (`0.0.0.0` to be scraped from other hosts).
     pub bind: String,
     /// Device peak FLOP/s for MFU; 0 = measure a matmul at start-up.
@@ -175,7 +265,7 @@ pub struct MetricsConfig {
 
 impl Default for MetricsConfig {
     fn default() -> Self {
-        Self { port: 9400, bind: "127.0.0.1".into(), peak_flops: 0.0 }
+        Self { port: MetricsPort::Base(9400), bind: "127.0.0.1".into(), peak_flops: 0.0 }
     }
 }
 
@@ -431,5 +521,31 @@ mod tests {
         let e = RunConfig::from_toml_str("", "t", &["parallel.batch_size=0".into()]).unwrap_err().to_string();
         assert!(e.contains("batch_size"), "{e}");
         assert!(RunConfig::from_toml_str("", "t", &["novalue".into()]).is_err());
+    }
+
+    /// `metrics.port`: a base port, 0 (off) or "any", from a file or `--set`,
+    /// printed back as written; anything else is refused naming the value.
+    #[test]
+    fn metrics_port_is_a_number_zero_or_any() {
+        for (set, want) in [("9500", MetricsPort::Base(9500)), ("0", MetricsPort::Off), ("any", MetricsPort::Any)] {
+            let c = RunConfig::from_toml_str("", "t", &[format!("metrics.port={set}")]).unwrap();
+            assert_eq!(c.metrics.port, want, "{set}");
+            assert_eq!(RunConfig::from_toml_str(&c.to_toml(), "printed", &[]).unwrap(), c);
+        }
+        let c = RunConfig::from_toml_str("[metrics]\nport = \"any\"\n", "t", &[]).unwrap();
+        assert_eq!(c.metrics.port, MetricsPort::Any);
+        for bad in ["70000", "-1", "auto", "\"9400\""] {
+            let e = RunConfig::from_toml_str("", "t", &[format!("metrics.port={bad}")]).unwrap_err().to_string();
+            assert!(e.contains("metrics.port") && e.contains("\"any\""), "{bad}: {e}");
+        }
+        assert_eq!("any".parse(), Ok(MetricsPort::Any));
+        assert_eq!("0".parse(), Ok(MetricsPort::Off));
+        assert_eq!("9399".parse(), Ok(MetricsPort::Base(9399)));
+        assert!("x".parse::<MetricsPort>().unwrap_err().contains("\"x\""));
+        assert_eq!(MetricsPort::Base(9400).for_local_rank(3), Ok(Some(9403)));
+        assert_eq!(MetricsPort::Any.for_local_rank(3), Ok(Some(0)));
+        assert_eq!(MetricsPort::Off.for_local_rank(3), Ok(None));
+        let e = MetricsPort::Base(65535).for_local_rank(1).unwrap_err();
+        assert!(e.contains("65535") && e.contains("local rank 1"), "{e}");
     }
 }

@@ -446,7 +446,7 @@ pub fn local_hostname() -> Option<String> {
 }
 
 /// `::1` → `[::1]`, so it can take a `:port`.
-fn bracket_v6(addr: &str) -> String {
+pub fn bracket_v6(addr: &str) -> String {
     if addr.contains(':') && !addr.starts_with('[') {
         format!("[{addr}]")
     } else {

@@ -86,6 +86,7 @@ pub fn run_threads(cfg: &RunConfig, world: usize, stop: Arc<StopFlag>) -> Result
                         device: Device::Cpu,
                         step_counter: Arc::new(AtomicU64::new(0)),
                         stop,
+                        reporter: None,
                     };
                     Trainer::new(&cfg, ctx)?.run()
                 })();
@@ -121,6 +122,7 @@ pub fn run_single(cfg: &RunConfig, stop: Arc<StopFlag>) -> Result<RunSummary, Tr
         },
         step_counter: Arc::new(AtomicU64::new(0)),
         stop,
+        reporter: None,
     };
     Trainer::new(cfg, ctx)?.run()
 }
@@ -232,7 +234,7 @@ pub fn run_in_job(
     let _heartbeats = heartbeats;
     let parallel = Parallelism::new(session.rank(), session.world(), env.local_rank, run.parallel.shard)
         .map_err(|e| TrainError::Config(e.to_string()))?;
-    let ctx = WorkerContext { parallel, collective, device, step_counter, stop };
+    let ctx = WorkerContext { parallel, collective, device, step_counter, stop, reporter: Some(session.reporter()) };
     Trainer::new(run, ctx)?.run()
 }
 

@@ -14,6 +14,8 @@
 //! coord  → Assign{rank, world, generation, job_id}          (once all joined)
 //! rank 0 → Bootstrap{data}   (TCP collective address or NCCL unique id, hex)
 //! coord  → Start{bootstrap}                                  (to every rank)
+//! worker → Metrics{rank, port}    the port its `/metrics` bound (metrics on),
+//!                                   for the coordinator's Prometheus targets file
 //! worker → Heartbeat{rank, step}   every heartbeat interval
 //! coord  → Ack{step}               answers each heartbeat (a worker that hears
 //!                                   nothing for a while has lost its coordinator)
@@ -28,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 /// Version of this protocol; a `Join` with another version is refused.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Largest accepted frame payload. The biggest legitimate message is a
 /// `Bootstrap`/`Start` with an NCCL unique id (128 bytes → 256 hex chars),
@@ -58,6 +60,12 @@ pub enum WorkerMsg {
     Heartbeat {
         rank: usize,
         step: u64,
+    },
+    /// The port this rank's `/metrics` endpoint bound (also when the kernel
+    /// picked it: `metrics.port = "any"`); sent once, after `Start`.
+    Metrics {
+        rank: usize,
+        port: u16,
     },
     Done {
         rank: usize,
@@ -198,6 +206,7 @@ mod tests {
             },
             WorkerMsg::Bootstrap { data: "00ff".into() },
             WorkerMsg::Heartbeat { rank: 2, step: 17 },
+            WorkerMsg::Metrics { rank: 3, port: 40123 },
             WorkerMsg::Done { rank: 0, exit_code: 0, message: "ok".into() },
         ]
     }

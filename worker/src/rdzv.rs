@@ -496,6 +496,12 @@ impl Session {
         Ok(Heartbeats { flag, quit, handle: Some(handle) })
     }
 
+    /// A handle the trainer uses to report what it bound
+    /// ([`Reporter::metrics_port`]); it shares this session's connection.
+    pub fn reporter(&self) -> Reporter {
+        Reporter { shared: self.shared.clone() }
+    }
+
     /// Reports the end of this worker's run (`exit_code` as in [`Exit`]) and
     /// closes the connection. The coordinator finishes the job when every
     /// rank is done with 0.
@@ -512,6 +518,27 @@ impl Session {
         let r = self.shared.send(&WorkerMsg::Done { rank: self.rank(), exit_code, message });
         let _ = self.shared.writer.lock().unwrap_or_else(|p| p.into_inner()).shutdown(Shutdown::Write);
         r
+    }
+}
+
+/// Reports to the coordinator from wherever the trainer runs (a clone of
+/// the session's writer: messages are framed whole under its lock).
+#[derive(Clone)]
+pub struct Reporter {
+    shared: Arc<Shared>,
+}
+
+impl std::fmt::Debug for Reporter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Reporter").field("endpoint", &self.shared.endpoint).field("rank", &self.shared.rank).finish()
+    }
+}
+
+impl Reporter {
+    /// The port this rank's `/metrics` bound: the coordinator lists it in its
+    /// Prometheus targets file (`metrics.port = "any"` included).
+    pub fn metrics_port(&self, port: u16) -> Result<(), RdzvError> {
+        self.shared.send(&WorkerMsg::Metrics { rank: self.shared.rank, port })
     }
 }
 

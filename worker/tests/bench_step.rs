@@ -20,6 +20,7 @@ fn ctx() -> WorkerContext {
         device: Device::Cpu,
         step_counter: Arc::default(),
         stop: common::stop(),
+        reporter: None,
     }
 }
 

@@ -43,21 +43,18 @@ pub fn rendezvous_addr(c: &mut Proc, within: Duration) -> String {
 }
 
 /// `coordinator serve --world-size N` (rendezvous on port 0) serving job
-/// metrics on a reserved port, plus `extra` arguments: the coordinator, the
-/// rendezvous address and the metrics address, each as it printed them.
-/// Started again on another port while the metrics port is taken.
-pub fn serve_with_metrics(world: usize, extra: &[&str], within: Duration) -> (Proc, String, String, Ports) {
-    let ((c, ep, metrics), ports) = retry_in_use(1, |ports| {
-        let (w, mport) = (world.to_string(), ports.base().to_string());
-        let mut args =
-            vec!["serve", "--world-size", &w, "--rdzv-host", "127.0.0.1", "--rdzv-port", "0", "--metrics-port", &mport];
-        args.extend_from_slice(extra);
-        let mut c = coordinator(&args, &[("NF_JOB_TOKEN", TOKEN)]);
-        let ep = rendezvous_addr(&mut c, within);
-        let metrics = c.listening("coordinator: metrics", within)?.to_string();
-        Ok((c, ep, metrics))
-    });
-    (c, ep, metrics, ports)
+/// metrics on a port the kernel picks, plus `extra` arguments: the
+/// coordinator, the rendezvous address and the metrics address, each as it
+/// printed them.
+pub fn serve_with_metrics(world: usize, extra: &[&str], within: Duration) -> (Proc, String, String) {
+    let w = world.to_string();
+    let mut args =
+        vec!["serve", "--world-size", &w, "--rdzv-host", "127.0.0.1", "--rdzv-port", "0", "--metrics-port", "any"];
+    args.extend_from_slice(extra);
+    let mut c = coordinator(&args, &[("NF_JOB_TOKEN", TOKEN)]);
+    let ep = rendezvous_addr(&mut c, within);
+    let metrics = c.listening("coordinator: metrics", within).unwrap_or_else(|e| panic!("{e:?}\n{}", c.dump()));
+    (c, ep, metrics.to_string())
 }
 
 /// A valid Join for `rank` (None = let the coordinator assign).

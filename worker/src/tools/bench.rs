@@ -195,7 +195,7 @@ pub fn bench_run_config(o: &BenchOptions, device: &Device) -> RunConfig {
     cfg.job.out_dir = std::env::temp_dir().join(format!("nf-bench-{}", std::process::id())).display().to_string();
     cfg.checkpoint.resume = crate::checkpoint::Resume::None;
     cfg.checkpoint.save_final = false;
-    cfg.metrics.port = 0;
+    cfg.metrics.port = crate::config::MetricsPort::Off;
     cfg.kernels = nf_model::kernels::current();
     cfg
 }
@@ -219,6 +219,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> Result<BenchResult, Train
         device: device.clone(),
         step_counter: Default::default(),
         stop: Default::default(),
+        reporter: None,
     };
     let mut pool_stages_gib = vec![];
     let mut stage = |name: &'static str, read: Option<(f64, f64)>| {

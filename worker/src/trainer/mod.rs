@@ -130,6 +130,9 @@ pub struct WorkerContext {
     /// Steps completed, read by the heartbeat thread.
     pub step_counter: Arc<AtomicU64>,
     pub stop: Arc<StopFlag>,
+    /// The rendezvous session's reporter (in a launched job): the trainer
+    /// tells the coordinator the port its `/metrics` bound.
+    pub reporter: Option<crate::rdzv::Reporter>,
 }
 
 /// The end of a run.
@@ -232,7 +235,7 @@ impl Trainer {
     }
 
     fn build(cfg: &RunConfig, ctx: WorkerContext, fixed: Option<nf_model::Batch>) -> Result<Self, TrainError> {
-        let WorkerContext { parallel: par, collective: mut coll, device, step_counter, stop } = ctx;
+        let WorkerContext { parallel: par, collective: mut coll, device, step_counter, stop, reporter } = ctx;
         cfg.validate().map_err(|e| TrainError::Config(e.to_string()))?;
         // the launch applied them before opening the device (crate::launch::apply_kernels); a trainer
         // built directly (the bench, tests) gets them here
@@ -365,17 +368,25 @@ impl Trainer {
         // Metrics and console.
         let backend = coll.backend();
         let dev_name = if device.is_cpu() { "cpu".to_string() } else { format!("cuda:{}", par.local_rank) };
-        let (metrics, server): (Arc<dyn Metrics>, Option<MetricsServer>) = if cfg.metrics.port > 0 {
+        let port = cfg.metrics.port.for_local_rank(par.local_rank).map_err(TrainError::Config)?;
+        let (metrics, server): (Arc<dyn Metrics>, Option<MetricsServer>) = if let Some(port) = port {
             let pm = Arc::new(
                 PromMetrics::new(par.rank, cfg.model.mcp.depths, cfg.model.has_actions(), backend, &dev_name)
                     .map_err(|e| TrainError::Config(format!("metrics: {e}")))?,
             );
-            let addr = format!("{}:{}", cfg.metrics.bind, cfg.metrics.port as usize + par.local_rank);
+            let addr = format!("{}:{port}", crate::env::bracket_v6(&cfg.metrics.bind));
             let render = pm.clone();
-            let srv = MetricsServer::start(&addr, Arc::new(move || render.render()))
-                .map_err(|e| TrainError::Config(format!("metrics endpoint {addr}: {e}")))?;
+            let srv = MetricsServer::start(&addr, Arc::new(move || render.render())).map_err(|e| {
+                TrainError::Config(format!("metrics endpoint {addr} (metrics.port, metrics.bind): {e}"))
+            })?;
             // A stable line, whatever RUST_LOG says (docs/observability.md).
             eprintln!("rank {}: metrics listening on {}", par.rank, srv.addr());
+            if let Some(r) = &reporter {
+                // Training matters more than its scrape target: a lost report is a warning.
+                if let Err(e) = r.metrics_port(srv.addr().port()) {
+                    tracing::warn!("rank {}: cannot report the metrics port to the coordinator: {e}", par.rank);
+                }
+            }
             (pm, Some(srv))
         } else {
             (Arc::new(NoMetrics), None)
