@@ -43,13 +43,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let e_dk = rel(g.get(k.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap())?;
         let e_dv = rel(g.get(v.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap())?;
         for (what, e) in [("out", e_out), ("dq", e_dq), ("dk", e_dk), ("dv", e_dv)] {
-            rows.push(Row {
-                what: format!("flash self-attn D={d} L={l} M={m} w={window}: {what}"),
-                err: e,
-                tol: 2e-2,
-                fused_ms: 0.0,
-                composite_ms: 0.0,
-            });
+            rows.push(Row::untimed(format!("flash self-attn D={d} L={l} M={m} w={window}: {what}"), e, 2e-2));
         }
     }
     {
@@ -69,22 +63,10 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let reff =
             ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, None)?.transpose(1, 2)?;
         let gr = (&reff * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: "flash cross-attn Lq=150 Lk=77: out".into(),
-            err: rel(&out, &reff)?,
-            tol: 2e-2,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("flash cross-attn Lq=150 Lk=77: out", rel(&out, &reff)?, 2e-2));
         for (what, a, r) in [("dq", &q, &qv), ("dk", &k, &kv), ("dv", &v, &vv)] {
             let e = rel(g.get(a.as_tensor()).unwrap(), gr.get(r.as_tensor()).unwrap())?;
-            rows.push(Row {
-                what: format!("flash cross-attn: {what}"),
-                err: e,
-                tol: 2e-2,
-                fused_ms: 0.0,
-                composite_ms: 0.0,
-            });
+            rows.push(Row::untimed(format!("flash cross-attn: {what}"), e, 2e-2));
         }
     }
 

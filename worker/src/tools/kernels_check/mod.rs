@@ -57,6 +57,13 @@ pub struct Row {
     pub composite_ms: f64,
 }
 
+impl Row {
+    /// A correctness row (no timings).
+    pub fn untimed(what: impl Into<String>, err: f64, tol: f64) -> Row {
+        Row { what: what.into(), err, tol, fused_ms: 0.0, composite_ms: 0.0 }
+    }
+}
+
 /// Token → group map for `runs` consecutive groups of `run` tokens.
 pub(super) fn groups(runs: &[usize], dev: &Device) -> candle_core::Result<(GroupIndex, Tensor)> {
     let mut rg = vec![];

@@ -24,27 +24,17 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let yr =
             ops::ln_modulate(x.as_tensor(), &et.narrow(2, 0, 1)?.squeeze(2)?, &et.narrow(2, 1, 1)?.squeeze(2)?, 1e-6)?;
         let gr = (&yr * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: "LN-modulate f32: out".into(),
-            err: rel(&y, &yr)?,
-            tol: 1e-5,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "LN-modulate f32: dx".into(),
-            err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
-            tol: 1e-4,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "LN-modulate f32: de".into(),
-            err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
-            tol: 1e-4,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("LN-modulate f32: out", rel(&y, &yr)?, 1e-5));
+        rows.push(Row::untimed(
+            "LN-modulate f32: dx",
+            rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
+            1e-4,
+        ));
+        rows.push(Row::untimed(
+            "LN-modulate f32: de",
+            rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
+            1e-4,
+        ));
     }
     {
         // groups longer than a block's 32 token slices, and D = 100 (not a multiple of the block's 32 columns)
@@ -60,25 +50,21 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let yr =
             ops::ln_modulate(x.as_tensor(), &et.narrow(2, 3, 1)?.squeeze(2)?, &et.narrow(2, 4, 1)?.squeeze(2)?, 1e-6)?;
         let gr = (&yr * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: "LN-modulate f32, groups of 300/77/1000 tokens: de".into(),
-            err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
-            tol: 1e-4,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(
+            "LN-modulate f32, groups of 300/77/1000 tokens: de",
+            rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
+            1e-4,
+        ));
         let yv = Var::from_tensor(&randn(rng, &[1, lg, dg], dev, DType::F32)?)?;
         let o = x.as_tensor().apply_op3(yv.as_tensor(), e.as_tensor(), Gated { ig: 2, seq: lg, idx })?;
         let g = (&o * &r)?.sum_all()?.backward()?;
         let or = ops::gated_residual(x.as_tensor(), yv.as_tensor(), &et.narrow(2, 2, 1)?.squeeze(2)?)?;
         let gr = (&or * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: "gated residual f32, groups of 300/77/1000 tokens: de".into(),
-            err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
-            tol: 1e-5,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(
+            "gated residual f32, groups of 300/77/1000 tokens: de",
+            rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
+            1e-5,
+        ));
     }
     {
         let yv = Var::from_tensor(&randn(rng, &[b, l, dm], dev, DType::F32)?)?;
@@ -87,27 +73,17 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let et = etok(e.as_tensor())?;
         let or = ops::gated_residual(x.as_tensor(), yv.as_tensor(), &et.narrow(2, 2, 1)?.squeeze(2)?)?;
         let gr = (&or * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: "gated residual f32: out".into(),
-            err: rel(&o, &or)?,
-            tol: 1e-6,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "gated residual f32: dy".into(),
-            err: rel(g.get(yv.as_tensor()).unwrap(), gr.get(yv.as_tensor()).unwrap())?,
-            tol: 1e-6,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "gated residual f32: de".into(),
-            err: rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
-            tol: 1e-5,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("gated residual f32: out", rel(&o, &or)?, 1e-6));
+        rows.push(Row::untimed(
+            "gated residual f32: dy",
+            rel(g.get(yv.as_tensor()).unwrap(), gr.get(yv.as_tensor()).unwrap())?,
+            1e-6,
+        ));
+        rows.push(Row::untimed(
+            "gated residual f32: de",
+            rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
+            1e-5,
+        ));
     }
     {
         let (heads, dh) = (4usize, dm / 4);
@@ -122,27 +98,17 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             let yr = if use_rope { ops::rope_interleaved(&n, &rope.cos, &rope.sin)? } else { n }.reshape((b, l, dm))?;
             let gr = (&yr * &r)?.sum_all()?.backward()?;
             let tag = if use_rope { "RMSNorm+RoPE" } else { "RMSNorm" };
-            rows.push(Row {
-                what: format!("{tag} f32: out"),
-                err: rel(&y, &yr)?,
-                tol: 1e-5,
-                fused_ms: 0.0,
-                composite_ms: 0.0,
-            });
-            rows.push(Row {
-                what: format!("{tag} f32: dx"),
-                err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
-                tol: 1e-4,
-                fused_ms: 0.0,
-                composite_ms: 0.0,
-            });
-            rows.push(Row {
-                what: format!("{tag} f32: dw"),
-                err: rel(g.get(w.as_tensor()).unwrap(), gr.get(w.as_tensor()).unwrap())?,
-                tol: 1e-4,
-                fused_ms: 0.0,
-                composite_ms: 0.0,
-            });
+            rows.push(Row::untimed(format!("{tag} f32: out"), rel(&y, &yr)?, 1e-5));
+            rows.push(Row::untimed(
+                format!("{tag} f32: dx"),
+                rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
+                1e-4,
+            ));
+            rows.push(Row::untimed(
+                format!("{tag} f32: dw"),
+                rel(g.get(w.as_tensor()).unwrap(), gr.get(w.as_tensor()).unwrap())?,
+                1e-4,
+            ));
         }
     }
     {
@@ -150,20 +116,12 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let g = (&y * &r)?.sum_all()?.backward()?;
         let yr = x.as_tensor().gelu()?;
         let gr = (&yr * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: "GELU f32: out".into(),
-            err: rel(&y, &yr)?,
-            tol: 1e-5,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "GELU f32: dx".into(),
-            err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
-            tol: 1e-4,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("GELU f32: out", rel(&y, &yr)?, 1e-5));
+        rows.push(Row::untimed(
+            "GELU f32: dx",
+            rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
+            1e-4,
+        ));
     }
 
     {
@@ -177,34 +135,22 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             xn.broadcast_mul(wv.as_tensor())?.broadcast_add(bv.as_tensor())?
         };
         let gr = (&yr * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: "LN affine f32: out".into(),
-            err: rel(&y, &yr)?,
-            tol: 1e-5,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "LN affine f32: dx".into(),
-            err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
-            tol: 1e-4,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "LN affine f32: dw".into(),
-            err: rel(g.get(wv.as_tensor()).unwrap(), gr.get(wv.as_tensor()).unwrap())?,
-            tol: 1e-4,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "LN affine f32: db".into(),
-            err: rel(g.get(bv.as_tensor()).unwrap(), gr.get(bv.as_tensor()).unwrap())?,
-            tol: 1e-4,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("LN affine f32: out", rel(&y, &yr)?, 1e-5));
+        rows.push(Row::untimed(
+            "LN affine f32: dx",
+            rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
+            1e-4,
+        ));
+        rows.push(Row::untimed(
+            "LN affine f32: dw",
+            rel(g.get(wv.as_tensor()).unwrap(), gr.get(wv.as_tensor()).unwrap())?,
+            1e-4,
+        ));
+        rows.push(Row::untimed(
+            "LN affine f32: db",
+            rel(g.get(bv.as_tensor()).unwrap(), gr.get(bv.as_tensor()).unwrap())?,
+            1e-4,
+        ));
     }
     {
         // fused AdamW vs the composite update, 3 steps
@@ -220,20 +166,12 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             fused.step_parts(&[(0, g.narrow(0, 0, k)?), (k, g.narrow(0, k, n - k)?)], 0.7, 1e-3 * (i + 1) as f64)?;
             comp.step(&g.to_device(&Device::Cpu)?, 0.7, 1e-3 * (i + 1) as f64)?;
         }
-        rows.push(Row {
-            what: "AdamW fused f32: master".into(),
-            err: rel(&fused.master.to_device(&Device::Cpu)?, &comp.master)?,
-            tol: 1e-6,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "AdamW fused f32: exp_avg_sq".into(),
-            err: rel(&fused.v.to_device(&Device::Cpu)?, &comp.v)?,
-            tol: 1e-6,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(
+            "AdamW fused f32: master",
+            rel(&fused.master.to_device(&Device::Cpu)?, &comp.master)?,
+            1e-6,
+        ));
+        rows.push(Row::untimed("AdamW fused f32: exp_avg_sq", rel(&fused.v.to_device(&Device::Cpu)?, &comp.v)?, 1e-6));
     }
     {
         // the Linear's bias add: rows of 300 (not a multiple of the block), 1001 rows (> one chunk of the bias gradient)
@@ -244,27 +182,17 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let g = (&y * &r)?.sum_all()?.backward()?;
         let yr = x.as_tensor().broadcast_add(bv.as_tensor())?;
         let gr = (&yr * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: "bias add f32: out".into(),
-            err: rel(&y, &yr)?,
-            tol: 1e-7,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "bias add f32: dx".into(),
-            err: rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
-            tol: 1e-7,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "bias add f32: db".into(),
-            err: rel(g.get(bv.as_tensor()).unwrap(), gr.get(bv.as_tensor()).unwrap())?,
-            tol: 1e-5,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("bias add f32: out", rel(&y, &yr)?, 1e-7));
+        rows.push(Row::untimed(
+            "bias add f32: dx",
+            rel(g.get(x.as_tensor()).unwrap(), gr.get(x.as_tensor()).unwrap())?,
+            1e-7,
+        ));
+        rows.push(Row::untimed(
+            "bias add f32: db",
+            rel(g.get(bv.as_tensor()).unwrap(), gr.get(bv.as_tensor()).unwrap())?,
+            1e-5,
+        ));
     }
     {
         // the cuBLASLt Linear (bias in the epilogue) against the f32 composite, and run twice: the same bits
@@ -285,41 +213,23 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let yr = xr.as_tensor().matmul(&wr.as_tensor().t()?)?.broadcast_add(br.as_tensor())?;
         let gr = (&yr * &r)?.sum_all()?.backward()?;
         let d = |t: &Tensor| (t.to_dtype(DType::F64)? - y.to_dtype(DType::F64)?)?.abs()?.max_all()?.to_scalar::<f64>();
-        rows.push(Row {
-            what: "Linear cuBLASLt bf16: out".into(),
-            err: rel(&y, &yr)?,
-            tol: 1e-2,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "Linear cuBLASLt bf16: twice, max |diff|".into(),
-            err: d(&y2)?,
-            tol: 0.0,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "Linear cuBLASLt bf16: dx".into(),
-            err: rel(g.get(x.as_tensor()).unwrap(), gr.get(xr.as_tensor()).unwrap())?,
-            tol: 1e-2,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "Linear cuBLASLt bf16: dW".into(),
-            err: rel(g.get(w.as_tensor()).unwrap(), gr.get(wr.as_tensor()).unwrap())?,
-            tol: 1e-2,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
-        rows.push(Row {
-            what: "Linear cuBLASLt bf16: db".into(),
-            err: rel(g.get(bv.as_tensor()).unwrap(), gr.get(br.as_tensor()).unwrap())?,
-            tol: 1e-2,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("Linear cuBLASLt bf16: out", rel(&y, &yr)?, 1e-2));
+        rows.push(Row::untimed("Linear cuBLASLt bf16: twice, max |diff|", d(&y2)?, 0.0));
+        rows.push(Row::untimed(
+            "Linear cuBLASLt bf16: dx",
+            rel(g.get(x.as_tensor()).unwrap(), gr.get(xr.as_tensor()).unwrap())?,
+            1e-2,
+        ));
+        rows.push(Row::untimed(
+            "Linear cuBLASLt bf16: dW",
+            rel(g.get(w.as_tensor()).unwrap(), gr.get(wr.as_tensor()).unwrap())?,
+            1e-2,
+        ));
+        rows.push(Row::untimed(
+            "Linear cuBLASLt bf16: db",
+            rel(g.get(bv.as_tensor()).unwrap(), gr.get(br.as_tensor()).unwrap())?,
+            1e-2,
+        ));
     }
     {
         // a world of one steps from bf16 gradients as they are: the same bits as from their f32 copies
@@ -336,13 +246,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             from32.step(&g.to_dtype(DType::F32)?, 0.7, lr)?;
         }
         let diff = (&from16.master - &from32.master)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
-        rows.push(Row {
-            what: "AdamW from bf16 gradients = from f32 copies (max abs diff)".into(),
-            err: diff,
-            tol: 0.0,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("AdamW from bf16 gradients = from f32 copies (max abs diff)", diff, 0.0));
     }
     {
         // squared norms read in place (f32 and bf16, parts of several rows) vs f64 on the host
@@ -356,13 +260,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             .map(|p| p.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_device(&Device::Cpu)?.to_scalar::<f64>())
             .sum::<candle_core::Result<f64>>()?;
         let got = crate::flat::sumsq_parts(&parts)?;
-        rows.push(Row {
-            what: "squared norm of f32 + bf16 parts (in-place rows)".into(),
-            err: (got - want).abs() / want,
-            tol: 1e-5,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed("squared norm of f32 + bf16 parts (in-place rows)", (got - want).abs() / want, 1e-5));
     }
     for dt in [DType::BF16, DType::F32] {
         // master values into a parameter in place: the same values as to_dtype
@@ -372,13 +270,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let want = src.narrow(0, 3000, 2000)?.reshape((40, 50))?.to_dtype(dt)?;
         let diff =
             (param.to_dtype(DType::F32)? - want.to_dtype(DType::F32)?)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
-        rows.push(Row {
-            what: format!("master into a {dt:?} parameter in place (max abs diff)"),
-            err: diff,
-            tol: 0.0,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(format!("master into a {dt:?} parameter in place (max abs diff)"), diff, 0.0));
     }
     multi_rows(rng, dev, rows)?;
     bf16_rows(rng, dev, rows)?;
@@ -409,13 +301,11 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
                 .collect::<candle_core::Result<Vec<_>>>()?;
             Tensor::cat(&parts, 0)
         };
-        rows.push(Row {
-            what: "block recompute f32: every parameter's gradient".into(),
-            err: rel(&grads(&ckpt)?, &grads(&plain)?)?,
-            tol: 1e-5,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(
+            "block recompute f32: every parameter's gradient",
+            rel(&grads(&ckpt)?, &grads(&plain)?)?,
+            1e-5,
+        ));
     }
 
     Ok(())

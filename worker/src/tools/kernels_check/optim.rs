@@ -70,22 +70,14 @@ pub(super) fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> ca
             }
             Tensor::cat(&[&o.master, &o.m, &o.v], 0)
         })?;
-        rows.push(Row {
-            what: format!("AdamW multi-tensor = per part, {dt:?} gradients, 7 parts (max abs diff)"),
-            err: diff,
-            tol: 0.0,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(
+            format!("AdamW multi-tensor = per part, {dt:?} gradients, 7 parts (max abs diff)"),
+            diff,
+            0.0,
+        ));
         let parts: Vec<Tensor> = cut(&grads[0])?.into_iter().map(|(_, g)| g).collect();
         let diff = run_both(&mut |_| Tensor::new(&[crate::flat::sumsq_parts(&parts)?], &Device::Cpu))?;
-        rows.push(Row {
-            what: format!("squared norm multi-tensor = per part, {dt:?}, 7 parts (abs diff)"),
-            err: diff,
-            tol: 0.0,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(format!("squared norm multi-tensor = per part, {dt:?}, 7 parts (abs diff)"), diff, 0.0));
         let params = sizes
             .iter()
             .filter(|&&k| k > 0)
@@ -105,13 +97,11 @@ pub(super) fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> ca
             candle_core::bail!("the multi-tensor cast refused parameters of one dtype");
         }
         let got = Tensor::cat(&params, 0)?.to_dtype(DType::F32)?;
-        rows.push(Row {
-            what: format!("master into {dt:?} parameters, multi-tensor = to_dtype (max abs diff)"),
-            err: maxdiff(&got, &p0.to_dtype(dt)?.to_dtype(DType::F32)?)?,
-            tol: 0.0,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(
+            format!("master into {dt:?} parameters, multi-tensor = to_dtype (max abs diff)"),
+            maxdiff(&got, &p0.to_dtype(dt)?.to_dtype(DType::F32)?)?,
+            0.0,
+        ));
         // the step writing the parameters as it goes = the step, then the cast
         for pdt in [DType::F32, DType::BF16] {
             let fresh = || {
@@ -201,15 +191,9 @@ pub(super) fn pool_rows(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Resul
     rows.push(match got {
         Ok(t) => {
             drop(t);
-            Row { what: what("allocated".into()), err: 0.0, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 }
+            Row::untimed(what("allocated".into()), 0.0, 0.0)
         }
-        Err(e) => Row {
-            what: what(format!("failed: {}", e.to_string().lines().next().unwrap_or(""))),
-            err: 1.0,
-            tol: 0.0,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        },
+        Err(e) => Row::untimed(what(format!("failed: {}", e.to_string().lines().next().unwrap_or(""))), 1.0, 0.0),
     });
     nf_model::cuda::pool::trim(cuda)
 }
@@ -282,23 +266,11 @@ pub(super) fn bf16_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> can
     let mut check = |what: &str, y16: Tensor, y32: Tensor, inputs: &[(&Var, &Var)]| -> candle_core::Result<()> {
         let g16 = (y16.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
         let g32 = (&y32 * &r)?.sum_all()?.backward()?;
-        rows.push(Row {
-            what: format!("{what} bf16 (8-wide): out"),
-            err: rel(&y16, &y32)?,
-            tol: 1e-2,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(format!("{what} bf16 (8-wide): out"), rel(&y16, &y32)?, 1e-2));
         for (i, (a, c)) in inputs.iter().enumerate() {
             let (ga, gc) = (g16.get(a.as_tensor()), g32.get(c.as_tensor()));
             let (Some(ga), Some(gc)) = (ga, gc) else { candle_core::bail!("{what}: input {i} got no gradient") };
-            rows.push(Row {
-                what: format!("{what} bf16 (8-wide): d input {i}"),
-                err: rel(ga, gc)?,
-                tol: 1e-2,
-                fused_ms: 0.0,
-                composite_ms: 0.0,
-            });
+            rows.push(Row::untimed(format!("{what} bf16 (8-wide): d input {i}"), rel(ga, gc)?, 1e-2));
         }
         Ok(())
     };

@@ -121,13 +121,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         };
         let (a, b2) = (dw()?.to_dtype(DType::F32)?, dw()?.to_dtype(DType::F32)?);
         let diff = (&a - &b2)?.abs()?.max_all()?.to_scalar::<f32>()? as f64;
-        rows.push(Row {
-            what: format!("RMSNorm+RoPE bf16 (1, {l}, {d5}): dw twice, max |diff|"),
-            err: diff,
-            tol: 0.0,
-            fused_ms: 0.0,
-            composite_ms: 0.0,
-        });
+        rows.push(Row::untimed(format!("RMSNorm+RoPE bf16 (1, {l}, {d5}): dw twice, max |diff|"), diff, 0.0));
         // the op's backward alone (forward once, outside the graph), against its forward
         use candle_core::CustomOp2;
         let op = RmsRope::new(1e-6, dh5, l, Some((rope5.cos.clone(), rope5.sin.clone())));
