@@ -116,7 +116,8 @@ pub struct ParallelConfig {
     /// as world W·k × accumulate 1 (equal within float tolerance).
     pub accumulate: usize,
     /// Element type of the gradient reduction: "f32", or "bf16" (half the
-    /// bytes on the wire, f32 sums; threads and TCP backends).
+    /// bytes on the wire; threads and TCP add in f32, NCCL sums bf16
+    /// buffers).
     pub reduce_dtype: crate::collective::ReduceDtype,
     pub shard: ShardMode,
     /// Gradient bucket size in MiB of f32 (PyTorch DDP's default is 25).

@@ -14,17 +14,24 @@
 //! [`CollectiveError::Timeout`] naming the operation and its sequence number
 //! — the process then exits with the retryable code instead of hanging in
 //! NCCL forever (PyTorch's default is a 30-minute hang).
+//!
+//! `parallel.reduce_dtype = "bf16"`: gradients travel and are summed as
+//! bf16 (`ncclBfloat16`; NCCL adds in f32 within a kernel but each ring
+//! hop's partial sum is stored as bf16, unlike the CPU backends, which add
+//! every rank's bf16 contribution in f32), and the result is widened to f32
+//! on candle's stream before the average and the optimizer step.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use candle_core::cuda_backend::{CudaDevice, CudaStorage};
+use candle_core::cuda_backend::{CudaDType, CudaDevice, CudaStorage};
 use candle_core::op::BackpropOp;
-use candle_core::{DType, Device, Storage, Tensor};
-use cudarc::driver::{CudaSlice, CudaStream};
-use cudarc::nccl::safe::{Comm, Id, ReduceOp};
+use candle_core::{DType, Device, Storage, Tensor, WithDType};
+use cudarc::driver::{CudaSlice, CudaStream, DeviceRepr, ValidAsZeroBits};
+use cudarc::nccl::safe::{Comm, Id, NcclType, ReduceOp};
+use half::bf16;
 
-use super::{CResult, Collective, CollectiveError};
+use super::{CResult, Collective, CollectiveError, ReduceDtype};
 
 /// Bytes of an NCCL unique id (what rank 0 publishes as its bootstrap).
 pub const ID_BYTES: usize = 128;
@@ -41,8 +48,21 @@ pub struct NcclCollective {
     /// Started overlapped reductions: bucket, its input (kept alive until
     /// the join: it is freed on candle's stream, which must not reuse it
     /// while the communication stream reads it), its result, length.
-    inflight: Vec<(usize, Tensor, CudaSlice<f32>, usize)>,
+    inflight: Vec<(usize, Tensor, Buf, usize)>,
+    /// The element type gradients are reduced in.
+    reduce: ReduceDtype,
 }
+
+/// A collective's result buffer, in the element type it was reduced in.
+enum Buf {
+    F32(CudaSlice<f32>),
+    Bf16(CudaSlice<bf16>),
+}
+
+/// What the buffers a collective moves can hold.
+trait Elem: NcclType + CudaDType + WithDType + DeviceRepr + ValidAsZeroBits {}
+impl Elem for f32 {}
+impl Elem for bf16 {}
 
 /// A fresh unique id and its bytes (rank 0).
 pub fn new_id() -> CResult<(Id, Vec<u8>)> {
@@ -89,7 +109,17 @@ impl NcclCollective {
             dev.cuda_stream().fork().map_err(|e| CollectiveError::Bootstrap(format!("communication stream: {e:?}")))?;
         let comm = Comm::from_rank(comm_stream.clone(), rank, world, id)
             .map_err(|e| CollectiveError::Bootstrap(format!("ncclCommInitRank(rank {rank}, world {world}): {e:?}")))?;
-        Ok(Self { comm: Some(comm), dev, comm_stream, rank, world, timeout, seq: 0, inflight: vec![] })
+        Ok(Self {
+            comm: Some(comm),
+            dev,
+            comm_stream,
+            rank,
+            world,
+            timeout,
+            seq: 0,
+            inflight: vec![],
+            reduce: ReduceDtype::F32,
+        })
     }
 
     fn comm(&self, op: &'static str) -> CResult<&Comm> {
@@ -137,26 +167,35 @@ impl NcclCollective {
         CollectiveError::Aborted { rank: self.rank, op, seq: self.seq, reason }
     }
 
-    fn wrap(&self, slice: cudarc::driver::CudaSlice<f32>, n: usize) -> Tensor {
+    fn wrap<T: CudaDType>(&self, slice: CudaSlice<T>, n: usize) -> Tensor {
         let st = CudaStorage::wrap_cuda_slice(slice, self.dev.clone());
         Tensor::from_storage(Storage::Cuda(st), n, BackpropOp::none(), false)
     }
 
+    /// A reduction's result as f32 (a bf16 one widened on candle's stream:
+    /// call after the join).
+    fn widen(&self, buf: Buf, n: usize) -> CResult<Tensor> {
+        Ok(match buf {
+            Buf::F32(s) => self.wrap(s, n),
+            Buf::Bf16(s) => self.wrap(s, n).to_dtype(DType::F32)?,
+        })
+    }
+
     /// Enqueues `f(comm, src view, dst)` on the communication stream, on
-    /// the f32 contents of `x` into a new buffer of `out_len` values, after
-    /// what candle's stream has queued; returns the f32 input (to keep
+    /// the contents of `x` as `T` into a new buffer of `out_len` values,
+    /// after what candle's stream has queued; returns that input (to keep
     /// alive until candle's stream has joined) and the result buffer.
-    fn enqueue(
+    fn enqueue<T: Elem>(
         &mut self,
         op: &'static str,
         x: &Tensor,
         out_len: usize,
-        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, f32>, &mut CudaSlice<f32>) -> Result<(), String>,
-    ) -> CResult<(Tensor, CudaSlice<f32>)> {
+        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, T>, &mut CudaSlice<T>) -> Result<(), String>,
+    ) -> CResult<(Tensor, CudaSlice<T>)> {
         self.seq += 1;
-        let x = x.to_dtype(DType::F32)?.flatten_all()?.contiguous()?;
+        let x = x.to_dtype(T::DTYPE)?.flatten_all()?.contiguous()?;
         let n = x.elem_count();
-        let mut out = self.dev.alloc_zeros::<f32>(out_len)?;
+        let mut out = self.dev.alloc_zeros::<T>(out_len)?;
         // the input's producer and the result's allocation are queued on candle's stream
         self.comm_stream.join(&self.dev.cuda_stream()).map_err(|e| self.fail(op, format!("stream join: {e:?}")))?;
         {
@@ -164,7 +203,7 @@ impl NcclCollective {
             let Storage::Cuda(cs) = &*storage else {
                 return Err(CollectiveError::Bootstrap("NCCL collective on a non-CUDA tensor".into()));
             };
-            let src = cs.as_cuda_slice::<f32>()?;
+            let src = cs.as_cuda_slice::<T>()?;
             let view = src.slice(layout.start_offset()..layout.start_offset() + n);
             let comm = self.comm(op)?;
             f(comm, &view, &mut out).map_err(|e| CollectiveError::Aborted {
@@ -185,12 +224,12 @@ impl NcclCollective {
     }
 
     /// A blocking collective: [`Self::enqueue`], then [`Self::join`].
-    fn run(
+    fn run<T: Elem>(
         &mut self,
         op: &'static str,
         x: &Tensor,
         out_len: usize,
-        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, f32>, &mut CudaSlice<f32>) -> Result<(), String>,
+        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, T>, &mut CudaSlice<T>) -> Result<(), String>,
     ) -> CResult<Tensor> {
         let (input, out) = self.enqueue(op, x, out_len, f)?;
         self.join(op)?;
@@ -198,22 +237,38 @@ impl NcclCollective {
         Ok(self.wrap(out, out_len))
     }
 
-    fn reduce_op(&mut self, op: &'static str, x: &Tensor, scatter: bool) -> CResult<(Tensor, CudaSlice<f32>, usize)> {
+    /// Starts the sum of `x` (all-reduce, or reduce-scatter when `scatter`)
+    /// in `self.reduce`: the input kept alive, the result buffer, its length.
+    fn reduce_op(&mut self, op: &'static str, x: &Tensor, scatter: bool) -> CResult<(Tensor, Buf, usize)> {
         let (n, w) = (x.elem_count(), self.world);
-        if scatter {
-            if n % w != 0 {
-                return Err(CollectiveError::Indivisible { rank: self.rank, op, len: n, world: w });
-            }
-            let (i, o) = self.enqueue(op, x, n / w, |c, src, dst| {
-                c.reduce_scatter(src, dst, &ReduceOp::Sum).map(|_| ()).map_err(|e| format!("{e:?}"))
-            })?;
-            Ok((i, o, n / w))
-        } else {
-            let (i, o) = self.enqueue(op, x, n, |c, src, dst| {
-                c.all_reduce(src, dst, &ReduceOp::Sum).map(|_| ()).map_err(|e| format!("{e:?}"))
-            })?;
-            Ok((i, o, n))
+        if scatter && n % w != 0 {
+            return Err(CollectiveError::Indivisible { rank: self.rank, op, len: n, world: w });
         }
+        let len = if scatter { n / w } else { n };
+        Ok(match self.reduce {
+            ReduceDtype::F32 => {
+                let (i, o) = self.sum::<f32>(op, x, len, scatter)?;
+                (i, Buf::F32(o), len)
+            }
+            ReduceDtype::Bf16 => {
+                let (i, o) = self.sum::<bf16>(op, x, len, scatter)?;
+                (i, Buf::Bf16(o), len)
+            }
+        })
+    }
+
+    fn sum<T: Elem>(
+        &mut self,
+        op: &'static str,
+        x: &Tensor,
+        len: usize,
+        scatter: bool,
+    ) -> CResult<(Tensor, CudaSlice<T>)> {
+        self.enqueue(op, x, len, |c, src, dst| {
+            if scatter { c.reduce_scatter(src, dst, &ReduceOp::Sum) } else { c.all_reduce(src, dst, &ReduceOp::Sum) }
+                .map(|_| ())
+                .map_err(|e| format!("{e:?}"))
+        })
     }
 }
 
@@ -227,9 +282,9 @@ impl super::StreamReduce for NcclCollective {
     fn finish(&mut self, buckets: usize) -> CResult<Vec<Tensor>> {
         self.join("overlapped reduction")?;
         let mut out: Vec<Option<Tensor>> = vec![None; buckets];
-        for (b, input, slice, n) in std::mem::take(&mut self.inflight) {
+        for (b, input, buf, n) in std::mem::take(&mut self.inflight) {
             drop(input); // candle's stream has joined: its reuse of the input comes after the collective
-            out[b] = Some(self.wrap(slice, n));
+            out[b] = Some(self.widen(buf, n)?);
         }
         out.into_iter()
             .enumerate()
@@ -256,18 +311,23 @@ impl Collective for NcclCollective {
         "nccl"
     }
 
+    fn set_reduce_dtype(&mut self, dtype: ReduceDtype) -> CResult<()> {
+        self.reduce = dtype;
+        Ok(())
+    }
+
     fn all_reduce_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
         let (input, out, n) = self.reduce_op("all_reduce", x, false)?;
         self.join("all_reduce")?;
         drop(input);
-        Ok(self.wrap(out, n))
+        self.widen(out, n)
     }
 
     fn reduce_scatter_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
         let (input, out, n) = self.reduce_op("reduce_scatter", x, true)?;
         self.join("reduce_scatter")?;
         drop(input);
-        Ok(self.wrap(out, n))
+        self.widen(out, n)
     }
 
     fn stream_reduce(&mut self) -> Option<&mut dyn super::StreamReduce> {
@@ -276,7 +336,9 @@ impl Collective for NcclCollective {
 
     fn all_gather(&mut self, x: &Tensor) -> CResult<Tensor> {
         let n = x.elem_count() * self.world;
-        self.run("all_gather", x, n, |c, src, dst| c.all_gather(src, dst).map(|_| ()).map_err(|e| format!("{e:?}")))
+        self.run::<f32>("all_gather", x, n, |c, src, dst| {
+            c.all_gather(src, dst).map(|_| ()).map_err(|e| format!("{e:?}"))
+        })
     }
 
     fn all_gather_bytes(&mut self, bytes: &[u8]) -> CResult<Vec<Vec<u8>>> {
@@ -338,6 +400,18 @@ pub fn check_stream_ordering(device: &Device) -> CResult<Vec<(String, bool, Stri
     row("reduce-scatter", &c.reduce_scatter_sum(&x)?, &x)?;
     row("all-gather", &c.all_gather(&x)?, &x)?;
     let bytes = c.all_gather_bytes(b"nf")?;
+    // bf16 reduction: one rank's sum is its input rounded to bf16, widened to f32
+    c.set_reduce_dtype(ReduceDtype::Bf16)?;
+    let x = slow(5.0)?;
+    let rounded = x.to_dtype(DType::BF16)?.to_dtype(DType::F32)?;
+    row("all-reduce, reduce_dtype bf16", &c.all_reduce_sum(&x)?, &rounded)?;
+    row("reduce-scatter, reduce_dtype bf16", &c.reduce_scatter_sum(&x)?, &rounded)?;
+    let x = slow(6.0)?;
+    c.start(0, &x, false)?;
+    let rounded = x.to_dtype(DType::BF16)?.to_dtype(DType::F32)?;
+    drop(x);
+    let _churn = slow(7.0)?;
+    row("overlapped all-reduce, reduce_dtype bf16", &c.finish(1)?[0], &rounded)?;
     rows.push(("all-gather of bytes".into(), bytes == vec![b"nf".to_vec()], format!("{bytes:?}")));
     Ok(rows)
 }

@@ -357,7 +357,7 @@ pub(super) mod tests {
                 2
             }
             fn backend(&self) -> &'static str {
-                "nccl"
+                "f32-only"
             }
             fn all_reduce_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
                 Ok(x.clone())
@@ -374,7 +374,7 @@ pub(super) mod tests {
         }
         F32Only.set_reduce_dtype(ReduceDtype::F32).unwrap();
         let e = F32Only.set_reduce_dtype(ReduceDtype::Bf16).unwrap_err().to_string();
-        assert!(e.contains("reduce_dtype = \"bf16\"") && e.contains("nccl backend"), "{e}");
+        assert!(e.contains("reduce_dtype = \"bf16\"") && e.contains("f32-only backend"), "{e}");
     }
 
     #[test]
