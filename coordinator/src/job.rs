@@ -312,10 +312,11 @@ impl Driver {
             self.state.workers = vec![WorkerState::started(now); self.world()];
         }
         tracing::info!("generation {generation}: all {} workers joined; ranks assigned", ranks.len());
+        // no rank of this generation serves yet: drop the last one's targets
+        self.write_targets();
     }
 
-    /// Rank `rank` serves `/metrics` on `port`: (re)writes the targets file
-    /// with every rank of this generation that reported.
+    /// Rank `rank` serves `/metrics` on `port`: rewrites the targets file.
     fn on_metrics_port(&mut self, rank: usize, port: u16) {
         let Some(entry) = self.targets.get_mut(&rank) else { return };
         if port == 0 || entry.1.is_some() {
@@ -323,6 +324,11 @@ impl Driver {
             return;
         }
         entry.1 = Some(port);
+        self.write_targets();
+    }
+
+    /// The targets file: this generation's ranks that reported a port.
+    fn write_targets(&self) {
         let Some(t) = &self.plan.targets else { return };
         let targets: Vec<Target> = self
             .targets

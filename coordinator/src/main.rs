@@ -423,7 +423,7 @@ async fn launch(a: LaunchArgs) -> anyhow::Result<i32> {
         token,
         job_id,
         launch: Some((WorkerCommand { bin, args, log_dir, tee: a.tee }, endpoint)),
-        targets: Some(TargetsPlan {
+        targets: cfg.metrics.port.is_on().then(|| TargetsPlan {
             path: out_dir.join("prometheus-targets.json"),
             job: cfg.job.name.clone(),
             bind: cfg.metrics.bind.clone(),
@@ -478,7 +478,8 @@ async fn serve(a: ServeArgs) -> anyhow::Result<i32> {
     if serving && bind.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback()) {
         tracing::warn!("workers bind /metrics on {bind} (metrics.bind): Prometheus on another host cannot scrape them; set metrics.bind = \"0.0.0.0\"");
     }
-    let targets = out_dir.map(|d| TargetsPlan { path: d.join("prometheus-targets.json"), job, bind });
+    let targets =
+        out_dir.filter(|_| serving).map(|d| TargetsPlan { path: d.join("prometheus-targets.json"), job, bind });
     println!("coordinator serve: job {job_id}, waiting for {} workers (rendezvous bound on {local})", a.world_size);
     println!("join with, on every worker:");
     println!("  export NF_RDZV_ENDPOINT={public}");

@@ -525,24 +525,39 @@ mod tests {
         assert!(min_detectable_difference(0.01, 1).is_infinite());
     }
 
+    /// A study config of the repository and each arm's run config; every
+    /// clip covers a training window at every frame rate.
+    fn arms_of(file: &str) -> (StudyConfig, Vec<RunConfig>) {
+        let c = StudyConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs").join(file)).unwrap();
+        let runs: Vec<RunConfig> = c
+            .method
+            .iter()
+            .map(|m| {
+                let mut set = c.set.clone();
+                set.extend(m.set.iter().cloned());
+                RunConfig::load(Some(&c.base), &set).unwrap()
+            })
+            .collect();
+        for (m, run) in c.method.iter().zip(&runs) {
+            for &fps in &c.fps {
+                let frames = (c.synth.duration_s * c.latent_fps(fps)).floor() as usize;
+                assert!(frames >= run.data.frames, "{file} {}, {fps} fps: clips of {frames} latent frames", m.name);
+            }
+        }
+        (c, runs)
+    }
+
     /// configs/study-gpu.toml is the protocol issue 34 asks for: two stages,
     /// video frame rates, a main model of at least 20 M parameters, windows of
     /// 16 latent frames that every clip covers, MCP at 1 and 3 blocks.
     #[test]
     fn the_gpu_study_config_follows_the_protocol() {
-        let c = StudyConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/study-gpu.toml")).unwrap();
+        let (c, runs) = arms_of("study-gpu.toml");
         assert!(c.pretrain.as_ref().is_some_and(|p| p.steps >= 1000) && c.temporal_compression == 4);
         assert!(c.steps >= 5000 && c.seeds.len() >= 3, "{} steps, {} seeds", c.steps, c.seeds.len());
         let mut blocks = vec![];
-        for m in &c.method {
-            let mut set = c.set.clone();
-            set.extend(m.set.iter().cloned());
-            let run = RunConfig::load(Some(&c.base), &set).unwrap();
+        for (m, run) in c.method.iter().zip(&runs) {
             assert!(run.data.frames >= 16, "{}: {} frames", m.name, run.data.frames);
-            for &fps in &c.fps {
-                let frames = (c.synth.duration_s * c.latent_fps(fps)).floor() as usize;
-                assert!(frames >= run.data.frames, "{fps} fps: clips of {frames} latent frames");
-            }
             if run.model.mcp_enabled() {
                 blocks.push(run.model.mcp.blocks_per_depth);
             } else {
@@ -552,5 +567,15 @@ mod tests {
         }
         blocks.sort();
         assert_eq!(blocks, vec![1, 3]);
+    }
+
+    /// configs/study-pilot.toml is that protocol at CPU size: two stages,
+    /// video frame rates, 16-frame windows every clip covers, a baseline.
+    #[test]
+    fn the_pilot_config_follows_the_gpu_protocol() {
+        let (c, runs) = arms_of("study-pilot.toml");
+        assert!(c.pretrain.is_some() && c.temporal_compression == 4);
+        assert!(runs.iter().all(|r| r.data.frames >= 16));
+        assert!(runs.iter().any(|r| !r.model.mcp_enabled()) && runs.iter().any(|r| r.model.mcp_enabled()));
     }
 }

@@ -343,8 +343,9 @@ fn a_restarted_worker_joining_a_running_job_waits_for_the_next_generation() {
 }
 
 /// Each rank reports the port its `/metrics` bound; the targets file lists
-/// the ranks that reported, at those ports, rewritten at each report; a
-/// second report and port 0 are ignored.
+/// the ranks of this generation that reported, at those ports (none when
+/// the ranks are assigned), rewritten at each report; a second report and
+/// port 0 are ignored.
 #[test]
 fn reported_metrics_ports_become_the_prometheus_targets() {
     let dir = tempfile::tempdir().unwrap();
@@ -376,7 +377,7 @@ fn reported_metrics_ports_become_the_prometheus_targets() {
         }
     };
     let entry = |rank: usize, port: u16| (format!("\"{rank}\""), format!("\"{host}:{port}\""));
-    assert!(!file.exists(), "no rank has reported yet");
+    wait(vec![]); // written when the ranks are assigned: none serves yet
     s1.reporter().metrics_port(41001).unwrap();
     wait(vec![entry(1, 41001)]);
     s0.reporter().metrics_port(0).unwrap();
