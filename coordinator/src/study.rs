@@ -567,6 +567,14 @@ mod tests {
         }
         blocks.sort();
         assert_eq!(blocks, vec![1, 3]);
+        // rollouts of at least a second of motion at every frame rate, inside the window
+        let r = &c.rollout;
+        let frames = (r.context_chunks + r.chunks) * r.chunk_size;
+        assert!(runs.iter().all(|run| frames <= run.data.frames), "{frames} rollout frames");
+        for &fps in &c.fps {
+            let seconds = (r.chunks * r.chunk_size) as f32 / c.latent_fps(fps);
+            assert!(seconds >= 1.0, "{fps} fps: {seconds} s of motion rolled out");
+        }
     }
 
     /// configs/study-pilot.toml is that protocol at CPU size: two stages,
