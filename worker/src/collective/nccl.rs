@@ -224,12 +224,12 @@ impl NcclCollective {
     }
 
     /// A blocking collective: [`Self::enqueue`], then [`Self::join`].
-    fn run<T: Elem>(
+    fn run(
         &mut self,
         op: &'static str,
         x: &Tensor,
         out_len: usize,
-        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, T>, &mut CudaSlice<T>) -> Result<(), String>,
+        f: impl FnOnce(&Comm, &cudarc::driver::CudaView<'_, f32>, &mut CudaSlice<f32>) -> Result<(), String>,
     ) -> CResult<Tensor> {
         let (input, out) = self.enqueue(op, x, out_len, f)?;
         self.join(op)?;
@@ -336,9 +336,7 @@ impl Collective for NcclCollective {
 
     fn all_gather(&mut self, x: &Tensor) -> CResult<Tensor> {
         let n = x.elem_count() * self.world;
-        self.run::<f32>("all_gather", x, n, |c, src, dst| {
-            c.all_gather(src, dst).map(|_| ()).map_err(|e| format!("{e:?}"))
-        })
+        self.run("all_gather", x, n, |c, src, dst| c.all_gather(src, dst).map(|_| ()).map_err(|e| format!("{e:?}")))
     }
 
     fn all_gather_bytes(&mut self, bytes: &[u8]) -> CResult<Vec<Vec<u8>>> {
