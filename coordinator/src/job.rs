@@ -100,8 +100,9 @@ struct Driver {
     refusals_log: WarnLimiter,
     events: mpsc::UnboundedSender<Event>,
     /// This generation's scrape targets, by rank, as their ranks report the
-    /// port their `/metrics` bound: (host, port once reported).
-    targets: BTreeMap<usize, (String, Option<u16>)>,
+    /// address their `/metrics` bound: (the host it joined from, that
+    /// address once reported).
+    targets: BTreeMap<usize, (String, Option<SocketAddr>)>,
 }
 
 /// Runs the job on `listener` until it finishes; returns the exit code.
@@ -304,8 +305,7 @@ impl Driver {
                     generation,
                     job_id: self.plan.job_id.clone(),
                 }));
-                let bind = self.plan.targets.as_ref().map_or("", |t| t.bind.as_str());
-                self.targets.insert(rank, (target_host(bind, &seat.host), None));
+                self.targets.insert(rank, (seat.host.clone(), None));
             }
         }
         if self.plan.launch.is_none() {
@@ -316,14 +316,14 @@ impl Driver {
         self.write_targets();
     }
 
-    /// Rank `rank` serves `/metrics` on `port`: rewrites the targets file.
-    fn on_metrics_port(&mut self, rank: usize, port: u16) {
+    /// Rank `rank` serves `/metrics` on `addr`: rewrites the targets file.
+    fn on_metrics_addr(&mut self, rank: usize, addr: SocketAddr) {
         let Some(entry) = self.targets.get_mut(&rank) else { return };
-        if port == 0 || entry.1.is_some() {
-            tracing::warn!("ignoring a Metrics report of port {port} from rank {rank} (0, or a second report)");
+        if addr.port() == 0 || entry.1.is_some() {
+            tracing::warn!("ignoring a Metrics report of {addr} from rank {rank} (port 0, or a second report)");
             return;
         }
-        entry.1 = Some(port);
+        entry.1 = Some(addr);
         self.write_targets();
     }
 
@@ -333,7 +333,9 @@ impl Driver {
         let targets: Vec<Target> = self
             .targets
             .iter()
-            .filter_map(|(&rank, (host, port))| port.map(|port| Target { rank, host: host.clone(), port }))
+            .filter_map(|(&rank, (joined, addr))| {
+                addr.map(|a| Target { rank, host: target_host(&a.ip().to_string(), joined), port: a.port() })
+            })
             .collect();
         if let Err(e) = write_atomic(&t.path, &targets_json(&targets, &t.job)) {
             tracing::warn!("writing Prometheus targets {}: {e}", t.path.display());
@@ -384,13 +386,13 @@ impl Driver {
                 }
                 self.send_to_rank(rank, CoordMsg::Ack { step });
             }
-            WorkerMsg::Metrics { rank: claimed, port } => {
+            WorkerMsg::Metrics { rank: claimed, addr } => {
                 if claimed != rank {
                     tracing::warn!(
                         "rank {rank} sent a Metrics report claiming rank {claimed}; counted for rank {rank}"
                     );
                 }
-                self.on_metrics_port(rank, port);
+                self.on_metrics_addr(rank, addr);
             }
             WorkerMsg::Done { exit_code, message, .. } => {
                 let message = escape_control(&message);

@@ -423,11 +423,11 @@ async fn launch(a: LaunchArgs) -> anyhow::Result<i32> {
         token,
         job_id,
         launch: Some((WorkerCommand { bin, args, log_dir, tee: a.tee }, endpoint)),
-        targets: cfg.metrics.port.is_on().then(|| TargetsPlan {
-            path: out_dir.join("prometheus-targets.json"),
-            job: cfg.job.name.clone(),
-            bind: cfg.metrics.bind.clone(),
-        }),
+        targets: cfg
+            .metrics
+            .port
+            .is_on()
+            .then(|| TargetsPlan { path: out_dir.join("prometheus-targets.json"), job: cfg.job.name.clone() }),
         metrics,
     };
     Ok(job::run(listener, plan).await)
@@ -469,17 +469,18 @@ async fn serve(a: ServeArgs) -> anyhow::Result<i32> {
     let job_id = token::job_id()?;
     let (metrics, _metrics_server) = start_metrics(&a.sup, &host)?;
     let out_dir = a.out_dir.clone().or_else(|| cfg.as_ref().map(|c| c.out_dir()));
-    // Without a config, assume what multi-node workers need: /metrics on all
-    // interfaces at the default port, scraped by host name.
-    let (serving, job, bind) = match &cfg {
-        Some(c) => (c.metrics.port.is_on(), c.job.name.clone(), c.metrics.bind.clone()),
-        None => (true, "nf-train".to_string(), "0.0.0.0".to_string()),
+    // Without a config, assume the workers serve /metrics; the targets list
+    // the address each one reports binding.
+    let (serving, job) = match &cfg {
+        Some(c) => (c.metrics.port.is_on(), c.job.name.clone()),
+        None => (true, "nf-train".to_string()),
     };
-    if serving && bind.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback()) {
-        tracing::warn!("workers bind /metrics on {bind} (metrics.bind): Prometheus on another host cannot scrape them; set metrics.bind = \"0.0.0.0\"");
+    if let Some(bind) = cfg.as_ref().filter(|c| c.metrics.port.is_on()).map(|c| &c.metrics.bind) {
+        if bind.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback()) {
+            tracing::warn!("workers bind /metrics on {bind} (metrics.bind): Prometheus on another host cannot scrape them; set metrics.bind = \"0.0.0.0\"");
+        }
     }
-    let targets =
-        out_dir.filter(|_| serving).map(|d| TargetsPlan { path: d.join("prometheus-targets.json"), job, bind });
+    let targets = out_dir.filter(|_| serving).map(|d| TargetsPlan { path: d.join("prometheus-targets.json"), job });
     println!("coordinator serve: job {job_id}, waiting for {} workers (rendezvous bound on {local})", a.world_size);
     println!("join with, on every worker:");
     println!("  export NF_RDZV_ENDPOINT={public}");

@@ -12,7 +12,7 @@
 //! `rank` label rides along:
 //! `[{"targets":["host:9400"],"labels":{"job":"nf-train","rank":"0"}}, ...]`,
 //! written atomically (temp file + rename: Prometheus watches the file) each
-//! time a rank of the current generation reports the port it bound, so it
+//! time a rank of the current generation reports the address it bound, so it
 //! lists the ranks that serve, at the ports they serve (`metrics.port = "any"`
 //! included).
 
@@ -84,13 +84,11 @@ pub struct TargetsPlan {
     pub path: std::path::PathBuf,
     /// The `job` label (`job.name`).
     pub job: String,
-    /// The address workers bind `/metrics` on (`metrics.bind`).
-    pub bind: String,
 }
 
 /// The host Prometheus should scrape for a worker that joined from
-/// `join_host` and binds `bind`: its host name when it binds all
-/// interfaces, else the address it binds (loopback for local launches).
+/// `join_host` and bound `bind`: its host name when it bound all
+/// interfaces, else the address it bound (loopback for local launches).
 pub fn target_host(bind: &str, join_host: &str) -> String {
     let b = bind.trim().trim_start_matches('[').trim_end_matches(']');
     match b.parse::<std::net::IpAddr>() {
@@ -102,9 +100,9 @@ pub fn target_host(bind: &str, join_host: &str) -> String {
     }
 }
 
-/// One worker's scrape target: the port is the one it reported binding
-/// (`WorkerMsg::Metrics`), so `metrics.port = "any"` and a base port read
-/// the same.
+/// One worker's scrape target, from the address it reported binding
+/// (`WorkerMsg::Metrics`): `metrics.port = "any"` and a base port read the
+/// same.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Target {
     pub rank: usize,

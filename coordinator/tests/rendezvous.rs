@@ -342,10 +342,11 @@ fn a_restarted_worker_joining_a_running_job_waits_for_the_next_generation() {
     drop(frozen);
 }
 
-/// Each rank reports the port its `/metrics` bound; the targets file lists
-/// the ranks of this generation that reported, at those ports (none when
-/// the ranks are assigned), rewritten at each report; a second report and
-/// port 0 are ignored.
+/// Each rank reports the address its `/metrics` bound; the targets file
+/// lists the ranks of this generation that reported (none when the ranks
+/// are assigned), at the host they joined from where they bound every
+/// interface and at the address they bound otherwise, rewritten at each
+/// report; a second report and port 0 are ignored.
 #[test]
 fn reported_metrics_ports_become_the_prometheus_targets() {
     let dir = tempfile::tempdir().unwrap();
@@ -376,16 +377,17 @@ fn reported_metrics_ports_become_the_prometheus_targets() {
             std::thread::sleep(Duration::from_millis(20));
         }
     };
-    let entry = |rank: usize, port: u16| (format!("\"{rank}\""), format!("\"{host}:{port}\""));
+    let entry = |rank: usize, target: &str| (format!("\"{rank}\""), format!("\"{target}\""));
+    let addr = |a: &str| a.parse::<std::net::SocketAddr>().unwrap();
     wait(vec![]); // written when the ranks are assigned: none serves yet
-    s1.reporter().metrics_port(41001).unwrap();
-    wait(vec![entry(1, 41001)]);
-    s0.reporter().metrics_port(0).unwrap();
-    s0.reporter().metrics_port(41000).unwrap();
-    s1.reporter().metrics_port(41999).unwrap();
-    wait(vec![entry(0, 41000), entry(1, 41001)]);
-    c.wait_stderr("ignoring a Metrics report of port 41999 from rank 1", T);
-    c.wait_stderr("ignoring a Metrics report of port 0 from rank 0", T);
+    s1.reporter().metrics_addr(addr("0.0.0.0:41001")).unwrap();
+    wait(vec![entry(1, &format!("{host}:41001"))]);
+    s0.reporter().metrics_addr(addr("127.0.0.1:0")).unwrap();
+    s0.reporter().metrics_addr(addr("127.0.0.1:41000")).unwrap();
+    s1.reporter().metrics_addr(addr("0.0.0.0:41999")).unwrap();
+    wait(vec![entry(0, "127.0.0.1:41000"), entry(1, &format!("{host}:41001"))]);
+    c.wait_stderr("ignoring a Metrics report of 0.0.0.0:41999 from rank 1", T);
+    c.wait_stderr("ignoring a Metrics report of 127.0.0.1:0 from rank 0", T);
     s0.done(0, "ok").unwrap();
     s1.done(0, "ok").unwrap();
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());

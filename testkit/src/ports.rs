@@ -3,7 +3,7 @@
 //! Port 0 (or `any`) wherever the child takes it, which is everywhere but
 //! one script: the coordinator's rendezvous (`--rdzv-port 0`), its job
 //! metrics (`--metrics-port any`), the workers' `/metrics`
-//! (`metrics.port = "any"`: each rank reports the port it bound to the
+//! (`metrics.port = "any"`: each rank reports the address it bound to the
 //! coordinator, whose `prometheus-targets.json` lists them) and Prometheus
 //! (`--web.listen-address=127.0.0.1:0`) bind a port the kernel picks and
 //! print it; [`listening_addr`] reads our binaries' stable line,

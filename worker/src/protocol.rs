@@ -14,7 +14,7 @@
 //! coord  → Assign{rank, world, generation, job_id}          (once all joined)
 //! rank 0 → Bootstrap{data}   (TCP collective address or NCCL unique id, hex)
 //! coord  → Start{bootstrap}                                  (to every rank)
-//! worker → Metrics{rank, port}    the port its `/metrics` bound (metrics on),
+//! worker → Metrics{rank, addr}    the address its `/metrics` bound (metrics on),
 //!                                   for the coordinator's Prometheus targets file
 //! worker → Heartbeat{rank, step}   every heartbeat interval
 //! coord  → Ack{step}               answers each heartbeat (a worker that hears
@@ -61,11 +61,12 @@ pub enum WorkerMsg {
         rank: usize,
         step: u64,
     },
-    /// The port this rank's `/metrics` endpoint bound (also when the kernel
-    /// picked it: `metrics.port = "any"`); sent once, after `Start`.
+    /// The address this rank's `/metrics` endpoint bound (its port also
+    /// when the kernel picked it: `metrics.port = "any"`); sent once, after
+    /// `Start`.
     Metrics {
         rank: usize,
-        port: u16,
+        addr: std::net::SocketAddr,
     },
     Done {
         rank: usize,
@@ -206,7 +207,7 @@ mod tests {
             },
             WorkerMsg::Bootstrap { data: "00ff".into() },
             WorkerMsg::Heartbeat { rank: 2, step: 17 },
-            WorkerMsg::Metrics { rank: 3, port: 40123 },
+            WorkerMsg::Metrics { rank: 3, addr: "10.0.0.3:40123".parse().unwrap() },
             WorkerMsg::Done { rank: 0, exit_code: 0, message: "ok".into() },
         ]
     }

@@ -497,7 +497,7 @@ impl Session {
     }
 
     /// A handle the trainer uses to report what it bound
-    /// ([`Reporter::metrics_port`]); it shares this session's connection.
+    /// ([`Reporter::metrics_addr`]); it shares this session's connection.
     pub fn reporter(&self) -> Reporter {
         Reporter { shared: self.shared.clone() }
     }
@@ -535,10 +535,10 @@ impl std::fmt::Debug for Reporter {
 }
 
 impl Reporter {
-    /// The port this rank's `/metrics` bound: the coordinator lists it in its
-    /// Prometheus targets file (`metrics.port = "any"` included).
-    pub fn metrics_port(&self, port: u16) -> Result<(), RdzvError> {
-        self.shared.send(&WorkerMsg::Metrics { rank: self.shared.rank, port })
+    /// The address this rank's `/metrics` bound: the coordinator lists it in
+    /// its Prometheus targets file (`metrics.port = "any"` included).
+    pub fn metrics_addr(&self, addr: SocketAddr) -> Result<(), RdzvError> {
+        self.shared.send(&WorkerMsg::Metrics { rank: self.shared.rank, addr })
     }
 }
 

@@ -383,8 +383,8 @@ impl Trainer {
             eprintln!("rank {}: metrics listening on {}", par.rank, srv.addr());
             if let Some(r) = &reporter {
                 // Training matters more than its scrape target: a lost report is a warning.
-                if let Err(e) = r.metrics_port(srv.addr().port()) {
-                    tracing::warn!("rank {}: cannot report the metrics port to the coordinator: {e}", par.rank);
+                if let Err(e) = r.metrics_addr(srv.addr()) {
+                    tracing::warn!("rank {}: cannot report the metrics address to the coordinator: {e}", par.rank);
                 }
             }
             (pm, Some(srv))
