@@ -101,7 +101,6 @@ impl Trainer {
             let t2 = Instant::now();
             let values = losses.values()?;
             if m + 1 == k && world > 1 && self.cfg.parallel.overlap && crate::overlap::can_overlap(&mut *self.coll) {
-                let coll = &mut *self.coll;
                 // the last micro-batch's buckets reduced while its backward runs
                 let earlier = match gradients.take() {
                     Some(Gradients::Buckets { sums, .. }) => Some(sums),
@@ -115,48 +114,43 @@ impl Trainer {
                     shard: self.par.shard,
                     earlier,
                 };
-                let r = crate::overlap::backward_reduced(&losses, inp, coll)
+                let r = crate::overlap::backward_reduced(&losses, inp, &mut *self.coll)
                     .map_err(|e| e.during(what("backward and overlapped reduction")))?;
                 drop(losses);
                 t_bwd += t2.elapsed().as_secs_f64() - r.wait_s;
                 comm = Some(CommTimes { busy_s: r.comm_s, wait_s: r.wait_s, early: r.early });
                 gradients = Some(Gradients::Reduced { buckets: r.buckets, micro_batches: m + 1 });
                 self.prefetch()?;
-                local = Some(match local.take() {
-                    None => values,
-                    Some(acc) => sum_values(acc, &values),
-                });
-                last = Some((dr, d));
-                continue;
-            }
-            let mut grads = losses.backward().map_err(|e| TrainError::from(e).during(what("backward")))?;
-            nf_model::memtrace(&dev, "after backward (gradient store)");
-            if m + 1 == k {
-                // the backward is queued: the next batch's fetch and upload overlap it
-                self.prefetch()?;
-            }
-            drop(losses); // what the released backward left of the graph goes before the gradients are copied
-                          // A world of one without accumulation takes its gradients out of
-                          // candle's store as they are (no f32 copy of any gradient) for both
-                          // the norm and the step; otherwise they go into f32 buckets, summed
-                          // over the micro-batches. The store goes then, with what else it held.
-            gradients = Some(if world == 1 && k == 1 {
-                let parts = self.index.take_gradient_parts(&mut grads, &self.layout, &dev)?;
-                let s = parts.sumsq()?;
-                Gradients::Parts { parts, sumsq: s }
             } else {
-                let buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
-                let sums = match gradients.take() {
-                    Some(Gradients::Buckets { sums, .. }) => {
-                        sums.iter().zip(&buckets).map(|(a, g)| a + g).collect::<candle_core::Result<Vec<_>>>()?
-                    }
-                    _ => buckets,
-                };
-                Gradients::Buckets { sums, micro_batches: m + 1 }
-            });
-            drop(grads);
-            t_bwd += t2.elapsed().as_secs_f64();
-            nf_model::memtrace(&dev, "after backward (gradients taken)");
+                let mut grads = losses.backward().map_err(|e| TrainError::from(e).during(what("backward")))?;
+                nf_model::memtrace(&dev, "after backward (gradient store)");
+                if m + 1 == k {
+                    // the backward is queued: the next batch's fetch and upload overlap it
+                    self.prefetch()?;
+                }
+                drop(losses); // what the released backward left of the graph goes before the gradients are copied
+                              // A world of one without accumulation takes its gradients out of
+                              // candle's store as they are (no f32 copy of any gradient) for both
+                              // the norm and the step; otherwise they go into f32 buckets, summed
+                              // over the micro-batches. The store goes then, with what else it held.
+                gradients = Some(if world == 1 && k == 1 {
+                    let parts = self.index.take_gradient_parts(&mut grads, &self.layout, &dev)?;
+                    let s = parts.sumsq()?;
+                    Gradients::Parts { parts, sumsq: s }
+                } else {
+                    let buckets = self.index.take_gradient_buckets(&mut grads, &self.layout, &dev)?;
+                    let sums = match gradients.take() {
+                        Some(Gradients::Buckets { sums, .. }) => {
+                            sums.iter().zip(&buckets).map(|(a, g)| a + g).collect::<candle_core::Result<Vec<_>>>()?
+                        }
+                        _ => buckets,
+                    };
+                    Gradients::Buckets { sums, micro_batches: m + 1 }
+                });
+                drop(grads);
+                t_bwd += t2.elapsed().as_secs_f64();
+                nf_model::memtrace(&dev, "after backward (gradients taken)");
+            }
             local = Some(match local.take() {
                 None => values,
                 Some(acc) => sum_values(acc, &values),

@@ -131,7 +131,7 @@ pub struct WorkerContext {
     pub step_counter: Arc<AtomicU64>,
     pub stop: Arc<StopFlag>,
     /// The rendezvous session's reporter (in a launched job): the trainer
-    /// tells the coordinator the port its `/metrics` bound.
+    /// tells the coordinator the address its `/metrics` bound.
     pub reporter: Option<crate::rdzv::Reporter>,
 }
 
