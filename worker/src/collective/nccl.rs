@@ -257,6 +257,14 @@ impl NcclCollective {
         })
     }
 
+    /// [`Self::reduce_op`], joined: the sum as f32.
+    fn reduce_blocking(&mut self, op: &'static str, x: &Tensor, scatter: bool) -> CResult<Tensor> {
+        let (input, out, n) = self.reduce_op(op, x, scatter)?;
+        self.join(op)?;
+        drop(input); // candle's stream has joined: its reuse of the input comes after the collective
+        self.widen(out, n)
+    }
+
     fn sum<T: Elem>(
         &mut self,
         op: &'static str,
@@ -317,17 +325,11 @@ impl Collective for NcclCollective {
     }
 
     fn all_reduce_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
-        let (input, out, n) = self.reduce_op("all_reduce", x, false)?;
-        self.join("all_reduce")?;
-        drop(input);
-        self.widen(out, n)
+        self.reduce_blocking("all_reduce", x, false)
     }
 
     fn reduce_scatter_sum(&mut self, x: &Tensor) -> CResult<Tensor> {
-        let (input, out, n) = self.reduce_op("reduce_scatter", x, true)?;
-        self.join("reduce_scatter")?;
-        drop(input);
-        self.widen(out, n)
+        self.reduce_blocking("reduce_scatter", x, true)
     }
 
     fn stream_reduce(&mut self) -> Option<&mut dyn super::StreamReduce> {
