@@ -99,7 +99,7 @@ fn failed_checkpoint_saves_are_logged_and_counted_and_training_continues() {
     let ckpt = blocker.join("checkpoints");
     let set = format!("checkpoint.dir={}", ckpt.display());
     let mut c = job.launch(8, 1, &["--set", &set, "--set", "metrics.port=any"]);
-    let addrs = job.metrics_addrs(&mut c).unwrap_or_else(|e| panic!("{e:?}\n{}", c.dump()));
+    let addrs = job.metrics_addrs(&mut c);
     let failures = |r: usize| scrape(&addrs[r].to_string(), "nf_checkpoint_failures_total");
     job.wait_for("two failed saves counted on both ranks", &c, || {
         (0..2).all(|r| failures(r).is_some_and(|n| n >= 2.0))
@@ -140,7 +140,7 @@ fn isolated_nonfinite_steps_on_one_rank_are_skipped_on_every_rank() {
     let job = TrainJob::new();
     // Rank 1's loss is NaN in step attempts 1 and 3: steps 1 and 2 are each skipped once.
     let mut c = job.launch_env(6, 3, &["--set", shard, "--set", "metrics.port=any"], &[(FAULT_NONFINITE, "1:1,3")]);
-    let addrs = job.metrics_addrs(&mut c).unwrap_or_else(|e| panic!("{e:?}\n{}", c.dump()));
+    let addrs = job.metrics_addrs(&mut c);
     let nonfinite = |r: usize| scrape(&addrs[r].to_string(), "nf_nonfinite_steps_total");
     job.wait_for("both ranks to count 2 non-finite steps", &c, || (0..2).all(|r| nonfinite(r) == Some(2.0)));
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());

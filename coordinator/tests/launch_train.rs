@@ -25,7 +25,7 @@ fn launch_two_workers_end_to_end() {
     // reports it: the coordinator's targets file lists what each bound.
     let job = TrainJob::new();
     let mut c = job.launch(4, 2, &["--set", "metrics.port=any", "--tee", "all"]);
-    let addrs = job.metrics_addrs(&mut c).unwrap_or_else(|e| panic!("{e:?}\n{}", c.dump()));
+    let addrs = job.metrics_addrs(&mut c);
     assert_eq!(c.wait_exit(T), 0, "{}", c.dump());
     assert!(job.checkpoint(4).is_dir(), "{}", c.dump());
     for r in 0..2 {

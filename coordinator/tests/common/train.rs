@@ -145,16 +145,16 @@ impl TrainJob {
     }
 
     /// The `/metrics` address of each of the 2 ranks of `c` (a launch of
-    /// this job with `metrics.port` set), from the line each printed in its
-    /// log; `Err` if a rank found its port taken (then `c` has stopped).
-    pub fn metrics_addrs(&self, c: &mut Proc) -> Result<Vec<SocketAddr>, InUse> {
+    /// this job with `metrics.port = "any"`), from the line each printed in
+    /// its log; panics with the job's output if one is missing.
+    pub fn metrics_addrs(&self, c: &mut Proc) -> Vec<SocketAddr> {
         let logs = || format!("{}\n{}", self.log(0), self.log(1));
-        let addrs: Result<Vec<SocketAddr>, InUse> =
-            (0..2).map(|r| c.listening_in(&format!("rank {r}: metrics"), T, logs)).collect();
-        if addrs.is_err() {
-            c.wait_exit(T); // the coordinator stops the other rank
-        }
-        addrs
+        (0..2)
+            .map(|r| {
+                c.listening_in(&format!("rank {r}: metrics"), T, logs)
+                    .unwrap_or_else(|e| panic!("rank {r}: {e:?}\n{}\n{}", c.dump(), logs()))
+            })
+            .collect()
     }
 }
 
