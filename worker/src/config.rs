@@ -211,13 +211,23 @@ impl std::str::FromStr for MetricsPort {
     fn from_str(s: &str) -> Result<Self, String> {
         match s.trim() {
             "any" => Ok(MetricsPort::Any),
-            "0" => Ok(MetricsPort::Off),
-            t => t
-                .parse::<u16>()
-                .map(MetricsPort::Base)
-                .map_err(|_| format!("expected a port 1..=65535, 0 (off) or \"any\", got {t:?}")),
+            t => t.parse::<i64>().map_err(|_| expected_port(format!("{t:?}"))).and_then(MetricsPort::from_number),
         }
     }
+}
+
+impl MetricsPort {
+    /// 0 → off, 1..=65535 → a base port.
+    fn from_number(n: i64) -> Result<Self, String> {
+        match n {
+            0 => Ok(MetricsPort::Off),
+            n => u16::try_from(n).map(MetricsPort::Base).map_err(|_| expected_port(n)),
+        }
+    }
+}
+
+fn expected_port(got: impl std::fmt::Display) -> String {
+    format!("expected a port 1..=65535, 0 (off) or \"any\", got {got}")
 }
 
 impl Serialize for MetricsPort {
@@ -238,15 +248,13 @@ impl<'de> Deserialize<'de> for MetricsPort {
             Num(i64),
             Text(String),
         }
-        let bad = |what: String| {
-            serde::de::Error::custom(format!("expected a port 1..=65535, 0 (off) or \"any\", got {what}"))
-        };
-        match Raw::deserialize(d).map_err(|_| bad("another type".into()))? {
-            Raw::Num(0) => Ok(MetricsPort::Off),
-            Raw::Num(n) => u16::try_from(n).map(MetricsPort::Base).map_err(|_| bad(n.to_string())),
+        let raw = Raw::deserialize(d).map_err(|_| serde::de::Error::custom(expected_port("another type")))?;
+        match raw {
+            Raw::Num(n) => MetricsPort::from_number(n),
             Raw::Text(t) if t == "any" => Ok(MetricsPort::Any),
-            Raw::Text(t) => Err(bad(format!("{t:?}"))),
+            Raw::Text(t) => Err(expected_port(format!("{t:?}"))),
         }
+        .map_err(serde::de::Error::custom)
     }
 }
 
