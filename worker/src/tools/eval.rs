@@ -33,7 +33,7 @@ use nf_model::sample::{Mode, PassCounts, SampleConfig};
 use nf_model::WanModel;
 use serde::{Deserialize, Serialize};
 
-use crate::tools::generate::{add_counts, generate_clip, GenerateError};
+use crate::tools::generate::{add_counts, generate_batch, GenerateError};
 
 /// Default tolerance of the abnormal test, latent cells of RMS law deviation
 /// beyond the ground truth's own. The law fits of nf-dataset are calibrated so
@@ -59,6 +59,10 @@ pub struct EvalOptions {
     pub tolerance_cells: f64,
     /// Rollout videos to keep for figures.
     pub keep_videos: usize,
+    /// Clips rolled out together (consecutive clips of one shape; the same
+    /// noise per clip as one at a time, so the same rollouts up to the float
+    /// rounding of batched matrix products).
+    pub batch: usize,
 }
 
 impl Default for EvalOptions {
@@ -71,6 +75,7 @@ impl Default for EvalOptions {
             objects: None,
             tolerance_cells: DEFAULT_TOLERANCE_CELLS,
             keep_videos: 1,
+            batch: 16,
         }
     }
 }
@@ -211,6 +216,9 @@ pub fn rollout_eval_keep(
             opts.tolerance_cells
         )));
     }
+    if opts.batch == 0 {
+        return Err(GenerateError::Usage("batch 0: a rollout batch holds at least one clip".into()));
+    }
     let m = sc.chunk_size;
     let fc = opts.context_chunks * m;
     let tol = opts.tolerance_cells;
@@ -219,8 +227,11 @@ pub fn rollout_eval_keep(
     let mut counts = PassCounts::default();
     let mut seconds = 0.0;
     let mut chunks_done = 0;
-    for (index, clip) in clips {
-        let (c, f, h, w) = clip.latents.dims4()?;
+    // chunks per clip (checked before any rollout), then batches of
+    // consecutive clips of one shape and chunk count
+    let mut ks = Vec::with_capacity(clips.len());
+    for (_, clip) in clips {
+        let f = clip.latents.dims4()?.1;
         let fit_chunks = f.saturating_sub(fc) / m;
         let k = opts.chunks.unwrap_or(fit_chunks);
         if k == 0 || k > fit_chunks {
@@ -229,7 +240,34 @@ pub fn rollout_eval_keep(
                 clip.clip_id, opts.context_chunks
             )));
         }
-        let g = generate_clip(model, sc, *index, clip, opts.context_chunks, k, false)?; // scored against the clip: its actions condition the rollout
+        ks.push(k);
+    }
+    let shape = |c: &Clip| {
+        (
+            c.latents.dims().to_vec(),
+            c.text.as_ref().map(|t| t.dims().to_vec()),
+            c.actions.as_ref().map(|a| a.dims().to_vec()),
+        )
+    };
+    let mut gens = Vec::with_capacity(clips.len());
+    let mut start = 0;
+    while start < clips.len() {
+        let mut end = start + 1;
+        while end < clips.len()
+            && end - start < opts.batch
+            && clips[end].0 == clips[start].0 + (end - start)
+            && ks[end] == ks[start]
+            && shape(&clips[end].1) == shape(&clips[start].1)
+        {
+            end += 1;
+        }
+        let batch: Vec<(usize, &Clip)> = clips[start..end].iter().map(|(i, c)| (*i, c)).collect();
+        // scored against the clip: its actions condition the rollout
+        gens.extend(generate_batch(model, sc, &batch, opts.context_chunks, ks[start], false)?);
+        start = end;
+    }
+    for (((_, clip), g), k) in clips.iter().zip(gens).zip(ks) {
+        let (c, _, h, w) = clip.latents.dims4()?;
         add_counts(&mut counts, &g.counts);
         seconds += g.seconds;
         chunks_done += k;
@@ -469,6 +507,10 @@ pub struct RolloutEvalArgs {
     /// Chunks per clip (default: every whole chunk after the context).
     #[arg(long)]
     pub chunks: Option<usize>,
+    /// Clips rolled out together in one batch (the same noise per clip as
+    /// one at a time; on a GPU a batch costs about what one clip does).
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
     #[arg(long, value_enum, default_value = "standard")]
     pub mode: EvalMode,
     /// Abnormal when the rollout's law-fit RMS exceeds the ground truth's by more than this, cells.
@@ -510,6 +552,7 @@ pub fn run(run: &crate::RunConfig, args: &RolloutEvalArgs) -> Result<String, Gen
             objects: None,
             tolerance_cells,
             keep_videos: 1,
+            batch: args.batch,
         };
         let (report, v) = rollout_eval_keep(&model, &data, &opts)?;
         reports.push(report);
@@ -579,6 +622,48 @@ mod tests {
         write_png(&png, &videos[0].truth, &[&videos[0].rollout, &videos[0].truth], 4, 2).unwrap();
         let bytes = std::fs::read(&png).unwrap();
         assert_eq!(&bytes[1..4], b"PNG");
+    }
+
+    /// Clips rolled out in batches get the rollouts they get one at a time
+    /// (each clip's noise is keyed by its index, whatever the batch), also
+    /// where the indices skip (a batch then breaks at the gap).
+    #[test]
+    fn batched_rollouts_equal_one_clip_at_a_time() {
+        let tmp = tempfile::tempdir().unwrap();
+        let synth =
+            SynthConfig { clips: 6, fps: 25.0, duration_s: 0.64, height: 8, width: 8, seed: 4, ..Default::default() };
+        write_synth(tmp.path(), &synth).unwrap();
+        let mut clips = crate::tools::generate::read_clips(&[tmp.path().display().to_string()], None, None).unwrap();
+        clips.remove(2); // indices 0, 1, 3, 4, 5
+        let model = WanModel::init(&nf_model::ModelConfig::tiny(), 3, DType::F32, &Device::Cpu).unwrap();
+        let opts = |batch| EvalOptions {
+            sample: SampleConfig { steps: 2, ..SampleConfig::default() },
+            chunks: Some(3),
+            synth: Some(synth.clone()),
+            keep_videos: 5,
+            batch,
+            ..EvalOptions::default()
+        };
+        let (one, v1) = rollout_eval_keep(&model, &clips, &opts(1)).unwrap();
+        for batch in [2, 16] {
+            let (many, vb) = rollout_eval_keep(&model, &clips, &opts(batch)).unwrap();
+            assert_eq!(many.counts, one.counts, "batch {batch}: every clip's passes are counted");
+            for (a, b) in v1.iter().zip(&vb) {
+                assert_eq!(a.clip_id, b.clip_id);
+                let d =
+                    (&a.rollout - &b.rollout).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(d < 1e-4, "batch {batch}, clip {}: rollouts differ by {d}", a.clip_id);
+            }
+            assert!((many.mse_mean - one.mse_mean).abs() < 1e-6 * one.mse_mean.max(1.0), "batch {batch}");
+        }
+        // a different seed changes the rollouts (the comparison can fail)
+        let other = SampleConfig { seed: 99, ..opts(16).sample };
+        let (_, vo) = rollout_eval_keep(&model, &clips, &EvalOptions { sample: other, ..opts(16) }).unwrap();
+        let d =
+            (&v1[0].rollout - &vo[0].rollout).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d > 1e-3, "another seed gave the same rollout ({d})");
+        let e = rollout_eval(&model, &clips, &opts(0)).unwrap_err().to_string();
+        assert!(e.contains("batch 0"), "{e}");
     }
 
     #[test]

@@ -325,21 +325,86 @@ pub fn generate_clip(
     chunks: usize,
     generate_actions: bool,
 ) -> Result<GeneratedClip, GenerateError> {
-    let (context, cond) = clip_inputs(clip, model, context_chunks, sc.chunk_size, generate_actions)?;
-    let sc = SampleConfig { first_sample: index as u64, ..sc.clone() };
+    let mut one = generate_batch(model, sc, &[(index, clip)], context_chunks, chunks, generate_actions)?;
+    Ok(one.pop().expect("a batch of one clip gives one result"))
+}
+
+/// [`generate_clip`] for several clips in one batch: clips of consecutive
+/// indices (`clips[b].0 = clips[0].0 + b`, so each draws the noise it draws
+/// alone: the sampler keys sample b's noise by `first_sample + b`) and of one
+/// shape (latents, text, actions), rolled out together — on a GPU the
+/// batch's passes cost about what one clip's did. Each result carries the
+/// batch's pass counts (the passes its rollout went through) and an equal
+/// share of its time and of its caches' peak bytes.
+pub fn generate_batch(
+    model: &WanModel,
+    sc: &SampleConfig,
+    clips: &[(usize, &Clip)],
+    context_chunks: usize,
+    chunks: usize,
+    generate_actions: bool,
+) -> Result<Vec<GeneratedClip>, GenerateError> {
+    let Some(&(first, _)) = clips.first() else {
+        return Ok(vec![]);
+    };
+    if let Some((b, (i, _))) = clips.iter().enumerate().find(|(b, (i, _))| *i != first + b) {
+        return Err(GenerateError::Usage(format!(
+            "a generation batch must hold consecutive clip indices: position {b} holds clip {i}, not {}",
+            first + b
+        )));
+    }
+    let mut contexts = Vec::with_capacity(clips.len());
+    let (mut texts, mut actions) = (vec![], vec![]);
+    for (_, clip) in clips {
+        let (context, cond) = clip_inputs(clip, model, context_chunks, sc.chunk_size, generate_actions)?;
+        if let Some(c0) = contexts.first().map(|c: &Tensor| c.dims().to_vec()) {
+            if c0 != context.dims() {
+                return Err(GenerateError::Usage(format!(
+                    "clip {}: context {:?} differs from the batch's first {c0:?} (a batch holds clips of one shape)",
+                    clip.clip_id,
+                    context.dims()
+                )));
+            }
+        }
+        contexts.push(context);
+        texts.extend(cond.text);
+        actions.extend(cond.actions);
+    }
+    let cat = |v: Vec<Tensor>, what: &str| -> Result<Option<Tensor>, GenerateError> {
+        match v.len() {
+            0 => Ok(None),
+            n if n == clips.len() => Tensor::cat(&v, 0)
+                .map(Some)
+                .map_err(|e| GenerateError::Usage(format!("the batch's {what} differ in shape: {e}"))),
+            n => Err(GenerateError::Usage(format!("{n} of the batch's {} clips have {what}", clips.len()))),
+        }
+    };
+    let cond = Conditioning { text: cat(texts, "text embeddings")?, actions: cat(actions, "actions")? };
+    let context = Tensor::cat(&contexts, 0)?;
+    let sc = SampleConfig { first_sample: first as u64, ..sc.clone() };
     let t0 = std::time::Instant::now();
     let Generated { latents, actions, counts, peak_cache_bytes, .. } =
         sample::generate(model, &sc, &context, &cond, chunks)?;
-    Ok(GeneratedClip {
-        index,
-        clip_id: clip.clip_id.clone(),
-        context: context.squeeze(0)?.to_device(&Device::Cpu)?.to_dtype(DType::F32)?,
-        generated: latents.squeeze(0)?.to_device(&Device::Cpu)?,
-        actions: actions.map(|a| a.squeeze(0)?.to_device(&Device::Cpu)).transpose()?,
-        counts,
-        peak_cache_bytes,
-        seconds: t0.elapsed().as_secs_f64(),
-    })
+    let context = context.to_device(&Device::Cpu)?.to_dtype(DType::F32)?;
+    let latents = latents.to_device(&Device::Cpu)?;
+    let actions = actions.map(|a| a.to_device(&Device::Cpu)).transpose()?;
+    let seconds = t0.elapsed().as_secs_f64() / clips.len() as f64;
+    clips
+        .iter()
+        .enumerate()
+        .map(|(b, (index, clip))| {
+            Ok(GeneratedClip {
+                index: *index,
+                clip_id: clip.clip_id.clone(),
+                context: context.get(b)?,
+                generated: latents.get(b)?,
+                actions: actions.as_ref().map(|a| a.get(b)).transpose()?,
+                counts,
+                peak_cache_bytes: peak_cache_bytes / clips.len(),
+                seconds,
+            })
+        })
+        .collect()
 }
 
 /// Writes generated clips to `out` (`.parquet` or `.safetensors`, see the module doc).
