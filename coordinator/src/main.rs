@@ -107,6 +107,19 @@ enum Cmd {
         /// Only rewrite the summary and plots from the recorded results.
         #[arg(long)]
         summarize: bool,
+        /// Run only these frame rates (repeatable; default: every one).
+        #[arg(long = "fps")]
+        fps: Vec<f32>,
+        /// Run only these methods (repeatable).
+        #[arg(long = "method")]
+        methods: Vec<String>,
+        /// Run only these seeds (repeatable).
+        #[arg(long = "seed")]
+        seeds: Vec<u64>,
+        /// Only generate the data sets and pretrain the backbone, then stop:
+        /// what processes running disjoint selections at once need first.
+        #[arg(long)]
+        prepare: bool,
     },
     /// Predicted step time and weak-scaling efficiency at 1–64 GPUs from a one-GPU profile.
     Plan(nf_coordinator::plan::cli::PlanArgs),
@@ -241,18 +254,21 @@ fn main() -> ExitCode {
         match cli.cmd {
             Cmd::Launch(a) => launch(a).await,
             Cmd::Serve(a) => serve(a).await,
-            Cmd::Study { config, summarize } => tokio::task::spawn_blocking(move || -> anyhow::Result<i32> {
-                let c = nf_coordinator::study::StudyConfig::load(&config)?;
-                if summarize {
-                    nf_coordinator::study::summarize(&c)?;
-                } else {
-                    nf_coordinator::study::run(&c)?;
-                }
-                Ok(0)
-            })
-            .await
-            .map_err(|e| anyhow::anyhow!("study thread: {e}"))
-            .and_then(|r| r),
+            Cmd::Study { config, summarize, fps, methods, seeds, prepare } => {
+                tokio::task::spawn_blocking(move || -> anyhow::Result<i32> {
+                    let c = nf_coordinator::study::StudyConfig::load(&config)?;
+                    if summarize {
+                        nf_coordinator::study::summarize(&c)?;
+                    } else {
+                        let only = nf_coordinator::study::Selection { fps, methods, seeds, prepare };
+                        nf_coordinator::study::run(&c, &only)?;
+                    }
+                    Ok(0)
+                })
+                .await
+                .map_err(|e| anyhow::anyhow!("study thread: {e}"))
+                .and_then(|r| r)
+            }
             Cmd::Plan(a) => tokio::task::spawn_blocking(move || match nf_coordinator::plan::cli::run(&a) {
                 Ok(()) => Ok(0),
                 Err(e) if e.is_usage() => Err(usage(format!("plan: {e}"))),

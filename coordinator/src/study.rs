@@ -27,7 +27,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use candle_core::{DType, Device, Tensor};
+use candle_core::Tensor;
 use nf_dataset::synth::SynthConfig;
 use nf_dataset::Clip;
 use nf_model::{Batch, Objective, WanModel};
@@ -61,11 +61,51 @@ pub struct RolloutSettings {
     pub chunk_size: usize,
     /// Euler steps per chunk.
     pub steps: usize,
+    /// Clips rolled out together (the same rollouts as one at a time, up to
+    /// float rounding: `EvalOptions::batch`).
+    pub batch: usize,
 }
 
 impl Default for RolloutSettings {
     fn default() -> Self {
-        Self { clips: 16, context_chunks: 1, chunks: 3, chunk_size: 2, steps: 8 }
+        Self { clips: 16, context_chunks: 1, chunks: 3, chunk_size: 2, steps: 8, batch: 16 }
+    }
+}
+
+/// Which part of the study one invocation runs (`coordinator study
+/// --fps/--method/--seed/--pretrain-only`): several processes with disjoint
+/// selections can share one GPU and one `out_dir` (each result is appended
+/// as one write; the data sets and the backbone must be made first, by
+/// `--prepare`).
+#[derive(Clone, Debug, Default)]
+pub struct Selection {
+    /// Empty: every one.
+    pub fps: Vec<f32>,
+    pub methods: Vec<String>,
+    pub seeds: Vec<u64>,
+    /// Only generate every frame rate's sets and pretrain the backbone (if
+    /// the study has a `[pretrain]` section), then stop.
+    pub prepare: bool,
+}
+
+impl Selection {
+    /// Refuses a value the study does not have, naming the ones it has.
+    pub fn check(&self, c: &StudyConfig) -> anyhow::Result<()> {
+        if let Some(f) = self.fps.iter().find(|f| !c.fps.contains(f)) {
+            bail!("study: --fps {f} is not one of the study's frame rates {:?}", c.fps);
+        }
+        let names: Vec<&str> = c.method.iter().map(|m| m.name.as_str()).collect();
+        if let Some(m) = self.methods.iter().find(|m| !names.contains(&m.as_str())) {
+            bail!("study: --method {m} is not one of the study's methods {names:?}");
+        }
+        if let Some(s) = self.seeds.iter().find(|s| !c.seeds.contains(s)) {
+            bail!("study: --seed {s} is not one of the study's seeds {:?}", c.seeds);
+        }
+        Ok(())
+    }
+
+    fn has<T: PartialEq>(v: &[T], x: &T) -> bool {
+        v.is_empty() || v.contains(x)
     }
 }
 
@@ -282,8 +322,10 @@ fn read_records(path: &Path) -> Vec<EvalRecord> {
         .unwrap_or_default()
 }
 
-/// Runs (or resumes) the whole study, then writes the summary.
-pub fn run(c: &StudyConfig) -> anyhow::Result<()> {
+/// Runs (or resumes) the study's selected part, then writes the summary of
+/// everything recorded.
+pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
+    only.check(c)?;
     std::fs::create_dir_all(&c.out_dir)?;
     let results = c.out_dir.join("results.jsonl");
     let done: Vec<EvalRecord> = read_records(&results);
@@ -293,15 +335,21 @@ pub fn run(c: &StudyConfig) -> anyhow::Result<()> {
         Some(p) => Some(pretrain(c, p, stop.clone())?),
         None => None,
     };
-    for &fps in &c.fps {
+    if only.prepare {
+        for &fps in &c.fps {
+            ensure_data(c, fps)?;
+        }
+        return Ok(());
+    }
+    for &fps in c.fps.iter().filter(|f| Selection::has(&only.fps, f)) {
         let (train, heldout) = ensure_data(c, fps)?;
         let clips: Vec<(usize, Clip)> =
             nf_dataset::read_clips(&[heldout.display().to_string()], Some(c.rollout.clips))?
                 .into_iter()
                 .enumerate()
                 .collect();
-        for method in &c.method {
-            for &seed in &c.seeds {
+        for method in c.method.iter().filter(|m| Selection::has(&only.methods, &m.name)) {
+            for &seed in c.seeds.iter().filter(|s| Selection::has(&only.seeds, s)) {
                 let dir = c.run_dir(fps, &method.name, seed);
                 for step in (c.eval_every..=c.steps).step_by(c.eval_every as usize) {
                     if done.iter().any(|r| r.fps == fps && r.method == method.name && r.seed == seed && r.step == step)
@@ -332,7 +380,9 @@ pub fn run(c: &StudyConfig) -> anyhow::Result<()> {
                     let train_seconds = t0.elapsed().as_secs_f64();
                     let ckpt =
                         nf_worker::checkpoint::latest(&run.checkpoint_dir()).context("no checkpoint after training")?;
-                    let model = WanModel::load(&run.model, &ckpt.join("model.safetensors"), DType::F32, &Device::Cpu)?;
+                    // evaluated where it trained (a GPU run's rollouts on the GPU, in its compute dtype)
+                    let (device, dtype) = nf_worker::tools::generate::device_and_dtype(&run)?;
+                    let model = WanModel::load(&run.model, &ckpt.join("model.safetensors"), dtype, &device)?;
                     let val_loss = validation_loss(&model, &run, &clips)?;
                     let mut sample = nf_model::sample::SampleConfig::for_objective(&run.objective);
                     sample.chunk_size = c.rollout.chunk_size;
@@ -345,6 +395,7 @@ pub fn run(c: &StudyConfig) -> anyhow::Result<()> {
                         chunks: Some(c.rollout.chunks),
                         synth: Some(synth),
                         keep_videos: 0,
+                        batch: c.rollout.batch,
                         ..Default::default()
                     };
                     let rep = rollout_eval(&model, &clips, &opts)?;
@@ -364,8 +415,8 @@ pub fn run(c: &StudyConfig) -> anyhow::Result<()> {
                         "study: fps {fps} {} seed {seed} step {step}: val loss {val_loss:.4}, rollout MSE {:.5}, abnormal {:?} ({train_seconds:.0} s)",
                         method.name, rep.mse_mean, rep.physics.abnormal_ratio
                     );
-                    writeln!(log, "{}", serde_json::to_string(&rec)?)?;
-                    log.flush()?;
+                    // one write per line: processes sharing the file append whole lines
+                    log.write_all(format!("{}\n", serde_json::to_string(&rec)?).as_bytes())?;
                 }
             }
         }
@@ -436,6 +487,7 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::{DType, Device};
 
     /// The whole protocol at tiny sizes: a backbone pretrained on both frame
     /// rates, both arms post-trained from it, evaluated, summarised.
@@ -474,7 +526,7 @@ mod tests {
                 ..SynthConfig::default()
             },
             heldout_seed: 6,
-            rollout: RolloutSettings { clips: 2, context_chunks: 1, chunks: 2, chunk_size: 2, steps: 2 },
+            rollout: RolloutSettings { clips: 2, context_chunks: 1, chunks: 2, chunk_size: 2, steps: 2, batch: 2 },
             method: vec![
                 method("baseline", &["model.mcp.depths=0", "objective.mcp_loss_weights=[]"]),
                 method("next-forcing", &[]),
@@ -483,8 +535,32 @@ mod tests {
             temporal_compression: 4,
         };
         assert_eq!(c.latent_fps(50.0), 12.5);
-        run(&c).unwrap();
-        let recs = read_records(&c.out_dir.join("results.jsonl"));
+        let results = c.out_dir.join("results.jsonl");
+        // --prepare: the sets and the backbone, no run
+        run(&c, &Selection { prepare: true, ..Selection::default() }).unwrap();
+        assert!(c.pretrain_dir().join("backbone.safetensors").is_file());
+        assert!(c.data_dir(100.0, "heldout").join("done").is_file());
+        assert!(read_records(&results).is_empty());
+        // then disjoint selections at once, sharing the results file
+        let parts = [
+            Selection { fps: vec![50.0], ..Selection::default() },
+            Selection {
+                fps: vec![100.0],
+                methods: vec!["next-forcing".into()],
+                seeds: vec![0],
+                ..Selection::default()
+            },
+        ];
+        std::thread::scope(|s| {
+            for p in &parts {
+                let c = &c;
+                s.spawn(move || run(c, p).unwrap());
+            }
+        });
+        assert_eq!(read_records(&results).len(), 3, "fps 50 × 2 arms, fps 100 × next-forcing");
+        // the rest: only fps 100's baseline runs
+        run(&c, &Selection::default()).unwrap();
+        let recs = read_records(&results);
         assert_eq!(recs.len(), 4, "2 frame rates × 2 arms × 1 evaluation: {recs:?}");
         assert!(recs.iter().all(|r| r.val_loss.is_finite() && r.rollout_mse.is_finite()), "{recs:?}");
         // the latents are sampled at fps / 4: 1.6 s at 12.5 latent fps = 20 frames
@@ -513,8 +589,23 @@ mod tests {
         // one seed: no difference is detectable, and the summary says so
         assert!(md.contains("Can this study tell the arms apart?") && md.contains("| inf% | **no** |"), "{md}");
         // a second run reuses the backbone and every evaluation
-        run(&c).unwrap();
-        assert_eq!(read_records(&c.out_dir.join("results.jsonl")).len(), 4);
+        run(&c, &Selection::default()).unwrap();
+        assert_eq!(read_records(&results).len(), 4);
+        // a selection the study does not have is refused, naming what it has
+        for (bad, want) in [
+            (
+                Selection { fps: vec![25.0], ..Selection::default() },
+                "--fps 25 is not one of the study's frame rates [50.0, 100.0]",
+            ),
+            (
+                Selection { methods: vec!["nf".into()], ..Selection::default() },
+                "--method nf is not one of the study's methods [\"baseline\", \"next-forcing\"]",
+            ),
+            (Selection { seeds: vec![3], ..Selection::default() }, "--seed 3 is not one of the study's seeds [0]"),
+        ] {
+            let e = run(&c, &bad).unwrap_err().to_string();
+            assert!(e.contains(want), "{e}");
+        }
     }
 
     #[test]
