@@ -2,7 +2,7 @@
 # Strips and gzips the GPU build's binaries into .gpu/ (ignored by git; the
 # device tool carries it with `carry: [".gpu"]`). NF_CUDA_TARGET_DIR: the
 # CUDA build's target directory (default target-cuda, README "GPU build");
-# NF_CPU_TARGET_DIR: the CPU build's (default target).
+# NF_CPU_TARGET_DIR: the CPU build's (default target), for the dataset tool.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p .gpu
@@ -10,8 +10,9 @@ EXCLUDE=$(git rev-parse --git-path info/exclude)  # also right in a worktree, wh
 mkdir -p "$(dirname "$EXCLUDE")"
 grep -qx '/.gpu/' "$EXCLUDE" 2>/dev/null || echo /.gpu/ >> "$EXCLUDE"
 strip -o .gpu/worker "${NF_CUDA_TARGET_DIR:-target-cuda}/release/worker"
-# the coordinator does no tensor work: the dev-profile build (dependencies optimised) serves
-strip -o .gpu/coordinator "${NF_CPU_TARGET_DIR:-target}/debug/coordinator"
+# the CUDA build's coordinator: `coordinator study` trains and evaluates in-process
+# (CARGO_TARGET_DIR=target-cuda cargo build --release --features cuda -p nf-coordinator)
+strip -o .gpu/coordinator "${NF_CUDA_TARGET_DIR:-target-cuda}/release/coordinator"
 strip -o .gpu/dataset "${NF_CPU_TARGET_DIR:-target}/debug/dataset"
 gzip -f .gpu/worker .gpu/coordinator .gpu/dataset
 ls -la .gpu

@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# The GPU convergence study (configs/study-gpu.toml, issue 34) in device
+# calls: `coordinator study --prepare` (data sets and the pretrained
+# backbone; kept in runs/study-gpu between calls on a warm machine, made
+# again, bit for bit, on a fresh one), then NF_STUDY_JOBS processes at once
+# on the one GPU, each running whole (fps, method, seed) arms in turn —
+# frame rates in NF_STUDY_FPS order, so the first calls finish one rate's
+# arms before the next. Results already in bench/results/study-gpu/
+# results.jsonl are skipped (the study resumes per evaluation); a call cut
+# at its deadline keeps every evaluation it finished. $OUT gets results.jsonl,
+# the summary and the logs, packed after each arm.
+#
+#   bench/pack-gpu.sh; device run (carry .gpu): OUT=DIR NF_DEADLINE=540 bash bench/study-gpu.sh
+set -u
+R=${OUT:?set OUT}
+SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
+export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}
+gunzip -kf .gpu/coordinator.gz && chmod +x .gpu/coordinator
+C=.gpu/coordinator; CFG=${NF_STUDY_CONFIG:-configs/study-gpu.toml}
+DIR=$(python3 -c 'import sys,tomllib; print(tomllib.load(open(sys.argv[1],"rb"))["out_dir"])' "$CFG")
+END=$((SECONDS + ${NF_DEADLINE:-540}))
+JOBS=${NF_STUDY_JOBS:-4}
+mkdir -p "$DIR" "$R/logs"
+KEEP=bench/results/study-gpu/results.jsonl
+# results recorded by earlier calls (the study skips those evaluations)
+touch "$DIR/results.jsonl"
+if [ -f "$KEEP" ]; then sort -u "$KEEP" "$DIR/results.jsonl" > "$DIR/r.tmp" && mv "$DIR/r.tmp" "$DIR/results.jsonl"; fi
+save() { cp "$DIR/results.jsonl" "$R/" 2>/dev/null; tar czf "$R/logs.tgz" -C "$R" logs 2>/dev/null; }
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$R/summary.txt"
+t0=$SECONDS
+timeout $((END - SECONDS)) "$C" study --config "$CFG" --prepare > "$R/logs/prepare.txt" 2>&1
+echo "prepare: rc $? after $((SECONDS - t0)) s" | tee -a "$R/summary.txt"
+tail -3 "$R/logs/prepare.txt" >> "$R/summary.txt"
+# every (fps, method, seed), in the order the calls should finish them
+mapfile -t ARMS < <(python3 - "$CFG" <<'EOF'
+import sys, tomllib
+c = tomllib.load(open(sys.argv[1], "rb"))
+fps = [float(f) for f in __import__("os").environ.get("NF_STUDY_FPS", "50 12 25").split()]
+for f in fps:
+    for s in c["seeds"]:
+        for m in c["method"]:
+            print(f, m["name"], s)
+EOF
+)
+worker() { # slot: arms slot, slot + JOBS, ...
+  local i=$1
+  while [ "$i" -lt "${#ARMS[@]}" ] && [ $((END - SECONDS)) -gt 20 ]; do
+    read -r f m s <<< "${ARMS[$i]}"
+    local t=$SECONDS
+    timeout $((END - SECONDS)) "$C" study --config "$CFG" --fps "$f" --method "$m" --seed "$s" \
+      > "$R/logs/arm-$f-$m-$s.txt" 2>&1
+    echo "arm fps $f $m seed $s: rc $? after $((SECONDS - t)) s" >> "$R/summary.txt"
+    save
+    i=$((i + JOBS))
+  done
+}
+for j in $(seq 0 $((JOBS - 1))); do worker "$j" & done
+wait
+"$C" study --config "$CFG" --summarize > "$R/logs/summarize.txt" 2>&1
+cp "$DIR/summary.md" "$R/" 2>/dev/null
+save
+cat "$R/summary.txt"
