@@ -3,7 +3,9 @@
 //! Struct fields are checkpoint names (LingBot-VA / Next Forcing's
 //! `WanTransformer3DModel`); see `WEIGHTS.md` for the full tree.
 
+use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Result as CResult, Tensor};
 
@@ -12,8 +14,9 @@ use crate::error::{expect_shape, ModelError, Result};
 use crate::layers::{patchify, ConditionEmbedder, Head, Linear, WanBlock};
 use crate::mcp::McpChain;
 use crate::params::{ParamBuilder, ParamStore};
+use crate::recompute::BlockGather;
 
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct WanModel {
     pub cfg: ModelConfig,
     /// Video patch embedding, Linear(C·ph·pw → D): the shared "Embed" of Eq. 6.
@@ -33,6 +36,20 @@ pub struct WanModel {
     /// what text dropout puts in place of a sample's text, and what CFG's
     /// unconditional branch sees. None = zeros (see [`Self::with_null_text`]).
     pub null_text: Option<Tensor>,
+    /// Where the blocks' parameters come from when this rank holds only a
+    /// shard of them (`parallel.shard = "full"`, [`Self::view`]): the
+    /// blocks' own tensors are then shape-only placeholders.
+    pub gather: Option<Arc<dyn BlockGather>>,
+}
+
+impl std::fmt::Debug for WanModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WanModel")
+            .field("cfg", &self.cfg)
+            .field("params", &self.params)
+            .field("gathered_blocks", &self.gather.is_some())
+            .finish_non_exhaustive()
+    }
 }
 
 impl WanModel {
@@ -70,6 +87,7 @@ impl WanModel {
             mcp,
             params: params.clone(),
             null_text: None,
+            gather: None,
         };
         if model.mcp.is_some() && cfg.mcp.init_from_backbone && !vb.is_loading() {
             model.copy_backbone_into_mcp()?;
@@ -121,6 +139,34 @@ impl WanModel {
             Some(t) => Ok(t.clone()),
             None => Ok(Tensor::zeros((self.cfg.text_len, self.cfg.text_dim), DType::F32, &Device::Cpu)?),
         }
+    }
+
+    /// The model's structure with shape-only parameters (one value each,
+    /// `ParamBuilder::meta`): the same names and shapes as [`Self::init`],
+    /// what a rank of a fully sharded run keeps between steps besides its
+    /// shards. Never computed with.
+    pub fn skeleton(cfg: &ModelConfig, dtype: DType, device: &Device) -> Result<Self> {
+        let params = ParamStore::new();
+        let vb = ParamBuilder::meta(&params, dtype, device);
+        Self::new(cfg, &vb, &params)
+    }
+
+    /// The model over `tensors` (every parameter by name, each a variable
+    /// of `dtype` on `device`, used as it is: no copy), its blocks'
+    /// parameters gathered by `gather` per use: one step's view of a fully
+    /// sharded model (the blocks' entries in `tensors` are placeholders).
+    pub fn view(
+        cfg: &ModelConfig,
+        tensors: HashMap<String, Tensor>,
+        dtype: DType,
+        device: &Device,
+        gather: Arc<dyn BlockGather>,
+    ) -> Result<Self> {
+        let params = ParamStore::new();
+        let vb = ParamBuilder::load(&params, tensors, dtype, device);
+        let mut model = Self::new(cfg, &vb, &params)?;
+        model.gather = Some(gather);
+        Ok(model)
     }
 
     /// Fresh model with seeded, name-keyed init.

@@ -266,8 +266,16 @@ impl Objective {
         let dims = batch.dims(&model.cfg)?;
         draws.validate(&model.cfg, &self.cfg, &dims)?;
         let seq = self.sequence(model, batch, draws, &dims)?;
-        let recomputed =
-            (self.cfg.recompute == crate::config::Recompute::Blocks).then(crate::recompute::RecomputeGrads::default);
+        let blocks = self.cfg.recompute == crate::config::Recompute::Blocks;
+        if model.gather.is_some() && !blocks {
+            return Err(crate::ModelError::Config(format!(
+                "a model with gathered (sharded) blocks needs objective.recompute = \"blocks\", not {:?}: \
+                 a block's gathered parameters are dropped after its forward and gathered again by its \
+                 recomputed backward",
+                self.cfg.recompute
+            )));
+        }
+        let recomputed = blocks.then(|| crate::recompute::RecomputeGrads::with_gather(model.gather.clone()));
 
         // the main pass, under the teacher-forcing mask
         let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();

@@ -174,8 +174,15 @@ impl ParamStore {
 enum Source {
     /// Fresh values from the name-keyed RNG.
     Init { seed: u64 },
-    /// Values from a checkpoint (name → tensor).
+    /// Values from a checkpoint (name → tensor). Tensors that are already
+    /// variables of the builder's dtype and device become the parameters
+    /// as they are, sharing their storage (a sharded trainer's gathered
+    /// views, `WanModel::view`).
     Load(Arc<HashMap<String, Tensor>>),
+    /// Shapes only (`WanModel::skeleton`): each parameter is one zero
+    /// broadcast to its shape, holding one value whatever its size, as
+    /// PyTorch's meta device does; never computed with.
+    Meta,
 }
 
 /// Creates parameters under a name prefix; `pp` descends one level.
@@ -205,6 +212,11 @@ impl ParamBuilder {
         }
     }
 
+    /// Shape-only parameters (see `Source::Meta`): one value each.
+    pub fn meta(store: &ParamStore, dtype: DType, device: &Device) -> Self {
+        Self { store: store.clone(), prefix: vec![], source: Source::Meta, device: device.clone(), dtype }
+    }
+
     /// Load from a safetensors file.
     pub fn load_safetensors(store: &ParamStore, path: &Path, dtype: DType, device: &Device) -> Result<Self> {
         let tensors = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| ModelError::Io {
@@ -217,7 +229,7 @@ impl ParamBuilder {
     /// Names present in the load source but never requested (after building).
     pub fn unused_tensors(&self) -> Vec<String> {
         match &self.source {
-            Source::Init { .. } => vec![],
+            Source::Init { .. } | Source::Meta => vec![],
             Source::Load(t) => {
                 let have = self.store.lock();
                 let mut u: Vec<String> = t.keys().filter(|k| !have.contains_key(*k)).cloned().collect();
@@ -241,10 +253,15 @@ impl ParamBuilder {
         self.dtype
     }
 
-    /// Whether values are loaded (MCP blocks are not re-copied from the
-    /// backbone when loading a checkpoint).
+    /// Whether values are loaded or only shaped (MCP blocks are not
+    /// re-copied from the backbone then).
     pub fn is_loading(&self) -> bool {
-        matches!(self.source, Source::Load(_))
+        !matches!(self.source, Source::Init { .. })
+    }
+
+    /// The name prefix this builder creates parameters under (`blocks.3`).
+    pub fn path(&self) -> String {
+        self.prefix.join(".")
     }
 
     fn full_name(&self, name: &str) -> String {
@@ -296,6 +313,13 @@ impl ParamBuilder {
                     });
                 }
                 t.clone()
+            }
+            Source::Meta => {
+                let one = Tensor::zeros((), self.dtype, &self.device)?.broadcast_as(shape)?;
+                let var = Var::view_of(&one);
+                let t = var.as_tensor().clone();
+                self.store.insert(full, var)?;
+                return Ok(t);
             }
         };
         let value = value.to_dtype(self.dtype)?.to_device(&self.device)?;

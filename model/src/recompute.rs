@@ -16,6 +16,18 @@
 //! The recomputed forward is the same sequence of ops on the same values, so
 //! the gradients equal the stored-activation ones up to the order in which
 //! candle sums a gradient's contributions (tested within float tolerance).
+//!
+//! Sharded blocks (`parallel.shard = "full"`, ZeRO-3): when the
+//! [`RecomputeGrads`] carries a [`BlockGather`], a block's own tensors are
+//! shape-only placeholders and its parameters come from the gatherer, by
+//! the block's name: all-gathered for the forward (the next block's gather
+//! prefetched) and dropped with the forward's activations; gathered again
+//! in the op's backward (the previous block's prefetched), recomputed and
+//! back-propagated, and the block's parameter gradients handed to
+//! [`BlockGather::reduce`] (reduce-scattered: each rank keeps its chunk)
+//! before the gathered copy goes. So a rank holds at most the block being
+//! computed and the one prefetched. The model never sees a collective:
+//! the gatherer is the worker's.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -38,10 +50,50 @@ use crate::mask::AttnMask;
 /// its op, holding `x` and `dy` of every Linear until the optimizer took
 /// it. Vendored candle now detaches stored gradients
 /// (`model/tests/leaf_gradients.rs`); not yet measured on a GPU.
-#[derive(Clone, Debug, Default)]
-pub struct RecomputeGrads(Arc<Mutex<HashMap<TensorId, Tensor>>>);
+#[derive(Clone, Default)]
+pub struct RecomputeGrads(Arc<Mutex<HashMap<TensorId, Tensor>>>, Option<Arc<dyn BlockGather>>);
+
+impl std::fmt::Debug for RecomputeGrads {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "RecomputeGrads({} held, gathered: {})", self.len(), self.1.is_some())
+    }
+}
+
+/// A block's full parameters, gathered for one use (`parallel.shard = "full"`).
+pub struct GatheredBlock {
+    /// The block over the gathered parameters.
+    pub block: WanBlock,
+    /// Its parameter tensors, in the order [`BlockGather::reduce`] takes
+    /// their gradients.
+    pub params: Vec<Tensor>,
+}
+
+/// Where sharded blocks get their parameters, and where their gradients
+/// go (the worker's all-gather and reduce-scatter; see the module docs).
+/// Every rank calls these in the same order (the graphs have the same
+/// structure), which is what keeps the collectives behind them in step.
+pub trait BlockGather: Send + Sync {
+    /// Block `name`'s full parameters (waits for them).
+    fn gather(&self, name: &str) -> Result<GatheredBlock>;
+    /// Starts gathering block `name` for a later [`Self::gather`].
+    fn prefetch(&self, name: &str) -> Result<()>;
+    /// The final gradients of block `name`'s parameters, aligned with
+    /// [`GatheredBlock::params`] (`None`: no gradient).
+    fn reduce(&self, name: &str, grads: Vec<Option<Tensor>>) -> Result<()>;
+}
 
 impl RecomputeGrads {
+    /// A store for a model whose blocks are gathered by `gather` (`None`:
+    /// the blocks hold their parameters).
+    pub fn with_gather(gather: Option<Arc<dyn BlockGather>>) -> Self {
+        Self(Default::default(), gather)
+    }
+
+    /// The gatherer of sharded blocks, if any.
+    pub fn gather(&self) -> Option<&Arc<dyn BlockGather>> {
+        self.1.as_ref()
+    }
+
     fn add(&self, id: TensorId, g: &Tensor) -> Result<()> {
         let mut m = self.0.lock().expect("recompute grads poisoned");
         let g = match m.remove(&id) {
@@ -93,7 +145,10 @@ impl RecomputeGrads {
 /// One checkpointed block: `y = block(x, text, m)` as a single autograd
 /// node over `(x, m, text)`.
 struct BlockRecompute {
+    /// The block; with a gatherer, its placeholders (only its name is read).
     block: WanBlock,
+    /// The block before this one in its stack (prefetched in backward).
+    prev: Option<String>,
     groups: Arc<GroupMap>,
     rope: RopeTable,
     mask: Option<AttnMask>,
@@ -164,6 +219,9 @@ impl CustomOp3 for BlockRecompute {
     }
 
     fn hidden_vars(&self) -> Vec<TensorId> {
+        if self.grads.gather().is_some() {
+            return vec![]; // gathered per use: not the outer graph's variables
+        }
         self.block.tensors().into_iter().map(Tensor::id).collect()
     }
 
@@ -181,7 +239,18 @@ impl CustomOp3 for BlockRecompute {
         let text_var = if self.has_text { Some(Var::from_tensor(&text.detach())?) } else { None };
         let tm = TokenMod { m: m.as_tensor().clone(), groups: self.groups.clone() };
         let text = text_var.as_ref().map(|t| CrossText::Raw(t.as_tensor()));
-        let (y, _) = self.block.forward(x.as_tensor(), text, &tm, &self.rope, self.mask.as_ref(), None)?;
+        let gathered = match self.grads.gather() {
+            Some(gth) => {
+                let b = gth.gather(self.block.name())?;
+                if let Some(p) = &self.prev {
+                    gth.prefetch(p)?;
+                }
+                Some(b)
+            }
+            None => None,
+        };
+        let block = gathered.as_ref().map_or(&self.block, |b| &b.block);
+        let (y, _) = block.forward(x.as_tensor(), text, &tm, &self.rope, self.mask.as_ref(), None)?;
         // d/dy Σ(y ⊙ grad) = grad exactly: the block's backward sees the outer gradient
         crate::memtrace(x.device(), "recompute backward, block forward again");
         let mut g = (y * grad.detach())?.sum_all()?.backward_release()?;
@@ -189,6 +258,13 @@ impl CustomOp3 for BlockRecompute {
         let gx = g.remove(x.as_tensor());
         let gm = g.remove(m.as_tensor());
         let gt = text_var.as_ref().and_then(|t| g.remove(t.as_tensor()));
+        if let (Some(gth), Some(b)) = (self.grads.gather(), gathered) {
+            // final: a block's parameters serve this one node
+            let grads = b.params.iter().map(|p| g.remove(p)).collect();
+            drop(g);
+            gth.reduce(self.block.name(), grads)?;
+            return Ok((gx, gm, gt));
+        }
         // what is left are the block's parameters
         for &id in g.get_ids() {
             self.grads.add(id, g.get_id(id).expect("an id the store listed"))?;
@@ -197,8 +273,19 @@ impl CustomOp3 for BlockRecompute {
     }
 }
 
+/// How one block is checkpointed: where its parameters' gradients go, and
+/// the names of its neighbours in the stack (what a sharded block's
+/// gathers prefetch: the next during the forward, the previous during the
+/// backward).
+#[derive(Clone, Copy, Debug)]
+pub struct Checkpoint<'a> {
+    pub grads: &'a RecomputeGrads,
+    pub next: Option<&'a str>,
+    pub prev: Option<&'a str>,
+}
+
 /// `block(x, text, m)` with its activations recomputed in backward; the
-/// parameters' gradients go to `grads`.
+/// parameters' gradients go to `ck.grads` (or, sharded, to its gatherer).
 pub fn checkpointed_block(
     block: &WanBlock,
     x: &Tensor,
@@ -206,10 +293,22 @@ pub fn checkpointed_block(
     m: &TokenMod,
     rope: &RopeTable,
     mask: Option<&AttnMask>,
-    grads: &RecomputeGrads,
+    ck: Checkpoint<'_>,
 ) -> Result<Tensor> {
+    let grads = ck.grads;
+    // sharded: the block's parameters for this forward only (dropped with it)
+    let gathered = match grads.gather() {
+        Some(gth) => {
+            let b = gth.gather(block.name())?;
+            if let Some(n) = ck.next {
+                gth.prefetch(n)?;
+            }
+            Some(b)
+        }
+        None => None,
+    };
     let detached_text = text.map(|t| t.detach());
-    let (out, _) = block.forward(
+    let (out, _) = gathered.as_ref().map_or(block, |b| &b.block).forward(
         &x.detach(),
         detached_text.as_ref().map(CrossText::Raw),
         &TokenMod { m: m.m.detach(), groups: m.groups.clone() },
@@ -218,6 +317,7 @@ pub fn checkpointed_block(
         None,
     )?;
     let out = out.detach();
+    drop(gathered);
     let dummy;
     let t3 = match text {
         Some(t) => t,
@@ -228,6 +328,7 @@ pub fn checkpointed_block(
     };
     let op = BlockRecompute {
         block: block.clone(),
+        prev: ck.prev.map(str::to_string),
         groups: m.groups.clone(),
         rope: rope.clone(),
         mask: mask.cloned(),

@@ -119,6 +119,10 @@ pub struct ParallelConfig {
     /// bytes on the wire; threads and TCP add in f32, NCCL sums bf16
     /// buffers).
     pub reduce_dtype: crate::collective::ReduceDtype,
+    /// What each rank holds: "none" (everything), "optimizer" (1/world of
+    /// the optimizer state, ZeRO-1) or "full" (1/world of the parameters,
+    /// gradients and optimizer state, ZeRO-3: needs objective.recompute =
+    /// "blocks" and the threads or tcp backend; docs/scaling.md).
     pub shard: ShardMode,
     /// Gradient bucket size in MiB of f32 (PyTorch DDP's default is 25).
     pub bucket_mb: f64,
@@ -415,6 +419,19 @@ impl RunConfig {
                 "data.frames = {} is fewer than objective.chunk_size_max = {}: a sample must hold at least one chunk",
                 self.data.frames, self.objective.chunk_size_max
             ));
+        }
+        if self.parallel.shard == ShardMode::Full && self.objective.recompute != nf_model::Recompute::Blocks {
+            return inv("parallel.shard = \"full\" needs objective.recompute = \"blocks\" (it is \"none\"): a fully \
+                 sharded block's gathered parameters are dropped after its forward and gathered again by its \
+                 recomputed backward"
+                .into());
+        }
+        if self.parallel.shard == ShardMode::Full && self.parallel.backend == Backend::Nccl {
+            return inv(
+                "parallel.shard = \"full\" is not available with parallel.backend = \"nccl\": its gathers and \
+                 reduce-scatters run on a communication thread, which only the threads and tcp backends have"
+                    .into(),
+            );
         }
         if self.checkpoint.keep == 0 {
             return inv("checkpoint.keep must be at least 1".into());

@@ -130,12 +130,11 @@ impl ParamIndex {
     /// For each non-empty parameter, in layout order: its tensor id and the
     /// buckets its values fall in (`first..=last`).
     pub fn bucket_spans(&self, layout: &FlatLayout) -> Vec<(candle_core::TensorId, usize, usize)> {
-        let be = layout.bucket_elems;
         self.entries
             .iter()
             .zip(&self.vars)
             .filter(|(e, _)| e.numel > 0)
-            .map(|(e, v)| (v.as_tensor().id(), e.offset / be, (e.offset + e.numel - 1) / be))
+            .map(|(e, v)| (v.as_tensor().id(), layout.bucket_of(e.offset), layout.bucket_of(e.offset + e.numel - 1)))
             .collect()
     }
 
@@ -318,6 +317,36 @@ impl ParamIndex {
             .map(|e| Ok((e.name.clone(), flat.narrow(0, e.offset, e.numel)?.reshape(e.shape.as_slice())?)))
             .collect()
     }
+}
+
+/// Bytes of the storages behind `tensors`, each storage counted once
+/// however many tensors view it (a view or a broadcast holds its storage's
+/// size, not its shape's): what a rank really keeps.
+pub fn storage_bytes<'a>(tensors: impl IntoIterator<Item = &'a Tensor>) -> usize {
+    let mut seen = std::collections::HashSet::new();
+    let mut bytes = 0;
+    for t in tensors {
+        let (st, _) = t.storage_and_layout();
+        if !seen.insert(&*st as *const candle_core::Storage as usize) {
+            continue;
+        }
+        use candle_core::CpuStorage as C;
+        bytes += match &*st {
+            candle_core::Storage::Cpu(c) => match c {
+                C::F32(v) => 4 * v.len(),
+                C::F64(v) => 8 * v.len(),
+                C::BF16(v) => 2 * v.len(),
+                C::F16(v) => 2 * v.len(),
+                C::U8(v) => v.len(),
+                C::U32(v) => 4 * v.len(),
+                C::I64(v) => 8 * v.len(),
+                _ => t.dtype().size_in_bytes() * t.elem_count(),
+            },
+            // a device storage's length is not exposed: the tensor's own
+            _ => t.dtype().size_in_bytes() * t.elem_count(),
+        };
+    }
+    bytes
 }
 
 /// A world of one's gradients out of candle's store, as its optimizer

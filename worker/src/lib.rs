@@ -19,6 +19,7 @@
 //! - [`trainer`]    — `Trainer::new` (the recipe) and `train_step`
 //! - [`overlap`]    — gradient buckets reduced on a communication thread while the backward runs
 //! - [`update`]     — one step's data-parallel update: reduce buckets, clip, AdamW, gather
+//! - [`fsdp`]       — `shard = "full"` (ZeRO-3): shard units, per-block gathers and reduce-scatters
 //! - [`command`]    — what every subcommand shares: `--config`/`--set`, its outcome (`Done` / `Failed`)
 //! - [`tools`]      — generate, rollout-eval, plot, benches, device checks: the tool commands and their CLI
 //! - [`launch`]     — ranks as threads (`launch --cpu`), single-rank runs
@@ -38,6 +39,7 @@ pub mod data;
 pub mod env;
 pub mod exit;
 pub mod flat;
+pub mod fsdp;
 pub mod init;
 pub mod launch;
 pub mod metrics;

@@ -7,6 +7,13 @@
 //! bucket is padded to a multiple of the world size and rank r owns chunk r
 //! of every bucket (ZeRO-1): reduce-scatter gradients, AdamW on the owned
 //! chunks, all-gather parameters.
+//!
+//! With `shard = "full"` (ZeRO-3, [`crate::fsdp`]) the buckets are the
+//! shard units instead ([`FlatLayout::from_units`]): each transformer block
+//! (main and MCP) is one, and each run of the other parameters between
+//! blocks in sorted-name order is one; rank r holds chunk r of every unit —
+//! of the parameters, the gradients and the optimizer state — and nothing
+//! else between steps.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -20,6 +27,29 @@ pub enum ShardMode {
     None,
     /// Each rank holds 1/world of them (reduce-scatter → local AdamW → all-gather).
     Optimizer,
+    /// Each rank holds 1/world of the parameters, gradients and optimizer
+    /// state (ZeRO-3, FSDP2's `fully_shard` per block): a block's
+    /// parameters are all-gathered for its forward and again for its
+    /// backward, and its gradients reduce-scattered as soon as they are
+    /// final ([`crate::fsdp`]).
+    Full,
+}
+
+impl ShardMode {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            ShardMode::None => "none",
+            ShardMode::Optimizer => "optimizer",
+            ShardMode::Full => "full",
+        }
+    }
+
+    /// Whether each rank keeps only its chunk of the optimizer state (and
+    /// writes its own optimizer file).
+    pub fn sharded(self) -> bool {
+        self != ShardMode::None
+    }
 }
 
 #[derive(Debug, Error, PartialEq)]
@@ -98,6 +128,28 @@ impl FlatLayout {
         Ok(Self { numel, world, bucket_elems, buckets })
     }
 
+    /// One bucket per unit of `lens` values, in order (`shard = "full"`:
+    /// the units of [`crate::fsdp::Units`]), each padded to a multiple of
+    /// `world`; `bucket_elems` is the largest unit.
+    pub fn from_units(lens: &[usize], world: usize) -> Result<Self, ParallelError> {
+        if world == 0 {
+            return Err(ParallelError::EmptyWorld);
+        }
+        let mut buckets = Vec::with_capacity(lens.len());
+        let mut start = 0;
+        for &len in lens.iter().filter(|&&l| l > 0) {
+            buckets.push(Bucket { start, len, padded: len.div_ceil(world) * world });
+            start += len;
+        }
+        let bucket_elems = lens.iter().copied().max().unwrap_or(0).max(world);
+        Ok(Self { numel: start, world, bucket_elems, buckets })
+    }
+
+    /// The bucket holding flat position `pos` (`pos < numel`).
+    pub fn bucket_of(&self, pos: usize) -> usize {
+        self.buckets.partition_point(|b| b.start + b.len <= pos)
+    }
+
     /// Values per rank in bucket b when sharded.
     pub fn chunk(&self, b: usize) -> usize {
         self.buckets[b].padded / self.world
@@ -146,6 +198,21 @@ mod tests {
             }
             assert!(covered.iter().all(|&c| c == 1), "n={n} be={be} w={w}: {covered:?}");
         }
+    }
+
+    #[test]
+    fn unit_layouts_pad_each_unit_and_find_positions() {
+        let l = FlatLayout::from_units(&[5, 3, 8], 4).unwrap();
+        assert_eq!(l.numel, 16);
+        assert_eq!(
+            l.buckets.iter().map(|b| (b.start, b.len, b.padded)).collect::<Vec<_>>(),
+            [(0, 5, 8), (5, 3, 4), (8, 8, 8)]
+        );
+        assert_eq!(l.shard_len(), 2 + 1 + 2);
+        assert_eq!([0, 4, 5, 7, 8, 15].map(|p| l.bucket_of(p)), [0, 0, 1, 1, 2, 2]);
+        // uniform buckets agree with their arithmetic
+        let u = FlatLayout::new(1000, 128, 4).unwrap();
+        assert!((0..1000).all(|p| u.bucket_of(p) == p / 128));
     }
 
     #[test]

@@ -2,7 +2,9 @@
 //! buckets summed over ranks (all-reduce, or reduce-scatter with `shard =
 //! "optimizer"`), the global norm and its clip, AdamW on the fp32 master,
 //! and the new values back into the model's parameters (all-gathered when
-//! sharded).
+//! sharded). With `shard = "full"` the gradients come reduce-scattered
+//! already (per unit, during the backward: [`crate::fsdp`]) and the
+//! parameters stay sharded: the update is the norm and AdamW on the chunks.
 //!
 //! Memory: each reduced bucket replaces the local one, AdamW steps bucket by
 //! bucket at its offset in the packed state, and gathered buckets go
@@ -134,7 +136,7 @@ pub fn apply(
     // rank's chunk of it (the shard includes the padding, zero in both)
     let part_len = |b: usize| match par.shard {
         ShardMode::None => layout.buckets[b].len,
-        ShardMode::Optimizer => layout.chunk(b),
+        ShardMode::Optimizer | ShardMode::Full => layout.chunk(b),
     };
     let solo = world == 1;
     let mut reduced = false;
@@ -175,7 +177,7 @@ pub fn apply(
         for bk in buckets.iter_mut() {
             *bk = match par.shard {
                 ShardMode::None => ctx.coll.all_reduce_sum(bk)?,
-                ShardMode::Optimizer => ctx.coll.reduce_scatter_sum(bk)?,
+                ShardMode::Optimizer | ShardMode::Full => ctx.coll.reduce_scatter_sum(bk)?,
             };
         }
     }
@@ -190,8 +192,8 @@ pub fn apply(
             }
             s
         }
-        ShardMode::Optimizer if solo => sumsq_parts(&buckets)?,
-        ShardMode::Optimizer => ctx.coll.all_reduce_f64(&[sumsq_parts(&buckets)?])?[0],
+        ShardMode::Optimizer | ShardMode::Full if solo => sumsq_parts(&buckets)?,
+        ShardMode::Optimizer | ShardMode::Full => ctx.coll.all_reduce_f64(&[sumsq_parts(&buckets)?])?[0],
     } / (wf * wf);
     let mut comm_s = t0.elapsed().as_secs_f64();
 
@@ -257,6 +259,8 @@ fn finish(
                 Some(join_buckets(&gathered, layout)?)
             }
         }
+        // nothing to gather: the next step's per-unit gathers read the new master chunks
+        ShardMode::Full => None,
     };
     opt.master.device().synchronize()?;
     Ok((full_params, gather_s))

@@ -31,6 +31,7 @@ pub const BENCH_LATENT_HW: (usize, usize) = (24, 20);
 pub enum Shard {
     None,
     Optimizer,
+    Full,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -232,6 +233,7 @@ pub fn plan(a: &PlanArgs) -> Result<PlanReport> {
     let shard = match a.shard {
         Some(Shard::None) => ShardMode::None,
         Some(Shard::Optimizer) => ShardMode::Optimizer,
+        Some(Shard::Full) => ShardMode::Full,
         None => cfg.parallel.shard,
     };
     let base =
@@ -320,6 +322,7 @@ pub fn render(r: &PlanReport) -> String {
         let shard = match s.shard {
             ShardMode::None => "none",
             ShardMode::Optimizer => "optimizer (reduce-scatter, AdamW on 1/W, all-gather)",
+            ShardMode::Full => "full (per-block all-gathers in forward and backward, reduce-scatter, AdamW on 1/W)",
         };
         out += &format!("accumulate {}, shard {shard}, gather {}\n\n", s.accumulate, s.gather.name());
     }

@@ -23,6 +23,9 @@
 //! - `shard = "optimizer"`: reduce-scatter instead of all-reduce, AdamW on
 //!   1/W of the values, then an all-gather of the parameters (exposed: the
 //!   next forward needs them);
+//! - `shard = "full"`: as `optimizer`, with the parameters gathered twice
+//!   (each block before its forward and again for its recomputed backward),
+//!   counted as exposed: an upper bound, prefetching hides part of it;
 //! - efficiency = T(1 GPU) / T(N GPUs) at the same per-GPU micro-batch and k.
 //!
 //! Modules:
@@ -309,7 +312,7 @@ impl Scenario {
 fn small_collectives(shard: ShardMode) -> usize {
     match shard {
         ShardMode::None => 1,
-        ShardMode::Optimizer => 2,
+        ShardMode::Optimizer | ShardMode::Full => 2,
     }
 }
 
@@ -370,7 +373,7 @@ pub fn predict(profile: &StepProfile, buckets: &[BucketTiming], cluster: &Cluste
     let (factor, padded): (f64, fn(u64, u64) -> u64) = match s.shard {
         ShardMode::None => (2.0 * (wf - 1.0) / wf, |v, _| v),
         // each bucket is padded to a multiple of the world (FlatLayout)
-        ShardMode::Optimizer => ((wf - 1.0) / wf, |v, w| v.div_ceil(w) * w),
+        ShardMode::Optimizer | ShardMode::Full => ((wf - 1.0) / wf, |v, w| v.div_ceil(w) * w),
     };
     let times: Vec<f64> = buckets
         .iter()
@@ -392,12 +395,14 @@ pub fn predict(profile: &StepProfile, buckets: &[BucketTiming], cluster: &Cluste
     let small = small_collectives(s.shard) as f64 * link.latency_us * 1e-3;
     let (optimizer_ms, gather_ms) = match s.shard {
         ShardMode::None => (profile.optimizer_ms, 0.0),
-        ShardMode::Optimizer => {
+        ShardMode::Optimizer | ShardMode::Full => {
             let g: f64 = buckets
                 .iter()
                 .map(|b| link.collective_ms(padded(b.values, w as u64) as f64 * s.gather.bytes(), (wf - 1.0) / wf))
                 .sum();
-            (profile.optimizer_ms / wf, g)
+            // full: every parameter is gathered twice (forward, and again for the recomputed backward)
+            let gathers = if s.shard == ShardMode::Full { 2.0 } else { 1.0 };
+            (profile.optimizer_ms / wf, gathers * g)
         }
     };
     let exposed_comm_ms = exposed_reduce + small + gather_ms;

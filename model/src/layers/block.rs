@@ -128,7 +128,14 @@ pub fn run_blocks(blocks: &[WanBlock], x: &Tensor, inp: &BlockInputs<'_>, run: &
                         candle_core::bail!("run_blocks: a recomputed block reads the raw text, not cached keys/values")
                     }
                 };
-                crate::recompute::checkpointed_block(block, &h, raw, inp.m, inp.rope, inp.mask, g)?
+                // the neighbours a sharded block's gathers prefetch: the next
+                // block's during this forward, the one before during its backward
+                let ck = crate::recompute::Checkpoint {
+                    grads: g,
+                    next: blocks.get(i + 1).map(WanBlock::name),
+                    prev: i.checked_sub(1).map(|j| blocks[j].name()),
+                };
+                crate::recompute::checkpointed_block(block, &h, raw, inp.m, inp.rope, inp.mask, ck)?
             }
             None => {
                 let (out, new) = block.forward(&h, text, inp.m, inp.rope, inp.mask, run.past.map(|p| &p[i]))?;
@@ -160,6 +167,9 @@ pub struct WanBlock {
     pub ffn: FeedForward,
     pub scale_shift_table: Tensor, // (1, 6, D)
     eps: f64,
+    /// The parameters' name prefix (`blocks.3`, `mcp_blocks.0.1`): the unit
+    /// a sharded trainer gathers ([`crate::recompute::BlockGather`]).
+    name: String,
 }
 
 impl WanBlock {
@@ -184,7 +194,13 @@ impl WanBlock {
             // Wan: randn(1, 6, dim) / dim**0.5
             scale_shift_table: vb.get(&[1, 6, dim], "scale_shift_table", Init::Normal(1.0 / (dim as f64).sqrt()))?,
             eps,
+            name: vb.path(),
         })
+    }
+
+    /// The parameters' name prefix (`blocks.3`).
+    pub fn name(&self) -> &str {
+        &self.name
     }
 
     /// Every parameter tensor of the block (for a checkpointed block, the

@@ -36,7 +36,6 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::{invalid, io, optimizer_file, CheckpointError, TrainState};
-use crate::parallel::ShardMode;
 
 /// File name of the manifest in a checkpoint directory.
 pub const MANIFEST: &str = "manifest.json";
@@ -102,10 +101,7 @@ pub fn digest_file(path: &Path) -> Result<FileDigest, CheckpointError> {
 
 /// The files a resume of `state` reads: the weights and every optimizer shard.
 pub fn required_files(state: &TrainState) -> Vec<String> {
-    let world = match state.shard {
-        ShardMode::None => 1,
-        ShardMode::Optimizer => state.world,
-    };
+    let world = if state.shard.sharded() { state.world } else { 1 };
     let mut v = vec!["model.safetensors".to_string()];
     v.extend((0..world).map(|r| optimizer_file(r, world)));
     v

@@ -359,19 +359,21 @@ pub fn optimizer_meta(rank: usize, layout: &FlatLayout, shard: ShardMode) -> Has
 /// Loads the optimizer state of `dir` as this rank needs it under
 /// `layout`/`shard` (resharding when the saved world or mode differ).
 /// Returns (master, exp_avg, exp_avg_sq, t) as flat f32 tensors on CPU:
-/// this rank's shard if `shard == Optimizer`, the full space otherwise.
+/// this rank's shard if `shard` is `Optimizer` or `Full`, the full space
+/// otherwise. `unit_lens`: the values of each `shard = "full"` unit
+/// (`crate::fsdp::Units::lens`), the layout a `Full` checkpoint was cut in.
 pub fn load_optimizer(
     dir: &Path,
     saved: &TrainState,
     layout: &FlatLayout,
     shard: ShardMode,
     rank: usize,
+    unit_lens: &[usize],
 ) -> Result<(Tensor, Tensor, Tensor, u64), CheckpointError> {
-    let saved_world = match saved.shard {
-        ShardMode::None => 1,
-        ShardMode::Optimizer => saved.world,
-    };
-    let same = saved.shard == shard && saved_world == layout.world && saved.bucket_elems == layout.bucket_elems;
+    let saved_world = if saved.shard.sharded() { saved.world } else { 1 };
+    // a unit layout is fixed by the model and the world; a bucket layout also by bucket_elems
+    let same_cut = shard == ShardMode::Full || saved.bucket_elems == layout.bucket_elems;
+    let same = saved.shard == shard && saved_world == layout.world && same_cut;
     let read = |r: usize| -> Result<TensorsAndMeta, CheckpointError> {
         read_tensors(&dir.join(optimizer_file(r, saved_world)))
     };
@@ -385,16 +387,32 @@ pub fn load_optimizer(
             .map_err(|e| invalid(p, e.to_string()))?;
         v.first().map(|&s| s as u64).ok_or_else(|| invalid(p, "empty `step`"))
     };
-    if same && shard == ShardMode::Optimizer || saved_world == 1 && shard == ShardMode::None {
-        let r = if shard == ShardMode::Optimizer { rank } else { 0 };
+    if same && shard.sharded() || saved_world == 1 && shard == ShardMode::None {
+        let r = if shard.sharded() { rank } else { 0 };
         let p = dir.join(optimizer_file(r, saved_world));
         let (t, _) = read(r)?;
         let (a, b, c) = (pick(&t, "master", &p)?, pick(&t, "exp_avg", &p)?, pick(&t, "exp_avg_sq", &p)?);
         return Ok((a, b, c, step_of(&t, &p)?));
     }
     // Reshard: rebuild the full space from every saved shard, then cut ours.
-    let old = FlatLayout::new(layout.numel, saved.bucket_elems, saved_world)
-        .map_err(|e| invalid(dir, format!("saved optimizer layout: {e}")))?;
+    let old = match saved.shard {
+        ShardMode::Full => {
+            let old = FlatLayout::from_units(unit_lens, saved_world)
+                .map_err(|e| invalid(dir, format!("saved optimizer layout: {e}")))?;
+            if old.numel != layout.numel {
+                return Err(invalid(
+                    dir,
+                    format!(
+                        "saved with shard = \"full\" over units of {} values, this model has {}",
+                        old.numel, layout.numel
+                    ),
+                ));
+            }
+            old
+        }
+        _ => FlatLayout::new(layout.numel, saved.bucket_elems, saved_world)
+            .map_err(|e| invalid(dir, format!("saved optimizer layout: {e}")))?,
+    };
     let mut parts: [Vec<Tensor>; 3] = [vec![], vec![], vec![]];
     let mut t = 0;
     for r in 0..saved_world {
@@ -416,7 +434,7 @@ pub fn load_optimizer(
     );
     match shard {
         ShardMode::None => Ok((fm, fa, fs, t)),
-        ShardMode::Optimizer => {
+        ShardMode::Optimizer | ShardMode::Full => {
             let cut = |x: &Tensor| crate::flat::shard_of(x, layout, rank).map_err(|e| invalid(dir, e.to_string()));
             Ok((cut(&fm)?, cut(&fa)?, cut(&fs)?, t))
         }

@@ -241,4 +241,8 @@ impl Collective for Solo {
     fn all_gather_bytes(&mut self, bytes: &[u8]) -> CResult<Vec<Vec<u8>>> {
         Ok(vec![bytes.to_vec()])
     }
+    /// Nothing to wait for, from any thread (`shard = "full"` drives it from one).
+    fn overlappable(&mut self) -> Option<&mut (dyn Collective + Send)> {
+        Some(self)
+    }
 }

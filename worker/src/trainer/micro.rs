@@ -43,7 +43,7 @@ pub(super) struct CommTimes {
 
 /// Loss values of two micro-batches of one step, summed (same M, so the
 /// same active depths).
-fn sum_values(mut a: LossValues, b: &LossValues) -> LossValues {
+pub(super) fn sum_values(mut a: LossValues, b: &LossValues) -> LossValues {
     a.video += b.video;
     a.total += b.total;
     a.action = a.action.zip(b.action).map(|(x, y)| x + y);
@@ -54,7 +54,7 @@ fn sum_values(mut a: LossValues, b: &LossValues) -> LossValues {
 }
 
 /// The mean over `k` micro-batches of their summed values (k = 1: as they are).
-fn mean_values(mut a: LossValues, k: usize) -> LossValues {
+pub(super) fn mean_values(mut a: LossValues, k: usize) -> LossValues {
     if k > 1 {
         let kf = k as f64;
         a.video /= kf;
@@ -69,6 +69,9 @@ impl Trainer {
     /// Forward and backward of each of the step's `accumulate` micro-batches
     /// of `full` (this rank's batch on the device), gradients summed.
     pub(super) fn forward_backward(&mut self, full: &nf_model::Batch) -> Result<Micro, TrainError> {
+        if self.fsdp.is_some() {
+            return self.forward_backward_full(full);
+        }
         let dev = self.device.clone();
         let (rank, world, k) = (self.par.rank, self.par.world, self.cfg.parallel.accumulate);
         let b_micro = full.latents.dim(0)? / k;

@@ -26,6 +26,7 @@ use crate::parallel::{FlatLayout, Parallelism, ShardMode};
 use crate::progress::Progress;
 use crate::synth::ensure_synthetic;
 
+mod full;
 mod micro;
 mod save;
 use micro::Micro;
@@ -145,6 +146,13 @@ pub struct RunSummary {
     pub nonfinite_steps: u64,
 }
 
+/// See [`Trainer::held_bytes`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct HeldBytes {
+    pub params: usize,
+    pub optimizer: usize,
+}
+
 /// One step's result.
 #[derive(Clone, Debug)]
 pub enum StepOutcome {
@@ -187,6 +195,9 @@ pub struct Trainer {
     objective: Objective,
     index: ParamIndex,
     layout: FlatLayout,
+    /// The shard units (`shard = "full"`; `layout` is then their layout and
+    /// `model` a skeleton of placeholders: [`crate::fsdp`]).
+    fsdp: Option<Arc<crate::fsdp::Units>>,
     /// Which buckets each parameter fills (`parallel.overlap`).
     plan: crate::overlap::BucketPlan,
     opt: AdamW,
@@ -299,10 +310,15 @@ impl Trainer {
         let model = crate::init::prepare_model(cfg, model, resume_dir.as_deref(), par.is_primary(), coll.as_mut())?;
         let objective = Objective::new(&cfg.objective);
 
-        // Parallelize: the flat parameter space in buckets (sorted names).
+        // Parallelize: the flat parameter space in buckets (sorted names), or
+        // in shard units (a block each, the rest between them) with shard = full.
         let index = ParamIndex::new(&model.params);
-        let layout = FlatLayout::new(index.numel, cfg.parallel.bucket_elems(), par.world)
-            .map_err(|e| TrainError::Config(e.to_string()))?;
+        let units = (par.shard == ShardMode::Full).then(|| Arc::new(crate::fsdp::Units::new(&index)));
+        let layout = match &units {
+            Some(u) => u.layout(par.world),
+            None => FlatLayout::new(index.numel, cfg.parallel.bucket_elems(), par.world)
+                .map_err(|e| TrainError::Config(e.to_string()))?,
+        };
 
         // Optimizer: fp32 master weights and moments, full or this rank's shard.
         // (Built once, after the resume check: a fresh state then a restored
@@ -321,7 +337,8 @@ impl Trainer {
             }
             let (weights, _) = checkpoint::read_tensors(&dir.join("model.safetensors"))?;
             model.params.assign_all(&weights)?;
-            let (m, a, v, t) = checkpoint::load_optimizer(dir, s, &layout, par.shard, par.rank)?;
+            let unit_lens = crate::fsdp::Units::new(&index).lens();
+            let (m, a, v, t) = checkpoint::load_optimizer(dir, s, &layout, par.shard, par.rank, &unit_lens)?;
             opt = Some(AdamW::restore(
                 &cfg.optimizer,
                 m.to_device(&device)?,
@@ -343,6 +360,8 @@ impl Trainer {
                 ShardMode::None => AdamW::from_parts(&cfg.optimizer, index.value_parts(), &device),
                 ShardMode::Optimizer => crate::flat::shard_of(&index.values(&device)?, &layout, par.rank)
                     .and_then(|shard| AdamW::new(&cfg.optimizer, shard)),
+                ShardMode::Full => crate::fsdp::own_chunks(&index, &layout, par.rank, &device)
+                    .and_then(|parts| AdamW::from_parts(&cfg.optimizer, parts, &device)),
             }
             .map_err(|e| {
                 TrainError::from(e).during(format!(
@@ -353,6 +372,17 @@ impl Trainer {
                 ))
             })?,
         };
+        // shard = full: the full model goes; what stays is its skeleton (one
+        // value a parameter) and this rank's chunks in the optimizer
+        let (model, index) = if units.is_some() {
+            let mut skeleton = WanModel::skeleton(&cfg.model, dtype, &device)?;
+            skeleton.null_text = model.null_text.clone();
+            drop((model, index));
+            let index = ParamIndex::new(&skeleton.params);
+            (skeleton, index)
+        } else {
+            (model, index)
+        };
         // setup's transients (the copies the master came from) go back to the
         // driver; a pool that cannot be trimmed only holds more memory
         if let Err(e) = nf_model::release_setup_memory(&device) {
@@ -362,7 +392,7 @@ impl Trainer {
         let full_params = match par.shard {
             ShardMode::None => Some(opt.master.clone()),
             ShardMode::Optimizer if crate::update::keeps_joined_master(&par, &index) => Some(index.values(&device)?),
-            ShardMode::Optimizer => None,
+            ShardMode::Optimizer | ShardMode::Full => None,
         };
 
         // Metrics and console.
@@ -434,6 +464,7 @@ impl Trainer {
             plan: crate::overlap::BucketPlan::new(&index, &layout),
             index,
             layout,
+            fsdp: units,
             opt,
             full_params,
             data,
@@ -485,6 +516,18 @@ impl Trainer {
 
     pub fn model(&self) -> &WanModel {
         &self.model
+    }
+
+    /// The bytes this rank keeps between steps in parameters (the model's
+    /// parameter tensors) and optimizer state (master and moments), each
+    /// storage counted once ([`crate::flat::storage_bytes`]): with `shard =
+    /// "full"` 1/world of the optimizer state and one value a parameter.
+    pub fn held_bytes(&self) -> HeldBytes {
+        let vars = self.model.params.vars();
+        HeldBytes {
+            params: crate::flat::storage_bytes(vars.iter().map(|(_, v)| v.as_tensor())),
+            optimizer: crate::flat::storage_bytes([&self.opt.master, &self.opt.m, &self.opt.v]),
+        }
     }
 
     /// The FLOP/s MFU is reported against: `metrics.peak_flops`, or the

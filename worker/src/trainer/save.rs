@@ -4,7 +4,9 @@
 
 use std::path::PathBuf;
 
-use candle_core::Device;
+use std::collections::HashMap;
+
+use candle_core::{Device, Tensor};
 
 use super::{unix_now, TrainError, Trainer};
 use crate::checkpoint::{self, CheckpointError, TrainState, TRAIN_STATE_VERSION};
@@ -54,7 +56,14 @@ impl Trainer {
         }
         let partial = begun.expect("checked above");
         // every rank writes its files and hashes them; rank 0 gets every digest for the manifest
-        let mine = self.write_shard_files(&partial);
+        // shard = "full": every rank gathers the full model unit by unit, rank 0 keeps it
+        let gathered = match &self.fsdp {
+            Some(units) => {
+                Some(crate::fsdp::gather_named(self.coll.as_mut(), units, &self.layout, &self.opt.master, primary)?)
+            }
+            None => None,
+        };
+        let mine = self.write_shard_files(&partial, gathered);
         if let Err(e) = &mine {
             tracing::error!("rank {}: writing checkpoint files into {}: {e}", self.par.rank, partial.display());
         }
@@ -117,28 +126,38 @@ impl Trainer {
     }
 
     /// Writes this rank's files into `partial`; returns their digests (read back from disk).
-    fn write_shard_files(&self, partial: &std::path::Path) -> Result<Vec<checkpoint::FileDigest>, CheckpointError> {
+    /// `gathered`: the full model by name (`shard = "full"`, on rank 0).
+    fn write_shard_files(
+        &self,
+        partial: &std::path::Path,
+        gathered: Option<HashMap<String, Tensor>>,
+    ) -> Result<Vec<checkpoint::FileDigest>, CheckpointError> {
         let mut written = vec![];
         if self.par.is_primary() {
-            let full = match &self.full_params {
-                Some(t) => t.clone(),
-                None => self.index.values(&Device::Cpu)?,
+            let named = match gathered {
+                Some(named) => named,
+                None => {
+                    let full = match &self.full_params {
+                        Some(t) => t.clone(),
+                        None => self.index.values(&Device::Cpu)?,
+                    };
+                    self.index.named(&full)?
+                }
             };
-            let named = self.index.named(&full)?;
             let p = partial.join("model.safetensors");
             checkpoint::write_tensors(&p, &named, Default::default())?;
             written.push(checkpoint::manifest::digest_file(&p)?);
         }
         let (write, file_rank, file_world) = match self.par.shard {
             ShardMode::None => (self.par.is_primary(), 0, 1),
-            ShardMode::Optimizer => (true, self.par.rank, self.par.world),
+            ShardMode::Optimizer | ShardMode::Full => (true, self.par.rank, self.par.world),
         };
         if write {
             let layout = match self.par.shard {
                 ShardMode::None => {
                     FlatLayout::new(self.layout.numel, self.layout.bucket_elems, 1).expect("world 1 layout")
                 }
-                ShardMode::Optimizer => self.layout.clone(),
+                ShardMode::Optimizer | ShardMode::Full => self.layout.clone(),
             };
             let meta = checkpoint::optimizer_meta(file_rank, &layout, self.par.shard);
             let t = self.opt.state_tensors()?;
