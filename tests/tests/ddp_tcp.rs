@@ -174,3 +174,61 @@ fn tcp_resume_after_five_steps_equals_ten_straight() {
         assert_eq!((x.step, x.total, x.grad_norm), (y.step, y.total, y.grad_norm), "step {}", x.step);
     }
 }
+
+/// `shard = "full"` over TCP (worker processes) equals `shard = "none"`
+/// at world 2 and 4: the loss and gradient norm of every step, and the
+/// final parameters within the DDP bound; and TCP equals threads at world
+/// 2, bit for bit (both sum in rank order). Both modes recompute the
+/// blocks (shard = full requires it). Five jobs, about 20 s on 2 cores.
+#[test]
+fn tcp_shard_full_equals_none_at_world_two_and_four() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let job = |name: &str, ranks: Ranks, shard: &str, world: usize| {
+        TinyJob::new(&data, &tmp.path().join(name), ranks).batch(1).shard(shard).set(&[
+            "optimizer.lr=2e-4",
+            "objective.recompute=\"blocks\"",
+            &format!("data.streams={world}"),
+        ])
+    };
+    for world in [2, 4] {
+        let none = job(&format!("none-{world}"), Ranks::Processes(world), "none", world).run();
+        let full = job(&format!("full-{world}"), Ranks::Processes(world), "full", world).run();
+        let log0 = std::fs::read_to_string(full.join("logs/rank-0.log")).unwrap();
+        assert!(
+            log0.contains(&format!("world {world} (tcp)")),
+            "rank 0 did not train at world {world} over TCP:\n{log0}"
+        );
+        let (a, b) = (step_log(&none), step_log(&full));
+        assert_eq!((a.len(), b.len()), (5, 5), "world {world}: one metrics line per step");
+        for (x, y) in a.iter().zip(&b) {
+            assert!(
+                (x.total - y.total).abs() <= LOSS_RTOL * x.total.abs(),
+                "world {world}, step {}: loss {} (none) vs {} (full)",
+                x.step,
+                x.total,
+                y.total
+            );
+            assert!(
+                (x.grad_norm - y.grad_norm).abs() <= GRAD_NORM_RTOL * x.grad_norm.abs(),
+                "world {world}, step {}: grad norm {} (none) vs {} (full)",
+                x.step,
+                x.grad_norm,
+                y.grad_norm
+            );
+        }
+        let (d, at) = max_abs_diff(&final_weights(&none), &final_weights(&full));
+        eprintln!("TCP world {world}: max |Δparam| shard full vs none {d:e} ({at})");
+        assert!(d <= PARAM_TOL, "TCP world {world}: shard full vs none: max |Δ| {d:e} in {at}");
+        let st = nf_worker::checkpoint::read_train_state(&latest_checkpoint(&full)).unwrap();
+        assert_eq!((st.step, st.world, st.shard), (5, world, nf_worker::parallel::ShardMode::Full));
+        if world == 2 {
+            let threads = job("threads-full", Ranks::Threads(2), "full", 2).run();
+            assert_bitwise_equal(
+                "world 2, shard full: TCP vs threads",
+                &final_weights(&full),
+                &final_weights(&threads),
+            );
+        }
+    }
+}
