@@ -228,3 +228,37 @@ fn shard_full_without_block_recompute_is_a_config_error_naming_the_rule() {
     let e = e.map(|_| ()).unwrap_err().to_string();
     assert!(e.contains("parallel.shard = \"full\"") && e.contains("nccl"), "{e}");
 }
+
+/// Gradient accumulation (each micro-batch reduce-scattered on its own, as
+/// FSDP2 does) and bf16 parameters (gathered f32 master cast per use; the
+/// f32 master checkpointed) train as `shard = "none"` does.
+#[test]
+fn shard_full_with_accumulation_or_bf16_equals_none() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, 12, 6);
+    let cases: [(&str, &[&str]); 2] =
+        [("accumulate", &["parallel.accumulate=2", "data.streams=4"]), ("bf16", &["job.dtype=\"bf16\""])];
+    for (case, extra) in cases {
+        let run = |shard: &str| {
+            let out = tmp.path().join(format!("{case}-{shard}"));
+            let mut s = sets(2, shard, "blocks");
+            s.extend(extra.iter().map(|x| x.to_string()));
+            run_threads(&cfg_for(&data, &out, &s), 2, stop()).unwrap();
+            out
+        };
+        let (none, full) = (run("none"), run("full"));
+        for (a, b) in step_log(&none).iter().zip(&step_log(&full)) {
+            assert!(
+                (a.grad_norm - b.grad_norm).abs() <= GRAD_NORM_RTOL * a.grad_norm.abs(),
+                "{case}, step {}: grad norm {} (none) vs {} (full)",
+                a.step,
+                a.grad_norm,
+                b.grad_norm
+            );
+        }
+        let (d, at) = max_abs_diff(&final_weights(&none), &final_weights(&full));
+        eprintln!("{case}: max |Δparam| full vs none {d:e} ({at})");
+        assert!(d <= PARAM_TOL, "{case}: shard full vs none: max |Δ| {d:e} in {at}");
+    }
+}
