@@ -199,6 +199,15 @@ fn shard_full_resume_after_five_steps_equals_ten_straight() {
     run_threads(&with(&as_none, 10, "none"), 2, stop()).unwrap();
     let (d, at) = max_abs_diff(&a, &final_weights(&as_none));
     assert!(d <= PARAM_TOL, "full → none resume vs full straight: max |Δ| {d:e} in {at}");
+
+    // and by shard = "full" at another world (world 1, the same global batch of 2)
+    let as_w1 = tmp.path().join("as-w1");
+    run_threads(&with(&as_w1, 5, "full"), 2, stop()).unwrap();
+    let mut s = sets(2, "full", "blocks");
+    s.extend(["job.steps=10".to_string(), "parallel.batch_size=2".to_string()]);
+    run_threads(&cfg_for(&data, &as_w1, &s), 1, stop()).unwrap();
+    let (d, at) = max_abs_diff(&a, &final_weights(&as_w1));
+    assert!(d <= PARAM_TOL, "full world 2 → full world 1 resume vs full straight: max |Δ| {d:e} in {at}");
 }
 
 #[test]
