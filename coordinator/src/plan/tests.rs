@@ -61,6 +61,10 @@ fn the_docs_hand_computed_example() {
     let p = step(&Scenario { shard: ShardMode::Optimizer, ..scenario(2, true, F32) });
     assert!(close(p.gather_ms, 10.03) && close(p.optimizer_ms, 2.0), "{p:?}");
     assert!(close(p.exposed_comm_ms, 2.51 + 0.02 + 10.03) && close(p.step_ms, 45.56), "{p:?}");
+    // shard = full: the same reduce-scatters, the parameters gathered twice (forward, recomputed backward)
+    let f = step(&Scenario { shard: ShardMode::Full, ..scenario(2, true, F32) });
+    assert!(close(f.gather_ms, 2.0 * 10.03) && close(f.optimizer_ms, 2.0), "{f:?}");
+    assert!(close(f.step_ms, 45.56 + 10.03), "{f:?}");
 }
 
 /// Deterministic pseudo-random buckets over a backward of `backward_ms`.
