@@ -426,13 +426,6 @@ impl RunConfig {
                  recomputed backward"
                 .into());
         }
-        if self.parallel.shard == ShardMode::Full && self.parallel.backend == Backend::Nccl {
-            return inv(
-                "parallel.shard = \"full\" is not available with parallel.backend = \"nccl\": its gathers and \
-                 reduce-scatters run on a communication thread, which only the threads and tcp backends have"
-                    .into(),
-            );
-        }
         if self.checkpoint.keep == 0 {
             return inv("checkpoint.keep must be at least 1".into());
         }

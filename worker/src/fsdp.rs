@@ -16,9 +16,10 @@
 //! moment survives a step.
 //!
 //! **A step.** A communication thread owns the collective for the step's
-//! forward and backward passes ([`serve`]; the threads and TCP backends,
-//! as `crate::overlap` drives them) and runs requests in the order they
-//! come: all-gathers of a unit's master chunk (f32 on the wire, cast to the
+//! forward and backward passes ([`serve`]; the threads and TCP backends
+//! with `parallel.overlap`, as `crate::overlap` drives them; otherwise the
+//! gatherer runs the same requests inline, [`Gatherer::inline`]) and runs
+//! requests in the order they come: all-gathers of a unit's master chunk (f32 on the wire, cast to the
 //! compute dtype on arrival) and reduce-scatters of a unit's gradient
 //! (summed into this rank's gradient chunk of the unit). The trainer side
 //! ([`Gatherer`], the model's [`BlockGather`]):
@@ -60,8 +61,9 @@
 //! Not done: setup still builds the full model once (seeded init, `[init]
 //! from`, MCP copies) before cutting it into chunks, so a rank's setup peak
 //! is the full model in the compute dtype; gathers move f32, not the
-//! compute dtype; the NCCL backend has no communication thread and is
-//! refused with shard = full.
+//! compute dtype; the NCCL backend has no communication thread: its
+//! gatherer runs every request inline ([`Gatherer::inline`]), so nothing
+//! is prefetched ahead of the compute there.
 
 use std::collections::{HashMap, HashSet};
 use std::ops::Range;
@@ -252,6 +254,44 @@ pub struct Served {
     pub busy_s: f64,
 }
 
+/// Runs requests on a collective: the communication thread's loop
+/// ([`serve`]) and the inline path ([`Gatherer::inline`]) share it, so both
+/// issue the same collectives on the same values.
+struct Server {
+    chunks: Vec<Tensor>,
+    grads: Vec<Option<Tensor>>,
+    busy_s: f64,
+}
+
+impl Server {
+    fn new(chunks: Vec<Tensor>) -> Self {
+        let grads = vec![None; chunks.len()];
+        Self { chunks, grads, busy_s: 0.0 }
+    }
+
+    fn gather(&mut self, coll: &mut dyn Collective, u: usize) -> CResult<Tensor> {
+        let t = Instant::now();
+        let full = coll.all_gather(&self.chunks[u]);
+        self.busy_s += t.elapsed().as_secs_f64();
+        full
+    }
+
+    fn reduce(&mut self, coll: &mut dyn Collective, u: usize, g: &Tensor) -> CResult<()> {
+        let t = Instant::now();
+        let mine = coll.reduce_scatter_sum(g)?;
+        self.grads[u] = Some(match self.grads[u].take() {
+            Some(acc) => (acc + mine)?,
+            None => mine,
+        });
+        self.busy_s += t.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    fn served(self) -> Served {
+        Served { grads: self.grads, busy_s: self.busy_s }
+    }
+}
+
 /// The communication thread: runs each request in the order received
 /// (gathers replied on `reply`) until the requests' channel closes.
 pub fn serve(
@@ -260,12 +300,10 @@ pub fn serve(
     requests: Receiver<Request>,
     reply: Sender<CResult<(usize, Tensor)>>,
 ) -> CResult<Served> {
-    let mut grads: Vec<Option<Tensor>> = vec![None; chunks.len()];
-    let mut busy_s = 0.0;
+    let mut server = Server::new(chunks);
     for req in requests {
-        let t = Instant::now();
         match req {
-            Request::Gather(u) => match coll.all_gather(&chunks[u]) {
+            Request::Gather(u) => match server.gather(coll, u) {
                 // a gather nobody waits for any more (a failed step) is dropped
                 Ok(full) => drop(reply.send(Ok((u, full)))),
                 Err(e) => {
@@ -278,17 +316,51 @@ pub fn serve(
                     return Err(e);
                 }
             },
-            Request::Reduce(u, g) => {
-                let mine = coll.reduce_scatter_sum(&g)?;
-                grads[u] = Some(match grads[u].take() {
-                    Some(acc) => (acc + mine)?,
-                    None => mine,
-                });
-            }
+            Request::Reduce(u, g) => server.reduce(coll, u, &g)?,
         }
-        busy_s += t.elapsed().as_secs_f64();
     }
-    Ok(Served { grads, busy_s })
+    Ok(server.served())
+}
+
+/// A collective the gatherer runs inline, on the thread that handed it
+/// over (the trainer's: candle runs a backward, the recomputed blocks'
+/// included, on the thread that called it). NCCL's communicator may not
+/// move between threads; this one is used only by [`Self::get`], which
+/// refuses any other thread, and is taken back by that thread
+/// ([`Gatherer::finish`]) before the gatherer drops.
+struct OwnedCollective {
+    coll: Option<Box<dyn Collective>>,
+    owner: std::thread::ThreadId,
+}
+
+// SAFETY: the collective is reached only through `get`, which checks that
+// the caller is the owner thread, and is moved out by the owner before the
+// wrapper is dropped; so it is never used, or dropped, on another thread.
+unsafe impl Send for OwnedCollective {}
+
+impl OwnedCollective {
+    fn get(&mut self) -> candle_core::Result<&mut (dyn Collective + 'static)> {
+        if std::thread::current().id() != self.owner {
+            return Err(msg("the shard gatherer's inline collective was used off the trainer's thread"));
+        }
+        self.coll.as_deref_mut().ok_or_else(|| msg("the shard gatherer is closed"))
+    }
+}
+
+/// An inline gatherer's collective, handed back, and what it served with
+/// the reductions it ran (or the first collective error).
+pub type Finished = (Box<dyn Collective>, CResult<(Served, usize)>);
+
+/// How a gatherer's requests reach the collective.
+enum Comm {
+    /// Sent to the communication thread ([`serve`]); `in_flight`: gathers
+    /// sent and not yet received.
+    Thread { tx: Option<Sender<Request>>, rx: Receiver<CResult<(usize, Tensor)>>, in_flight: HashSet<usize> },
+    /// Run at once on the trainer's thread, in the order asked (a
+    /// prefetch gathers there and then): the same collectives in the same
+    /// order as the thread, none of the overlap. `failed`: the first
+    /// collective error (the passes only see it as a candle error).
+    Inline { coll: OwnedCollective, server: Option<Server>, failed: Option<CollectiveError> },
 }
 
 /// The shape of the model's blocks (what [`WanBlock::new`] needs).
@@ -301,12 +373,10 @@ struct BlockShape {
     text: bool,
 }
 
-/// The request side, behind one lock: the channel, the gathers in flight
-/// and those arrived before they were asked for.
+/// The request side, behind one lock: how requests travel, the gathers
+/// arrived before they were asked for, and the time waited.
 struct Link {
-    tx: Option<Sender<Request>>,
-    rx: Receiver<CResult<(usize, Tensor)>>,
-    in_flight: HashSet<usize>,
+    comm: Comm,
     ready: HashMap<usize, Tensor>,
     wait_s: f64,
     reduced: usize,
@@ -327,7 +397,34 @@ fn msg(e: impl std::fmt::Display) -> candle_core::Error {
     candle_core::Error::Msg(e.to_string())
 }
 
+/// Keeps the first inline collective error (what [`Gatherer::finish`]
+/// reports) and passes it on as a candle error.
+fn keep(failed: &mut Option<CollectiveError>, e: CollectiveError) -> candle_core::Error {
+    let m = msg(&e);
+    failed.get_or_insert(e);
+    m
+}
+
+fn thread_stopped() -> candle_core::Error {
+    msg("the shard communication thread has stopped")
+}
+
 impl Gatherer {
+    fn with(
+        units: Arc<Units>,
+        layout: Arc<FlatLayout>,
+        cfg: &ModelConfig,
+        dtype: DType,
+        device: &Device,
+        comm: Comm,
+    ) -> Self {
+        let shape = BlockShape { dim: cfg.dim, ffn: cfg.ffn_dim, heads: cfg.heads, eps: cfg.eps, text: cfg.has_text() };
+        let link = Link { comm, ready: HashMap::new(), wait_s: 0.0, reduced: 0 };
+        Self { units, layout, shape, dtype, device: device.clone(), link: Mutex::new(link) }
+    }
+
+    /// A gatherer whose requests go to the communication thread [`serve`]
+    /// reads from `tx`, its gathers coming back on `rx`.
     pub fn new(
         units: Arc<Units>,
         layout: Arc<FlatLayout>,
@@ -337,34 +434,64 @@ impl Gatherer {
         tx: Sender<Request>,
         rx: Receiver<CResult<(usize, Tensor)>>,
     ) -> Self {
-        let shape = BlockShape { dim: cfg.dim, ffn: cfg.ffn_dim, heads: cfg.heads, eps: cfg.eps, text: cfg.has_text() };
-        let link = Link { tx: Some(tx), rx, in_flight: HashSet::new(), ready: HashMap::new(), wait_s: 0.0, reduced: 0 };
-        Self { units, layout, shape, dtype, device: device.clone(), link: Mutex::new(link) }
+        Self::with(units, layout, cfg, dtype, device, Comm::Thread { tx: Some(tx), rx, in_flight: HashSet::new() })
+    }
+
+    /// A gatherer that runs every request at once on `coll`, on this
+    /// thread (the only one that may use it; [`Self::finish`] gives it
+    /// back): NCCL, whose communicator stays on the trainer's thread, and
+    /// `parallel.overlap = false`. `chunks`: this rank's master chunk of
+    /// each unit.
+    pub fn inline(
+        units: Arc<Units>,
+        layout: Arc<FlatLayout>,
+        cfg: &ModelConfig,
+        dtype: DType,
+        device: &Device,
+        coll: Box<dyn Collective>,
+        chunks: Vec<Tensor>,
+    ) -> Self {
+        let coll = OwnedCollective { coll: Some(coll), owner: std::thread::current().id() };
+        Self::with(
+            units,
+            layout,
+            cfg,
+            dtype,
+            device,
+            Comm::Inline { coll, server: Some(Server::new(chunks)), failed: None },
+        )
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Link> {
         self.link.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn send(link: &Link, req: Request) -> candle_core::Result<()> {
-        match &link.tx {
-            Some(tx) => tx.send(req).map_err(|_| msg("the shard communication thread has stopped")),
-            None => Err(msg("the shard gatherer is closed")),
-        }
-    }
-
     fn unit(&self, name: &str) -> candle_core::Result<usize> {
         self.units.find(name).ok_or_else(|| msg(format!("no shard unit named {name:?}")))
     }
 
-    /// Starts gathering unit `u` unless it is gathered or on its way.
+    /// Starts gathering unit `u` unless it is gathered or on its way
+    /// (inline: gathers it now).
     pub fn prefetch_unit(&self, u: usize) -> candle_core::Result<()> {
         let mut l = self.lock();
-        if l.ready.contains_key(&u) || l.in_flight.contains(&u) {
+        let l = &mut *l;
+        if l.ready.contains_key(&u) {
             return Ok(());
         }
-        Self::send(&l, Request::Gather(u))?;
-        l.in_flight.insert(u);
+        match &mut l.comm {
+            Comm::Thread { in_flight, .. } if in_flight.contains(&u) => {}
+            Comm::Thread { tx: Some(tx), in_flight, .. } => {
+                tx.send(Request::Gather(u)).map_err(|_| thread_stopped())?;
+                in_flight.insert(u);
+            }
+            Comm::Thread { tx: None, .. } | Comm::Inline { server: None, .. } => {
+                return Err(msg("the shard gatherer is closed"))
+            }
+            Comm::Inline { coll, server: Some(server), failed } => {
+                let full = server.gather(coll.get()?, u).map_err(|e| keep(failed, e))?;
+                l.ready.insert(u, full);
+            }
+        }
         Ok(())
     }
 
@@ -372,17 +499,20 @@ impl Gatherer {
     pub fn fetch(&self, u: usize) -> candle_core::Result<Tensor> {
         self.prefetch_unit(u)?;
         let mut l = self.lock();
+        let l = &mut *l;
         let t = Instant::now();
         let full = loop {
             if let Some(full) = l.ready.remove(&u) {
                 break full;
             }
-            let (v, full) = l.rx.recv().map_err(|_| msg("the shard communication thread has stopped"))?.map_err(msg)?;
-            l.in_flight.remove(&v);
+            let Comm::Thread { rx, in_flight, .. } = &mut l.comm else {
+                unreachable!("an inline prefetch leaves the unit ready");
+            };
+            let (v, full) = rx.recv().map_err(|_| thread_stopped())?.map_err(msg)?;
+            in_flight.remove(&v);
             l.ready.insert(v, full);
         };
         l.wait_s += t.elapsed().as_secs_f64();
-        drop(l);
         full.to_dtype(self.dtype)
     }
 
@@ -414,7 +544,13 @@ impl Gatherer {
         }
         let flat = Tensor::cat(&parts, 0)?;
         let mut l = self.lock();
-        Self::send(&l, Request::Reduce(u, flat))?;
+        match &mut l.comm {
+            Comm::Thread { tx: Some(tx), .. } => tx.send(Request::Reduce(u, flat)).map_err(|_| thread_stopped())?,
+            Comm::Inline { coll, server: Some(server), failed } => {
+                server.reduce(coll.get()?, u, &flat).map_err(|e| keep(failed, e))?
+            }
+            _ => return Err(msg("the shard gatherer is closed")),
+        }
         l.reduced += 1;
         Ok(())
     }
@@ -429,8 +565,27 @@ impl Gatherer {
     /// and how many reductions were handed over.
     pub fn close(&self) -> (f64, usize) {
         let mut l = self.lock();
-        l.tx = None;
+        if let Comm::Thread { tx, .. } = &mut l.comm {
+            *tx = None;
+        }
         (l.wait_s, l.reduced)
+    }
+
+    /// An inline gatherer's end (on the thread that made it): its
+    /// collective back, then what it served and how many reductions it ran,
+    /// or the first collective error. None: not inline, or finished already.
+    pub fn finish(&self) -> Option<Finished> {
+        let mut l = self.lock();
+        let reduced = l.reduced;
+        let Comm::Inline { coll, server, failed } = &mut l.comm else {
+            return None;
+        };
+        coll.get().ok()?;
+        let served = match failed.take() {
+            Some(e) => Err(e),
+            None => Ok((server.take()?.served(), reduced)),
+        };
+        Some((coll.coll.take()?, served))
     }
 }
 

@@ -1,7 +1,8 @@
 //! `parallel.shard = "full"` (ZeRO-3) with ranks as threads, on a real
 //! Parquet set (tiny preset, f32): the same training as `shard = "none"`
 //! at world 2 and 4, a rank's parameter and optimizer memory 1/world of
-//! the unsharded rank's, bit-exact resume, resharding into `none`, and the
+//! the unsharded rank's, bit-exact resume, resharding into `none`, the
+//! inline gatherer (NCCL's path) equal to the communication thread, and the
 //! config rule. tests/tests/ddp_tcp.rs runs the TCP side.
 
 mod common;
@@ -224,18 +225,42 @@ fn shard_full_without_block_recompute_is_a_config_error_naming_the_rule() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("parallel.shard = \"full\"") && e.contains("objective.recompute = \"blocks\""), "{e}");
-    let e = nf_worker::RunConfig::from_toml_str(
-        "[model]\npreset = \"tiny\"\n",
-        "test",
-        &[
-            "parallel.shard=\"full\"".into(),
-            "objective.recompute=\"blocks\"".into(),
-            "parallel.backend=\"nccl\"".into(),
-            format!("data.urls=[\"{}\"]", data.display()),
-        ],
-    );
-    let e = e.map(|_| ()).unwrap_err().to_string();
-    assert!(e.contains("parallel.shard = \"full\"") && e.contains("nccl"), "{e}");
+}
+
+/// The inline gatherer (what NCCL runs, and any backend with
+/// `parallel.overlap = false`: every request run at once on the trainer's
+/// thread) issues the collectives the communication thread does, in the
+/// same order on the same values: the same run, bit for bit.
+#[test]
+fn shard_full_inline_gathers_equal_the_communication_thread_bit_for_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data, 12, 6);
+    let run = |overlap: bool| {
+        let out = tmp.path().join(format!("overlap-{overlap}"));
+        let mut s = sets(2, "full", "blocks");
+        s.push(format!("parallel.overlap={overlap}"));
+        run_threads(&cfg_for(&data, &out, &s), 2, stop()).unwrap();
+        out
+    };
+    let (thread, inline) = (run(true), run(false));
+    let (lt, li) = (step_log(&thread), step_log(&inline));
+    assert_eq!(lt.len(), 5);
+    for (a, b) in lt.iter().zip(&li) {
+        assert_eq!(
+            (a.total.to_bits(), a.grad_norm.to_bits()),
+            (b.total.to_bits(), b.grad_norm.to_bits()),
+            "step {}",
+            a.step
+        );
+    }
+    let (d, at) = max_abs_diff(&final_weights(&thread), &final_weights(&inline));
+    assert_eq!(d, 0.0, "inline vs communication thread: max |Δ| {d:e} in {at}");
+    let init = nf_model::WanModel::init(&nf_model::ModelConfig::tiny(), 0, candle_core::DType::F32, &Device::Cpu)
+        .unwrap()
+        .params
+        .tensors();
+    assert!(max_abs_diff(&init, &final_weights(&inline)).0 > 1e-4, "the inline run did not train");
 }
 
 /// Gradient accumulation (each micro-batch reduce-scattered on its own, as

@@ -1,8 +1,10 @@
 //! Forward and backward of one step's micro-batches with `shard = "full"`
 //! ([`crate::fsdp`] says how): a communication thread owns the collective
-//! while the passes run; the step's model view gathers the rest units once
-//! and each block per use; gradients leave reduce-scattered, as this
-//! rank's chunk of every unit.
+//! while the passes run (threads and TCP with `parallel.overlap`), or the
+//! gatherer runs the same requests inline on this thread (NCCL, or overlap
+//! off); the step's model view gathers the rest units once and each block
+//! per use; gradients leave reduce-scattered, as this rank's chunk of every
+//! unit.
 
 use std::sync::{mpsc, Arc};
 use std::time::Instant;
@@ -56,7 +58,6 @@ impl Trainer {
             let tok = nf_model::flops::SampleTokens::new(&self.model.cfg, d.frames, d.height, d.width);
             self.train_flops_per_sample = nf_model::flops::step_flops(&self.model.cfg, &tok, 1.0).training();
         }
-        let backend = self.coll.backend();
         let inp = PassInputs {
             model: &self.model,
             objective: &self.objective,
@@ -67,40 +68,54 @@ impl Trainer {
             device: &dev,
         };
         let dtype = self.model.dtype();
-        let Some(coll) = self.coll.overlappable() else {
-            return Err(TrainError::Config(format!(
-                "parallel.shard = \"full\" needs a collective a communication thread can drive (threads, tcp); \
-                 the {backend} backend has none"
-            )));
-        };
-        let (passes, served, wait_s, reduced) = std::thread::scope(|s| {
-            let (req_tx, req_rx) = mpsc::channel();
-            let (rep_tx, rep_rx) = mpsc::channel();
-            let comm = std::thread::Builder::new()
-                .name("nf-shard".into())
-                .spawn_scoped(s, move || crate::fsdp::serve(coll, chunks, req_rx, rep_tx));
-            let comm = match comm {
-                Ok(c) => c,
-                Err(e) => {
-                    let e = aborted(rank, format!("starting the shard communication thread: {e}"));
-                    return (Err(e.into()), None, 0.0, 0);
-                }
-            };
-            let g = Arc::new(Gatherer::new(units, layout.clone(), &inp.model.cfg, dtype, &dev, req_tx, rep_rx));
+        let cfg = &inp.model.cfg;
+        // overlap on a backend a thread can drive: the communication thread;
+        // else (NCCL, overlap off) the same requests run inline, in order
+        let threaded = self.cfg.parallel.overlap && self.coll.overlappable().is_some();
+        let (passes, served, wait_s, reduced) = if !threaded {
+            let coll = std::mem::replace(&mut self.coll, Box::new(crate::collective::Solo));
+            let g = Arc::new(Gatherer::inline(units, layout.clone(), cfg, dtype, &dev, coll, chunks));
             let passes = run_passes(&g, &inp, dtype);
-            let (mut wait_s, reduced) = g.close();
-            drop(g);
-            let t = Instant::now();
-            let served = comm.join().unwrap_or_else(|_| Err(aborted(rank, "the communication thread panicked".into())));
-            wait_s += t.elapsed().as_secs_f64();
+            let (wait_s, _) = g.close();
+            let (coll, served) = g.finish().expect("an inline gatherer is finished once, on its thread");
+            self.coll = coll;
+            let (served, reduced) = match served {
+                Ok((s, r)) => (Ok(s), r),
+                Err(e) => (Err(e), 0),
+            };
             (passes, Some(served), wait_s, reduced)
-        });
+        } else {
+            let coll = self.coll.overlappable().expect("checked");
+            std::thread::scope(|s| {
+                let (req_tx, req_rx) = mpsc::channel();
+                let (rep_tx, rep_rx) = mpsc::channel();
+                let comm = std::thread::Builder::new()
+                    .name("nf-shard".into())
+                    .spawn_scoped(s, move || crate::fsdp::serve(coll, chunks, req_rx, rep_tx));
+                let comm = match comm {
+                    Ok(c) => c,
+                    Err(e) => {
+                        let e = aborted(rank, format!("starting the shard communication thread: {e}"));
+                        return (Err(e.into()), None, 0.0, 0);
+                    }
+                };
+                let g = Arc::new(Gatherer::new(units, layout.clone(), cfg, dtype, &dev, req_tx, rep_rx));
+                let passes = run_passes(&g, &inp, dtype);
+                let (mut wait_s, reduced) = g.close();
+                drop(g);
+                let t = Instant::now();
+                let served =
+                    comm.join().unwrap_or_else(|_| Err(aborted(rank, "the communication thread panicked".into())));
+                wait_s += t.elapsed().as_secs_f64();
+                (passes, Some(served), wait_s, reduced)
+            })
+        };
         // a failed collective is the cause; the passes only saw the thread stop
         let (served, p) = match (served, passes) {
             (Some(Err(e)), _) => return Err(e.into()),
             (_, Err(e)) => return Err(e),
             (Some(Ok(s)), Ok(p)) => (s, p),
-            (None, Ok(_)) => unreachable!("the passes ran only with a communication thread"),
+            (None, Ok(_)) => unreachable!("the passes ran only with a communication side"),
         };
         self.prefetch()?;
         let buckets = served

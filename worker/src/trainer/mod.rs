@@ -314,14 +314,6 @@ impl Trainer {
         // in shard units (a block each, the rest between them) with shard = full.
         let index = ParamIndex::new(&model.params);
         let units = (par.shard == ShardMode::Full).then(|| Arc::new(crate::fsdp::Units::new(&index)));
-        if units.is_some() && coll.overlappable().is_none() {
-            // a backend chosen by `auto` (NCCL on a GPU) that the config check could not see
-            return Err(TrainError::Config(format!(
-                "parallel.shard = \"full\" needs a collective a communication thread can drive (threads, tcp); \
-                 the {} backend has none",
-                coll.backend()
-            )));
-        }
         let layout = match &units {
             Some(u) => u.layout(par.world),
             None => FlatLayout::new(index.numel, cfg.parallel.bucket_elems(), par.world)
