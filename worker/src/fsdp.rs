@@ -19,8 +19,8 @@
 //! forward and backward passes ([`serve`]; the threads and TCP backends
 //! with `parallel.overlap`, as `crate::overlap` drives them; otherwise the
 //! gatherer runs the same requests inline, [`Gatherer::inline`]) and runs
-//! requests in the order they come: all-gathers of a unit's master chunk (f32 on the wire, cast to the
-//! compute dtype on arrival) and reduce-scatters of a unit's gradient
+//! requests in the order they come: all-gathers of a unit's master chunk
+//! (f32 on the wire, cast to the compute dtype on arrival) and reduce-scatters of a unit's gradient
 //! (summed into this rank's gradient chunk of the unit). The trainer side
 //! ([`Gatherer`], the model's [`BlockGather`]):
 //! 1. gathers every rest unit (and prefetches the first block), and builds
