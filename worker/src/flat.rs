@@ -1,4 +1,8 @@
-//! Parameters and gradients as one flat f32 space in sorted-name order.
+//! Parameters and gradients as one flat f32 space, in reverse execution
+//! order ([`crate::order`]: the order the backward makes gradients final,
+//! so consecutive buckets become final one after another) unless a
+//! [`FlatOrder`] says otherwise (an old checkpoint's sorted-name layout,
+//! converted by name with [`reorder`]).
 
 use std::collections::HashMap;
 
@@ -7,6 +11,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use nf_model::ParamStore;
 use sha2::{Digest, Sha256};
 
+use crate::order::{sort_names, FlatOrder};
 use crate::parallel::FlatLayout;
 
 /// Where each parameter lives in the flat space.
@@ -18,11 +23,13 @@ pub struct ParamEntry {
     pub numel: usize,
 }
 
-/// The flat layout of a model's parameters (sorted by name).
+/// The flat layout of a model's parameters (in [`Self::order`]).
 #[derive(Clone, Debug)]
 pub struct ParamIndex {
     pub entries: Vec<ParamEntry>,
     pub numel: usize,
+    /// How `entries` are ordered.
+    pub order: FlatOrder,
     /// The parameters, in `entries` order: handles sharing their storage
     /// (a model's store only gains parameters while it is built, so these
     /// stay its parameters). Taken once — listing the store clones every
@@ -31,22 +38,53 @@ pub struct ParamIndex {
 }
 
 impl ParamIndex {
+    /// The trainer's layout of `store`: reverse execution order ([`FlatOrder::Backward`]).
     pub fn new(store: &ParamStore) -> Self {
+        Self::with_order(store, FlatOrder::default())
+    }
+
+    /// `store`'s parameters laid out in `order`.
+    pub fn with_order(store: &ParamStore, order: FlatOrder) -> Self {
+        let mut by_name: HashMap<String, Var> = store.vars().into_iter().collect();
+        let mut names: Vec<String> = by_name.keys().cloned().collect();
+        sort_names(&mut names, order);
         let (mut entries, mut vars) = (vec![], vec![]);
         let mut offset = 0;
-        for (name, var) in store.vars() {
+        for name in names {
+            let var = by_name.remove(&name).expect("a listed name");
             let numel = var.elem_count();
             entries.push(ParamEntry { name, shape: var.dims().to_vec(), offset, numel });
             vars.push(var);
             offset += numel;
         }
-        Self { entries, numel: offset, vars }
+        Self { entries, numel: offset, order, vars }
     }
 
-    /// SHA-256 of every name and shape: two runs can share optimizer state iff equal.
+    /// The same parameters laid out in `order`.
+    pub fn in_order(&self, order: FlatOrder) -> Self {
+        let mut by_name: HashMap<&str, (&ParamEntry, &Var)> =
+            self.entries.iter().zip(&self.vars).map(|(e, v)| (e.name.as_str(), (e, v))).collect();
+        let mut names: Vec<String> = self.entries.iter().map(|e| e.name.clone()).collect();
+        sort_names(&mut names, order);
+        let (mut entries, mut vars) = (vec![], vec![]);
+        let mut offset = 0;
+        for name in names {
+            let (e, v) = by_name.remove(name.as_str()).expect("a listed name");
+            entries.push(ParamEntry { offset, ..e.clone() });
+            vars.push(v.clone());
+            offset += e.numel;
+        }
+        Self { entries, numel: offset, order, vars }
+    }
+
+    /// SHA-256 of every name and shape, in sorted-name order whatever the
+    /// flat order (so a checkpoint of another [`FlatOrder`] still matches,
+    /// and is converted): two runs can share optimizer state iff equal.
     pub fn fingerprint(&self) -> String {
+        let mut sorted: Vec<&ParamEntry> = self.entries.iter().collect();
+        sorted.sort_by(|a, b| a.name.cmp(&b.name));
         let mut h = Sha256::new();
-        for e in &self.entries {
+        for e in sorted {
             h.update(e.name.as_bytes());
             h.update(format!("{:?};", e.shape).as_bytes());
         }
@@ -317,6 +355,35 @@ impl ParamIndex {
             .map(|e| Ok((e.name.clone(), flat.narrow(0, e.offset, e.numel)?.reshape(e.shape.as_slice())?)))
             .collect()
     }
+}
+
+/// Flat values `(N,)` laid out as `from` is, laid out as `to` is instead:
+/// each parameter's values moved by name (the same parameters, in another
+/// [`FlatOrder`]: an old checkpoint's optimizer state into this run's).
+pub fn reorder(flat: &Tensor, from: &ParamIndex, to: &ParamIndex) -> candle_core::Result<Tensor> {
+    if flat.elem_count() != from.numel || from.numel != to.numel {
+        candle_core::bail!(
+            "reordering {} flat values from a layout of {} to one of {}",
+            flat.elem_count(),
+            from.numel,
+            to.numel
+        );
+    }
+    let at: HashMap<&str, &ParamEntry> = from.entries.iter().map(|e| (e.name.as_str(), e)).collect();
+    let parts = to
+        .entries
+        .iter()
+        .filter(|e| e.numel > 0)
+        .map(|e| match at.get(e.name.as_str()) {
+            Some(f) if f.numel == e.numel => flat.narrow(0, f.offset, f.numel),
+            Some(f) => candle_core::bail!("{}: {} values in one layout, {} in the other", e.name, f.numel, e.numel),
+            None => candle_core::bail!("{}: not in the layout reordered from", e.name),
+        })
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    if parts.is_empty() {
+        return Ok(flat.clone());
+    }
+    Tensor::cat(&parts, 0)
 }
 
 /// Bytes of the storages behind `tensors`, each storage counted once

@@ -7,7 +7,8 @@
 //! Modules (the table of contents):
 //! - [`config`]     — the run config (TOML + `--set` overrides), one struct per concern
 //! - [`parallel`]   — world/rank/shard as a validated value; buckets and shards of the flat space
-//! - [`flat`]       — parameters and gradients as one flat f32 space in sorted-name order
+//! - [`flat`]       — parameters and gradients as one flat f32 space
+//! - [`order`]      — that space's order: reverse execution order (the backward's), from names
 //! - [`collective`] — the `Collective` trait: threads, TCP, NCCL backends
 //! - [`optim`]      — AdamW with fp32 master weights and moments, LR schedule, clipping
 //! - [`data`]       — this rank's data streams, global cursor
@@ -44,6 +45,7 @@ pub mod init;
 pub mod launch;
 pub mod metrics;
 pub mod optim;
+pub mod order;
 pub mod outdir_lock;
 pub mod overlap;
 pub mod parallel;

@@ -37,6 +37,8 @@ pub struct BucketPlan {
     spans: HashMap<TensorId, (usize, usize)>,
     /// Parameters with values in each bucket.
     members: Vec<Vec<TensorId>>,
+    /// Parameter id → its values.
+    numel: HashMap<TensorId, usize>,
 }
 
 impl BucketPlan {
@@ -49,7 +51,9 @@ impl BucketPlan {
                 m.push(id);
             }
         }
-        Self { spans, members }
+        let (ids, _) = index.slots();
+        let numel = ids.iter().map(|t| (t.id(), t.elem_count())).collect();
+        Self { spans, members, numel }
     }
 }
 
@@ -100,7 +104,7 @@ pub fn backward_reduced(
     if coll.stream_reduce().is_some() {
         let sr = coll.stream_reduce().expect("checked above");
         let mut failed = None;
-        let early = buckets_as_final(losses, inp, &mut |b, t| {
+        let early = buckets_as_final(losses, inp, &mut |b, t, _| {
             if failed.is_none() {
                 failed = sr.start(b, &t, scatter).err();
             }
@@ -124,7 +128,7 @@ pub fn backward_reduced(
             .spawn_scoped(s, move || communicate(coll, scatter, n, rx))
             .map_err(|e| aborted(rank, format!("starting the communication thread: {e}")))?;
         // a closed channel means the thread failed: its error comes at the join
-        let early = buckets_as_final(losses, inp, &mut |b, t| {
+        let early = buckets_as_final(losses, inp, &mut |b, t, _| {
             let _ = tx.send((b, t));
         });
         drop(tx); // the thread ends after the last bucket
@@ -139,13 +143,14 @@ pub fn backward_reduced(
 
 /// Runs the backward of `losses`, passing each bucket to `submit` as soon
 /// as every parameter with values in it has its final gradient (built, and
-/// added to the earlier micro-batches' sum), then the buckets nobody
-/// reported, in bucket order. A parameter's gradient leaves the store once
-/// every bucket it spans is built. Returns how many went during the backward.
+/// added to the earlier micro-batches' sum), with how many values' gradients
+/// the backward had reported final by then; then the buckets nobody reported,
+/// in bucket order. A parameter's gradient leaves the store once every
+/// bucket it spans is built. Returns how many went during the backward.
 fn buckets_as_final(
     losses: &Losses,
     inp: OverlapInputs<'_>,
-    submit: &mut dyn FnMut(usize, Tensor),
+    submit: &mut dyn FnMut(usize, Tensor, usize),
 ) -> Result<usize, TrainError> {
     let OverlapInputs { index, layout, plan, device, shard: _, mut earlier } = inp;
     let n = layout.buckets.len();
@@ -166,13 +171,14 @@ fn buckets_as_final(
         }
         Ok(bucket)
     };
-    let mut early = 0;
+    let (mut early, mut reported) = (0, 0);
     let mut g = losses.backward_with(&mut |id, g| {
         let Some(&(first, last)) = plan.spans.get(&id) else { return Ok(()) };
+        reported += plan.numel[&id];
         for (b, left) in pending.iter_mut().enumerate().take(last + 1).skip(first) {
             *left -= 1;
             if *left == 0 {
-                submit(b, build(b, g, &mut sent)?);
+                submit(b, build(b, g, &mut sent)?, reported);
                 early += 1;
             }
         }
@@ -180,7 +186,7 @@ fn buckets_as_final(
     })?;
     for b in 0..n {
         if !sent[b] {
-            submit(b, build(b, &mut g, &mut sent)?);
+            submit(b, build(b, &mut g, &mut sent)?, reported);
         }
     }
     Ok(early)
@@ -214,4 +220,107 @@ fn communicate(
         })
         .collect::<CResult<Vec<_>>>()?;
     Ok((buckets, busy))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::order::FlatOrder;
+    use nf_model::Recompute;
+
+    /// One backward of the tiny preset at `layers` main layers with
+    /// `buckets` buckets laid out in `order`: when each bucket was handed
+    /// over, as (bucket, values whose gradients were final by then), in the
+    /// order handed; how many went during the backward; the values.
+    fn handed(
+        order: FlatOrder,
+        layers: usize,
+        buckets: usize,
+        recompute: Recompute,
+    ) -> (Vec<(usize, usize)>, usize, usize) {
+        let (model, losses) = crate::order::tests::tiny_losses(layers, 1, recompute);
+        let index = ParamIndex::with_order(&model.params, order);
+        let layout = FlatLayout::new(index.numel, index.numel.div_ceil(buckets), 1).unwrap();
+        let plan = BucketPlan::new(&index, &layout);
+        let inp = OverlapInputs {
+            index: &index,
+            layout: &layout,
+            plan: &plan,
+            device: &Device::Cpu,
+            shard: ShardMode::None,
+            earlier: None,
+        };
+        let mut log = vec![];
+        let early = buckets_as_final(&losses, inp, &mut |b, _, done| log.push((b, done))).unwrap();
+        assert_eq!(log.len(), layout.buckets.len());
+        (log, early, index.numel)
+    }
+
+    /// The communication `log`'s buckets leave after the backward when
+    /// they are reduced one at a time in the order handed, each taking
+    /// `ratio` × its values' share of the backward (`coordinator plan`'s
+    /// overlap model: finishᵢ = max(readyᵢ, finishᵢ₋₁) + tᵢ, ready ∝ values
+    /// final), as a fraction of the backward.
+    fn exposed(log: &[(usize, usize)], layout: &FlatLayout, ratio: f64) -> f64 {
+        let n = layout.numel as f64;
+        let mut finish = 0.0f64;
+        for &(b, ready) in log {
+            finish = finish.max(ready as f64 / n) + ratio * layout.buckets[b].len as f64 / n;
+        }
+        (finish - 1.0).max(0.0)
+    }
+
+    /// Buckets in reverse execution order are handed over one after
+    /// another as the backward goes, in bucket order, each about when its
+    /// own values' gradients are final; so the communication left after the
+    /// backward is close to the least possible, the last bucket's. Progress
+    /// is counted in values whose gradients are final (what `coordinator
+    /// plan` takes readiness to be proportional to). Tiny preset at 30 main
+    /// layers (Wan's count: `blocks.1` sorts beside `blocks.10`..`blocks.19`),
+    /// 1.81 M values in 16 buckets, stored and recomputed activations.
+    ///
+    /// Measured (stored activations): in backward order bucket 0 went at
+    /// 6.5 % of the backward, then one every ~6 %, 1 of 16 in its last 5 %;
+    /// reduced one at a time at a communication cost of 1× the backward
+    /// (0.5×), 8.7 % (3.1 %) of the backward stays exposed (recomputed
+    /// blocks: 7.2 %), against a floor of 6.25 % (3.1 %), the last bucket.
+    /// In sorted-name order the first bucket went at 19 %, in the order 9,
+    /// 8, 7, 6, 4, 3, 2, 1, 12, 11, 10, 5, 14, 13, 0, 15, with 4 of 16 in
+    /// the last 5 % (the MCP blocks and projections
+    /// share buckets with the condition and patch embedders, final last;
+    /// `blocks.1` with `blocks.10`), and 27.8 % (9.9 %) stayed exposed:
+    /// 3.2× as much. (At 64 buckets: 4.1 % against 10.3 % at 1×.)
+    #[test]
+    fn buckets_in_backward_order_go_progressively_and_in_order() {
+        for recompute in [Recompute::None, Recompute::Blocks] {
+            let (log, early, values) = handed(FlatOrder::Backward, 30, 16, recompute);
+            let (old, old_early, _) = handed(FlatOrder::SortedName, 30, 16, recompute);
+            let layout = FlatLayout::new(values, values.div_ceil(16), 1).unwrap();
+            let pct = |l: &[(usize, usize)]| l.iter().map(|&(b, r)| (b, 100 * r / values)).collect::<Vec<_>>();
+            let (x, x_old) = (exposed(&log, &layout, 1.0), exposed(&old, &layout, 1.0));
+            eprintln!(
+                "{recompute:?}, {values} values; (bucket, % of values final when handed) in backward order: {:?}, \
+                 exposed {x:.3}; sorted names: {:?}, exposed {x_old:.3}",
+                pct(&log),
+                pct(&old)
+            );
+            let n = log.len();
+            assert_eq!((early, old_early), (n, n), "{recompute:?}: every bucket went during the backward");
+            assert_eq!(log.iter().map(|&(b, _)| b).collect::<Vec<_>>(), (0..n).collect::<Vec<_>>(), "{recompute:?}");
+            // the first bucket long before the end, few waiting for it
+            let late = |l: &[(usize, usize)]| l.iter().filter(|&&(_, r)| 20 * r >= 19 * values).count();
+            assert!(8 * log[0].1 < values, "{recompute:?}: first bucket at {} of {values}", log[0].1);
+            assert!(late(&log) <= 2, "{recompute:?}: {} buckets waited for the last 5 %", late(&log));
+            let floor = layout.buckets[n - 1].len as f64 / values as f64;
+            assert!(x < 1.5 * floor, "{recompute:?}: exposed {x:.3} of the backward, floor {floor:.3}");
+            // the old layout: the first bucket later, more at the end, more exposed
+            let first_old = old.iter().map(|&(_, r)| r).min().unwrap();
+            assert!(first_old > 2 * log[0].1, "{recompute:?}: sorted names' first bucket at {first_old}");
+            assert!(late(&old) > late(&log), "{recompute:?}: sorted names: {} buckets at the end", late(&old));
+            assert!(
+                x_old > 2.0 * x,
+                "{recompute:?}: exposed {x_old:.3} in sorted-name order, {x:.3} in backward order"
+            );
+        }
+    }
 }

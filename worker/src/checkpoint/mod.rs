@@ -1,6 +1,7 @@
 //! Checkpoints: `step-N/` directories written atomically, each with a
 //! manifest of its files' SHA-256 digests, a `latest` pointer, rotation,
-//! verified resume with fallback, and resharding of optimizer state.
+//! verified resume with fallback, and resharding of optimizer state
+//! (across worlds, shard modes and flat parameter orders).
 //!
 //! ```text
 //! <dir>/step-00000120/model.safetensors            full fp32 weights by parameter name (candle / PyTorch)
@@ -47,6 +48,8 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::flat::ParamIndex;
+use crate::order::FlatOrder;
 use crate::parallel::{FlatLayout, ShardMode};
 
 pub mod manifest;
@@ -346,29 +349,35 @@ pub fn read_train_state(dir: &Path) -> Result<TrainState, CheckpointError> {
     serde_json::from_str(&s).map_err(|e| invalid(&p, e.to_string()))
 }
 
-/// Metadata stored with each optimizer shard.
-pub fn optimizer_meta(rank: usize, layout: &FlatLayout, shard: ShardMode) -> HashMap<String, String> {
+/// Metadata stored with each optimizer shard: its rank, the layout it was
+/// cut from, and the flat parameter order of that layout
+/// ([`crate::order::FlatOrder`]; files without an `order` are in sorted-name order).
+pub fn optimizer_meta(rank: usize, layout: &FlatLayout, shard: ShardMode, order: FlatOrder) -> HashMap<String, String> {
     let mut m = HashMap::new();
     m.insert("rank".into(), rank.to_string());
     m.insert("world".into(), layout.world.to_string());
     m.insert("shard".into(), serde_json::to_string(&shard).unwrap());
     m.insert("layout".into(), serde_json::to_string(layout).unwrap());
+    m.insert("order".into(), order.name().into());
     m
 }
 
 /// Loads the optimizer state of `dir` as this rank needs it under
-/// `layout`/`shard` (resharding when the saved world or mode differ).
-/// Returns (master, exp_avg, exp_avg_sq, t) as flat f32 tensors on CPU:
-/// this rank's shard if `shard` is `Optimizer` or `Full`, the full space
-/// otherwise. `unit_lens`: the values of each `shard = "full"` unit
-/// (`crate::fsdp::Units::lens`), the layout a `Full` checkpoint was cut in.
+/// `layout`/`shard` and `index`'s flat order, resharding when the saved
+/// world or mode differ and converting by parameter name when the saved
+/// order does (a checkpoint written in sorted-name order, before the flat
+/// space followed the backward: `crate::order`). Returns (master,
+/// exp_avg, exp_avg_sq, t) as flat f32 tensors on CPU: this rank's shard
+/// if `shard` is `Optimizer` or `Full`, the full space otherwise. The
+/// units a `Full` checkpoint was cut in are [`crate::fsdp::Units`] of
+/// `index` in the saved order.
 pub fn load_optimizer(
     dir: &Path,
     saved: &TrainState,
     layout: &FlatLayout,
     shard: ShardMode,
     rank: usize,
-    unit_lens: &[usize],
+    index: &ParamIndex,
 ) -> Result<(Tensor, Tensor, Tensor, u64), CheckpointError> {
     let saved_world = if saved.shard.sharded() { saved.world } else { 1 };
     // a unit layout is fixed by the model and the world; a bucket layout also by bucket_elems
@@ -387,17 +396,45 @@ pub fn load_optimizer(
             .map_err(|e| invalid(p, e.to_string()))?;
         v.first().map(|&s| s as u64).ok_or_else(|| invalid(p, "empty `step`"))
     };
+    let order_of = |m: &HashMap<String, String>, p: &Path| -> Result<FlatOrder, CheckpointError> {
+        FlatOrder::from_meta(m.get("order").map(String::as_str)).map_err(|e| {
+            invalid(p, format!("optimizer state layout: {e}; this run lays parameters out in {:?} order", index.order))
+        })
+    };
     if same && shard.sharded() || saved_world == 1 && shard == ShardMode::None {
         let r = if shard.sharded() { rank } else { 0 };
         let p = dir.join(optimizer_file(r, saved_world));
-        let (t, _) = read(r)?;
-        let (a, b, c) = (pick(&t, "master", &p)?, pick(&t, "exp_avg", &p)?, pick(&t, "exp_avg_sq", &p)?);
-        return Ok((a, b, c, step_of(&t, &p)?));
+        let (t, meta) = read(r)?;
+        if order_of(&meta, &p)? == index.order {
+            let (a, b, c) = (pick(&t, "master", &p)?, pick(&t, "exp_avg", &p)?, pick(&t, "exp_avg_sq", &p)?);
+            return Ok((a, b, c, step_of(&t, &p)?));
+        }
+        // another flat order: converted below, through the full space
     }
-    // Reshard: rebuild the full space from every saved shard, then cut ours.
+    // Reshard: rebuild the full space from every saved shard (in the saved
+    // order), lay it out in ours by name, then cut our part.
+    let mut parts: [Vec<Tensor>; 3] = [vec![], vec![], vec![]];
+    let (mut t, mut saved_order) = (0, None);
+    for r in 0..saved_world {
+        let p = dir.join(optimizer_file(r, saved_world));
+        let (ts, meta) = read(r)?;
+        let o = order_of(&meta, &p)?;
+        if *saved_order.get_or_insert(o) != o {
+            return Err(invalid(
+                &p,
+                format!("optimizer state layout: {o:?} order, rank 0's file is in {saved_order:?} order"),
+            ));
+        }
+        for (i, k) in ["master", "exp_avg", "exp_avg_sq"].iter().enumerate() {
+            parts[i].push(pick(&ts, k, &p)?);
+        }
+        t = step_of(&ts, &p)?;
+    }
+    let saved_order = saved_order.unwrap_or(index.order);
+    let saved_index = index.in_order(saved_order);
     let old = match saved.shard {
         ShardMode::Full => {
-            let old = FlatLayout::from_units(unit_lens, saved_world)
+            let old = FlatLayout::from_units(&crate::fsdp::Units::new(&saved_index).lens(), saved_world)
                 .map_err(|e| invalid(dir, format!("saved optimizer layout: {e}")))?;
             if old.numel != layout.numel {
                 return Err(invalid(
@@ -413,18 +450,24 @@ pub fn load_optimizer(
         _ => FlatLayout::new(layout.numel, saved.bucket_elems, saved_world)
             .map_err(|e| invalid(dir, format!("saved optimizer layout: {e}")))?,
     };
-    let mut parts: [Vec<Tensor>; 3] = [vec![], vec![], vec![]];
-    let mut t = 0;
-    for r in 0..saved_world {
-        let p = dir.join(optimizer_file(r, saved_world));
-        let (ts, _) = read(r)?;
-        for (i, k) in ["master", "exp_avg", "exp_avg_sq"].iter().enumerate() {
-            parts[i].push(pick(&ts, k, &p)?);
+    let full = |v: &[Tensor]| {
+        let flat = crate::flat::unshard(v, &old)?;
+        if saved_order == index.order {
+            Ok(flat)
+        } else {
+            crate::flat::reorder(&flat, &saved_index, index)
         }
-        t = step_of(&ts, &p)?;
-    }
-    let full = |v: &[Tensor]| crate::flat::unshard(v, &old).map_err(|e| invalid(dir, e.to_string()));
+    };
+    let full = |v: &[Tensor]| full(v).map_err(|e: candle_core::Error| invalid(dir, e.to_string()));
     let (fm, fa, fs) = (full(&parts[0])?, full(&parts[1])?, full(&parts[2])?);
+    if saved_order != index.order {
+        tracing::info!(
+            "optimizer state of {} converted by parameter name from {:?} to {:?} order",
+            dir.display(),
+            saved_order,
+            index.order
+        );
+    }
     tracing::info!(
         "resharding optimizer state from {} shard(s) ({:?}) to world {} ({:?})",
         saved_world,

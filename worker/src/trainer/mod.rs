@@ -310,8 +310,9 @@ impl Trainer {
         let model = crate::init::prepare_model(cfg, model, resume_dir.as_deref(), par.is_primary(), coll.as_mut())?;
         let objective = Objective::new(&cfg.objective);
 
-        // Parallelize: the flat parameter space in buckets (sorted names), or
-        // in shard units (a block each, the rest between them) with shard = full.
+        // Parallelize: the flat parameter space (in reverse execution order:
+        // crate::order) in buckets, or in shard units (a block each, the rest
+        // between them) with shard = full.
         let index = ParamIndex::new(&model.params);
         let units = (par.shard == ShardMode::Full).then(|| Arc::new(crate::fsdp::Units::new(&index)));
         let layout = match &units {
@@ -337,8 +338,7 @@ impl Trainer {
             }
             let (weights, _) = checkpoint::read_tensors(&dir.join("model.safetensors"))?;
             model.params.assign_all(&weights)?;
-            let unit_lens = crate::fsdp::Units::new(&index).lens();
-            let (m, a, v, t) = checkpoint::load_optimizer(dir, s, &layout, par.shard, par.rank, &unit_lens)?;
+            let (m, a, v, t) = checkpoint::load_optimizer(dir, s, &layout, par.shard, par.rank, &index)?;
             opt = Some(AdamW::restore(
                 &cfg.optimizer,
                 m.to_device(&device)?,

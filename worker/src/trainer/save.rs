@@ -159,7 +159,7 @@ impl Trainer {
                 }
                 ShardMode::Optimizer | ShardMode::Full => self.layout.clone(),
             };
-            let meta = checkpoint::optimizer_meta(file_rank, &layout, self.par.shard);
+            let meta = checkpoint::optimizer_meta(file_rank, &layout, self.par.shard, self.index.order);
             let t = self.opt.state_tensors()?;
             let p = partial.join(checkpoint::optimizer_file(file_rank, file_world));
             checkpoint::write_tensors(&p, &t, meta)?;
