@@ -1,12 +1,13 @@
 //! Full sharding (`parallel.shard = "full"`, ZeRO-3), as PyTorch FSDP2's
 //! `fully_shard` applied to every block and then to the root.
 //!
-//! **Units.** The flat parameter space (sorted-name order, as every other
-//! mode: [`crate::flat::ParamIndex`]) is cut at unit boundaries: each
-//! transformer block — `blocks.{i}.*` and `mcp_blocks.{k}.{j}.*`, whose
-//! names are contiguous in sorted order — is one unit, and each run of the
-//! other parameters between them (embeddings, time and text embedders,
-//! head, fusion MLP, `W_k`) is one "rest" unit. The units are the buckets of
+//! **Units.** The flat parameter space (reverse execution order, as every
+//! other mode: [`crate::flat::ParamIndex`], [`crate::order`]) is cut at
+//! unit boundaries: each transformer block — `blocks.{i}.*` and
+//! `mcp_blocks.{k}.{j}.*`, whose parameters the order keeps together — is
+//! one unit, and each run of the other parameters between them is one
+//! "rest" unit: each depth's `W_k` (after the depth's blocks; depth 0's
+//! with the fusion MLP and the head after it), and the embedders. The units are the buckets of
 //! a [`FlatLayout::from_units`]: each padded to a multiple of the world,
 //! rank r holding chunk r of every one. A rank keeps, between steps, only
 //! its chunks: the f32 master and the AdamW moments ([`crate::optim::AdamW`]
@@ -86,7 +87,7 @@ pub struct Unit {
     /// The block's name prefix (`blocks.3`, `mcp_blocks.0.1`), or `rest.{i}`.
     pub name: String,
     pub block: bool,
-    /// Its parameters: positions in the index's entries (sorted names).
+    /// Its parameters: positions in the index's entries (flat order).
     pub entries: Range<usize>,
 }
 

@@ -15,7 +15,10 @@
 //! the CPU backends sum every element in rank order whatever that order.
 //! So the parameters after a step are bit-identical with and without
 //! overlap (tested on threads and TCP). The order is the backward's, the
-//! same on every rank (the graphs have the same structure).
+//! same on every rank (the graphs have the same structure); the flat space
+//! is laid out in that order ([`crate::order`]), so the buckets go in
+//! bucket order, one after another as the backward goes
+//! (`tests::buckets_in_backward_order_go_progressively_and_in_order`).
 
 use std::collections::HashMap;
 use std::sync::mpsc;

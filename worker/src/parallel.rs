@@ -1,9 +1,12 @@
 //! Parallelism as a validated value: world, rank, sharding mode, and the
 //! layout of the flat parameter space in gradient buckets and shards.
 //!
-//! The flat space holds every parameter in sorted-name order (identical on
-//! every rank). It is cut into buckets of at most `bucket_elems` values;
-//! each bucket travels as one collective. With `shard = "optimizer"` each
+//! The flat space holds every parameter in reverse execution order
+//! ([`crate::order`]: the order the backward makes their gradients final,
+//! derived from the names, identical on every rank), so bucket 0 is final
+//! first and each bucket about when its own gradients are. It is cut into
+//! buckets of at most `bucket_elems` values; each bucket travels as one
+//! collective. With `shard = "optimizer"` each
 //! bucket is padded to a multiple of the world size and rank r owns chunk r
 //! of every bucket (ZeRO-1): reduce-scatter gradients, AdamW on the owned
 //! chunks, all-gather parameters.
@@ -11,7 +14,7 @@
 //! With `shard = "full"` (ZeRO-3, [`crate::fsdp`]) the buckets are the
 //! shard units instead ([`FlatLayout::from_units`]): each transformer block
 //! (main and MCP) is one, and each run of the other parameters between
-//! blocks in sorted-name order is one; rank r holds chunk r of every unit —
+//! blocks in the flat order is one; rank r holds chunk r of every unit —
 //! of the parameters, the gradients and the optimizer state — and nothing
 //! else between steps.
 

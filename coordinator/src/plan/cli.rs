@@ -20,7 +20,7 @@ use super::params::{extrapolate, param_count, Extrapolation, ParamCount};
 use super::sweep::{self, Needs, Sweep};
 use super::tcp_check;
 use super::{
-    buckets_in_reverse_order, BucketTiming, Cluster, PlanError, Prediction, Result, Scenario, StepProfile, WireDtype,
+    buckets_in_flat_order, BucketTiming, Cluster, PlanError, Prediction, Result, Scenario, StepProfile, WireDtype,
 };
 
 /// Latent height and width of `worker bench`'s default sample, used for
@@ -227,7 +227,7 @@ pub fn plan(a: &PlanArgs) -> Result<PlanReport> {
         Some(b) => (b.clone(), true),
         None => {
             let lens: Vec<u64> = layout.buckets.iter().map(|b| b.len as u64).collect();
-            (buckets_in_reverse_order(&lens, profile.backward_ms), false)
+            (buckets_in_flat_order(&lens, profile.backward_ms), false)
         }
     };
     let shard = match a.shard {
@@ -306,7 +306,7 @@ pub fn render(r: &PlanReport) -> String {
     out += if r.measured_buckets {
         "buckets: measured timings from the profile\n"
     } else {
-        "buckets: final in reverse flat order, each after its share of backward by values (no measured timing)\n"
+        "buckets: final in flat order (reverse execution order), each after its share of backward by values (no measured timing)\n"
     };
     out += &format!(
         "cluster: {} GPUs a node, {:.0} GB/s bus inside, {:.1} GB/s network per GPU (multi-node bus ≤ {:.0} GB/s); latency {:.0} µs, {:.0} µs across nodes\n",

@@ -144,8 +144,8 @@ pub struct StepProfile {
     #[serde(default)]
     pub layers: usize,
     /// Measured buckets in the order they become final in backward; absent:
-    /// the config's buckets, final in reverse flat order, each when the
-    /// share of backward proportional to its values has passed.
+    /// the config's buckets, final in flat order, each when the share of
+    /// backward proportional to its values has passed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub buckets: Option<Vec<BucketTiming>>,
 }
@@ -190,15 +190,16 @@ fn check_buckets(b: &[BucketTiming], backward_ms: f64) -> Result<()> {
 }
 
 /// The config's buckets (values each, in flat order) as the model takes
-/// them without a measured timing: final in reverse flat order, bucket b
-/// once `backward_ms × (values of buckets b.. ) / total` has passed.
-/// Returned in the order they become final.
-pub fn buckets_in_reverse_order(values: &[u64], backward_ms: f64) -> Vec<BucketTiming> {
+/// them without a measured timing: final in flat order — the trainer lays
+/// the flat space out in reverse execution order (worker/src/order.rs),
+/// so bucket 0 is final first — bucket b once `backward_ms × (values of
+/// buckets ..=b) / total` has passed. Returned in the order they become
+/// final (the flat order).
+pub fn buckets_in_flat_order(values: &[u64], backward_ms: f64) -> Vec<BucketTiming> {
     let total: u64 = values.iter().sum();
     let mut done = 0u64;
     values
         .iter()
-        .rev()
         .map(|&v| {
             done += v;
             BucketTiming { values: v, ready_ms: backward_ms * done as f64 / total.max(1) as f64 }

@@ -141,7 +141,7 @@ mod tests {
     }
 
     fn buckets() -> Vec<BucketTiming> {
-        super::super::buckets_in_reverse_order(&[12_500_000; 8], 20.0)
+        super::super::buckets_in_flat_order(&[12_500_000; 8], 20.0)
     }
 
     fn base(gpus: usize) -> Scenario {

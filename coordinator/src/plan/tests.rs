@@ -156,10 +156,11 @@ fn the_network_limits_the_bus_only_past_one_node() {
 }
 
 #[test]
-fn derived_buckets_become_final_in_reverse_order_in_proportion_to_their_values() {
-    let b = buckets_in_reverse_order(&[10, 30, 60], 20.0);
-    assert_eq!(b.iter().map(|x| x.values).collect::<Vec<_>>(), vec![60, 30, 10]);
-    assert!(close(b[0].ready_ms, 12.0) && close(b[1].ready_ms, 18.0) && close(b[2].ready_ms, 20.0), "{b:?}");
+fn derived_buckets_become_final_in_flat_order_in_proportion_to_their_values() {
+    // the trainer's flat space is in reverse execution order: bucket 0 is final first
+    let b = buckets_in_flat_order(&[10, 30, 60], 20.0);
+    assert_eq!(b.iter().map(|x| x.values).collect::<Vec<_>>(), vec![10, 30, 60]);
+    assert!(close(b[0].ready_ms, 2.0) && close(b[1].ready_ms, 8.0) && close(b[2].ready_ms, 20.0), "{b:?}");
 }
 
 #[test]
