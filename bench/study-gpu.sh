@@ -15,8 +15,8 @@ set -u
 R=${OUT:?set OUT}
 SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
 export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}
-gunzip -kf .gpu/coordinator.gz && chmod +x .gpu/coordinator
-C=.gpu/coordinator; CFG=${NF_STUDY_CONFIG:-configs/study-gpu.toml}
+[ -n "${NF_COORDINATOR:-}" ] || { gunzip -kf .gpu/coordinator.gz && chmod +x .gpu/coordinator; }
+C=${NF_COORDINATOR:-.gpu/coordinator}; CFG=${NF_STUDY_CONFIG:-configs/study-gpu.toml}
 DIR=$(python3 -c 'import sys,tomllib; print(tomllib.load(open(sys.argv[1],"rb"))["out_dir"])' "$CFG")
 END=$((SECONDS + ${NF_DEADLINE:-540}))
 JOBS=${NF_STUDY_JOBS:-4}
