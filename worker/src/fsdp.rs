@@ -77,7 +77,7 @@ use nf_model::layers::WanBlock;
 use nf_model::recompute::{BlockGather, GatheredBlock};
 use nf_model::{ModelConfig, ParamBuilder, ParamStore};
 
-use crate::collective::{CResult, Collective, CollectiveError};
+use crate::collective::{CResult, Collective, CollectiveError, InFlight};
 use crate::flat::{ParamEntry, ParamIndex};
 use crate::parallel::FlatLayout;
 
@@ -261,35 +261,52 @@ pub struct Served {
 struct Server {
     chunks: Vec<Tensor>,
     grads: Vec<Option<Tensor>>,
+    /// The last reduce-scatter started, not yet summed into its unit
+    /// (one unit's gradient in flight at a time).
+    reducing: Option<(usize, InFlight)>,
     busy_s: f64,
 }
 
 impl Server {
     fn new(chunks: Vec<Tensor>) -> Self {
         let grads = vec![None; chunks.len()];
-        Self { chunks, grads, busy_s: 0.0 }
+        Self { chunks, grads, reducing: None, busy_s: 0.0 }
     }
 
-    fn gather(&mut self, coll: &mut dyn Collective, u: usize) -> CResult<Tensor> {
+    /// Starts gathering unit `u` ([`Collective::all_gather_start`]).
+    fn gather(&mut self, coll: &mut dyn Collective, u: usize) -> CResult<InFlight> {
         let t = Instant::now();
-        let full = coll.all_gather(&self.chunks[u]);
+        let full = coll.all_gather_start(&self.chunks[u]);
         self.busy_s += t.elapsed().as_secs_f64();
         full
     }
 
+    /// Starts reduce-scattering `g` into unit `u`'s chunk; the reduction
+    /// started before it is summed into its unit now (in request order).
     fn reduce(&mut self, coll: &mut dyn Collective, u: usize, g: &Tensor) -> CResult<()> {
         let t = Instant::now();
-        let mine = coll.reduce_scatter_sum(g)?;
-        self.grads[u] = Some(match self.grads[u].take() {
-            Some(acc) => (acc + mine)?,
-            None => mine,
-        });
+        let started = coll.reduce_scatter_start(g)?;
+        if let Some((v, f)) = self.reducing.replace((u, started)) {
+            self.add(v, coll.finish_in_flight(f)?)?;
+        }
         self.busy_s += t.elapsed().as_secs_f64();
         Ok(())
     }
 
-    fn served(self) -> Served {
-        Served { grads: self.grads, busy_s: self.busy_s }
+    fn add(&mut self, u: usize, mine: Tensor) -> CResult<()> {
+        self.grads[u] = Some(match self.grads[u].take() {
+            Some(acc) => (acc + mine)?,
+            None => mine,
+        });
+        Ok(())
+    }
+
+    fn served(mut self, coll: &mut dyn Collective) -> CResult<Served> {
+        if let Some((v, f)) = self.reducing.take() {
+            let mine = coll.finish_in_flight(f)?;
+            self.add(v, mine)?;
+        }
+        Ok(Served { grads: self.grads, busy_s: self.busy_s })
     }
 }
 
@@ -304,7 +321,7 @@ pub fn serve(
     let mut server = Server::new(chunks);
     for req in requests {
         match req {
-            Request::Gather(u) => match server.gather(coll, u) {
+            Request::Gather(u) => match server.gather(coll, u).and_then(|f| coll.finish_in_flight(f)) {
                 // a gather nobody waits for any more (a failed step) is dropped
                 Ok(full) => drop(reply.send(Ok((u, full)))),
                 Err(e) => {
@@ -320,7 +337,7 @@ pub fn serve(
             Request::Reduce(u, g) => server.reduce(coll, u, &g)?,
         }
     }
-    Ok(server.served())
+    server.served(coll)
 }
 
 /// A collective the gatherer runs inline, on the thread that handed it
@@ -378,7 +395,8 @@ struct BlockShape {
 /// arrived before they were asked for, and the time waited.
 struct Link {
     comm: Comm,
-    ready: HashMap<usize, Tensor>,
+    /// Gathers started or arrived, not yet fetched.
+    ready: HashMap<usize, InFlight>,
     wait_s: f64,
     reduced: usize,
 }
@@ -489,8 +507,8 @@ impl Gatherer {
                 return Err(msg("the shard gatherer is closed"))
             }
             Comm::Inline { coll, server: Some(server), failed } => {
-                let full = server.gather(coll.get()?, u).map_err(|e| keep(failed, e))?;
-                l.ready.insert(u, full);
+                let started = server.gather(coll.get()?, u).map_err(|e| keep(failed, e))?;
+                l.ready.insert(u, started);
             }
         }
         Ok(())
@@ -503,15 +521,20 @@ impl Gatherer {
         let l = &mut *l;
         let t = Instant::now();
         let full = loop {
-            if let Some(full) = l.ready.remove(&u) {
-                break full;
+            if let Some(f) = l.ready.remove(&u) {
+                break match &mut l.comm {
+                    Comm::Inline { coll, failed, .. } => {
+                        coll.get()?.finish_in_flight(f).map_err(|e| keep(failed, e))?
+                    }
+                    Comm::Thread { .. } => f.parts().0,
+                };
             }
             let Comm::Thread { rx, in_flight, .. } = &mut l.comm else {
-                unreachable!("an inline prefetch leaves the unit ready");
+                unreachable!("an inline prefetch leaves the unit started");
             };
             let (v, full) = rx.recv().map_err(|_| thread_stopped())?.map_err(msg)?;
             in_flight.remove(&v);
-            l.ready.insert(v, full);
+            l.ready.insert(v, InFlight::ready(full));
         };
         l.wait_s += t.elapsed().as_secs_f64();
         full.to_dtype(self.dtype)
@@ -584,7 +607,7 @@ impl Gatherer {
         coll.get().ok()?;
         let served = match failed.take() {
             Some(e) => Err(e),
-            None => Ok((server.take()?.served(), reduced)),
+            None => server.take()?.served(coll.get().ok()?).map(|s| (s, reduced)),
         };
         Some((coll.coll.take()?, served))
     }

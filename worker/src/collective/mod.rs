@@ -76,6 +76,33 @@ pub(crate) fn round_bf16(v: &mut [f32]) {
 }
 
 /// A group of `world` ranks that can reduce and gather.
+/// A collective's result, maybe still being computed on its backend's
+/// stream ([`Collective::all_gather_start`]): read it through
+/// [`Collective::finish_in_flight`] on the collective that started it.
+pub struct InFlight {
+    value: Tensor,
+    /// The backend's handle of the queued collective (None: done).
+    token: Option<u64>,
+}
+
+impl InFlight {
+    /// A result that is there already.
+    pub fn ready(value: Tensor) -> Self {
+        Self { value, token: None }
+    }
+
+    /// A queued result, `token` its backend's handle.
+    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+    pub(crate) fn queued(value: Tensor, token: u64) -> Self {
+        Self { value, token: Some(token) }
+    }
+
+    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+    pub(crate) fn parts(self) -> (Tensor, Option<u64>) {
+        (self.value, self.token)
+    }
+}
+
 pub trait Collective {
     fn rank(&self) -> usize;
     fn world(&self) -> usize;
@@ -112,6 +139,31 @@ pub trait Collective {
     /// and joins them later (NCCL), for `parallel.overlap` without a thread.
     fn stream_reduce(&mut self) -> Option<&mut dyn StreamReduce> {
         None
+    }
+    /// Starts [`Self::all_gather`]: a backend with a stream of its own
+    /// (NCCL) only queues it, and [`Self::finish_in_flight`] orders its
+    /// result before candle's later work on the device, the host waiting for
+    /// neither (nor watching their deadline: the step's next blocking
+    /// collective does). The fully sharded gatherer's inline path
+    /// ([`crate::fsdp`]). Default: the blocking collective.
+    fn all_gather_start(&mut self, x: &Tensor) -> CResult<InFlight> {
+        self.all_gather(x).map(InFlight::ready)
+    }
+    /// Starts [`Self::reduce_scatter_sum`], as [`Self::all_gather_start`].
+    fn reduce_scatter_start(&mut self, x: &Tensor) -> CResult<InFlight> {
+        self.reduce_scatter_sum(x).map(InFlight::ready)
+    }
+    /// The result of a started collective, usable on candle's stream.
+    fn finish_in_flight(&mut self, f: InFlight) -> CResult<Tensor> {
+        match f.token {
+            None => Ok(f.value),
+            Some(t) => Err(CollectiveError::Aborted {
+                rank: self.rank(),
+                op: "finish_in_flight",
+                seq: t,
+                reason: format!("the {} backend started no collective {t}", self.backend()),
+            }),
+        }
     }
     /// Blocks until every rank has arrived.
     fn barrier(&mut self) -> CResult<()> {

@@ -31,7 +31,7 @@ use cudarc::driver::{CudaSlice, CudaStream, DeviceRepr, ValidAsZeroBits};
 use cudarc::nccl::safe::{Comm, Id, NcclType, ReduceOp};
 use half::bf16;
 
-use super::{CResult, Collective, CollectiveError, ReduceDtype};
+use super::{CResult, Collective, CollectiveError, InFlight, ReduceDtype};
 
 /// Bytes of an NCCL unique id (what rank 0 publishes as its bootstrap).
 pub const ID_BYTES: usize = 128;
@@ -49,6 +49,10 @@ pub struct NcclCollective {
     /// the join: it is freed on candle's stream, which must not reuse it
     /// while the communication stream reads it), its result, length.
     inflight: Vec<(usize, Tensor, Buf, usize)>,
+    /// Queued collectives ([`Collective::all_gather_start`]) by token: the
+    /// communication stream's event after it, its input (kept alive until
+    /// candle's stream waits for the event), whether its result is bf16.
+    queued: std::collections::HashMap<u64, (cudarc::driver::CudaEvent, Tensor, bool)>,
     /// The element type gradients are reduced in.
     reduce: ReduceDtype,
 }
@@ -118,6 +122,7 @@ impl NcclCollective {
             timeout,
             seq: 0,
             inflight: vec![],
+            queued: Default::default(),
             reduce: ReduceDtype::F32,
         })
     }
@@ -219,8 +224,27 @@ impl NcclCollective {
     /// Candle's stream waits for everything queued on the communication
     /// stream, and this thread for both, with the deadline.
     fn join(&mut self, op: &'static str) -> CResult<()> {
-        self.dev.cuda_stream().join(&self.comm_stream).map_err(|e| self.fail(op, format!("stream join: {e:?}")))?;
+        self.order_after(op)?;
         self.wait(op)
+    }
+
+    /// Records the communication stream's event after a queued collective
+    /// (the `seq` it got is its token) and wraps its result.
+    fn queue(&mut self, op: &'static str, input: Tensor, out: Buf, n: usize) -> CResult<InFlight> {
+        let ev =
+            self.comm_stream.record_event(None).map_err(|e| self.fail(op, format!("recording an event: {e:?}")))?;
+        let (value, widen) = match out {
+            Buf::F32(o) => (self.wrap(o, n), false),
+            Buf::Bf16(o) => (self.wrap(o, n), true),
+        };
+        self.queued.insert(self.seq, (ev, input, widen));
+        Ok(InFlight::queued(value, self.seq))
+    }
+
+    /// Orders candle's stream after everything queued on the communication
+    /// stream, on the device (the host does not wait).
+    fn order_after(&mut self, op: &'static str) -> CResult<()> {
+        self.dev.cuda_stream().join(&self.comm_stream).map_err(|e| self.fail(op, format!("stream join: {e:?}")))
     }
 
     /// A blocking collective: [`Self::enqueue`], then [`Self::join`].
@@ -336,6 +360,30 @@ impl Collective for NcclCollective {
         Some(self)
     }
 
+    fn all_gather_start(&mut self, x: &Tensor) -> CResult<InFlight> {
+        let n = x.elem_count() * self.world;
+        let (input, out) = self.enqueue::<f32>("all_gather", x, n, |c, src, dst| {
+            c.all_gather(src, dst).map(|_| ()).map_err(|e| format!("{e:?}"))
+        })?;
+        self.queue("all_gather", input, Buf::F32(out), n)
+    }
+
+    fn reduce_scatter_start(&mut self, x: &Tensor) -> CResult<InFlight> {
+        let (input, out, n) = self.reduce_op("reduce_scatter", x, true)?;
+        self.queue("reduce_scatter", input, out, n)
+    }
+
+    fn finish_in_flight(&mut self, f: InFlight) -> CResult<Tensor> {
+        let (value, token) = f.parts();
+        let Some(t) = token else { return Ok(value) };
+        let Some((ev, input, widen)) = self.queued.remove(&t) else {
+            return Err(self.fail("finish_in_flight", format!("no queued collective {t}")));
+        };
+        self.dev.cuda_stream().wait(&ev).map_err(|e| self.fail("finish_in_flight", format!("stream wait: {e:?}")))?;
+        drop(input); // freed on candle's stream, now ordered after the collective's read
+        Ok(if widen { value.to_dtype(DType::F32)? } else { value })
+    }
+
     fn all_gather(&mut self, x: &Tensor) -> CResult<Tensor> {
         let n = x.elem_count() * self.world;
         self.run("all_gather", x, n, |c, src, dst| c.all_gather(src, dst).map(|_| ()).map_err(|e| format!("{e:?}")))
@@ -355,7 +403,8 @@ impl Collective for NcclCollective {
     }
 }
 
-/// The communication stream's ordering on one GPU (`worker check-kernels`):
+/// The communication stream's ordering on one GPU (`worker check-kernels`;
+/// overlapped, blocking and queued collectives):
 /// a communicator of one rank, whose sum is its input, so a collective that
 /// ran before its input was computed, or read an input that candle's stream
 /// had freed and reused, returns other values. Each bucket is the result of
@@ -399,6 +448,16 @@ pub fn check_stream_ordering(device: &Device) -> CResult<Vec<(String, bool, Stri
     row("all-reduce", &c.all_reduce_sum(&x)?, &x)?;
     row("reduce-scatter", &c.reduce_scatter_sum(&x)?, &x)?;
     row("all-gather", &c.all_gather(&x)?, &x)?;
+    // started and finished later (the shard = full gatherer's): ordered on
+    // the device only, the input dropped at once, more work queued between
+    let x = slow(4.0)?;
+    let want = x.copy()?;
+    let gathered = c.all_gather_start(&x)?;
+    let scattered = c.reduce_scatter_start(&x)?;
+    drop(x);
+    let _churn = slow(7.0)?;
+    row("started all-gather", &c.finish_in_flight(gathered)?, &want)?;
+    row("started reduce-scatter", &c.finish_in_flight(scattered)?, &want)?;
     let bytes = c.all_gather_bytes(b"nf")?;
     // bf16 reduction: one rank's sum is its input rounded to bf16, widened to f32
     c.set_reduce_dtype(ReduceDtype::Bf16)?;
