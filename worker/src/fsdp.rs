@@ -62,9 +62,11 @@
 //! Not done: setup still builds the full model once (seeded init, `[init]
 //! from`, MCP copies) before cutting it into chunks, so a rank's setup peak
 //! is the full model in the compute dtype; gathers move f32, not the
-//! compute dtype; the NCCL backend has no communication thread: its
-//! gatherer runs every request inline ([`Gatherer::inline`]), so nothing
-//! is prefetched ahead of the compute there.
+//! compute dtype. The NCCL backend has no communication thread: its
+//! gatherer runs every request inline ([`Gatherer::inline`]), where a
+//! request only starts the collective on NCCL's stream
+//! ([`Collective::all_gather_start`]) and a fetch finishes it on the device,
+//! so the prefetch still runs beside the compute there.
 
 use std::collections::{HashMap, HashSet};
 use std::ops::Range;
