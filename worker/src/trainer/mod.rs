@@ -9,14 +9,12 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use candle_core::{DType, Device, Tensor};
 use nf_model::flops::SampleTokens;
-use nf_model::{LossValues, ModelError, Objective, WanModel};
-use thiserror::Error;
+use nf_model::{LossValues, Objective, WanModel};
 
-use crate::checkpoint::{self, CheckpointError};
-use crate::collective::{Collective, CollectiveError};
+use crate::checkpoint;
+use crate::collective::Collective;
 use crate::config::{ComputeDtype, RunConfig};
 use crate::data::{stream_share, RankData};
-use crate::exit::Exit;
 use crate::flat::ParamIndex;
 use crate::metrics::http::MetricsServer;
 use crate::metrics::prom::PromMetrics;
@@ -26,74 +24,13 @@ use crate::parallel::{FlatLayout, Parallelism, ShardMode};
 use crate::progress::Progress;
 use crate::synth::ensure_synthetic;
 
+mod error;
 mod full;
 mod micro;
 mod save;
+pub use error::TrainError;
 use micro::Micro;
 use save::choose_resume;
-
-#[derive(Debug, Error)]
-pub enum TrainError {
-    #[error("config: {0}")]
-    Config(String),
-    #[error("data: {0}")]
-    Data(String),
-    #[error(transparent)]
-    Collective(#[from] CollectiveError),
-    #[error(transparent)]
-    Model(#[from] ModelError),
-    #[error("tensor: {0}")]
-    Tensor(#[from] candle_core::Error),
-    #[error(transparent)]
-    Checkpoint(#[from] CheckpointError),
-    #[error(
-        "{count} consecutive non-finite steps (last at step {step}); stopping (job.max_nonfinite_steps = {limit})"
-    )]
-    NonFinite { count: u64, step: u64, limit: u64 },
-    #[error("preempted at step {step}: {reason}")]
-    Preempted { step: u64, reason: String },
-    #[error("stopped at step {step}: {reason}")]
-    Stopped { step: u64, reason: String },
-    #[error("resume: {0}")]
-    Resume(String),
-    #[error(transparent)]
-    Init(#[from] crate::init::InitError),
-    #[error(transparent)]
-    OutDirLocked(#[from] crate::outdir_lock::LockError),
-}
-
-impl TrainError {
-    /// The documented exit code of this failure.
-    pub fn exit(&self) -> Exit {
-        match self {
-            TrainError::Config(_) => Exit::Usage,
-            TrainError::Data(_) => Exit::Data,
-            TrainError::Collective(_) => Exit::Peer,
-            TrainError::Model(ModelError::Config(_)) => Exit::Usage,
-            TrainError::Model(_) | TrainError::Tensor(_) | TrainError::Checkpoint(_) => Exit::Failure,
-            TrainError::NonFinite { .. } => Exit::NonFinite,
-            TrainError::Preempted { .. } => Exit::Preempted,
-            TrainError::Stopped { .. } => Exit::Stopped,
-            TrainError::Resume(_) => Exit::Resume,
-            TrainError::Init(e) => e.exit(),
-            TrainError::OutDirLocked(_) => Exit::Usage,
-        }
-    }
-}
-
-impl TrainError {
-    /// The error with `what` the step was doing when a tensor operation
-    /// failed ("step 12, backward of micro-batch 0 (4 samples × 2176
-    /// tokens)"), so an out-of-memory names the phase as well as the
-    /// allocation; other errors are returned as they are.
-    pub fn during(self, what: impl std::fmt::Display + Send + Sync + 'static) -> Self {
-        match self {
-            TrainError::Tensor(e) => TrainError::Tensor(e.context(what)),
-            TrainError::Model(ModelError::Candle(e)) => TrainError::Model(ModelError::Candle(e.context(what))),
-            other => other,
-        }
-    }
-}
 
 /// Why the job should stop at the next step boundary.
 #[derive(Debug, Default)]
