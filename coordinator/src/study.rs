@@ -183,6 +183,50 @@ pub struct EvalRecord {
     pub abnormal_ratio: Option<f64>,
     pub gt_abnormal_ratio: Option<f64>,
     pub train_seconds: f64,
+    /// The training loss over the segment that ended at `step` (the run's
+    /// metrics.jsonl): the main video term, and each MCP depth's mean over
+    /// the steps it was active (None: never active, or no MCP).
+    #[serde(default)]
+    pub train_video: Option<f64>,
+    #[serde(default)]
+    pub train_mcp: Vec<Option<f64>>,
+}
+
+/// The mean training losses of the steps in `(from, to]` of a run's
+/// `metrics.jsonl`: the video term, and each MCP depth's over the steps
+/// where it was active.
+pub fn segment_losses(metrics: &Path, from: u64, to: u64) -> (Option<f64>, Vec<Option<f64>>) {
+    let Ok(text) = std::fs::read_to_string(metrics) else {
+        return (None, vec![]);
+    };
+    let (mut video, mut n) = (0.0, 0usize);
+    let mut depths: Vec<(f64, usize)> = vec![];
+    for row in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
+        let step = row["step"].as_u64().unwrap_or(0);
+        if step <= from || step > to {
+            continue;
+        }
+        let l = &row["losses"];
+        if let Some(v) = l["video"].as_f64() {
+            video += v;
+            n += 1;
+        }
+        let mcp = l["mcp"].as_array().cloned().unwrap_or_default();
+        let active = l["mcp_active"].as_array().cloned().unwrap_or_default();
+        if depths.len() < mcp.len() {
+            depths.resize(mcp.len(), (0.0, 0));
+        }
+        for (d, v) in mcp.iter().enumerate() {
+            if active.get(d).and_then(|a| a.as_bool()).unwrap_or(true) {
+                if let Some(v) = v.as_f64() {
+                    depths[d].0 += v;
+                    depths[d].1 += 1;
+                }
+            }
+        }
+    }
+    let mean = |(s, k): (f64, usize)| (k > 0).then(|| s / k as f64);
+    (mean((video, n)), depths.into_iter().map(mean).collect())
 }
 
 impl StudyConfig {
@@ -399,6 +443,8 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
                         ..Default::default()
                     };
                     let rep = rollout_eval(&model, &clips, &opts)?;
+                    let (train_video, train_mcp) =
+                        segment_losses(&dir.join("metrics.jsonl"), step - c.eval_every, step);
                     let rec = EvalRecord {
                         fps,
                         method: method.name.clone(),
@@ -410,6 +456,8 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
                         abnormal_ratio: rep.physics.abnormal_ratio,
                         gt_abnormal_ratio: rep.physics.gt_abnormal_ratio,
                         train_seconds,
+                        train_video,
+                        train_mcp,
                     };
                     println!(
                         "study: fps {fps} {} seed {seed} step {step}: val loss {val_loss:.4}, rollout MSE {:.5}, abnormal {:?} ({train_seconds:.0} s)",
@@ -563,6 +611,15 @@ mod tests {
         let recs = read_records(&results);
         assert_eq!(recs.len(), 4, "2 frame rates × 2 arms × 1 evaluation: {recs:?}");
         assert!(recs.iter().all(|r| r.val_loss.is_finite() && r.rollout_mse.is_finite()), "{recs:?}");
+        // each evaluation carries its segment's training losses: the MCP arm's per depth
+        assert!(recs.iter().all(|r| r.train_video.is_some_and(f64::is_finite)), "{recs:?}");
+        for r in &recs {
+            let active = r.train_mcp.iter().filter(|d| d.is_some()).count();
+            match r.method.as_str() {
+                "baseline" => assert_eq!(active, 0, "{r:?}"),
+                _ => assert!(r.train_mcp.len() == 3 && r.train_mcp[0].is_some(), "{r:?}"),
+            }
+        }
         // the latents are sampled at fps / 4: 1.6 s at 12.5 latent fps = 20 frames
         let clips = nf_dataset::read_clips(&[c.data_dir(50.0, "train").display().to_string()], Some(1)).unwrap();
         assert_eq!(clips[0].latents.dim(1).unwrap(), 20);
@@ -585,6 +642,8 @@ mod tests {
         let init = fresh.params.get(name).unwrap();
         assert!(diff(&post[name], &init) > 10.0 * from_backbone, "{name} did not start from the backbone");
         let md = std::fs::read_to_string(c.out_dir.join("summary.md")).unwrap();
+        assert!(md.contains("## Gain against frame rate") && md.contains("| next-forcing |"), "{md}");
+        assert!(c.out_dir.join("train_loss.png").is_file());
         assert!(md.contains("Protocol: a backbone pretrained 2 steps") && md.contains("fps / 4"), "{md}");
         // one seed: no difference is detectable, and the summary says so
         assert!(md.contains("Can this study tell the arms apart?") && md.contains("| inf% | **no** |"), "{md}");

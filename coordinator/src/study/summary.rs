@@ -125,6 +125,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     md += &refs;
     md += "\n";
     md += &power;
+    md += &gain_by_fps(c, &stat, &steps);
     std::fs::write(c.out_dir.join("summary.md"), &md)?;
     for (name, f) in &metrics[..2] {
         let file = name.split_whitespace().next().unwrap_or("metric").to_string();
@@ -153,7 +154,99 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
             &panels,
         )?;
     }
+    depth_curves(c, &recs, &steps)?;
     println!("{md}");
     println!("study: wrote {}/summary.md and PNG curves", c.out_dir.display());
+    Ok(())
+}
+
+/// A statistic of one (fps, method, step): mean, std and count over seeds.
+type Stat<'a> = dyn Fn(f32, &str, u64, &dyn Fn(&EvalRecord) -> Option<f64>) -> Option<(f64, f64, usize)> + 'a;
+
+/// The paper's frame-rate trend (its Table 6: the gain over teacher forcing
+/// grows with the frame rate) beside this study's: each MCP arm's relative
+/// rollout-MSE improvement over the baseline at the first and last
+/// evaluation, per frame rate, and whether the last grows with the fps.
+fn gain_by_fps(c: &StudyConfig, stat: &Stat<'_>, steps: &[u64]) -> String {
+    let base = &c.method[0].name;
+    let (first, last) = (steps[0], c.steps);
+    let mse = |r: &EvalRecord| Some(r.rollout_mse);
+    let gain = |fps: f32, m: &str, s: u64| -> Option<f64> {
+        let b = stat(fps, base, s, &mse)?.0;
+        Some((b - stat(fps, m, s, &mse)?.0) / b)
+    };
+    let mut md = format!(
+        "\n## Gain against frame rate (the paper's Table 6 trend)\n\nRelative rollout-MSE improvement of each arm over {base} (means over seeds; positive: the arm is better), at step {first} and at step {last}. The paper (RoboTwin success rate, 30-layer model, post-training) gains about 10 points at 12 fps and 24.7 / 29.7 points (Clean / Random) at 50 fps after 5 k steps: the gain grows with the frame rate.\n\n| arm |"
+    );
+    for fps in &c.fps {
+        md += &format!(" {fps} fps |");
+    }
+    md += " grows with fps (last step) |\n|---|";
+    md += &"---|".repeat(c.fps.len() + 1);
+    md += "\n";
+    let pct = |g: Option<f64>| g.map_or("–".to_string(), |g| format!("{:+.1}%", 100.0 * g));
+    for m in c.method.iter().skip(1) {
+        md += &format!("| {} |", m.name);
+        let lasts: Vec<Option<f64>> = c.fps.iter().map(|&f| gain(f, &m.name, last)).collect();
+        for (&fps, g) in c.fps.iter().zip(&lasts) {
+            md += &format!(" {} → {} |", pct(gain(fps, &m.name, first)), pct(*g));
+        }
+        // in the order of the frame rates, each gain above the one before
+        let mut by_fps: Vec<(f32, Option<f64>)> = c.fps.iter().copied().zip(lasts).collect();
+        by_fps.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let grows = match by_fps.iter().map(|(_, g)| *g).collect::<Option<Vec<f64>>>() {
+            Some(g) if g.len() > 1 => {
+                if g.windows(2).all(|w| w[1] > w[0]) {
+                    "yes"
+                } else {
+                    "no"
+                }
+            }
+            _ => "–",
+        };
+        md += &format!(" {grows} |\n");
+    }
+    md
+}
+
+/// `train_loss.png`: per frame rate, each arm's main video training loss
+/// and each MCP depth's (means over seeds of the segment means recorded
+/// with every evaluation), against the step.
+fn depth_curves(c: &StudyConfig, recs: &[EvalRecord], steps: &[u64]) -> anyhow::Result<()> {
+    let depths = recs.iter().map(|r| r.train_mcp.len()).max().unwrap_or(0);
+    if recs.iter().all(|r| r.train_video.is_none()) {
+        return Ok(()); // results from before the training losses were recorded
+    }
+    let mean_at = |fps: f32, m: &str, s: u64, f: &dyn Fn(&EvalRecord) -> Option<f64>| -> Option<f64> {
+        let v: Vec<f64> = recs.iter().filter(|r| r.fps == fps && r.method == m && r.step == s).filter_map(f).collect();
+        (!v.is_empty()).then(|| mean_std(&v).0)
+    };
+    let panels: Vec<nf_worker::tools::plot::Panel> = c
+        .fps
+        .iter()
+        .map(|&fps| {
+            let mut series = vec![];
+            for m in &c.method {
+                let curve = |f: &dyn Fn(&EvalRecord) -> Option<f64>| -> Vec<(f64, f64)> {
+                    steps.iter().filter_map(|&s| mean_at(fps, &m.name, s, f).map(|v| (s as f64, v))).collect()
+                };
+                series.push((format!("{} main", m.name), curve(&|r| r.train_video)));
+                for d in 0..depths {
+                    let pts = curve(&|r| r.train_mcp.get(d).copied().flatten());
+                    if !pts.is_empty() {
+                        series.push((format!("{} depth {}", m.name, d + 1), pts));
+                    }
+                }
+            }
+            (format!("{fps} fps"), "training loss".to_string(), series)
+        })
+        .collect();
+    nf_worker::tools::plot::render_panels(
+        &c.out_dir.join("train_loss.png"),
+        "training loss per depth (segment means): Next Forcing vs teacher forcing",
+        (1100, 330 * c.fps.len() as u32),
+        c.steps as f64,
+        &panels,
+    )?;
     Ok(())
 }
