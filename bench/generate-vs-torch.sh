@@ -12,7 +12,8 @@
 # (3 MCP blocks per depth); wan5b30b1: the same with 1 block per depth (the
 # paper's ablation). NF_TRAIN first runs training memory checks of issue 30:
 # 4l = wan5b 4 layers B = 4 with and without recomputation, 30l = 30 layers
-# B = 4 with it (an H200).
+# B = 4 with it (an H200). NF_GRAPHS: ours with CUDA-graph replay `on`
+# (default), `off`, or `on,off` (both, an A/B of the same rollouts).
 NF_SUMMARY_LINES="^\| |×|MFU|GiB|error|Error"; NF_MIN_STEP_S=15; NF_SCRATCH_NAME=gen
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -26,7 +27,7 @@ esac; }
 for g in ${NF_GEN:-small wan5b30b1 wan5b30}; do
   args "$g" || { log "unknown geometry $g"; continue; }
   P=(); [ "$g" = small ] && P=(--profile-ops)
-  run "ours-$g" 150 "$W" bench-generate "${A[@]}" "${P[@]}" --json "$S/ours-$g.json"
+  run "ours-$g" 150 "$W" bench-generate "${A[@]}" "${P[@]}" --cuda-graphs "${NF_GRAPHS:-on}" --json "$S/ours-$g.json"
 done
 case " ${NF_TRAIN:-} " in *" 4l "*)
   run train-4l-b4 90 "$W" bench --preset wan5b --layers 4 --batch 4 --json "$S/train-4l-b4.json"

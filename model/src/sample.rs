@@ -54,12 +54,14 @@
 //! # Ok(()) }
 //! ```
 
+use std::sync::Arc;
+
 use candle_core::{DType, Result as CResult, Tensor};
 
 use crate::error::{expect_shape, ModelError, Result};
 use crate::layers::{
-    run_blocks, unpatchify, BlockInputs, BlocksText, KeyValue, Positions, RopeTable, StackRun, TimeCond, TokenMod,
-    WanBlock,
+    run_blocks, unpatchify, BlockInputs, BlocksText, GroupMap, KeyValue, Positions, RopeTable, StackRun, TimeCond,
+    TokenMod, WanBlock,
 };
 use crate::mask::{frame_tags, AttnMask};
 use crate::mcp::{future_rope, McpChain};
@@ -69,6 +71,7 @@ use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
 
 mod cache;
 mod generate;
+mod graphed;
 mod settings;
 mod world_action;
 use cache::Cache;
@@ -109,6 +112,8 @@ struct PassInputs {
     rope: RopeTable,
     mask: AttnMask,
     mcp: Option<(RopeTable, AttnMask)>,
+    /// The noisy chunk's one modulation group of n tokens.
+    groups: Arc<GroupMap>,
 }
 
 /// Where a rollout's actions come from.
@@ -147,6 +152,9 @@ pub struct Rollout<'a> {
     counts: PassCounts,
     peak_cache_bytes: usize,
     pass_inputs: Option<PassInputs>,
+    /// Why a trajectory's CUDA graph could not be recorded (later ones then
+    /// run from the host).
+    graph_error: Option<String>,
     clean_video: TimeCond,
     clean_action: Option<TimeCond>,
 }
@@ -235,6 +243,7 @@ impl<'a> Rollout<'a> {
             counts: PassCounts::default(),
             peak_cache_bytes: 0,
             pass_inputs: None,
+            graph_error: None,
             clean_video,
             clean_action,
         })
@@ -267,6 +276,11 @@ impl<'a> Rollout<'a> {
     /// Bytes of the text's cached cross-attention keys/values.
     pub fn text_cache_bytes(&self) -> usize {
         self.text_kv.as_ref().map_or(0, |(a, b)| a.iter().chain(b).map(KeyValue::bytes).sum())
+    }
+
+    /// Why a trajectory's CUDA graph could not be recorded, if one could not.
+    pub fn graph_error(&self) -> Option<&str> {
+        self.graph_error.as_deref()
     }
 
     /// Whether the actions are generated (world-action mode).
@@ -464,10 +478,19 @@ impl<'a> Rollout<'a> {
     /// cache; with `x_next` (parallel mode) also the depth-1 MCP velocity of
     /// the chunk after it. Returns `(v, v_next)`, f32, CFG applied.
     pub fn velocity(&mut self, x: &Tensor, x_next: Option<&Tensor>, sigma: f64) -> Result<(Tensor, Option<Tensor>)> {
+        let two = self.check_pass(x, x_next)?;
+        let tc = self.time_condition(sigma)?;
+        let (v, v_next) = self.pass(x, x_next, &tc, two)?;
+        self.counts.main_denoise += 1;
+        self.counts.mcp_denoise += v_next.is_some() as usize;
+        Ok((v, v_next))
+    }
+
+    /// Checks a denoising pass's inputs (see [`Self::velocity`]); whether
+    /// it runs the depth-1 MCP pass too.
+    fn check_pass(&self, x: &Tensor, x_next: Option<&Tensor>) -> Result<bool> {
         let model = self.model;
-        let mc = &model.cfg;
-        let m = self.cfg.chunk_size;
-        let shape = self.chunk_shape(m);
+        let shape = self.chunk_shape(self.cfg.chunk_size);
         expect_shape("noisy chunk", x.dims(), &shape)?;
         let chain = match (x_next, &self.mcp, &model.mcp) {
             (None, _, _) => None,
@@ -483,6 +506,30 @@ impl<'a> Rollout<'a> {
                 self.video_frames, self.action_frames, self.video_frames
             )));
         }
+        Ok(chain.is_some())
+    }
+
+    /// The time conditioning of a denoising pass at noise level `sigma`.
+    fn time_condition(&self, sigma: f64) -> CResult<TimeCond> {
+        let tc = self.model.condition_embedder.time(&[TIMESTEP_SCALE * sigma])?;
+        Ok(TimeCond { temb: tc.temb.detach(), proj: tc.proj.detach() })
+    }
+
+    /// One denoising pass of [`Self::velocity`] (shapes checked there) at
+    /// time conditioning `tc`; with `two`, the depth-1 MCP pass on
+    /// `x_next` too. Counts nothing: a CUDA-graph replay
+    /// ([`graphed`]) runs it once to record and many times to replay.
+    fn pass(
+        &mut self,
+        x: &Tensor,
+        x_next: Option<&Tensor>,
+        tc: &TimeCond,
+        two: bool,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let model = self.model;
+        let mc = &model.cfg;
+        let m = self.cfg.chunk_size;
+        let chain = model.mcp.as_ref().filter(|_| two);
         let f0 = self.video_frames;
         let (gh, gw) = self.grid();
         let n = m * gh * gw;
@@ -490,9 +537,6 @@ impl<'a> Rollout<'a> {
         let (c, h, w) = (mc.latent_channels, self.height, self.width);
         let (ph, pw) = (mc.patch[1], mc.patch[2]);
 
-        let tc = model.condition_embedder.time(&[TIMESTEP_SCALE * sigma])?;
-        let mods = one_group(&tc.proj, bx, n)?;
-        let temb = expand(&tc.temb, bx, n)?; // (bx, n, D)
         let at = (f0, self.main.tags.len(), false);
         if self.pass_inputs.as_ref().is_none_or(|p| p.at != at || (chain.is_some() && p.mcp.is_none())) {
             let tags = frame_tags(f0..f0 + m, gh * gw, m, false, true);
@@ -505,9 +549,14 @@ impl<'a> Rollout<'a> {
                 _ => None,
             };
             let mask = self.main.mask(&tags, self.cfg.window, &dev);
-            self.pass_inputs = Some(PassInputs { at, rope, mask, mcp });
+            let groups = GroupMap::new(vec![n], &dev);
+            self.pass_inputs = Some(PassInputs { at, rope, mask, mcp, groups });
         }
         let p = self.pass_inputs.as_ref().expect("built above");
+        // the chunk's tokens are one modulation group; its map (and the device
+        // copies it makes) is the trajectory's, so a recorded pass uploads nothing
+        let mods = TokenMod { m: expand(&tc.proj, bx, 1)?, groups: p.groups.clone() }; // (bx, 1, 6, D)
+        let temb = expand(&tc.temb, bx, n)?; // (bx, n, D)
 
         // --- main model on chunk i
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
@@ -533,8 +582,6 @@ impl<'a> Rollout<'a> {
             }
             _ => None,
         };
-        self.counts.main_denoise += 1;
-        self.counts.mcp_denoise += v_next.is_some() as usize;
         let v_next = v_next.map(|vn| self.guide(vn)).transpose()?;
         let v = self.guide(v)?;
         Ok((v, v_next))
@@ -548,8 +595,14 @@ impl<'a> Rollout<'a> {
         let mut x = self.initial_noise(i)?;
         let mut xn = if two { Some(self.initial_noise(i + 1)?) } else { None };
         let sig = euler_sigmas(self.cfg.shift, self.cfg.steps);
+        let graphs = self.graphs_wanted();
+        let mut replay = None;
         for s in 0..self.cfg.steps {
-            let (v, vn) = self.velocity(&x, xn.as_ref(), sig[s])?;
+            let (v, vn) = if graphs && self.graph_error.is_none() {
+                self.replayed_velocity(&mut replay, &x, xn.as_ref(), sig[s])?
+            } else {
+                self.velocity(&x, xn.as_ref(), sig[s])?
+            };
             let dt = sig[s + 1] - sig[s];
             x = (x + (v * dt)?)?;
             if let (Some(a), Some(b)) = (&xn, vn) {

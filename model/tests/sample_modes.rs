@@ -38,6 +38,7 @@ fn parallel_mode_advances_two_chunks_per_main_trajectory() {
                 mcp_commit: 0,
                 trajectories: 4,
                 chunks: 4,
+                replayed: 0, // the CPU replays no graph
             },
         ),
         (
@@ -51,6 +52,7 @@ fn parallel_mode_advances_two_chunks_per_main_trajectory() {
                 mcp_commit: 2,
                 trajectories: 2,
                 chunks: 4,
+                replayed: 0, // the CPU replays no graph
             },
         ),
         // odd K: the last chunk is a main-only trajectory
@@ -65,6 +67,7 @@ fn parallel_mode_advances_two_chunks_per_main_trajectory() {
                 mcp_commit: 3,
                 trajectories: 3,
                 chunks: 5,
+                replayed: 0, // the CPU replays no graph
             },
         ),
     ] {

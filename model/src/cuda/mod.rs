@@ -4,6 +4,7 @@
 //!
 //! - [`flash`] — block-masked flash attention (self and cross), fwd + bwd
 //! - [`gemm`] — the Linear as one cuBLASLt GEMM with the bias in its epilogue
+//! - [`graph`] — CUDA-graph capture and replay of a closure's launches (generation's denoising passes)
 //! - [`fused`] — LayerNorm + adaLN modulate, gated residual, RMSNorm + RoPE, GELU(tanh), AdamW
 //! - [`multi`] — the optimizer phase over every parameter tensor in one launch each
 //! - [`rng`] — the step's noise generated on the device (`crate::philox`)
@@ -36,6 +37,7 @@
 pub mod flash;
 pub mod fused;
 pub mod gemm;
+pub mod graph;
 pub mod multi;
 pub mod rng;
 pub mod upload;

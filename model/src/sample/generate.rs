@@ -136,6 +136,7 @@ fn rollout(
         counts: r.counts(),
         peak_cache_bytes: r.peak_cache_bytes(),
         text_cache_bytes: r.text_cache_bytes(),
+        graph_error: r.graph_error().map(str::to_string),
     };
     Ok((generated, times))
 }

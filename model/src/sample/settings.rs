@@ -75,6 +75,11 @@ pub struct SampleConfig {
     /// Global index of the batch's first sample: sample b draws its noise
     /// with key `[SAMPLE_NOISE, first_sample + b, chunk]`, whatever the batch.
     pub first_sample: u64,
+    /// On a CUDA model, replay each trajectory's denoising passes from a
+    /// CUDA graph recorded at its first step (`sample::graphed`): the same
+    /// kernels on the same buffers, without the host's launches. Off: every
+    /// pass launched from the host (for A/B runs). No effect on the CPU.
+    pub cuda_graphs: bool,
 }
 
 impl Default for SampleConfig {
@@ -91,6 +96,7 @@ impl Default for SampleConfig {
             mode: Mode::Standard,
             seed: 0,
             first_sample: 0,
+            cuda_graphs: true,
         }
     }
 }
@@ -210,6 +216,9 @@ pub struct PassCounts {
     pub trajectories: usize,
     /// Chunks generated.
     pub chunks: usize,
+    /// Main denoising passes replayed from a CUDA graph (of `main_denoise`).
+    #[serde(default)]
+    pub replayed: usize,
 }
 
 impl PassCounts {
@@ -232,4 +241,7 @@ pub struct Generated {
     pub peak_cache_bytes: usize,
     /// Bytes of the text's cached cross-attention keys/values.
     pub text_cache_bytes: usize,
+    /// Why a trajectory's CUDA graph could not be recorded (its passes then
+    /// ran from the host, with the same results); None when every one was.
+    pub graph_error: Option<String>,
 }

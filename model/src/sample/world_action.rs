@@ -5,7 +5,7 @@ use candle_core::{DType, Tensor};
 
 use super::{expand, frame_tags, one_group, text_of, Actions, PassInputs, Rollout};
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{run_blocks, BlockInputs, Positions, RopeTable, StackRun};
+use crate::layers::{run_blocks, BlockInputs, GroupMap, Positions, RopeTable, StackRun};
 use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
 
 impl Rollout<'_> {
@@ -62,7 +62,7 @@ impl Rollout<'_> {
             let pos = Positions::actions(m, mc.actions_per_frame, fa0 as f64);
             let rope = RopeTable::new(&pos, mc.head_dim(), mc.rope_theta, &dev)?;
             let mask = self.main.mask(&tags, self.cfg.window, &dev);
-            self.pass_inputs = Some(PassInputs { at, rope, mask, mcp: None });
+            self.pass_inputs = Some(PassInputs { at, rope, mask, mcp: None, groups: GroupMap::new(vec![n], &dev) });
         }
         let p = self.pass_inputs.as_ref().expect("built above");
         let tokens = model.embed_actions(&self.dup(a)?)?; // (bx, n, D)

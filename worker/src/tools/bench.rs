@@ -535,8 +535,37 @@ fn check_rollouts(
             tol: rtol,
             ok: err <= rtol,
         });
+        if device.is_cuda() {
+            // the replayed graph launches the host's kernels on buffers of the same shapes: the same bits
+            let host = generate(
+                &dev,
+                &SampleConfig { cuda_graphs: false, ..sc.clone() },
+                &context.to_device(device)?,
+                &cd,
+                3,
+            )?;
+            let diff = max_abs_diff(&got.latents, &host.latents)?;
+            let replayed = got.counts.replayed;
+            let want = got.counts.trajectories * (sc.steps - 1);
+            rows.push(CheckRow {
+                what: format!(
+                    "CUDA-graph rollout = host launches, {what} mode with CFG (max |Δ|; {replayed} of {want} passes replayed{})",
+                    got.graph_error.as_ref().map(|e| format!("; not recorded: {e}")).unwrap_or_default()
+                ),
+                rel_err: diff,
+                tol: 0.0,
+                ok: diff == 0.0 && replayed == want && host.counts.replayed == 0,
+            });
+        }
     }
     Ok(rows)
+}
+
+/// Largest |a − b| over every element (f32 on the host).
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
+    let a = a.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+    let b = b.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+    Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? as f64)
 }
 
 #[cfg(test)]

@@ -154,6 +154,10 @@ pub struct GenBenchArgs {
     /// Also time each primitive of one standard rollout (device-synchronised).
     #[arg(long)]
     profile_ops: bool,
+    /// CUDA-graph replay of the denoising passes to run (comma-separated:
+    /// on, off; both = an A/B of the same rollouts).
+    #[arg(long, default_value = "on", value_delimiter = ',')]
+    cuda_graphs: Vec<String>,
 }
 
 /// Runs one tool command: its output, or the failure `main` reports.
@@ -245,8 +249,18 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
             s => s.parse::<f64>().map(Some).map_err(|_| anyhow::anyhow!("--cfg {s:?}: a number or `off`")),
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let graphs = a
+        .cuda_graphs
+        .iter()
+        .map(|g| match g.as_str() {
+            "on" => Ok(true),
+            "off" => Ok(false),
+            s => Err(anyhow::anyhow!("--cuda-graphs {s:?}: on or off")),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let opts = GenBenchOptions {
         model,
+        graphs,
         batch: a.batch,
         chunk_size: a.target.chunk_size,
         height: a.target.height,
@@ -267,17 +281,21 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
         print_profile("primitives of one standard rollout (device-synchronised)", "primitive | calls", &rows);
     }
     println!(
-        "| preset | layers | MCP blocks | mode | CFG | chunks/s | per-chunk (ms) | trajectory (ms) | step (ms) | prefill (ms) | KV cache (MiB) |"
+        "| preset | layers | MCP blocks | mode | CFG | graphs | chunks/s | per-chunk (ms) | trajectory (ms) | step (ms) | prefill (ms) | KV cache (MiB) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for x in &r.results {
         println!(
-            "| {} | {} | {} | {} | {} | {:.2} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
+            "| {} | {} | {} | {} | {} | {} | {:.2} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
             a.target.preset,
             opts.model.layers,
             opts.model.mcp.blocks_per_depth,
             x.mode.name(),
             x.cfg_scale.map(|s| s.to_string()).unwrap_or_else(|| "off".into()),
+            match (x.cuda_graphs, x.counts.replayed) {
+                (false, _) => "off".to_string(),
+                (true, n) => format!("{n} of {} passes", x.counts.main_denoise),
+            },
             x.chunks_per_s,
             x.per_chunk_s * 1e3,
             x.trajectory_s * 1e3,
@@ -285,6 +303,9 @@ fn bench_generate(a: &GenBenchArgs) -> anyhow::Result<()> {
             x.prefill_s * 1e3,
             x.peak_cache_bytes as f64 / (1u64 << 20) as f64
         );
+    }
+    for x in r.results.iter().filter(|x| x.graph_error.is_some()) {
+        println!("CUDA graph not recorded ({} mode): {}", x.mode.name(), x.graph_error.as_deref().unwrap_or(""));
     }
     for cfg in &opts.cfg_scales {
         if let Some(s) = r.speedup(*cfg) {

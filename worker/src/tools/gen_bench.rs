@@ -50,6 +50,8 @@ pub struct GenBenchOptions {
     /// timed (device-synchronised around each: slower, but it shows where a
     /// pass goes).
     pub profile_ops: bool,
+    /// CUDA-graph replay settings to run (`SampleConfig::cuda_graphs`), each a variant.
+    pub graphs: Vec<bool>,
     #[serde(skip)]
     pub dtype: DType,
 }
@@ -60,6 +62,10 @@ pub struct GenBenchResult {
     pub device_name: String,
     pub mode: Mode,
     pub cfg_scale: Option<f64>,
+    /// Whether the passes were to replay CUDA graphs (`counts.replayed` says how many did).
+    pub cuda_graphs: bool,
+    /// Why a graph could not be recorded, if one could not.
+    pub graph_error: Option<String>,
     pub actions: BenchActions,
     pub chunks: usize,
     pub steps: usize,
@@ -96,7 +102,8 @@ pub struct GenBenchReport {
 impl GenBenchReport {
     /// Parallel ÷ standard chunks/s at CFG scale `cfg`, if both ran.
     pub fn speedup(&self, cfg: Option<f64>) -> Option<f64> {
-        let find = |m: Mode| self.results.iter().find(|r| r.mode == m && r.cfg_scale == cfg);
+        let graphs = self.options.graphs.first().copied().unwrap_or(true);
+        let find = |m: Mode| self.results.iter().find(|r| r.mode == m && r.cfg_scale == cfg && r.cuda_graphs == graphs);
         Some(find(Mode::Parallel)?.chunks_per_s / find(Mode::Standard)?.chunks_per_s)
     }
 }
@@ -139,13 +146,14 @@ pub fn run_gen_bench(o: &GenBenchOptions, device: &Device) -> nf_model::Result<G
         if mode == Mode::Parallel && !cfg.mcp_enabled() {
             continue;
         }
-        for &cfg_scale in &o.cfg_scales {
+        for (&cfg_scale, &cuda_graphs) in o.cfg_scales.iter().flat_map(|c| o.graphs.iter().map(move |g| (c, g))) {
             let sc = SampleConfig {
                 chunk_size: m,
                 trained_chunk_sizes: [1, 4.max(m)],
                 steps: o.steps,
                 cfg_scale,
                 mode,
+                cuda_graphs,
                 ..SampleConfig::default()
             };
             let mut runs = Vec::with_capacity(o.repeats);
@@ -172,6 +180,8 @@ pub fn run_gen_bench(o: &GenBenchOptions, device: &Device) -> nf_model::Result<G
                 device_name: device_name(device),
                 mode,
                 cfg_scale,
+                cuda_graphs,
+                graph_error: g.graph_error.clone(),
                 actions: o.actions,
                 chunks: o.chunks,
                 steps: o.steps,
@@ -234,11 +244,15 @@ mod tests {
             actions: BenchActions::Generate,
             repeats: 1,
             profile_ops: true,
+            graphs: vec![true, false],
             dtype: DType::F32,
         };
         let r = run_gen_bench(&o, &Device::Cpu).unwrap();
-        assert_eq!(r.results.len(), 4);
+        assert_eq!(r.results.len(), 8, "modes × CFG scales × graphs on/off");
+        assert_eq!(r.results.iter().filter(|x| x.cuda_graphs).count(), 4);
         for res in &r.results {
+            // the CPU launches nothing: no pass replays, and that is no error
+            assert_eq!((res.counts.replayed, res.graph_error.as_deref()), (0, None), "{res:?}");
             assert!(res.rollout_s > 0.0 && res.chunks_per_s > 0.0 && res.pass_s > 0.0, "{res:?}");
             assert!(res.peak_cache_bytes > 0 && res.text_cache_bytes > 0, "{res:?}");
             let want = if res.mode == Mode::Parallel { 2 } else { 4 };

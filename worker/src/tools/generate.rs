@@ -128,6 +128,10 @@ pub struct RolloutArgs {
     /// The most latent frames the KV cache may hold; a longer rollout is refused before it starts.
     #[arg(long)]
     pub max_cache_frames: Option<usize>,
+    /// Launch every denoising pass from the host instead of replaying a
+    /// CUDA graph per trajectory (the same results; for A/B runs).
+    #[arg(long)]
+    pub no_cuda_graphs: bool,
 }
 
 impl RolloutArgs {
@@ -142,6 +146,7 @@ impl RolloutArgs {
             seed: self.seed,
             max_cache_frames: self.max_cache_frames,
             mode,
+            cuda_graphs: !self.no_cuda_graphs,
             ..base
         }
     }
@@ -383,8 +388,11 @@ pub fn generate_batch(
     let context = Tensor::cat(&contexts, 0)?;
     let sc = SampleConfig { first_sample: first as u64, ..sc.clone() };
     let t0 = std::time::Instant::now();
-    let Generated { latents, actions, counts, peak_cache_bytes, .. } =
+    let Generated { latents, actions, counts, peak_cache_bytes, graph_error, .. } =
         sample::generate(model, &sc, &context, &cond, chunks)?;
+    if let Some(e) = graph_error {
+        tracing::warn!("a CUDA graph could not be recorded, so the passes ran from the host (same results): {e}");
+    }
     let context = context.to_device(&Device::Cpu)?.to_dtype(DType::F32)?;
     let latents = latents.to_device(&Device::Cpu)?;
     let actions = actions.map(|a| a.to_device(&Device::Cpu)).transpose()?;
