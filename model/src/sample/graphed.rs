@@ -60,10 +60,14 @@ fn view(v: &Var) -> Tensor {
 }
 
 impl Rollout<'_> {
-    /// Whether this rollout's trajectories replay CUDA graphs.
+    /// Whether this rollout's trajectories replay CUDA graphs: asked for,
+    /// on a CUDA model, and not switched off for the process by
+    /// `NF_NO_CUDA_GRAPHS` (set to anything; for runs that call the sampler
+    /// in-process, as `coordinator study` does).
     pub(super) fn graphs_wanted(&self) -> bool {
         cfg!(feature = "cuda")
             && self.cfg.cuda_graphs
+            && std::env::var_os("NF_NO_CUDA_GRAPHS").is_none()
             && self.model.device().is_cuda()
             && self.cfg.steps >= 3
             && self.graph_error.is_none()
