@@ -15,6 +15,9 @@ set -u
 R=${OUT:?set OUT}
 SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
 export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}
+# the evaluation's rollouts batch 64 clips (thousands of tokens a pass, not
+# launch-bound) in a process that trained first (several streams): no CUDA graphs
+export NF_NO_CUDA_GRAPHS=${NF_NO_CUDA_GRAPHS:-1}
 [ -n "${NF_COORDINATOR:-}" ] || { gunzip -kf .gpu/coordinator.gz && chmod +x .gpu/coordinator; }
 C=${NF_COORDINATOR:-.gpu/coordinator}; CFG=${NF_STUDY_CONFIG:-configs/study-gpu.toml}
 DIR=$(python3 -c 'import sys,tomllib; print(tomllib.load(open(sys.argv[1],"rb"))["out_dir"])' "$CFG")
