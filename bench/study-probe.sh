@@ -17,7 +17,9 @@ run synth 60 .gpu/dataset synth --out "$D/train" --clips 256 --seed 2026 --fps 1
   --height 16 --width 16 --channels 4 --objects 2
 run synth-heldout 60 .gpu/dataset synth --out "$D/heldout" --clips 64 --seed 777 --fps 12.5 --duration 6.4 \
   --height 16 --width 16 --channels 4 --objects 2
-COMMON=(--config configs/tiny-cpu.toml --set job.device=\"cuda\" --set model.dim=512 --set model.heads=8
+# the embedded default without its [synth] section (the sets above are made by the dataset tool)
+sed '/^\[synth\]/,/^\[optimizer\]/{/^\[optimizer\]/!d}' configs/tiny-cpu.toml > "$S/base.toml"
+COMMON=(--config "$S/base.toml" --set job.device=\"cuda\" --set model.dim=512 --set model.heads=8
   --set model.layers=8 --set model.ffn_dim=2048 --set "model.mcp.fusion_layers=[1, 3, 5, 7]"
   --set parallel.batch_size=8 --set optimizer.lr=3e-4 --set optimizer.warmup_steps=200 --set data.frames=16
   --set data.streams=1 --set data.shuffle_buffer=256 --set metrics.port=0 --set job.log_every=100
