@@ -74,7 +74,12 @@ pub fn capture(dev: &CudaDevice, body: impl FnOnce() -> Result<()>) -> Result<Gr
         .map_err(|e| wrap("begin capture", e))?;
     let recorded = body();
     let ended = stream.end_capture(sys::CUgraphInstantiate_flags::CUDA_GRAPH_INSTANTIATE_FLAG_AUTO_FREE_ON_LAUNCH);
+    // cudarc keeps the error of a call it could not return one from (a
+    // buffer's free while capturing) and fails the next call with it: a
+    // failed recording must not fail the host launches that follow it
+    let kept = stream.context().check_err();
     recorded?;
+    kept.map_err(|e| wrap("capture", e))?;
     match ended.map_err(|e| wrap("end capture / instantiate", e))? {
         Some(graph) => Ok(Graph { graph }),
         None => candle_core::bail!("CUDA graph capture recorded nothing"),

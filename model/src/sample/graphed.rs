@@ -68,6 +68,8 @@ impl Rollout<'_> {
         cfg!(feature = "cuda")
             && self.cfg.cuda_graphs
             && std::env::var_os("NF_NO_CUDA_GRAPHS").is_none()
+            // the op profiler synchronises the device around each primitive: no capture can hold that
+            && !crate::ops::profile::enabled()
             && self.model.device().is_cuda()
             && self.cfg.steps >= 3
             && self.graph_error.is_none()

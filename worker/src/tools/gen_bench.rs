@@ -204,6 +204,7 @@ pub fn run_gen_bench(o: &GenBenchOptions, device: &Device) -> nf_model::Result<G
             chunk_size: m,
             trained_chunk_sizes: [1, 4.max(m)],
             steps: o.steps,
+            cuda_graphs: false, // each primitive timed from the host: nothing to replay
             ..SampleConfig::default()
         };
         nf_model::ops::profile::enable(true);
