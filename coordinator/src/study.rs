@@ -30,8 +30,8 @@ use anyhow::{bail, Context};
 use nf_dataset::synth::SynthConfig;
 use nf_dataset::Clip;
 use nf_model::WanModel;
-use nf_worker::tools::eval::{rollout_eval, EvalOptions};
 use nf_worker::config::DeviceKind;
+use nf_worker::tools::eval::{rollout_eval, EvalOptions};
 use nf_worker::{RunConfig, TrainError};
 use serde::{Deserialize, Serialize};
 
