@@ -3,9 +3,9 @@
 
 use candle_core::{DType, Tensor};
 
-use super::{expand, frame_tags, one_group, text_of, Actions, PassInputs, Rollout};
+use super::{expand, frame_tags, text_of, Actions, PassInputs, Rollout};
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{run_blocks, BlockInputs, GroupMap, Positions, RopeTable, StackRun};
+use crate::layers::{run_blocks, BlockInputs, GroupMap, Positions, RopeTable, StackRun, TokenMod};
 use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
 
 impl Rollout<'_> {
@@ -54,8 +54,6 @@ impl Rollout<'_> {
         let (bx, dev) = (self.bx, model.device().clone());
         let n = m * mc.actions_per_frame;
         let tc = ace.time(&[TIMESTEP_SCALE * sigma])?;
-        let mods = one_group(&tc.proj, bx, n)?;
-        let temb = expand(&tc.temb, bx, n)?;
         let at = (self.video_frames, self.main.tags.len(), true);
         if self.pass_inputs.as_ref().is_none_or(|p| p.at != at) {
             let tags = frame_tags(fa0..fa0 + m, mc.actions_per_frame, m, true, true);
@@ -65,6 +63,8 @@ impl Rollout<'_> {
             self.pass_inputs = Some(PassInputs { at, rope, mask, mcp: None, groups: GroupMap::new(vec![n], &dev) });
         }
         let p = self.pass_inputs.as_ref().expect("built above");
+        let mods = TokenMod { m: expand(&tc.proj, bx, 1)?, groups: p.groups.clone() }; // one group: the chunk's actions
+        let temb = expand(&tc.temb, bx, n)?;
         let tokens = model.embed_actions(&self.dup(a)?)?; // (bx, n, D)
         let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &p.rope, mask: Some(&p.mask) };
         let run = StackRun { past: self.main.past(), ..Default::default() };
