@@ -8,7 +8,7 @@
 #
 #   NF_SCRATCH_NAME=gen . bench/device-lib.sh
 set -u
-R=${OUT:?set OUT}
+R=${OUT:?set OUT}; mkdir -p "$R"  # save() packs into it: a missing one lost a call's results
 S=${NF_BENCH_SCRATCH:-/tmp/nf-bench}/${NF_SCRATCH_NAME:?set NF_SCRATCH_NAME}; rm -rf "$S"; mkdir -p "$S"
 SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
 export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}

@@ -8,7 +8,7 @@
 #
 #   bench/pack-gpu.sh; device run (carry .gpu): OUT=DIR bash bench/shard-full-gpu.sh
 set -u
-R=${OUT:?set OUT}; S=/tmp/nf-shard; rm -rf "$S"; mkdir -p "$S"
+R=${OUT:?set OUT}; mkdir -p "$R"; S=/tmp/nf-shard; rm -rf "$S"; mkdir -p "$S"
 SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
 export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/usr/local/cuda/lib64}
 for b in worker coordinator; do gunzip -kf .gpu/$b.gz && chmod +x .gpu/$b; done

@@ -2,8 +2,8 @@
 # How fast the GPU study's runs go (configs/study-gpu.toml's model: dim 512,
 # 8 layers, B = 8, 16-frame windows of 16×16 latents at 50 fps), to plan its
 # device time: `worker train` for 300 steps of the baseline and of MCP at 1
-# and 3 blocks per depth alone, then 4 MCP-3 runs at once on the one GPU
-# (launch-bound small models share a card), and one rollout evaluation of 64
+# and 3 blocks per depth alone, then 4 and 8 MCP-3 runs at once on the one
+# GPU (launch-bound small models share a card; NF_PROBE_PAR), and one rollout evaluation of 64
 # held-out clips. Median step times from metrics.jsonl, wall times in
 # summary.txt; packed into $OUT/r.tgz as it goes.
 #
@@ -35,15 +35,21 @@ for a in baseline nf1 nf3; do
   run "train-$a" 150 "$W" train "${COMMON[@]}" "${extra[@]}" --set "job.out_dir=\"$S/run-$a\""
   log "   $a: $(med "$S/run-$a/metrics.jsonl" 2>&1)"
 done
-t0=$SECONDS
-for i in 1 2 3 4; do
-  timeout "$(left)" "$W" train "${COMMON[@]}" --set model.mcp.blocks_per_depth=3 --set job.seed=$i \
-    --set "job.out_dir=\"$S/par-$i\"" > "$S/par-$i.txt" 2>&1 &
+# NF_PROBE_PAR: how many runs share the card at once, one round each (the
+# study's NF_STUDY_JOBS is chosen from these: launch-bound runs fill each
+# other's idle time until the card or the host's cores are busy)
+for n in ${NF_PROBE_PAR:-4 8}; do
+  [ "$(left)" -lt 30 ] && { log "skip $n at once"; break; }
+  t0=$SECONDS
+  for i in $(seq 1 "$n"); do
+    timeout "$(left)" "$W" train "${COMMON[@]}" --set model.mcp.blocks_per_depth=3 --set job.seed=$i \
+      --set "job.out_dir=\"$S/par$n-$i\"" > "$S/par$n-$i.txt" 2>&1 &
+  done
+  wait
+  log "== $n × nf3 at once: $((SECONDS - t0)) s wall for $n × $STEPS steps"
+  for i in $(seq 1 "$n"); do log "   par$n-$i: $(med "$S/par$n-$i/metrics.jsonl" 2>&1)"; done
+  save
 done
-wait
-log "== 4 × nf3 at once: $((SECONDS - t0)) s wall for 4 × $STEPS steps"
-for i in 1 2 3 4; do log "   par-$i: $(med "$S/par-$i/metrics.jsonl" 2>&1)"; done
-save
 ck=$(ls -d "$S"/run-nf3/checkpoints/step-* 2>/dev/null | tail -1)
 if [ -n "$ck" ]; then
   run eval-nf3 240 "$W" rollout-eval "${COMMON[@]}" --set model.mcp.blocks_per_depth=3 --checkpoint "$ck" \
