@@ -42,7 +42,7 @@ for n in ${NF_PROBE_PAR:-4 8}; do
   [ "$(left)" -lt 30 ] && { log "skip $n at once"; break; }
   t0=$SECONDS
   for i in $(seq 1 "$n"); do
-    timeout "$(left)" "$W" train "${COMMON[@]}" --set model.mcp.blocks_per_depth=3 --set job.seed=$i \
+    timeout "$(left)" "$W" train "${COMMON[@]}" --set model.mcp.blocks_per_depth=3 --set job.seed="$i" \
       --set "job.out_dir=\"$S/par$n-$i\"" > "$S/par$n-$i.txt" 2>&1 &
   done
   wait
