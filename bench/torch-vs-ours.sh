@@ -19,6 +19,7 @@ if [ "${NF_CHECKS:-0}" = 1 ]; then
   run kernels 120 "$W" check-kernels; grep -E "NO \||passed|failed" "$S/kernels.txt" | head -20 >> "$S/summary.txt"
   run check-device 90 "$W" check-device --dtype bf16; tail -4 "$S/check-device.txt" >> "$S/summary.txt"
 fi
+# shellcheck disable=SC2206 # the geometries are words on purpose
 G=(${NF_GEOMETRIES:-small wan5b4}); n=${#G[@]}; i=0
 for g in "${G[@]}"; do
   case $g in
