@@ -444,7 +444,7 @@ pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result
             missing.push(name.clone());
             continue;
         };
-        let a = a.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+        let a = host(a)?;
         let num = (&a - b)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
         let den = b.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
         num_all += num;
@@ -481,10 +481,14 @@ pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result
     Ok(out)
 }
 
+/// `t` as f32 on the host, for comparing a device's result with another.
+fn host(t: &Tensor) -> candle_core::Result<Tensor> {
+    t.to_dtype(DType::F32)?.to_device(&Device::Cpu)
+}
+
 /// Relative L2 error of `a` against `b`.
 fn rel_l2(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
-    let a = a.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
-    let b = b.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
+    let (a, b) = (host(a)?, host(b)?);
     let num = (&a - &b)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
     let den = b.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
     Ok((num / den.max(1e-30)).sqrt())
@@ -563,9 +567,7 @@ fn check_rollouts(
 
 /// Largest |a − b| over every element (f32 on the host).
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
-    let a = a.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
-    let b = b.to_dtype(DType::F32)?.to_device(&Device::Cpu)?;
-    Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? as f64)
+    Ok((host(a)? - host(b)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? as f64)
 }
 
 #[cfg(test)]
