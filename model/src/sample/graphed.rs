@@ -63,7 +63,8 @@ impl Rollout<'_> {
     /// Whether this rollout's trajectories replay CUDA graphs: asked for,
     /// on a CUDA model, and not switched off for the process by
     /// `NF_NO_CUDA_GRAPHS` (set to anything; for runs that call the sampler
-    /// in-process, as `coordinator study` does).
+    /// in-process, as `coordinator study` does). Once a recording has
+    /// failed (`graph_error`), `denoise` runs every later pass from the host.
     pub(super) fn graphs_wanted(&self) -> bool {
         cfg!(feature = "cuda")
             && self.cfg.cuda_graphs
@@ -72,7 +73,6 @@ impl Rollout<'_> {
             && !crate::ops::profile::enabled()
             && self.model.device().is_cuda()
             && self.cfg.steps >= 3
-            && self.graph_error.is_none()
     }
 
     /// One denoising pass of a trajectory that replays graphs: the first
