@@ -22,7 +22,7 @@ export NF_NO_CUDA_GRAPHS=${NF_NO_CUDA_GRAPHS:-1}
 C=${NF_COORDINATOR:-.gpu/coordinator}; CFG=${NF_STUDY_CONFIG:-configs/study-gpu.toml}
 DIR=$(python3 -c 'import sys,tomllib; print(tomllib.load(open(sys.argv[1],"rb"))["out_dir"])' "$CFG")
 END=$((SECONDS + ${NF_DEADLINE:-540}))
-JOBS=${NF_STUDY_JOBS:-4}
+JOBS=${NF_STUDY_JOBS:-9}
 mkdir -p "$DIR" "$R/logs"
 KEEP=bench/results/study-gpu/results.jsonl
 # results recorded by earlier calls (the study skips those evaluations)
@@ -30,10 +30,16 @@ touch "$DIR/results.jsonl"
 if [ -f "$KEEP" ]; then sort -u "$KEEP" "$DIR/results.jsonl" > "$DIR/r.tmp" && mv "$DIR/r.tmp" "$DIR/results.jsonl"; fi
 save() { cp "$DIR/results.jsonl" "$R/" 2>/dev/null; tar czf "$R/logs.tgz" -C "$R" logs 2>/dev/null; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$R/summary.txt"
+# the card's load while the arms share it (to choose NF_STUDY_JOBS): every 10 s
+nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader -l 10 > "$R/logs/gpu.csv" 2>&1 &
+SMI=$!
 t0=$SECONDS
 timeout $((END - SECONDS)) "$C" study --config "$CFG" --prepare > "$R/logs/prepare.txt" 2>&1
 echo "prepare: rc $? after $((SECONDS - t0)) s" | tee -a "$R/summary.txt"
 tail -3 "$R/logs/prepare.txt" >> "$R/summary.txt"
+# the backbone every arm of this call starts from (a fresh machine makes it
+# again; its hash shows whether calls on other cards started from the same bits)
+sha256sum "$DIR"/pretrain/backbone.safetensors >> "$R/summary.txt" 2>&1
 # every (fps, method, seed), in the order the calls should finish them
 mapfile -t ARMS < <(python3 - "$CFG" <<'EOF'
 import sys, tomllib
@@ -59,6 +65,7 @@ worker() { # slot: arms slot, slot + JOBS, ...
 }
 for j in $(seq 0 $((JOBS - 1))); do worker "$j" & done
 wait
+kill "$SMI" 2>/dev/null
 "$C" study --config "$CFG" --summarize > "$R/logs/summarize.txt" 2>&1
 cp "$DIR/summary.md" "$R/" 2>/dev/null
 save
