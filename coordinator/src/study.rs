@@ -192,6 +192,14 @@ pub struct EvalRecord {
     pub train_video: Option<f64>,
     #[serde(default)]
     pub train_mcp: Vec<Option<f64>>,
+    /// The first 16 hex digits of the backbone file's SHA-256 (stage 2 runs;
+    /// None without `[pretrain]`): rows recorded on other machines or cards
+    /// started from the same weights only where this agrees.
+    #[serde(default)]
+    pub backbone: Option<String>,
+    /// The device the run trained and was evaluated on ("NVIDIA H200", "cpu").
+    #[serde(default)]
+    pub device: Option<String>,
 }
 
 impl StudyConfig {
@@ -276,6 +284,7 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
         Some(p) => Some(pretrain(c, p, stop.clone())?),
         None => None,
     };
+    let backbone_hash = backbone.as_deref().map(file_digest).transpose()?;
     if only.prepare {
         for &fps in &c.fps {
             ensure_data(c, fps)?;
@@ -355,6 +364,8 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
                         train_seconds,
                         train_video,
                         train_mcp,
+                        backbone: backbone_hash.clone(),
+                        device: Some(nf_worker::peak::device_name(&device)),
                     };
                     println!(
                         "study: fps {fps} {} seed {seed} step {step}: val loss {val_loss:.4}, rollout MSE {:.5}, abnormal {:?} ({train_seconds:.0} s)",
@@ -367,6 +378,15 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
         }
     }
     summarize(c)
+}
+
+/// The first 16 hex digits of `path`'s SHA-256.
+fn file_digest(path: &Path) -> anyhow::Result<String> {
+    use sha2::Digest;
+    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut h = sha2::Sha256::new();
+    std::io::copy(&mut f, &mut h).with_context(|| format!("reading {}", path.display()))?;
+    Ok(h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect())
 }
 
 /// Stage 1: the backbone, pretrained with teacher forcing on every frame
@@ -559,9 +579,24 @@ mod tests {
         assert!(md.contains("Protocol: a backbone pretrained 2 steps") && md.contains("fps / 4"), "{md}");
         // one seed: no difference is detectable, and the summary says so
         assert!(md.contains("Can this study tell the arms apart?") && md.contains("| inf% | **no** |"), "{md}");
+        // every evaluation names the backbone's bytes and its device; the summary lists
+        // them, with no warning while every arm started from one backbone
+        let hash = file_digest(&c.pretrain_dir().join("backbone.safetensors")).unwrap();
+        assert_eq!(hash.len(), 16);
+        assert!(recs.iter().all(|r| r.backbone.as_ref() == Some(&hash) && r.device.as_deref() == Some("cpu")), "{recs:?}");
+        assert!(md.contains(&format!("| {hash} | cpu | 4 |")) && !md.contains("different backbones"), "{md}");
         // a second run reuses the backbone and every evaluation
         run(&c, &Selection::default()).unwrap();
         assert_eq!(read_records(&results).len(), 4);
+        // rows from another machine's backbone (a resumed study whose pretraining gave
+        // other bits) are flagged
+        let mut other = recs[0].clone();
+        (other.seed, other.backbone) = (9, Some("0123456789abcdef".into()));
+        let line = format!("{}\n", serde_json::to_string(&other).unwrap());
+        std::fs::OpenOptions::new().append(true).open(&results).unwrap().write_all(line.as_bytes()).unwrap();
+        summarize(&c).unwrap();
+        let md = std::fs::read_to_string(c.out_dir.join("summary.md")).unwrap();
+        assert!(md.contains("come from 2 different backbones"), "{md}");
         // a selection the study does not have is refused, naming what it has
         for (bad, want) in [
             (

@@ -126,6 +126,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     md += "\n";
     md += &power;
     md += &gain_by_fps(c, &stat, &steps);
+    md += &provenance(&recs);
     std::fs::write(c.out_dir.join("summary.md"), &md)?;
     for (name, f) in &metrics[..2] {
         let file = name.split_whitespace().next().unwrap_or("metric").to_string();
@@ -158,6 +159,29 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     println!("{md}");
     println!("study: wrote {}/summary.md and PNG curves", c.out_dir.display());
     Ok(())
+}
+
+/// Which backbone and device each evaluation came from (a study resumed
+/// across machines), with a warning where the arms did not all start from
+/// the same backbone.
+fn provenance(recs: &[EvalRecord]) -> String {
+    let mut by: BTreeMap<(String, String), usize> = BTreeMap::new();
+    for r in recs {
+        let key = (r.backbone.clone().unwrap_or_else(|| "–".into()), r.device.clone().unwrap_or_else(|| "–".into()));
+        *by.entry(key).or_default() += 1;
+    }
+    let mut md = String::from("\n## Provenance\n\n| backbone (SHA-256, first 16 hex digits) | device | evaluations |\n|---|---|---|\n");
+    for ((b, d), n) in &by {
+        md += &format!("| {b} | {d} | {n} |\n");
+    }
+    let backbones: std::collections::BTreeSet<&String> = by.keys().map(|(b, _)| b).collect();
+    if backbones.len() > 1 {
+        md += &format!(
+            "\n**The evaluations come from {} different backbones**: arms compared across them did not start from the same weights.\n",
+            backbones.len()
+        );
+    }
+    md
 }
 
 /// A statistic of one (fps, method, step): mean, std and count over seeds.
