@@ -3,7 +3,7 @@
 # calls: `coordinator study --prepare` (data sets and the pretrained
 # backbone; kept in runs/study-gpu between calls on a warm machine, made
 # again, bit for bit, on a fresh one), then NF_STUDY_JOBS processes at once
-# on the one GPU, each running whole (fps, method, seed) arms in turn —
+# on the one GPU, taking whole (fps, method, seed) arms from one queue —
 # frame rates in NF_STUDY_FPS order, so the first calls finish one rate's
 # arms before the next. Results already in bench/results/study-gpu/
 # results.jsonl are skipped (the study resumes per evaluation); a call cut
@@ -22,7 +22,7 @@ export NF_NO_CUDA_GRAPHS=${NF_NO_CUDA_GRAPHS:-1}
 C=${NF_COORDINATOR:-.gpu/coordinator}; CFG=${NF_STUDY_CONFIG:-configs/study-gpu.toml}
 DIR=$(python3 -c 'import sys,tomllib; print(tomllib.load(open(sys.argv[1],"rb"))["out_dir"])' "$CFG")
 END=$((SECONDS + ${NF_DEADLINE:-540}))
-JOBS=${NF_STUDY_JOBS:-9}
+JOBS=${NF_STUDY_JOBS:-3}
 mkdir -p "$DIR" "$R/logs"
 KEEP=bench/results/study-gpu/results.jsonl
 # results recorded by earlier calls (the study skips those evaluations)
@@ -51,19 +51,23 @@ for f in fps:
             print(f, m["name"], s)
 EOF
 )
-worker() { # slot: arms slot, slot + JOBS, ...
-  local i=$1
-  while [ "$i" -lt "${#ARMS[@]}" ] && [ $((END - SECONDS)) -gt 20 ]; do
+# one queue of arms for JOBS workers: a free worker takes the next arm, so
+# the arms finish in ARMS order (whole arms first: a call cut at its deadline
+# loses the unfinished arms' segments since their last evaluation)
+echo 0 > "$DIR/queue.next"
+take() { ( flock 9; i=$(cat "$DIR/queue.next"); echo $((i + 1)) > "$DIR/queue.next"; echo "$i" ) 9> "$DIR/queue.lock"; }
+worker() {
+  local i
+  while i=$(take) && [ "$i" -lt "${#ARMS[@]}" ] && [ $((END - SECONDS)) -gt 20 ]; do
     read -r f m s <<< "${ARMS[$i]}"
     local t=$SECONDS
     timeout $((END - SECONDS)) "$C" study --config "$CFG" --fps "$f" --method "$m" --seed "$s" \
       > "$R/logs/arm-$f-$m-$s.txt" 2>&1
     echo "arm fps $f $m seed $s: rc $? after $((SECONDS - t)) s" >> "$R/summary.txt"
     save
-    i=$((i + JOBS))
   done
 }
-for j in $(seq 0 $((JOBS - 1))); do worker "$j" & done
+for _ in $(seq 1 "$JOBS"); do worker & done
 wait
 kill "$SMI" 2>/dev/null
 "$C" study --config "$CFG" --summarize > "$R/logs/summarize.txt" 2>&1
