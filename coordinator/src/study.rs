@@ -583,7 +583,10 @@ mod tests {
         // them, with no warning while every arm started from one backbone
         let hash = file_digest(&c.pretrain_dir().join("backbone.safetensors")).unwrap();
         assert_eq!(hash.len(), 16);
-        assert!(recs.iter().all(|r| r.backbone.as_ref() == Some(&hash) && r.device.as_deref() == Some("cpu")), "{recs:?}");
+        assert!(
+            recs.iter().all(|r| r.backbone.as_ref() == Some(&hash) && r.device.as_deref() == Some("cpu")),
+            "{recs:?}"
+        );
         assert!(md.contains(&format!("| {hash} | cpu | 4 |")) && !md.contains("different backbones"), "{md}");
         // a second run reuses the backbone and every evaluation
         run(&c, &Selection::default()).unwrap();

@@ -170,7 +170,9 @@ fn provenance(recs: &[EvalRecord]) -> String {
         let key = (r.backbone.clone().unwrap_or_else(|| "–".into()), r.device.clone().unwrap_or_else(|| "–".into()));
         *by.entry(key).or_default() += 1;
     }
-    let mut md = String::from("\n## Provenance\n\n| backbone (SHA-256, first 16 hex digits) | device | evaluations |\n|---|---|---|\n");
+    let mut md = String::from(
+        "\n## Provenance\n\n| backbone (SHA-256, first 16 hex digits) | device | evaluations |\n|---|---|---|\n",
+    );
     for ((b, d), n) in &by {
         md += &format!("| {b} | {d} | {n} |\n");
     }
