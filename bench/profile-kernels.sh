@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Where the GPU time of one denoising pass and of one training step goes,
+# kernel by kernel (issues 30 and 31: the standard-mode rollout and the
+# trainer's step are bound by their kernels now, not by the host): Nsight
+# Compute's duration of every kernel (`gpu__time_duration.sum`, clocks and
+# caches as the run leaves them), summed per kernel name.
+#
+# - gen: a standard-mode rollout of the small preset (1 chunk, N = 25,
+#   CFG off), host-launched so that ncu sees each kernel (a replayed graph
+#   runs the same kernels);
+# - train: `worker bench --preset small` (1 warm-up step, 1 timed step).
+#
+# Each profile's raw page (one CSV row per kernel, in launch order: name,
+# grid, block, duration) goes to $OUT/r.tgz as it is made, with its table
+# (`bench/summarize_ncu.py FILE --per N`: per kernel name, milliseconds per
+# pass or step, calls, mean, share).
+#
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="gen train"] bash bench/profile-kernels.sh
+NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
+# shellcheck source=bench/device-lib.sh
+. "$(dirname "$0")/device-lib.sh"
+NCU=${NF_NCU_BIN:-$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | tail -1)}
+[ -x "$NCU" ] || { log "no ncu"; save; cat "$S/summary.txt"; exit 1; }
+REP=/tmp/nf-ncu-rep; mkdir -p "$REP"  # the reports themselves stay on the machine
+PROF=("$NCU" --cache-control none --clock-control none --metrics gpu__time_duration.sum -f)
+export_raw() { # name per
+  "$NCU" --import "$REP/$1.ncu-rep" --csv --page raw > "$S/$1-raw.csv" 2> "$S/$1-import.txt"
+  python3 bench/summarize_ncu.py "$S/$1-raw.csv" --per "$2" > "$S/$1-table.txt" 2>&1
+  head -25 "$S/$1-table.txt" >> "$S/summary.txt"; save
+}
+for what in ${NF_NCU:-gen train}; do
+  case $what in
+    # 1 chunk: the prefill, 25 denoising passes, the commit (after a warm-up rollout)
+    gen) run ncu-gen 240 "${PROF[@]}" -o "$REP/gen" "$W" bench-generate --preset small --modes standard \
+      --cfg off --cuda-graphs off --chunks 1 --repeats 1 && export_raw gen 25 ;;
+    train) run ncu-train 240 "${PROF[@]}" -o "$REP/train" "$W" bench --preset small --warmup 1 --steps 1 &&
+      export_raw train 2 ;;
+    *) log "unknown profile $what" ;;
+  esac
+done
+log "done"; save; cat "$S/summary.txt"

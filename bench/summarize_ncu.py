@@ -1,0 +1,68 @@
+#!/usr/bin/env python3
+"""Nsight Compute's raw page (`ncu --import R --csv --page raw`: one row per
+kernel) as a table: per kernel name, total milliseconds (divided by --per:
+passes or steps in the profile), calls, mean microseconds and share of the
+profiled GPU time; the longest first.
+
+    python3 bench/summarize_ncu.py gen-raw.csv --per 25 [--top 40]
+"""
+import argparse
+import csv
+import re
+import sys
+from collections import defaultdict
+
+
+def short(name):
+    """The kernel's name without its parameter list and template arguments."""
+    name = re.sub(r"\(.*$", "", name)
+    depth, out = 0, []
+    for ch in name:
+        depth += ch == "<"
+        if depth == 0:
+            out.append(ch)
+        depth -= ch == ">"
+    return "".join(out).strip() or name
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("raw")
+    ap.add_argument("--per", type=float, default=1.0, help="passes or steps the profile holds")
+    ap.add_argument("--top", type=int, default=40)
+    a = ap.parse_args()
+    rows = list(csv.reader(open(a.raw, newline="")))
+    head = next((i for i, r in enumerate(rows) if "Kernel Name" in r and "gpu__time_duration.sum" in r), None)
+    if head is None:
+        sys.exit(f"{a.raw}: no header row with 'Kernel Name' and 'gpu__time_duration.sum'")
+    cols = rows[head]
+    name_i, dur_i = cols.index("Kernel Name"), cols.index("gpu__time_duration.sum")
+    unit = rows[head + 1][dur_i] if head + 1 < len(rows) else ""
+    scale = {"nsecond": 1e-6, "usecond": 1e-3, "msecond": 1.0, "second": 1e3}.get(unit.strip())
+    body = rows[head + 1 :] if scale is None else rows[head + 2 :]
+    scale = scale or 1e-6  # ncu's default unit for durations: ns
+    total, calls = defaultdict(float), defaultdict(int)
+    for r in body:
+        if len(r) <= max(name_i, dur_i):
+            continue
+        try:
+            ms = float(r[dur_i].replace(",", "")) * scale
+        except ValueError:
+            continue
+        k = short(r[name_i])
+        total[k] += ms
+        calls[k] += 1
+    all_ms = sum(total.values())
+    n = sum(calls.values())
+    print(f"{n} kernels, {all_ms:.2f} ms of GPU time; per {a.per:g}: {all_ms / a.per:.3f} ms, {n / a.per:.0f} kernels")
+    print(f"| kernel | ms per {a.per:g} | calls per | mean µs | share |")
+    print("|---|---|---|---|---|")
+    for k in sorted(total, key=total.get, reverse=True)[: a.top]:
+        print(
+            f"| {k} | {total[k] / a.per:.3f} | {calls[k] / a.per:.1f} | {1e3 * total[k] / calls[k]:.1f} |"
+            f" {100 * total[k] / all_ms:.1f}% |"
+        )
+
+
+if __name__ == "__main__":
+    main()
