@@ -30,9 +30,9 @@ export_raw() { # name per
 }
 for what in ${NF_NCU:-gen train}; do
   case $what in
-    # 1 chunk: the prefill, 25 denoising passes, the commit (after a warm-up rollout)
+    # 1 chunk, twice (warm-up and timed): 2 prefills, 50 denoising passes, 2 commits
     gen) run ncu-gen 240 "${PROF[@]}" -o "$REP/gen" "$W" bench-generate --preset small --modes standard \
-      --cfg off --cuda-graphs off --chunks 1 --repeats 1 && export_raw gen 25 ;;
+      --cfg off --cuda-graphs off --chunks 1 --repeats 1 && export_raw gen 50 ;;
     train) run ncu-train 240 "${PROF[@]}" -o "$REP/train" "$W" bench --preset small --warmup 1 --steps 1 &&
       export_raw train 2 ;;
     *) log "unknown profile $what" ;;
