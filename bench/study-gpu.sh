@@ -3,7 +3,8 @@
 # calls: `coordinator study --prepare` (data sets and the pretrained
 # backbone; kept in runs/study-gpu between calls on a warm machine, made
 # again, bit for bit, on a fresh one), then NF_STUDY_JOBS processes at once
-# on the one GPU, taking whole (fps, method, seed) arms from one queue —
+# on the one GPU (3, then one more every 45 s while the card has idle time,
+# up to NF_STUDY_MAX_JOBS = 9), taking whole (fps, method, seed) arms from one queue —
 # frame rates in NF_STUDY_FPS order, so the first calls finish one rate's
 # arms before the next. Results already in bench/results/study-gpu/
 # results.jsonl are skipped (the study resumes per evaluation); a call cut
@@ -22,7 +23,7 @@ export NF_NO_CUDA_GRAPHS=${NF_NO_CUDA_GRAPHS:-1}
 C=${NF_COORDINATOR:-.gpu/coordinator}; CFG=${NF_STUDY_CONFIG:-configs/study-gpu.toml}
 DIR=$(python3 -c 'import sys,tomllib; print(tomllib.load(open(sys.argv[1],"rb"))["out_dir"])' "$CFG")
 END=$((SECONDS + ${NF_DEADLINE:-540}))
-JOBS=${NF_STUDY_JOBS:-3}
+JOBS=${NF_STUDY_JOBS:-3}; MAX_JOBS=${NF_STUDY_MAX_JOBS:-9}
 mkdir -p "$DIR" "$R/logs"
 KEEP=bench/results/study-gpu/results.jsonl
 # results recorded by earlier calls (the study skips those evaluations)
@@ -67,8 +68,33 @@ worker() {
     save
   done
 }
-for _ in $(seq 1 "$JOBS"); do worker & done
-wait
+# the card's mean utilisation (%) over 5 one-second samples and its free MiB
+# ("100 0" where nvidia-smi answers nothing: no worker is added)
+load() {
+  for _ in 1 2 3 4 5; do
+    nvidia-smi --query-gpu=utilization.gpu,memory.used,memory.total --format=csv,noheader,nounits 2>/dev/null; sleep 1
+  done | awk -F', *' 'NF == 3 {u += $1; f = $3 - $2; n++} END {if (n) printf "%d %d\n", u / n, f; else print "100 0"}'
+}
+PIDS=()
+for _ in $(seq 1 "$JOBS"); do worker & PIDS+=($!); done
+# ramp up: the study's runs are launch-bound (a few ms of kernels in a step
+# of tens of ms), so more of them fill the card's idle time; while it is
+# under NF_STUDY_BUSY % busy with room in memory and arms left in the
+# queue, one more worker every 45 s, up to MAX_JOBS
+queued() { [ "$(cat "$DIR/queue.next")" -lt "${#ARMS[@]}" ]; }
+while [ "${#PIDS[@]}" -lt "$MAX_JOBS" ] && [ $((END - SECONDS)) -gt 120 ] && queued; do
+  for _ in 1 2 3 4 5 6 7 8 9; do sleep 5; queued || break 2; done
+  read -r util free <<< "$(load)"
+  if [ "$util" -lt "${NF_STUDY_BUSY:-85}" ] && [ "$free" -gt 16000 ]; then
+    worker & PIDS+=($!)
+    echo "worker ${#PIDS[@]} added at $((SECONDS - t0)) s: the card was ${util}% busy, $free MiB free" >> "$R/summary.txt"
+  else
+    echo "at $((SECONDS - t0)) s the card is ${util}% busy, $free MiB free, with ${#PIDS[@]} workers: no more" >> "$R/summary.txt"
+    break
+  fi
+done
+# the workers only (the nvidia-smi logger runs until killed)
+wait "${PIDS[@]}"
 kill "$SMI" 2>/dev/null
 "$C" study --config "$CFG" --summarize > "$R/logs/summarize.txt" 2>&1
 cp "$DIR/summary.md" "$R/" 2>/dev/null
