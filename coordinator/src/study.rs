@@ -37,7 +37,7 @@ use serde::{Deserialize, Serialize};
 
 mod measure;
 mod summary;
-pub use measure::{reference_mse, segment_losses, validation_loss};
+pub use measure::{reference_mse, segment, validation_loss, Segment};
 pub use summary::summarize;
 
 /// One arm of the study: overrides on top of the base config.
@@ -184,7 +184,16 @@ pub struct EvalRecord {
     pub mse_per_chunk: Vec<f64>,
     pub abnormal_ratio: Option<f64>,
     pub gt_abnormal_ratio: Option<f64>,
+    /// The wall time of the training segment that ended at `step` (its
+    /// run's start, resume and checkpoint included).
     pub train_seconds: f64,
+    /// The segment's steps alone (their `step_seconds` summed; None in
+    /// records from before this field).
+    #[serde(default)]
+    pub step_seconds: Option<f64>,
+    /// Loading the checkpoint and evaluating it (validation loss, rollouts).
+    #[serde(default)]
+    pub eval_seconds: Option<f64>,
     /// The training loss over the segment that ended at `step` (the run's
     /// metrics.jsonl): the main video term, and each MCP depth's mean over
     /// the steps it was active (None: never active, or no MCP).
@@ -331,6 +340,7 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
                     let ckpt =
                         nf_worker::checkpoint::latest(&run.checkpoint_dir()).context("no checkpoint after training")?;
                     // evaluated where it trained (a GPU run's rollouts on the GPU, in its compute dtype)
+                    let t_eval = std::time::Instant::now();
                     let (device, dtype) = nf_worker::tools::generate::device_and_dtype(&run)?;
                     let model = WanModel::load(&run.model, &ckpt.join("model.safetensors"), dtype, &device)?;
                     let val_loss = validation_loss(&model, &run, &clips)?;
@@ -349,8 +359,7 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
                         ..Default::default()
                     };
                     let rep = rollout_eval(&model, &clips, &opts)?;
-                    let (train_video, train_mcp) =
-                        segment_losses(&dir.join("metrics.jsonl"), step - c.eval_every, step);
+                    let seg = segment(&dir.join("metrics.jsonl"), step - c.eval_every, step);
                     let rec = EvalRecord {
                         fps,
                         method: method.name.clone(),
@@ -362,8 +371,10 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
                         abnormal_ratio: rep.physics.abnormal_ratio,
                         gt_abnormal_ratio: rep.physics.gt_abnormal_ratio,
                         train_seconds,
-                        train_video,
-                        train_mcp,
+                        step_seconds: seg.step_seconds,
+                        eval_seconds: Some(t_eval.elapsed().as_secs_f64()),
+                        train_video: seg.video,
+                        train_mcp: seg.mcp,
                         backbone: backbone_hash.clone(),
                         device: Some(nf_worker::peak::device_name(&device)),
                     };
@@ -588,6 +599,13 @@ mod tests {
             "{recs:?}"
         );
         assert!(md.contains(&format!("| {hash} | cpu | 4 |")) && !md.contains("different backbones"), "{md}");
+        // and where its time went: each segment's steps within its wall time, the evaluation timed
+        assert!(
+            recs.iter().all(|r| r.step_seconds.is_some_and(|s| s > 0.0 && s <= r.train_seconds)
+                && r.eval_seconds.is_some_and(|s| s > 0.0)),
+            "{recs:?}"
+        );
+        assert!(md.contains("## Time") && md.contains("| 50 | next-forcing | 1 |"), "{md}");
         // a second run reuses the backbone and every evaluation
         run(&c, &Selection::default()).unwrap();
         assert_eq!(read_records(&results).len(), 4);

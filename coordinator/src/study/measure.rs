@@ -13,24 +13,42 @@ use nf_worker::RunConfig;
 
 use super::StudyConfig;
 
-/// The mean training losses of the steps in `(from, to]` of a run's
-/// `metrics.jsonl`: the video term, and each MCP depth's over the steps
-/// where it was active.
-pub fn segment_losses(metrics: &Path, from: u64, to: u64) -> (Option<f64>, Vec<Option<f64>>) {
+/// What a run's `metrics.jsonl` says of the steps in `(from, to]`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Segment {
+    /// The mean video loss term.
+    pub video: Option<f64>,
+    /// Each MCP depth's mean over the steps where it was active.
+    pub mcp: Vec<Option<f64>>,
+    /// The steps' own time, summed (`step_seconds`): what the segment's
+    /// wall time is read against (the rest is starting, resuming and saving).
+    pub step_seconds: Option<f64>,
+}
+
+/// The segment `(from, to]` of a run's `metrics.jsonl`. A step logged twice
+/// (a call cut after it and before its checkpoint, then resumed: the same
+/// step again) counts once, as its last row.
+pub fn segment(metrics: &Path, from: u64, to: u64) -> Segment {
     let Ok(text) = std::fs::read_to_string(metrics) else {
-        return (None, vec![]);
+        return Segment::default();
     };
+    let rows: std::collections::BTreeMap<u64, serde_json::Value> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|row| row["step"].as_u64().filter(|&s| s > from && s <= to).map(|s| (s, row)))
+        .collect();
     let (mut video, mut n) = (0.0, 0usize);
+    let (mut secs, mut timed) = (0.0, 0usize);
     let mut depths: Vec<(f64, usize)> = vec![];
-    for row in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
-        let step = row["step"].as_u64().unwrap_or(0);
-        if step <= from || step > to {
-            continue;
-        }
+    for row in rows.values() {
         let l = &row["losses"];
         if let Some(v) = l["video"].as_f64() {
             video += v;
             n += 1;
+        }
+        if let Some(t) = row["step_seconds"].as_f64() {
+            secs += t;
+            timed += 1;
         }
         let mcp = l["mcp"].as_array().cloned().unwrap_or_default();
         let active = l["mcp_active"].as_array().cloned().unwrap_or_default();
@@ -47,7 +65,11 @@ pub fn segment_losses(metrics: &Path, from: u64, to: u64) -> (Option<f64>, Vec<O
         }
     }
     let mean = |(s, k): (f64, usize)| (k > 0).then(|| s / k as f64);
-    (mean((video, n)), depths.into_iter().map(mean).collect())
+    Segment {
+        video: mean((video, n)),
+        mcp: depths.into_iter().map(mean).collect(),
+        step_seconds: (timed > 0).then_some(secs),
+    }
 }
 
 /// The video loss term on held-out clips (first `frames` frames of each),
@@ -116,4 +138,37 @@ pub fn reference_mse(c: &StudyConfig, clips: &[(usize, Clip)]) -> anyhow::Result
         bail!("no held-out clip has {} frames for the reference", ctx + gen);
     }
     Ok((copy / n as f64, zero / n as f64))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A step logged twice (a call cut between the step and its checkpoint,
+    /// then resumed) counts once, as its last row; MCP depths count only
+    /// where active; steps outside (from, to] are left out.
+    #[test]
+    fn a_segment_counts_each_step_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("metrics.jsonl");
+        let row = |step: u64, video: f64, secs: f64, active: bool| {
+            serde_json::json!({"step": step, "step_seconds": secs,
+                "losses": {"video": video, "mcp": [2.0 * video, 3.0], "mcp_active": [true, active]}})
+            .to_string()
+        };
+        let lines = [
+            row(1, 9.0, 9.0, true), // before the segment
+            row(2, 1.0, 0.5, true),
+            row(3, 5.0, 0.7, false),  // cut here...
+            row(3, 3.0, 0.25, false), // ...and run again
+            row(4, 2.0, 0.25, true),
+            row(5, 9.0, 9.0, true), // after it
+        ];
+        std::fs::write(&p, lines.join("\n") + "\n").unwrap();
+        let s = segment(&p, 1, 4);
+        assert_eq!(s.video, Some(2.0), "(1 + 3 + 2) / 3");
+        assert_eq!(s.step_seconds, Some(1.0), "0.5 + 0.25 + 0.25");
+        assert_eq!(s.mcp, vec![Some(4.0), Some(3.0)], "depth 1: (2 + 6 + 4) / 3; depth 2 active at steps 2 and 4");
+        assert_eq!(segment(&dir.path().join("none.jsonl"), 0, 4), Segment::default());
+    }
 }

@@ -126,6 +126,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     md += "\n";
     md += &power;
     md += &gain_by_fps(c, &stat, &steps);
+    md += &device_time(c, &recs);
     md += &provenance(&recs);
     std::fs::write(c.out_dir.join("summary.md"), &md)?;
     for (name, f) in &metrics[..2] {
@@ -159,6 +160,46 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     println!("{md}");
     println!("study: wrote {}/summary.md and PNG curves", c.out_dir.display());
     Ok(())
+}
+
+/// Where the study's time went, per frame rate and method (means over the
+/// recorded segments): the segment's wall time, its steps alone, the rest
+/// (starting, resuming, saving), the evaluation, and the totals.
+fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
+    let mut md = String::from(
+        "\n## Time\n\nMeans per segment of `eval_every` steps (each a run resumed from the last checkpoint, then evaluated); time of arms sharing one card.\n\n| fps | method | segments | segment s | steps s (ms a step) | start, resume, save s | evaluation s |\n|---|---|---|---|---|---|---|\n",
+    );
+    let (mut all_train, mut all_eval) = (0.0, 0.0);
+    for &fps in &c.fps {
+        for m in &c.method {
+            let rs: Vec<&EvalRecord> = recs.iter().filter(|r| r.fps == fps && r.method == m.name).collect();
+            if rs.is_empty() {
+                continue;
+            }
+            let n = rs.len() as f64;
+            let train = rs.iter().map(|r| r.train_seconds).sum::<f64>();
+            let eval: Vec<f64> = rs.iter().filter_map(|r| r.eval_seconds).collect();
+            let steps: Vec<(f64, f64)> =
+                rs.iter().filter_map(|r| r.step_seconds.map(|s| (s, r.train_seconds))).collect();
+            all_train += train;
+            all_eval += eval.iter().sum::<f64>();
+            let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+            let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "–".into());
+            let st = mean(&steps.iter().map(|p| p.0).collect::<Vec<_>>());
+            let rest = mean(&steps.iter().map(|p| p.1 - p.0).collect::<Vec<_>>());
+            md += &format!(
+                "| {fps} | {} | {} | {:.1} | {} | {} | {} |\n",
+                m.name,
+                rs.len(),
+                train / n,
+                st.map(|s| format!("{s:.1} ({:.1})", 1e3 * s / c.eval_every as f64)).unwrap_or_else(|| "–".into()),
+                fmt(rest),
+                fmt(mean(&eval))
+            );
+        }
+    }
+    md += &format!("\nIn all: {all_train:.0} s of training segments and {all_eval:.0} s of evaluations recorded.\n");
+    md
 }
 
 /// Which backbone and device each evaluation came from (a study resumed
