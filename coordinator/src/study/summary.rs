@@ -167,7 +167,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
 /// (starting, resuming, saving), the evaluation, and the totals.
 fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
     let mut md = String::from(
-        "\n## Time\n\nMeans per segment of `eval_every` steps (each a run resumed from the last checkpoint, then evaluated); time of arms sharing one card.\n\n| fps | method | segments | segment s | steps s (ms a step) | start, resume, save s | evaluation s |\n|---|---|---|---|---|---|---|\n",
+        "\n## Time\n\nMeans per segment of `eval_every` steps (each segment is a run resumed from the last checkpoint, then evaluated); arms that shared the card at once each ran slower than one alone.\n\n| fps | method | segments | segment s | steps s (ms a step) | start, resume, save s | evaluation s |\n|---|---|---|---|---|---|---|\n",
     );
     let (mut all_train, mut all_eval) = (0.0, 0.0);
     for &fps in &c.fps {
