@@ -421,7 +421,9 @@ fn pretrain(c: &StudyConfig, p: &Pretrain, stop: std::sync::Arc<nf_worker::StopF
         format!("job.steps={}", p.steps),
         format!("job.out_dir=\"{}\"", dir.join("run").display()),
         format!("data.urls=[{}]", urls.join(", ")),
-        "checkpoint.every=0".into(),
+        // a checkpoint every `eval_every` steps: a pretraining cut by a device
+        // call's deadline resumes there in the next call on the same machine
+        format!("checkpoint.every={}", c.eval_every),
         "checkpoint.keep=1".into(),
         "metrics.port=0".into(),
     ]);
@@ -480,15 +482,13 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device, Tensor};
 
-    /// The whole protocol at tiny sizes: a backbone pretrained on both frame
-    /// rates, both arms post-trained from it, evaluated, summarised.
-    #[test]
-    fn the_two_stage_protocol_runs_end_to_end_on_the_cpu() {
-        let tmp = tempfile::tempdir().unwrap();
+    /// The tiny two-stage study of these tests, writing under `dir`: 2 frame
+    /// rates, baseline and Next Forcing, one seed, 2 steps of each stage.
+    fn tiny_study(dir: &Path) -> StudyConfig {
         let base = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/tiny-cpu.toml");
         let method =
             |name: &str, set: &[&str]| Method { name: name.into(), set: set.iter().map(|s| s.to_string()).collect() };
-        let c = StudyConfig {
+        StudyConfig {
             base,
             set: [
                 "job.log_every=1000",
@@ -505,7 +505,7 @@ mod tests {
             steps: 2,
             eval_every: 2,
             world: 1,
-            out_dir: tmp.path().join("study"),
+            out_dir: dir.join("study"),
             synth: SynthConfig {
                 clips: 8,
                 duration_s: 1.6,
@@ -524,7 +524,45 @@ mod tests {
             ],
             pretrain: Some(Pretrain { steps: 2, set: vec![], seed: 7 }),
             temporal_compression: 4,
+        }
+    }
+
+    /// A pretraining cut between checkpoints (here: killed after step 3 of 4,
+    /// its last checkpoint at step 2, no backbone written yet) resumes at that
+    /// checkpoint and ends with the same backbone, bit for bit, as one
+    /// straight run.
+    #[test]
+    fn a_cut_pretraining_resumes_from_its_last_checkpoint() {
+        let tmp = tempfile::tempdir().unwrap();
+        let with = |dir: &str, steps: u64, set: &[&str]| {
+            let mut c = tiny_study(&tmp.path().join(dir));
+            c.pretrain = Some(Pretrain { steps, set: set.iter().map(|s| s.to_string()).collect(), seed: 7 });
+            c
         };
+        let go = |c: &StudyConfig| {
+            pretrain(c, c.pretrain.as_ref().unwrap(), std::sync::Arc::new(nf_worker::StopFlag::default())).unwrap()
+        };
+        let want = std::fs::read(go(&with("straight", 4, &[]))).unwrap();
+        // the cut: 3 steps, no final checkpoint (a killed run writes none)
+        let first = go(&with("cut", 3, &["checkpoint.save_final=false"]));
+        std::fs::remove_file(&first).unwrap();
+        let resumed = with("cut", 4, &[]);
+        let got = std::fs::read(go(&resumed)).unwrap();
+        assert!(got == want, "the resumed pretraining's backbone differs from the straight run's");
+        let metrics = std::fs::read_to_string(resumed.pretrain_dir().join("run").join("metrics.jsonl")).unwrap();
+        let steps: Vec<u64> = metrics
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["step"].as_u64())
+            .collect();
+        assert_eq!(steps, [1, 2, 3, 3, 4], "resumed from step 2 (eval_every): only the step after it trained again");
+    }
+
+    /// The whole protocol at tiny sizes: a backbone pretrained on both frame
+    /// rates, both arms post-trained from it, evaluated, summarised.
+    #[test]
+    fn the_two_stage_protocol_runs_end_to_end_on_the_cpu() {
+        let tmp = tempfile::tempdir().unwrap();
+        let c = tiny_study(tmp.path());
         assert_eq!(c.latent_fps(50.0), 12.5);
         let results = c.out_dir.join("results.jsonl");
         // --prepare: the sets and the backbone, no run
