@@ -36,8 +36,14 @@ nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,nohead
 SMI=$!
 t0=$SECONDS
 timeout $((END - SECONDS)) "$C" study --config "$CFG" --prepare > "$R/logs/prepare.txt" 2>&1
-echo "prepare: rc $? after $((SECONDS - t0)) s" | tee -a "$R/summary.txt"
+rc=$?
+echo "prepare: rc $rc after $((SECONDS - t0)) s" | tee -a "$R/summary.txt"
 tail -3 "$R/logs/prepare.txt" >> "$R/summary.txt"
+if [ "$rc" -ne 0 ]; then
+  # no arm without the sets and the backbone (each would try to pretrain it again);
+  # a pretraining cut at the deadline resumes from its last checkpoint in the next call
+  kill "$SMI" 2>/dev/null; save; cat "$R/summary.txt"; exit "$rc"
+fi
 # the backbone every arm of this call starts from (a fresh machine makes it
 # again; its hash shows whether calls on other cards started from the same bits)
 sha256sum "$DIR"/pretrain/backbone.safetensors >> "$R/summary.txt" 2>&1

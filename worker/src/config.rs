@@ -19,8 +19,10 @@ use crate::parallel::ShardMode;
 
 #[derive(Debug, Error)]
 pub enum ConfigError {
-    #[error("reading config {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
+    /// (`error`, not `source`: the message holds it, and a reporter that
+    /// prints the cause chain would print it twice)
+    #[error("reading config {path}: {error}")]
+    Read { path: PathBuf, error: std::io::Error },
     #[error("config {path}: {msg}")]
     Parse { path: String, msg: String },
     #[error("override `{0}`: expected section.field=value")]
@@ -363,7 +365,7 @@ impl RunConfig {
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self, ConfigError> {
         let (text, name) = match path {
             Some(p) => (
-                std::fs::read_to_string(p).map_err(|e| ConfigError::Read { path: p.to_path_buf(), source: e })?,
+                std::fs::read_to_string(p).map_err(|e| ConfigError::Read { path: p.to_path_buf(), error: e })?,
                 p.display().to_string(),
             ),
             None => (String::new(), "<defaults>".to_string()),
