@@ -274,10 +274,35 @@ fn ensure_data(c: &StudyConfig, fps: f32) -> anyhow::Result<(PathBuf, PathBuf)> 
     Ok((out.remove(0), out.remove(0)))
 }
 
-fn read_records(path: &Path) -> Vec<EvalRecord> {
-    std::fs::read_to_string(path)
-        .map(|s| s.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
-        .unwrap_or_default()
+/// What `results.jsonl` holds: one record per (fps, method, seed, step),
+/// the first where one was recorded twice; the lines that are not a record
+/// (a write cut off, an edit) are counted, not dropped in silence.
+#[derive(Debug, Default)]
+struct Records {
+    recs: Vec<EvalRecord>,
+    /// 1-based numbers of the non-empty lines that did not parse.
+    unreadable: Vec<usize>,
+    /// Records of an evaluation already read (left out).
+    duplicates: usize,
+}
+
+fn read_records(path: &Path) -> Records {
+    let mut out = Records::default();
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut seen = std::collections::HashSet::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        match serde_json::from_str::<EvalRecord>(line) {
+            Ok(r) => {
+                if seen.insert((r.fps.to_bits(), r.method.clone(), r.seed, r.step)) {
+                    out.recs.push(r);
+                } else {
+                    out.duplicates += 1;
+                }
+            }
+            Err(_) => out.unreadable.push(i + 1),
+        }
+    }
+    out
 }
 
 /// Runs (or resumes) the study's selected part, then writes the summary of
@@ -286,7 +311,7 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
     only.check(c)?;
     std::fs::create_dir_all(&c.out_dir)?;
     let results = c.out_dir.join("results.jsonl");
-    let done: Vec<EvalRecord> = read_records(&results);
+    let done = read_records(&results).recs;
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&results)?;
     let stop = std::sync::Arc::new(nf_worker::StopFlag::default());
     let backbone = match &c.pretrain {
@@ -569,7 +594,7 @@ mod tests {
         run(&c, &Selection { prepare: true, ..Selection::default() }).unwrap();
         assert!(c.pretrain_dir().join("backbone.safetensors").is_file());
         assert!(c.data_dir(100.0, "heldout").join("done").is_file());
-        assert!(read_records(&results).is_empty());
+        assert!(read_records(&results).recs.is_empty());
         // then disjoint selections at once, sharing the results file
         let parts = [
             Selection { fps: vec![50.0], ..Selection::default() },
@@ -586,10 +611,10 @@ mod tests {
                 s.spawn(move || run(c, p).unwrap());
             }
         });
-        assert_eq!(read_records(&results).len(), 3, "fps 50 × 2 arms, fps 100 × next-forcing");
+        assert_eq!(read_records(&results).recs.len(), 3, "fps 50 × 2 arms, fps 100 × next-forcing");
         // the rest: only fps 100's baseline runs
         run(&c, &Selection::default()).unwrap();
-        let recs = read_records(&results);
+        let recs = read_records(&results).recs;
         assert_eq!(recs.len(), 4, "2 frame rates × 2 arms × 1 evaluation: {recs:?}");
         assert!(recs.iter().all(|r| r.val_loss.is_finite() && r.rollout_mse.is_finite()), "{recs:?}");
         // each evaluation carries its segment's training losses: the MCP arm's per depth
@@ -646,16 +671,26 @@ mod tests {
         assert!(md.contains("## Time") && md.contains("| 50 | next-forcing | 1 |"), "{md}");
         // a second run reuses the backbone and every evaluation
         run(&c, &Selection::default()).unwrap();
-        assert_eq!(read_records(&results).len(), 4);
+        assert_eq!(read_records(&results).recs.len(), 4);
         // rows from another machine's backbone (a resumed study whose pretraining gave
         // other bits) are flagged
         let mut other = recs[0].clone();
         (other.seed, other.backbone) = (9, Some("0123456789abcdef".into()));
-        let line = format!("{}\n", serde_json::to_string(&other).unwrap());
-        std::fs::OpenOptions::new().append(true).open(&results).unwrap().write_all(line.as_bytes()).unwrap();
+        // and an evaluation recorded twice (the first is used) and a line cut off are reported
+        let mut again = recs[0].clone();
+        again.rollout_mse = 1e6;
+        let lines = format!(
+            "{}\n{}\n{{\"fps\": 50.0, \"meth\n",
+            serde_json::to_string(&other).unwrap(),
+            serde_json::to_string(&again).unwrap()
+        );
+        std::fs::OpenOptions::new().append(true).open(&results).unwrap().write_all(lines.as_bytes()).unwrap();
         summarize(&c).unwrap();
         let md = std::fs::read_to_string(c.out_dir.join("summary.md")).unwrap();
         assert!(md.contains("come from 2 different backbones"), "{md}");
+        assert!(md.contains("1 evaluations were recorded more than once"), "{md}");
+        assert!(md.contains("**1 lines of results.jsonl are not evaluation records** (lines [7])"), "{md}");
+        assert!(!md.contains("1000000"), "the duplicate's value is not used: {md}");
         // a selection the study does not have is refused, naming what it has
         for (bad, want) in [
             (

@@ -9,10 +9,11 @@ use super::{mean_std, min_detectable_difference, read_records, reference_mse, Ev
 
 /// `summary.md` and the PNG curves from `results.jsonl`.
 pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
-    let recs = read_records(&c.out_dir.join("results.jsonl"));
+    let read = read_records(&c.out_dir.join("results.jsonl"));
+    let recs = &read.recs;
     // (fps, method, step) -> values over seeds
     let mut by: BTreeMap<(String, String, u64), Vec<&EvalRecord>> = BTreeMap::new();
-    for r in &recs {
+    for r in recs {
         by.entry((format!("{}", r.fps), r.method.clone(), r.step)).or_default().push(r);
     }
     let stat = |fps: f32, m: &str, step: u64, f: &dyn Fn(&EvalRecord) -> Option<f64>| -> Option<(f64, f64, usize)> {
@@ -126,8 +127,21 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     md += "\n";
     md += &power;
     md += &gain_by_fps(c, &stat, &steps);
-    md += &device_time(c, &recs);
-    md += &provenance(&recs);
+    md += &device_time(c, recs);
+    md += &provenance(recs);
+    if read.duplicates > 0 {
+        md += &format!(
+            "\n{} evaluations were recorded more than once; the first record of each is used.\n",
+            read.duplicates
+        );
+    }
+    if !read.unreadable.is_empty() {
+        md += &format!(
+            "\n**{} lines of results.jsonl are not evaluation records** (lines {:?}); they are left out.\n",
+            read.unreadable.len(),
+            read.unreadable
+        );
+    }
     std::fs::write(c.out_dir.join("summary.md"), &md)?;
     for (name, f) in &metrics[..2] {
         let file = name.split_whitespace().next().unwrap_or("metric").to_string();
@@ -156,7 +170,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
             &panels,
         )?;
     }
-    depth_curves(c, &recs, &steps)?;
+    depth_curves(c, recs, &steps)?;
     println!("{md}");
     println!("study: wrote {}/summary.md and PNG curves", c.out_dir.display());
     Ok(())
