@@ -212,7 +212,11 @@ fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
             );
         }
     }
-    md += &format!("\nIn all: {all_train:.0} s of training segments and {all_eval:.0} s of evaluations recorded.\n");
+    let timed = recs.iter().filter(|r| r.eval_seconds.is_some()).count();
+    md += &format!(
+        "\nIn all: {all_train:.0} s of training segments in {} records; {all_eval:.0} s of evaluations in the {timed} records that time them.\n",
+        recs.len()
+    );
     md
 }
 
