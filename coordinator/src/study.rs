@@ -318,13 +318,13 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
         Some(p) => Some(pretrain(c, p, stop.clone())?),
         None => None,
     };
-    let backbone_hash = backbone.as_deref().map(file_digest).transpose()?;
     if only.prepare {
         for &fps in &c.fps {
             ensure_data(c, fps)?;
         }
         return Ok(());
     }
+    let backbone_hash = backbone.as_deref().map(file_digest).transpose()?;
     for &fps in c.fps.iter().filter(|f| Selection::has(&only.fps, f)) {
         let (train, heldout) = ensure_data(c, fps)?;
         let clips: Vec<(usize, Clip)> =
@@ -416,13 +416,11 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
     summarize(c)
 }
 
-/// The first 16 hex digits of `path`'s SHA-256.
+/// The first 16 hex digits of `path`'s SHA-256 (the checkpoints' streaming digest).
 fn file_digest(path: &Path) -> anyhow::Result<String> {
-    use sha2::Digest;
-    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut h = sha2::Sha256::new();
-    std::io::copy(&mut f, &mut h).with_context(|| format!("reading {}", path.display()))?;
-    Ok(h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect())
+    let mut hex = nf_worker::checkpoint::manifest::digest_file(path)?.sha256;
+    hex.truncate(16);
+    Ok(hex)
 }
 
 /// Stage 1: the backbone, pretrained with teacher forcing on every frame
