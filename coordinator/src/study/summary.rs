@@ -183,6 +183,8 @@ fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
     let mut md = String::from(
         "\n## Time\n\nMeans per segment of `eval_every` steps (each segment is a run resumed from the last checkpoint, then evaluated); arms that shared the card at once each ran slower than one alone.\n\n| fps | method | segments | segment s | steps s (ms a step) | start, resume, save s | evaluation s |\n|---|---|---|---|---|---|---|\n",
     );
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "–".into());
     let (mut all_train, mut all_eval) = (0.0, 0.0);
     for &fps in &c.fps {
         for m in &c.method {
@@ -190,24 +192,21 @@ fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
             if rs.is_empty() {
                 continue;
             }
-            let n = rs.len() as f64;
-            let train = rs.iter().map(|r| r.train_seconds).sum::<f64>();
+            let train: Vec<f64> = rs.iter().map(|r| r.train_seconds).collect();
             let eval: Vec<f64> = rs.iter().filter_map(|r| r.eval_seconds).collect();
-            let steps: Vec<(f64, f64)> =
-                rs.iter().filter_map(|r| r.step_seconds.map(|s| (s, r.train_seconds))).collect();
-            all_train += train;
+            let steps: Vec<f64> = rs.iter().filter_map(|r| r.step_seconds).collect();
+            let rest: Vec<f64> = rs.iter().filter_map(|r| r.step_seconds.map(|s| r.train_seconds - s)).collect();
+            all_train += train.iter().sum::<f64>();
             all_eval += eval.iter().sum::<f64>();
-            let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
-            let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "–".into());
-            let st = mean(&steps.iter().map(|p| p.0).collect::<Vec<_>>());
-            let rest = mean(&steps.iter().map(|p| p.1 - p.0).collect::<Vec<_>>());
             md += &format!(
-                "| {fps} | {} | {} | {:.1} | {} | {} | {} |\n",
+                "| {fps} | {} | {} | {} | {} | {} | {} |\n",
                 m.name,
                 rs.len(),
-                train / n,
-                st.map(|s| format!("{s:.1} ({:.1})", 1e3 * s / c.eval_every as f64)).unwrap_or_else(|| "–".into()),
-                fmt(rest),
+                fmt(mean(&train)),
+                mean(&steps)
+                    .map(|s| format!("{s:.1} ({:.1})", 1e3 * s / c.eval_every as f64))
+                    .unwrap_or_else(|| "–".into()),
+                fmt(mean(&rest)),
                 fmt(mean(&eval))
             );
         }
