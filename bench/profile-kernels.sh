@@ -8,14 +8,17 @@
 # - gen: a standard-mode rollout of the small preset (1 chunk, N = 25,
 #   CFG off), host-launched so that ncu sees each kernel (a replayed graph
 #   runs the same kernels);
-# - train: `worker bench --preset small` (1 warm-up step, 1 timed step).
+# - train: `worker bench --preset small` (1 warm-up step, 1 timed step);
+# - check: `worker check-kernels` (its cached-attention rows and any failure
+#   into the summary); splits: the small rollout with graphs, split-KV off
+#   (NF_FLASH_SPLITS=1, the default) and by shape (NF_FLASH_SPLITS=auto).
 #
 # Each profile's raw page (one CSV row per kernel, in launch order: name,
 # grid, block, duration) goes to $OUT/r.tgz as it is made, with its table
 # (`bench/summarize_ncu.py FILE --per N`: per kernel name, milliseconds per
 # pass or step, calls, mean, share).
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="gen train"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="check splits gen train"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -30,6 +33,14 @@ export_raw() { # name per
 }
 for what in ${NF_NCU:-gen train}; do
   case $what in
+    # the fused kernels against the composite ops (the cached-attention rows: split-KV)
+    check) run check-kernels 120 "$W" check-kernels && grep -E "cached|FAIL|fail" "$S/check-kernels.txt" >> "$S/summary.txt" ;;
+    # the rollout with the forward's keys unsplit (NF_FLASH_SPLITS=1) and split by shape, graphs on
+    splits) for n in 1 auto; do
+      export NF_FLASH_SPLITS=$n
+      run "gen-splits-$n" 90 "$W" bench-generate --preset small --modes standard,parallel --cfg off \
+        --json "$S/gen-splits-$n.json" && grep -E "^\| small" "$S/gen-splits-$n.txt" >> "$S/summary.txt"
+    done; unset NF_FLASH_SPLITS ;;
     # 1 chunk, twice (warm-up and timed): 2 prefills, 50 denoising passes, 2 commits
     gen) run ncu-gen 240 "${PROF[@]}" -o "$REP/gen" "$W" bench-generate --preset small --modes standard \
       --cfg off --cuda-graphs off --chunks 1 --repeats 1 && export_raw gen 50 ;;

@@ -168,19 +168,25 @@ struct FwdCfg {
 template <int D>
 __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           bf16* __restrict__ O, float* __restrict__ LSE, const int* __restrict__ qtag,
-                          const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {
+                          const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq, int Lk,
+                          int splits, float* __restrict__ Opart, float* __restrict__ Lpart) {
   typedef FwdCfg<D> C;
   constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
   extern __shared__ __align__(128) unsigned char smem[];
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sK = sQ + BQ * LD;      // [2][BK][LD]
   bf16* sV = sK + 2 * BK * LD;  // [2][BK][LD]
-  const int h = blockIdx.y, b = blockIdx.z, q0 = blockIdx.x * BQ;
+  // split-KV (splits > 1): block x = (query tile, split); the split's key
+  // tiles [kt_lo, ntiles) go to Opart / Lpart, normalised by their own sum,
+  // and nf_flash_fwd_combine merges the splits
+  const int split = blockIdx.x % splits;
+  const int h = blockIdx.y, b = blockIdx.z, q0 = (blockIdx.x / splits) * BQ;
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
   const float sl2 = scale * LOG2E;
 
   const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
-  const int ntiles = (Lk + BK - 1) / BK;
+  const int all_tiles = (Lk + BK - 1) / BK, per = (all_tiles + splits - 1) / splits;
+  const int kt_lo = split * per, ntiles = min(all_tiles, kt_lo + per);
   auto visits = [&](int kt) { return !has_mask || tiles_may_attend(qs, tile_summary(ktag, kt * BK, BK, Lk, has_mask), window); };
   auto next_tile = [&](int kt) { while (kt < ntiles && !visits(kt)) kt++; return kt; };
   auto load_kv = [&](int kt, int buf) {
@@ -189,7 +195,7 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   };
 
   load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
-  int cur = next_tile(0);
+  int cur = next_tile(kt_lo);
   if (cur < ntiles) load_kv(cur, 0);
   cp_async_commit();
 
@@ -306,6 +312,23 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   }
   const float i0 = l0 > 0.0f ? 1.0f / l0 : 0.0f, i1 = l1 > 0.0f ? 1.0f / l1 : 0.0f;
   const int qa = q0 + r0, qb = q0 + r0 + 8;
+  if (splits > 1) {
+    // this split's partial output (splits, B, Lq, H, D) and log-sum-exp (splits, B, H, Lq), f32
+    const size_t ob = (size_t)split * gridDim.z * Lq * H * D, lb = (size_t)split * gridDim.z * H * Lq;
+#pragma unroll
+    for (int j = 0; j < ND; j++) {
+      const int d = j * 8 + 2 * t4;
+      if (qa < Lq)
+        *reinterpret_cast<float2*>(Opart + ob + ((size_t)(b * Lq + qa) * H + h) * D + d) = make_float2(o[j][0] * i0, o[j][1] * i0);
+      if (qb < Lq)
+        *reinterpret_cast<float2*>(Opart + ob + ((size_t)(b * Lq + qb) * H + h) * D + d) = make_float2(o[j][2] * i1, o[j][3] * i1);
+    }
+    if (t4 == 0) {
+      if (qa < Lq) Lpart[lb + ((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? m0 * LN2 + __logf(l0) : NEG_INF;
+      if (qb < Lq) Lpart[lb + ((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? m1 * LN2 + __logf(l1) : NEG_INF;
+    }
+    return;
+  }
 #pragma unroll
   for (int j = 0; j < ND; j++) {
     const int d = j * 8 + 2 * t4;
@@ -318,6 +341,34 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
     if (qa < Lq) LSE[((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? m0 * LN2 + __logf(l0) : NEG_INF;
     if (qb < Lq) LSE[((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? m1 * LN2 + __logf(l1) : NEG_INF;
   }
+}
+
+// The splits of a split-KV forward merged: one warp per (b, query, head)
+// row, lanes over D. LSE = log Σ_s e^{lse_s}; O = Σ_s e^{lse_s − LSE} O_s.
+// A row no split attended (every lse_s = −∞) is 0 with LSE −∞, as unsplit.
+__device__ void flash_fwd_combine(const float* __restrict__ Opart, const float* __restrict__ Lpart,
+                                  bf16* __restrict__ O, float* __restrict__ LSE, int splits, int B, int H, int Lq, int D) {
+  const int row = blockIdx.x * NWARPS + threadIdx.x / 32, lane = threadIdx.x % 32;
+  if (row >= B * Lq * H) return;
+  const int h = row % H, q = (row / H) % Lq, b = row / (H * Lq);
+  const size_t lrow = ((size_t)b * H + h) * Lq + q, lstride = (size_t)B * H * Lq, ostride = (size_t)B * Lq * H * D;
+  float m = NEG_INF;
+  for (int s = 0; s < splits; s++) m = fmaxf(m, Lpart[s * lstride + lrow]);
+  float sum = 0.0f;
+  for (int s = 0; s < splits; s++) {
+    const float l = Lpart[s * lstride + lrow];
+    sum += l == NEG_INF ? 0.0f : __expf(l - m);
+  }
+  const float inv = sum > 0.0f ? 1.0f / sum : 0.0f;
+  for (int d = lane; d < D; d += 32) {
+    float acc = 0.0f;
+    for (int s = 0; s < splits; s++) {
+      const float l = Lpart[s * lstride + lrow];
+      if (l != NEG_INF) acc += __expf(l - m) * Opart[s * ostride + (size_t)row * D + d];
+    }
+    O[(size_t)row * D + d] = __float2bfloat16(acc * inv);
+  }
+  if (lane == 0) LSE[lrow] = sum > 0.0f ? m + __logf(sum) : NEG_INF;
 }
 
 // ---------------------------------------------------------------- backward
@@ -530,8 +581,8 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 #define ENTRY(DD)                                                                                                \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_fwd_d##DD(                                     \
       const bf16* Q, const bf16* K, const bf16* V, bf16* O, float* LSE, const int* qtag, const int* ktag,        \
-      int has_mask, int window, float scale, int H, int Lq, int Lk) {                                            \
-    flash_fwd<DD>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk);                              \
+      int has_mask, int window, float scale, int H, int Lq, int Lk, int splits, float* Opart, float* Lpart) {    \
+    flash_fwd<DD>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart, Lpart);        \
   }                                                                                                              \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_d##DD(                                     \
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, float* dQ, \
@@ -547,4 +598,10 @@ ENTRY(128)
 extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dot(const bf16* dO, const bf16* O, float* Dv,
                                                                         int B, int H, int L, int D) {
   flash_bwd_dot(dO, O, Dv, B, H, L, D);
+}
+
+extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_fwd_combine(const float* Opart, const float* Lpart,
+                                                                            bf16* O, float* LSE, int splits, int B,
+                                                                            int H, int Lq, int D) {
+  flash_fwd_combine(Opart, Lpart, O, LSE, splits, B, H, Lq, D);
 }

@@ -60,16 +60,76 @@ fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usiz
     Ok(d)
 }
 
+/// How a forward splits its keys into ranges run side by side (split-KV)
+/// and merged.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KvSplits {
+    /// `NF_FLASH_SPLITS`: unset or `1` one range (until the split kernel has
+    /// passed `worker check-kernels` on a GPU), `auto` by shape, `N` N ranges.
+    Env,
+    /// As many as the shape needs ([`kv_splits_by_shape`]).
+    ByShape,
+    /// Exactly this many (at most one per key tile).
+    Fixed(usize),
+}
+
+/// How many key ranges by shape: one unless the query tiles leave most of
+/// the card idle — a chunk's queries against a long cache in generation
+/// (B·H·⌈Lq/64⌉ blocks, fewer than the SMs) — then enough for about two
+/// blocks an SM, each range at least 2 key tiles. Training's forwards fill
+/// the card and are never split.
+pub fn kv_splits_by_shape(blocks: usize, key_tiles: usize, sms: usize) -> usize {
+    if blocks >= sms || key_tiles < 4 {
+        1
+    } else {
+        (2 * sms).div_ceil(blocks).min(key_tiles / 2).min(16)
+    }
+}
+
+impl KvSplits {
+    fn count(self, blocks: usize, key_tiles: usize, sms: usize) -> usize {
+        static ENV: std::sync::OnceLock<KvSplits> = std::sync::OnceLock::new();
+        let n = match self {
+            KvSplits::Env => {
+                let env = *ENV.get_or_init(|| match std::env::var("NF_FLASH_SPLITS").as_deref() {
+                    Ok("auto") => KvSplits::ByShape,
+                    Ok(v) => KvSplits::Fixed(v.parse().unwrap_or(1)),
+                    Err(_) => KvSplits::Fixed(1),
+                });
+                return env.count(blocks, key_tiles, sms);
+            }
+            KvSplits::ByShape => kv_splits_by_shape(blocks, key_tiles, sms),
+            KvSplits::Fixed(n) => n,
+        };
+        n.clamp(1, key_tiles.max(1))
+    }
+}
+
+/// The streaming multiprocessors of `dev`'s card (read once; 132 if the
+/// driver does not say).
+fn sm_count(dev: &candle_core::cuda_backend::CudaDevice) -> usize {
+    use candle_core::cuda_backend::cudarc::driver::sys::CUdevice_attribute;
+    static SMS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *SMS.get_or_init(|| {
+        dev.cuda_stream()
+            .context()
+            .attribute(CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)
+            .map_or(132, |n| n.max(1) as usize)
+    })
+}
+
 pub struct FlashAttn {
     scale: f32,
     mask: Option<FlashMask>,
+    /// How the forward splits its keys.
+    splits: KvSplits,
     /// Log-sum-exp of the forward, (B, H, Lq) f32, kept for the backward.
     lse: Mutex<Option<Tensor>>,
 }
 
 impl FlashAttn {
     pub fn new(scale: f32, mask: Option<FlashMask>) -> Self {
-        Self { scale, mask, lse: Mutex::new(None) }
+        Self { scale, mask, splits: KvSplits::Env, lse: Mutex::new(None) }
     }
 }
 
@@ -152,17 +212,26 @@ impl CustomOp3 for FlashAttn {
         let func = dev.get_or_load_custom_func(&format!("nf_flash_fwd_d{d}"), "nf_flash", FLASH_PTX)?;
         let smem = fwd_smem(d);
         func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
+        let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sm_count(&dev));
+        // SAFETY: with splits > 1 every block of the forward stores its split's D
+        // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
+        // splits·B·H·Lq values), which the combine kernel reads only after it; with
+        // one split they are 1-value dummies the kernel never touches.
+        let (part_o, part_l) = if splits > 1 { (splits * b * lq * h * d, splits * b * h * lq) } else { (1, 1) };
+        let mut opart = unsafe { dev.alloc::<f32>(part_o) }?;
+        let mut lpart = unsafe { dev.alloc::<f32>(part_l) }?;
         let cfg = LaunchConfig {
-            grid_dim: (lq.div_ceil(BQ_FWD) as u32, h as u32, b as u32),
+            grid_dim: ((lq.div_ceil(BQ_FWD) * splits) as u32, h as u32, b as u32),
             block_dim: (THREADS, 1, 1),
             shared_mem_bytes: smem as u32,
         };
-        let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
+        let (hh, lqi, lki, si) = (h as i32, lq as i32, lk as i32, splits as i32);
         let mut out = out;
         let mut lse = lse;
         let mut bld = func.builder();
         bld.arg(&qs).arg(&ks).arg(&vs).arg(&mut out).arg(&mut lse).arg(&qts).arg(&kts);
         bld.arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
+        bld.arg(&si).arg(&mut opart).arg(&mut lpart);
         // SAFETY: the arguments follow `nf_flash_fwd_d{D}`'s signature (see `cuda`'s
         // module doc). `check` found q, k, v contiguous bf16 (B, L, H, D) with D one of
         // the compiled widths and their shapes agreeing, so each slice holds the
@@ -173,6 +242,24 @@ impl CustomOp3 for FlashAttn {
         // unmasked 1-value dummy is never read. The dynamic shared memory
         // (`fwd_smem` = `FwdCfg::SMEM`) was allowed just above.
         unsafe { bld.launch(cfg) }.w()?;
+        if splits > 1 {
+            let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
+            let rows = b * lq * h;
+            let cfg = LaunchConfig {
+                grid_dim: (rows.div_ceil(4) as u32, 1, 1),
+                block_dim: (THREADS, 1, 1),
+                shared_mem_bytes: 0,
+            };
+            let (bi, di) = (b as i32, d as i32);
+            let mut bld = comb.builder();
+            bld.arg(&opart).arg(&lpart).arg(&mut out).arg(&mut lse);
+            bld.arg(&si).arg(&bi).arg(&hh).arg(&lqi).arg(&di);
+            // SAFETY: `nf_flash_fwd_combine(Opart, Lpart, O, LSE, splits, B, H, Lq, D)`:
+            // one warp per (b, query, head) row below B·Lq·H reads the `splits`
+            // partials the forward above wrote (sized just above) and stores that
+            // row's D outputs and its log-sum-exp, so every value of `out` and `lse`.
+            unsafe { bld.launch(cfg) }.w()?;
+        }
         *self.lse.lock().unwrap_or_else(|p| p.into_inner()) = Some(wrap(lse, &dev, (b, h, lq)));
         Ok((CudaStorage::wrap_cuda_slice(out, dev), Shape::from((b, lq, h, d))))
     }
@@ -267,7 +354,20 @@ impl CustomOp3 for FlashAttn {
 
 /// `softmax(q·kᵀ/√D + mask)·v` for `(B, L, H, D)` bf16 tensors on CUDA.
 pub fn flash_attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&FlashMask>) -> Result<Tensor> {
+    flash_attention_split(q, k, v, mask, KvSplits::Env)
+}
+
+/// [`flash_attention`] with the forward's key ranges chosen as `splits`
+/// says (the kernel checks and their timings).
+pub fn flash_attention_split(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&FlashMask>,
+    splits: KvSplits,
+) -> Result<Tensor> {
     let d = q.dims4()?.3;
-    let op = FlashAttn::new(1.0 / (d as f32).sqrt(), mask.cloned());
+    let mut op = FlashAttn::new(1.0 / (d as f32).sqrt(), mask.cloned());
+    op.splits = splits;
     q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
 }

@@ -63,6 +63,26 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             composite_ms: 0.0,
         });
     }
+    // a standard-mode generation pass: the last chunk's 2 frames of queries
+    // (B = 1) against the whole sequence's keys, forward only: split-KV by
+    // shape ("fused") against one split ("composite" column: the unsplit kernel)
+    {
+        let lq = 2 * (hw + apf);
+        let qtags = &tags[l - lq..];
+        let codes: Vec<u32> = qtags.iter().map(|t| (t.block as u32) * 2 + t.noisy as u32).collect();
+        let cmask = FlashMask { q_tags: Tensor::from_vec(codes, lq, dev)?, k_tags: fmask.k_tags.clone(), window: 64 };
+        let qc = q.as_tensor().narrow(0, 0, 1)?.narrow(1, l - lq, lq)?.contiguous()?;
+        let (kc, vc) = (k.as_tensor().narrow(0, 0, 1)?.contiguous()?, v.as_tensor().narrow(0, 0, 1)?.contiguous()?);
+        let timed = |splits| time_it(dev, || flash_attention_split(&qc, &kc, &vc, Some(&cmask), splits).map(|_| ()));
+        let (split, unsplit) = (timed(KvSplits::ByShape)?, timed(KvSplits::Fixed(1))?);
+        rows.push(Row {
+            what: format!("time: cached attention B=1 Lq={lq} Lk={l} H=16 Dh=64 bf16 (fwd): split-KV vs unsplit"),
+            err: 0.0,
+            tol: 1.0,
+            fused_ms: split * 1e3,
+            composite_ms: unsplit * 1e3,
+        });
+    }
     let runs: Vec<usize> = (0..2 * fr).map(|_| hw).chain((0..2 * fr).map(|_| apf)).collect();
     let (idx, rg) = groups(&runs, dev)?;
     let x = Var::from_tensor(&randn(rng, &[b, l, dmod], dev, bf)?)?;
