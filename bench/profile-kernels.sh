@@ -9,6 +9,7 @@
 #   CFG off), host-launched so that ncu sees each kernel (a replayed graph
 #   runs the same kernels);
 # - train: `worker bench --preset small` (1 warm-up step, 1 timed step);
+#   train5b: the same at wan5b's width, 4 layers, B = 4 (issue 30's GPU-bound step);
 # - check: `worker check-kernels` (its cached-attention rows and any failure
 #   into the summary); splits: the small rollout with graphs, split-KV off
 #   (NF_FLASH_SPLITS=1, the default) and by shape (NF_FLASH_SPLITS=auto).
@@ -18,7 +19,7 @@
 # (`bench/summarize_ncu.py FILE --per N`: per kernel name, milliseconds per
 # pass or step, calls, mean, share).
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="check splits gen train"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="check splits gen train train5b"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -46,6 +47,9 @@ for what in ${NF_NCU:-gen train}; do
       --cfg off --cuda-graphs off --chunks 1 --repeats 1 && export_raw gen 50 ;;
     train) run ncu-train 240 "${PROF[@]}" -o "$REP/train" "$W" bench --preset small --warmup 1 --steps 1 &&
       export_raw train 2 ;;
+    # the GPU-bound training step of issue 30's targets (wan5b width, 4 layers, B = 4)
+    train5b) run ncu-train5b 240 "${PROF[@]}" -o "$REP/train5b" "$W" bench --preset wan5b --layers 4 --batch 4 \
+      --warmup 1 --steps 1 && export_raw train5b 2 ;;
     *) log "unknown profile $what" ;;
   esac
 done
