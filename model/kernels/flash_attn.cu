@@ -311,35 +311,27 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
     l1 += __shfl_xor_sync(0xffffffff, l1, x);
   }
   const float i0 = l0 > 0.0f ? 1.0f / l0 : 0.0f, i1 = l1 > 0.0f ? 1.0f / l1 : 0.0f;
+  // each thread's rows qa and qb, columns d and d + 1: bf16 into O, or
+  // (split-KV) f32 into this split's partial output (splits, B, Lq, H, D) and
+  // log-sum-exp (splits, B, H, Lq)
   const int qa = q0 + r0, qb = q0 + r0 + 8;
-  if (splits > 1) {
-    // this split's partial output (splits, B, Lq, H, D) and log-sum-exp (splits, B, H, Lq), f32
-    const size_t ob = (size_t)split * gridDim.z * Lq * H * D, lb = (size_t)split * gridDim.z * H * Lq;
-#pragma unroll
-    for (int j = 0; j < ND; j++) {
-      const int d = j * 8 + 2 * t4;
-      if (qa < Lq)
-        *reinterpret_cast<float2*>(Opart + ob + ((size_t)(b * Lq + qa) * H + h) * D + d) = make_float2(o[j][0] * i0, o[j][1] * i0);
-      if (qb < Lq)
-        *reinterpret_cast<float2*>(Opart + ob + ((size_t)(b * Lq + qb) * H + h) * D + d) = make_float2(o[j][2] * i1, o[j][3] * i1);
-    }
-    if (t4 == 0) {
-      if (qa < Lq) Lpart[lb + ((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? m0 * LN2 + __logf(l0) : NEG_INF;
-      if (qb < Lq) Lpart[lb + ((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? m1 * LN2 + __logf(l1) : NEG_INF;
-    }
-    return;
-  }
+  const size_t ob = (size_t)split * gridDim.z * Lq * H * D;
+  float* lse_out = splits > 1 ? Lpart + (size_t)split * gridDim.z * H * Lq : LSE;
+  auto put = [&](int q, int d, float x0, float x1) {
+    if (q >= Lq) return;
+    const size_t i = ((size_t)(b * Lq + q) * H + h) * D + d;
+    if (splits > 1) *reinterpret_cast<float2*>(Opart + ob + i) = make_float2(x0, x1);
+    else *reinterpret_cast<uint32_t*>(O + i) = pack_bf16(x0, x1);
+  };
 #pragma unroll
   for (int j = 0; j < ND; j++) {
     const int d = j * 8 + 2 * t4;
-    if (qa < Lq)
-      *reinterpret_cast<uint32_t*>(O + ((size_t)(b * Lq + qa) * H + h) * D + d) = pack_bf16(o[j][0] * i0, o[j][1] * i0);
-    if (qb < Lq)
-      *reinterpret_cast<uint32_t*>(O + ((size_t)(b * Lq + qb) * H + h) * D + d) = pack_bf16(o[j][2] * i1, o[j][3] * i1);
+    put(qa, d, o[j][0] * i0, o[j][1] * i0);
+    put(qb, d, o[j][2] * i1, o[j][3] * i1);
   }
   if (t4 == 0) {
-    if (qa < Lq) LSE[((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? m0 * LN2 + __logf(l0) : NEG_INF;
-    if (qb < Lq) LSE[((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? m1 * LN2 + __logf(l1) : NEG_INF;
+    if (qa < Lq) lse_out[((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? m0 * LN2 + __logf(l0) : NEG_INF;
+    if (qb < Lq) lse_out[((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? m1 * LN2 + __logf(l1) : NEG_INF;
   }
 }
 

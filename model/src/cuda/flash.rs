@@ -118,6 +118,12 @@ fn sm_count(dev: &candle_core::cuda_backend::CudaDevice) -> usize {
     })
 }
 
+/// One warp per row of `rows` (4 rows a block of [`THREADS`]): the combine
+/// and `D = rowsum(dO ∘ O)` kernels.
+fn warp_per_row(rows: usize) -> LaunchConfig {
+    LaunchConfig { grid_dim: (rows.div_ceil(4) as u32, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 }
+}
+
 pub struct FlashAttn {
     scale: f32,
     mask: Option<FlashMask>,
@@ -244,12 +250,7 @@ impl CustomOp3 for FlashAttn {
         unsafe { bld.launch(cfg) }.w()?;
         if splits > 1 {
             let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
-            let rows = b * lq * h;
-            let cfg = LaunchConfig {
-                grid_dim: (rows.div_ceil(4) as u32, 1, 1),
-                block_dim: (THREADS, 1, 1),
-                shared_mem_bytes: 0,
-            };
+            let cfg = warp_per_row(b * lq * h);
             let (bi, di) = (b as i32, d as i32);
             let mut bld = comb.builder();
             bld.arg(&opart).arg(&lpart).arg(&mut out).arg(&mut lse);
@@ -287,12 +288,7 @@ impl CustomOp3 for FlashAttn {
             let (os, oo) = slice_of!(o, bf16);
             let (dos, os) = (dos.slice(doo..), os.slice(oo..));
             let func = dev.get_or_load_custom_func("nf_flash_bwd_dot", "nf_flash", FLASH_PTX)?;
-            let rows = b * lq * h;
-            let cfg = LaunchConfig {
-                grid_dim: (rows.div_ceil(4) as u32, 1, 1),
-                block_dim: (THREADS, 1, 1),
-                shared_mem_bytes: 0,
-            };
+            let cfg = warp_per_row(b * lq * h);
             let (bi, hi, li, di) = (b as i32, h as i32, lq as i32, d as i32);
             let mut bld = func.builder();
             bld.arg(&dos).arg(&os).arg(&mut dvec).arg(&bi).arg(&hi).arg(&li).arg(&di);
