@@ -92,9 +92,47 @@ pub fn current() -> KernelConfig {
     KernelConfig { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3] }
 }
 
+/// How many key ranges a flash-attention forward of `blocks` query-tile
+/// blocks (B·H·⌈Lq/64⌉) over `key_tiles` 64-key tiles splits into on a card
+/// of `sms` SMs (split-KV, `nf_model::cuda::flash::KvSplits::ByShape`): one
+/// unless the query tiles leave most of the card idle — a chunk's queries
+/// against a long cache in generation — then enough for about two blocks
+/// an SM, each range at least 2 key tiles, at most 16. Training's forwards
+/// fill the card and are never split.
+pub fn flash_kv_splits(blocks: usize, key_tiles: usize, sms: usize) -> usize {
+    if blocks >= sms || key_tiles < 4 {
+        1
+    } else {
+        (2 * sms).div_ceil(blocks).min(key_tiles / 2).min(16)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The split-KV rule on an H100 (132 SMs): a training forward of the
+    /// small preset (B = 2, L = 2176, 16 heads: 34 query tiles) and of
+    /// wan5b's 24 heads at B = 1 are never split; a standard-mode pass (240 +
+    /// 32 tokens, B = 1: 5 query tiles × 16 heads) over the small bench's last
+    /// cache (1 360 keys) is split 4 ways, with CFG (B = 2: 160 blocks) not;
+    /// a short cache or a tiny card still gives each range 2 key tiles.
+    #[test]
+    fn flash_splits_only_forwards_that_leave_the_card_idle() {
+        assert_eq!(flash_kv_splits(34 * 16 * 2, 34, 132), 1);
+        assert_eq!(flash_kv_splits(34 * 24, 34, 132), 1);
+        assert_eq!(flash_kv_splits(5 * 16, 22, 132), 4);
+        assert_eq!(flash_kv_splits(5 * 16 * 2, 22, 132), 1);
+        assert_eq!(flash_kv_splits(5 * 16, 3, 132), 1);
+        assert_eq!(flash_kv_splits(5 * 16, 5, 132), 2);
+        assert_eq!(flash_kv_splits(1, 1000, 132), 16);
+        for blocks in 1..200 {
+            for tiles in 1..64 {
+                let n = flash_kv_splits(blocks, tiles, 132);
+                assert!(n == 1 || (blocks < 132 && n * 2 <= tiles && n <= 16), "{blocks} blocks, {tiles} tiles: {n}");
+            }
+        }
+    }
 
     #[test]
     fn variables_turn_switches_off_only_with_zero() {

@@ -67,23 +67,10 @@ pub enum KvSplits {
     /// `NF_FLASH_SPLITS`: unset or `1` one range (until the split kernel has
     /// passed `worker check-kernels` on a GPU), `auto` by shape, `N` N ranges.
     Env,
-    /// As many as the shape needs ([`kv_splits_by_shape`]).
+    /// As many as the shape needs ([`crate::kernels::flash_kv_splits`]).
     ByShape,
     /// Exactly this many (at most one per key tile).
     Fixed(usize),
-}
-
-/// How many key ranges by shape: one unless the query tiles leave most of
-/// the card idle — a chunk's queries against a long cache in generation
-/// (B·H·⌈Lq/64⌉ blocks, fewer than the SMs) — then enough for about two
-/// blocks an SM, each range at least 2 key tiles. Training's forwards fill
-/// the card and are never split.
-pub fn kv_splits_by_shape(blocks: usize, key_tiles: usize, sms: usize) -> usize {
-    if blocks >= sms || key_tiles < 4 {
-        1
-    } else {
-        (2 * sms).div_ceil(blocks).min(key_tiles / 2).min(16)
-    }
 }
 
 impl KvSplits {
@@ -98,7 +85,7 @@ impl KvSplits {
                 });
                 return env.count(blocks, key_tiles, sms);
             }
-            KvSplits::ByShape => kv_splits_by_shape(blocks, key_tiles, sms),
+            KvSplits::ByShape => crate::kernels::flash_kv_splits(blocks, key_tiles, sms),
             KvSplits::Fixed(n) => n,
         };
         n.clamp(1, key_tiles.max(1))
