@@ -208,11 +208,14 @@ impl CustomOp3 for FlashAttn {
         let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sm_count(&dev));
         // SAFETY: with splits > 1 every block of the forward stores its split's D
         // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
-        // splits·B·H·Lq values), which the combine kernel reads only after it; with
-        // one split they are 1-value dummies the kernel never touches.
-        let (part_o, part_l) = if splits > 1 { (splits * b * lq * h * d, splits * b * h * lq) } else { (1, 1) };
-        let mut opart = unsafe { dev.alloc::<f32>(part_o) }?;
-        let mut lpart = unsafe { dev.alloc::<f32>(part_l) }?;
+        // splits·B·H·Lq values), which the combine kernel reads only after it. One
+        // split allocates nothing: the kernel gets null pointers it never touches.
+        let mut parts = if splits > 1 {
+            unsafe { Some((dev.alloc::<f32>(splits * b * lq * h * d)?, dev.alloc::<f32>(splits * b * h * lq)?)) }
+        } else {
+            None
+        };
+        const NULL: u64 = 0;
         let cfg = LaunchConfig {
             grid_dim: ((lq.div_ceil(BQ_FWD) * splits) as u32, h as u32, b as u32),
             block_dim: (THREADS, 1, 1),
@@ -224,7 +227,11 @@ impl CustomOp3 for FlashAttn {
         let mut bld = func.builder();
         bld.arg(&qs).arg(&ks).arg(&vs).arg(&mut out).arg(&mut lse).arg(&qts).arg(&kts);
         bld.arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-        bld.arg(&si).arg(&mut opart).arg(&mut lpart);
+        bld.arg(&si);
+        match &mut parts {
+            Some((opart, lpart)) => bld.arg(opart).arg(lpart),
+            None => bld.arg(&NULL).arg(&NULL),
+        };
         // SAFETY: the arguments follow `nf_flash_fwd_d{D}`'s signature (see `cuda`'s
         // module doc). `check` found q, k, v contiguous bf16 (B, L, H, D) with D one of
         // the compiled widths and their shapes agreeing, so each slice holds the
@@ -232,15 +239,18 @@ impl CustomOp3 for FlashAttn {
         // tags are read only with has_mask = 1, at indices below Lq and Lk:
         // `AttnMask::codes` builds one per query and one per key of the attention it
         // masks (`ops::attention_blhd`); their lengths are not checked here. The
-        // unmasked 1-value dummy is never read. The dynamic shared memory
-        // (`fwd_smem` = `FwdCfg::SMEM`) was allowed just above.
+        // unmasked 1-value dummy is never read. The grid has `splits` blocks per
+        // query tile; with splits > 1 each writes its own range of the partials
+        // (sized above) and not O or LSE, with one split O and LSE and never the
+        // (null) partials. The dynamic shared memory (`fwd_smem` = `FwdCfg::SMEM`)
+        // was allowed just above.
         unsafe { bld.launch(cfg) }.w()?;
-        if splits > 1 {
+        if let Some((opart, lpart)) = &parts {
             let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
             let cfg = warp_per_row(b * lq * h);
             let (bi, di) = (b as i32, d as i32);
             let mut bld = comb.builder();
-            bld.arg(&opart).arg(&lpart).arg(&mut out).arg(&mut lse);
+            bld.arg(opart).arg(lpart).arg(&mut out).arg(&mut lse);
             bld.arg(&si).arg(&bi).arg(&hh).arg(&lqi).arg(&di);
             // SAFETY: `nf_flash_fwd_combine(Opart, Lpart, O, LSE, splits, B, H, Lq, D)`:
             // one warp per (b, query, head) row below B·Lq·H reads the `splits`
