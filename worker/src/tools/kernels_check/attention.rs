@@ -69,24 +69,21 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             rows.push(Row::untimed(format!("flash cross-attn: {what}"), e, 2e-2));
         }
     }
-    // a generation pass: one chunk's queries (its last 2 frames) against the
-    // whole cached sequence, where the forward splits the keys (split-KV);
-    // forced splits of 1 (unsplit), 3 and the shape's own choice, against the composite
+    // a generation pass: the last chunk's noisy queries against every key of
+    // the sequence, where the forward splits the keys (split-KV); forced
+    // splits of 1 (unsplit), 3 and the shape's own choice, against the composite
     {
         let layout = SequenceLayout { frames: 16, video_per_frame: 60, actions_per_frame: 4 };
         let tags = layout.tags(2);
-        let lk = layout.len();
-        let lq = 2 * (60 + 4);
-        let qtags = &tags[lk - lq..];
-        let code = |t: &[nf_model::mask::TokenTag]| -> Vec<u32> {
-            t.iter().map(|t| (t.block as u32) * 2 + t.noisy as u32).collect()
-        };
+        let qtags = last_chunk_queries(&layout, 2);
+        let (lq, lk) = (qtags.len(), tags.len());
+        let code = |t: &[nf_model::mask::TokenTag]| -> Vec<u32> { t.iter().map(|t| t.code()).collect() };
         let mask = FlashMask {
-            q_tags: Tensor::from_vec(code(qtags), lq, dev)?,
+            q_tags: Tensor::from_vec(code(&qtags), lq, dev)?,
             k_tags: Tensor::from_vec(code(&tags), lk, dev)?,
             window: 64,
         };
-        let additive = BlockMask::from_tags(qtags, &tags, 64).additive(dev)?;
+        let additive = BlockMask::from_tags(&qtags, &tags, 64).additive(dev)?;
         let (b, h, d) = (1, 4, 64);
         let q = randn(rng, &[b, lq, h, d], dev, bf)?;
         let k = randn(rng, &[b, lk, h, d], dev, bf)?;

@@ -65,6 +65,15 @@ impl Row {
 }
 
 /// Token → group map for `runs` consecutive groups of `run` tokens.
+/// The tags of a standard-mode pass's queries: the noisy video and action
+/// tokens of `layout`'s last chunk of `m` frames (240 + 32 at the small preset).
+pub(super) fn last_chunk_queries(layout: &SequenceLayout, m: usize) -> Vec<nf_model::mask::TokenTag> {
+    let last = layout.frames - m..layout.frames;
+    let mut q = nf_model::mask::frame_tags(last.clone(), layout.video_per_frame, m, false, true);
+    q.extend(nf_model::mask::frame_tags(last, layout.actions_per_frame, m, true, true));
+    q
+}
+
 pub(super) fn groups(runs: &[usize], dev: &Device) -> candle_core::Result<(GroupIndex, Tensor)> {
     let mut rg = vec![];
     let mut gs = vec![0u32];

@@ -63,15 +63,14 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             composite_ms: 0.0,
         });
     }
-    // a standard-mode generation pass: the last chunk's 2 frames of queries
-    // (B = 1) against the whole sequence's keys, forward only: split-KV by
-    // shape ("fused") against one split ("composite" column: the unsplit kernel)
+    // a standard-mode generation pass: the last chunk's noisy queries (B = 1,
+    // 240 + 32 tokens) against the whole sequence's keys, forward only:
+    // split-KV by shape ("fused") against one split ("composite" column: the unsplit kernel)
     {
-        let lq = 2 * (hw + apf);
-        let qtags = &tags[l - lq..];
-        let codes: Vec<u32> = qtags.iter().map(|t| (t.block as u32) * 2 + t.noisy as u32).collect();
+        let codes: Vec<u32> = last_chunk_queries(&layout, 2).iter().map(|t| t.code()).collect();
+        let lq = codes.len();
         let cmask = FlashMask { q_tags: Tensor::from_vec(codes, lq, dev)?, k_tags: fmask.k_tags.clone(), window: 64 };
-        let qc = q.as_tensor().narrow(0, 0, 1)?.narrow(1, l - lq, lq)?.contiguous()?;
+        let qc = q.as_tensor().narrow(0, 0, 1)?.narrow(1, 0, lq)?.contiguous()?;
         let (kc, vc) = (k.as_tensor().narrow(0, 0, 1)?.contiguous()?, v.as_tensor().narrow(0, 0, 1)?.contiguous()?);
         let timed = |splits| time_it(dev, || flash_attention_split(&qc, &kc, &vc, Some(&cmask), splits).map(|_| ()));
         let (split, unsplit) = (timed(KvSplits::ByShape)?, timed(KvSplits::Fixed(1))?);
