@@ -30,7 +30,7 @@ PROF=("$NCU" --cache-control none --clock-control none --metrics gpu__time_durat
 export_raw() { # name per
   "$NCU" --import "$REP/$1.ncu-rep" --csv --page raw > "$S/$1-raw.csv" 2> "$S/$1-import.txt"
   python3 bench/summarize_ncu.py "$S/$1-raw.csv" --per "$2" > "$S/$1-table.txt" 2>&1
-  head -25 "$S/$1-table.txt" >> "$S/summary.txt"; save
+  head -40 "$S/$1-table.txt" >> "$S/summary.txt"; save
 }
 for what in ${NF_NCU:-gen train}; do
   case $what in

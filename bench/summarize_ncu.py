@@ -25,6 +25,23 @@ def short(name):
     return "".join(out).strip() or name
 
 
+# Kernel classes, first match wins: what the time of a pass or step is spent
+# on (cuBLAS / cuBLASLt GEMMs, our flash kernels, our other fused kernels,
+# candle's copies and casts, the rest of candle's element-wise kernels).
+CLASSES = [
+    ("GEMM (cuBLAS/cuBLASLt)", r"gemm|nvjet|cutlass|xmma|splitKreduce|cublas"),
+    ("flash attention forward", r"^nf_flash_fwd"),
+    ("flash attention backward", r"^nf_flash_bwd"),
+    ("other fused (nf_*)", r"^nf_"),
+    ("copies and casts", r"copy|cast|transpose|index_select|where|cat"),
+    ("other", r""),
+]
+
+
+def klass(name):
+    return next(c for c, pat in CLASSES if re.search(pat, name))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("raw")
@@ -55,6 +72,16 @@ def main():
     all_ms = sum(total.values())
     n = sum(calls.values())
     print(f"{n} kernels, {all_ms:.2f} ms of GPU time; per {a.per:g}: {all_ms / a.per:.3f} ms, {n / a.per:.0f} kernels")
+    by_class, class_calls = defaultdict(float), defaultdict(int)
+    for k in total:
+        by_class[klass(k)] += total[k]
+        class_calls[klass(k)] += calls[k]
+    print(f"| class | ms per {a.per:g} | calls per | share |")
+    print("|---|---|---|---|")
+    for c, _ in CLASSES:
+        if c in by_class:
+            print(f"| {c} | {by_class[c] / a.per:.3f} | {class_calls[c] / a.per:.1f} | {100 * by_class[c] / all_ms:.1f}% |")
+    print()
     print(f"| kernel | ms per {a.per:g} | calls per | mean µs | share |")
     print("|---|---|---|---|---|")
     for k in sorted(total, key=total.get, reverse=True)[: a.top]:
