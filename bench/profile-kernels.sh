@@ -35,7 +35,7 @@ export_raw() { # name per
 for what in ${NF_NCU:-gen train}; do
   case $what in
     # the fused kernels against the composite ops (the cached-attention rows: split-KV)
-    check) run check-kernels 120 "$W" check-kernels && grep -E "cached|\| NO \||stopped" "$S/check-kernels.txt" >> "$S/summary.txt" ;;
+    check) run check-kernels 120 "$W" check-kernels; grep -E "cached|\| NO \||stopped" "$S/check-kernels.txt" >> "$S/summary.txt" ;;
     # the rollout with the forward's keys unsplit (NF_FLASH_SPLITS=1) and split by shape, graphs on
     splits) for n in 1 auto; do
       export NF_FLASH_SPLITS=$n
