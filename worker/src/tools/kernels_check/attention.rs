@@ -16,7 +16,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let layout = SequenceLayout { frames, video_per_frame: hw, actions_per_frame: apf };
         let l = layout.len();
         let tags = layout.tags(m);
-        let codes: Vec<u32> = tags.iter().map(|t| (t.block as u32) * 2 + t.noisy as u32).collect();
+        let codes: Vec<u32> = tags.iter().map(|t| t.code()).collect();
         let tq = Tensor::from_vec(codes.clone(), l, dev)?;
         let mask = FlashMask { q_tags: tq.clone(), k_tags: tq, window };
         let additive = BlockMask::from_tags(&tags, &tags, window).additive(dev)?;

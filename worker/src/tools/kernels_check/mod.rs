@@ -64,7 +64,6 @@ impl Row {
     }
 }
 
-/// Token → group map for `runs` consecutive groups of `run` tokens.
 /// The tags of a standard-mode pass's queries: the noisy video and action
 /// tokens of `layout`'s last chunk of `m` frames (240 + 32 at the small preset).
 pub(super) fn last_chunk_queries(layout: &SequenceLayout, m: usize) -> Vec<nf_model::mask::TokenTag> {
@@ -74,6 +73,7 @@ pub(super) fn last_chunk_queries(layout: &SequenceLayout, m: usize) -> Vec<nf_mo
     q
 }
 
+/// Token → group map for `runs` consecutive groups of `run` tokens.
 pub(super) fn groups(runs: &[usize], dev: &Device) -> candle_core::Result<(GroupIndex, Tensor)> {
     let mut rg = vec![];
     let mut gs = vec![0u32];

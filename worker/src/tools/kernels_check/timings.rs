@@ -13,7 +13,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
     let layout = SequenceLayout { frames: fr, video_per_frame: hw, actions_per_frame: apf };
     let l = layout.len();
     let tags = layout.tags(2);
-    let codes: Vec<u32> = tags.iter().map(|t| (t.block as u32) * 2 + t.noisy as u32).collect();
+    let codes: Vec<u32> = tags.iter().map(|t| t.code()).collect();
     let tq = Tensor::from_vec(codes, l, dev)?;
     let fmask = FlashMask { q_tags: tq.clone(), k_tags: tq, window: 64 };
     let additive = BlockMask::from_tags(&tags, &tags, 64).additive(dev)?;
