@@ -12,7 +12,7 @@
 #   train5b: the same at wan5b's width, 4 layers, B = 4 (issue 30's GPU-bound step);
 # - check: `worker check-kernels` (its cached-attention rows and any failure
 #   into the summary); splits: the small rollout with graphs, split-KV off
-#   (NF_FLASH_SPLITS=1, the default) and by shape (NF_FLASH_SPLITS=auto).
+#   (NF_FLASH_SPLITS=1) and by shape (NF_FLASH_SPLITS=auto, the default).
 #
 # Each profile's raw page (one CSV row per kernel, in launch order: name,
 # grid, block, duration) goes to $OUT/r.tgz as it is made, with its table

@@ -64,8 +64,8 @@ fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usiz
 /// and merged.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum KvSplits {
-    /// `NF_FLASH_SPLITS`: unset or `1` one range (until the split kernel has
-    /// passed `worker check-kernels` on a GPU), `auto` by shape, `N` N ranges.
+    /// `NF_FLASH_SPLITS`: unset or `auto` by shape, `1` one range (split-KV
+    /// off), `N` N ranges.
     Env,
     /// As many as the shape needs ([`crate::kernels::flash_kv_splits`]).
     ByShape,
@@ -79,9 +79,8 @@ impl KvSplits {
         let n = match self {
             KvSplits::Env => {
                 let env = *ENV.get_or_init(|| match std::env::var("NF_FLASH_SPLITS").as_deref() {
-                    Ok("auto") => KvSplits::ByShape,
-                    Ok(v) => KvSplits::Fixed(v.parse().unwrap_or(1)),
-                    Err(_) => KvSplits::Fixed(1),
+                    Err(_) | Ok("auto") => KvSplits::ByShape,
+                    Ok(v) => v.parse().map_or(KvSplits::ByShape, KvSplits::Fixed),
                 });
                 return env.count(blocks, key_tiles, sms);
             }
