@@ -23,7 +23,7 @@ run() { # name timeout cmd...
   local l; l=$(left); [ "$l" -lt "${NF_MIN_STEP_S:-15}" ] && { log "skip $n"; return 1; }
   [ "$t" -gt "$l" ] && t=$l
   log "== $n $(date -u +%T) (timeout $t s)"
-  timeout "$t" "$@" > "$S/$n.txt" 2>&1; local rc=$?
+  timeout -k 10 "$t" "$@" > "$S/$n.txt" 2>&1; local rc=$?
   log "   rc=$rc ($SECONDS s)"
   [ -n "${NF_SUMMARY_LINES:-}" ] && grep -E "$NF_SUMMARY_LINES" "$S/$n.txt" | head -30 >> "$S/summary.txt"
   save; return $rc

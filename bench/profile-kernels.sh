@@ -5,7 +5,7 @@
 # Compute's duration of every kernel (`gpu__time_duration.sum`, clocks and
 # caches as the run leaves them), summed per kernel name.
 #
-# - gen: a standard-mode rollout of the small preset (1 chunk, N = 25,
+# - gen: a standard-mode rollout of the small preset (1 chunk, N = 5,
 #   CFG off), host-launched so that ncu sees each kernel (a replayed graph
 #   runs the same kernels);
 # - train: `worker bench --preset small` (1 warm-up step, 1 timed step);
@@ -42,9 +42,11 @@ for what in ${NF_NCU:-gen train}; do
       run "gen-splits-$n" 90 "$W" bench-generate --preset small --modes standard,parallel --cfg off \
         --json "$S/gen-splits-$n.json" && grep -E "^\| small" "$S/gen-splits-$n.txt" >> "$S/summary.txt"
     done; unset NF_FLASH_SPLITS ;;
-    # 1 chunk, twice (warm-up and timed): 2 prefills, 50 denoising passes, 2 commits
-    gen) run ncu-gen 240 "${PROF[@]}" -o "$REP/gen" "$W" bench-generate --preset small --modes standard \
-      --cfg off --cuda-graphs off --chunks 1 --repeats 1 && export_raw gen 50 ;;
+    # 1 chunk of 5 Euler steps, twice (warm-up and timed): 2 prefills, 10 denoising
+    # passes, 2 commits, ~5 800 kernels (at 25 steps the 22 305 kernels took ncu 282 s
+    # on an H200 and the deadline cut the export)
+    gen) run ncu-gen 150 "${PROF[@]}" -o "$REP/gen" "$W" bench-generate --preset small --modes standard \
+      --cfg off --cuda-graphs off --chunks 1 --steps 5 --repeats 1 && export_raw gen 10 ;;
     train) run ncu-train 240 "${PROF[@]}" -o "$REP/train" "$W" bench --preset small --warmup 1 --steps 1 &&
       export_raw train 2 ;;
     # the GPU-bound training step of issue 30's targets (wan5b width, 4 layers, B = 4)

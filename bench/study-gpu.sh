@@ -25,12 +25,34 @@ DIR=$(python3 -c 'import sys,tomllib; print(tomllib.load(open(sys.argv[1],"rb"))
 END=$((SECONDS + ${NF_DEADLINE:-540}))
 JOBS=${NF_STUDY_JOBS:-3}; MAX_JOBS=${NF_STUDY_MAX_JOBS:-9}
 mkdir -p "$DIR" "$R/logs"
+# MPS (NF_STUDY_MPS=1, the default): the arms' processes run their kernels
+# on the card at once instead of taking turns by time slice; each arm alone
+# (37.9 M parameters, B = 8) leaves most SMs idle. A control daemon of this
+# call's own, checked with one client context before any arm; without it
+# (no binary, no start, no context) the arms time-slice as before. Quit
+# before the call ends (the daemon outlives its parent otherwise).
+MPS=off
+mps_quit() { echo quit | nvidia-cuda-mps-control > /dev/null 2>&1; }
+if [ "${NF_STUDY_MPS:-1}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null; then
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/nf-mps/pipe CUDA_MPS_LOG_DIRECTORY=/tmp/nf-mps/log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  mps_quit; sleep 1
+  if nvidia-cuda-mps-control -d && timeout 60 python3 -c '
+import ctypes, sys
+c = ctypes.CDLL("libcuda.so.1"); d = ctypes.c_int(); x = ctypes.c_void_p()
+sys.exit(c.cuInit(0) or c.cuDeviceGet(ctypes.byref(d), 0) or c.cuCtxCreate_v2(ctypes.byref(x), 0, d))'; then
+    MPS=on; trap mps_quit EXIT
+  else
+    mps_quit; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+  fi
+fi
 KEEP=bench/results/study-gpu/results.jsonl
 # results recorded by earlier calls (the study skips those evaluations)
 touch "$DIR/results.jsonl"
 if [ -f "$KEEP" ]; then sort -u "$KEEP" "$DIR/results.jsonl" > "$DIR/r.tmp" && mv "$DIR/r.tmp" "$DIR/results.jsonl"; fi
 save() { cp "$DIR/results.jsonl" "$R/" 2>/dev/null; tar czf "$R/logs.tgz" -C "$R" logs 2>/dev/null; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$R/summary.txt"
+echo "MPS: $MPS" | tee -a "$R/summary.txt"
 # the card's load while the arms share it (to choose NF_STUDY_JOBS): every 10 s
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader -l 10 > "$R/logs/gpu.csv" 2>&1 &
 SMI=$!
