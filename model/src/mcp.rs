@@ -199,7 +199,7 @@ impl McpChain {
             let seq = depth.sequence(&h_prev, &input.embedded, Some(shared.context))?;
             let m = TokenMod::cat(&[&input.m, shared.m_context])?;
             let rope = RopeTable::cat(&[&input.rope, shared.rope_context])?;
-            let inp = BlockInputs { text: shared.text, m: &m, rope: &rope, mask: shared.mask };
+            let inp = BlockInputs { text: shared.text, m: &m, rope: &rope, mask: shared.mask, consts: None };
             let run = StackRun { recompute: shared.recompute, ..StackRun::default() };
             h_prev = run_blocks(&depth.blocks, &seq, &inp, &run)?.hidden.narrow(1, 0, n)?;
             out.push(h_prev.clone());

@@ -280,7 +280,7 @@ impl Objective {
         // the main pass, under the teacher-forcing mask
         let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
         let text = seq.text.as_ref().map_or(BlocksText::None, BlocksText::Shared);
-        let inp = BlockInputs { text, m: &seq.mods, rope: &seq.rope, mask: Some(&seq.mask) };
+        let inp = BlockInputs { text, m: &seq.mods, rope: &seq.rope, mask: Some(&seq.mask), consts: None };
         let run = StackRun { collect: &collect, recompute: recomputed.as_ref(), ..Default::default() };
         let main = run_blocks(&model.blocks, &seq.x, &inp, &run)?;
 

@@ -77,24 +77,60 @@ pub fn layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
 
 /// Affine LayerNorm (the cross-attention `norm2`), in f32, cast back to x's dtype.
 pub fn layer_norm_affine(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    profile::scope("layer_norm_affine", x.device(), || {
-        // On CUDA: the fused LN-modulate kernel with one group spanning every
-        // token, shift = bias and scale = weight − 1 (LN(x)·w + b).
+    layer_norm_affine_packed(x, &AffinePacked::new(weight, bias, x.dims()[0])?, eps)
+}
+
+/// An affine LayerNorm's weight and bias in the form its computation reads:
+/// f32, and on CUDA the fused LN-modulate kernel's modulation `(B, 1, 6, D)`
+/// (shift = bias, scale = weight − 1: `LN(x)·w + b`). Training builds it in
+/// every call (the parameters change, gradients flow through it); a rollout
+/// builds it once per block ([`crate::layers::BlockConsts`]), so its passes
+/// do not cast and pack the same parameters again.
+#[derive(Clone, Debug)]
+pub struct AffinePacked {
+    weight: Tensor,
+    bias: Tensor,
+    /// The kernel's modulation for `batch` rows (CUDA with fused kernels).
+    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+    e: Option<Tensor>,
+    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+    batch: usize,
+}
+
+impl AffinePacked {
+    pub fn new(weight: &Tensor, bias: &Tensor, batch: usize) -> Result<Self> {
+        let (weight, bias) = (weight.to_dtype(DType::F32)?, bias.to_dtype(DType::F32)?);
+        #[allow(unused_mut)]
+        let mut e = None;
         #[cfg(feature = "cuda")]
-        if crate::cuda::enabled_for(x) && x.rank() == 3 {
-            let (b, l, d) = x.dims3()?;
-            let dev = x.device();
-            let w1 = (weight.to_dtype(DType::F32)? - 1.0)?;
-            let z = Tensor::zeros(4 * d, DType::F32, dev)?;
-            let e = Tensor::cat(&[&bias.to_dtype(DType::F32)?, &w1, &z], 0)?
-                .reshape((1, 1, 6, d))?
-                .broadcast_as((b, 1, 6, d))?
-                .contiguous()?;
-            let op = crate::cuda::fused::LnMod::new(0, 1, eps, l, one_group_index(dev, l)?);
-            return x.contiguous()?.apply_op2(&e, op);
+        if crate::cuda::enabled_for(&weight) {
+            let d = weight.dims1()?;
+            let z = Tensor::zeros(4 * d, DType::F32, weight.device())?;
+            e = Some(
+                Tensor::cat(&[&bias, &(&weight - 1.0)?, &z], 0)?
+                    .reshape((1, 1, 6, d))?
+                    .broadcast_as((batch, 1, 6, d))?
+                    .contiguous()?,
+            );
+        }
+        Ok(Self { weight, bias, e, batch })
+    }
+}
+
+/// [`layer_norm_affine`] with its parameters packed once.
+pub fn layer_norm_affine_packed(x: &Tensor, p: &AffinePacked, eps: f64) -> Result<Tensor> {
+    profile::scope("layer_norm_affine", x.device(), || {
+        #[cfg(feature = "cuda")]
+        if let (true, Some(e), 3) = (crate::cuda::enabled_for(x), &p.e, x.rank()) {
+            let (b, l, _) = x.dims3()?;
+            if b != p.batch {
+                candle_core::bail!("layer_norm_affine: packed for {} rows, x has {b}", p.batch);
+            }
+            let op = crate::cuda::fused::LnMod::new(0, 1, eps, l, one_group_index(x.device(), l)?);
+            return x.contiguous()?.apply_op2(e, op);
         }
         let y = layer_norm(x, eps)?;
-        let y = y.broadcast_mul(&weight.to_dtype(DType::F32)?)?.broadcast_add(&bias.to_dtype(DType::F32)?)?;
+        let y = y.broadcast_mul(&p.weight)?.broadcast_add(&p.bias)?;
         y.to_dtype(x.dtype())
     })
 }

@@ -237,7 +237,7 @@ impl CustomOp3 for BlockRecompute {
         let x = Var::from_tensor(&x.detach())?;
         let m = Var::from_tensor(&m.detach())?;
         let text_var = if self.has_text { Some(Var::from_tensor(&text.detach())?) } else { None };
-        let tm = TokenMod { m: m.as_tensor().clone(), groups: self.groups.clone() };
+        let tm = TokenMod::new(m.as_tensor().clone(), self.groups.clone());
         let text = text_var.as_ref().map(|t| CrossText::Raw(t.as_tensor()));
         let gathered = match self.grads.gather() {
             Some(gth) => {
@@ -250,7 +250,7 @@ impl CustomOp3 for BlockRecompute {
             None => None,
         };
         let block = gathered.as_ref().map_or(&self.block, |b| &b.block);
-        let (y, _) = block.forward(x.as_tensor(), text, &tm, &self.rope, self.mask.as_ref(), None)?;
+        let (y, _) = block.forward(x.as_tensor(), text, &tm, &self.rope, self.mask.as_ref(), None, None)?;
         // d/dy Σ(y ⊙ grad) = grad exactly: the block's backward sees the outer gradient
         crate::memtrace(x.device(), "recompute backward, block forward again");
         let mut g = (y * grad.detach())?.sum_all()?.backward_release()?;
@@ -311,9 +311,10 @@ pub fn checkpointed_block(
     let (out, _) = gathered.as_ref().map_or(block, |b| &b.block).forward(
         &x.detach(),
         detached_text.as_ref().map(CrossText::Raw),
-        &TokenMod { m: m.m.detach(), groups: m.groups.clone() },
+        &TokenMod::new(m.m.detach(), m.groups.clone()),
         rope,
         mask,
+        None,
         None,
     )?;
     let out = out.detach();

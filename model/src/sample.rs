@@ -60,8 +60,8 @@ use candle_core::{DType, Result as CResult, Tensor};
 
 use crate::error::{expect_shape, ModelError, Result};
 use crate::layers::{
-    run_blocks, unpatchify, BlockInputs, BlocksText, GroupMap, KeyValue, Positions, RopeTable, StackRun, TimeCond,
-    TokenMod, WanBlock,
+    run_blocks, unpatchify, BlockConsts, BlockInputs, BlocksText, GroupMap, KeyValue, Positions, RopeTable, StackRun,
+    TimeCond, TokenMod, WanBlock,
 };
 use crate::mask::{frame_tags, AttnMask};
 use crate::mcp::{future_rope, McpChain};
@@ -86,6 +86,13 @@ fn text_of(kv: &Option<(Vec<KeyValue>, Vec<KeyValue>)>, mcp: bool) -> BlocksText
         Some((main, depth1)) => BlocksText::PerBlock(if mcp { depth1 } else { main }),
         None => BlocksText::None,
     }
+}
+
+/// The packed parameters of the main blocks or, with `mcp`, of the depth-1
+/// MCP blocks (`Rollout::consts`), as [`text_of`] reads the text.
+fn consts_of(c: &(Vec<BlockConsts>, Vec<BlockConsts>), mcp: bool) -> Option<&[BlockConsts]> {
+    let c = if mcp { &c.1 } else { &c.0 };
+    (!c.is_empty()).then_some(c.as_slice())
 }
 
 /// One time conditioning `(1, 6, D)` as the compact modulation of `n`
@@ -141,6 +148,9 @@ pub struct Rollout<'a> {
     /// (`[cond ; uncond]` with CFG), once per main block and per depth-1 MCP
     /// block (parallel mode): the text is the same in every pass.
     text_kv: Option<(Vec<KeyValue>, Vec<KeyValue>)>,
+    /// Each main block's and (parallel mode) depth-1 MCP block's parameters
+    /// packed once for `bx` rows: every pass reads them.
+    consts: (Vec<BlockConsts>, Vec<BlockConsts>),
     actions: Actions,
     main: Cache,
     /// The depth-1 MCP blocks' cache of the context (parallel mode only).
@@ -206,6 +216,14 @@ impl<'a> Rollout<'a> {
                 Some((per(&model.blocks)?, mcp))
             }
         };
+        let pack = |blocks: &[WanBlock]| blocks.iter().map(|b| b.consts(bx)).collect::<CResult<Vec<_>>>();
+        let consts = (
+            pack(&model.blocks)?,
+            match (&model.mcp, cfg.mode) {
+                (Some(chain), Mode::Parallel) => pack(&chain.depths[0].blocks)?,
+                _ => vec![],
+            },
+        );
         let actions = match (&cond.actions, mc.has_actions()) {
             (Some(a), true) => {
                 let d = a.dims();
@@ -235,6 +253,7 @@ impl<'a> Rollout<'a> {
             height,
             width,
             text_kv,
+            consts,
             actions,
             main: Cache::default(),
             mcp: (cfg.mode == Mode::Parallel).then(Cache::default),
@@ -432,7 +451,13 @@ impl<'a> Rollout<'a> {
             (Some(c), Some(_)) => c.fusion_layers.clone(),
             _ => vec![],
         };
-        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &rope, mask: Some(&mask) };
+        let inp = BlockInputs {
+            text: text_of(&self.text_kv, false),
+            consts: consts_of(&self.consts, false),
+            m: &mods,
+            rope: &rope,
+            mask: Some(&mask),
+        };
         let run = StackRun { past: self.main.past(), collect: &collect, keep_kv: true, ..Default::default() };
         let out = run_blocks(&model.blocks, &x, &inp, &run)?;
         self.counts.main_commit += 1;
@@ -450,7 +475,13 @@ impl<'a> Rollout<'a> {
             let final_actions = (na > 0).then(|| out.hidden.narrow(1, nv, na)).transpose()?;
             let ctx = McpChain::context(fused.as_ref(), final_actions.as_ref())?;
             let mmask = cache.mask(&tags, self.cfg.window, &dev);
-            let inp = BlockInputs { text: text_of(&self.text_kv, true), m: &mods, rope: &rope, mask: Some(&mmask) };
+            let inp = BlockInputs {
+                text: text_of(&self.text_kv, true),
+                consts: consts_of(&self.consts, true),
+                m: &mods,
+                rope: &rope,
+                mask: Some(&mmask),
+            };
             let run = StackRun { past: cache.past(), keep_kv: true, ..Default::default() };
             let mout = run_blocks(&chain.depths[0].blocks, &ctx, &inp, &run)?;
             cache.append(mout.kv, tags.clone())?;
@@ -555,13 +586,19 @@ impl<'a> Rollout<'a> {
         let p = self.pass_inputs.as_ref().expect("built above");
         // the chunk's tokens are one modulation group; its map (and the device
         // copies it makes) is the trajectory's, so a recorded pass uploads nothing
-        let mods = TokenMod { m: expand(&tc.proj, bx, 1)?, groups: p.groups.clone() }; // (bx, 1, 6, D)
+        let mods = TokenMod::new(expand(&tc.proj, bx, 1)?, p.groups.clone()); // (bx, 1, 6, D)
         let temb = expand(&tc.temb, bx, n)?; // (bx, n, D)
 
         // --- main model on chunk i
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
         let tokens = model.embed_video(&self.dup(x)?)?; // (bx, n, D)
-        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &p.rope, mask: Some(&p.mask) };
+        let inp = BlockInputs {
+            text: text_of(&self.text_kv, false),
+            consts: consts_of(&self.consts, false),
+            m: &mods,
+            rope: &p.rope,
+            mask: Some(&p.mask),
+        };
         let run = StackRun { past: self.main.past(), collect: &collect, ..Default::default() };
         let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
         let v = unpatchify(&model.head.video(&out.hidden, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
@@ -572,7 +609,13 @@ impl<'a> Rollout<'a> {
                 let fused = chain.fuser.forward(&out.collected)?; // h^0 (bx, n, D)
                 let depth = &chain.depths[0];
                 let z = depth.sequence(&fused, &model.embed_video(&self.dup(xn)?)?, None)?; // (bx, n, D)
-                let inp = BlockInputs { text: text_of(&self.text_kv, true), m: &mods, rope: rope_z, mask: Some(mmask) };
+                let inp = BlockInputs {
+                    text: text_of(&self.text_kv, true),
+                    consts: consts_of(&self.consts, true),
+                    m: &mods,
+                    rope: rope_z,
+                    mask: Some(mmask),
+                };
                 let run = StackRun { past: cache.past(), ..Default::default() };
                 let mout = run_blocks(&depth.blocks, &z, &inp, &run)?;
                 let vn = unpatchify(&model.head.video(&mout.hidden, &temb)?, c, m, h, w, ph, pw)?

@@ -77,7 +77,7 @@ fn reference_branch(
     let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();
     // per-token modulation: one group per token
     let tm = TokenMod::uniform(mods.clone(), 1).unwrap();
-    let inp = BlockInputs { text, m: &tm, rope: &rope, mask: Some(&mask) };
+    let inp = BlockInputs { text, m: &tm, rope: &rope, mask: Some(&mask), consts: None };
     let main = run_blocks(&model.blocks, &xs, &inp, &StackRun { collect: &collect, ..Default::default() }).unwrap();
     let (hid, collected) = (main.hidden, main.collected);
     let at = i * m * hw;
@@ -108,7 +108,7 @@ fn reference_branch(
             RopeTable::new(&Positions::video(f, gh, gw, m as f64), cfg.head_dim(), cfg.rope_theta, &dev()).unwrap();
         let rope_k = RopeTable::cat(&[&rope_future, &rope.narrow(nv, rest).unwrap()]).unwrap();
         let mk = TokenMod::uniform(mk, 1).unwrap();
-        let inp = BlockInputs { text, m: &mk, rope: &rope_k, mask: Some(&mask) };
+        let inp = BlockInputs { text, m: &mk, rope: &rope_k, mask: Some(&mask), consts: None };
         let out = run_blocks(&depth.blocks, &seq, &inp, &StackRun::default()).unwrap().hidden;
         let vn = model.head.video(&out.narrow(1, at, n).unwrap(), &expand(&tn.temb, b, n)).unwrap();
         unpatchify(&vn, c, m, h, w, 2, 2).unwrap()

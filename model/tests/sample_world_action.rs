@@ -60,7 +60,7 @@ fn reference_action_velocity(
     let mask = AttnMask::training(&layout, m, 64, &dev());
     let text = model.project_text(Some(text)).unwrap().unwrap();
     let tm = TokenMod::uniform(mods, 1).unwrap();
-    let inp = BlockInputs { text: BlocksText::Shared(&text), m: &tm, rope: &rope, mask: Some(&mask) };
+    let inp = BlockInputs { text: BlocksText::Shared(&text), m: &tm, rope: &rope, mask: Some(&mask), consts: None };
     let x = Tensor::cat(&hidden, 1).unwrap();
     let hid = run_blocks(&model.blocks, &x, &inp, &StackRun::default()).unwrap().hidden;
     let n = m * a_pf;

@@ -70,13 +70,28 @@ impl<'a> BlocksText<'a> {
 }
 
 /// What a stack of blocks reads besides its hidden states: the text, the
-/// compact time modulation of the sequence, its RoPE table and its mask.
+/// compact time modulation of the sequence, its RoPE table and its mask;
+/// in a rollout, each block's parameters packed once (`consts[i]` for block
+/// i; training packs them in every forward, where they change and take
+/// gradients).
 #[derive(Clone, Copy, Debug)]
 pub struct BlockInputs<'a> {
     pub text: BlocksText<'a>,
     pub m: &'a TokenMod,
     pub rope: &'a RopeTable,
     pub mask: Option<&'a AttnMask>,
+    pub consts: Option<&'a [BlockConsts]>,
+}
+
+/// A block's parameters in the form its forward reads them, made once for a
+/// rollout of `batch` rows: the modulation table in f32 and the
+/// cross-attention norm packed for the fused kernel. Each pass of a rollout
+/// otherwise casts and packs the same parameters again in every block (8
+/// small kernels a block on CUDA). Detached: a rollout takes no gradients.
+#[derive(Clone, Debug)]
+pub struct BlockConsts {
+    table: Tensor,
+    norm2: Option<ops::AffinePacked>,
 }
 
 /// How a stack runs: keys/values cached before each block's own (`past[i]`
@@ -111,6 +126,15 @@ pub fn run_blocks(blocks: &[WanBlock], x: &Tensor, inp: &BlockInputs<'_>, run: &
             candle_core::bail!("run_blocks: {} cached key/value entries for {} blocks", p.len(), blocks.len());
         }
     }
+    if let Some(c) = inp.consts {
+        if c.len() != blocks.len() || run.recompute.is_some() {
+            candle_core::bail!(
+                "run_blocks: {} packed blocks for {} blocks (none with recomputation)",
+                c.len(),
+                blocks.len()
+            );
+        }
+    }
     if let Some(&l) = run.collect.iter().find(|&&l| l >= blocks.len()) {
         candle_core::bail!("run_blocks: block {l} to collect, but the stack has {} blocks", blocks.len());
     }
@@ -138,7 +162,8 @@ pub fn run_blocks(blocks: &[WanBlock], x: &Tensor, inp: &BlockInputs<'_>, run: &
                 crate::recompute::checkpointed_block(block, &h, raw, inp.m, inp.rope, inp.mask, ck)?
             }
             None => {
-                let (out, new) = block.forward(&h, text, inp.m, inp.rope, inp.mask, run.past.map(|p| &p[i]))?;
+                let consts = inp.consts.map(|c| &c[i]);
+                let (out, new) = block.forward(&h, text, inp.m, inp.rope, inp.mask, run.past.map(|p| &p[i]), consts)?;
                 if run.keep_kv {
                     kv.push(new);
                 }
@@ -219,6 +244,16 @@ impl WanBlock {
         out
     }
 
+    /// This block's parameters packed for a rollout of `batch` rows.
+    pub fn consts(&self, batch: usize) -> CResult<BlockConsts> {
+        let table = self.scale_shift_table.detach().to_dtype(candle_core::DType::F32)?.unsqueeze(0)?.contiguous()?;
+        let norm2 = match &self.norm2 {
+            Some(n) => Some(ops::AffinePacked::new(&n.weight.detach(), &n.bias.detach(), batch)?),
+            None => None,
+        };
+        Ok(BlockConsts { table, norm2 })
+    }
+
     /// The cross-attention keys/values of the projected `text (B, L_text, D)`
     /// (`None` for a block without text).
     pub fn text_keys_values(&self, text: &Tensor) -> CResult<Option<KeyValue>> {
@@ -230,6 +265,9 @@ impl WanBlock {
     /// text); `past` keys/values cached before this sequence, which its
     /// self-attention also sees (the mask's keys are `[past ; x]`). Returns
     /// the new hidden states and this call's self-attention keys/values.
+    /// `consts`: this block's parameters packed once by a rollout
+    /// ([`WanBlock::consts`]; the same values).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         x: &Tensor,
@@ -238,15 +276,19 @@ impl WanBlock {
         rope: &RopeTable,
         mask: Option<&AttnMask>,
         past: Option<&KeyValue>,
+        consts: Option<&BlockConsts>,
     ) -> CResult<(Tensor, KeyValue)> {
-        let e = BlockMod::new(m, &self.scale_shift_table)?;
+        let e = BlockMod::new(m, consts.map_or(&self.scale_shift_table, |c| &c.table))?;
         // 1. self-attention
         let h = ops::ln_modulate_mod(x, &e, 0, 1, self.eps)?;
         let (a, kv) = self.attn1.self_attention(&h, rope, mask, past)?;
         let mut x = ops::gated_residual_mod(x, &a, &e, 2)?;
         // 2. cross-attention (ungated)
         if let (Some(attn2), Some(n), Some(text)) = (&self.attn2, &self.norm2, text) {
-            let h = ops::layer_norm_affine(&x, &n.weight, &n.bias, self.eps)?;
+            let h = match consts.and_then(|c| c.norm2.as_ref()) {
+                Some(p) => ops::layer_norm_affine_packed(&x, p, self.eps)?,
+                None => ops::layer_norm_affine(&x, &n.weight, &n.bias, self.eps)?,
+            };
             x = (x + attn2.cross_attention(&h, text)?)?;
         }
         // 3. feed-forward

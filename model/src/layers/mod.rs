@@ -17,7 +17,7 @@ pub mod modulation;
 pub mod rope3d;
 
 pub use attention::{Attention, CrossText, KeyValue};
-pub use block::{run_blocks, BlockInputs, BlocksText, StackOut, StackRun, WanBlock};
+pub use block::{run_blocks, BlockConsts, BlockInputs, BlocksText, StackOut, StackRun, WanBlock};
 pub use embeddings::{patchify, sinusoidal, unpatchify, ConditionEmbedder, TimeCond};
 pub use head::Head;
 pub use linear::Linear;

@@ -73,14 +73,20 @@ impl GroupMap {
 pub struct TokenMod {
     pub m: Tensor,
     pub groups: Arc<GroupMap>,
+    /// `m` in f32, made once for every block that reads it ([`BlockMod::new`]).
+    f32: OnceLock<Tensor>,
 }
 
 impl TokenMod {
+    pub fn new(m: Tensor, groups: Arc<GroupMap>) -> Self {
+        Self { m, groups, f32: OnceLock::new() }
+    }
+
     /// Groups of `per_group` tokens each from per-group rows `m (B, G, 6, D)`.
     pub fn uniform(m: Tensor, per_group: usize) -> Result<Self> {
         let g = m.dims()[1];
         let dev = m.device().clone();
-        Ok(Self { m, groups: GroupMap::new(vec![per_group; g], &dev) })
+        Ok(Self::new(m, GroupMap::new(vec![per_group; g], &dev)))
     }
 
     /// Concatenation in sequence order (a new group map).
@@ -88,18 +94,28 @@ impl TokenMod {
         let m = Tensor::cat(&parts.iter().map(|p| p.m.clone()).collect::<Vec<_>>(), 1)?;
         let runs = parts.iter().flat_map(|p| p.groups.runs.iter().copied()).collect();
         let dev = m.device().clone();
-        Ok(Self { m, groups: GroupMap::new(runs, &dev) })
+        Ok(Self::new(m, GroupMap::new(runs, &dev)))
     }
 
     /// Groups `g0..g0+n` (a sub-sequence made of whole groups).
     pub fn narrow_groups(&self, g0: usize, n: usize) -> Result<Self> {
         let dev = self.m.device().clone();
-        Ok(Self { m: self.m.narrow(1, g0, n)?, groups: GroupMap::new(self.groups.runs[g0..g0 + n].to_vec(), &dev) })
+        Ok(Self::new(self.m.narrow(1, g0, n)?, GroupMap::new(self.groups.runs[g0..g0 + n].to_vec(), &dev)))
     }
 
     /// Same groups and token layout as `other` (shares its device map).
     pub fn with_groups_of(m: Tensor, other: &TokenMod) -> Self {
-        Self { m, groups: other.groups.clone() }
+        Self::new(m, other.groups.clone())
+    }
+
+    /// `m` in f32 (a cast made at the first call; every block of a stack
+    /// reads the same one: one cast a pass instead of one a block).
+    pub fn m_f32(&self) -> Result<&Tensor> {
+        if let Some(t) = self.f32.get() {
+            return Ok(t);
+        }
+        let t = self.m.to_dtype(DType::F32)?;
+        Ok(self.f32.get_or_init(|| t))
     }
 
     /// The per-token form `(B, L, 6, D)`.
@@ -118,10 +134,12 @@ pub struct BlockMod {
 }
 
 impl BlockMod {
+    /// `table (1, 6, D)` in any dtype (cast here) or, packed once by a
+    /// rollout, `(1, 1, 6, D)` f32 ([`crate::layers::BlockConsts`]).
     pub fn new(m: &TokenMod, table: &Tensor) -> Result<Self> {
         let (_, _, six, d) = m.m.dims4()?;
         let t = table.to_dtype(DType::F32)?.reshape((1, 1, six, d))?;
-        let e = m.m.to_dtype(DType::F32)?.broadcast_add(&t)?.contiguous()?; // (B, G, 6, D)
+        let e = m.m_f32()?.broadcast_add(&t)?.contiguous()?; // (B, G, 6, D)
         Ok(Self { e, groups: m.groups.clone(), per_token: OnceLock::new() })
     }
 

@@ -3,7 +3,7 @@
 
 use candle_core::{DType, Tensor};
 
-use super::{expand, frame_tags, text_of, Actions, PassInputs, Rollout};
+use super::{consts_of, expand, frame_tags, text_of, Actions, PassInputs, Rollout};
 use crate::error::{expect_shape, ModelError, Result};
 use crate::layers::{run_blocks, BlockInputs, GroupMap, Positions, RopeTable, StackRun, TokenMod};
 use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
@@ -63,10 +63,16 @@ impl Rollout<'_> {
             self.pass_inputs = Some(PassInputs { at, rope, mask, mcp: None, groups: GroupMap::new(vec![n], &dev) });
         }
         let p = self.pass_inputs.as_ref().expect("built above");
-        let mods = TokenMod { m: expand(&tc.proj, bx, 1)?, groups: p.groups.clone() }; // one group: the chunk's actions
+        let mods = TokenMod::new(expand(&tc.proj, bx, 1)?, p.groups.clone()); // one group: the chunk's actions
         let temb = expand(&tc.temb, bx, n)?;
         let tokens = model.embed_actions(&self.dup(a)?)?; // (bx, n, D)
-        let inp = BlockInputs { text: text_of(&self.text_kv, false), m: &mods, rope: &p.rope, mask: Some(&p.mask) };
+        let inp = BlockInputs {
+            text: text_of(&self.text_kv, false),
+            consts: consts_of(&self.consts, false),
+            m: &mods,
+            rope: &p.rope,
+            mask: Some(&p.mask),
+        };
         let run = StackRun { past: self.main.past(), ..Default::default() };
         let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
         self.counts.action_denoise += 1;
