@@ -599,16 +599,17 @@ impl<'a> Rollout<'a> {
             rope: &p.rope,
             mask: Some(&p.mask),
         };
-        let run = StackRun { past: self.main.past(), collect: &collect, ..Default::default() };
+        let run = StackRun { past: self.main.past_for(n)?, collect: &collect, ..Default::default() };
         let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
         let v = unpatchify(&model.head.video(&out.hidden, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
 
         // --- depth-1 MCP on chunk i+1, from the fused features of chunk i (Eq. 5–6)
-        let v_next = match (chain, x_next, &self.mcp, &p.mcp) {
-            (Some(chain), Some(xn), Some(cache), Some((rope_z, mmask))) => {
+        let v_next = match (chain, x_next, &p.mcp) {
+            (Some(chain), Some(xn), Some((rope_z, mmask))) if self.mcp.is_some() => {
                 let fused = chain.fuser.forward(&out.collected)?; // h^0 (bx, n, D)
                 let depth = &chain.depths[0];
                 let z = depth.sequence(&fused, &model.embed_video(&self.dup(xn)?)?, None)?; // (bx, n, D)
+                let cache = self.mcp.as_mut().expect("matched above");
                 let inp = BlockInputs {
                     text: text_of(&self.text_kv, true),
                     consts: consts_of(&self.consts, true),
@@ -616,7 +617,7 @@ impl<'a> Rollout<'a> {
                     rope: rope_z,
                     mask: Some(mmask),
                 };
-                let run = StackRun { past: cache.past(), ..Default::default() };
+                let run = StackRun { past: cache.past_for(n)?, ..Default::default() };
                 let mout = run_blocks(&depth.blocks, &z, &inp, &run)?;
                 let vn = unpatchify(&model.head.video(&mout.hidden, &temb)?, c, m, h, w, ph, pw)?
                     .to_dtype(DType::F32)?
@@ -709,7 +710,8 @@ mod tests {
         let tags: Vec<TokenTag> = [0, 1, 2, 3, 4, 5].iter().map(|&b| TokenTag { block: b, noisy: false }).collect();
         let k = Tensor::arange(0f32, 6.0, &dev).unwrap().reshape((1, 1, 6, 1)).unwrap();
         let k = k.transpose(1, 2).unwrap(); // (B, L, H, Dh)
-        let mut c = Cache { kv: vec![KeyValue { k: k.clone(), v: k }], tags };
+        let mut c = Cache::default();
+        c.append(vec![KeyValue::new(k.clone(), k)], tags).unwrap();
         c.evict(6, 3).unwrap(); // queries at block ≥ 6 see blocks ≥ 3
         assert_eq!(c.tags.iter().map(|t| t.block).collect::<Vec<_>>(), vec![3, 4, 5]);
         assert_eq!(c.kv[0].k.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![3.0, 4.0, 5.0]);

@@ -17,14 +17,36 @@ use crate::params::{Init, ParamBuilder};
 
 /// Keys and values of a sequence, `(B, L, H, Dh)` each in the model's dtype,
 /// keys RMS-normed and (self-attention) rotated: what a KV cache keeps.
+///
+/// A *staged* cache ([`KeyValue::staged`]) has `slot` more tokens at its end,
+/// where each pass of a trajectory writes its own keys/values in place: the
+/// self-attention then reads one buffer instead of concatenating the whole
+/// cache with the pass's tokens in every pass (rollouts only: the write is
+/// not differentiable).
 #[derive(Clone, Debug)]
 pub struct KeyValue {
     pub k: Tensor,
     pub v: Tensor,
+    /// Trailing tokens reserved for a pass's own keys/values (0: a plain cache).
+    slot: usize,
 }
 
 impl KeyValue {
-    /// Tokens L.
+    pub fn new(k: Tensor, v: Tensor) -> Self {
+        Self { k, v, slot: 0 }
+    }
+
+    /// This cache followed by room for `n` tokens (zeros until a pass writes
+    /// them): a copy made once per trajectory.
+    pub fn staged(&self, n: usize) -> CResult<Self> {
+        let room = |t: &Tensor| -> CResult<Tensor> {
+            let (b, _, h, d) = t.dims4()?;
+            Tensor::cat(&[t, &Tensor::zeros((b, n, h, d), t.dtype(), t.device())?], 1)
+        };
+        Ok(Self { k: room(&self.k)?, v: room(&self.v)?, slot: n })
+    }
+
+    /// Tokens L (a staged cache's slot included).
     pub fn len(&self) -> usize {
         self.k.dims()[1]
     }
@@ -35,20 +57,38 @@ impl KeyValue {
 
     /// Concatenation along the tokens, in order.
     pub fn cat(parts: &[&KeyValue]) -> CResult<Self> {
+        if parts.iter().any(|p| p.slot > 0) {
+            candle_core::bail!("KeyValue::cat of a staged cache (its slot is a pass's scratch)");
+        }
         let k: Vec<Tensor> = parts.iter().map(|p| p.k.clone()).collect();
         let v: Vec<Tensor> = parts.iter().map(|p| p.v.clone()).collect();
-        Ok(Self { k: Tensor::cat(&k, 1)?, v: Tensor::cat(&v, 1)? })
+        Ok(Self::new(Tensor::cat(&k, 1)?, Tensor::cat(&v, 1)?))
     }
 
     /// The same values without their autograd graph (a cache must not keep
     /// every intermediate of the pass that made it alive).
     pub fn detach(&self) -> Self {
-        Self { k: self.k.detach(), v: self.v.detach() }
+        Self { k: self.k.detach(), v: self.v.detach(), slot: self.slot }
     }
 
     /// Tokens `idx` (u32 indices, on the tensors' device), contiguous.
     pub fn select(&self, idx: &Tensor) -> CResult<Self> {
-        Ok(Self { k: self.k.contiguous()?.index_select(idx, 1)?, v: self.v.contiguous()?.index_select(idx, 1)? })
+        Ok(Self::new(self.k.contiguous()?.index_select(idx, 1)?, self.v.contiguous()?.index_select(idx, 1)?))
+    }
+
+    /// `[self ; kv]` for a self-attention's keys: a plain cache concatenated,
+    /// a staged one with `kv` written into its slot (the same values).
+    fn with(&self, kv: &KeyValue) -> CResult<KeyValue> {
+        if self.slot == 0 {
+            return KeyValue::cat(&[self, kv]);
+        }
+        if self.slot != kv.len() {
+            candle_core::bail!("a cache staged for {} tokens given {}", self.slot, kv.len());
+        }
+        let at = self.len() - self.slot;
+        self.k.slice_set(&kv.k.contiguous()?, 1, at)?;
+        self.v.slice_set(&kv.v.contiguous()?, 1, at)?;
+        Ok(self.clone())
     }
 
     /// Bytes held by the keys and values.
@@ -115,7 +155,7 @@ impl Attention {
         let (b, l, d) = x.dims3()?;
         let k = ops::rms_norm_heads(&self.to_k.forward(x)?, &self.norm_k, self.eps, self.heads, rope)?;
         let v = self.to_v.forward(x)?.reshape((b, l, self.heads, d / self.heads))?; // (B, L, H, Dh)
-        Ok(KeyValue { k, v })
+        Ok(KeyValue::new(k, v))
     }
 
     /// `o (B, L, H, Dh)` → `(B, L, D)` → output projection.
@@ -139,7 +179,7 @@ impl Attention {
         let kv = self.keys_values(x, Some(rope))?;
         let o = match past {
             Some(p) => {
-                let all = KeyValue::cat(&[p, &kv])?;
+                let all = p.with(&kv)?;
                 ops::attention_blhd(&q, &all.k, &all.v, mask)?
             }
             None => ops::attention_blhd(&q, &kv.k, &kv.v, mask)?,

@@ -6,16 +6,39 @@ use candle_core::{Device, Result as CResult, Tensor};
 use crate::layers::KeyValue;
 use crate::mask::{AttnMask, TokenTag};
 
-/// Keys/values of cached clean tokens, one entry per block, and their tags.
+/// Keys/values of cached clean tokens, one entry per block, and their tags;
+/// while a trajectory's passes read it, a staged copy with room for their
+/// tokens.
 #[derive(Clone, Debug, Default)]
 pub(super) struct Cache {
     pub(super) kv: Vec<KeyValue>,
     pub(super) tags: Vec<TokenTag>,
+    /// Each block's cache staged for passes of n tokens (`KeyValue::staged`),
+    /// made at the first such pass after the cache changed.
+    staged: Option<(usize, Vec<KeyValue>)>,
 }
 
 impl Cache {
+    /// The cache as a commit reads it (its own tokens concatenated after).
     pub(super) fn past(&self) -> Option<&[KeyValue]> {
         (!self.tags.is_empty()).then_some(self.kv.as_slice())
+    }
+
+    /// The cache as a denoising pass of `n` tokens reads it: staged once
+    /// per trajectory (the cache is the same in every pass of one), so each
+    /// pass writes its `n` keys/values into the slot instead of copying the
+    /// whole cache again. A CUDA graph recorded over a pass reads the staged
+    /// buffers, which stay until the next commit changes the cache.
+    pub(super) fn past_for(&mut self, n: usize) -> CResult<Option<&[KeyValue]>> {
+        if self.tags.is_empty() {
+            return Ok(None);
+        }
+        if self.staged.as_ref().is_none_or(|(m, _)| *m != n) {
+            self.staged = None; // the old buffers go before the new ones are made
+            let kv = self.kv.iter().map(|kv| kv.staged(n)).collect::<CResult<Vec<_>>>()?;
+            self.staged = Some((n, kv));
+        }
+        Ok(self.staged.as_ref().map(|(_, kv)| kv.as_slice()))
     }
 
     /// The mask of new tokens `tags` over `[cache ; themselves]`.
@@ -29,6 +52,7 @@ impl Cache {
     /// keep every intermediate of every pass alive.
     pub(super) fn append(&mut self, kv: Vec<KeyValue>, tags: Vec<TokenTag>) -> CResult<()> {
         let kv: Vec<KeyValue> = kv.iter().map(KeyValue::detach).collect();
+        self.staged = None;
         if self.tags.is_empty() {
             self.kv = kv;
         } else {
@@ -47,6 +71,7 @@ impl Cache {
         if keep.len() == self.tags.len() {
             return Ok(());
         }
+        self.staged = None;
         let dev = self.kv[0].k.device().clone();
         let idx = Tensor::new(keep.as_slice(), &dev)?;
         self.kv = self.kv.iter().map(|kv| kv.select(&idx)).collect::<CResult<_>>()?;
@@ -54,7 +79,9 @@ impl Cache {
         Ok(())
     }
 
+    /// Bytes of the cache and of its staged copy.
     pub(super) fn bytes(&self) -> usize {
-        self.kv.iter().map(KeyValue::bytes).sum()
+        let staged = self.staged.as_ref().map_or(0, |(_, kv)| kv.iter().map(KeyValue::bytes).sum());
+        self.kv.iter().map(KeyValue::bytes).sum::<usize>() + staged
     }
 }

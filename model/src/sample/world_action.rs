@@ -73,7 +73,7 @@ impl Rollout<'_> {
             rope: &p.rope,
             mask: Some(&p.mask),
         };
-        let run = StackRun { past: self.main.past(), ..Default::default() };
+        let run = StackRun { past: self.main.past_for(n)?, ..Default::default() };
         let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
         self.counts.action_denoise += 1;
         let v = model.head.action(&out.hidden, &temb)?.reshape((bx, m, mc.actions_per_frame, mc.action_dim))?;
