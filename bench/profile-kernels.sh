@@ -10,6 +10,8 @@
 #   runs the same kernels);
 # - train: `worker bench --preset small` (1 warm-up step, 1 timed step);
 #   train5b: the same at wan5b's width, 4 layers, B = 4 (issue 30's GPU-bound step);
+# - device: `worker check-device --dtype bf16` (the cached rollouts against
+#   the CPU's, replayed CUDA graphs against host launches);
 # - check: `worker check-kernels` (its cached-attention rows and any failure
 #   into the summary); splits: the small rollout with graphs, split-KV off
 #   (NF_FLASH_SPLITS=1) and by shape (NF_FLASH_SPLITS=auto, the default).
@@ -19,7 +21,7 @@
 # (`bench/summarize_ncu.py FILE --per N`: per kernel name, milliseconds per
 # pass or step, calls, mean, share).
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="check splits gen train train5b"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -34,6 +36,8 @@ export_raw() { # name per
 }
 for what in ${NF_NCU:-gen train}; do
   case $what in
+    # cached rollouts on the device against the CPU's, replayed graphs against host launches
+    device) run check-device 90 "$W" check-device --dtype bf16; tail -4 "$S/check-device.txt" >> "$S/summary.txt" ;;
     # the fused kernels against the composite ops (the cached-attention rows: split-KV)
     check) run check-kernels 120 "$W" check-kernels; grep -E "cached|\| NO \||stopped" "$S/check-kernels.txt" >> "$S/summary.txt" ;;
     # the rollout with the forward's keys unsplit (NF_FLASH_SPLITS=1) and split by shape, graphs on
