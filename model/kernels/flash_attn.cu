@@ -19,7 +19,11 @@
 //
 // Forward: one block per 64-query tile, 4 warps x 16 queries.
 // Backward: one block per 64-key tile, 4 warps x 16 keys; dK/dV in registers,
-// dS through shared memory for dQ, which is added to an f32 buffer atomically.
+// dS through shared memory for dQ, which is added to an f32 buffer atomically
+// (the order of those f32 adds follows the blocks' timing: not the same bits
+// in every run). Deterministic instead: the key-tile kernel without dQ, and
+// flash_bwd_dq, one block per 64-query tile walking its key tiles in order
+// (S and dP computed again), dQ summed in registers and stored once.
 #include <cuda_bf16.h>
 #include <stdint.h>
 typedef __nv_bfloat16 bf16;
@@ -506,10 +510,12 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
                         pack_bf16(st[2 * kq + 1][0], st[2 * kq + 1][1]), pack_bf16(st[2 * kq + 1][2], st[2 * kq + 1][3])};
       uint32_t sa[4] = {pack_bf16(dp[2 * kq][0], dp[2 * kq][1]), pack_bf16(dp[2 * kq][2], dp[2 * kq][3]),
                         pack_bf16(dp[2 * kq + 1][0], dp[2 * kq + 1][1]), pack_bf16(dp[2 * kq + 1][2], dp[2 * kq + 1][3])};
-      *reinterpret_cast<uint32_t*>(sdS + r0 * LDS + kq * 16 + 2 * t4) = sa[0];
-      *reinterpret_cast<uint32_t*>(sdS + (r0 + 8) * LDS + kq * 16 + 2 * t4) = sa[1];
-      *reinterpret_cast<uint32_t*>(sdS + r0 * LDS + kq * 16 + 8 + 2 * t4) = sa[2];
-      *reinterpret_cast<uint32_t*>(sdS + (r0 + 8) * LDS + kq * 16 + 8 + 2 * t4) = sa[3];
+      if (dQ != nullptr) {
+        *reinterpret_cast<uint32_t*>(sdS + r0 * LDS + kq * 16 + 2 * t4) = sa[0];
+        *reinterpret_cast<uint32_t*>(sdS + (r0 + 8) * LDS + kq * 16 + 2 * t4) = sa[1];
+        *reinterpret_cast<uint32_t*>(sdS + r0 * LDS + kq * 16 + 8 + 2 * t4) = sa[2];
+        *reinterpret_cast<uint32_t*>(sdS + (r0 + 8) * LDS + kq * 16 + 8 + 2 * t4) = sa[3];
+      }
 #pragma unroll
       for (int dd = 0; dd < D / 16; dd++) {
         uint32_t ob[4], qb[4];
@@ -522,9 +528,10 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
         mma16816(dk[2 * dd + 1], sa, qb[2], qb[3]);
       }
     }
-    __syncthreads();
-    // dQ (BQ x D) += dS K over this block's keys: warp -> row tile mt, columns [dw0, dw0 + DW)
-    {
+    // dQ (BQ x D) += dS K over this block's keys: warp -> row tile mt, columns
+    // [dw0, dw0 + DW); skipped with dQ = null (flash_bwd_dq computes it, in order)
+    if (dQ != nullptr) {
+      __syncthreads();
       const int mt = warp % MT, dw0 = (warp / MT) * DW;
       float dq[DW / 8][4];
       zero(dq);
@@ -568,6 +575,136 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   }
 }
 
+// dQ alone, in a fixed order (the deterministic backward): the forward's
+// structure — one block per 64-query tile, 4 warps x 16 queries, K/V tiles
+// double-buffered — recomputing S = Q K^T and dP = dO V^T per key tile, then
+// P = exp(S - LSE), dS = P (dP - D) scale and dQ += dS K, all in registers
+// (dS's accumulator layout is the A-operand layout, as P's in the forward);
+// dQ stored once in bf16. Same formulas as flash_bwd's dQ; only the order
+// of the f32 sums differs (key tiles in order, not as blocks finish).
+template <int D>
+struct DqCfg {
+  static constexpr int BQ = 16 * NWARPS, BK = 64, LD = D + 8;
+  static constexpr int SMEM = (2 * BQ + 4 * BK) * LD * 2;  // Q, dO, 2 x (K, V)
+};
+
+template <int D>
+__device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
+                             const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
+                             bf16* __restrict__ dQ, const int* __restrict__ qtag, const int* __restrict__ ktag,
+                             int has_mask, int window, float scale, int H, int Lq, int Lk) {
+  typedef DqCfg<D> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
+  extern __shared__ __align__(128) unsigned char smem[];
+  bf16* sQ = reinterpret_cast<bf16*>(smem);
+  bf16* sdO = sQ + BQ * LD;
+  bf16* sK = sdO + BQ * LD;     // [2][BK][LD]
+  bf16* sV = sK + 2 * BK * LD;  // [2][BK][LD]
+  const int h = blockIdx.y, b = blockIdx.z, q0 = blockIdx.x * BQ;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
+  const float sl2 = scale * LOG2E;
+
+  const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
+  const int ntiles = (Lk + BK - 1) / BK;
+  auto visits = [&](int kt) { return !has_mask || tiles_may_attend(qs, tile_summary(ktag, kt * BK, BK, Lk, has_mask), window); };
+  auto next_tile = [&](int kt) { while (kt < ntiles && !visits(kt)) kt++; return kt; };
+  auto load_kv = [&](int kt, int buf) {
+    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
+    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+  };
+
+  load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
+  load_tile<D, LD, BQ>(sdO, dO, b, h, q0, Lq, H);
+  int cur = next_tile(0);
+  if (cur < ntiles) load_kv(cur, 0);
+  cp_async_commit();
+
+  const int r0 = warp * 16 + g;  // this thread's rows r0 and r0 + 8 of the tile
+  const int qa = q0 + r0, qb = qa + 8;
+  const int qt0 = row_tag(qtag, qa, Lq, has_mask), qt1 = row_tag(qtag, qb, Lq, has_mask);
+  // the rows' log-sum-exp in log2 units (-inf: the row attends nothing, P = 0) and D
+  const size_t row = ((size_t)b * H + h) * Lq;
+  const float lse0 = qa < Lq ? LSE[row + qa] * LOG2E : NEG_INF, lse1 = qb < Lq ? LSE[row + qb] * LOG2E : NEG_INF;
+  const float dd0 = qa < Lq ? Dv[row + qa] : 0.0f, dd1 = qb < Lq ? Dv[row + qb] : 0.0f;
+  float dq[ND][4];
+  zero(dq);
+
+  for (int it = 0; cur < ntiles; it++) {
+    const int nxt = next_tile(cur + 1);
+    if (nxt < ntiles) load_kv(nxt, (it + 1) & 1);
+    cp_async_commit();
+    cp_async_wait<1>();
+    __syncthreads();
+    const bf16* cK = sK + (it & 1) * BK * LD;
+    const bf16* cV = sV + (it & 1) * BK * LD;
+    const int k0 = cur * BK;
+
+    // S = Q K^T and dP = dO V^T (16 x BK per warp)
+    float s[NT][4], dp[NT][4];
+    zero(s);
+    zero(dp);
+#pragma unroll
+    for (int kk = 0; kk < D / 16; kk++) {
+      uint32_t qf[4], of[4];
+      const int aoff = (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8;
+      ldsm_x4(qf, sQ + aoff);
+      ldsm_x4(of, sdO + aoff);
+#pragma unroll
+      for (int jj = 0; jj < NT / 2; jj++) {
+        uint32_t kb[4], vb[4];
+        const int off = (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8;
+        ldsm_x4(kb, cK + off);
+        ldsm_x4(vb, cV + off);
+        mma16816(s[2 * jj], qf, kb[0], kb[1]);
+        mma16816(s[2 * jj + 1], qf, kb[2], kb[3]);
+        mma16816(dp[2 * jj], of, vb[0], vb[1]);
+        mma16816(dp[2 * jj + 1], of, vb[2], vb[3]);
+      }
+    }
+    // dS = P (dP - D) scale, in place of s
+    const bool all = tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask);
+#pragma unroll
+    for (int j = 0; j < NT; j++) {
+#pragma unroll
+      for (int e = 0; e < 2; e++) {
+        bool ok0 = lse0 != NEG_INF, ok1 = lse1 != NEG_INF;
+        if (!all) {
+          const int kt = row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
+          ok0 = ok0 && pair_allowed(qt0, kt, has_mask, window);
+          ok1 = ok1 && pair_allowed(qt1, kt, has_mask, window);
+        }
+        const float p0 = ok0 ? exp2f(s[j][e] * sl2 - lse0) : 0.0f;
+        const float p1 = ok1 ? exp2f(s[j][2 + e] * sl2 - lse1) : 0.0f;
+        s[j][e] = p0 * (dp[j][e] - dd0) * scale;
+        s[j][2 + e] = p1 * (dp[j][2 + e] - dd1) * scale;
+      }
+    }
+    // dQ += dS K
+#pragma unroll
+    for (int kk = 0; kk < BK / 16; kk++) {
+      uint32_t sa[4] = {pack_bf16(s[2 * kk][0], s[2 * kk][1]), pack_bf16(s[2 * kk][2], s[2 * kk][3]),
+                        pack_bf16(s[2 * kk + 1][0], s[2 * kk + 1][1]), pack_bf16(s[2 * kk + 1][2], s[2 * kk + 1][3])};
+#pragma unroll
+      for (int dd = 0; dd < D / 16; dd++) {
+        uint32_t kb[4];
+        ldsm_x4_t(kb, cK + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8);
+        mma16816(dq[2 * dd], sa, kb[0], kb[1]);
+        mma16816(dq[2 * dd + 1], sa, kb[2], kb[3]);
+      }
+    }
+    __syncthreads();  // this buffer is refilled two tiles on
+    cur = nxt;
+  }
+  cp_async_wait<0>();
+
+#pragma unroll
+  for (int j = 0; j < ND; j++) {
+    const int d = j * 8 + 2 * t4;
+    if (qa < Lq) *reinterpret_cast<uint32_t*>(dQ + ((size_t)(b * Lq + qa) * H + h) * D + d) = pack_bf16(dq[j][0], dq[j][1]);
+    if (qb < Lq) *reinterpret_cast<uint32_t*>(dQ + ((size_t)(b * Lq + qb) * H + h) * D + d) = pack_bf16(dq[j][2], dq[j][3]);
+  }
+}
+
 // ---------------------------------------------------------------- entry points
 // Shared-memory sizes (FwdCfg/BwdCfg::SMEM) are mirrored by nf_model::cuda::flash.
 #define ENTRY(DD)                                                                                                \
@@ -581,6 +718,11 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
       bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
       int Lq, int Lk) {                                                                                          \
     flash_bwd<DD>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk);             \
+  }                                                                                                              \
+  extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dq_d##DD(                                  \
+      const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \
+      const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {          \
+    flash_bwd_dq<DD>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);                 \
   }
 ENTRY(16)
 ENTRY(32)

@@ -2,13 +2,15 @@
 //! config, applied once per process ([`configure`]) before the device is
 //! opened. The switches exist to A/B a kernel against the path it replaced
 //! (composite candle ops, candle's matmul, per-tensor launches, the driver's
-//! default pool); every one is on by default, and each run prints and
-//! records the values it ran with (`--print-config`, the bench's JSON).
+//! default pool, the deterministic flash backward); every one is on by
+//! default, and each run prints and records the values it ran with
+//! (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
 //! device checks) takes [`KernelConfig::from_env`]: the defaults with
-//! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR` and `NF_POOL_RETAIN`
-//! applied ("0" turns a switch off), as the device scripts set them.
+//! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN` and
+//! `NF_ATOMIC_DQ` applied ("0" turns a switch off), as the device scripts
+//! set them.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -31,16 +33,22 @@ pub struct KernelConfig {
     /// PyTorch's caching allocator does); off: the driver's default, which
     /// gives it back at every synchronisation.
     pub pool_retain: bool,
+    /// The flash backward adds each key tile's dQ into an f32 buffer with
+    /// atomics, in the order the blocks finish (as FlashAttention-2 does):
+    /// a GPU step's bits may then differ between runs. Off: the deterministic
+    /// backward, a second kernel summing dQ over the key tiles in order (S
+    /// and dP computed again), the same bits in every run.
+    pub atomic_dq: bool,
 }
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true }
+        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true, atomic_dq: true }
     }
 }
 
 /// The environment variable of each switch, in field order.
-pub const ENV_VARS: [&str; 4] = ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN"];
+pub const ENV_VARS: [&str; 5] = ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN", "NF_ATOMIC_DQ"];
 
 impl KernelConfig {
     /// The defaults with [`ENV_VARS`] applied: a variable set to "0" turns
@@ -57,16 +65,17 @@ impl KernelConfig {
             linear_lt: on(ENV_VARS[1]),
             multi_tensor: on(ENV_VARS[2]),
             pool_retain: on(ENV_VARS[3]),
+            atomic_dq: on(ENV_VARS[4]),
         }
     }
 
-    fn as_array(&self) -> [bool; 4] {
-        [self.fused, self.linear_lt, self.multi_tensor, self.pool_retain]
+    fn as_array(&self) -> [bool; 5] {
+        [self.fused, self.linear_lt, self.multi_tensor, self.pool_retain, self.atomic_dq]
     }
 }
 
 /// 0: not configured; 1: off; 2: on.
-static SWITCHES: [AtomicU8; 4] = [AtomicU8::new(0), AtomicU8::new(0), AtomicU8::new(0), AtomicU8::new(0)];
+static SWITCHES: [AtomicU8; 5] = [const { AtomicU8::new(0) }; 5];
 
 /// Sets the switches for this process (the kernels are chosen per process:
 /// every rank of a job and every op of a step use the same ones).
@@ -89,7 +98,7 @@ pub fn current() -> KernelConfig {
             _ => e,
         })
         .collect();
-    KernelConfig { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3] }
+    KernelConfig { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3], atomic_dq: v[4] }
 }
 
 /// How many key ranges a flash-attention forward of `blocks` query-tile
@@ -141,6 +150,8 @@ mod tests {
         assert_eq!(k, KernelConfig { multi_tensor: false, ..Default::default() });
         let k = KernelConfig::from_vars(|n| (n == "NF_FUSED").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig::default());
+        let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "0".to_string()));
+        assert_eq!(k, KernelConfig { atomic_dq: false, ..Default::default() });
     }
 
     #[test]

@@ -46,6 +46,11 @@ fn bwd_smem(d: usize) -> usize {
     (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4
 }
 
+/// `DqCfg::SMEM`: Q, dO and two K/V buffers (the deterministic dQ kernel).
+fn dq_smem(d: usize) -> usize {
+    (2 * BQ_FWD + 4 * 64) * (d + 8) * 2
+}
+
 fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usize)> {
     if dt != DType::BF16 {
         candle_core::bail!("flash attention: {name} must be bf16, got {dt:?}");
@@ -294,7 +299,10 @@ impl CustomOp3 for FlashAttn {
             // holds B·H·Lq f32.
             unsafe { bld.launch(cfg) }.w()?;
         }
-        let mut dq = dev.alloc_zeros::<f32>(b * lq * h * d)?;
+        // dQ: f32 zeros for the key-tile kernel's atomic adds, or (deterministic)
+        // nothing there and bf16 from the query-tile kernel after it
+        let atomic = crate::kernels::current().atomic_dq;
+        let mut dq = if atomic { Some(dev.alloc_zeros::<f32>(b * lq * h * d)?) } else { None };
         // dK and dV: every in-range row is written by the kernel, in bf16
         // SAFETY: uninitialised until the backward kernel below writes it: after its
         // loop over query tiles every block stores all D values of each row of its
@@ -303,18 +311,18 @@ impl CustomOp3 for FlashAttn {
         let mut dk = unsafe { dev.alloc::<bf16>(b * lk * h * d) }?;
         // SAFETY: as `dk`: the same stores.
         let mut dv = unsafe { dev.alloc::<bf16>(b * lk * h * d) }?;
+        let (qs, qo) = slice_of!(q, bf16);
+        let (ks, ko) = slice_of!(k, bf16);
+        let (vs, vo) = slice_of!(v, bf16);
+        let (dos, doo) = slice_of!(dout, bf16);
+        let (ls, lo) = slice_of!(lse, f32);
+        let (qt, kt, has_mask, window) = tag_views(&self.mask, &dev)?;
+        let (qts, qto) = slice_of!(qt, u32);
+        let (kts, kto) = slice_of!(kt, u32);
+        let (qs, ks, vs, dos, ls) = (qs.slice(qo..), ks.slice(ko..), vs.slice(vo..), dos.slice(doo..), ls.slice(lo..));
+        let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
+        let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
         {
-            let (qs, qo) = slice_of!(q, bf16);
-            let (ks, ko) = slice_of!(k, bf16);
-            let (vs, vo) = slice_of!(v, bf16);
-            let (dos, doo) = slice_of!(dout, bf16);
-            let (ls, lo) = slice_of!(lse, f32);
-            let (qt, kt, has_mask, window) = tag_views(&self.mask, &dev)?;
-            let (qts, qto) = slice_of!(qt, u32);
-            let (kts, kto) = slice_of!(kt, u32);
-            let (qs, ks, vs, dos, ls) =
-                (qs.slice(qo..), ks.slice(ko..), vs.slice(vo..), dos.slice(doo..), ls.slice(lo..));
-            let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
             let func = dev.get_or_load_custom_func(&format!("nf_flash_bwd_d{d}"), "nf_flash", FLASH_PTX)?;
             let smem = bwd_smem(d);
             func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32)
@@ -324,23 +332,53 @@ impl CustomOp3 for FlashAttn {
                 block_dim: (THREADS, 1, 1),
                 shared_mem_bytes: smem as u32,
             };
-            let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
+            const NULL: u64 = 0;
             let mut bld = func.builder();
-            bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq).arg(&mut dk).arg(&mut dv);
+            bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
+            match &mut dq {
+                Some(dq) => bld.arg(dq),
+                None => bld.arg(&NULL),
+            };
+            bld.arg(&mut dk).arg(&mut dv);
             bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
             // SAFETY: the arguments follow `nf_flash_bwd_d{D}`'s signature. q, k, v,
             // dout and o are contiguous bf16 of the forward's shapes (D was checked
             // there); `ls` is this op's own forward log-sum-exp (B, H, Lq), `dvec` the
-            // row dots above, `dq` B·Lq·H·D f32 zeros for the kernel's atomic adds, `dk`
-            // and `dv` B·Lk·H·D. The tags hold as in the forward, and the dynamic shared
+            // row dots above, `dq` B·Lq·H·D f32 zeros for the kernel's atomic adds
+            // (or null: the kernel then skips dQ and never touches it), `dk` and `dv`
+            // B·Lk·H·D. The tags hold as in the forward, and the dynamic shared
             // memory (`bwd_smem` = `BwdCfg::SMEM`) was allowed just above.
             unsafe { bld.launch(cfg) }.w()?;
         }
-        Ok((
-            Some(wrap(dq, &dev, (b, lq, h, d)).to_dtype(DType::BF16)?),
-            Some(wrap(dk, &dev, (b, lk, h, d))),
-            Some(wrap(dv, &dev, (b, lk, h, d))),
-        ))
+        let dq = match dq {
+            Some(dq) => wrap(dq, &dev, (b, lq, h, d)).to_dtype(DType::BF16)?,
+            None => {
+                // SAFETY: uninitialised until the dQ kernel below writes it: one block
+                // per 64-query tile of every (head, batch) stores all D values of each
+                // of its rows below Lq, so all B·Lq·H·D values, before anything reads them.
+                let mut dq = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
+                let func = dev.get_or_load_custom_func(&format!("nf_flash_bwd_dq_d{d}"), "nf_flash", FLASH_PTX)?;
+                let smem = dq_smem(d);
+                func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32)
+                    .w()?;
+                let cfg = LaunchConfig {
+                    grid_dim: (lq.div_ceil(BQ_FWD) as u32, h as u32, b as u32),
+                    block_dim: (THREADS, 1, 1),
+                    shared_mem_bytes: smem as u32,
+                };
+                let mut bld = func.builder();
+                bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq);
+                bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
+                // SAFETY: `nf_flash_bwd_dq_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
+                // has_mask, window, scale, H, Lq, Lk)`: the same inputs as the key-tile
+                // kernel above (shapes, tags, the forward's log-sum-exp and the row
+                // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`dq_smem` =
+                // `DqCfg::SMEM`) was allowed just above.
+                unsafe { bld.launch(cfg) }.w()?;
+                wrap(dq, &dev, (b, lq, h, d))
+            }
+        };
+        Ok((Some(dq), Some(wrap(dk, &dev, (b, lk, h, d))), Some(wrap(dv, &dev, (b, lk, h, d)))))
     }
 }
 

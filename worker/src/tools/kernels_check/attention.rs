@@ -3,6 +3,38 @@
 
 use super::*;
 
+/// `f` with `kernels.atomic_dq` set to `atomic`, the switches restored after.
+pub(super) fn with_atomic_dq<T>(atomic: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
+    let prev = nf_model::kernels::current();
+    nf_model::kernels::configure(&nf_model::kernels::KernelConfig { atomic_dq: atomic, ..prev });
+    let out = f();
+    nf_model::kernels::configure(&prev);
+    out
+}
+
+/// dq, dk, dv of `sum(flash(q, k, v) · r)`.
+fn grads3(q: &Var, k: &Var, v: &Var, r: &Tensor, mask: Option<&FlashMask>) -> candle_core::Result<[Tensor; 3]> {
+    let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), mask)?;
+    let g = (out.to_dtype(DType::F32)? * r)?.sum_all()?.backward()?;
+    let get = |x: &Var| g.get(x.as_tensor()).cloned().ok_or_else(|| candle_core::Error::Msg("no gradient".into()));
+    Ok([get(q)?, get(k)?, get(v)?])
+}
+
+/// Rows of a deterministic backward run twice: each gradient against the
+/// f32 composite's, and the second run's bits against the first's.
+fn det_rows(name: &str, det: &[[Tensor; 3]], want: [&Tensor; 3], rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    for (i, what) in ["dq", "dk", "dv"].into_iter().enumerate() {
+        rows.push(Row::untimed(format!("{name}: {what}"), rel(&det[0][i], want[i])?, 2e-2));
+    }
+    let mut diff = 0f64;
+    for (a, b) in det[0].iter().zip(&det[1]) {
+        let d = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.max_all()?;
+        diff = diff.max(d.to_scalar::<f64>()?);
+    }
+    rows.push(Row::untimed(format!("{name}: twice, max |diff|"), diff, 0.0));
+    Ok(())
+}
+
 /// Flash attention against the composite: masked self-attention (training layout) and unmasked cross-attention.
 pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     let bf = DType::BF16;
@@ -27,6 +59,11 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let r = randn(rng, &[b, l, heads, d], dev, DType::F32)?;
         let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&mask))?;
         let g = (out.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
+        // the deterministic backward (kernels.atomic_dq off), twice
+        let det = [0, 1]
+            .map(|_| with_atomic_dq(false, || grads3(&q, &k, &v, &r, Some(&mask))))
+            .into_iter()
+            .collect::<candle_core::Result<Vec<_>>>()?;
         // reference in f32 from the same bf16 inputs
         let (qf, kf, vf) = (
             q.as_tensor().to_dtype(DType::F32)?,
@@ -45,6 +82,13 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         for (what, e) in [("out", e_out), ("dq", e_dq), ("dk", e_dk), ("dv", e_dv)] {
             rows.push(Row::untimed(format!("flash self-attn D={d} L={l} M={m} w={window}: {what}"), e, 2e-2));
         }
+        let name = format!("flash self-attn D={d} L={l} M={m} w={window}, deterministic dQ");
+        det_rows(
+            &name,
+            &det,
+            [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()],
+            rows,
+        )?;
     }
     {
         let (b, lq, lk, h, d) = (2, 150, 77, 4, 64);
@@ -68,6 +112,12 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             let e = rel(g.get(a.as_tensor()).unwrap(), gr.get(r.as_tensor()).unwrap())?;
             rows.push(Row::untimed(format!("flash cross-attn: {what}"), e, 2e-2));
         }
+        let det = [0, 1]
+            .map(|_| with_atomic_dq(false, || grads3(&q, &k, &v, &r, None)))
+            .into_iter()
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let want = [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()];
+        det_rows("flash cross-attn, deterministic dQ", &det, want, rows)?;
     }
     // a generation pass: the last chunk's noisy queries against every key of
     // the sequence, where the forward splits the keys (split-KV); forced

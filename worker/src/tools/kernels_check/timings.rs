@@ -63,6 +63,25 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             composite_ms: 0.0,
         });
     }
+    // the deterministic backward (kernels.atomic_dq off: dQ from a second
+    // kernel over query tiles) against the atomic one, both Dh = 64 and 128
+    for (hh, dh) in [(16usize, 64usize), (8, 128)] {
+        let (q, k, v) = (q.reshape((b, l, hh, dh))?, k.reshape((b, l, hh, dh))?, v.reshape((b, l, hh, dh))?);
+        let (q, k, v) = (Var::from_tensor(&q)?, Var::from_tensor(&k)?, Var::from_tensor(&v)?);
+        let step = || {
+            let o = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&fmask))?;
+            o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+        };
+        let det = super::attention::with_atomic_dq(false, || time_it(dev, step))?;
+        let atomic = super::attention::with_atomic_dq(true, || time_it(dev, step))?;
+        rows.push(Row {
+            what: format!("time: masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd): deterministic dQ vs atomic"),
+            err: 0.0,
+            tol: 1.0,
+            fused_ms: det * 1e3,
+            composite_ms: atomic * 1e3,
+        });
+    }
     // a standard-mode generation pass: the last chunk's noisy queries (B = 1,
     // 240 + 32 tokens) against the whole sequence's keys, forward only:
     // split-KV by shape ("fused") against one split ("composite" column: the unsplit kernel)
