@@ -162,6 +162,81 @@ __device__ __forceinline__ bool pair_allowed(int qt, int kt, int has_mask, int w
   return qt >= 0 && kt >= 0 && (!has_mask || tag_allowed(qt, kt, window));
 }
 
+// ---------------------------------------------------------------- a query tile's walk over its key tiles
+// The key tiles [lo, hi) one 64-query tile may attend (the mask's tile test),
+// in order, K and V double-buffered in shared memory with cp.async: the
+// forward and the deterministic dQ kernel.
+template <int D, int LD, int BK>
+struct KvWalk {
+  const bf16 *K, *V;
+  bf16 *sK, *sV;  // [2][BK][LD] each
+  const int* ktag;
+  TileSum qs;
+  int b, h, H, Lk, hi, has_mask, window;
+
+  __device__ __forceinline__ bool visits(int kt) const {
+    return !has_mask || tiles_may_attend(qs, tile_summary(ktag, kt * BK, BK, Lk, has_mask), window);
+  }
+  __device__ __forceinline__ int next(int kt) const {
+    while (kt < hi && !visits(kt)) kt++;
+    return kt;
+  }
+  __device__ __forceinline__ void load(int kt, int buf) const {
+    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
+    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+  }
+  // the first tile from lo, its load started (with the caller's own loads, one group)
+  __device__ __forceinline__ int start(int lo) const {
+    const int cur = next(lo);
+    if (cur < hi) load(cur, 0);
+    cp_async_commit();
+    return cur;
+  }
+  // iteration `it` on tile `cur`: the next tile's load started into the other
+  // buffer, this one's waited for; returns the next tile
+  __device__ __forceinline__ int step(int cur, int it) const {
+    const int nxt = next(cur + 1);
+    if (nxt < hi) load(nxt, (it + 1) & 1);
+    cp_async_commit();
+    cp_async_wait<1>();
+    __syncthreads();
+    return nxt;
+  }
+  __device__ __forceinline__ const bf16* k(int it) const { return sK + (it & 1) * BK * LD; }
+  __device__ __forceinline__ const bf16* v(int it) const { return sV + (it & 1) * BK * LD; }
+};
+
+// acc (16 x BK per warp) += a (this warp's 16 rows, columns kk*16..+16) · B^T
+// over a BK-row tile B in shared memory (rows of B: keys)
+template <int NT, int LD>
+__device__ __forceinline__ void mma_abt(float (&acc)[NT][4], const uint32_t (&a)[4], const bf16* B, int kk, int lane) {
+#pragma unroll
+  for (int jj = 0; jj < NT / 2; jj++) {
+    uint32_t bb[4];
+    ldsm_x4(bb, B + (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8);
+    mma16816(acc[2 * jj], a, bb[0], bb[1]);
+    mma16816(acc[2 * jj + 1], a, bb[2], bb[3]);
+  }
+}
+
+// acc (16 x D per warp) += p (16 x BK, accumulator layout = A-operand layout) · B
+// over a BK x D tile B in shared memory (O += P V; dQ += dS K)
+template <int D, int NT, int LD>
+__device__ __forceinline__ void mma_pb(float (&acc)[D / 8][4], const float (&p)[NT][4], const bf16* B, int lane) {
+#pragma unroll
+  for (int kk = 0; kk < NT / 2; kk++) {
+    uint32_t pa[4] = {pack_bf16(p[2 * kk][0], p[2 * kk][1]), pack_bf16(p[2 * kk][2], p[2 * kk][3]),
+                      pack_bf16(p[2 * kk + 1][0], p[2 * kk + 1][1]), pack_bf16(p[2 * kk + 1][2], p[2 * kk + 1][3])};
+#pragma unroll
+    for (int dd = 0; dd < D / 16; dd++) {
+      uint32_t bb[4];
+      ldsm_x4_t(bb, B + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8);
+      mma16816(acc[2 * dd], pa, bb[0], bb[1]);
+      mma16816(acc[2 * dd + 1], pa, bb[2], bb[3]);
+    }
+  }
+}
+
 // ---------------------------------------------------------------- forward
 template <int D>
 struct FwdCfg {
@@ -190,18 +265,11 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 
   const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
   const int all_tiles = (Lk + BK - 1) / BK, per = (all_tiles + splits - 1) / splits;
-  const int kt_lo = split * per, ntiles = min(all_tiles, kt_lo + per);
-  auto visits = [&](int kt) { return !has_mask || tiles_may_attend(qs, tile_summary(ktag, kt * BK, BK, Lk, has_mask), window); };
-  auto next_tile = [&](int kt) { while (kt < ntiles && !visits(kt)) kt++; return kt; };
-  auto load_kv = [&](int kt, int buf) {
-    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
-    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
-  };
+  const int kt_lo = split * per;
+  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, min(all_tiles, kt_lo + per), has_mask, window};
 
   load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
-  int cur = next_tile(kt_lo);
-  if (cur < ntiles) load_kv(cur, 0);
-  cp_async_commit();
+  int cur = walk.start(kt_lo);
 
   const int r0 = warp * 16 + g;  // this thread's rows r0 and r0 + 8 of the tile
   const int qt0 = row_tag(qtag, q0 + r0, Lq, has_mask), qt1 = row_tag(qtag, q0 + r0 + 8, Lq, has_mask);
@@ -211,34 +279,22 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   uint32_t qf[D / 16][4];
   bool qf_loaded = false;
 
-  for (int it = 0; cur < ntiles; it++) {
-    const int nxt = next_tile(cur + 1);
-    if (nxt < ntiles) load_kv(nxt, (it + 1) & 1);
-    cp_async_commit();
-    cp_async_wait<1>();
-    __syncthreads();
+  for (int it = 0; cur < walk.hi; it++) {
+    const int nxt = walk.step(cur, it);
     if (!qf_loaded) {
 #pragma unroll
       for (int kk = 0; kk < D / 16; kk++) ldsm_x4(qf[kk], sQ + (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
       qf_loaded = true;
     }
-    const bf16* cK = sK + (it & 1) * BK * LD;
-    const bf16* cV = sV + (it & 1) * BK * LD;
+    const bf16* cK = walk.k(it);
+    const bf16* cV = walk.v(it);
     const int k0 = cur * BK;
 
     // S = Q K^T (16 x BK per warp)
     float s[NT][4];
     zero(s);
 #pragma unroll
-    for (int kk = 0; kk < D / 16; kk++) {
-#pragma unroll
-      for (int jj = 0; jj < NT / 2; jj++) {
-        uint32_t kb[4];
-        ldsm_x4(kb, cK + (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8);
-        mma16816(s[2 * jj], qf[kk], kb[0], kb[1]);
-        mma16816(s[2 * jj + 1], qf[kk], kb[2], kb[3]);
-      }
-    }
+    for (int kk = 0; kk < D / 16; kk++) mma_abt<NT, LD>(s, qf[kk], cK, kk, lane);
     // mask, scale to log2 units
     const bool all = tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask);
 #pragma unroll
@@ -292,18 +348,7 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
       o[j][3] *= a1;
     }
     // O += P V; P's accumulator layout is the A-operand layout
-#pragma unroll
-    for (int kk = 0; kk < BK / 16; kk++) {
-      uint32_t pa[4] = {pack_bf16(s[2 * kk][0], s[2 * kk][1]), pack_bf16(s[2 * kk][2], s[2 * kk][3]),
-                        pack_bf16(s[2 * kk + 1][0], s[2 * kk + 1][1]), pack_bf16(s[2 * kk + 1][2], s[2 * kk + 1][3])};
-#pragma unroll
-      for (int dd = 0; dd < D / 16; dd++) {
-        uint32_t vb[4];
-        ldsm_x4_t(vb, cV + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8);
-        mma16816(o[2 * dd], pa, vb[0], vb[1]);
-        mma16816(o[2 * dd + 1], pa, vb[2], vb[3]);
-      }
-    }
+    mma_pb<D, NT, LD>(o, s, cV, lane);
     __syncthreads();  // this buffer is refilled two tiles on
     cur = nxt;
   }
@@ -605,19 +650,11 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
   const float sl2 = scale * LOG2E;
 
   const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
-  const int ntiles = (Lk + BK - 1) / BK;
-  auto visits = [&](int kt) { return !has_mask || tiles_may_attend(qs, tile_summary(ktag, kt * BK, BK, Lk, has_mask), window); };
-  auto next_tile = [&](int kt) { while (kt < ntiles && !visits(kt)) kt++; return kt; };
-  auto load_kv = [&](int kt, int buf) {
-    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
-    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
-  };
+  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, (Lk + BK - 1) / BK, has_mask, window};
 
   load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
   load_tile<D, LD, BQ>(sdO, dO, b, h, q0, Lq, H);
-  int cur = next_tile(0);
-  if (cur < ntiles) load_kv(cur, 0);
-  cp_async_commit();
+  int cur = walk.start(0);
 
   const int r0 = warp * 16 + g;  // this thread's rows r0 and r0 + 8 of the tile
   const int qa = q0 + r0, qb = qa + 8;
@@ -629,14 +666,10 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
   float dq[ND][4];
   zero(dq);
 
-  for (int it = 0; cur < ntiles; it++) {
-    const int nxt = next_tile(cur + 1);
-    if (nxt < ntiles) load_kv(nxt, (it + 1) & 1);
-    cp_async_commit();
-    cp_async_wait<1>();
-    __syncthreads();
-    const bf16* cK = sK + (it & 1) * BK * LD;
-    const bf16* cV = sV + (it & 1) * BK * LD;
+  for (int it = 0; cur < walk.hi; it++) {
+    const int nxt = walk.step(cur, it);
+    const bf16* cK = walk.k(it);
+    const bf16* cV = walk.v(it);
     const int k0 = cur * BK;
 
     // S = Q K^T and dP = dO V^T (16 x BK per warp)
@@ -649,17 +682,8 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       const int aoff = (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8;
       ldsm_x4(qf, sQ + aoff);
       ldsm_x4(of, sdO + aoff);
-#pragma unroll
-      for (int jj = 0; jj < NT / 2; jj++) {
-        uint32_t kb[4], vb[4];
-        const int off = (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8;
-        ldsm_x4(kb, cK + off);
-        ldsm_x4(vb, cV + off);
-        mma16816(s[2 * jj], qf, kb[0], kb[1]);
-        mma16816(s[2 * jj + 1], qf, kb[2], kb[3]);
-        mma16816(dp[2 * jj], of, vb[0], vb[1]);
-        mma16816(dp[2 * jj + 1], of, vb[2], vb[3]);
-      }
+      mma_abt<NT, LD>(s, qf, cK, kk, lane);
+      mma_abt<NT, LD>(dp, of, cV, kk, lane);
     }
     // dS = P (dP - D) scale, in place of s
     const bool all = tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask);
@@ -680,18 +704,7 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       }
     }
     // dQ += dS K
-#pragma unroll
-    for (int kk = 0; kk < BK / 16; kk++) {
-      uint32_t sa[4] = {pack_bf16(s[2 * kk][0], s[2 * kk][1]), pack_bf16(s[2 * kk][2], s[2 * kk][3]),
-                        pack_bf16(s[2 * kk + 1][0], s[2 * kk + 1][1]), pack_bf16(s[2 * kk + 1][2], s[2 * kk + 1][3])};
-#pragma unroll
-      for (int dd = 0; dd < D / 16; dd++) {
-        uint32_t kb[4];
-        ldsm_x4_t(kb, cK + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8);
-        mma16816(dq[2 * dd], sa, kb[0], kb[1]);
-        mma16816(dq[2 * dd + 1], sa, kb[2], kb[3]);
-      }
-    }
+    mma_pb<D, NT, LD>(dq, s, cK, lane);
     __syncthreads();  // this buffer is refilled two tiles on
     cur = nxt;
   }

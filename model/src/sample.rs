@@ -78,21 +78,27 @@ use cache::Cache;
 pub use generate::{generate, generate_timed, load_for_inference, strip_mcp, RolloutTimes};
 pub use settings::{Conditioning, Generated, Mode, PassCounts, SampleConfig, SAMPLE_ACTION_NOISE, SAMPLE_NOISE};
 
-/// The cached text keys/values of a rollout (`Rollout::text_kv`) for the
-/// main blocks or, with `mcp`, the depth-1 MCP blocks. A free function over
-/// the field, so a commit can read it while it holds the MCP cache mutably.
-fn text_of(kv: &Option<(Vec<KeyValue>, Vec<KeyValue>)>, mcp: bool) -> BlocksText<'_> {
-    match kv {
-        Some((main, depth1)) => BlocksText::PerBlock(if mcp { depth1 } else { main }),
-        None => BlocksText::None,
-    }
+/// What a rollout makes once per block and every pass reads, for the main
+/// blocks and (parallel mode) the depth-1 MCP blocks: the projected text's
+/// cross-attention keys/values `(bx, L_text, H, Dh)` (`[cond ; uncond]` with
+/// CFG; a model with text) and the blocks' packed parameters. A field of its
+/// own, so a pass can read it while it holds a cache mutably.
+#[derive(Debug)]
+struct PerBlock {
+    text_kv: Option<(Vec<KeyValue>, Vec<KeyValue>)>,
+    consts: (Vec<BlockConsts>, Vec<BlockConsts>),
 }
 
-/// The packed parameters of the main blocks or, with `mcp`, of the depth-1
-/// MCP blocks (`Rollout::consts`), as [`text_of`] reads the text.
-fn consts_of(c: &(Vec<BlockConsts>, Vec<BlockConsts>), mcp: bool) -> Option<&[BlockConsts]> {
-    let c = if mcp { &c.1 } else { &c.0 };
-    (!c.is_empty()).then_some(c.as_slice())
+impl PerBlock {
+    /// What the main stack or, with `mcp`, the depth-1 MCP stack reads.
+    fn inputs<'a>(&'a self, mcp: bool, m: &'a TokenMod, rope: &'a RopeTable, mask: &'a AttnMask) -> BlockInputs<'a> {
+        let text = match &self.text_kv {
+            Some((main, depth1)) => BlocksText::PerBlock(if mcp { depth1 } else { main }),
+            None => BlocksText::None,
+        };
+        let c = if mcp { &self.consts.1 } else { &self.consts.0 };
+        BlockInputs { text, consts: (!c.is_empty()).then_some(c.as_slice()), m, rope, mask: Some(mask) }
+    }
 }
 
 /// One time conditioning `(1, 6, D)` as the compact modulation of `n`
@@ -144,13 +150,8 @@ pub struct Rollout<'a> {
     bx: usize,
     height: usize,
     width: usize,
-    /// The projected text's cross-attention keys/values `(bx, L_text, H, Dh)`
-    /// (`[cond ; uncond]` with CFG), once per main block and per depth-1 MCP
-    /// block (parallel mode): the text is the same in every pass.
-    text_kv: Option<(Vec<KeyValue>, Vec<KeyValue>)>,
-    /// Each main block's and (parallel mode) depth-1 MCP block's parameters
-    /// packed once for `bx` rows: every pass reads them.
-    consts: (Vec<BlockConsts>, Vec<BlockConsts>),
+    /// The text's keys/values and the packed parameters, per block.
+    per_block: PerBlock,
     actions: Actions,
     main: Cache,
     /// The depth-1 MCP blocks' cache of the context (parallel mode only).
@@ -252,8 +253,7 @@ impl<'a> Rollout<'a> {
             bx,
             height,
             width,
-            text_kv,
-            consts,
+            per_block: PerBlock { text_kv, consts },
             actions,
             main: Cache::default(),
             mcp: (cfg.mode == Mode::Parallel).then(Cache::default),
@@ -294,7 +294,7 @@ impl<'a> Rollout<'a> {
 
     /// Bytes of the text's cached cross-attention keys/values.
     pub fn text_cache_bytes(&self) -> usize {
-        self.text_kv.as_ref().map_or(0, |(a, b)| a.iter().chain(b).map(KeyValue::bytes).sum())
+        self.per_block.text_kv.as_ref().map_or(0, |(a, b)| a.iter().chain(b).map(KeyValue::bytes).sum())
     }
 
     /// Why a trajectory's CUDA graph could not be recorded, if one could not.
@@ -451,13 +451,7 @@ impl<'a> Rollout<'a> {
             (Some(c), Some(_)) => c.fusion_layers.clone(),
             _ => vec![],
         };
-        let inp = BlockInputs {
-            text: text_of(&self.text_kv, false),
-            consts: consts_of(&self.consts, false),
-            m: &mods,
-            rope: &rope,
-            mask: Some(&mask),
-        };
+        let inp = self.per_block.inputs(false, &mods, &rope, &mask);
         let run = StackRun { past: self.main.past(), collect: &collect, keep_kv: true, ..Default::default() };
         let out = run_blocks(&model.blocks, &x, &inp, &run)?;
         self.counts.main_commit += 1;
@@ -475,13 +469,7 @@ impl<'a> Rollout<'a> {
             let final_actions = (na > 0).then(|| out.hidden.narrow(1, nv, na)).transpose()?;
             let ctx = McpChain::context(fused.as_ref(), final_actions.as_ref())?;
             let mmask = cache.mask(&tags, self.cfg.window, &dev);
-            let inp = BlockInputs {
-                text: text_of(&self.text_kv, true),
-                consts: consts_of(&self.consts, true),
-                m: &mods,
-                rope: &rope,
-                mask: Some(&mmask),
-            };
+            let inp = self.per_block.inputs(true, &mods, &rope, &mmask);
             let run = StackRun { past: cache.past(), keep_kv: true, ..Default::default() };
             let mout = run_blocks(&chain.depths[0].blocks, &ctx, &inp, &run)?;
             cache.append(mout.kv, tags.clone())?;
@@ -592,13 +580,7 @@ impl<'a> Rollout<'a> {
         // --- main model on chunk i
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();
         let tokens = model.embed_video(&self.dup(x)?)?; // (bx, n, D)
-        let inp = BlockInputs {
-            text: text_of(&self.text_kv, false),
-            consts: consts_of(&self.consts, false),
-            m: &mods,
-            rope: &p.rope,
-            mask: Some(&p.mask),
-        };
+        let inp = self.per_block.inputs(false, &mods, &p.rope, &p.mask);
         let run = StackRun { past: self.main.past_for(n)?, collect: &collect, ..Default::default() };
         let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
         let v = unpatchify(&model.head.video(&out.hidden, &temb)?, c, m, h, w, ph, pw)?.to_dtype(DType::F32)?.detach();
@@ -610,13 +592,7 @@ impl<'a> Rollout<'a> {
                 let depth = &chain.depths[0];
                 let z = depth.sequence(&fused, &model.embed_video(&self.dup(xn)?)?, None)?; // (bx, n, D)
                 let cache = self.mcp.as_mut().expect("matched above");
-                let inp = BlockInputs {
-                    text: text_of(&self.text_kv, true),
-                    consts: consts_of(&self.consts, true),
-                    m: &mods,
-                    rope: rope_z,
-                    mask: Some(mmask),
-                };
+                let inp = self.per_block.inputs(true, &mods, rope_z, mmask);
                 let run = StackRun { past: cache.past_for(n)?, ..Default::default() };
                 let mout = run_blocks(&depth.blocks, &z, &inp, &run)?;
                 let vn = unpatchify(&model.head.video(&mout.hidden, &temb)?, c, m, h, w, ph, pw)?
@@ -695,7 +671,7 @@ mod tests {
         for c in [&r.main, r.mcp.as_ref().unwrap()] {
             assert!(c.kv.iter().all(|kv| !kv.k.track_op() && !kv.v.track_op()));
         }
-        let (main_text, mcp_text) = r.text_kv.as_ref().unwrap();
+        let (main_text, mcp_text) = r.per_block.text_kv.as_ref().unwrap();
         assert_eq!(
             (main_text.len(), mcp_text.len()),
             (cfg.layers, cfg.mcp.blocks_per_depth),

@@ -109,6 +109,24 @@ fn sm_count(dev: &candle_core::cuda_backend::CudaDevice) -> usize {
     })
 }
 
+/// Kernel `name` of the flash module allowed `smem` bytes of dynamic shared
+/// memory, and its launch over `tiles` tiles × `h` heads × `b` rows.
+fn tiled_kernel(
+    dev: &candle_core::cuda_backend::CudaDevice,
+    name: &str,
+    smem: usize,
+    (tiles, h, b): (usize, usize, usize),
+) -> Result<(candle_core::cuda_backend::CudaFunc, LaunchConfig)> {
+    let func = dev.get_or_load_custom_func(name, "nf_flash", FLASH_PTX)?;
+    func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
+    let cfg = LaunchConfig {
+        grid_dim: (tiles as u32, h as u32, b as u32),
+        block_dim: (THREADS, 1, 1),
+        shared_mem_bytes: smem as u32,
+    };
+    Ok((func, cfg))
+}
+
 /// One warp per row of `rows` (4 rows a block of [`THREADS`]): the combine
 /// and `D = rowsum(dO ∘ O)` kernels.
 fn warp_per_row(rows: usize) -> LaunchConfig {
@@ -206,9 +224,6 @@ impl CustomOp3 for FlashAttn {
         let (qts, qto) = slice_of!(qt, u32);
         let (kts, kto) = slice_of!(kt, u32);
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
-        let func = dev.get_or_load_custom_func(&format!("nf_flash_fwd_d{d}"), "nf_flash", FLASH_PTX)?;
-        let smem = fwd_smem(d);
-        func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
         let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sm_count(&dev));
         // SAFETY: with splits > 1 every block of the forward stores its split's D
         // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
@@ -220,11 +235,8 @@ impl CustomOp3 for FlashAttn {
             None
         };
         const NULL: u64 = 0;
-        let cfg = LaunchConfig {
-            grid_dim: ((lq.div_ceil(BQ_FWD) * splits) as u32, h as u32, b as u32),
-            block_dim: (THREADS, 1, 1),
-            shared_mem_bytes: smem as u32,
-        };
+        let (func, cfg) =
+            tiled_kernel(&dev, &format!("nf_flash_fwd_d{d}"), fwd_smem(d), (lq.div_ceil(BQ_FWD) * splits, h, b))?;
         let (hh, lqi, lki, si) = (h as i32, lq as i32, lk as i32, splits as i32);
         let mut out = out;
         let mut lse = lse;
@@ -323,15 +335,8 @@ impl CustomOp3 for FlashAttn {
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
         let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
         {
-            let func = dev.get_or_load_custom_func(&format!("nf_flash_bwd_d{d}"), "nf_flash", FLASH_PTX)?;
-            let smem = bwd_smem(d);
-            func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32)
-                .w()?;
-            let cfg = LaunchConfig {
-                grid_dim: (lk.div_ceil(BK_BWD) as u32, h as u32, b as u32),
-                block_dim: (THREADS, 1, 1),
-                shared_mem_bytes: smem as u32,
-            };
+            let (func, cfg) =
+                tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b))?;
             const NULL: u64 = 0;
             let mut bld = func.builder();
             bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
@@ -357,15 +362,8 @@ impl CustomOp3 for FlashAttn {
                 // per 64-query tile of every (head, batch) stores all D values of each
                 // of its rows below Lq, so all B·Lq·H·D values, before anything reads them.
                 let mut dq = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
-                let func = dev.get_or_load_custom_func(&format!("nf_flash_bwd_dq_d{d}"), "nf_flash", FLASH_PTX)?;
-                let smem = dq_smem(d);
-                func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32)
-                    .w()?;
-                let cfg = LaunchConfig {
-                    grid_dim: (lq.div_ceil(BQ_FWD) as u32, h as u32, b as u32),
-                    block_dim: (THREADS, 1, 1),
-                    shared_mem_bytes: smem as u32,
-                };
+                let name = format!("nf_flash_bwd_dq_d{d}");
+                let (func, cfg) = tiled_kernel(&dev, &name, dq_smem(d), (lq.div_ceil(BQ_FWD), h, b))?;
                 let mut bld = func.builder();
                 bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq);
                 bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);

@@ -3,9 +3,9 @@
 
 use candle_core::{DType, Tensor};
 
-use super::{consts_of, expand, frame_tags, text_of, Actions, PassInputs, Rollout};
+use super::{expand, frame_tags, Actions, PassInputs, Rollout};
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{run_blocks, BlockInputs, GroupMap, Positions, RopeTable, StackRun, TokenMod};
+use crate::layers::{run_blocks, GroupMap, Positions, RopeTable, StackRun, TokenMod};
 use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
 
 impl Rollout<'_> {
@@ -66,13 +66,7 @@ impl Rollout<'_> {
         let mods = TokenMod::new(expand(&tc.proj, bx, 1)?, p.groups.clone()); // one group: the chunk's actions
         let temb = expand(&tc.temb, bx, n)?;
         let tokens = model.embed_actions(&self.dup(a)?)?; // (bx, n, D)
-        let inp = BlockInputs {
-            text: text_of(&self.text_kv, false),
-            consts: consts_of(&self.consts, false),
-            m: &mods,
-            rope: &p.rope,
-            mask: Some(&p.mask),
-        };
+        let inp = self.per_block.inputs(false, &mods, &p.rope, &p.mask);
         let run = StackRun { past: self.main.past_for(n)?, ..Default::default() };
         let out = run_blocks(&model.blocks, &tokens, &inp, &run)?;
         self.counts.action_denoise += 1;
