@@ -2,7 +2,8 @@
 # The GPU convergence study (configs/study-gpu.toml, issue 34) in device
 # calls: `coordinator study --prepare` (data sets and the pretrained
 # backbone; kept in runs/study-gpu between calls on a warm machine, made
-# again, bit for bit, on a fresh one), then NF_STUDY_JOBS processes at once
+# again on a fresh one: bit for bit only with the deterministic flash
+# backward, kernels.atomic_dq = false), then NF_STUDY_JOBS processes at once
 # on the one GPU (3, then one more every 45 s while the card has idle time,
 # up to NF_STUDY_MAX_JOBS = 9), taking whole (fps, method, seed) arms from one queue —
 # frame rates in NF_STUDY_FPS order, so the first calls finish one rate's
