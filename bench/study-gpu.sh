@@ -41,7 +41,7 @@ if [ "${NF_STUDY_MPS:-1}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/nul
   if nvidia-cuda-mps-control -d && timeout 60 python3 -c '
 import ctypes, sys
 c = ctypes.CDLL("libcuda.so.1"); d = ctypes.c_int(); x = ctypes.c_void_p()
-sys.exit(c.cuInit(0) or c.cuDeviceGet(ctypes.byref(d), 0) or c.cuCtxCreate_v2(ctypes.byref(x), 0, d))'; then
+sys.exit(c.cuInit(0) or c.cuDeviceGet(ctypes.byref(d), 0) or c.cuDevicePrimaryCtxRetain(ctypes.byref(x), d))'; then
     MPS=on; trap mps_quit EXIT
   else
     mps_quit; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
