@@ -41,7 +41,8 @@ for what in ${NF_NCU:-gen train}; do
     # the fused kernels against the composite ops (the cached-attention rows: split-KV)
     check) run check-kernels 120 "$W" check-kernels; grep -E "cached|\| NO \||stopped" "$S/check-kernels.txt" >> "$S/summary.txt" ;;
     # the rollout with the forward's keys unsplit (NF_FLASH_SPLITS=1) and split by shape, graphs on
-    splits) for n in 1 auto; do
+    # (NF_SPLITS_ORDER: call [15] ran "1 auto"; the default now runs the other order)
+    splits) for n in ${NF_SPLITS_ORDER:-auto 1}; do
       export NF_FLASH_SPLITS=$n
       run "gen-splits-$n" 90 "$W" bench-generate --preset small --modes standard,parallel --cfg off \
         --json "$S/gen-splits-$n.json" && grep -E "^\| small" "$S/gen-splits-$n.txt" >> "$S/summary.txt"
