@@ -78,7 +78,7 @@ impl KeyValue {
 
     /// `[self ; kv]` for a self-attention's keys: a plain cache concatenated,
     /// a staged one with `kv` written into its slot (the same values).
-    fn with(&self, kv: &KeyValue) -> CResult<KeyValue> {
+    pub(crate) fn with(&self, kv: &KeyValue) -> CResult<KeyValue> {
         if self.slot == 0 {
             return KeyValue::cat(&[self, kv]);
         }
