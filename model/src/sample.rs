@@ -698,11 +698,21 @@ mod tests {
         let first = c.past_for(2).unwrap().unwrap()[0].clone();
         assert_eq!(first.k.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![1.0, 2.0, 3.0, 0.0, 0.0]);
         assert_eq!(c.past_for(2).unwrap().unwrap()[0].k.id(), first.k.id(), "the second pass restaged");
-        assert_eq!(c.bytes(), plain + first.bytes(), "the staged copy is counted");
+        assert_eq!(c.bytes(), first.bytes(), "the staged buffers are what the cache holds");
+        assert_eq!(
+            c.kv[0].k.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![1.0, 2.0, 3.0],
+            "a view of their front"
+        );
         // a pass writes its keys into the slot: the same values as concatenating
         let all = first.with(&kv(&[7.0, 8.0])).unwrap();
         assert_eq!(all.k.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![1.0, 2.0, 3.0, 7.0, 8.0]);
         assert!(first.with(&kv(&[7.0])).is_err(), "a pass of another size");
+        assert_eq!(
+            c.kv[0].k.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![1.0, 2.0, 3.0],
+            "the slot write left the cache"
+        );
         c.append(vec![kv(&[4.0])], tags(&[1])).unwrap();
         assert_eq!(c.bytes(), plain + 8, "the commit dropped the staged copy (one token more of k and v, f32)");
         let next = c.past_for(2).unwrap().unwrap()[0].clone();

@@ -46,6 +46,13 @@ impl KeyValue {
         Ok(Self { k: room(&self.k)?, v: room(&self.v)?, slot: n })
     }
 
+    /// A staged cache's cached tokens, without the slot: a view of the
+    /// same buffers (a plain cache: itself).
+    pub fn front(&self) -> CResult<Self> {
+        let l = self.len() - self.slot;
+        Ok(Self::new(self.k.narrow(1, 0, l)?, self.v.narrow(1, 0, l)?))
+    }
+
     /// Tokens L (a staged cache's slot included).
     pub fn len(&self) -> usize {
         self.k.dims()[1]

@@ -28,15 +28,18 @@ impl Cache {
     /// per trajectory (the cache is the same in every pass of one), so each
     /// pass writes its `n` keys/values into the slot instead of copying the
     /// whole cache again. A CUDA graph recorded over a pass reads the staged
-    /// buffers, which stay until the next commit changes the cache.
+    /// buffers, which stay until the next commit changes the cache. The
+    /// cache itself then becomes a view of their front, so the staged copy
+    /// is the only one held.
     pub(super) fn past_for(&mut self, n: usize) -> CResult<Option<&[KeyValue]>> {
         if self.tags.is_empty() {
             return Ok(None);
         }
         if self.staged.as_ref().is_none_or(|(m, _)| *m != n) {
-            self.staged = None; // the old buffers go before the new ones are made
-            let kv = self.kv.iter().map(|kv| kv.staged(n)).collect::<CResult<Vec<_>>>()?;
-            self.staged = Some((n, kv));
+            self.staged = None;
+            let staged = self.kv.iter().map(|kv| kv.staged(n)).collect::<CResult<Vec<_>>>()?;
+            self.kv = staged.iter().map(KeyValue::front).collect::<CResult<_>>()?;
+            self.staged = Some((n, staged));
         }
         Ok(self.staged.as_ref().map(|(_, kv)| kv.as_slice()))
     }
@@ -79,9 +82,10 @@ impl Cache {
         Ok(())
     }
 
-    /// Bytes of the cache and of its staged copy.
+    /// Bytes held: the staged buffers while there are (the cache is a view
+    /// of them), else the cache.
     pub(super) fn bytes(&self) -> usize {
-        let staged = self.staged.as_ref().map_or(0, |(_, kv)| kv.iter().map(KeyValue::bytes).sum());
-        self.kv.iter().map(KeyValue::bytes).sum::<usize>() + staged
+        let kv = self.staged.as_ref().map_or(&self.kv, |(_, kv)| kv);
+        kv.iter().map(KeyValue::bytes).sum()
     }
 }
