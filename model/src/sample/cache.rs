@@ -89,3 +89,61 @@ impl Cache {
         kv.iter().map(KeyValue::bytes).sum()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A trajectory's passes read one staged copy of the cache (made at the
+    /// first, the same tensor after), with zeros where each pass writes its
+    /// own tokens; a commit drops it, and the next trajectory stages again.
+    #[test]
+    fn a_trajectory_stages_the_cache_once_and_a_commit_drops_it() {
+        let dev = Device::Cpu;
+        let kv = |v: &[f32]| {
+            let t = Tensor::new(v, &dev).unwrap().reshape((1, v.len(), 1, 1)).unwrap();
+            KeyValue::new(t.clone(), t)
+        };
+        let tags = |blocks: &[i64]| blocks.iter().map(|&b| TokenTag { block: b, noisy: false }).collect::<Vec<_>>();
+        let mut c = Cache::default();
+        assert!(c.past_for(2).unwrap().is_none(), "an empty cache stages nothing");
+        c.append(vec![kv(&[1.0, 2.0, 3.0])], tags(&[0, 0, 0])).unwrap();
+        let plain = c.bytes();
+        let first = c.past_for(2).unwrap().unwrap()[0].clone();
+        assert_eq!(first.k.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![1.0, 2.0, 3.0, 0.0, 0.0]);
+        assert_eq!(c.past_for(2).unwrap().unwrap()[0].k.id(), first.k.id(), "the second pass restaged");
+        assert_eq!(c.bytes(), first.bytes(), "the staged buffers are what the cache holds");
+        assert_eq!(
+            c.kv[0].k.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![1.0, 2.0, 3.0],
+            "a view of their front"
+        );
+        // a pass writes its keys into the slot: the same values as concatenating
+        let all = first.with(&kv(&[7.0, 8.0])).unwrap();
+        assert_eq!(all.k.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![1.0, 2.0, 3.0, 7.0, 8.0]);
+        assert!(first.with(&kv(&[7.0])).is_err(), "a pass of another size");
+        assert_eq!(
+            c.kv[0].k.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![1.0, 2.0, 3.0],
+            "the slot write left the cache"
+        );
+        c.append(vec![kv(&[4.0])], tags(&[1])).unwrap();
+        assert_eq!(c.bytes(), plain + 8, "the commit dropped the staged copy (one token more of k and v, f32)");
+        let next = c.past_for(2).unwrap().unwrap()[0].clone();
+        assert_ne!(next.k.id(), first.k.id());
+        assert_eq!(next.k.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![1.0, 2.0, 3.0, 4.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn eviction_keeps_what_the_window_shows() {
+        let dev = Device::Cpu;
+        let tags: Vec<TokenTag> = [0, 1, 2, 3, 4, 5].iter().map(|&b| TokenTag { block: b, noisy: false }).collect();
+        let k = Tensor::arange(0f32, 6.0, &dev).unwrap().reshape((1, 1, 6, 1)).unwrap();
+        let k = k.transpose(1, 2).unwrap(); // (B, L, H, Dh)
+        let mut c = Cache::default();
+        c.append(vec![KeyValue::new(k.clone(), k)], tags).unwrap();
+        c.evict(6, 3).unwrap(); // queries at block ≥ 6 see blocks ≥ 3
+        assert_eq!(c.tags.iter().map(|t| t.block).collect::<Vec<_>>(), vec![3, 4, 5]);
+        assert_eq!(c.kv[0].k.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![3.0, 4.0, 5.0]);
+    }
+}
