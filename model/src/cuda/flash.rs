@@ -46,6 +46,10 @@ fn bwd_smem(d: usize) -> usize {
     (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4
 }
 
+/// A null device pointer: an argument the kernel is told not to touch (the
+/// split partials of an unsplit forward, dQ of the deterministic backward).
+const NULL: u64 = 0;
+
 /// `DqCfg::SMEM`: Q, dO and two K/V buffers (the deterministic dQ kernel).
 fn dq_smem(d: usize) -> usize {
     (2 * BQ_FWD + 4 * 64) * (d + 8) * 2
@@ -234,7 +238,6 @@ impl CustomOp3 for FlashAttn {
         } else {
             None
         };
-        const NULL: u64 = 0;
         let (func, cfg) =
             tiled_kernel(&dev, &format!("nf_flash_fwd_d{d}"), fwd_smem(d), (lq.div_ceil(BQ_FWD) * splits, h, b))?;
         let (hh, lqi, lki, si) = (h as i32, lq as i32, lk as i32, splits as i32);
@@ -337,7 +340,6 @@ impl CustomOp3 for FlashAttn {
         {
             let (func, cfg) =
                 tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b))?;
-            const NULL: u64 = 0;
             let mut bld = func.builder();
             bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
             match &mut dq {
