@@ -20,14 +20,24 @@ fn grads3(q: &Var, k: &Var, v: &Var, r: &Tensor, mask: Option<&FlashMask>) -> ca
     Ok([get(q)?, get(k)?, get(v)?])
 }
 
-/// Rows of a deterministic backward run twice: each gradient against the
-/// f32 composite's, and the second run's bits against the first's.
-fn det_rows(name: &str, det: &[[Tensor; 3]], want: [&Tensor; 3], rows: &mut Vec<Row>) -> candle_core::Result<()> {
+/// Rows of the deterministic backward (kernels.atomic_dq off) of
+/// `sum(flash(q, k, v) · r)`, run twice: each gradient against the f32
+/// composite's `want`, and the second run's bits against the first's.
+fn det_rows(
+    name: &str,
+    (q, k, v): (&Var, &Var, &Var),
+    r: &Tensor,
+    mask: Option<&FlashMask>,
+    want: [&Tensor; 3],
+    rows: &mut Vec<Row>,
+) -> candle_core::Result<()> {
+    let run = || with_atomic_dq(false, || grads3(q, k, v, r, mask));
+    let (first, second) = (run()?, run()?);
     for (i, what) in ["dq", "dk", "dv"].into_iter().enumerate() {
-        rows.push(Row::untimed(format!("{name}: {what}"), rel(&det[0][i], want[i])?, 2e-2));
+        rows.push(Row::untimed(format!("{name}: {what}"), rel(&first[i], want[i])?, 2e-2));
     }
     let mut diff = 0f64;
-    for (a, b) in det[0].iter().zip(&det[1]) {
+    for (a, b) in first.iter().zip(&second) {
         let d = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.max_all()?;
         diff = diff.max(d.to_scalar::<f64>()?);
     }
@@ -59,11 +69,6 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let r = randn(rng, &[b, l, heads, d], dev, DType::F32)?;
         let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&mask))?;
         let g = (out.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
-        // the deterministic backward (kernels.atomic_dq off), twice
-        let det = [0, 1]
-            .map(|_| with_atomic_dq(false, || grads3(&q, &k, &v, &r, Some(&mask))))
-            .into_iter()
-            .collect::<candle_core::Result<Vec<_>>>()?;
         // reference in f32 from the same bf16 inputs
         let (qf, kf, vf) = (
             q.as_tensor().to_dtype(DType::F32)?,
@@ -83,12 +88,8 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             rows.push(Row::untimed(format!("flash self-attn D={d} L={l} M={m} w={window}: {what}"), e, 2e-2));
         }
         let name = format!("flash self-attn D={d} L={l} M={m} w={window}, deterministic dQ");
-        det_rows(
-            &name,
-            &det,
-            [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()],
-            rows,
-        )?;
+        let want = [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()];
+        det_rows(&name, (&q, &k, &v), &r, Some(&mask), want, rows)?;
     }
     {
         let (b, lq, lk, h, d) = (2, 150, 77, 4, 64);
@@ -112,12 +113,8 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             let e = rel(g.get(a.as_tensor()).unwrap(), gr.get(r.as_tensor()).unwrap())?;
             rows.push(Row::untimed(format!("flash cross-attn: {what}"), e, 2e-2));
         }
-        let det = [0, 1]
-            .map(|_| with_atomic_dq(false, || grads3(&q, &k, &v, &r, None)))
-            .into_iter()
-            .collect::<candle_core::Result<Vec<_>>>()?;
         let want = [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()];
-        det_rows("flash cross-attn, deterministic dQ", &det, want, rows)?;
+        det_rows("flash cross-attn, deterministic dQ", (&q, &k, &v), &r, None, want, rows)?;
     }
     // a generation pass: the last chunk's noisy queries against every key of
     // the sequence, where the forward splits the keys (split-KV); forced
