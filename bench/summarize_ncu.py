@@ -5,6 +5,7 @@ passes or steps in the profile), calls, mean microseconds and share of the
 profiled GPU time; the longest first.
 
     python3 bench/summarize_ncu.py gen-raw.csv --per 25 [--top 40]
+    python3 bench/summarize_ncu.py train5b-raw.csv --after nf_adamw   # the timed step alone
 """
 import argparse
 import csv
@@ -47,6 +48,12 @@ def main():
     ap.add_argument("raw")
     ap.add_argument("--per", type=float, default=1.0, help="passes or steps the profile holds")
     ap.add_argument("--top", type=int, default=40)
+    ap.add_argument(
+        "--after",
+        metavar="REGEX",
+        help="only the kernels after the first one whose name matches (the warm-up step's optimizer"
+        " kernel: a timed step without the warm-up's one-off casts)",
+    )
     a = ap.parse_args()
     rows = list(csv.reader(open(a.raw, newline="")))
     head = next((i for i, r in enumerate(rows) if "Kernel Name" in r and "gpu__time_duration.sum" in r), None)
@@ -55,9 +62,16 @@ def main():
     cols = rows[head]
     name_i, dur_i = cols.index("Kernel Name"), cols.index("gpu__time_duration.sum")
     unit = rows[head + 1][dur_i] if head + 1 < len(rows) else ""
-    scale = {"nsecond": 1e-6, "usecond": 1e-3, "msecond": 1.0, "second": 1e3}.get(unit.strip())
+    # the units row: older ncu writes "nsecond"/"usecond"/"msecond", 2025's "ns"/"us"/"ms"
+    scale = {"nsecond": 1e-6, "ns": 1e-6, "usecond": 1e-3, "us": 1e-3, "msecond": 1.0, "ms": 1.0,
+             "second": 1e3, "s": 1e3}.get(unit.strip())
     body = rows[head + 1 :] if scale is None else rows[head + 2 :]
     scale = scale or 1e-6  # ncu's default unit for durations: ns
+    if a.after:
+        cut = next((i for i, r in enumerate(body) if len(r) > name_i and re.search(a.after, r[name_i])), None)
+        if cut is None:
+            sys.exit(f"{a.raw}: no kernel matches --after {a.after!r}")
+        body = body[cut + 1 :]
     total, calls = defaultdict(float), defaultdict(int)
     for r in body:
         if len(r) <= max(name_i, dur_i):
