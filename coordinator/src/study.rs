@@ -274,16 +274,35 @@ fn ensure_data(c: &StudyConfig, fps: f32) -> anyhow::Result<(PathBuf, PathBuf)> 
     Ok((out.remove(0), out.remove(0)))
 }
 
-/// What `results.jsonl` holds: one record per (fps, method, seed, step),
-/// the first where one was recorded twice; the lines that are not a record
-/// (a write cut off, an edit) are counted, not dropped in silence.
+/// What `results.jsonl` holds. Each arm's curve comes from one backbone:
+/// a study resumed on a machine whose pretraining gave other bits trains
+/// an unfinished arm again from the new backbone, and its evaluations must
+/// not be spliced onto the old ones (issue 34: an arm once held steps
+/// 500–3 000 of one backbone and 3 500–5 000 of another). The lines that
+/// are not a record (a write cut off, an edit) are counted, not dropped in
+/// silence.
 #[derive(Debug, Default)]
 struct Records {
+    /// Every evaluation read, one per (fps, method, seed, step, backbone)
+    /// (the first where one was recorded twice): what `run` resumes from.
+    all: Vec<EvalRecord>,
+    /// Each (fps, method, seed) arm's evaluations from one backbone, the one
+    /// with the most of them (a finished arm's), on a tie the one recorded
+    /// last: what the summary reports.
     recs: Vec<EvalRecord>,
+    /// Evaluations of an arm from its other backbones (left out of `recs`).
+    superseded: usize,
     /// 1-based numbers of the non-empty lines that did not parse.
     unreadable: Vec<usize>,
     /// Records of an evaluation already read (left out).
     duplicates: usize,
+}
+
+/// An evaluation's arm: (fps bits, method, seed).
+type Arm = (u32, String, u64);
+
+fn arm_of(r: &EvalRecord) -> Arm {
+    (r.fps.to_bits(), r.method.clone(), r.seed)
 }
 
 fn read_records(path: &Path) -> Records {
@@ -293,8 +312,8 @@ fn read_records(path: &Path) -> Records {
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         match serde_json::from_str::<EvalRecord>(line) {
             Ok(r) => {
-                if seen.insert((r.fps.to_bits(), r.method.clone(), r.seed, r.step)) {
-                    out.recs.push(r);
+                if seen.insert((arm_of(&r), r.step, r.backbone.clone())) {
+                    out.all.push(r);
                 } else {
                     out.duplicates += 1;
                 }
@@ -302,7 +321,38 @@ fn read_records(path: &Path) -> Records {
             Err(_) => out.unreadable.push(i + 1),
         }
     }
+    // per arm and backbone: evaluations and the position of the last one
+    let mut groups: std::collections::HashMap<(Arm, Option<String>), (usize, usize)> = Default::default();
+    for (i, r) in out.all.iter().enumerate() {
+        let g = groups.entry((arm_of(r), r.backbone.clone())).or_default();
+        *g = (g.0 + 1, i);
+    }
+    let mut best: std::collections::HashMap<Arm, (usize, usize, Option<String>)> = Default::default();
+    for ((arm, backbone), (n, last)) in groups {
+        let b = best.entry(arm).or_insert((0, 0, None));
+        if (n, last) > (b.0, b.1) {
+            *b = (n, last, backbone);
+        }
+    }
+    let (recs, other): (Vec<EvalRecord>, Vec<EvalRecord>) =
+        out.all.iter().cloned().partition(|r| best.get(&arm_of(r)).is_some_and(|b| b.2 == r.backbone));
+    (out.recs, out.superseded) = (recs, other.len());
     out
+}
+
+/// The evaluations `run` skips for one arm: every one where the arm is
+/// finished (from any backbone: whole arms carry across machines), else
+/// those recorded from `backbone`, the one this run trains from.
+fn done_steps(read: &Records, c: &StudyConfig, arm: &Arm, backbone: &Option<String>) -> Vec<u64> {
+    let steps: Vec<u64> = (c.eval_every..=c.steps).step_by(c.eval_every as usize).collect();
+    let of = |b: &Option<String>| -> Vec<u64> {
+        read.all.iter().filter(|r| &arm_of(r) == arm && &r.backbone == b).map(|r| r.step).collect()
+    };
+    let chosen = read.recs.iter().find(|r| &arm_of(r) == arm).map(|r| r.backbone.clone());
+    match chosen {
+        Some(b) if steps.iter().all(|s| of(&b).contains(s)) => steps,
+        _ => of(backbone),
+    }
 }
 
 /// Runs (or resumes) the study's selected part, then writes the summary of
@@ -311,7 +361,7 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
     only.check(c)?;
     std::fs::create_dir_all(&c.out_dir)?;
     let results = c.out_dir.join("results.jsonl");
-    let done = read_records(&results).recs;
+    let read = read_records(&results);
     let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&results)?;
     let stop = std::sync::Arc::new(nf_worker::StopFlag::default());
     let backbone = match &c.pretrain {
@@ -335,9 +385,9 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
         for method in c.method.iter().filter(|m| Selection::has(&only.methods, &m.name)) {
             for &seed in c.seeds.iter().filter(|s| Selection::has(&only.seeds, s)) {
                 let dir = c.run_dir(fps, &method.name, seed);
+                let done = done_steps(&read, c, &(fps.to_bits(), method.name.clone(), seed), &backbone_hash);
                 for step in (c.eval_every..=c.steps).step_by(c.eval_every as usize) {
-                    if done.iter().any(|r| r.fps == fps && r.method == method.name && r.seed == seed && r.step == step)
-                    {
+                    if done.contains(&step) {
                         continue;
                     }
                     let mut set = c.set.clone();

@@ -129,6 +129,12 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     md += &gain_by_fps(c, &stat, &steps);
     md += &device_time(c, recs);
     md += &provenance(recs);
+    if read.superseded > 0 {
+        md += &format!(
+            "\n{} evaluations of arms trained again from another backbone are left out: each arm's curve comes from one backbone (the one with the most evaluations).\n",
+            read.superseded
+        );
+    }
     if read.duplicates > 0 {
         md += &format!(
             "\n{} evaluations were recorded more than once; the first record of each is used.\n",

@@ -218,6 +218,83 @@ fn study_runs_train_on_the_device_they_name() {
     }
 }
 
+/// A study resumed on a machine whose pretraining gave other bits (issue
+/// 34: GPU pretraining with atomic dQ differs run to run): an arm left
+/// unfinished under the old backbone is trained again from the new one,
+/// step 500 on, never resumed at the old arm's last step, and the summary's
+/// curve of each arm comes from one backbone, never a splice of two. A
+/// finished arm is kept whatever its backbone.
+#[test]
+fn an_arm_is_never_spliced_from_two_backbones() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut c = tiny_study(tmp.path());
+    (c.steps, c.eval_every) = (2000, 500);
+    std::fs::create_dir_all(&c.out_dir).unwrap();
+    let rec = |method: &str, seed: u64, step: u64, backbone: &str| EvalRecord {
+        fps: 50.0,
+        method: method.into(),
+        seed,
+        step,
+        val_loss: 0.1,
+        rollout_mse: step as f64,
+        mse_per_chunk: vec![],
+        abnormal_ratio: None,
+        gt_abnormal_ratio: None,
+        train_seconds: 1.0,
+        step_seconds: None,
+        eval_seconds: None,
+        train_video: None,
+        train_mcp: vec![],
+        backbone: Some(backbone.into()),
+        device: None,
+    };
+    let lines: Vec<EvalRecord> = vec![
+        // baseline seed 0: finished under "old"
+        rec("baseline", 0, 500, "old"),
+        rec("baseline", 0, 1000, "old"),
+        rec("baseline", 0, 1500, "old"),
+        rec("baseline", 0, 2000, "old"),
+        // next-forcing seed 0: 3 evaluations under "old", then 2 under "new"
+        rec("next-forcing", 0, 500, "old"),
+        rec("next-forcing", 0, 1000, "old"),
+        rec("next-forcing", 0, 1500, "old"),
+        rec("next-forcing", 0, 1500, "new"),
+        rec("next-forcing", 0, 2000, "new"),
+        // baseline seed 1: 1 and 1 (the tie goes to the one recorded last)
+        rec("baseline", 1, 500, "old"),
+        rec("baseline", 1, 500, "new"),
+    ];
+    let text: String = lines.iter().map(|r| serde_json::to_string(r).unwrap() + "\n").collect();
+    std::fs::write(c.out_dir.join("results.jsonl"), text).unwrap();
+    let read = read_records(&c.out_dir.join("results.jsonl"));
+    assert_eq!((read.all.len(), read.duplicates, read.superseded), (11, 0, 3));
+    let of = |m: &str, s: u64| -> Vec<(u64, String)> {
+        read.recs
+            .iter()
+            .filter(|r| r.method == m && r.seed == s)
+            .map(|r| (r.step, r.backbone.clone().unwrap()))
+            .collect()
+    };
+    let old = |steps: &[u64]| steps.iter().map(|&s| (s, "old".to_string())).collect::<Vec<_>>();
+    assert_eq!(of("baseline", 0), old(&[500, 1000, 1500, 2000]));
+    assert_eq!(of("next-forcing", 0), old(&[500, 1000, 1500]), "no step 2000 of the other backbone spliced on");
+    assert_eq!(of("baseline", 1), vec![(500, "new".to_string())]);
+    let arm = |m: &str, s: u64| (50f32.to_bits(), m.to_string(), s);
+    let new = Some("new".to_string());
+    // under "new": the finished arm is skipped whole; the unfinished one resumes
+    // from its own evaluations under "new" only (it trains 500 and 1000 again)
+    assert_eq!(done_steps(&read, &c, &arm("baseline", 0), &new), vec![500, 1000, 1500, 2000]);
+    assert_eq!(done_steps(&read, &c, &arm("next-forcing", 0), &new), vec![1500, 2000]);
+    // under a third backbone only the finished arm is skipped
+    let third = Some("third".to_string());
+    assert_eq!(done_steps(&read, &c, &arm("next-forcing", 0), &third), Vec::<u64>::new());
+    assert_eq!(done_steps(&read, &c, &arm("baseline", 1), &third), Vec::<u64>::new());
+    // the summary says what it left out
+    summarize(&c).unwrap();
+    let md = std::fs::read_to_string(c.out_dir.join("summary.md")).unwrap();
+    assert!(md.contains("3 evaluations of arms trained again from another backbone are left out"), "{md}");
+}
+
 #[test]
 fn detectable_difference_follows_the_normal_approximation() {
     // 3 seeds of spread 0.01: 2.8 · √(2/3) · 0.01 = 0.022862
