@@ -2,8 +2,10 @@
 # The GPU convergence study (configs/study-gpu.toml, issue 34) in device
 # calls: `coordinator study --prepare` (data sets and the pretrained
 # backbone; kept in runs/study-gpu between calls on a warm machine, made
-# again on a fresh one: bit for bit only with the deterministic flash
-# backward, kernels.atomic_dq = false), then NF_STUDY_JOBS processes at once
+# again on a fresh one: bit for bit on the same kind of card with the
+# deterministic flash backward, the default since 2026-12-24; the atomic
+# one, kernels.atomic_dq = true, gave two calls two backbones), then
+# NF_STUDY_JOBS processes at once
 # on the one GPU (3, then one more every 45 s while the card has idle time,
 # up to NF_STUDY_MAX_JOBS = 9), taking whole (fps, method, seed) arms from one queue —
 # frame rates in NF_STUDY_FPS order, so the first calls finish one rate's

@@ -2,21 +2,23 @@
 //! config, applied once per process ([`configure`]) before the device is
 //! opened. The switches exist to A/B a kernel against the path it replaced
 //! (composite candle ops, candle's matmul, per-tensor launches, the driver's
-//! default pool, the deterministic flash backward); every one is on by
-//! default, and each run prints and records the values it ran with
-//! (`--print-config`, the bench's JSON).
+//! default pool; `atomic_dq` the other way round: the atomic flash backward
+//! against the deterministic one). Every one is on by default but
+//! `atomic_dq` (GPU runs are bit-identical by default), and each run prints
+//! and records the values it ran with (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
 //! device checks) takes [`KernelConfig::from_env`]: the defaults with
 //! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN` and
-//! `NF_ATOMIC_DQ` applied ("0" turns a switch off), as the device scripts
-//! set them.
+//! `NF_ATOMIC_DQ` applied ("0" turns a switch off, "1" on), as the device
+//! scripts set them.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use serde::{Deserialize, Serialize};
 
-/// The kernel switches. Off means the slower reference path, for A/B runs.
+/// The kernel switches. Off means the slower reference path, for A/B runs
+/// (`atomic_dq`: on is the faster, non-deterministic backward).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct KernelConfig {
@@ -33,17 +35,19 @@ pub struct KernelConfig {
     /// PyTorch's caching allocator does); off: the driver's default, which
     /// gives it back at every synchronisation.
     pub pool_retain: bool,
-    /// The flash backward adds each key tile's dQ into an f32 buffer with
-    /// atomics, in the order the blocks finish (as FlashAttention-2 does):
-    /// a GPU step's bits may then differ between runs. Off: the deterministic
-    /// backward, a second kernel summing dQ over the key tiles in order (S
-    /// and dP computed again), the same bits in every run.
+    /// On: the flash backward adds each key tile's dQ into an f32 buffer
+    /// with atomics, in the order the blocks finish (as FlashAttention-2
+    /// does), so a GPU step's bits may differ between runs. Off (the
+    /// default): the deterministic backward, a second kernel summing dQ over
+    /// the key tiles in order (S and dP computed again), the same bits in
+    /// every run; on an H200 the attention's forward + backward takes 1.14–1.16×
+    /// the atomic one's time (`worker check-kernels`, B = 2, L = 2 176).
     pub atomic_dq: bool,
 }
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true, atomic_dq: true }
+        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true, atomic_dq: false }
     }
 }
 
@@ -52,25 +56,24 @@ pub const ENV_VARS: [&str; 5] = ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", 
 
 impl KernelConfig {
     /// The defaults with [`ENV_VARS`] applied: a variable set to "0" turns
-    /// its switch off, any other value leaves it on.
+    /// its switch off, any other value on; an unset one leaves the default.
     pub fn from_env() -> Self {
         Self::from_vars(|name| std::env::var(name).ok())
     }
 
     /// [`Self::from_env`] over any source of variables.
     pub fn from_vars(get: impl Fn(&str) -> Option<String>) -> Self {
-        let on = |name: &str| get(name).is_none_or(|v| v != "0");
-        Self {
-            fused: on(ENV_VARS[0]),
-            linear_lt: on(ENV_VARS[1]),
-            multi_tensor: on(ENV_VARS[2]),
-            pool_retain: on(ENV_VARS[3]),
-            atomic_dq: on(ENV_VARS[4]),
-        }
+        let d = Self::default().as_array();
+        let v: Vec<bool> = ENV_VARS.iter().zip(d).map(|(name, d)| get(name).map_or(d, |v| v != "0")).collect();
+        Self::from_array(&v)
     }
 
     fn as_array(&self) -> [bool; 5] {
         [self.fused, self.linear_lt, self.multi_tensor, self.pool_retain, self.atomic_dq]
+    }
+
+    fn from_array(v: &[bool]) -> Self {
+        Self { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3], atomic_dq: v[4] }
     }
 }
 
@@ -98,7 +101,7 @@ pub fn current() -> KernelConfig {
             _ => e,
         })
         .collect();
-    KernelConfig { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3], atomic_dq: v[4] }
+    KernelConfig::from_array(&v)
 }
 
 /// How many key ranges a flash-attention forward of `blocks` query-tile
@@ -144,14 +147,18 @@ mod tests {
     }
 
     #[test]
-    fn variables_turn_switches_off_only_with_zero() {
+    fn variables_set_switches_and_unset_ones_keep_the_defaults() {
         assert_eq!(KernelConfig::from_vars(|_| None), KernelConfig::default());
         let k = KernelConfig::from_vars(|n| (n == "NF_MULTI_TENSOR").then(|| "0".to_string()));
         assert_eq!(k, KernelConfig { multi_tensor: false, ..Default::default() });
         let k = KernelConfig::from_vars(|n| (n == "NF_FUSED").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig::default());
+        // the one switch off by default: "0" leaves it off, another value turns it on
+        assert!(!KernelConfig::default().atomic_dq);
         let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "0".to_string()));
-        assert_eq!(k, KernelConfig { atomic_dq: false, ..Default::default() });
+        assert_eq!(k, KernelConfig::default());
+        let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "1".to_string()));
+        assert_eq!(k, KernelConfig { atomic_dq: true, ..Default::default() });
     }
 
     #[test]

@@ -463,6 +463,7 @@ pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result
     rows.push(("grad (all parameters)".to_string(), (num_all / den_all.max(1e-30)).sqrt()));
     let mut out: Vec<CheckRow> =
         rows.into_iter().map(|(what, e)| CheckRow { what, rel_err: e, tol, ok: e <= tol }).collect();
+    out.push(step_twice(&obj, &dev_model, &dbatch, &ddraws, vd.total, &gd)?);
     out.push(CheckRow {
         what: format!("grad, worst non-negligible tensor ({}) — informational", worst.0),
         rel_err: worst.1,
@@ -479,6 +480,40 @@ pub fn check_device(device: &Device, dtype: DType, tol: f64) -> nf_model::Result
     }
     out.extend(check_rollouts(&cfg, device, dtype, tol)?);
     Ok(out)
+}
+
+/// The same step on the device again (a new graph, the same inputs and
+/// draws): its loss and every parameter's gradient against the first
+/// run's, bit for bit. With the default kernels (the deterministic flash
+/// backward) the largest difference must be 0; with `kernels.atomic_dq` on
+/// it is reported, not judged (the atomic dQ may add in another order).
+fn step_twice(
+    obj: &Objective,
+    model: &WanModel,
+    batch: &Batch,
+    draws: &nf_model::StepDraws,
+    total: f64,
+    grads: &candle_core::backprop::GradStore,
+) -> nf_model::Result<CheckRow> {
+    let again = obj.forward_train(model, batch, draws)?;
+    let mut diff = (again.values()?.total - total).abs();
+    let g2 = again.backward()?;
+    for (_, v) in model.params.vars().iter() {
+        if let (Some(a), Some(b)) = (grads.get(v.as_tensor()), g2.get(v.as_tensor())) {
+            let d = (a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            diff = diff.max(d as f64);
+        }
+    }
+    let atomic = nf_model::kernels::current().atomic_dq;
+    Ok(CheckRow {
+        what: format!(
+            "the device step twice: loss and every gradient, max |Δ| (kernels.atomic_dq = {atomic}{})",
+            if atomic { ", informational" } else { "" }
+        ),
+        rel_err: diff,
+        tol: 0.0,
+        ok: atomic || diff == 0.0,
+    })
 }
 
 /// `t` as f32 on the host, for comparing a device's result with another.
@@ -573,6 +608,17 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> candle_core::Result<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The device check's rows run on any device: on the CPU (f32) against
+    /// itself every row holds, the step-twice row included, whose two runs
+    /// build their graphs anew (on the CPU a run is bit-identical).
+    #[test]
+    fn the_device_check_runs_against_itself_on_the_cpu() {
+        let rows = check_device(&Device::Cpu, DType::F32, 1e-5).unwrap();
+        let twice = rows.iter().find(|r| r.what.starts_with("the device step twice")).expect("a step-twice row");
+        assert!(twice.ok && twice.rel_err == 0.0 && twice.what.contains("atomic_dq = false"), "{twice:?}");
+        assert!(rows.iter().all(|r| r.ok), "{rows:?}");
+    }
 
     /// `--profile-ops` times the forward by primitive and the backward by op
     /// kind, and leaves both profilers off afterwards; the timed steps are
