@@ -21,7 +21,10 @@
 # (`bench/summarize_ncu.py FILE --per N`: per kernel name, milliseconds per
 # pass or step, calls, mean, share).
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b"] bash bench/profile-kernels.sh
+# - grid: the wan5b 4-layer bench with candle's element-wise launches capped
+#   (the default) and stock (NF_ELEMENTWISE_GRID=stock), no profiler.
+#
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -57,6 +60,14 @@ for what in ${NF_NCU:-gen train}; do
     # the GPU-bound training step of issue 30's targets (wan5b width, 4 layers, B = 4)
     train5b) run ncu-train5b 240 "${PROF[@]}" -o "$REP/train5b" "$W" bench --preset wan5b --layers 4 --batch 4 \
       --warmup 1 --steps 1 && export_raw train5b 2 ;;
+    # candle's element-wise launches capped at 4 blocks an SM (vendored candle, the
+    # default) against the stock grid (NF_ELEMENTWISE_GRID=stock), the timed bench of
+    # issue 30's GPU-bound step, capped first
+    grid) for g in capped stock; do
+      if [ "$g" = stock ]; then export NF_ELEMENTWISE_GRID=stock; else unset NF_ELEMENTWISE_GRID; fi
+      run "grid-$g" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
+        --json "$S/grid-$g.json" && grep -E "^\| wan5b" "$S/grid-$g.txt" | sed "s/^/$g: /" >> "$S/summary.txt"
+    done; unset NF_ELEMENTWISE_GRID ;;
     *) log "unknown profile $what" ;;
   esac
 done
