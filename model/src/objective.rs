@@ -22,8 +22,8 @@ use crate::config::ObjectiveConfig;
 use crate::draws::{Batch, BatchDims, NoiseDraw, StepDraws};
 use crate::error::Result;
 use crate::layers::{
-    run_blocks, unpatchify, BlockInputs, BlocksText, ConditionEmbedder, Positions, RopeTable, StackOut, StackRun,
-    TokenMod,
+    run_blocks, unpatchify, BlockInputs, BlocksText, ConditionEmbedder, HeadTime, Positions, RopeTable, StackOut,
+    StackRun, TokenMod,
 };
 use crate::mask::{AttnMask, SequenceLayout};
 use crate::mcp::{future_rope, ChainInputs, ChunkShift, DepthInput, McpChain};
@@ -156,34 +156,26 @@ fn weights(
     per_frame(w, dims, video, device)
 }
 
-/// Expands per-frame rows `(B, F, …)` to tokens `(B, F·per_frame, …)`.
-fn expand_frames(x: &Tensor, per_frame: usize) -> CResult<Tensor> {
-    let mut dims = x.dims().to_vec();
-    let (b, f) = (dims[0], dims[1]);
-    let rest = dims.split_off(2);
-    let mut bshape = vec![b, f, per_frame];
-    bshape.extend(&rest);
-    let mut out = vec![b, f * per_frame];
-    out.extend(&rest);
-    x.unsqueeze(2)?.broadcast_as(bshape)?.reshape(out) // (B, F·pf, …)
-}
-
-/// Time conditioning of a stream from per-(sample, frame) timesteps:
-/// `temb` expanded to its tokens `(B, F·pf, D)` (for the head), and the
-/// block modulation per frame (`(B, F, 6, D)`, groups of `pf` tokens).
-fn stream_time(emb: &ConditionEmbedder, t: &[f64], dims: &BatchDims, per_frame: usize) -> CResult<(Tensor, TokenMod)> {
+/// Time conditioning of a stream from per-(sample, frame) timesteps: the
+/// head's `temb (B, F, D)` and the block modulation (`(B, F, 6, D)`), both
+/// per frame, over the same groups of `pf` tokens.
+fn stream_time(
+    emb: &ConditionEmbedder,
+    t: &[f64],
+    dims: &BatchDims,
+    per_frame: usize,
+) -> CResult<(HeadTime, TokenMod)> {
     let tc = emb.time(t)?;
     let (b, f) = (dims.batch, dims.frames);
     let d = tc.temb.dims()[1];
-    let temb = expand_frames(&tc.temb.reshape((b, f, d))?, per_frame)?;
     let proj = TokenMod::uniform(tc.proj.reshape((b, f, 6, d))?, per_frame)?;
-    Ok((temb, proj))
+    Ok((HeadTime { temb: tc.temb.reshape((b, f, d))?, groups: proj.groups.clone() }, proj))
 }
 
 /// The action stream of a training sequence: its head's time embedding, the
 /// velocity target, the draw (for the loss weights) and the real-channel mask.
 struct ActionStream {
-    temb: Tensor,
+    temb: HeadTime,
     target: Tensor,
     draw: NoiseDraw,
     channel_mask: Option<Tensor>,
@@ -204,7 +196,7 @@ struct TrainSequence {
     mask: AttnMask,
     /// The projected text (with text dropout applied).
     text: Option<Tensor>,
-    temb_video: Tensor,
+    temb_video: HeadTime,
     video_target: Tensor,
     actions: Option<ActionStream>,
 }

@@ -308,10 +308,22 @@ pub fn ln_modulate_mod(x: &Tensor, e: &BlockMod, ish: usize, isc: usize, eps: f6
     if crate::cuda::enabled_for(x) {
         return profile::scope("ln_modulate", x.device(), || {
             let op = crate::cuda::fused::LnMod::new(ish, isc, eps, x.dims()[1], group_index(e)?);
-            x.contiguous()?.apply_op2(&e.e, op)
+            x.contiguous()?.apply_op2(&six_slots(&e.e)?, op)
         });
     }
     ln_modulate(x, &e.slot(ish)?, &e.slot(isc)?, eps)
+}
+
+/// `e (B, G, S, D)` with its slots padded by zeros to the six the fused
+/// modulation kernels index (the head's modulation has two).
+#[cfg(feature = "cuda")]
+fn six_slots(e: &Tensor) -> Result<Tensor> {
+    let (b, g, s, d) = e.dims4()?;
+    match s {
+        6 => Ok(e.clone()),
+        1..6 => Tensor::cat(&[e, &Tensor::zeros((b, g, 6 - s, d), e.dtype(), e.device())?], 2)?.contiguous(),
+        _ => candle_core::bail!("a modulation of {s} slots (the fused kernels index at most 6)"),
+    }
 }
 
 /// `x + y·e[ig]` with a block's compact modulation.

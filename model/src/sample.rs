@@ -60,8 +60,8 @@ use candle_core::{DType, Result as CResult, Tensor};
 
 use crate::error::{expect_shape, ModelError, Result};
 use crate::layers::{
-    run_blocks, unpatchify, BlockConsts, BlockInputs, BlocksText, GroupMap, KeyValue, Positions, RopeTable, StackRun,
-    TimeCond, TokenMod, WanBlock,
+    run_blocks, unpatchify, BlockConsts, BlockInputs, BlocksText, GroupMap, HeadTime, KeyValue, Positions, RopeTable,
+    StackRun, TimeCond, TokenMod, WanBlock,
 };
 use crate::mask::{frame_tags, AttnMask};
 use crate::mcp::{future_rope, McpChain};
@@ -575,7 +575,7 @@ impl<'a> Rollout<'a> {
         // the chunk's tokens are one modulation group; its map (and the device
         // copies it makes) is the trajectory's, so a recorded pass uploads nothing
         let mods = TokenMod::new(expand(&tc.proj, bx, 1)?, p.groups.clone()); // (bx, 1, 6, D)
-        let temb = expand(&tc.temb, bx, n)?; // (bx, n, D)
+        let temb = HeadTime { temb: expand(&tc.temb, bx, 1)?, groups: p.groups.clone() }; // (bx, 1, D)
 
         // --- main model on chunk i
         let collect = chain.map(|c| c.fusion_layers.clone()).unwrap_or_default();

@@ -82,7 +82,7 @@ fn reference_branch(
     let (hid, collected) = (main.hidden, main.collected);
     let at = i * m * hw;
     let n = m * hw;
-    let v = model.head.video(&hid.narrow(1, at, n).unwrap(), &expand(&tn.temb, b, n)).unwrap();
+    let v = model.head.video(&hid.narrow(1, at, n).unwrap(), &per_token_time(&tn.temb, b, n)).unwrap();
     let v = unpatchify(&v, c, m, h, w, 2, 2).unwrap();
 
     let v_next = x_next.map(|xn| {
@@ -110,7 +110,7 @@ fn reference_branch(
         let mk = TokenMod::uniform(mk, 1).unwrap();
         let inp = BlockInputs { text, m: &mk, rope: &rope_k, mask: Some(&mask), consts: None };
         let out = run_blocks(&depth.blocks, &seq, &inp, &StackRun::default()).unwrap().hidden;
-        let vn = model.head.video(&out.narrow(1, at, n).unwrap(), &expand(&tn.temb, b, n)).unwrap();
+        let vn = model.head.video(&out.narrow(1, at, n).unwrap(), &per_token_time(&tn.temb, b, n)).unwrap();
         unpatchify(&vn, c, m, h, w, 2, 2).unwrap()
     });
     (v, v_next)

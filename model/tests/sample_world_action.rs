@@ -65,7 +65,7 @@ fn reference_action_velocity(
     let hid = run_blocks(&model.blocks, &x, &inp, &StackRun::default()).unwrap().hidden;
     let n = m * a_pf;
     let at = 2 * nv + (f - m) * a_pf;
-    let v = model.head.action(&hid.narrow(1, at, n).unwrap(), &expand(&tan.temb, b, n)).unwrap();
+    let v = model.head.action(&hid.narrow(1, at, n).unwrap(), &per_token_time(&tan.temb, b, n)).unwrap();
     v.reshape((b, m, a_pf, cfg.action_dim)).unwrap()
 }
 

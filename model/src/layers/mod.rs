@@ -19,7 +19,7 @@ pub mod rope3d;
 pub use attention::{Attention, CrossText, KeyValue};
 pub use block::{run_blocks, BlockConsts, BlockInputs, BlocksText, StackOut, StackRun, WanBlock};
 pub use embeddings::{patchify, sinusoidal, unpatchify, ConditionEmbedder, TimeCond};
-pub use head::Head;
+pub use head::{Head, HeadTime};
 pub use linear::Linear;
 pub use modulation::{BlockMod, GroupMap, TokenMod};
 pub use rope3d::{Positions, RopeTable};

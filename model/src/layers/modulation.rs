@@ -143,6 +143,13 @@ impl BlockMod {
         Ok(Self { e, groups: m.groups.clone(), per_token: OnceLock::new() })
     }
 
+    /// A modulation already combined, `e (B, G, S, D)` f32 with `S` slots
+    /// (the head's two: shift, scale; [`crate::ops::ln_modulate_mod`] pads
+    /// them to the fused kernel's six).
+    pub fn from_e(e: Tensor, groups: Arc<GroupMap>) -> Self {
+        Self { e, groups, per_token: OnceLock::new() }
+    }
+
     /// Slot `i` per token, `(B, L, D)` (composite path).
     pub fn slot(&self, i: usize) -> Result<Tensor> {
         let pt = match self.per_token.get() {

@@ -5,7 +5,7 @@ use candle_core::{DType, Tensor};
 
 use super::{expand, frame_tags, Actions, PassInputs, Rollout};
 use crate::error::{expect_shape, ModelError, Result};
-use crate::layers::{run_blocks, GroupMap, Positions, RopeTable, StackRun, TokenMod};
+use crate::layers::{run_blocks, GroupMap, HeadTime, Positions, RopeTable, StackRun, TokenMod};
 use crate::schedule::{euler_sigmas, TIMESTEP_SCALE};
 
 impl Rollout<'_> {
@@ -64,7 +64,7 @@ impl Rollout<'_> {
         }
         let p = self.pass_inputs.as_ref().expect("built above");
         let mods = TokenMod::new(expand(&tc.proj, bx, 1)?, p.groups.clone()); // one group: the chunk's actions
-        let temb = expand(&tc.temb, bx, n)?;
+        let temb = HeadTime { temb: expand(&tc.temb, bx, 1)?, groups: p.groups.clone() };
         let tokens = model.embed_actions(&self.dup(a)?)?; // (bx, n, D)
         let inp = self.per_block.inputs(false, &mods, &p.rope, &p.mask);
         let run = StackRun { past: self.main.past_for(n)?, ..Default::default() };

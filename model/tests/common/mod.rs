@@ -66,6 +66,13 @@ pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
 }
 
 /// `(1, …)` conditioning over `(b, n, …)` tokens.
+/// The head's time embedding `temb (1, D)` for each of `n` tokens, one
+/// group per token (as these references' block modulation).
+pub fn per_token_time(temb: &Tensor, b: usize, n: usize) -> nf_model::layers::HeadTime {
+    let groups = nf_model::layers::GroupMap::new(vec![1; n], temb.device());
+    nf_model::layers::HeadTime { temb: expand(temb, b, n), groups }
+}
+
 pub fn expand(t: &Tensor, b: usize, n: usize) -> Tensor {
     let mut shape = vec![b, n];
     shape.extend(&t.dims()[1..]);
