@@ -100,8 +100,14 @@ mod tests {
         let t = HeadTime { temb: temb.as_tensor().clone(), groups: GroupMap::new(vec![pf; f], &dev) };
         let got = head.modulate(&x, &t).unwrap();
         // the per-token formula, as the head computed it before
-        let per_token =
-            temb.as_tensor().unsqueeze(2).unwrap().broadcast_as((b, f, pf, d)).unwrap().reshape((b, f * pf, d)).unwrap();
+        let per_token = temb
+            .as_tensor()
+            .unsqueeze(2)
+            .unwrap()
+            .broadcast_as((b, f, pf, d))
+            .unwrap()
+            .reshape((b, f * pf, d))
+            .unwrap();
         let table = &head.scale_shift_table;
         let shift = per_token.broadcast_add(&table.narrow(1, 0, 1).unwrap().reshape((1, 1, d)).unwrap()).unwrap();
         let scale = per_token.broadcast_add(&table.narrow(1, 1, 1).unwrap().reshape((1, 1, d)).unwrap()).unwrap();
