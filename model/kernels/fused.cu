@@ -137,33 +137,72 @@ __device__ void ln_mod_bwd_dx(const T* x, const float* e, const uint32_t* row_gr
 // One thread per column over a whole group gave wan5b's B = 1 only ~400
 // blocks of serial, latency-bound loops, and the one-group LN (cross-attention
 // norm, a 2176-token loop per thread) 24.
-#define GROUP_SLICES 32
-__device__ __forceinline__ float group_total(float (*sh)[33], float v) {
-  sh[threadIdx.y][threadIdx.x] = v;
+// The de kernels' column sums over each group's rows: block (32, S) covers
+// columns [blockIdx.x·32·V, +32·V) of group blockIdx.y of sample blockIdx.z,
+// V = 8 columns a thread where D % 8 == 0 (16-byte loads; S = 8 row slices),
+// else V = 1 (S = 32): the host's `group_cfg` makes the same choice from D.
+// Slice threadIdx.y takes rows group_start[g] + threadIdx.y + k·S; the slices'
+// sums are added in slice order (the same bits every run).
+#define GROUP_COLS 256
+template <int V, typename T>
+__device__ __forceinline__ void load_v(const T* p, float* v, bool aligned) {
+  if (V == 8 && aligned) { load8(p, v); return; }
+#pragma unroll
+  for (int k = 0; k < V; k++) v[k] = tof(p[k]);
+}
+// Thread (x, 0) gets, for its V columns, the sum over the S slices of `v`
+// (`sh`: 2 048 + 32 floats of shared memory, reused by the caller's next call).
+template <int V>
+__device__ __forceinline__ void group_total_v(float* sh, const float* v, float* t) {
+  const int w = 32 * V + 1, S = blockDim.y;
+#pragma unroll
+  for (int k = 0; k < V; k++) sh[threadIdx.y * w + threadIdx.x * V + k] = v[k];
   __syncthreads();
-  float t = 0.f;
-  for (int k = 0; k < GROUP_SLICES; k++) t += sh[k][threadIdx.x];
-  return t;
+  if (threadIdx.y == 0)
+#pragma unroll
+    for (int k = 0; k < V; k++) {
+      float s = 0.f;
+      for (int j = 0; j < S; j++) s += sh[j * w + threadIdx.x * V + k];
+      t[k] = s;
+    }
+  __syncthreads();
 }
 
 // de[b, g, ish, d] = sum_{l in g} dy; de[b, g, isc, d] = sum_{l in g} dy * xhat.
+template <int V, typename T>
+__device__ void ln_mod_bwd_de_v(const T* x, const T* dy, const float* mean_in, const float* rstd_in,
+                                const uint32_t* group_start, float* de, int L, int G, int D, int ish, int isc) {
+  const int S = blockDim.y, d0 = (blockIdx.x * 32 + threadIdx.x) * V, g = blockIdx.y, b = blockIdx.z;
+  const bool aligned = al16(x) && al16(dy);
+  float s0[V] = {}, s1[V] = {};
+  if (d0 < D)
+    for (uint32_t l = group_start[g] + threadIdx.y; l < group_start[g + 1]; l += S) {
+      size_t r = (size_t)b * L + l;
+      float xv[V], gv[V];
+      load_v<V>(x + r * D + d0, xv, aligned); load_v<V>(dy + r * D + d0, gv, aligned);
+      const float m = mean_in[r], rs = rstd_in[r];
+#pragma unroll
+      for (int k = 0; k < V; k++) {
+        float xh = (xv[k] - m) * rs;
+        s0[k] += gv[k]; s1[k] += gv[k] * xh;
+      }
+    }
+  __shared__ float sh[8 * GROUP_COLS + 32];
+  float t0[V], t1[V];
+  group_total_v<V>(sh, s0, t0);
+  group_total_v<V>(sh, s1, t1);
+  if (threadIdx.y == 0 && d0 < D)
+#pragma unroll
+    for (int k = 0; k < V; k++) {
+      de[((size_t)(b * G + g) * 6 + ish) * D + d0 + k] = t0[k];
+      de[((size_t)(b * G + g) * 6 + isc) * D + d0 + k] = t1[k];
+    }
+}
 template <typename T>
 __device__ void ln_mod_bwd_de(const T* x, const T* dy, const float* mean_in, const float* rstd_in, const uint32_t* group_start,
                               float* de, int L, int G, int D, int ish, int isc) {
-  int d = blockIdx.x * 32 + threadIdx.x, g = blockIdx.y, b = blockIdx.z;
-  float s0 = 0.f, s1 = 0.f;
-  if (d < D)
-    for (uint32_t l = group_start[g] + threadIdx.y; l < group_start[g + 1]; l += GROUP_SLICES) {
-      size_t r = (size_t)b * L + l;
-      float xh = (tof(x[r * D + d]) - mean_in[r]) * rstd_in[r], g_ = tof(dy[r * D + d]);
-      s0 += g_; s1 += g_ * xh;
-    }
-  __shared__ float sh[2][GROUP_SLICES][33];
-  float t0 = group_total(sh[0], s0), t1 = group_total(sh[1], s1);
-  if (threadIdx.y == 0 && d < D) {
-    de[((size_t)(b * G + g) * 6 + ish) * D + d] = t0;
-    de[((size_t)(b * G + g) * 6 + isc) * D + d] = t1;
-  }
+  if ((D & 7) == 0) ln_mod_bwd_de_v<8>(x, dy, mean_in, rstd_in, group_start, de, L, G, D, ish, isc);
+  else ln_mod_bwd_de_v<1>(x, dy, mean_in, rstd_in, group_start, de, L, G, D, ish, isc);
 }
 
 // ---------------------------------------------------------------- gated residual
@@ -210,18 +249,30 @@ __device__ void gated_bwd_dy(const T* dout, const float* e, const uint32_t* row_
   }
 }
 
+template <int V, typename T>
+__device__ void gated_bwd_de_v(const T* dout, const T* y, const uint32_t* group_start, float* de, int L, int G, int D, int ig) {
+  const int S = blockDim.y, d0 = (blockIdx.x * 32 + threadIdx.x) * V, g = blockIdx.y, b = blockIdx.z;
+  const bool aligned = al16(dout) && al16(y);
+  float s[V] = {};
+  if (d0 < D)
+    for (uint32_t l = group_start[g] + threadIdx.y; l < group_start[g + 1]; l += S) {
+      size_t r = (size_t)b * L + l;
+      float gv[V], yv[V];
+      load_v<V>(dout + r * D + d0, gv, aligned); load_v<V>(y + r * D + d0, yv, aligned);
+#pragma unroll
+      for (int k = 0; k < V; k++) s[k] += gv[k] * yv[k];
+    }
+  __shared__ float sh[8 * GROUP_COLS + 32];
+  float t[V];
+  group_total_v<V>(sh, s, t);
+  if (threadIdx.y == 0 && d0 < D)
+#pragma unroll
+    for (int k = 0; k < V; k++) de[((size_t)(b * G + g) * 6 + ig) * D + d0 + k] = t[k];
+}
 template <typename T>
 __device__ void gated_bwd_de(const T* dout, const T* y, const uint32_t* group_start, float* de, int L, int G, int D, int ig) {
-  int d = blockIdx.x * 32 + threadIdx.x, g = blockIdx.y, b = blockIdx.z;
-  float s = 0.f;
-  if (d < D)
-    for (uint32_t l = group_start[g] + threadIdx.y; l < group_start[g + 1]; l += GROUP_SLICES) {
-      size_t r = (size_t)b * L + l;
-      s += tof(dout[r * D + d]) * tof(y[r * D + d]);
-    }
-  __shared__ float sh[GROUP_SLICES][33];
-  float t = group_total(sh, s);
-  if (threadIdx.y == 0 && d < D) de[((size_t)(b * G + g) * 6 + ig) * D + d] = t;
+  if ((D & 7) == 0) gated_bwd_de_v<8>(dout, y, group_start, de, L, G, D, ig);
+  else gated_bwd_de_v<1>(dout, y, group_start, de, L, G, D, ig);
 }
 
 // ---------------------------------------------------------------- RMSNorm (+ RoPE)

@@ -58,8 +58,14 @@ pub(super) fn rows_cfg(rows: usize) -> LaunchConfig {
 
 /// (b, g, d) grid for the per-group reductions.
 pub(super) fn group_cfg(b: usize, g: usize, d: usize) -> LaunchConfig {
-    // 32 columns x 32 token slices a block (the kernels' GROUP_SLICES)
-    LaunchConfig { grid_dim: (d.div_ceil(32) as u32, g as u32, b as u32), block_dim: (32, 32, 1), shared_mem_bytes: 0 }
+    // 32 threads across the columns, 8 columns each and 8 row slices where
+    // d % 8 == 0, else 1 column and 32 slices (the kernels' `group_v`)
+    let (v, slices) = if d.is_multiple_of(8) { (8, 8) } else { (1, 32) };
+    LaunchConfig {
+        grid_dim: (d.div_ceil(32 * v) as u32, g as u32, b as u32),
+        block_dim: (32, slices, 1),
+        shared_mem_bytes: 0,
+    }
 }
 
 /// Device slice of a contiguous tensor, from its start offset.

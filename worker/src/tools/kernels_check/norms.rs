@@ -36,10 +36,12 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             1e-4,
         ));
     }
-    {
-        // groups longer than a block's 32 token slices, and D = 100 (not a multiple of the block's 32 columns)
+    // groups longer than a block's row slices, at D = 100 (one column a thread,
+    // not a multiple of the block's 32 columns) and D = 264 (8 columns a thread,
+    // not a multiple of the block's 256)
+    for dg in [100usize, 264] {
         let runs = [300usize, 77, 1000];
-        let (lg, dg) = (runs.iter().sum::<usize>(), 100usize);
+        let lg = runs.iter().sum::<usize>();
         let (idx, rg) = groups(&runs, dev)?;
         let x = Var::from_tensor(&randn(rng, &[1, lg, dg], dev, DType::F32)?)?;
         let e = Var::from_tensor(&(randn(rng, &[1, runs.len(), 6, dg], dev, DType::F32)? * 0.3)?)?;
@@ -51,7 +53,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             ops::ln_modulate(x.as_tensor(), &et.narrow(2, 3, 1)?.squeeze(2)?, &et.narrow(2, 4, 1)?.squeeze(2)?, 1e-6)?;
         let gr = (&yr * &r)?.sum_all()?.backward()?;
         rows.push(Row::untimed(
-            "LN-modulate f32, groups of 300/77/1000 tokens: de",
+            format!("LN-modulate f32, groups of 300/77/1000 tokens, D = {dg}: de"),
             rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
             1e-4,
         ));
@@ -61,7 +63,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let or = ops::gated_residual(x.as_tensor(), yv.as_tensor(), &et.narrow(2, 2, 1)?.squeeze(2)?)?;
         let gr = (&or * &r)?.sum_all()?.backward()?;
         rows.push(Row::untimed(
-            "gated residual f32, groups of 300/77/1000 tokens: de",
+            format!("gated residual f32, groups of 300/77/1000 tokens, D = {dg}: de"),
             rel(g.get(e.as_tensor()).unwrap(), gr.get(e.as_tensor()).unwrap())?,
             1e-5,
         ));
