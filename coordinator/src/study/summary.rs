@@ -127,6 +127,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     md += "\n";
     md += &power;
     md += &gain_by_fps(c, &stat, &steps);
+    md += &curve_means(c, recs, &steps);
     md += &device_time(c, recs);
     md += &provenance(recs);
     if read.superseded > 0 {
@@ -297,6 +298,73 @@ fn gain_by_fps(c: &StudyConfig, stat: &Stat<'_>, steps: &[u64]) -> String {
         md += &format!(" {grows} |\n");
     }
     md
+}
+
+/// The paper's claim is faster learning of the dynamics, and one 64-clip
+/// evaluation swings by ±20% between neighbouring steps: each finished
+/// arm's rollout MSE averaged over all its evaluations (its curve's area
+/// over the steps), per method as mean ± std over seeds and relative to the
+/// baseline's; then per backbone, the arms that started from the same
+/// weights side by side (the comparison paired by backbone).
+fn curve_means(c: &StudyConfig, recs: &[EvalRecord], steps: &[u64]) -> String {
+    // (fps, method, seed) -> (backbone, the curve's mean) for the arms with every evaluation
+    let mut arms: BTreeMap<(String, String, u64), (String, Vec<f64>)> = BTreeMap::new();
+    for r in recs.iter().filter(|r| steps.contains(&r.step)) {
+        let a = arms.entry((format!("{}", r.fps), r.method.clone(), r.seed)).or_default();
+        a.0 = r.backbone.clone().unwrap_or_else(|| "–".into());
+        a.1.push(r.rollout_mse);
+    }
+    arms.retain(|_, (_, v)| v.len() == steps.len());
+    let curve = |fps: &str, m: &str, backbone: Option<&str>| -> Vec<f64> {
+        arms.iter()
+            .filter(|((f, mm, _), (b, _))| f == fps && mm == m && backbone.is_none_or(|want| want == b))
+            .map(|(_, (_, v))| v.iter().sum::<f64>() / v.len() as f64)
+            .collect()
+    };
+    let base = &c.method[0].name;
+    let mut md = format!(
+        "\n## Rollout MSE over the whole curve\n\nEach finished arm's rollout MSE averaged over its {} evaluations (steps {}–{}), then mean ± std over seeds; relative to {base} (positive: lower, the arm is better).\n\n| fps | method | finished arms | curve mean | vs {base} |\n|---|---|---|---|---|\n",
+        steps.len(),
+        steps[0],
+        c.steps
+    );
+    let mut paired =
+        String::from("\nThe same, per backbone (arms that started from the same weights):\n\n| fps | backbone |");
+    for m in &c.method {
+        paired += &format!(" {} |", m.name);
+    }
+    paired += "\n|---|---|";
+    paired += &"---|".repeat(c.method.len());
+    paired += "\n";
+    for fps in c.fps.iter().map(|f| format!("{f}")) {
+        let b = curve(&fps, base, None);
+        for m in &c.method {
+            let v = curve(&fps, &m.name, None);
+            if v.is_empty() {
+                continue;
+            }
+            let (mean, sd) = mean_std(&v);
+            let rel = match (&m.name == base, b.is_empty()) {
+                (false, false) => format!("{:+.1}%", 100.0 * (mean_std(&b).0 - mean) / mean_std(&b).0),
+                _ => "–".into(),
+            };
+            md += &format!("| {fps} | {} | {} | {mean:.4} ± {sd:.4} | {rel} |\n", m.name, v.len());
+        }
+        let backbones: std::collections::BTreeSet<&String> =
+            arms.iter().filter(|((f, _, _), _)| f == &fps).map(|(_, (b, _))| b).collect();
+        for bb in backbones {
+            paired += &format!("| {fps} | {bb} |");
+            for m in &c.method {
+                let v = curve(&fps, &m.name, Some(bb));
+                paired += &match v.len() {
+                    0 => " – |".to_string(),
+                    n => format!(" {:.4} (n={n}) |", mean_std(&v).0),
+                };
+            }
+            paired += "\n";
+        }
+    }
+    md + &paired
 }
 
 /// `train_loss.png`: per frame rate, each arm's main video training loss

@@ -293,6 +293,10 @@ fn an_arm_is_never_spliced_from_two_backbones() {
     summarize(&c).unwrap();
     let md = std::fs::read_to_string(c.out_dir.join("summary.md")).unwrap();
     assert!(md.contains("3 evaluations of arms trained again from another backbone are left out"), "{md}");
+    // the curve means count finished arms only: baseline seed 0's (500 + 1000 + 1500 + 2000) / 4
+    assert!(md.contains("| 50 | baseline | 1 | 1250.0000 ± 0.0000 | – |"), "{md}");
+    assert!(md.contains("| 50 | old | 1250.0000 (n=1) | – |"), "{md}");
+    assert!(!md.contains("| 50 | next-forcing | 1 |"), "an unfinished arm has no curve mean: {md}");
 }
 
 #[test]
