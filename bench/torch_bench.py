@@ -435,8 +435,44 @@ def run_variant(a, v, device):
     return rec
 
 
+# Kernel classes of a profiled step, first match wins, beside bench/summarize_ncu.py's
+# for ours: cuBLAS / cuBLASLt GEMMs, attention (SDPA's flash / efficient kernels,
+# flex_attention's Triton templates), the optimizer, Inductor's fused Triton kernels,
+# copies, the rest (eager ATen element-wise kernels).
+KERNEL_CLASSES = [
+    ("GEMM", r"gemm|nvjet|cutlass|xmma|cublas|splitKreduce"),
+    ("attention", r"flash|fmha|_tem_fused|^(?!triton_).*attention"),
+    ("optimizer", r"multi_tensor_apply|adam|l2norm"),
+    ("fused (Triton)", r"^triton_"),
+    ("copies", r"(?i)copy|memcpy|memset"),
+    ("other", r""),
+]
+
+
+def kernel_table(prof):
+    """The step's device kernels from the profile, per class and the longest 15 by name (ms)."""
+    import re
+    from collections import defaultdict
+    from torch.autograd import DeviceType
+    by, count, total, n = defaultdict(float), defaultdict(int), defaultdict(float), 0
+    for e in prof.events():
+        if e.device_type != DeviceType.CUDA:
+            continue
+        ms = e.time_range.elapsed_us() / 1e3
+        klass = next(c for c, pat in KERNEL_CLASSES if re.search(pat, e.name))
+        by[klass] += ms
+        total[e.name] += ms
+        count[e.name] += 1
+        n += 1
+    top = sorted(total, key=total.get, reverse=True)[:15]
+    return {"kernels_per_step": n, "kernel_ms_per_step": sum(by.values()),
+            "kernel_ms_by_class": {c: by[c] for c, _ in KERNEL_CLASSES if c in by},
+            "kernel_top": [[k[:120], total[k], count[k]] for k in top]}
+
+
 def sync_check(step):
-    """One more step under the profiler: its host-to-device copies and host syncs."""
+    """One more step under the profiler: its host-to-device copies and host syncs, and
+    where its device time goes (`kernel_table`)."""
     from torch.profiler import ProfilerActivity, profile
     torch.cuda.synchronize()
     with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
@@ -446,7 +482,12 @@ def sync_check(step):
     htod = sum(1 for n in names if "HtoD" in n)
     syncs = sum(1 for n in names if n in ("cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaMemcpy",
                                           "cudaEventSynchronize"))
-    return {"htod_copies_per_step": htod, "syncs_per_step": syncs}
+    out = {"htod_copies_per_step": htod, "syncs_per_step": syncs}
+    try:
+        out.update(kernel_table(prof))
+    except Exception as e:  # noqa: BLE001: the table is extra; the step's timing stands without it
+        out["kernel_table_error"] = f"{type(e).__name__}: {e}"[:300]
+    return out
 
 
 # ---------------------------------------------------------------- commands
