@@ -1,4 +1,4 @@
-//! With feature `cuda`: compiles `kernels/*.cu` to PTX with nvcc (found as
+//! With feature `cuda`: compiles `kernels/*.cu` (with `kernels/common.cuh`) to PTX with nvcc (found as
 //! `$NVCC`, on `PATH`, or under `$CUDA_HOME/bin`) for `CUDA_COMPUTE_CAP`
 //! (default 90, H100/H200); the PTX is embedded and JIT-loaded by the driver.
 //! Without the feature nothing is built, so CPU builds need no CUDA toolchain.
@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-const KERNELS: &[&str] = &["flash_attn", "fused", "rng"];
+const KERNELS: &[&str] = &["flash_attn", "fused", "optim", "rng"];
 
 /// Kernels compiled without `--use_fast_math`: the generator's normals must
 /// match the host's to a few ulps (accurate `logf` / `sincosf`).
@@ -17,6 +17,8 @@ fn main() {
     for k in KERNELS {
         println!("cargo:rerun-if-changed=kernels/{k}.cu");
     }
+    // included by fused.cu and optim.cu
+    println!("cargo:rerun-if-changed=kernels/common.cuh");
     println!("cargo:rerun-if-env-changed=CUDA_COMPUTE_CAP");
     println!("cargo:rerun-if-env-changed=NVCC");
     if std::env::var_os("CARGO_FEATURE_CUDA").is_none() {

@@ -18,7 +18,7 @@ use candle_core::cuda_backend::{CudaDevice, CudaStorage, WrapErr};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
 use half::bf16;
 
-use super::{cuda_device, wrap, FUSED_PTX, THREADS};
+use super::{cuda_device, wrap, FUSED_PTX, OPTIM_PTX, THREADS};
 
 /// Token → group map of a sequence, on the device.
 #[derive(Clone, Debug)]

@@ -48,6 +48,9 @@ use candle_core::{Device, Result, Shape, Storage, Tensor};
 
 pub(crate) const FLASH_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/flash_attn.ptx"));
 pub(crate) const FUSED_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/fused.ptx"));
+/// The optimizer phase's kernels (`kernels/optim.cu`: AdamW, squared norms,
+/// the master written back), module `nf_optim`.
+pub(crate) const OPTIM_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/optim.ptx"));
 pub(crate) const RNG_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/rng.ptx"));
 
 /// Threads per block of every kernel here.

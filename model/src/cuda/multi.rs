@@ -20,7 +20,7 @@ use candle_core::cuda_backend::{CudaDevice, CudaStorage, WrapErr};
 use candle_core::{CpuStorage, DType, InplaceOp1, Layout, Result, Storage, Tensor};
 use half::bf16;
 
-use super::{cuda_device, FUSED_PTX, THREADS};
+use super::{cuda_device, OPTIM_PTX, THREADS};
 use crate::adamw::AdamWStep;
 
 static FORCED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
@@ -122,8 +122,8 @@ pub fn sumsq_parts(parts: &[Tensor]) -> Result<Option<f64>> {
     let mut out = dev.alloc_zeros::<f32>(rows)?;
     let f = dev.get_or_load_custom_func(
         &format!("nf_sumsq_rows_multi_{}", super::fused::suffix(list.dtype)?),
-        "nf_fused",
-        FUSED_PTX,
+        "nf_optim",
+        OPTIM_PTX,
     )?;
     let mut b = f.builder();
     b.arg(&list.ptrs).arg(&len).arg(&list.offs).arg(&list.np).arg(&mut out);
@@ -173,7 +173,7 @@ impl InplaceOp1 for AdamWMulti<'_> {
             None => format!("nf_adamw_multi_{g}"),
             Some(d) => format!("nf_adamw_multi_w_{g}_{}", super::fused::suffix(d.dtype)?),
         };
-        let f = dev.get_or_load_custom_func(&name, "nf_fused", FUSED_PTX)?;
+        let f = dev.get_or_load_custom_func(&name, "nf_optim", OPTIM_PTX)?;
         let o = self.op;
         let mut b = f.builder();
         b.arg(&mut st).arg(&self.list.ptrs).arg(&self.list.offs).arg(&self.list.np);
@@ -285,8 +285,8 @@ pub fn cast_into_parts(params: &[&Tensor], offsets: &[usize], src: &Tensor) -> R
     let (sa, _) = address(src, &stream)?;
     let f = dev.get_or_load_custom_func(
         &format!("nf_cast_from_f32_multi_{}", super::fused::suffix(list.dtype)?),
-        "nf_fused",
-        FUSED_PTX,
+        "nf_optim",
+        OPTIM_PTX,
     )?;
     let mut b = f.builder();
     b.arg(&list.ptrs).arg(&list.offs).arg(&list.np).arg(&sa).arg(&n);

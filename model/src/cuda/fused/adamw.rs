@@ -31,7 +31,7 @@ pub(crate) fn adamw_step(
     let off = sl.start_offset();
     let st = s.as_cuda_slice_mut::<f32>()?;
     let mut st = st.slice_mut(off..);
-    let f = dev.get_or_load_custom_func(kernel, "nf_fused", FUSED_PTX)?;
+    let f = dev.get_or_load_custom_func(kernel, "nf_optim", OPTIM_PTX)?;
     let mut b = f.builder();
     let (g32, g16);
     b.arg(&mut st);

@@ -53,7 +53,7 @@ impl candle_core::InplaceOp2 for SumsqRows {
             return Ok(());
         }
         let dev = acc.device().clone();
-        let f = dev.get_or_load_custom_func(&format!("nf_sumsq_rows_{}", suffix(x.dtype())?), "nf_fused", FUSED_PTX)?;
+        let f = dev.get_or_load_custom_func(&format!("nf_sumsq_rows_{}", suffix(x.dtype())?), "nf_optim", OPTIM_PTX)?;
         let out = acc.as_cuda_slice_mut::<f32>()?;
         let mut out = out.slice_mut(al.start_offset() + self.at..);
         let mut b = f.builder();
@@ -99,7 +99,7 @@ impl candle_core::InplaceOp2 for CastInto {
         let dev = d.device().clone();
         let src = s.as_cuda_slice::<f32>()?.slice(sl.start_offset()..);
         let name = format!("nf_cast_from_f32_{}", suffix(d.dtype())?);
-        let f = dev.get_or_load_custom_func(&name, "nf_fused", FUSED_PTX)?;
+        let f = dev.get_or_load_custom_func(&name, "nf_optim", OPTIM_PTX)?;
         let mut b = f.builder();
         with_dtype!(d.dtype(), T, {
             let dst = d.as_cuda_slice_mut::<T>()?;
