@@ -91,7 +91,7 @@ impl PartList {
     }
 }
 
-/// Values per thread in one tile of the multi-tensor AdamW (`MULTI_PER` in `fused.cu`).
+/// Values per thread in one tile of the multi-tensor AdamW (`MULTI_PER` in `optim.cu`).
 const MULTI_PER: usize = 8;
 
 fn cfg(blocks: usize, threads: u32) -> LaunchConfig {

@@ -5,7 +5,7 @@ use super::*;
 
 // ---------------------------------------------------------------- squared norms, master -> parameters
 
-/// Values per row of [`sumsq_rows`] (`SUMSQ_ROW` in `fused.cu`): 32 a
+/// Values per row of [`sumsq_rows`] (`SUMSQ_ROW` in `optim.cu`): 32 a
 /// thread, so a part of 10⁶ values is ~120 blocks, not the 16 that rows of
 /// 2¹⁶ made (too few to keep the memory busy, one part after another).
 pub const SUMSQ_ROW: usize = 1 << 13;
