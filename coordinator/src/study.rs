@@ -212,6 +212,11 @@ pub struct EvalRecord {
 }
 
 impl StudyConfig {
+    /// The steps each arm is evaluated at: every `eval_every` up to `steps`.
+    pub fn eval_steps(&self) -> Vec<u64> {
+        (self.eval_every..=self.steps).step_by(self.eval_every as usize).collect()
+    }
+
     pub fn load(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let mut c: StudyConfig = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
@@ -344,7 +349,7 @@ fn read_records(path: &Path) -> Records {
 /// finished (from any backbone: whole arms carry across machines), else
 /// those recorded from `backbone`, the one this run trains from.
 fn done_steps(read: &Records, c: &StudyConfig, arm: &Arm, backbone: &Option<String>) -> Vec<u64> {
-    let steps: Vec<u64> = (c.eval_every..=c.steps).step_by(c.eval_every as usize).collect();
+    let steps = c.eval_steps();
     let of = |b: &Option<String>| -> Vec<u64> {
         read.all.iter().filter(|r| &arm_of(r) == arm && &r.backbone == b).map(|r| r.step).collect()
     };
@@ -386,7 +391,7 @@ pub fn run(c: &StudyConfig, only: &Selection) -> anyhow::Result<()> {
             for &seed in c.seeds.iter().filter(|s| Selection::has(&only.seeds, s)) {
                 let dir = c.run_dir(fps, &method.name, seed);
                 let done = done_steps(&read, c, &(fps.to_bits(), method.name.clone(), seed), &backbone_hash);
-                for step in (c.eval_every..=c.steps).step_by(c.eval_every as usize) {
+                for step in c.eval_steps() {
                     if done.contains(&step) {
                         continue;
                     }
