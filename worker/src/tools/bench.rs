@@ -500,8 +500,7 @@ fn step_twice(
     let g2 = again.backward()?;
     for (_, v) in model.params.vars().iter() {
         if let (Some(a), Some(b)) = (grads.get(v.as_tensor()), g2.get(v.as_tensor())) {
-            let d = (a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
-            diff = diff.max(d as f64);
+            diff = diff.max(max_abs_diff(a, b)?);
         }
     }
     let atomic = nf_model::kernels::current().atomic_dq;
