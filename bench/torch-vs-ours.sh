@@ -38,6 +38,8 @@ for g in "${G[@]}"; do
 for l in sys.stdin:
     r=json.loads(l)
     if "median_step_s" in r: print("torch {attn} {compile} ckpt={checkpoint} {precision}: {ms:.1f} ms, peak alloc {pa:.1f} GiB".format(ms=1e3*r["median_step_s"], pa=r.get("peak_allocated_gib",0), **{k:r.get(k) for k in ("attn","compile","checkpoint","precision")}))
-    else: print("torch:", l.strip()[:300])' >> "$S/summary.txt" 2>&1
+    else: print("torch:", l.strip()[:300])
+    k = r.get("kernel_ms_by_class"); n = r.get("kernels_per_step")
+    if k: print("  its profiled step, kernel ms by class:", ", ".join(f"{c} {ms:.1f}" for c, ms in k.items()), f"({n} kernels)")' >> "$S/summary.txt" 2>&1
 done
 log "done"; save; cat "$S/summary.txt"
