@@ -353,9 +353,9 @@ fn done_steps(read: &Records, c: &StudyConfig, arm: &Arm, backbone: &Option<Stri
     let of = |b: &Option<String>| -> Vec<u64> {
         read.all.iter().filter(|r| &arm_of(r) == arm && &r.backbone == b).map(|r| r.step).collect()
     };
-    let chosen = read.recs.iter().find(|r| &arm_of(r) == arm).map(|r| r.backbone.clone());
+    let chosen = read.recs.iter().find(|r| &arm_of(r) == arm).map(|r| of(&r.backbone));
     match chosen {
-        Some(b) if steps.iter().all(|s| of(&b).contains(s)) => steps,
+        Some(done) if steps.iter().all(|s| done.contains(s)) => steps,
         _ => of(backbone),
     }
 }

@@ -338,14 +338,15 @@ fn curve_means(c: &StudyConfig, recs: &[EvalRecord], steps: &[u64]) -> String {
     paired += "\n";
     for fps in c.fps.iter().map(|f| format!("{f}")) {
         let b = curve(&fps, base, None);
+        let base_mean = (!b.is_empty()).then(|| mean_std(&b).0);
         for m in &c.method {
             let v = curve(&fps, &m.name, None);
             if v.is_empty() {
                 continue;
             }
             let (mean, sd) = mean_std(&v);
-            let rel = match (&m.name == base, b.is_empty()) {
-                (false, false) => format!("{:+.1}%", 100.0 * (mean_std(&b).0 - mean) / mean_std(&b).0),
+            let rel = match base_mean {
+                Some(bm) if &m.name != base => format!("{:+.1}%", 100.0 * (bm - mean) / bm),
                 _ => "–".into(),
             };
             md += &format!("| {fps} | {} | {} | {mean:.4} ± {sd:.4} | {rel} |\n", m.name, v.len());
