@@ -67,7 +67,12 @@ __device__ __forceinline__ int part_of_block(const unsigned long long* off, int 
 // grid covers the range; the launch sizes it to one tile a block): one part
 // search per tile instead of one per blockDim.x elements, and each thread
 // loads its MULTI_PER elements before it updates any, so their loads are in
-// flight together.
+// flight together. The state's loads (12 of the 14 bytes read per element)
+// do not depend on the part, so they are issued before the searches: the
+// searches' dependent L2 round trips (one thread each, the gradient's in
+// warp 0 and the destination's in warp 1 at once) run under them instead
+// of before every byte of the tile (the step was at about half of HBM's
+// bandwidth with the searches first, BENCHMARKS.md).
 #define MULTI_PER 8
 template <typename G, typename D, bool WRITE>
 __device__ void adamw_multi(float* state, const unsigned long long* ptr, const unsigned long long* off, int np,
@@ -75,22 +80,25 @@ __device__ void adamw_multi(float* state, const unsigned long long* ptr, const u
                             float b1, float b2, float eps, float wd, float bc1, float bc2, float gscale) {
   __shared__ int sp[2];
   const size_t tile = (size_t)blockDim.x * MULTI_PER;
+  const unsigned qsearch = blockDim.x > 32 ? 32 : 0; // the thread that finds the tile's first destination
   for (size_t t0 = (size_t)blockIdx.x * tile; t0 < n; t0 += (size_t)gridDim.x * tile) {
-    if (threadIdx.x == 0) {
-      sp[0] = find_part(off, np, t0);
-      if (WRITE) sp[1] = find_part(doff, dnp, t0);
+    float gv[MULTI_PER], pv[MULTI_PER], mv[MULTI_PER], vv[MULTI_PER];
+#pragma unroll
+    for (int k = 0; k < MULTI_PER; k++) {
+      size_t i = t0 + (size_t)k * blockDim.x + threadIdx.x;
+      if (i < n) { pv[k] = state[i]; mv[k] = state[n + i]; vv[k] = state[2 * n + i]; }
     }
+    if (threadIdx.x == 0) sp[0] = find_part(off, np, t0);
+    if (WRITE && threadIdx.x == qsearch) sp[1] = find_part(doff, dnp, t0);
     __syncthreads();
     int p = sp[0], q = WRITE ? sp[1] : 0;
     __syncthreads(); // every thread has read sp before the next tile's search
-    float gv[MULTI_PER], pv[MULTI_PER], mv[MULTI_PER], vv[MULTI_PER];
 #pragma unroll
     for (int k = 0; k < MULTI_PER; k++) {
       size_t i = t0 + (size_t)k * blockDim.x + threadIdx.x;
       if (i < n) {
         while (p + 1 < np && i >= off[p + 1]) p++;
         gv[k] = __fmul_rn(tof(reinterpret_cast<const G*>(ptr[p])[i - off[p]]), gscale);
-        pv[k] = state[i]; mv[k] = state[n + i]; vv[k] = state[2 * n + i];
       }
     }
 #pragma unroll
@@ -115,8 +123,10 @@ __device__ void adamw_multi(float* state, const unsigned long long* ptr, const u
   }
 ADAMW_MULTI_ENTRY(float, f32)
 ADAMW_MULTI_ENTRY(bf16, bf16g)
+// 128 threads (THREADS in model/src/cuda/mod.rs), and registers for 6 blocks an
+// SM without spilling (ptxas gave 96 a thread, 5 blocks, unbounded).
 #define ADAMW_MULTI_W_ENTRY(G, D, S)                                                                                      \
-  extern "C" __global__ void nf_adamw_multi_w_##S(float* state, const unsigned long long* ptr, const unsigned long long* off, \
+  extern "C" __global__ void __launch_bounds__(128, 6) nf_adamw_multi_w_##S(float* state, const unsigned long long* ptr, const unsigned long long* off, \
                                                   int np, const unsigned long long* dptr, const unsigned long long* doff,   \
                                                   int dnp, size_t n, float lr, float b1, float b2, float eps, float wd,     \
                                                   float bc1, float bc2, float gscale) {                                     \
