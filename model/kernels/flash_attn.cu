@@ -81,11 +81,12 @@ template <int N>
 __device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
 
 // rows x D tile of head h from (B, L, H, D) at rows r0.. into shared memory
-// with row pitch LD elements; rows past L read as zeros.
-template <int D, int LD, int ROWS>
+// with row pitch LD elements, by a block of THREADS threads; rows past L read
+// as zeros.
+template <int D, int LD, int ROWS, int THREADS = NTHREADS>
 __device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
   constexpr int VEC = D / 8;
-  for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
+  for (int i = threadIdx.x; i < ROWS * VEC; i += THREADS) {
     int r = i / VEC, c = i % VEC;
     bool ok = r0 + r < L;
     const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
@@ -165,8 +166,8 @@ __device__ __forceinline__ bool pair_allowed(int qt, int kt, int has_mask, int w
 // ---------------------------------------------------------------- a query tile's walk over its key tiles
 // The key tiles [lo, hi) one 64-query tile may attend (the mask's tile test),
 // in order, K and V double-buffered in shared memory with cp.async: the
-// forward and the deterministic dQ kernel.
-template <int D, int LD, int BK>
+// forward and the deterministic dQ kernel (blocks of THREADS threads).
+template <int D, int LD, int BK, int THREADS = NTHREADS>
 struct KvWalk {
   const bf16 *K, *V;
   bf16 *sK, *sV;  // [2][BK][LD] each
@@ -182,8 +183,8 @@ struct KvWalk {
     return kt;
   }
   __device__ __forceinline__ void load(int kt, int buf) const {
-    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
-    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+    load_tile<D, LD, BK, THREADS>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
+    load_tile<D, LD, BK, THREADS>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
   }
   // the first tile from lo, its load started (with the caller's own loads, one group)
   __device__ __forceinline__ int start(int lo) const {
@@ -238,19 +239,24 @@ __device__ __forceinline__ void mma_pb(float (&acc)[D / 8][4], const float (&p)[
 }
 
 // ---------------------------------------------------------------- forward
-template <int D>
+// W warps of 16 queries each: 4 (a 64-query tile; generation's few queries
+// spread over more blocks) or 8 (128, the wide forward: every K/V tile
+// brought into shared memory serves twice the queries, half the L2 traffic
+// of a training forward, whose K/V loads of 64-query tiles kept the
+// cross-attention at 136 TFLOP/s on an H200, BENCHMARKS.md call [18]).
+template <int D, int W = NWARPS>
 struct FwdCfg {
-  static constexpr int BQ = 16 * NWARPS, BK = 64, LD = D + 8;
+  static constexpr int BQ = 16 * W, BK = 64, LD = D + 8, THREADS = 32 * W;
   static constexpr int SMEM = (BQ + 4 * BK) * LD * 2;  // Q, 2 x (K, V)
 };
 
-template <int D>
+template <int D, int W = NWARPS>
 __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           bf16* __restrict__ O, float* __restrict__ LSE, const int* __restrict__ qtag,
                           const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq, int Lk,
                           int splits, float* __restrict__ Opart, float* __restrict__ Lpart) {
-  typedef FwdCfg<D> C;
-  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
+  typedef FwdCfg<D, W> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8, THREADS = C::THREADS;
   extern __shared__ __align__(128) unsigned char smem[];
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sK = sQ + BQ * LD;      // [2][BK][LD]
@@ -266,9 +272,9 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
   const int all_tiles = (Lk + BK - 1) / BK, per = (all_tiles + splits - 1) / splits;
   const int kt_lo = split * per;
-  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, min(all_tiles, kt_lo + per), has_mask, window};
+  const KvWalk<D, LD, BK, THREADS> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, min(all_tiles, kt_lo + per), has_mask, window};
 
-  load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
+  load_tile<D, LD, BQ, THREADS>(sQ, Q, b, h, q0, Lq, H);
   int cur = walk.start(kt_lo);
 
   const int r0 = warp * 16 + g;  // this thread's rows r0 and r0 + 8 of the tile
@@ -627,19 +633,20 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 // (dS's accumulator layout is the A-operand layout, as P's in the forward);
 // dQ stored once in bf16. Same formulas as flash_bwd's dQ; only the order
 // of the f32 sums differs (key tiles in order, not as blocks finish).
-template <int D>
+// W warps of 16 queries, as the forward (8: the wide dQ, 128-query tiles).
+template <int D, int W = NWARPS>
 struct DqCfg {
-  static constexpr int BQ = 16 * NWARPS, BK = 64, LD = D + 8;
+  static constexpr int BQ = 16 * W, BK = 64, LD = D + 8, THREADS = 32 * W;
   static constexpr int SMEM = (2 * BQ + 4 * BK) * LD * 2;  // Q, dO, 2 x (K, V)
 };
 
-template <int D>
+template <int D, int W = NWARPS>
 __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                              const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
                              bf16* __restrict__ dQ, const int* __restrict__ qtag, const int* __restrict__ ktag,
                              int has_mask, int window, float scale, int H, int Lq, int Lk) {
-  typedef DqCfg<D> C;
-  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
+  typedef DqCfg<D, W> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8, THREADS = C::THREADS;
   extern __shared__ __align__(128) unsigned char smem[];
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sdO = sQ + BQ * LD;
@@ -650,10 +657,10 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
   const float sl2 = scale * LOG2E;
 
   const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
-  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, (Lk + BK - 1) / BK, has_mask, window};
+  const KvWalk<D, LD, BK, THREADS> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, (Lk + BK - 1) / BK, has_mask, window};
 
-  load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
-  load_tile<D, LD, BQ>(sdO, dO, b, h, q0, Lq, H);
+  load_tile<D, LD, BQ, THREADS>(sQ, Q, b, h, q0, Lq, H);
+  load_tile<D, LD, BQ, THREADS>(sdO, dO, b, h, q0, Lq, H);
   int cur = walk.start(0);
 
   const int r0 = warp * 16 + g;  // this thread's rows r0 and r0 + 8 of the tile
@@ -726,6 +733,12 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       int has_mask, int window, float scale, int H, int Lq, int Lk, int splits, float* Opart, float* Lpart) {    \
     flash_fwd<DD>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart, Lpart);        \
   }                                                                                                              \
+  extern "C" __global__ void __launch_bounds__(2 * NTHREADS) nf_flash_fwd_w8_d##DD(                              \
+      const bf16* Q, const bf16* K, const bf16* V, bf16* O, float* LSE, const int* qtag, const int* ktag,        \
+      int has_mask, int window, float scale, int H, int Lq, int Lk, int splits, float* Opart, float* Lpart) {    \
+    flash_fwd<DD, 2 * NWARPS>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart,   \
+                              Lpart);                                                                            \
+  }                                                                                                              \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_d##DD(                                     \
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, float* dQ, \
       bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
@@ -736,6 +749,11 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \
       const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {          \
     flash_bwd_dq<DD>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);                 \
+  }                                                                                                              \
+  extern "C" __global__ void __launch_bounds__(2 * NTHREADS) nf_flash_bwd_dq_w8_d##DD(                           \
+      const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \
+      const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {          \
+    flash_bwd_dq<DD, 2 * NWARPS>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);     \
   }
 ENTRY(16)
 ENTRY(32)

@@ -29,6 +29,18 @@ pub struct FlashMask {
 const BQ_FWD: usize = 64;
 const BK_BWD: usize = 64;
 
+/// The query tile of the forward and of the deterministic dQ kernel:
+/// `(rows, kernel-name infix, threads)`. 128 rows of 8 warps (`_w8`) with
+/// `kernels.flash_wide` where such tiles still give every SM a block, else
+/// 64 rows of 4 warps (`FwdCfg` / `DqCfg` with W = 8 or 4).
+fn query_tile(lq: usize, h: usize, b: usize, sms: usize) -> (usize, &'static str, u32) {
+    if crate::kernels::current().flash_wide && lq.div_ceil(2 * BQ_FWD) * h * b >= sms {
+        (2 * BQ_FWD, "_w8", 2 * THREADS)
+    } else {
+        (BQ_FWD, "", THREADS)
+    }
+}
+
 fn bq_bwd(d: usize) -> usize {
     if d > 64 {
         32
@@ -37,8 +49,8 @@ fn bq_bwd(d: usize) -> usize {
     }
 }
 
-fn fwd_smem(d: usize) -> usize {
-    (BQ_FWD + 4 * 64) * (d + 8) * 2
+fn fwd_smem(d: usize, bq: usize) -> usize {
+    (bq + 4 * 64) * (d + 8) * 2
 }
 
 fn bwd_smem(d: usize) -> usize {
@@ -51,8 +63,8 @@ fn bwd_smem(d: usize) -> usize {
 const NULL: u64 = 0;
 
 /// `DqCfg::SMEM`: Q, dO and two K/V buffers (the deterministic dQ kernel).
-fn dq_smem(d: usize) -> usize {
-    (2 * BQ_FWD + 4 * 64) * (d + 8) * 2
+fn dq_smem(d: usize, bq: usize) -> usize {
+    (2 * bq + 4 * 64) * (d + 8) * 2
 }
 
 fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usize)> {
@@ -114,18 +126,20 @@ fn sm_count(dev: &candle_core::cuda_backend::CudaDevice) -> usize {
 }
 
 /// Kernel `name` of the flash module allowed `smem` bytes of dynamic shared
-/// memory, and its launch over `tiles` tiles × `h` heads × `b` rows.
+/// memory, and its launch over `tiles` tiles × `h` heads × `b` rows with
+/// blocks of `threads`.
 fn tiled_kernel(
     dev: &candle_core::cuda_backend::CudaDevice,
     name: &str,
     smem: usize,
     (tiles, h, b): (usize, usize, usize),
+    threads: u32,
 ) -> Result<(candle_core::cuda_backend::CudaFunc, LaunchConfig)> {
     let func = dev.get_or_load_custom_func(name, "nf_flash", FLASH_PTX)?;
     func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
     let cfg = LaunchConfig {
         grid_dim: (tiles as u32, h as u32, b as u32),
-        block_dim: (THREADS, 1, 1),
+        block_dim: (threads, 1, 1),
         shared_mem_bytes: smem as u32,
     };
     Ok((func, cfg))
@@ -218,8 +232,9 @@ impl CustomOp3 for FlashAttn {
         let ks = k.as_cuda_slice::<bf16>()?.slice(kl.start_offset()..);
         let vs = v.as_cuda_slice::<bf16>()?.slice(vl.start_offset()..);
         // SAFETY: uninitialised until the forward kernel below writes it: one block
-        // per 64-query tile of every (head, batch) stores all D values of each of its
-        // rows below Lq, so all B·Lq·H·D values, before anything reads them.
+        // per query tile (64 or 128 rows, `query_tile`) of every (head, batch) stores
+        // all D values of each of its rows below Lq, so all B·Lq·H·D values, before
+        // anything reads them.
         let out = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
         // SAFETY: as `out`: the same blocks store the log-sum-exp of every
         // (b, h, query < Lq) row, B·H·Lq values.
@@ -228,7 +243,8 @@ impl CustomOp3 for FlashAttn {
         let (qts, qto) = slice_of!(qt, u32);
         let (kts, kto) = slice_of!(kt, u32);
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
-        let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sm_count(&dev));
+        let (bq, wide, threads) = query_tile(lq, h, b, sm_count(&dev));
+        let splits = self.splits.count(lq.div_ceil(bq) * h * b, lk.div_ceil(64), sm_count(&dev));
         // SAFETY: with splits > 1 every block of the forward stores its split's D
         // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
         // splits·B·H·Lq values), which the combine kernel reads only after it. One
@@ -238,8 +254,13 @@ impl CustomOp3 for FlashAttn {
         } else {
             None
         };
-        let (func, cfg) =
-            tiled_kernel(&dev, &format!("nf_flash_fwd_d{d}"), fwd_smem(d), (lq.div_ceil(BQ_FWD) * splits, h, b))?;
+        let (func, cfg) = tiled_kernel(
+            &dev,
+            &format!("nf_flash_fwd{wide}_d{d}"),
+            fwd_smem(d, bq),
+            (lq.div_ceil(bq) * splits, h, b),
+            threads,
+        )?;
         let (hh, lqi, lki, si) = (h as i32, lq as i32, lk as i32, splits as i32);
         let mut out = out;
         let mut lse = lse;
@@ -251,7 +272,7 @@ impl CustomOp3 for FlashAttn {
             Some((opart, lpart)) => bld.arg(opart).arg(lpart),
             None => bld.arg(&NULL).arg(&NULL),
         };
-        // SAFETY: the arguments follow `nf_flash_fwd_d{D}`'s signature (see `cuda`'s
+        // SAFETY: the arguments follow `nf_flash_fwd[_w8]_d{D}`'s signature (see `cuda`'s
         // module doc). `check` found q, k, v contiguous bf16 (B, L, H, D) with D one of
         // the compiled widths and their shapes agreeing, so each slice holds the
         // B·L·H·D values the kernel may read (it loads rows below Lq / Lk only). The
@@ -261,8 +282,9 @@ impl CustomOp3 for FlashAttn {
         // unmasked 1-value dummy is never read. The grid has `splits` blocks per
         // query tile; with splits > 1 each writes its own range of the partials
         // (sized above) and not O or LSE, with one split O and LSE and never the
-        // (null) partials. The dynamic shared memory (`fwd_smem` = `FwdCfg::SMEM`)
-        // was allowed just above.
+        // (null) partials. The block has the threads and the dynamic shared memory
+        // (`fwd_smem` = `FwdCfg::SMEM`, allowed just above) of the tile `query_tile`
+        // chose, the kernel named for it.
         unsafe { bld.launch(cfg) }.w()?;
         if let Some((opart, lpart)) = &parts {
             let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
@@ -339,7 +361,7 @@ impl CustomOp3 for FlashAttn {
         let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
         {
             let (func, cfg) =
-                tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b))?;
+                tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b), THREADS)?;
             let mut bld = func.builder();
             bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
             match &mut dq {
@@ -361,19 +383,22 @@ impl CustomOp3 for FlashAttn {
             Some(dq) => wrap(dq, &dev, (b, lq, h, d)).to_dtype(DType::BF16)?,
             None => {
                 // SAFETY: uninitialised until the dQ kernel below writes it: one block
-                // per 64-query tile of every (head, batch) stores all D values of each
-                // of its rows below Lq, so all B·Lq·H·D values, before anything reads them.
+                // per query tile (64 or 128 rows) of every (head, batch) stores all D
+                // values of each of its rows below Lq, so all B·Lq·H·D values, before
+                // anything reads them.
                 let mut dq = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
-                let name = format!("nf_flash_bwd_dq_d{d}");
-                let (func, cfg) = tiled_kernel(&dev, &name, dq_smem(d), (lq.div_ceil(BQ_FWD), h, b))?;
+                let (bq, wide, threads) = query_tile(lq, h, b, sm_count(&dev));
+                let name = format!("nf_flash_bwd_dq{wide}_d{d}");
+                let (func, cfg) = tiled_kernel(&dev, &name, dq_smem(d, bq), (lq.div_ceil(bq), h, b), threads)?;
                 let mut bld = func.builder();
                 bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq);
                 bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-                // SAFETY: `nf_flash_bwd_dq_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
+                // SAFETY: `nf_flash_bwd_dq[_w8]_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
                 // has_mask, window, scale, H, Lq, Lk)`: the same inputs as the key-tile
                 // kernel above (shapes, tags, the forward's log-sum-exp and the row
-                // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`dq_smem` =
-                // `DqCfg::SMEM`) was allowed just above.
+                // dots), `dq` B·Lq·H·D bf16; the block's threads and dynamic shared
+                // memory (`dq_smem` = `DqCfg::SMEM`, allowed just above) are those of
+                // the tile `query_tile` chose, the kernel named for it.
                 unsafe { bld.launch(cfg) }.w()?;
                 wrap(dq, &dev, (b, lq, h, d))
             }

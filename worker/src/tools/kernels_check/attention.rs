@@ -3,13 +3,65 @@
 
 use super::*;
 
-/// `f` with `kernels.atomic_dq` set to `atomic`, the switches restored after.
-pub(super) fn with_atomic_dq<T>(atomic: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
+/// `f` with the kernel switches as `set` leaves them, restored after.
+pub(super) fn with_switches<T>(
+    set: impl FnOnce(&mut nf_model::kernels::KernelConfig),
+    f: impl FnOnce() -> candle_core::Result<T>,
+) -> candle_core::Result<T> {
     let prev = nf_model::kernels::current();
-    nf_model::kernels::configure(&nf_model::kernels::KernelConfig { atomic_dq: atomic, ..prev });
+    let mut k = prev;
+    set(&mut k);
+    nf_model::kernels::configure(&k);
     let out = f();
     nf_model::kernels::configure(&prev);
     out
+}
+
+/// `f` with `kernels.atomic_dq` set to `atomic`, the switches restored after.
+pub(super) fn with_atomic_dq<T>(atomic: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
+    with_switches(|k| k.atomic_dq = atomic, f)
+}
+
+/// `f` with the deterministic dQ and `kernels.flash_wide` set to `wide`, the
+/// switches restored after.
+pub(super) fn with_flash_wide<T>(wide: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
+    with_switches(
+        |k| {
+            k.atomic_dq = false;
+            k.flash_wide = wide;
+        },
+        f,
+    )
+}
+
+/// The output and dq, dk, dv of `sum(flash(q, k, v) · r)` with 128-query
+/// tiles (`kernels.flash_wide`) against 64-query tiles: the same sums in the
+/// same order, so the largest difference must be 0 (`name`: the shape; it
+/// must give the wide tiles every SM, or both runs take 64-query tiles).
+pub(super) fn wide_rows(
+    name: &str,
+    (q, k, v): (&Var, &Var, &Var),
+    r: &Tensor,
+    mask: Option<&FlashMask>,
+    rows: &mut Vec<Row>,
+) -> candle_core::Result<()> {
+    let run = |wide| {
+        with_flash_wide(wide, || {
+            let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), mask)?;
+            let [dq, dk, dv] = grads3(q, k, v, r, mask)?;
+            Ok([out, dq, dk, dv])
+        })
+    };
+    let (wide, narrow) = (run(true)?, run(false)?);
+    for (i, what) in ["out", "dq", "dk", "dv"].into_iter().enumerate() {
+        let d = (wide[i].to_dtype(DType::F64)? - narrow[i].to_dtype(DType::F64)?)?.abs()?.max_all()?;
+        rows.push(Row::untimed(
+            format!("{name}: {what}, 128-query tiles = 64-query (max |diff|)"),
+            d.to_scalar()?,
+            0.0,
+        ));
+    }
+    Ok(())
 }
 
 /// dq, dk, dv of `sum(flash(q, k, v) · r)`.
