@@ -71,8 +71,14 @@ __device__ __forceinline__ int part_of_block(const unsigned long long* off, int 
 // do not depend on the part, so they are issued before the searches: the
 // searches' dependent L2 round trips (one thread each, the gradient's in
 // warp 0 and the destination's in warp 1 at once) run under them instead
-// of before every byte of the tile (the step was at about half of HBM's
-// bandwidth with the searches first, BENCHMARKS.md).
+// of before every byte of the tile.
+// A whole tile of a state whose rows are 16-byte aligned (n % 4 == 0) is
+// vectorised: each thread takes MULTI_PER = 8 consecutive elements, with
+// 16-byte loads and stores of the state, and of its gradient and parameter
+// where those 8 lie in one part at a 16-byte address (else element by
+// element). The per-element arithmetic is the same on both paths, so the
+// same bits; the vectors cut the load/store instructions 4–8× (the scalar
+// step moved 2.25 TB/s on an H200, BENCHMARKS.md call [18]).
 #define MULTI_PER 8
 template <typename G, typename D, bool WRITE>
 __device__ void adamw_multi(float* state, const unsigned long long* ptr, const unsigned long long* off, int np,
@@ -81,18 +87,59 @@ __device__ void adamw_multi(float* state, const unsigned long long* ptr, const u
   __shared__ int sp[2];
   const size_t tile = (size_t)blockDim.x * MULTI_PER;
   const unsigned qsearch = blockDim.x > 32 ? 32 : 0; // the thread that finds the tile's first destination
+  const bool vstate = (n & 3) == 0 && al16(state);
   for (size_t t0 = (size_t)blockIdx.x * tile; t0 < n; t0 += (size_t)gridDim.x * tile) {
+    const bool vec = vstate && t0 + tile <= n; // the same for every thread of the block
+    const size_t i0 = t0 + (size_t)threadIdx.x * MULTI_PER; // the vector path's first element
     float gv[MULTI_PER], pv[MULTI_PER], mv[MULTI_PER], vv[MULTI_PER];
+    if (vec) {
+      load8(state + i0, pv); load8(state + n + i0, mv); load8(state + 2 * n + i0, vv);
+    } else {
 #pragma unroll
-    for (int k = 0; k < MULTI_PER; k++) {
-      size_t i = t0 + (size_t)k * blockDim.x + threadIdx.x;
-      if (i < n) { pv[k] = state[i]; mv[k] = state[n + i]; vv[k] = state[2 * n + i]; }
+      for (int k = 0; k < MULTI_PER; k++) {
+        size_t i = t0 + (size_t)k * blockDim.x + threadIdx.x;
+        if (i < n) { pv[k] = state[i]; mv[k] = state[n + i]; vv[k] = state[2 * n + i]; }
+      }
     }
     if (threadIdx.x == 0) sp[0] = find_part(off, np, t0);
     if (WRITE && threadIdx.x == qsearch) sp[1] = find_part(doff, dnp, t0);
     __syncthreads();
     int p = sp[0], q = WRITE ? sp[1] : 0;
     __syncthreads(); // every thread has read sp before the next tile's search
+    if (vec) {
+      while (p + 1 < np && i0 >= off[p + 1]) p++;
+      const G* gp = reinterpret_cast<const G*>(ptr[p]) + (i0 - off[p]);
+      if (i0 + MULTI_PER <= off[p + 1] && al16(gp)) {
+        load8(gp, gv);
+#pragma unroll
+        for (int k = 0; k < MULTI_PER; k++) gv[k] = __fmul_rn(gv[k], gscale);
+      } else {
+#pragma unroll
+        for (int k = 0; k < MULTI_PER; k++) {
+          const size_t i = i0 + k;
+          while (p + 1 < np && i >= off[p + 1]) p++;
+          gv[k] = __fmul_rn(tof(reinterpret_cast<const G*>(ptr[p])[i - off[p]]), gscale);
+        }
+      }
+#pragma unroll
+      for (int k = 0; k < MULTI_PER; k++) adamw_upd(pv[k], mv[k], vv[k], gv[k], lr, b1, b2, eps, wd, bc1, bc2);
+      store8(state + i0, pv); store8(state + n + i0, mv); store8(state + 2 * n + i0, vv);
+      if (WRITE) {
+        while (q + 1 < dnp && i0 >= doff[q + 1]) q++;
+        D* dp = reinterpret_cast<D*>(dptr[q]) + (i0 - doff[q]);
+        if (i0 + MULTI_PER <= doff[q + 1] && al16(dp)) {
+          store8(dp, pv);
+        } else {
+#pragma unroll
+          for (int k = 0; k < MULTI_PER; k++) {
+            const size_t i = i0 + k;
+            while (q + 1 < dnp && i >= doff[q + 1]) q++;
+            reinterpret_cast<D*>(dptr[q])[i - doff[q]] = fromf<D>(pv[k]);
+          }
+        }
+      }
+      continue;
+    }
 #pragma unroll
     for (int k = 0; k < MULTI_PER; k++) {
       size_t i = t0 + (size_t)k * blockDim.x + threadIdx.x;
@@ -115,14 +162,6 @@ __device__ void adamw_multi(float* state, const unsigned long long* ptr, const u
     }
   }
 }
-#define ADAMW_MULTI_ENTRY(G, S)                                                                                        \
-  extern "C" __global__ void nf_adamw_multi_##S(float* state, const unsigned long long* ptr, const unsigned long long* off, \
-                                                int np, size_t n, float lr, float b1, float b2, float eps, float wd,     \
-                                                float bc1, float bc2, float gscale) {                                    \
-    adamw_multi<G, float, false>(state, ptr, off, np, nullptr, nullptr, 0, n, lr, b1, b2, eps, wd, bc1, bc2, gscale);   \
-  }
-ADAMW_MULTI_ENTRY(float, f32)
-ADAMW_MULTI_ENTRY(bf16, bf16g)
 // 128 threads (THREADS in model/src/cuda/mod.rs), and registers for 6 blocks an
 // SM without spilling (ptxas gave 96 a thread, 5 blocks, unbounded).
 #define ADAMW_MULTI_W_ENTRY(G, D, S)                                                                                      \

@@ -30,9 +30,18 @@ impl CompositeAdamW {
 
 /// The multi-tensor optimizer kernels (one launch over many parts) against
 /// the per-part launches on the same values: the same bits (tol 0), over
-/// parts of odd sizes with an empty one; then both timed over 600 parts of
-/// 600k values (the small preset's count of parameter tensors).
+/// parts of odd sizes with an empty one, twice: a master of n % 4 = 2 values
+/// (every AdamW tile element by element) and one of n % 4 = 0 (whole tiles
+/// vectorised, parts starting off their 8-value boundaries among them); then
+/// both timed over 600 parts of 600k values (the small preset's count of
+/// parameter tensors).
 pub(super) fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    multi_rows_over(&[70_001, 0, 1, 300, 1 << 16, (1 << 17) + 3, 5], rng, dev, rows)?;
+    multi_rows_over(&[70_001, 0, 1, 300, 1 << 16, (1 << 17) + 3, 7], rng, dev, rows)
+}
+
+/// [`multi_rows`] over parts of these sizes.
+fn multi_rows_over(sizes: &[usize], rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     use nf_model::cuda::multi;
     // in f64: the squared norms come back as f64 scalars
     let maxdiff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f64> {
@@ -46,8 +55,8 @@ pub(super) fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> ca
         multi::force(None);
         maxdiff(&one?, &each?)
     };
-    let sizes = [70_001usize, 0, 1, 300, 1 << 16, (1 << 17) + 3, 5];
     let n: usize = sizes.iter().sum();
+    let np = sizes.len();
     let cut = |g: &Tensor| -> candle_core::Result<Vec<(usize, Tensor)>> {
         let mut at = 0;
         sizes
@@ -71,13 +80,17 @@ pub(super) fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> ca
             Tensor::cat(&[&o.master, &o.m, &o.v], 0)
         })?;
         rows.push(Row::untimed(
-            format!("AdamW multi-tensor = per part, {dt:?} gradients, 7 parts (max abs diff)"),
+            format!("AdamW multi-tensor = per part, {dt:?} gradients, {np} parts of {n} (max abs diff)"),
             diff,
             0.0,
         ));
         let parts: Vec<Tensor> = cut(&grads[0])?.into_iter().map(|(_, g)| g).collect();
         let diff = run_both(&mut |_| Tensor::new(&[crate::flat::sumsq_parts(&parts)?], &Device::Cpu))?;
-        rows.push(Row::untimed(format!("squared norm multi-tensor = per part, {dt:?}, 7 parts (abs diff)"), diff, 0.0));
+        rows.push(Row::untimed(
+            format!("squared norm multi-tensor = per part, {dt:?}, {np} parts of {n} (abs diff)"),
+            diff,
+            0.0,
+        ));
         let params = sizes
             .iter()
             .filter(|&&k| k > 0)
@@ -98,7 +111,7 @@ pub(super) fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> ca
         }
         let got = Tensor::cat(&params, 0)?.to_dtype(DType::F32)?;
         rows.push(Row::untimed(
-            format!("master into {dt:?} parameters, multi-tensor = to_dtype (max abs diff)"),
+            format!("master into {dt:?} parameters ({n}), multi-tensor = to_dtype (max abs diff)"),
             maxdiff(&got, &p0.to_dtype(dt)?.to_dtype(DType::F32)?)?,
             0.0,
         ));
@@ -132,7 +145,7 @@ pub(super) fn multi_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> ca
             })();
             multi::force(None);
             let (a, b) = both?;
-            rows.push(Row { what: format!("AdamW multi-tensor writing {pdt:?} parameters = AdamW, then the cast ({dt:?} gradients; state and parameters, max abs diff)"), err: maxdiff(&a, &b)?, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
+            rows.push(Row { what: format!("AdamW multi-tensor writing {pdt:?} parameters = AdamW, then the cast ({dt:?} gradients, {n} values; state and parameters, max abs diff)"), err: maxdiff(&a, &b)?, tol: 0.0, fused_ms: 0.0, composite_ms: 0.0 });
         }
     }
     Ok(())
