@@ -18,6 +18,8 @@
 // padded by 16 bytes so ldmatrix is free of bank conflicts.
 //
 // Forward: one block per 64-query tile, 4 warps x 16 queries.
+// Wide (nf_flash_*_w8_*, kernels.flash_wide): the same code on 8 warps, 128-row
+// tiles (queries in the forward and dQ, keys in the backward).
 // Backward: one block per 64-key tile, 4 warps x 16 keys; dK/dV in registers,
 // dS through shared memory for dQ, which is added to an f32 buffer atomically
 // (the order of those f32 adds follows the blocks' timing: not the same bits
@@ -164,7 +166,7 @@ __device__ __forceinline__ bool pair_allowed(int qt, int kt, int has_mask, int w
 }
 
 // ---------------------------------------------------------------- a query tile's walk over its key tiles
-// The key tiles [lo, hi) one 64-query tile may attend (the mask's tile test),
+// The key tiles [lo, hi) one query tile may attend (the mask's tile test),
 // in order, K and V double-buffered in shared memory with cp.async: the
 // forward and the deterministic dQ kernel (blocks of THREADS threads).
 template <int D, int LD, int BK, int THREADS = NTHREADS>
@@ -433,10 +435,12 @@ __device__ void flash_bwd_dot(const bf16* __restrict__ dO, const bf16* __restric
   if (lane == 0) Dv[((size_t)b * H + h) * L + q] = s;
 }
 
-template <int D>
+// W warps of 16 keys: 4 (64-key tiles) or 8 (128, the wide backward: each
+// Q/dO tile loaded serves twice the keys).
+template <int D, int W = NWARPS>
 struct BwdCfg {
   // D = 128 takes 32-query tiles so dK, dV, S^T and dP^T fit in registers.
-  static constexpr int BK = 16 * NWARPS, BQ = D > 64 ? 32 : 64, LD = D + 8, LDS = BQ + 8;
+  static constexpr int BK = 16 * W, BQ = D > 64 ? 32 : 64, LD = D + 8, LDS = BQ + 8, THREADS = 32 * W;
   // K, V, 2 x (Q, dO), dS^T, 2 x (lse, Dv)
   static constexpr int SMEM = (2 * BK + 4 * BQ) * LD * 2 + BK * LDS * 2 + 4 * BQ * 4;
 };
@@ -450,16 +454,16 @@ __device__ __forceinline__ void atomic_add2(float* p, float a, float b) {
 #endif
 }
 
-template <int D>
+template <int D, int W = NWARPS>
 __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
                           float* __restrict__ dQ, bf16* __restrict__ dK, bf16* __restrict__ dV,
                           const int* __restrict__ qtag, const int* __restrict__ ktag, int has_mask, int window,
                           float scale, int H, int Lq, int Lk) {
-  typedef BwdCfg<D> C;
-  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, LDS = C::LDS, NQ = BQ / 8, ND = D / 8;
+  typedef BwdCfg<D, W> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, LDS = C::LDS, NQ = BQ / 8, ND = D / 8, THREADS = C::THREADS;
   // dQ: (BQ / 16) row tiles x WPM warps each, every warp DW columns of D
-  constexpr int MT = BQ / 16, WPM = NWARPS / MT, DW = D / WPM;
+  constexpr int MT = BQ / 16, WPM = W / MT, DW = D / WPM;
   extern __shared__ __align__(128) unsigned char smem[];
   bf16* sK = reinterpret_cast<bf16*>(smem);
   bf16* sV = sK + BK * LD;
@@ -477,9 +481,9 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   auto visits = [&](int qt) { return !has_mask || tiles_may_attend(tile_summary(qtag, qt * BQ, BQ, Lq, has_mask), ks, window); };
   auto next_tile = [&](int qt) { while (qt < ntiles && !visits(qt)) qt++; return qt; };
   auto load_q = [&](int qt, int buf) {
-    load_tile<D, LD, BQ>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
-    load_tile<D, LD, BQ>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
-    for (int i = threadIdx.x; i < BQ; i += NTHREADS) {
+    load_tile<D, LD, BQ, THREADS>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
+    load_tile<D, LD, BQ, THREADS>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
+    for (int i = threadIdx.x; i < BQ; i += THREADS) {
       int q = qt * BQ + i;
       bool in = q < Lq;
       slse[buf * BQ + i] = in ? LSE[((size_t)b * H + h) * Lq + q] * LOG2E : NEG_INF;
@@ -487,8 +491,8 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
     }
   };
 
-  load_tile<D, LD, BK>(sK, K, b, h, k0, Lk, H);
-  load_tile<D, LD, BK>(sV, V, b, h, k0, Lk, H);
+  load_tile<D, LD, BK, THREADS>(sK, K, b, h, k0, Lk, H);
+  load_tile<D, LD, BK, THREADS>(sV, V, b, h, k0, Lk, H);
   int cur = next_tile(0);
   if (cur < ntiles) load_q(cur, 0);
   cp_async_commit();
@@ -744,6 +748,12 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
       int Lq, int Lk) {                                                                                          \
     flash_bwd<DD>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk);             \
+  }                                                                                                              \
+  extern "C" __global__ void __launch_bounds__(2 * NTHREADS) nf_flash_bwd_w8_d##DD(                              \
+      const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, float* dQ, \
+      bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
+      int Lq, int Lk) {                                                                                          \
+    flash_bwd<DD, 2 * NWARPS>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk); \
   }                                                                                                              \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dq_d##DD(                                  \
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \

@@ -3,8 +3,8 @@
 //! opened. The switches exist to A/B a kernel against the path it replaced
 //! (composite candle ops, candle's matmul, per-tensor launches, the driver's
 //! default pool; `atomic_dq` the other way round: the atomic flash backward
-//! against the deterministic one; `flash_wide` the 128-query flash tiles
-//! against the 64-query ones). Every one is on by default but `atomic_dq`
+//! against the deterministic one; `flash_wide` the 128-row flash tiles
+//! against the 64-row ones). Every one is on by default but `atomic_dq`
 //! (GPU runs are bit-identical by default) and `flash_wide` (not yet timed
 //! on a GPU), and each run prints
 //! and records the values it ran with (`--print-config`, the bench's JSON).
@@ -46,11 +46,12 @@ pub struct KernelConfig {
     /// the atomic one's time (`worker check-kernels`, B = 2, L = 2 176).
     pub atomic_dq: bool,
     /// On: the flash forward and the deterministic dQ kernel take tiles of
-    /// 128 queries (8 warps) wherever such tiles still give every SM a block
-    /// (training's forwards; generation's few queries keep 64-query tiles):
-    /// each key/value tile loaded serves twice the queries. The same values
-    /// as the 64-query kernels (the same sums in the same order). Off by
-    /// default until `worker check-kernels` has timed it on a GPU.
+    /// 128 queries (8 warps), the backward tiles of 128 keys, wherever such
+    /// tiles still give every SM a block (training; generation's few queries
+    /// keep 64-row tiles): each tile loaded into shared memory serves twice
+    /// the rows. The same values as the 64-row kernels (the same sums in the
+    /// same order). Off by default until `worker check-kernels` has timed it
+    /// on a GPU.
     pub flash_wide: bool,
 }
 

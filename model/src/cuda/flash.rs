@@ -27,14 +27,14 @@ pub struct FlashMask {
 // flash_attn.cu: 16-byte padded rows; the forward holds Q and two K/V
 // buffers, the backward K, V, two Q/dO buffers, dSᵀ and two (lse, D) rows.
 const BQ_FWD: usize = 64;
-const BK_BWD: usize = 64;
 
-/// The query tile of the forward and of the deterministic dQ kernel:
-/// `(rows, kernel-name infix, threads)`. 128 rows of 8 warps (`_w8`) with
+/// The tile of a kernel that walks `len` rows in tiles (the forward's and
+/// the deterministic dQ's query tiles, the backward's key tiles): `(rows,
+/// kernel-name infix, threads)`. 128 rows of 8 warps (`_w8`) with
 /// `kernels.flash_wide` where such tiles still give every SM a block, else
-/// 64 rows of 4 warps (`FwdCfg` / `DqCfg` with W = 8 or 4).
-fn query_tile(lq: usize, h: usize, b: usize, sms: usize) -> (usize, &'static str, u32) {
-    if crate::kernels::current().flash_wide && lq.div_ceil(2 * BQ_FWD) * h * b >= sms {
+/// 64 rows of 4 warps (`FwdCfg` / `DqCfg` / `BwdCfg` with W = 8 or 4).
+fn row_tile(len: usize, h: usize, b: usize, sms: usize) -> (usize, &'static str, u32) {
+    if crate::kernels::current().flash_wide && len.div_ceil(2 * BQ_FWD) * h * b >= sms {
         (2 * BQ_FWD, "_w8", 2 * THREADS)
     } else {
         (BQ_FWD, "", THREADS)
@@ -53,9 +53,9 @@ fn fwd_smem(d: usize, bq: usize) -> usize {
     (bq + 4 * 64) * (d + 8) * 2
 }
 
-fn bwd_smem(d: usize) -> usize {
+fn bwd_smem(d: usize, bk: usize) -> usize {
     let bq = bq_bwd(d);
-    (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4
+    (2 * bk + 4 * bq) * (d + 8) * 2 + bk * (bq + 8) * 2 + 4 * bq * 4
 }
 
 /// A null device pointer: an argument the kernel is told not to touch (the
@@ -232,7 +232,7 @@ impl CustomOp3 for FlashAttn {
         let ks = k.as_cuda_slice::<bf16>()?.slice(kl.start_offset()..);
         let vs = v.as_cuda_slice::<bf16>()?.slice(vl.start_offset()..);
         // SAFETY: uninitialised until the forward kernel below writes it: one block
-        // per query tile (64 or 128 rows, `query_tile`) of every (head, batch) stores
+        // per query tile (64 or 128 rows, `row_tile`) of every (head, batch) stores
         // all D values of each of its rows below Lq, so all B·Lq·H·D values, before
         // anything reads them.
         let out = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
@@ -243,7 +243,7 @@ impl CustomOp3 for FlashAttn {
         let (qts, qto) = slice_of!(qt, u32);
         let (kts, kto) = slice_of!(kt, u32);
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
-        let (bq, wide, threads) = query_tile(lq, h, b, sm_count(&dev));
+        let (bq, wide, threads) = row_tile(lq, h, b, sm_count(&dev));
         let splits = self.splits.count(lq.div_ceil(bq) * h * b, lk.div_ceil(64), sm_count(&dev));
         // SAFETY: with splits > 1 every block of the forward stores its split's D
         // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
@@ -283,7 +283,7 @@ impl CustomOp3 for FlashAttn {
         // query tile; with splits > 1 each writes its own range of the partials
         // (sized above) and not O or LSE, with one split O and LSE and never the
         // (null) partials. The block has the threads and the dynamic shared memory
-        // (`fwd_smem` = `FwdCfg::SMEM`, allowed just above) of the tile `query_tile`
+        // (`fwd_smem` = `FwdCfg::SMEM`, allowed just above) of the tile `row_tile`
         // chose, the kernel named for it.
         unsafe { bld.launch(cfg) }.w()?;
         if let Some((opart, lpart)) = &parts {
@@ -343,7 +343,8 @@ impl CustomOp3 for FlashAttn {
         // dK and dV: every in-range row is written by the kernel, in bf16
         // SAFETY: uninitialised until the backward kernel below writes it: after its
         // loop over query tiles every block stores all D values of each row of its
-        // 64-key tile below Lk (zeros for keys no query attends), so all B·Lk·H·D
+        // key tile (64 or 128 rows, `row_tile`) below Lk (zeros for keys no query
+        // attends), so all B·Lk·H·D
         // values, before anything reads them.
         let mut dk = unsafe { dev.alloc::<bf16>(b * lk * h * d) }?;
         // SAFETY: as `dk`: the same stores.
@@ -360,8 +361,14 @@ impl CustomOp3 for FlashAttn {
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
         let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
         {
-            let (func, cfg) =
-                tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b), THREADS)?;
+            let (bk, wide, threads) = row_tile(lk, h, b, sm_count(&dev));
+            let (func, cfg) = tiled_kernel(
+                &dev,
+                &format!("nf_flash_bwd{wide}_d{d}"),
+                bwd_smem(d, bk),
+                (lk.div_ceil(bk), h, b),
+                threads,
+            )?;
             let mut bld = func.builder();
             bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
             match &mut dq {
@@ -370,13 +377,14 @@ impl CustomOp3 for FlashAttn {
             };
             bld.arg(&mut dk).arg(&mut dv);
             bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-            // SAFETY: the arguments follow `nf_flash_bwd_d{D}`'s signature. q, k, v,
+            // SAFETY: the arguments follow `nf_flash_bwd[_w8]_d{D}`'s signature. q, k, v,
             // dout and o are contiguous bf16 of the forward's shapes (D was checked
             // there); `ls` is this op's own forward log-sum-exp (B, H, Lq), `dvec` the
             // row dots above, `dq` B·Lq·H·D f32 zeros for the kernel's atomic adds
             // (or null: the kernel then skips dQ and never touches it), `dk` and `dv`
-            // B·Lk·H·D. The tags hold as in the forward, and the dynamic shared
-            // memory (`bwd_smem` = `BwdCfg::SMEM`) was allowed just above.
+            // B·Lk·H·D. The tags hold as in the forward; the block's threads and
+            // dynamic shared memory (`bwd_smem` = `BwdCfg::SMEM`, allowed just above)
+            // are those of the key tile `row_tile` chose, the kernel named for it.
             unsafe { bld.launch(cfg) }.w()?;
         }
         let dq = match dq {
@@ -387,7 +395,7 @@ impl CustomOp3 for FlashAttn {
                 // values of each of its rows below Lq, so all B·Lq·H·D values, before
                 // anything reads them.
                 let mut dq = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
-                let (bq, wide, threads) = query_tile(lq, h, b, sm_count(&dev));
+                let (bq, wide, threads) = row_tile(lq, h, b, sm_count(&dev));
                 let name = format!("nf_flash_bwd_dq{wide}_d{d}");
                 let (func, cfg) = tiled_kernel(&dev, &name, dq_smem(d, bq), (lq.div_ceil(bq), h, b), threads)?;
                 let mut bld = func.builder();
@@ -398,7 +406,7 @@ impl CustomOp3 for FlashAttn {
                 // kernel above (shapes, tags, the forward's log-sum-exp and the row
                 // dots), `dq` B·Lq·H·D bf16; the block's threads and dynamic shared
                 // memory (`dq_smem` = `DqCfg::SMEM`, allowed just above) are those of
-                // the tile `query_tile` chose, the kernel named for it.
+                // the tile `row_tile` chose, the kernel named for it.
                 unsafe { bld.launch(cfg) }.w()?;
                 wrap(dq, &dev, (b, lq, h, d))
             }

@@ -34,10 +34,12 @@ pub(super) fn with_flash_wide<T>(wide: bool, f: impl FnOnce() -> candle_core::Re
     )
 }
 
-/// The output and dq, dk, dv of `sum(flash(q, k, v) · r)` with 128-query
-/// tiles (`kernels.flash_wide`) against 64-query tiles: the same sums in the
-/// same order, so the largest difference must be 0 (`name`: the shape; it
-/// must give the wide tiles every SM, or both runs take 64-query tiles).
+/// The output and dq, dk, dv of `sum(flash(q, k, v) · r)` with 128-row
+/// tiles (`kernels.flash_wide`: the forward's and dQ's query tiles, the
+/// backward's key tiles) against 64-row tiles: the same sums in the same
+/// order, so the largest difference must be 0; then the wide backward with
+/// the atomic dQ (`name`: the shape; it must give the wide tiles every SM,
+/// or every run takes 64-row tiles).
 pub(super) fn wide_rows(
     name: &str,
     (q, k, v): (&Var, &Var, &Var),
@@ -53,14 +55,32 @@ pub(super) fn wide_rows(
         })
     };
     let (wide, narrow) = (run(true)?, run(false)?);
+    let maxdiff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f64> {
+        (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.max_all()?.to_scalar()
+    };
     for (i, what) in ["out", "dq", "dk", "dv"].into_iter().enumerate() {
-        let d = (wide[i].to_dtype(DType::F64)? - narrow[i].to_dtype(DType::F64)?)?.abs()?.max_all()?;
         rows.push(Row::untimed(
-            format!("{name}: {what}, 128-query tiles = 64-query (max |diff|)"),
-            d.to_scalar()?,
+            format!("{name}: {what}, 128-row tiles = 64-row (max |diff|)"),
+            maxdiff(&wide[i], &narrow[i])?,
             0.0,
         ));
     }
+    // the wide key-tile kernel with its atomic dQ: dK and dV as without it,
+    // dQ the deterministic one's up to the order of its f32 sums
+    let atomic = with_switches(
+        |k| {
+            k.atomic_dq = true;
+            k.flash_wide = true;
+        },
+        || grads3(q, k, v, r, mask),
+    )?;
+    rows.push(Row::untimed(
+        format!("{name}: atomic dq, 128-key tiles vs deterministic"),
+        rel(&atomic[0], &narrow[1])?,
+        2e-2,
+    ));
+    let d = maxdiff(&atomic[1], &narrow[2])?.max(maxdiff(&atomic[2], &narrow[3])?);
+    rows.push(Row::untimed(format!("{name}: dk, dv with atomic dq, 128-key tiles = 64-key (max |diff|)"), d, 0.0));
     Ok(())
 }
 

@@ -82,7 +82,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             composite_ms: atomic * 1e3,
         });
     }
-    // 128-query tiles (kernels.flash_wide) against 64-query ones, deterministic
+    // 128-row tiles (kernels.flash_wide) against 64-row ones, deterministic
     // dQ: equal values (rows), then the time of the masked self-attention's
     // forward + backward and of an unmasked cross-attention forward (L queries
     // against 512 text keys), Dh = 64 and 128; every shape here gives the
@@ -100,7 +100,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let wide = super::attention::with_flash_wide(true, || time_it(dev, step))?;
         let narrow = super::attention::with_flash_wide(false, || time_it(dev, step))?;
         rows.push(Row {
-            what: format!("time: masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd, deterministic dQ): 128- vs 64-query tiles"),
+            what: format!("time: masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd, deterministic dQ): 128- vs 64-row tiles"),
             err: 0.0,
             tol: 1.0,
             fused_ms: wide * 1e3,
@@ -111,7 +111,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let wide = super::attention::with_flash_wide(true, || time_it(dev, cross))?;
         let narrow = super::attention::with_flash_wide(false, || time_it(dev, cross))?;
         rows.push(Row {
-            what: format!("time: cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh} bf16 (fwd): 128- vs 64-query tiles"),
+            what: format!("time: cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh} bf16 (fwd): 128- vs 64-row tiles"),
             err: 0.0,
             tol: 1.0,
             fused_ms: wide * 1e3,
