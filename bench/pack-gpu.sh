@@ -9,6 +9,15 @@ mkdir -p .gpu
 EXCLUDE=$(git rev-parse --git-path info/exclude)  # also right in a worktree, where .git is a file
 mkdir -p "$(dirname "$EXCLUDE")"
 grep -qx '/.gpu/' "$EXCLUDE" 2>/dev/null || echo /.gpu/ >> "$EXCLUDE"
+# every kernel the host loads by name is in its PTX (a missing entry fails only
+# on the GPU, "named symbol not found"): the CUDA build's host-only test, on the
+# toolkit's stub libcuda (no driver here); NF_SKIP_PTX_CHECK=1 skips it
+if [ "${NF_SKIP_PTX_CHECK:-0}" != 1 ]; then
+  STUB=$(mktemp -d); ln -s "${CUDA_HOME:-/opt/nf-cuda/nvidia/cu13}/lib/libcuda.so" "$STUB/libcuda.so.1"
+  LD_LIBRARY_PATH=$STUB:${CUDA_HOME:-/opt/nf-cuda/nvidia/cu13}/lib CARGO_TARGET_DIR=${NF_CUDA_TARGET_DIR:-target-cuda} \
+    cargo test --release --features cuda -p nf-model --lib every_kernel_the_host_loads_is_in_its_ptx -q
+  rm -rf "$STUB"
+fi
 strip -o .gpu/worker "${NF_CUDA_TARGET_DIR:-target-cuda}/release/worker"
 # the CUDA build's coordinator: `coordinator study` trains and evaluates in-process
 # (CARGO_TARGET_DIR=target-cuda cargo build --release --features cuda -p nf-coordinator)

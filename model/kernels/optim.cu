@@ -162,6 +162,14 @@ __device__ void adamw_multi(float* state, const unsigned long long* ptr, const u
     }
   }
 }
+#define ADAMW_MULTI_ENTRY(G, S)                                                                                        \
+  extern "C" __global__ void nf_adamw_multi_##S(float* state, const unsigned long long* ptr, const unsigned long long* off, \
+                                                int np, size_t n, float lr, float b1, float b2, float eps, float wd,     \
+                                                float bc1, float bc2, float gscale) {                                    \
+    adamw_multi<G, float, false>(state, ptr, off, np, nullptr, nullptr, 0, n, lr, b1, b2, eps, wd, bc1, bc2, gscale);   \
+  }
+ADAMW_MULTI_ENTRY(float, f32)
+ADAMW_MULTI_ENTRY(bf16, bf16g)
 // 128 threads (THREADS in model/src/cuda/mod.rs), and registers for 6 blocks an
 // SM without spilling (ptxas gave 96 a thread, 5 blocks, unbounded).
 #define ADAMW_MULTI_W_ENTRY(G, D, S)                                                                                      \

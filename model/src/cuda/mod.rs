@@ -193,3 +193,59 @@ pub mod pool {
         attr(p, sys::CUmemPool_attribute::CU_MEMPOOL_ATTR_RESERVED_MEM_HIGH, Some(0)).map(|_| ())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every kernel the host code loads by name is an entry of the PTX it
+    /// loads it from: a missing one fails only when a GPU first calls it
+    /// ("named symbol not found"), as the unlaunched multi-tensor AdamW
+    /// entries of build c4c7238 did in `worker check-kernels`. Needs no GPU
+    /// (the PTX is text); `bench/pack-gpu.sh` runs it before packing.
+    #[test]
+    fn every_kernel_the_host_loads_is_in_its_ptx() {
+        let entries = |ptx: &str| -> Vec<String> {
+            ptx.split(".entry ")
+                .skip(1)
+                .map(|s| s.split(|c: char| c == '(' || c.is_whitespace()).next().unwrap_or("").to_string())
+                .collect()
+        };
+        let mut want: Vec<(&str, String)> = vec![];
+        for t in ["f32", "bf16"] {
+            for k in
+                ["gelu_fwd", "gelu_bwd", "bias_add", "bias_grad_part", "ln_mod_fwd", "ln_mod_bwd_dx", "ln_mod_bwd_de"]
+            {
+                want.push((FUSED_PTX, format!("nf_{k}_{t}")));
+            }
+            for k in ["gated_fwd", "gated_bwd_dy", "gated_bwd_de", "rms_rope_fwd", "rms_rope_bwd"] {
+                want.push((FUSED_PTX, format!("nf_{k}_{t}")));
+            }
+            for k in ["sumsq_rows", "sumsq_rows_multi", "cast_from_f32", "cast_from_f32_multi"] {
+                want.push((OPTIM_PTX, format!("nf_{k}_{t}")));
+            }
+        }
+        want.push((FUSED_PTX, "nf_colsum_rows".into()));
+        for g in ["f32", "bf16g"] {
+            want.push((OPTIM_PTX, format!("nf_adamw_{g}")));
+            want.push((OPTIM_PTX, format!("nf_adamw_multi_{g}")));
+            for p in ["f32", "bf16"] {
+                want.push((OPTIM_PTX, format!("nf_adamw_multi_w_{g}_{p}")));
+            }
+        }
+        for d in [16, 32, 64, 128] {
+            for wide in ["", "_w8"] {
+                for k in ["fwd", "bwd", "bwd_dq"] {
+                    want.push((FLASH_PTX, format!("nf_flash_{k}{wide}_d{d}")));
+                }
+            }
+        }
+        want.push((FLASH_PTX, "nf_flash_fwd_combine".into()));
+        want.push((FLASH_PTX, "nf_flash_bwd_dot".into()));
+        want.push((RNG_PTX, "nf_philox_normal_f32".into()));
+        want.push((RNG_PTX, "nf_philox_bits".into()));
+        let missing: Vec<&String> =
+            want.iter().filter(|(ptx, name)| !entries(ptx).contains(name)).map(|(_, n)| n).collect();
+        assert!(missing.is_empty(), "kernels missing from their PTX: {missing:?}");
+    }
+}
