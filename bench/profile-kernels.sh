@@ -23,10 +23,9 @@
 #
 # - grid: the wan5b 4-layer bench with candle's element-wise launches capped
 #   (the default) and stock (NF_ELEMENTWISE_GRID=stock), no profiler;
-#   atomic: the same bench with the atomic flash dQ (NF_ATOMIC_DQ=1);
-#   wide: with the flash forward and dQ on 128-query tiles (NF_FLASH_WIDE=1).
+#   atomic: the same bench with the atomic flash dQ (NF_ATOMIC_DQ=1).
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic wide"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -74,9 +73,6 @@ for what in ${NF_NCU:-gen train}; do
     # query-tile dQ is the default): what the default's equal bits cost a step
     atomic) NF_ATOMIC_DQ=1 run grid-atomic 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 \
       --steps 10 --json "$S/grid-atomic.json" && grep -E "^\| wan5b" "$S/grid-atomic.txt" | sed "s/^/atomic dQ: /" >> "$S/summary.txt" ;;
-    # the same bench with the flash forward and dQ on 128-query tiles (NF_FLASH_WIDE=1)
-    wide) NF_FLASH_WIDE=1 run grid-wide 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 \
-      --steps 10 --json "$S/grid-wide.json" && grep -E "^\| wan5b" "$S/grid-wide.txt" | sed "s/^/wide flash tiles: /" >> "$S/summary.txt" ;;
     *) log "unknown profile $what" ;;
   esac
 done

@@ -18,8 +18,6 @@
 // padded by 16 bytes so ldmatrix is free of bank conflicts.
 //
 // Forward: one block per 64-query tile, 4 warps x 16 queries.
-// Wide (nf_flash_*_w8_*, kernels.flash_wide): the same code on 8 warps, 128-row
-// tiles (queries in the forward and dQ, keys in the backward).
 // Backward: one block per 64-key tile, 4 warps x 16 keys; dK/dV in registers,
 // dS through shared memory for dQ, which is added to an f32 buffer atomically
 // (the order of those f32 adds follows the blocks' timing: not the same bits
@@ -83,12 +81,11 @@ template <int N>
 __device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
 
 // rows x D tile of head h from (B, L, H, D) at rows r0.. into shared memory
-// with row pitch LD elements, by a block of THREADS threads; rows past L read
-// as zeros.
-template <int D, int LD, int ROWS, int THREADS = NTHREADS>
+// with row pitch LD elements; rows past L read as zeros.
+template <int D, int LD, int ROWS>
 __device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
   constexpr int VEC = D / 8;
-  for (int i = threadIdx.x; i < ROWS * VEC; i += THREADS) {
+  for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
     int r = i / VEC, c = i % VEC;
     bool ok = r0 + r < L;
     const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
@@ -166,10 +163,10 @@ __device__ __forceinline__ bool pair_allowed(int qt, int kt, int has_mask, int w
 }
 
 // ---------------------------------------------------------------- a query tile's walk over its key tiles
-// The key tiles [lo, hi) one query tile may attend (the mask's tile test),
+// The key tiles [lo, hi) one 64-query tile may attend (the mask's tile test),
 // in order, K and V double-buffered in shared memory with cp.async: the
-// forward and the deterministic dQ kernel (blocks of THREADS threads).
-template <int D, int LD, int BK, int THREADS = NTHREADS>
+// forward and the deterministic dQ kernel.
+template <int D, int LD, int BK>
 struct KvWalk {
   const bf16 *K, *V;
   bf16 *sK, *sV;  // [2][BK][LD] each
@@ -185,8 +182,8 @@ struct KvWalk {
     return kt;
   }
   __device__ __forceinline__ void load(int kt, int buf) const {
-    load_tile<D, LD, BK, THREADS>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
-    load_tile<D, LD, BK, THREADS>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
+    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
   }
   // the first tile from lo, its load started (with the caller's own loads, one group)
   __device__ __forceinline__ int start(int lo) const {
@@ -241,24 +238,19 @@ __device__ __forceinline__ void mma_pb(float (&acc)[D / 8][4], const float (&p)[
 }
 
 // ---------------------------------------------------------------- forward
-// W warps of 16 queries each: 4 (a 64-query tile; generation's few queries
-// spread over more blocks) or 8 (128, the wide forward: every K/V tile
-// brought into shared memory serves twice the queries, half the L2 traffic
-// of a training forward, whose K/V loads of 64-query tiles kept the
-// cross-attention at 136 TFLOP/s on an H200, BENCHMARKS.md call [18]).
-template <int D, int W = NWARPS>
+template <int D>
 struct FwdCfg {
-  static constexpr int BQ = 16 * W, BK = 64, LD = D + 8, THREADS = 32 * W;
+  static constexpr int BQ = 16 * NWARPS, BK = 64, LD = D + 8;
   static constexpr int SMEM = (BQ + 4 * BK) * LD * 2;  // Q, 2 x (K, V)
 };
 
-template <int D, int W = NWARPS>
+template <int D>
 __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           bf16* __restrict__ O, float* __restrict__ LSE, const int* __restrict__ qtag,
                           const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq, int Lk,
                           int splits, float* __restrict__ Opart, float* __restrict__ Lpart) {
-  typedef FwdCfg<D, W> C;
-  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8, THREADS = C::THREADS;
+  typedef FwdCfg<D> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
   extern __shared__ __align__(128) unsigned char smem[];
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sK = sQ + BQ * LD;      // [2][BK][LD]
@@ -274,9 +266,9 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
   const int all_tiles = (Lk + BK - 1) / BK, per = (all_tiles + splits - 1) / splits;
   const int kt_lo = split * per;
-  const KvWalk<D, LD, BK, THREADS> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, min(all_tiles, kt_lo + per), has_mask, window};
+  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, min(all_tiles, kt_lo + per), has_mask, window};
 
-  load_tile<D, LD, BQ, THREADS>(sQ, Q, b, h, q0, Lq, H);
+  load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
   int cur = walk.start(kt_lo);
 
   const int r0 = warp * 16 + g;  // this thread's rows r0 and r0 + 8 of the tile
@@ -435,12 +427,10 @@ __device__ void flash_bwd_dot(const bf16* __restrict__ dO, const bf16* __restric
   if (lane == 0) Dv[((size_t)b * H + h) * L + q] = s;
 }
 
-// W warps of 16 keys: 4 (64-key tiles) or 8 (128, the wide backward: each
-// Q/dO tile loaded serves twice the keys).
-template <int D, int W = NWARPS>
+template <int D>
 struct BwdCfg {
   // D = 128 takes 32-query tiles so dK, dV, S^T and dP^T fit in registers.
-  static constexpr int BK = 16 * W, BQ = D > 64 ? 32 : 64, LD = D + 8, LDS = BQ + 8, THREADS = 32 * W;
+  static constexpr int BK = 16 * NWARPS, BQ = D > 64 ? 32 : 64, LD = D + 8, LDS = BQ + 8;
   // K, V, 2 x (Q, dO), dS^T, 2 x (lse, Dv)
   static constexpr int SMEM = (2 * BK + 4 * BQ) * LD * 2 + BK * LDS * 2 + 4 * BQ * 4;
 };
@@ -454,16 +444,16 @@ __device__ __forceinline__ void atomic_add2(float* p, float a, float b) {
 #endif
 }
 
-template <int D, int W = NWARPS>
+template <int D>
 __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
                           float* __restrict__ dQ, bf16* __restrict__ dK, bf16* __restrict__ dV,
                           const int* __restrict__ qtag, const int* __restrict__ ktag, int has_mask, int window,
                           float scale, int H, int Lq, int Lk) {
-  typedef BwdCfg<D, W> C;
-  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, LDS = C::LDS, NQ = BQ / 8, ND = D / 8, THREADS = C::THREADS;
+  typedef BwdCfg<D> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, LDS = C::LDS, NQ = BQ / 8, ND = D / 8;
   // dQ: (BQ / 16) row tiles x WPM warps each, every warp DW columns of D
-  constexpr int MT = BQ / 16, WPM = W / MT, DW = D / WPM;
+  constexpr int MT = BQ / 16, WPM = NWARPS / MT, DW = D / WPM;
   extern __shared__ __align__(128) unsigned char smem[];
   bf16* sK = reinterpret_cast<bf16*>(smem);
   bf16* sV = sK + BK * LD;
@@ -481,9 +471,9 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   auto visits = [&](int qt) { return !has_mask || tiles_may_attend(tile_summary(qtag, qt * BQ, BQ, Lq, has_mask), ks, window); };
   auto next_tile = [&](int qt) { while (qt < ntiles && !visits(qt)) qt++; return qt; };
   auto load_q = [&](int qt, int buf) {
-    load_tile<D, LD, BQ, THREADS>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
-    load_tile<D, LD, BQ, THREADS>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
-    for (int i = threadIdx.x; i < BQ; i += THREADS) {
+    load_tile<D, LD, BQ>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
+    load_tile<D, LD, BQ>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
+    for (int i = threadIdx.x; i < BQ; i += NTHREADS) {
       int q = qt * BQ + i;
       bool in = q < Lq;
       slse[buf * BQ + i] = in ? LSE[((size_t)b * H + h) * Lq + q] * LOG2E : NEG_INF;
@@ -491,8 +481,8 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
     }
   };
 
-  load_tile<D, LD, BK, THREADS>(sK, K, b, h, k0, Lk, H);
-  load_tile<D, LD, BK, THREADS>(sV, V, b, h, k0, Lk, H);
+  load_tile<D, LD, BK>(sK, K, b, h, k0, Lk, H);
+  load_tile<D, LD, BK>(sV, V, b, h, k0, Lk, H);
   int cur = next_tile(0);
   if (cur < ntiles) load_q(cur, 0);
   cp_async_commit();
@@ -637,20 +627,19 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 // (dS's accumulator layout is the A-operand layout, as P's in the forward);
 // dQ stored once in bf16. Same formulas as flash_bwd's dQ; only the order
 // of the f32 sums differs (key tiles in order, not as blocks finish).
-// W warps of 16 queries, as the forward (8: the wide dQ, 128-query tiles).
-template <int D, int W = NWARPS>
+template <int D>
 struct DqCfg {
-  static constexpr int BQ = 16 * W, BK = 64, LD = D + 8, THREADS = 32 * W;
+  static constexpr int BQ = 16 * NWARPS, BK = 64, LD = D + 8;
   static constexpr int SMEM = (2 * BQ + 4 * BK) * LD * 2;  // Q, dO, 2 x (K, V)
 };
 
-template <int D, int W = NWARPS>
+template <int D>
 __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                              const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
                              bf16* __restrict__ dQ, const int* __restrict__ qtag, const int* __restrict__ ktag,
                              int has_mask, int window, float scale, int H, int Lq, int Lk) {
-  typedef DqCfg<D, W> C;
-  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8, THREADS = C::THREADS;
+  typedef DqCfg<D> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
   extern __shared__ __align__(128) unsigned char smem[];
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sdO = sQ + BQ * LD;
@@ -661,10 +650,10 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
   const float sl2 = scale * LOG2E;
 
   const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
-  const KvWalk<D, LD, BK, THREADS> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, (Lk + BK - 1) / BK, has_mask, window};
+  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, (Lk + BK - 1) / BK, has_mask, window};
 
-  load_tile<D, LD, BQ, THREADS>(sQ, Q, b, h, q0, Lq, H);
-  load_tile<D, LD, BQ, THREADS>(sdO, dO, b, h, q0, Lq, H);
+  load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
+  load_tile<D, LD, BQ>(sdO, dO, b, h, q0, Lq, H);
   int cur = walk.start(0);
 
   const int r0 = warp * 16 + g;  // this thread's rows r0 and r0 + 8 of the tile
@@ -737,33 +726,16 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       int has_mask, int window, float scale, int H, int Lq, int Lk, int splits, float* Opart, float* Lpart) {    \
     flash_fwd<DD>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart, Lpart);        \
   }                                                                                                              \
-  extern "C" __global__ void __launch_bounds__(2 * NTHREADS) nf_flash_fwd_w8_d##DD(                              \
-      const bf16* Q, const bf16* K, const bf16* V, bf16* O, float* LSE, const int* qtag, const int* ktag,        \
-      int has_mask, int window, float scale, int H, int Lq, int Lk, int splits, float* Opart, float* Lpart) {    \
-    flash_fwd<DD, 2 * NWARPS>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart,   \
-                              Lpart);                                                                            \
-  }                                                                                                              \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_d##DD(                                     \
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, float* dQ, \
       bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
       int Lq, int Lk) {                                                                                          \
     flash_bwd<DD>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk);             \
   }                                                                                                              \
-  extern "C" __global__ void __launch_bounds__(2 * NTHREADS) nf_flash_bwd_w8_d##DD(                              \
-      const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, float* dQ, \
-      bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
-      int Lq, int Lk) {                                                                                          \
-    flash_bwd<DD, 2 * NWARPS>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk); \
-  }                                                                                                              \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dq_d##DD(                                  \
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \
       const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {          \
     flash_bwd_dq<DD>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);                 \
-  }                                                                                                              \
-  extern "C" __global__ void __launch_bounds__(2 * NTHREADS) nf_flash_bwd_dq_w8_d##DD(                           \
-      const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \
-      const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {          \
-    flash_bwd_dq<DD, 2 * NWARPS>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);     \
   }
 ENTRY(16)
 ENTRY(32)

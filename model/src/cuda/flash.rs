@@ -27,19 +27,7 @@ pub struct FlashMask {
 // flash_attn.cu: 16-byte padded rows; the forward holds Q and two K/V
 // buffers, the backward K, V, two Q/dO buffers, dSᵀ and two (lse, D) rows.
 const BQ_FWD: usize = 64;
-
-/// The tile of a kernel that walks `len` rows in tiles (the forward's and
-/// the deterministic dQ's query tiles, the backward's key tiles): `(rows,
-/// kernel-name infix, threads)`. 128 rows of 8 warps (`_w8`) with
-/// `kernels.flash_wide` where such tiles still give every SM a block, else
-/// 64 rows of 4 warps (`FwdCfg` / `DqCfg` / `BwdCfg` with W = 8 or 4).
-fn row_tile(len: usize, h: usize, b: usize, sms: usize) -> (usize, &'static str, u32) {
-    if crate::kernels::current().flash_wide && len.div_ceil(2 * BQ_FWD) * h * b >= sms {
-        (2 * BQ_FWD, "_w8", 2 * THREADS)
-    } else {
-        (BQ_FWD, "", THREADS)
-    }
-}
+const BK_BWD: usize = 64;
 
 fn bq_bwd(d: usize) -> usize {
     if d > 64 {
@@ -49,13 +37,13 @@ fn bq_bwd(d: usize) -> usize {
     }
 }
 
-fn fwd_smem(d: usize, bq: usize) -> usize {
-    (bq + 4 * 64) * (d + 8) * 2
+fn fwd_smem(d: usize) -> usize {
+    (BQ_FWD + 4 * 64) * (d + 8) * 2
 }
 
-fn bwd_smem(d: usize, bk: usize) -> usize {
+fn bwd_smem(d: usize) -> usize {
     let bq = bq_bwd(d);
-    (2 * bk + 4 * bq) * (d + 8) * 2 + bk * (bq + 8) * 2 + 4 * bq * 4
+    (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4
 }
 
 /// A null device pointer: an argument the kernel is told not to touch (the
@@ -63,8 +51,8 @@ fn bwd_smem(d: usize, bk: usize) -> usize {
 const NULL: u64 = 0;
 
 /// `DqCfg::SMEM`: Q, dO and two K/V buffers (the deterministic dQ kernel).
-fn dq_smem(d: usize, bq: usize) -> usize {
-    (2 * bq + 4 * 64) * (d + 8) * 2
+fn dq_smem(d: usize) -> usize {
+    (2 * BQ_FWD + 4 * 64) * (d + 8) * 2
 }
 
 fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usize)> {
@@ -126,20 +114,18 @@ fn sm_count(dev: &candle_core::cuda_backend::CudaDevice) -> usize {
 }
 
 /// Kernel `name` of the flash module allowed `smem` bytes of dynamic shared
-/// memory, and its launch over `tiles` tiles × `h` heads × `b` rows with
-/// blocks of `threads`.
+/// memory, and its launch over `tiles` tiles × `h` heads × `b` rows.
 fn tiled_kernel(
     dev: &candle_core::cuda_backend::CudaDevice,
     name: &str,
     smem: usize,
     (tiles, h, b): (usize, usize, usize),
-    threads: u32,
 ) -> Result<(candle_core::cuda_backend::CudaFunc, LaunchConfig)> {
     let func = dev.get_or_load_custom_func(name, "nf_flash", FLASH_PTX)?;
     func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
     let cfg = LaunchConfig {
         grid_dim: (tiles as u32, h as u32, b as u32),
-        block_dim: (threads, 1, 1),
+        block_dim: (THREADS, 1, 1),
         shared_mem_bytes: smem as u32,
     };
     Ok((func, cfg))
@@ -232,9 +218,8 @@ impl CustomOp3 for FlashAttn {
         let ks = k.as_cuda_slice::<bf16>()?.slice(kl.start_offset()..);
         let vs = v.as_cuda_slice::<bf16>()?.slice(vl.start_offset()..);
         // SAFETY: uninitialised until the forward kernel below writes it: one block
-        // per query tile (64 or 128 rows, `row_tile`) of every (head, batch) stores
-        // all D values of each of its rows below Lq, so all B·Lq·H·D values, before
-        // anything reads them.
+        // per 64-query tile of every (head, batch) stores all D values of each of its
+        // rows below Lq, so all B·Lq·H·D values, before anything reads them.
         let out = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
         // SAFETY: as `out`: the same blocks store the log-sum-exp of every
         // (b, h, query < Lq) row, B·H·Lq values.
@@ -243,8 +228,7 @@ impl CustomOp3 for FlashAttn {
         let (qts, qto) = slice_of!(qt, u32);
         let (kts, kto) = slice_of!(kt, u32);
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
-        let (bq, wide, threads) = row_tile(lq, h, b, sm_count(&dev));
-        let splits = self.splits.count(lq.div_ceil(bq) * h * b, lk.div_ceil(64), sm_count(&dev));
+        let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sm_count(&dev));
         // SAFETY: with splits > 1 every block of the forward stores its split's D
         // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
         // splits·B·H·Lq values), which the combine kernel reads only after it. One
@@ -254,13 +238,8 @@ impl CustomOp3 for FlashAttn {
         } else {
             None
         };
-        let (func, cfg) = tiled_kernel(
-            &dev,
-            &format!("nf_flash_fwd{wide}_d{d}"),
-            fwd_smem(d, bq),
-            (lq.div_ceil(bq) * splits, h, b),
-            threads,
-        )?;
+        let (func, cfg) =
+            tiled_kernel(&dev, &format!("nf_flash_fwd_d{d}"), fwd_smem(d), (lq.div_ceil(BQ_FWD) * splits, h, b))?;
         let (hh, lqi, lki, si) = (h as i32, lq as i32, lk as i32, splits as i32);
         let mut out = out;
         let mut lse = lse;
@@ -272,7 +251,7 @@ impl CustomOp3 for FlashAttn {
             Some((opart, lpart)) => bld.arg(opart).arg(lpart),
             None => bld.arg(&NULL).arg(&NULL),
         };
-        // SAFETY: the arguments follow `nf_flash_fwd[_w8]_d{D}`'s signature (see `cuda`'s
+        // SAFETY: the arguments follow `nf_flash_fwd_d{D}`'s signature (see `cuda`'s
         // module doc). `check` found q, k, v contiguous bf16 (B, L, H, D) with D one of
         // the compiled widths and their shapes agreeing, so each slice holds the
         // B·L·H·D values the kernel may read (it loads rows below Lq / Lk only). The
@@ -282,9 +261,8 @@ impl CustomOp3 for FlashAttn {
         // unmasked 1-value dummy is never read. The grid has `splits` blocks per
         // query tile; with splits > 1 each writes its own range of the partials
         // (sized above) and not O or LSE, with one split O and LSE and never the
-        // (null) partials. The block has the threads and the dynamic shared memory
-        // (`fwd_smem` = `FwdCfg::SMEM`, allowed just above) of the tile `row_tile`
-        // chose, the kernel named for it.
+        // (null) partials. The dynamic shared memory (`fwd_smem` = `FwdCfg::SMEM`)
+        // was allowed just above.
         unsafe { bld.launch(cfg) }.w()?;
         if let Some((opart, lpart)) = &parts {
             let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
@@ -343,8 +321,7 @@ impl CustomOp3 for FlashAttn {
         // dK and dV: every in-range row is written by the kernel, in bf16
         // SAFETY: uninitialised until the backward kernel below writes it: after its
         // loop over query tiles every block stores all D values of each row of its
-        // key tile (64 or 128 rows, `row_tile`) below Lk (zeros for keys no query
-        // attends), so all B·Lk·H·D
+        // 64-key tile below Lk (zeros for keys no query attends), so all B·Lk·H·D
         // values, before anything reads them.
         let mut dk = unsafe { dev.alloc::<bf16>(b * lk * h * d) }?;
         // SAFETY: as `dk`: the same stores.
@@ -361,14 +338,8 @@ impl CustomOp3 for FlashAttn {
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
         let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
         {
-            let (bk, wide, threads) = row_tile(lk, h, b, sm_count(&dev));
-            let (func, cfg) = tiled_kernel(
-                &dev,
-                &format!("nf_flash_bwd{wide}_d{d}"),
-                bwd_smem(d, bk),
-                (lk.div_ceil(bk), h, b),
-                threads,
-            )?;
+            let (func, cfg) =
+                tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b))?;
             let mut bld = func.builder();
             bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
             match &mut dq {
@@ -377,36 +348,32 @@ impl CustomOp3 for FlashAttn {
             };
             bld.arg(&mut dk).arg(&mut dv);
             bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-            // SAFETY: the arguments follow `nf_flash_bwd[_w8]_d{D}`'s signature. q, k, v,
+            // SAFETY: the arguments follow `nf_flash_bwd_d{D}`'s signature. q, k, v,
             // dout and o are contiguous bf16 of the forward's shapes (D was checked
             // there); `ls` is this op's own forward log-sum-exp (B, H, Lq), `dvec` the
             // row dots above, `dq` B·Lq·H·D f32 zeros for the kernel's atomic adds
             // (or null: the kernel then skips dQ and never touches it), `dk` and `dv`
-            // B·Lk·H·D. The tags hold as in the forward; the block's threads and
-            // dynamic shared memory (`bwd_smem` = `BwdCfg::SMEM`, allowed just above)
-            // are those of the key tile `row_tile` chose, the kernel named for it.
+            // B·Lk·H·D. The tags hold as in the forward, and the dynamic shared
+            // memory (`bwd_smem` = `BwdCfg::SMEM`) was allowed just above.
             unsafe { bld.launch(cfg) }.w()?;
         }
         let dq = match dq {
             Some(dq) => wrap(dq, &dev, (b, lq, h, d)).to_dtype(DType::BF16)?,
             None => {
                 // SAFETY: uninitialised until the dQ kernel below writes it: one block
-                // per query tile (64 or 128 rows) of every (head, batch) stores all D
-                // values of each of its rows below Lq, so all B·Lq·H·D values, before
-                // anything reads them.
+                // per 64-query tile of every (head, batch) stores all D values of each
+                // of its rows below Lq, so all B·Lq·H·D values, before anything reads them.
                 let mut dq = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
-                let (bq, wide, threads) = row_tile(lq, h, b, sm_count(&dev));
-                let name = format!("nf_flash_bwd_dq{wide}_d{d}");
-                let (func, cfg) = tiled_kernel(&dev, &name, dq_smem(d, bq), (lq.div_ceil(bq), h, b), threads)?;
+                let name = format!("nf_flash_bwd_dq_d{d}");
+                let (func, cfg) = tiled_kernel(&dev, &name, dq_smem(d), (lq.div_ceil(BQ_FWD), h, b))?;
                 let mut bld = func.builder();
                 bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq);
                 bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-                // SAFETY: `nf_flash_bwd_dq[_w8]_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
+                // SAFETY: `nf_flash_bwd_dq_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
                 // has_mask, window, scale, H, Lq, Lk)`: the same inputs as the key-tile
                 // kernel above (shapes, tags, the forward's log-sum-exp and the row
-                // dots), `dq` B·Lq·H·D bf16; the block's threads and dynamic shared
-                // memory (`dq_smem` = `DqCfg::SMEM`, allowed just above) are those of
-                // the tile `row_tile` chose, the kernel named for it.
+                // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`dq_smem` =
+                // `DqCfg::SMEM`) was allowed just above.
                 unsafe { bld.launch(cfg) }.w()?;
                 wrap(dq, &dev, (b, lq, h, d))
             }

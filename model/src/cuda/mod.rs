@@ -234,10 +234,8 @@ mod tests {
             }
         }
         for d in [16, 32, 64, 128] {
-            for wide in ["", "_w8"] {
-                for k in ["fwd", "bwd", "bwd_dq"] {
-                    want.push((FLASH_PTX, format!("nf_flash_{k}{wide}_d{d}")));
-                }
+            for k in ["fwd", "bwd", "bwd_dq"] {
+                want.push((FLASH_PTX, format!("nf_flash_{k}_d{d}")));
             }
         }
         want.push((FLASH_PTX, "nf_flash_fwd_combine".into()));

@@ -3,85 +3,13 @@
 
 use super::*;
 
-/// `f` with the kernel switches as `set` leaves them, restored after.
-pub(super) fn with_switches<T>(
-    set: impl FnOnce(&mut nf_model::kernels::KernelConfig),
-    f: impl FnOnce() -> candle_core::Result<T>,
-) -> candle_core::Result<T> {
+/// `f` with `kernels.atomic_dq` set to `atomic`, the switches restored after.
+pub(super) fn with_atomic_dq<T>(atomic: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
     let prev = nf_model::kernels::current();
-    let mut k = prev;
-    set(&mut k);
-    nf_model::kernels::configure(&k);
+    nf_model::kernels::configure(&nf_model::kernels::KernelConfig { atomic_dq: atomic, ..prev });
     let out = f();
     nf_model::kernels::configure(&prev);
     out
-}
-
-/// `f` with `kernels.atomic_dq` set to `atomic`, the switches restored after.
-pub(super) fn with_atomic_dq<T>(atomic: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
-    with_switches(|k| k.atomic_dq = atomic, f)
-}
-
-/// `f` with the deterministic dQ and `kernels.flash_wide` set to `wide`, the
-/// switches restored after.
-pub(super) fn with_flash_wide<T>(wide: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
-    with_switches(
-        |k| {
-            k.atomic_dq = false;
-            k.flash_wide = wide;
-        },
-        f,
-    )
-}
-
-/// The output and dq, dk, dv of `sum(flash(q, k, v) · r)` with 128-row
-/// tiles (`kernels.flash_wide`: the forward's and dQ's query tiles, the
-/// backward's key tiles) against 64-row tiles: the same sums in the same
-/// order, so the largest difference must be 0; then the wide backward with
-/// the atomic dQ (`name`: the shape; it must give the wide tiles every SM,
-/// or every run takes 64-row tiles).
-pub(super) fn wide_rows(
-    name: &str,
-    (q, k, v): (&Var, &Var, &Var),
-    r: &Tensor,
-    mask: Option<&FlashMask>,
-    rows: &mut Vec<Row>,
-) -> candle_core::Result<()> {
-    let run = |wide| {
-        with_flash_wide(wide, || {
-            let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), mask)?;
-            let [dq, dk, dv] = grads3(q, k, v, r, mask)?;
-            Ok([out, dq, dk, dv])
-        })
-    };
-    let (wide, narrow) = (run(true)?, run(false)?);
-    let maxdiff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f64> {
-        (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.max_all()?.to_scalar()
-    };
-    for (i, what) in ["out", "dq", "dk", "dv"].into_iter().enumerate() {
-        rows.push(Row::untimed(
-            format!("{name}: {what}, 128-row tiles = 64-row (max |diff|)"),
-            maxdiff(&wide[i], &narrow[i])?,
-            0.0,
-        ));
-    }
-    // the wide key-tile kernel with its atomic dQ: dK and dV as without it,
-    // dQ the deterministic one's up to the order of its f32 sums
-    let atomic = with_switches(
-        |k| {
-            k.atomic_dq = true;
-            k.flash_wide = true;
-        },
-        || grads3(q, k, v, r, mask),
-    )?;
-    rows.push(Row::untimed(
-        format!("{name}: atomic dq, 128-key tiles vs deterministic"),
-        rel(&atomic[0], &narrow[1])?,
-        2e-2,
-    ));
-    let d = maxdiff(&atomic[1], &narrow[2])?.max(maxdiff(&atomic[2], &narrow[3])?);
-    rows.push(Row::untimed(format!("{name}: dk, dv with atomic dq, 128-key tiles = 64-key (max |diff|)"), d, 0.0));
-    Ok(())
 }
 
 /// dq, dk, dv of `sum(flash(q, k, v) · r)`.

@@ -82,42 +82,6 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             composite_ms: atomic * 1e3,
         });
     }
-    // 128-row tiles (kernels.flash_wide) against 64-row ones, deterministic
-    // dQ: equal values (rows), then the time of the masked self-attention's
-    // forward + backward and of an unmasked cross-attention forward (L queries
-    // against 512 text keys), Dh = 64 and 128; every shape here gives the
-    // wide tiles a block an SM (⌈2 176 / 128⌉ · H · B ≥ 272)
-    for (hh, dh) in [(16usize, 64usize), (8, 128)] {
-        let (q, k, v) = (q.reshape((b, l, hh, dh))?, k.reshape((b, l, hh, dh))?, v.reshape((b, l, hh, dh))?);
-        let (q, k, v) = (Var::from_tensor(&q)?, Var::from_tensor(&k)?, Var::from_tensor(&v)?);
-        let r = randn(rng, &[b, l, hh, dh], dev, DType::F32)?;
-        let name = format!("flash B=2 L={l} H={hh} Dh={dh} masked");
-        super::attention::wide_rows(&name, (&q, &k, &v), &r, Some(&fmask), rows)?;
-        let step = || {
-            let o = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&fmask))?;
-            o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
-        };
-        let wide = super::attention::with_flash_wide(true, || time_it(dev, step))?;
-        let narrow = super::attention::with_flash_wide(false, || time_it(dev, step))?;
-        rows.push(Row {
-            what: format!("time: masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd, deterministic dQ): 128- vs 64-row tiles"),
-            err: 0.0,
-            tol: 1.0,
-            fused_ms: wide * 1e3,
-            composite_ms: narrow * 1e3,
-        });
-        let (kt, vt) = (k.as_tensor().narrow(1, 0, 512)?.contiguous()?, v.as_tensor().narrow(1, 0, 512)?.contiguous()?);
-        let cross = || flash_attention(q.as_tensor(), &kt, &vt, None).map(|_| ());
-        let wide = super::attention::with_flash_wide(true, || time_it(dev, cross))?;
-        let narrow = super::attention::with_flash_wide(false, || time_it(dev, cross))?;
-        rows.push(Row {
-            what: format!("time: cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh} bf16 (fwd): 128- vs 64-row tiles"),
-            err: 0.0,
-            tol: 1.0,
-            fused_ms: wide * 1e3,
-            composite_ms: narrow * 1e3,
-        });
-    }
     // a standard-mode generation pass: the last chunk's noisy queries (B = 1,
     // 240 + 32 tokens) against the whole sequence's keys, forward only:
     // split-KV by shape ("fused") against one split ("composite" column: the unsplit kernel)
