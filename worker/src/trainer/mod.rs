@@ -189,6 +189,18 @@ impl Trainer {
         // built directly (the bench, tests) gets them here
         nf_model::kernels::configure(&cfg.kernels);
         coll.set_reduce_dtype(cfg.parallel.reduce_dtype).map_err(|e| TrainError::Config(e.to_string()))?;
+        // a kernel path the step is about to take on every parameter, checked bit
+        // for bit against the per-tensor kernels first (a broken build fails here,
+        // not as a silently wrong run)
+        #[cfg(feature = "cuda")]
+        if !device.is_cpu() && nf_model::kernels::current().multi_tensor {
+            let t0 = Instant::now();
+            let n = crate::tools::kernels_check::multi_tensor_self_check(&device)?;
+            tracing::info!(
+                "multi-tensor optimizer self-check: {n} rows equal to the per-tensor kernels ({:.0} ms)",
+                t0.elapsed().as_secs_f64() * 1e3
+            );
+        }
         let dtype = match (cfg.job.dtype, device.is_cpu()) {
             (ComputeDtype::F32, _) | (ComputeDtype::Auto, true) => DType::F32,
             (ComputeDtype::Bf16, _) | (ComputeDtype::Auto, false) => DType::BF16,

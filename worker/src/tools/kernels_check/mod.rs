@@ -109,6 +109,25 @@ const SECTIONS: [(&str, Section); 5] = [
     ("multi-tensor optimizer timings", optim::multi_timing_rows),
 ];
 
+/// The multi-tensor optimizer's bit-equality rows (check-kernels' own: the
+/// one-launch AdamW, norm and write-back against the per-tensor kernels) on
+/// `dev`, for a run about to train with them: Err naming the first row that
+/// fails. A few hundred thousand values, well under a second.
+pub fn multi_tensor_self_check(dev: &Device) -> candle_core::Result<usize> {
+    let mut rows = vec![];
+    optim::multi_rows(&mut Rng::new(2026), dev, &mut rows)?;
+    if let Some(r) = rows.iter().find(|r| !(r.err.is_finite() && r.err <= r.tol)) {
+        candle_core::bail!(
+            "the multi-tensor optimizer failed its self-check on this device: {} = {:e}, tolerance {:e} \
+             (kernels.multi_tensor = false, or NF_MULTI_TENSOR=0, trains with the per-tensor kernels)",
+            r.what,
+            r.err,
+            r.tol
+        );
+    }
+    Ok(rows.len())
+}
+
 /// Every check and timing, in order, into `rows` (kept when a later one fails).
 pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     let mut rng = Rng::new(2026);
