@@ -6,8 +6,8 @@
 # deterministic flash backward, the default since 2026-12-24; the atomic
 # one, kernels.atomic_dq = true, gave two calls two backbones), then
 # NF_STUDY_JOBS processes at once
-# on the one GPU (3, then one more every 45 s while the card has idle time,
-# up to NF_STUDY_MAX_JOBS = 9), taking whole (fps, method, seed) arms from one queue —
+# on the one GPU (3, then one more while the last one added raised the arms'
+# measured throughput by 7%, up to NF_STUDY_MAX_JOBS = 9), taking whole (fps, method, seed) arms from one queue —
 # frame rates in NF_STUDY_FPS order, so the first calls finish one rate's
 # arms before the next. Results already in bench/results/study-gpu/
 # results.jsonl are skipped (the study resumes per evaluation); a call cut
@@ -77,7 +77,7 @@ mapfile -t ARMS < <(python3 - "$CFG" <<'EOF'
 import sys, tomllib
 c = tomllib.load(open(sys.argv[1], "rb"))
 fps = [float(f) for f in __import__("os").environ.get("NF_STUDY_FPS", "50 12 25").split()]
-for f in fps:
+for f in [f for f in fps if f in c["fps"]]:
     for s in c["seeds"]:
         for m in c["method"]:
             print(f, m["name"], s)
@@ -86,11 +86,11 @@ EOF
 # one queue of arms for JOBS workers: a free worker takes the next arm, so
 # the arms finish in ARMS order (whole arms first: a call cut at its deadline
 # loses the unfinished arms' segments since their last evaluation)
-echo 0 > "$DIR/queue.next"
+echo 0 > "$DIR/queue.next"; rm -f "$DIR"/retire.* "$DIR"/rate.*
 take() { ( flock 9; i=$(cat "$DIR/queue.next"); echo $((i + 1)) > "$DIR/queue.next"; echo "$i" ) 9> "$DIR/queue.lock"; }
-worker() {
+worker() { # [id]: a worker with an id stops taking arms once $DIR/retire.ID exists
   local i
-  while i=$(take) && [ "$i" -lt "${#ARMS[@]}" ] && [ $((END - SECONDS)) -gt 20 ]; do
+  while [ ! -f "$DIR/retire.${1:-x}" ] && i=$(take) && [ "$i" -lt "${#ARMS[@]}" ] && [ $((END - SECONDS)) -gt 20 ]; do
     read -r f m s <<< "${ARMS[$i]}"
     local t=$SECONDS
     timeout $((END - SECONDS)) "$C" study --config "$CFG" --fps "$f" --method "$m" --seed "$s" \
@@ -99,30 +99,56 @@ worker() {
     save
   done
 }
-# the card's mean utilisation (%) over 5 one-second samples and its free MiB
-# ("100 0" where nvidia-smi answers nothing: no worker is added)
-load() {
-  for _ in 1 2 3 4 5; do
-    nvidia-smi --query-gpu=utilization.gpu,memory.used,memory.total --format=csv,noheader,nounits 2>/dev/null; sleep 1
-  done | awk -F', *' 'NF == 3 {u += $1; f = $3 - $2; n++} END {if (n) printf "%d %d\n", u / n, f; else print "100 0"}'
+# the card's free MiB (0 where nvidia-smi answers nothing: no worker is added,
+# unless NF_STUDY_MIN_FREE_MIB=0, as in a CPU dry run)
+free_mib() {
+  nvidia-smi --query-gpu=memory.used,memory.total --format=csv,noheader,nounits 2>/dev/null |
+    awk -F', *' 'NF == 2 {print $2 - $1; n = 1} END {if (!n) print 0}'
+}
+# each running arm's median step time over the next NF_STUDY_WINDOW s, into $1
+window() {
+  local since; since=$(date +%s)
+  sleep "${NF_STUDY_WINDOW:-40}"
+  python3 bench/study_rate.py medians "$DIR" "$since" > "$1"
 }
 PIDS=()
 for _ in $(seq 1 "$JOBS"); do worker & PIDS+=($!); done
 # ramp up: the study's runs are launch-bound (a few ms of kernels in a step
-# of tens of ms), so more of them fill the card's idle time; while it is
-# under NF_STUDY_BUSY % busy with room in memory and arms left in the
-# queue, one more worker every 45 s, up to MAX_JOBS
+# of tens of ms), so more of them fill the card's idle time — up to a point
+# that utilisation cannot show (nvidia-smi reads 99% busy with three arms of
+# tiny kernels under MPS). So each added worker is judged by what it gave:
+# the arms that ran before and after it each stepped B/A times slower, so N
+# arms ran N/(N-1)/(B/A) times the work of N-1 (bench/study_rate.py). While
+# that gain is at least NF_STUDY_MIN_GAIN (1.07), with room in memory and
+# arms left, one more worker, up to MAX_JOBS; a worker that gave less
+# retires after its arm (the rest keep the queue).
 queued() { [ "$(cat "$DIR/queue.next")" -lt "${#ARMS[@]}" ]; }
-while [ "${#PIDS[@]}" -lt "$MAX_JOBS" ] && [ $((END - SECONDS)) -gt 120 ] && queued; do
-  for _ in 1 2 3 4 5 6 7 8 9; do sleep 5; queued || break 2; done
-  read -r util free <<< "$(load)"
-  if [ "$util" -lt "${NF_STUDY_BUSY:-85}" ] && [ "$free" -gt 16000 ]; then
-    worker & PIDS+=($!)
-    echo "worker ${#PIDS[@]} added at $((SECONDS - t0)) s: the card was ${util}% busy, $free MiB free" >> "$R/summary.txt"
-  else
-    echo "at $((SECONDS - t0)) s the card is ${util}% busy, $free MiB free, with ${#PIDS[@]} workers: no more" >> "$R/summary.txt"
+settle() { # $1 s, or until the queue is empty
+  local i; for ((i = 0; i < $1; i += 5)); do sleep 5; queued || return 1; done
+}
+if settle "${NF_STUDY_SETTLE:-45}"; then window "$DIR/rate.a"; fi
+while [ "${#PIDS[@]}" -lt "$MAX_JOBS" ] && [ $((END - SECONDS)) -gt 150 ] && queued; do
+  free=$(free_mib)
+  if [ "$free" -le "${NF_STUDY_MIN_FREE_MIB:-16000}" ] && [ "${NF_STUDY_MIN_FREE_MIB:-16000}" -gt 0 ]; then
+    echo "at $((SECONDS - t0)) s $free MiB free with ${#PIDS[@]} workers: no more" >> "$R/summary.txt"
     break
   fi
+  worker "${#PIDS[@]}" & PIDS+=($!)
+  n=${#PIDS[@]}
+  settle "${NF_STUDY_SETTLE:-45}" || break
+  # no arm ran in both windows (one finished, one started): one more window
+  for _ in 1 2; do
+    window "$DIR/rate.b"
+    read -r g shared <<< "$(python3 bench/study_rate.py gain "$DIR/rate.a" "$DIR/rate.b" "$n")"
+    [ "$shared" -eq 0 ] || break
+  done
+  echo "worker $n added at $((SECONDS - t0)) s: throughput x$g of $((n - 1)) workers (over $shared arms)" >> "$R/summary.txt"
+  if [ "$shared" -eq 0 ] || awk -v g="$g" -v m="${NF_STUDY_MIN_GAIN:-1.07}" 'BEGIN {exit !(g < m)}'; then
+    touch "$DIR/retire.$((n - 1))"
+    echo "worker $n retires after its arm; $((n - 1)) workers from here" >> "$R/summary.txt"
+    break
+  fi
+  mv "$DIR/rate.b" "$DIR/rate.a"
 done
 # the workers only (the nvidia-smi logger runs until killed)
 wait "${PIDS[@]}"
