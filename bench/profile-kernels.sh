@@ -23,9 +23,11 @@
 #
 # - grid: the wan5b 4-layer bench with candle's element-wise launches capped
 #   (the default) and stock (NF_ELEMENTWISE_GRID=stock), no profiler;
-#   atomic: the same bench with the atomic flash dQ (NF_ATOMIC_DQ=1).
+#   atomic: the same bench with the atomic flash dQ (NF_ATOMIC_DQ=1); mt2:
+#   with the flash kernels' 128-query tiles (NF_FLASH_MT2=1, both forwards
+#   at Dh 128) beside the default.
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -73,6 +75,18 @@ for what in ${NF_NCU:-gen train}; do
     # query-tile dQ is the default): what the default's equal bits cost a step
     atomic) NF_ATOMIC_DQ=1 run grid-atomic 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 \
       --steps 10 --json "$S/grid-atomic.json" && grep -E "^\| wan5b" "$S/grid-atomic.txt" | sed "s/^/atomic dQ: /" >> "$S/summary.txt" ;;
+    # the same bench with the flash kernels' 128-query tiles (two 16-row tiles a
+    # warp, NF_FLASH_MT2=1), the 32-key forward at Dh 128 (the default) and the
+    # 64-key one (NF_FLASH_MT2_FWD_KEYS=64), beside the 64-query default
+    mt2) for v in off k32 k64; do
+      case $v in
+        off) unset NF_FLASH_MT2 NF_FLASH_MT2_FWD_KEYS ;;
+        k32) export NF_FLASH_MT2=1; unset NF_FLASH_MT2_FWD_KEYS ;;
+        k64) export NF_FLASH_MT2=1 NF_FLASH_MT2_FWD_KEYS=64 ;;
+      esac
+      run "mt2-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
+        --json "$S/mt2-$v.json" && grep -E "^\| wan5b" "$S/mt2-$v.txt" | sed "s/^/mt2 $v: /" >> "$S/summary.txt"
+    done; unset NF_FLASH_MT2 NF_FLASH_MT2_FWD_KEYS ;;
     *) log "unknown profile $what" ;;
   esac
 done

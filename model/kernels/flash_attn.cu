@@ -24,6 +24,8 @@
 // in every run). Deterministic instead: the key-tile kernel without dQ, and
 // flash_bwd_dq, one block per 64-query tile walking its key tiles in order
 // (S and dP computed again), dQ summed in registers and stored once.
+// flash_mt2.cuh: the forward and that dQ kernel with two 16-row tiles a
+// warp (128-query tiles; kernels.flash_mt2, off by default).
 #include <cuda_bf16.h>
 #include <stdint.h>
 typedef __nv_bfloat16 bf16;
@@ -718,6 +720,8 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
   }
 }
 
+#include "flash_mt2.cuh"
+
 // ---------------------------------------------------------------- entry points
 // Shared-memory sizes (FwdCfg/BwdCfg::SMEM) are mirrored by nf_model::cuda::flash.
 #define ENTRY(DD)                                                                                                \
@@ -736,11 +740,31 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \
       const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {          \
     flash_bwd_dq<DD>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);                 \
+  }                                                                                                              \
+  extern "C" __global__ void __launch_bounds__(NTHREADS, 2) nf_flash_fwd_mt2_d##DD(                              \
+      const bf16* Q, const bf16* K, const bf16* V, bf16* O, float* LSE, const int* qtag, const int* ktag,        \
+      int has_mask, int window, float scale, int H, int Lq, int Lk, int splits, float* Opart, float* Lpart) {    \
+    flash_fwd_mt<DD, 2>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart, Lpart);  \
+  }                                                                                                              \
+  extern "C" __global__ void __launch_bounds__(NTHREADS, 2) nf_flash_bwd_dq_mt2_d##DD(                           \
+      const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \
+      const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {          \
+    flash_bwd_dq_mt<DD, 2>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);           \
   }
 ENTRY(16)
 ENTRY(32)
 ENTRY(64)
 ENTRY(128)
+
+// D = 128 with 32-key tiles: O and S of two row tiles fit the 255 registers
+// without spilling (the 64-key kernel spills ~100 bytes a thread); each Q
+// fragment then serves 32 keys, not 64 (kernels.flash_mt2 picks by
+// NF_FLASH_MT2_FWD_KEYS)
+extern "C" __global__ void __launch_bounds__(NTHREADS, 2) nf_flash_fwd_mt2k32_d128(
+    const bf16* Q, const bf16* K, const bf16* V, bf16* O, float* LSE, const int* qtag, const int* ktag, int has_mask,
+    int window, float scale, int H, int Lq, int Lk, int splits, float* Opart, float* Lpart) {
+  flash_fwd_mt<128, 2, 32>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart, Lpart);
+}
 
 extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dot(const bf16* dO, const bf16* O, float* Dv,
                                                                         int B, int H, int L, int D) {

@@ -3,15 +3,17 @@
 //! opened. The switches exist to A/B a kernel against the path it replaced
 //! (composite candle ops, candle's matmul, per-tensor launches, the driver's
 //! default pool; `atomic_dq` the other way round: the atomic flash backward
-//! against the deterministic one). Every one is on by default but
-//! `atomic_dq` (GPU runs are bit-identical by default), and each run prints
-//! and records the values it ran with (`--print-config`, the bench's JSON).
+//! against the deterministic one; `flash_mt2` the flash kernels with two
+//! 16-row tiles a warp against one). Every one is on by default but
+//! `atomic_dq` (GPU runs are bit-identical by default) and `flash_mt2` (not
+//! yet run on a GPU), and each run prints and records the values it ran
+//! with (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
 //! device checks) takes [`KernelConfig::from_env`]: the defaults with
-//! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN` and
-//! `NF_ATOMIC_DQ` applied ("0" turns a switch off, "1" on), as the device
-//! scripts set them.
+//! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN`,
+//! `NF_ATOMIC_DQ` and `NF_FLASH_MT2` applied ("0" turns a switch off, "1"
+//! on), as the device scripts set them.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -43,16 +45,25 @@ pub struct KernelConfig {
     /// every run; on an H200 the attention's forward + backward takes 1.14–1.16×
     /// the atomic one's time (`worker check-kernels`, B = 2, L = 2 176).
     pub atomic_dq: bool,
+    /// On: the flash forward and the deterministic dQ kernel give each warp
+    /// two 16-row tiles of queries (128-query tiles of 4 warps) wherever
+    /// such tiles still give every SM a block (training's forwards;
+    /// generation's few queries keep one tile a warp), so each key / value
+    /// fragment read from shared memory feeds two MMAs
+    /// (`model/kernels/flash_attn.cu`, "two row tiles a warp"). Off by
+    /// default until `worker check-kernels` has checked and timed it on a GPU.
+    pub flash_mt2: bool,
 }
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true, atomic_dq: false }
+        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true, atomic_dq: false, flash_mt2: false }
     }
 }
 
 /// The environment variable of each switch, in field order.
-pub const ENV_VARS: [&str; 5] = ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN", "NF_ATOMIC_DQ"];
+pub const ENV_VARS: [&str; 6] =
+    ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN", "NF_ATOMIC_DQ", "NF_FLASH_MT2"];
 
 impl KernelConfig {
     /// The defaults with [`ENV_VARS`] applied: a variable set to "0" turns
@@ -68,17 +79,17 @@ impl KernelConfig {
         Self::from_array(&v)
     }
 
-    fn as_array(&self) -> [bool; 5] {
-        [self.fused, self.linear_lt, self.multi_tensor, self.pool_retain, self.atomic_dq]
+    fn as_array(&self) -> [bool; 6] {
+        [self.fused, self.linear_lt, self.multi_tensor, self.pool_retain, self.atomic_dq, self.flash_mt2]
     }
 
     fn from_array(v: &[bool]) -> Self {
-        Self { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3], atomic_dq: v[4] }
+        Self { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3], atomic_dq: v[4], flash_mt2: v[5] }
     }
 }
 
 /// 0: not configured; 1: off; 2: on.
-static SWITCHES: [AtomicU8; 5] = [const { AtomicU8::new(0) }; 5];
+static SWITCHES: [AtomicU8; 6] = [const { AtomicU8::new(0) }; 6];
 
 /// Sets the switches for this process (the kernels are chosen per process:
 /// every rank of a job and every op of a step use the same ones).
@@ -153,12 +164,14 @@ mod tests {
         assert_eq!(k, KernelConfig { multi_tensor: false, ..Default::default() });
         let k = KernelConfig::from_vars(|n| (n == "NF_FUSED").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig::default());
-        // the one switch off by default: "0" leaves it off, another value turns it on
-        assert!(!KernelConfig::default().atomic_dq);
+        // the switches off by default: "0" leaves one off, another value turns it on
+        assert!(!KernelConfig::default().atomic_dq && !KernelConfig::default().flash_mt2);
         let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "0".to_string()));
         assert_eq!(k, KernelConfig::default());
         let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig { atomic_dq: true, ..Default::default() });
+        let k = KernelConfig::from_vars(|n| (n == "NF_FLASH_MT2").then(|| "1".to_string()));
+        assert_eq!(k, KernelConfig { flash_mt2: true, ..Default::default() });
     }
 
     #[test]

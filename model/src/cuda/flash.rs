@@ -37,8 +37,10 @@ fn bq_bwd(d: usize) -> usize {
     }
 }
 
-fn fwd_smem(d: usize) -> usize {
-    (BQ_FWD + 4 * 64) * (d + 8) * 2
+/// `FwdCfg::SMEM` / `FwdMtCfg::SMEM`: a `rows`-query Q tile and two K/V
+/// buffers of `keys` rows.
+fn fwd_smem(d: usize, rows: usize, keys: usize) -> usize {
+    (rows + 4 * keys) * (d + 8) * 2
 }
 
 fn bwd_smem(d: usize) -> usize {
@@ -50,9 +52,72 @@ fn bwd_smem(d: usize) -> usize {
 /// split partials of an unsplit forward, dQ of the deterministic backward).
 const NULL: u64 = 0;
 
-/// `DqCfg::SMEM`: Q, dO and two K/V buffers (the deterministic dQ kernel).
-fn dq_smem(d: usize) -> usize {
-    (2 * BQ_FWD + 4 * 64) * (d + 8) * 2
+/// `DqCfg::SMEM` / `DqMtCfg::SMEM`: Q, dO and two K/V buffers (the
+/// deterministic dQ kernel).
+fn dq_smem(d: usize, rows: usize, keys: usize) -> usize {
+    (2 * rows + 4 * keys) * (d + 8) * 2
+}
+
+/// Which query tiles the forward and the deterministic dQ kernel take:
+/// 64 queries, one 16-row tile a warp, or 128, two a warp (the `_mt2`
+/// kernels, "two row tiles a warp" in flash_attn.cu).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum QueryRows {
+    /// 128 with `kernels.flash_mt2` where such tiles still give every SM a
+    /// block and the keys are not split, else 64.
+    Auto,
+    /// 128 whatever the shape (the kernel checks), the forward's key tiles
+    /// as [`fwd_tiles`] chooses them.
+    Tall,
+    /// 128 with 64-key forward tiles at every head width (the kernel checks).
+    TallKeys64,
+    /// 64.
+    Short,
+}
+
+impl QueryRows {
+    fn tall(self, lq: usize, h: usize, b: usize, sms: usize) -> bool {
+        match self {
+            QueryRows::Auto => crate::kernels::current().flash_mt2 && lq.div_ceil(2 * BQ_FWD) * h * b >= sms,
+            QueryRows::Tall | QueryRows::TallKeys64 => true,
+            QueryRows::Short => false,
+        }
+    }
+
+    /// 64-key forward tiles at D = 128 too: asked for, or `NF_FLASH_MT2_FWD_KEYS=64`.
+    fn keys64(self) -> bool {
+        static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        self == QueryRows::TallKeys64
+            || *ENV.get_or_init(|| std::env::var("NF_FLASH_MT2_FWD_KEYS").as_deref() == Ok("64"))
+    }
+}
+
+/// A tiled kernel's name, query rows and key rows a tile.
+struct Tiles {
+    name: String,
+    rows: usize,
+    keys: usize,
+}
+
+/// The forward kernel for head width `d`: 64-query tiles, or 128 (`tall`)
+/// with 64-key tiles, but at D = 128 32-key ones (the 64-key kernel spills
+/// registers there: ptxas, ~100 bytes a thread) unless `keys64`.
+fn fwd_tiles(d: usize, tall: bool, keys64: bool) -> Tiles {
+    match (tall, d) {
+        (false, _) => Tiles { name: format!("nf_flash_fwd_d{d}"), rows: BQ_FWD, keys: 64 },
+        (true, 128) if !keys64 => Tiles { name: "nf_flash_fwd_mt2k32_d128".into(), rows: 2 * BQ_FWD, keys: 32 },
+        (true, _) => Tiles { name: format!("nf_flash_fwd_mt2_d{d}"), rows: 2 * BQ_FWD, keys: 64 },
+    }
+}
+
+/// The deterministic dQ kernel for head width `d`: 64-query tiles, or 128
+/// (`tall`) with 32-key tiles at D = 128 (`DqMtCfg`).
+fn dq_tiles(d: usize, tall: bool) -> Tiles {
+    if tall {
+        Tiles { name: format!("nf_flash_bwd_dq_mt2_d{d}"), rows: 2 * BQ_FWD, keys: if d > 64 { 32 } else { 64 } }
+    } else {
+        Tiles { name: format!("nf_flash_bwd_dq_d{d}"), rows: BQ_FWD, keys: 64 }
+    }
 }
 
 fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usize)> {
@@ -142,13 +207,15 @@ pub struct FlashAttn {
     mask: Option<FlashMask>,
     /// How the forward splits its keys.
     splits: KvSplits,
+    /// The query tiles of the forward and of the deterministic dQ.
+    rows: QueryRows,
     /// Log-sum-exp of the forward, (B, H, Lq) f32, kept for the backward.
     lse: Mutex<Option<Tensor>>,
 }
 
 impl FlashAttn {
     pub fn new(scale: f32, mask: Option<FlashMask>) -> Self {
-        Self { scale, mask, splits: KvSplits::Env, lse: Mutex::new(None) }
+        Self { scale, mask, splits: KvSplits::Env, rows: QueryRows::Auto, lse: Mutex::new(None) }
     }
 }
 
@@ -218,8 +285,9 @@ impl CustomOp3 for FlashAttn {
         let ks = k.as_cuda_slice::<bf16>()?.slice(kl.start_offset()..);
         let vs = v.as_cuda_slice::<bf16>()?.slice(vl.start_offset()..);
         // SAFETY: uninitialised until the forward kernel below writes it: one block
-        // per 64-query tile of every (head, batch) stores all D values of each of its
-        // rows below Lq, so all B·Lq·H·D values, before anything reads them.
+        // per query tile (64 or 128 rows, `fwd_tiles`) of every (head, batch) stores
+        // all D values of each of its rows below Lq, so all B·Lq·H·D values, before
+        // anything reads them.
         let out = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
         // SAFETY: as `out`: the same blocks store the log-sum-exp of every
         // (b, h, query < Lq) row, B·H·Lq values.
@@ -228,7 +296,9 @@ impl CustomOp3 for FlashAttn {
         let (qts, qto) = slice_of!(qt, u32);
         let (kts, kto) = slice_of!(kt, u32);
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
-        let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sm_count(&dev));
+        let sms = sm_count(&dev);
+        let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sms);
+        let tiles = fwd_tiles(d, splits == 1 && self.rows.tall(lq, h, b, sms), self.rows.keys64());
         // SAFETY: with splits > 1 every block of the forward stores its split's D
         // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
         // splits·B·H·Lq values), which the combine kernel reads only after it. One
@@ -238,8 +308,12 @@ impl CustomOp3 for FlashAttn {
         } else {
             None
         };
-        let (func, cfg) =
-            tiled_kernel(&dev, &format!("nf_flash_fwd_d{d}"), fwd_smem(d), (lq.div_ceil(BQ_FWD) * splits, h, b))?;
+        let (func, cfg) = tiled_kernel(
+            &dev,
+            &tiles.name,
+            fwd_smem(d, tiles.rows, tiles.keys),
+            (lq.div_ceil(tiles.rows) * splits, h, b),
+        )?;
         let (hh, lqi, lki, si) = (h as i32, lq as i32, lk as i32, splits as i32);
         let mut out = out;
         let mut lse = lse;
@@ -251,7 +325,7 @@ impl CustomOp3 for FlashAttn {
             Some((opart, lpart)) => bld.arg(opart).arg(lpart),
             None => bld.arg(&NULL).arg(&NULL),
         };
-        // SAFETY: the arguments follow `nf_flash_fwd_d{D}`'s signature (see `cuda`'s
+        // SAFETY: the arguments follow `nf_flash_fwd[_mt2|_mt2k32]_d{D}`'s signature (see `cuda`'s
         // module doc). `check` found q, k, v contiguous bf16 (B, L, H, D) with D one of
         // the compiled widths and their shapes agreeing, so each slice holds the
         // B·L·H·D values the kernel may read (it loads rows below Lq / Lk only). The
@@ -261,8 +335,9 @@ impl CustomOp3 for FlashAttn {
         // unmasked 1-value dummy is never read. The grid has `splits` blocks per
         // query tile; with splits > 1 each writes its own range of the partials
         // (sized above) and not O or LSE, with one split O and LSE and never the
-        // (null) partials. The dynamic shared memory (`fwd_smem` = `FwdCfg::SMEM`)
-        // was allowed just above.
+        // (null) partials; only the 64-query kernel is split. The dynamic shared
+        // memory (`fwd_smem` = `FwdCfg::SMEM` / `FwdMtCfg::SMEM` of the kernel
+        // `fwd_tiles` named, for its tiles) was allowed just above.
         unsafe { bld.launch(cfg) }.w()?;
         if let Some((opart, lpart)) = &parts {
             let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
@@ -361,19 +436,21 @@ impl CustomOp3 for FlashAttn {
             Some(dq) => wrap(dq, &dev, (b, lq, h, d)).to_dtype(DType::BF16)?,
             None => {
                 // SAFETY: uninitialised until the dQ kernel below writes it: one block
-                // per 64-query tile of every (head, batch) stores all D values of each
-                // of its rows below Lq, so all B·Lq·H·D values, before anything reads them.
+                // per query tile (64 or 128 rows, `dq_tiles`) of every (head, batch)
+                // stores all D values of each of its rows below Lq, so all B·Lq·H·D
+                // values, before anything reads them.
                 let mut dq = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
-                let name = format!("nf_flash_bwd_dq_d{d}");
-                let (func, cfg) = tiled_kernel(&dev, &name, dq_smem(d), (lq.div_ceil(BQ_FWD), h, b))?;
+                let t = dq_tiles(d, self.rows.tall(lq, h, b, sm_count(&dev)));
+                let (func, cfg) = tiled_kernel(&dev, &t.name, dq_smem(d, t.rows, t.keys), (lq.div_ceil(t.rows), h, b))?;
                 let mut bld = func.builder();
                 bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq);
                 bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-                // SAFETY: `nf_flash_bwd_dq_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
+                // SAFETY: `nf_flash_bwd_dq[_mt2]_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
                 // has_mask, window, scale, H, Lq, Lk)`: the same inputs as the key-tile
                 // kernel above (shapes, tags, the forward's log-sum-exp and the row
                 // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`dq_smem` =
-                // `DqCfg::SMEM`) was allowed just above.
+                // `DqCfg::SMEM` / `DqMtCfg::SMEM` of the kernel `dq_tiles` named) was
+                // allowed just above.
                 unsafe { bld.launch(cfg) }.w()?;
                 wrap(dq, &dev, (b, lq, h, d))
             }
@@ -396,8 +473,23 @@ pub fn flash_attention_split(
     mask: Option<&FlashMask>,
     splits: KvSplits,
 ) -> Result<Tensor> {
+    flash_attention_tiled(q, k, v, mask, splits, QueryRows::Auto)
+}
+
+/// [`flash_attention`] with the forward's key ranges and the query tiles of
+/// the forward and the deterministic dQ chosen as given (the kernel checks
+/// and their timings).
+pub fn flash_attention_tiled(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&FlashMask>,
+    splits: KvSplits,
+    rows: QueryRows,
+) -> Result<Tensor> {
     let d = q.dims4()?.3;
     let mut op = FlashAttn::new(1.0 / (d as f32).sqrt(), mask.cloned());
     op.splits = splits;
+    op.rows = rows;
     q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
 }

@@ -238,6 +238,12 @@ mod tests {
                 want.push((FLASH_PTX, format!("nf_flash_{k}_d{d}")));
             }
         }
+        for d in [16, 32, 64, 128] {
+            for k in ["fwd_mt2", "bwd_dq_mt2"] {
+                want.push((FLASH_PTX, format!("nf_flash_{k}_d{d}")));
+            }
+        }
+        want.push((FLASH_PTX, "nf_flash_fwd_mt2k32_d128".into()));
         want.push((FLASH_PTX, "nf_flash_fwd_combine".into()));
         want.push((FLASH_PTX, "nf_flash_bwd_dot".into()));
         want.push((RNG_PTX, "nf_philox_normal_f32".into()));

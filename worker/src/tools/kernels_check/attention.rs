@@ -45,6 +45,62 @@ fn det_rows(
     Ok(())
 }
 
+/// The output and dq of `sum(flash(q, k, v) · r)` (deterministic dQ, keys
+/// unsplit) with the query tiles `tiles`.
+pub(super) fn out_dq(
+    (q, k, v): (&Var, &Var, &Var),
+    r: &Tensor,
+    mask: Option<&FlashMask>,
+    tiles: QueryRows,
+) -> candle_core::Result<[Tensor; 2]> {
+    with_atomic_dq(false, || {
+        let out = flash_attention_tiled(q.as_tensor(), k.as_tensor(), v.as_tensor(), mask, KvSplits::Fixed(1), tiles)?;
+        let g = (out.to_dtype(DType::F32)? * r)?.sum_all()?.backward()?;
+        let dq = g.get(q.as_tensor()).cloned().ok_or_else(|| candle_core::Error::Msg("no gradient".into()))?;
+        Ok([out, dq])
+    })
+}
+
+/// Rows of the 128-query tiles (two 16-row tiles a warp, whatever
+/// `kernels.flash_mt2` says; at D = 128 both forwards, 32- and 64-key
+/// tiles) with the deterministic dQ: the output and dq against the f32
+/// composite's `want`, against the 64-query kernels' (the same formulas;
+/// the 32-key forward steps the online softmax more often, so not the same
+/// bits), and twice the same bits.
+fn tall_rows(
+    name: &str,
+    qkv: (&Var, &Var, &Var),
+    r: &Tensor,
+    mask: Option<&FlashMask>,
+    want: [&Tensor; 2],
+    rows: &mut Vec<Row>,
+) -> candle_core::Result<()> {
+    let short = out_dq(qkv, r, mask, QueryRows::Short)?;
+    let kinds: &[(QueryRows, &str)] = if qkv.0.as_tensor().dim(3)? == 128 {
+        &[(QueryRows::Tall, "128-query tiles, 32 keys"), (QueryRows::TallKeys64, "128-query tiles, 64 keys")]
+    } else {
+        &[(QueryRows::Tall, "128-query tiles")]
+    };
+    for &(tiles, label) in kinds {
+        let (tall, again) = (out_dq(qkv, r, mask, tiles)?, out_dq(qkv, r, mask, tiles)?);
+        for (i, what) in ["out", "dq"].into_iter().enumerate() {
+            rows.push(Row::untimed(format!("{name}, {label}: {what}"), rel(&tall[i], want[i])?, 2e-2));
+            rows.push(Row::untimed(
+                format!("{name}, {label}: {what} against 64-query tiles"),
+                rel(&tall[i], &short[i])?,
+                1e-2,
+            ));
+        }
+        let mut diff = 0f64;
+        for (a, b) in tall.iter().zip(&again) {
+            let d = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.max_all()?;
+            diff = diff.max(d.to_scalar::<f64>()?);
+        }
+        rows.push(Row::untimed(format!("{name}, {label}: twice, max |diff|"), diff, 0.0));
+    }
+    Ok(())
+}
+
 /// Flash attention against the composite: masked self-attention (training layout) and unmasked cross-attention.
 pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     let bf = DType::BF16;
@@ -90,6 +146,8 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         let name = format!("flash self-attn D={d} L={l} M={m} w={window}, deterministic dQ");
         let want = [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()];
         det_rows(&name, (&q, &k, &v), &r, Some(&mask), want, rows)?;
+        let name = format!("flash self-attn D={d} L={l} M={m} w={window}");
+        tall_rows(&name, (&q, &k, &v), &r, Some(&mask), [&reff, want[0]], rows)?;
     }
     {
         let (b, lq, lk, h, d) = (2, 150, 77, 4, 64);
@@ -115,6 +173,7 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
         }
         let want = [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()];
         det_rows("flash cross-attn, deterministic dQ", (&q, &k, &v), &r, None, want, rows)?;
+        tall_rows("flash cross-attn Lq=150 Lk=77", (&q, &k, &v), &r, None, [&reff, want[0]], rows)?;
     }
     // a generation pass: the last chunk's noisy queries against every key of
     // the sequence, where the forward splits the keys (split-KV); forced

@@ -11,7 +11,9 @@
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use nf_model::cuda::flash::{flash_attention, flash_attention_split, FlashMask, KvSplits};
+use nf_model::cuda::flash::{
+    flash_attention, flash_attention_split, flash_attention_tiled, FlashMask, KvSplits, QueryRows,
+};
 use nf_model::cuda::fused::{BiasAdd, Gated, Gelu, GroupIndex, LnMod, RmsRope};
 use nf_model::cuda::gemm::LinearBias;
 use nf_model::mask::{BlockMask, SequenceLayout};
