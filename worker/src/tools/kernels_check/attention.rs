@@ -20,6 +20,16 @@ fn grads3(q: &Var, k: &Var, v: &Var, r: &Tensor, mask: Option<&FlashMask>) -> ca
     Ok([get(q)?, get(k)?, get(v)?])
 }
 
+/// The largest |a − b| over pairs of tensors of the same shapes (0: the same values).
+fn max_abs_diff(a: &[Tensor], b: &[Tensor]) -> candle_core::Result<f64> {
+    let mut diff = 0f64;
+    for (a, b) in a.iter().zip(b) {
+        let d = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.max_all()?;
+        diff = diff.max(d.to_scalar::<f64>()?);
+    }
+    Ok(diff)
+}
+
 /// Rows of the deterministic backward (kernels.atomic_dq off) of
 /// `sum(flash(q, k, v) · r)`, run twice: each gradient against the f32
 /// composite's `want`, and the second run's bits against the first's.
@@ -36,12 +46,7 @@ fn det_rows(
     for (i, what) in ["dq", "dk", "dv"].into_iter().enumerate() {
         rows.push(Row::untimed(format!("{name}: {what}"), rel(&first[i], want[i])?, 2e-2));
     }
-    let mut diff = 0f64;
-    for (a, b) in first.iter().zip(&second) {
-        let d = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.max_all()?;
-        diff = diff.max(d.to_scalar::<f64>()?);
-    }
-    rows.push(Row::untimed(format!("{name}: twice, max |diff|"), diff, 0.0));
+    rows.push(Row::untimed(format!("{name}: twice, max |diff|"), max_abs_diff(&first, &second)?, 0.0));
     Ok(())
 }
 
@@ -91,12 +96,7 @@ fn tall_rows(
                 1e-2,
             ));
         }
-        let mut diff = 0f64;
-        for (a, b) in tall.iter().zip(&again) {
-            let d = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.max_all()?;
-            diff = diff.max(d.to_scalar::<f64>()?);
-        }
-        rows.push(Row::untimed(format!("{name}, {label}: twice, max |diff|"), diff, 0.0));
+        rows.push(Row::untimed(format!("{name}, {label}: twice, max |diff|"), max_abs_diff(&tall, &again)?, 0.0));
     }
     Ok(())
 }
