@@ -37,12 +37,6 @@ fn bq_bwd(d: usize) -> usize {
     }
 }
 
-/// `FwdCfg::SMEM` / `FwdMtCfg::SMEM`: a `rows`-query Q tile and two K/V
-/// buffers of `keys` rows.
-fn fwd_smem(d: usize, rows: usize, keys: usize) -> usize {
-    (rows + 4 * keys) * (d + 8) * 2
-}
-
 fn bwd_smem(d: usize) -> usize {
     let bq = bq_bwd(d);
     (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4
@@ -52,15 +46,9 @@ fn bwd_smem(d: usize) -> usize {
 /// split partials of an unsplit forward, dQ of the deterministic backward).
 const NULL: u64 = 0;
 
-/// `DqCfg::SMEM` / `DqMtCfg::SMEM`: Q, dO and two K/V buffers (the
-/// deterministic dQ kernel).
-fn dq_smem(d: usize, rows: usize, keys: usize) -> usize {
-    (2 * rows + 4 * keys) * (d + 8) * 2
-}
-
 /// Which query tiles the forward and the deterministic dQ kernel take:
 /// 64 queries, one 16-row tile a warp, or 128, two a warp (the `_mt2`
-/// kernels, "two row tiles a warp" in flash_attn.cu).
+/// kernels, model/kernels/flash_mt2.cuh).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum QueryRows {
     /// 128 with `kernels.flash_mt2` where such tiles still give every SM a
@@ -92,32 +80,37 @@ impl QueryRows {
     }
 }
 
-/// A tiled kernel's name, query rows and key rows a tile.
+/// A query-tiled kernel: its name, query rows a tile and dynamic shared memory.
 struct Tiles {
     name: String,
     rows: usize,
-    keys: usize,
+    smem: usize,
 }
 
 /// The forward kernel for head width `d`: 64-query tiles, or 128 (`tall`)
 /// with 64-key tiles, but at D = 128 32-key ones (the 64-key kernel spills
-/// registers there: ptxas, ~100 bytes a thread) unless `keys64`.
+/// registers there: ptxas, ~100 bytes a thread) unless `keys64`. Its shared
+/// memory (`FwdCfg::SMEM` / `FwdMtCfg::SMEM`): the Q tile and two K/V
+/// buffers, rows padded by 16 bytes.
 fn fwd_tiles(d: usize, tall: bool, keys64: bool) -> Tiles {
-    match (tall, d) {
-        (false, _) => Tiles { name: format!("nf_flash_fwd_d{d}"), rows: BQ_FWD, keys: 64 },
-        (true, 128) if !keys64 => Tiles { name: "nf_flash_fwd_mt2k32_d128".into(), rows: 2 * BQ_FWD, keys: 32 },
-        (true, _) => Tiles { name: format!("nf_flash_fwd_mt2_d{d}"), rows: 2 * BQ_FWD, keys: 64 },
-    }
+    let (name, rows, keys) = match (tall, d) {
+        (false, _) => (format!("nf_flash_fwd_d{d}"), BQ_FWD, 64),
+        (true, 128) if !keys64 => ("nf_flash_fwd_mt2k32_d128".to_string(), 2 * BQ_FWD, 32),
+        (true, _) => (format!("nf_flash_fwd_mt2_d{d}"), 2 * BQ_FWD, 64),
+    };
+    Tiles { name, rows, smem: (rows + 4 * keys) * (d + 8) * 2 }
 }
 
 /// The deterministic dQ kernel for head width `d`: 64-query tiles, or 128
-/// (`tall`) with 32-key tiles at D = 128 (`DqMtCfg`).
+/// (`tall`) with 32-key tiles at D = 128. Its shared memory (`DqCfg::SMEM`
+/// / `DqMtCfg::SMEM`): Q, dO and two K/V buffers.
 fn dq_tiles(d: usize, tall: bool) -> Tiles {
-    if tall {
-        Tiles { name: format!("nf_flash_bwd_dq_mt2_d{d}"), rows: 2 * BQ_FWD, keys: if d > 64 { 32 } else { 64 } }
+    let (name, rows, keys) = if tall {
+        (format!("nf_flash_bwd_dq_mt2_d{d}"), 2 * BQ_FWD, if d > 64 { 32 } else { 64 })
     } else {
-        Tiles { name: format!("nf_flash_bwd_dq_d{d}"), rows: BQ_FWD, keys: 64 }
-    }
+        (format!("nf_flash_bwd_dq_d{d}"), BQ_FWD, 64)
+    };
+    Tiles { name, rows, smem: (2 * rows + 4 * keys) * (d + 8) * 2 }
 }
 
 fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usize)> {
@@ -308,12 +301,7 @@ impl CustomOp3 for FlashAttn {
         } else {
             None
         };
-        let (func, cfg) = tiled_kernel(
-            &dev,
-            &tiles.name,
-            fwd_smem(d, tiles.rows, tiles.keys),
-            (lq.div_ceil(tiles.rows) * splits, h, b),
-        )?;
+        let (func, cfg) = tiled_kernel(&dev, &tiles.name, tiles.smem, (lq.div_ceil(tiles.rows) * splits, h, b))?;
         let (hh, lqi, lki, si) = (h as i32, lq as i32, lk as i32, splits as i32);
         let mut out = out;
         let mut lse = lse;
@@ -336,8 +324,8 @@ impl CustomOp3 for FlashAttn {
         // query tile; with splits > 1 each writes its own range of the partials
         // (sized above) and not O or LSE, with one split O and LSE and never the
         // (null) partials; only the 64-query kernel is split. The dynamic shared
-        // memory (`fwd_smem` = `FwdCfg::SMEM` / `FwdMtCfg::SMEM` of the kernel
-        // `fwd_tiles` named, for its tiles) was allowed just above.
+        // memory (`FwdCfg::SMEM` / `FwdMtCfg::SMEM` of the kernel `fwd_tiles`
+        // named, for its tiles) was allowed just above.
         unsafe { bld.launch(cfg) }.w()?;
         if let Some((opart, lpart)) = &parts {
             let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
@@ -441,16 +429,16 @@ impl CustomOp3 for FlashAttn {
                 // values, before anything reads them.
                 let mut dq = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
                 let t = dq_tiles(d, self.rows.tall(lq, h, b, sm_count(&dev)));
-                let (func, cfg) = tiled_kernel(&dev, &t.name, dq_smem(d, t.rows, t.keys), (lq.div_ceil(t.rows), h, b))?;
+                let (func, cfg) = tiled_kernel(&dev, &t.name, t.smem, (lq.div_ceil(t.rows), h, b))?;
                 let mut bld = func.builder();
                 bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq);
                 bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
                 // SAFETY: `nf_flash_bwd_dq[_mt2]_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
                 // has_mask, window, scale, H, Lq, Lk)`: the same inputs as the key-tile
                 // kernel above (shapes, tags, the forward's log-sum-exp and the row
-                // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`dq_smem` =
-                // `DqCfg::SMEM` / `DqMtCfg::SMEM` of the kernel `dq_tiles` named) was
-                // allowed just above.
+                // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`DqCfg::SMEM`
+                // / `DqMtCfg::SMEM` of the kernel `dq_tiles` named) was allowed just
+                // above.
                 unsafe { bld.launch(cfg) }.w()?;
                 wrap(dq, &dev, (b, lq, h, d))
             }
