@@ -68,112 +68,139 @@ pub(super) fn out_dq(
 
 /// Rows of the 128-query tiles (two 16-row tiles a warp, whatever
 /// `kernels.flash_mt2` says; at D = 128 both forwards, 32- and 64-key
-/// tiles) with the deterministic dQ: the output and dq against the f32
-/// composite's `want`, against the 64-query kernels' (the same formulas;
+/// tiles) with the deterministic dQ on case `c`: the output and dq against
+/// the f32 composite's, against the 64-query kernels' (the same formulas;
 /// the 32-key forward steps the online softmax more often, so not the same
 /// bits), and twice the same bits.
-fn tall_rows(
-    name: &str,
-    qkv: (&Var, &Var, &Var),
-    r: &Tensor,
-    mask: Option<&FlashMask>,
-    want: [&Tensor; 2],
-    rows: &mut Vec<Row>,
-) -> candle_core::Result<()> {
-    let short = out_dq(qkv, r, mask, QueryRows::Short)?;
-    let kinds: &[(QueryRows, &str)] = if qkv.0.as_tensor().dim(3)? == 128 {
+fn tall_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    let (qkv, mask) = (c.qkv(), c.mask.as_ref());
+    let short = out_dq(qkv, &c.r, mask, QueryRows::Short)?;
+    let kinds: &[(QueryRows, &str)] = if c.q.as_tensor().dim(3)? == 128 {
         &[(QueryRows::Tall, "128-query tiles, 32 keys"), (QueryRows::TallKeys64, "128-query tiles, 64 keys")]
     } else {
         &[(QueryRows::Tall, "128-query tiles")]
     };
+    let want = [&c.want_out, &c.want[0]];
     for &(tiles, label) in kinds {
-        let (tall, again) = (out_dq(qkv, r, mask, tiles)?, out_dq(qkv, r, mask, tiles)?);
+        let (tall, again) = (out_dq(qkv, &c.r, mask, tiles)?, out_dq(qkv, &c.r, mask, tiles)?);
         for (i, what) in ["out", "dq"].into_iter().enumerate() {
-            rows.push(Row::untimed(format!("{name}, {label}: {what}"), rel(&tall[i], want[i])?, 2e-2));
+            rows.push(Row::untimed(format!("{}, {label}: {what}", c.name), rel(&tall[i], want[i])?, 2e-2));
             rows.push(Row::untimed(
-                format!("{name}, {label}: {what} against 64-query tiles"),
+                format!("{}, {label}: {what} against 64-query tiles", c.name),
                 rel(&tall[i], &short[i])?,
                 1e-2,
             ));
         }
-        rows.push(Row::untimed(format!("{name}, {label}: twice, max |diff|"), max_abs_diff(&tall, &again)?, 0.0));
+        rows.push(Row::untimed(format!("{}, {label}: twice, max |diff|", c.name), max_abs_diff(&tall, &again)?, 0.0));
     }
     Ok(())
 }
 
-/// Flash attention against the composite: masked self-attention (training layout) and unmasked cross-attention.
-pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
-    let bf = DType::BF16;
-    let _ = bf;
-    // ---- flash attention: masked self-attention (training layout) and unmasked cross-attention
-    for (d, heads, frames, hw, apf, m, window) in [
-        (16usize, 4usize, 4usize, 16usize, 2usize, 2usize, 64usize),
-        (64, 4, 8, 30, 4, 2, 3),
-        (128, 2, 5, 24, 0, 1, 64),
-    ] {
+/// The 128-query flash tiles (`kernels.flash_mt2`), in a section of their
+/// own at the end of the report: kernels not yet run on a GPU, so a fault
+/// in them must not cost the rows before them. The cases of [`rows`]
+/// (drawn again) against the composite and the 64-query kernels, then the
+/// timings.
+pub(super) fn tall_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    for shape in SELF_CASES {
+        tall_rows(&Case::self_attn(rng, dev, shape)?, rows)?;
+    }
+    tall_rows(&Case::cross_attn(rng, dev)?, rows)?;
+    super::timings::tall_rows(rng, dev, rows)
+}
+
+/// An attention case: bf16 inputs, the output's weights `r` of the loss
+/// `sum(out · r)`, the mask, and the f32 composite's output and dq, dk, dv
+/// from the same inputs.
+struct Case {
+    name: String,
+    q: Var,
+    k: Var,
+    v: Var,
+    r: Tensor,
+    mask: Option<FlashMask>,
+    want_out: Tensor,
+    want: [Tensor; 3],
+}
+
+impl Case {
+    /// Masked self-attention in the training layout: `frames` frames of `hw`
+    /// video and `apf` action tokens, chunks of `m` frames, `window` blocks.
+    fn self_attn(
+        rng: &mut Rng,
+        dev: &Device,
+        (d, heads, frames, hw, apf, m, window): (usize, usize, usize, usize, usize, usize, usize),
+    ) -> candle_core::Result<Self> {
         let layout = SequenceLayout { frames, video_per_frame: hw, actions_per_frame: apf };
         let l = layout.len();
         let tags = layout.tags(m);
         let codes: Vec<u32> = tags.iter().map(|t| t.code()).collect();
-        let tq = Tensor::from_vec(codes.clone(), l, dev)?;
+        let tq = Tensor::from_vec(codes, l, dev)?;
         let mask = FlashMask { q_tags: tq.clone(), k_tags: tq, window };
         let additive = BlockMask::from_tags(&tags, &tags, window).additive(dev)?;
-        let b = 2;
-        let q = Var::from_tensor(&randn(rng, &[b, l, heads, d], dev, bf)?)?;
-        let k = Var::from_tensor(&randn(rng, &[b, l, heads, d], dev, bf)?)?;
-        let v = Var::from_tensor(&randn(rng, &[b, l, heads, d], dev, bf)?)?;
-        let r = randn(rng, &[b, l, heads, d], dev, DType::F32)?;
-        let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), Some(&mask))?;
-        let g = (out.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
-        // reference in f32 from the same bf16 inputs
-        let (qf, kf, vf) = (
-            q.as_tensor().to_dtype(DType::F32)?,
-            k.as_tensor().to_dtype(DType::F32)?,
-            v.as_tensor().to_dtype(DType::F32)?,
-        );
-        let (qv, kv, vv) = (Var::from_tensor(&qf)?, Var::from_tensor(&kf)?, Var::from_tensor(&vf)?);
-        let tr = |x: &Tensor| x.transpose(1, 2);
-        let reff = ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, Some(&additive))?
-            .transpose(1, 2)?;
-        let gr = (&reff * &r)?.sum_all()?.backward()?;
-        let e_out = rel(&out, &reff)?;
-        let e_dq = rel(g.get(q.as_tensor()).unwrap(), gr.get(qv.as_tensor()).unwrap())?;
-        let e_dk = rel(g.get(k.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap())?;
-        let e_dv = rel(g.get(v.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap())?;
-        for (what, e) in [("out", e_out), ("dq", e_dq), ("dk", e_dk), ("dv", e_dv)] {
-            rows.push(Row::untimed(format!("flash self-attn D={d} L={l} M={m} w={window}: {what}"), e, 2e-2));
-        }
-        let name = format!("flash self-attn D={d} L={l} M={m} w={window}, deterministic dQ");
-        let want = [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()];
-        det_rows(&name, (&q, &k, &v), &r, Some(&mask), want, rows)?;
         let name = format!("flash self-attn D={d} L={l} M={m} w={window}");
-        tall_rows(&name, (&q, &k, &v), &r, Some(&mask), [&reff, want[0]], rows)?;
+        Self::new(name, rng, dev, (2, l, l, heads, d), Some(mask), Some(&additive))
     }
-    {
-        let (b, lq, lk, h, d) = (2, 150, 77, 4, 64);
+
+    /// Unmasked cross-attention of 150 queries against 77 keys.
+    fn cross_attn(rng: &mut Rng, dev: &Device) -> candle_core::Result<Self> {
+        Self::new("flash cross-attn Lq=150 Lk=77".into(), rng, dev, (2, 150, 77, 4, 64), None, None)
+    }
+
+    fn new(
+        name: String,
+        rng: &mut Rng,
+        dev: &Device,
+        (b, lq, lk, h, d): (usize, usize, usize, usize, usize),
+        mask: Option<FlashMask>,
+        additive: Option<&Tensor>,
+    ) -> candle_core::Result<Self> {
+        let bf = DType::BF16;
         let q = Var::from_tensor(&randn(rng, &[b, lq, h, d], dev, bf)?)?;
         let k = Var::from_tensor(&randn(rng, &[b, lk, h, d], dev, bf)?)?;
         let v = Var::from_tensor(&randn(rng, &[b, lk, h, d], dev, bf)?)?;
         let r = randn(rng, &[b, lq, h, d], dev, DType::F32)?;
-        let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), None)?;
-        let g = (out.to_dtype(DType::F32)? * &r)?.sum_all()?.backward()?;
-        let (qv, kv, vv) = (
-            Var::from_tensor(&q.as_tensor().to_dtype(DType::F32)?)?,
-            Var::from_tensor(&k.as_tensor().to_dtype(DType::F32)?)?,
-            Var::from_tensor(&v.as_tensor().to_dtype(DType::F32)?)?,
-        );
+        // reference in f32 from the same bf16 inputs
+        let f32var = |x: &Var| Var::from_tensor(&x.as_tensor().to_dtype(DType::F32)?);
+        let (qv, kv, vv) = (f32var(&q)?, f32var(&k)?, f32var(&v)?);
         let tr = |x: &Tensor| x.transpose(1, 2);
-        let reff =
-            ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, None)?.transpose(1, 2)?;
-        let gr = (&reff * &r)?.sum_all()?.backward()?;
-        rows.push(Row::untimed("flash cross-attn Lq=150 Lk=77: out", rel(&out, &reff)?, 2e-2));
-        for (what, a, r) in [("dq", &q, &qv), ("dk", &k, &kv), ("dv", &v, &vv)] {
-            let e = rel(g.get(a.as_tensor()).unwrap(), gr.get(r.as_tensor()).unwrap())?;
-            rows.push(Row::untimed(format!("flash cross-attn: {what}"), e, 2e-2));
+        let want_out = ops::attention(&tr(qv.as_tensor())?, &tr(kv.as_tensor())?, &tr(vv.as_tensor())?, additive)?
+            .transpose(1, 2)?;
+        let gr = (&want_out * &r)?.sum_all()?.backward()?;
+        let get = |x: &Var| gr.get(x.as_tensor()).cloned().ok_or_else(|| candle_core::Error::Msg("no gradient".into()));
+        let want = [get(&qv)?, get(&kv)?, get(&vv)?];
+        Ok(Self { name, q, k, v, r, mask, want_out, want })
+    }
+
+    fn qkv(&self) -> (&Var, &Var, &Var) {
+        (&self.q, &self.k, &self.v)
+    }
+}
+
+/// The self-attention cases: head widths 16, 64 (window 3) and 128 (M = 1).
+const SELF_CASES: [(usize, usize, usize, usize, usize, usize, usize); 3] =
+    [(16, 4, 4, 16, 2, 2, 64), (64, 4, 8, 30, 4, 2, 3), (128, 2, 5, 24, 0, 1, 64)];
+
+/// Flash attention against the composite: masked self-attention (training layout) and unmasked cross-attention.
+pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    let bf = DType::BF16;
+    // ---- flash attention: masked self-attention (training layout) and unmasked cross-attention
+    let mut cases = vec![];
+    for shape in SELF_CASES {
+        cases.push(Case::self_attn(rng, dev, shape)?);
+    }
+    cases.push(Case::cross_attn(rng, dev)?);
+    for c in &cases {
+        let [q, k, v] = [&c.q, &c.k, &c.v].map(Var::as_tensor);
+        let out = flash_attention(q, k, v, c.mask.as_ref())?;
+        let g = (out.to_dtype(DType::F32)? * &c.r)?.sum_all()?.backward()?;
+        rows.push(Row::untimed(format!("{}: out", c.name), rel(&out, &c.want_out)?, 2e-2));
+        for (i, (what, x)) in [("dq", q), ("dk", k), ("dv", v)].into_iter().enumerate() {
+            let got = g.get(x).ok_or_else(|| candle_core::Error::Msg(format!("{}: no {what}", c.name)))?;
+            rows.push(Row::untimed(format!("{}: {what}", c.name), rel(got, &c.want[i])?, 2e-2));
         }
-        let want = [gr.get(qv.as_tensor()).unwrap(), gr.get(kv.as_tensor()).unwrap(), gr.get(vv.as_tensor()).unwrap()];
-        det_rows("flash cross-attn, deterministic dQ", (&q, &k, &v), &r, None, want, rows)?;
-        tall_rows("flash cross-attn Lq=150 Lk=77", (&q, &k, &v), &r, None, [&reff, want[0]], rows)?;
+        let want = [&c.want[0], &c.want[1], &c.want[2]];
+        det_rows(&format!("{}, deterministic dQ", c.name), c.qkv(), &c.r, c.mask.as_ref(), want, rows)?;
     }
     // a generation pass: the last chunk's noisy queries against every key of
     // the sequence, where the forward splits the keys (split-KV); forced

@@ -82,62 +82,6 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             composite_ms: atomic * 1e3,
         });
     }
-    // 128-query tiles (two 16-row tiles a warp, kernels.flash_mt2) against
-    // 64-query ones, deterministic dQ, keys unsplit: the masked
-    // self-attention's forward + backward and its forward alone, and an
-    // unmasked cross-attention forward (L queries against 512 text keys);
-    // at Dh = 128 both 128-query forwards (32- and 64-key tiles)
-    for (hh, dh) in [(16usize, 64usize), (8, 128)] {
-        let (q, k, v) = (q.reshape((b, l, hh, dh))?, k.reshape((b, l, hh, dh))?, v.reshape((b, l, hh, dh))?);
-        let (q, k, v) = (Var::from_tensor(&q)?, Var::from_tensor(&k)?, Var::from_tensor(&v)?);
-        let (kt, vt) = (k.as_tensor().narrow(1, 0, 512)?.contiguous()?, v.as_tensor().narrow(1, 0, 512)?.contiguous()?);
-        let fwd_bwd = |tiles| {
-            super::attention::with_atomic_dq(false, || {
-                time_it(dev, || {
-                    let o = flash_attention_tiled(
-                        q.as_tensor(),
-                        k.as_tensor(),
-                        v.as_tensor(),
-                        Some(&fmask),
-                        KvSplits::Fixed(1),
-                        tiles,
-                    )?;
-                    o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
-                })
-            })
-        };
-        let fwd = |tiles, (kk, vv): (&Tensor, &Tensor), mask: Option<&FlashMask>| {
-            time_it(dev, || flash_attention_tiled(q.as_tensor(), kk, vv, mask, KvSplits::Fixed(1), tiles).map(|_| ()))
-        };
-        let self_kv = (k.as_tensor(), v.as_tensor());
-        let short = [
-            fwd_bwd(QueryRows::Short)?,
-            fwd(QueryRows::Short, self_kv, Some(&fmask))?,
-            fwd(QueryRows::Short, (&kt, &vt), None)?,
-        ];
-        let kinds: &[(QueryRows, &str)] = if dh == 128 {
-            &[(QueryRows::Tall, "32-key"), (QueryRows::TallKeys64, "64-key")]
-        } else {
-            &[(QueryRows::Tall, "64-key")]
-        };
-        for &(tiles, keys) in kinds {
-            let tall = [fwd_bwd(tiles)?, fwd(tiles, self_kv, Some(&fmask))?, fwd(tiles, (&kt, &vt), None)?];
-            let what = [
-                format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd, deterministic dQ)"),
-                format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd)"),
-                format!("cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh} bf16 (fwd)"),
-            ];
-            for i in 0..3 {
-                rows.push(Row {
-                    what: format!("time: {}: 128-query tiles ({keys} forward) vs 64-query", what[i]),
-                    err: 0.0,
-                    tol: 1.0,
-                    fused_ms: tall[i] * 1e3,
-                    composite_ms: short[i] * 1e3,
-                });
-            }
-        }
-    }
     // a standard-mode generation pass: the last chunk's noisy queries (B = 1,
     // 240 + 32 tokens) against the whole sequence's keys, forward only:
     // split-KV by shape ("fused") against one split ("composite" column: the unsplit kernel)
@@ -307,6 +251,74 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
             fused_ms: t_f * 1e3,
             composite_ms: t_c * 1e3,
         });
+    }
+    Ok(())
+}
+
+/// The 128-query flash tiles (two 16-row tiles a warp, kernels.flash_mt2)
+/// against the 64-query ones at the small preset's sequence (B = 2, L =
+/// 2176, window 64), deterministic dQ, keys unsplit: the masked
+/// self-attention's forward + backward and its forward alone, and an
+/// unmasked cross-attention forward (L queries against 512 text keys); at
+/// Dh = 128 both 128-query forwards (32- and 64-key tiles).
+pub(super) fn tall_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    let layout = SequenceLayout { frames: 8, video_per_frame: 120, actions_per_frame: 16 };
+    let (b, l) = (2usize, layout.len());
+    let codes: Vec<u32> = layout.tags(2).iter().map(|t| t.code()).collect();
+    let tq = Tensor::from_vec(codes, l, dev)?;
+    let fmask = FlashMask { q_tags: tq.clone(), k_tags: tq, window: 64 };
+    let [q, k, v] = [(); 3].map(|_| randn(rng, &[b, l, 1024], dev, DType::BF16));
+    let (q, k, v) = (q?, k?, v?);
+    for (hh, dh) in [(16usize, 64usize), (8, 128)] {
+        let (q, k, v) = (q.reshape((b, l, hh, dh))?, k.reshape((b, l, hh, dh))?, v.reshape((b, l, hh, dh))?);
+        let (q, k, v) = (Var::from_tensor(&q)?, Var::from_tensor(&k)?, Var::from_tensor(&v)?);
+        let (kt, vt) = (k.as_tensor().narrow(1, 0, 512)?.contiguous()?, v.as_tensor().narrow(1, 0, 512)?.contiguous()?);
+        let fwd_bwd = |tiles| {
+            super::attention::with_atomic_dq(false, || {
+                time_it(dev, || {
+                    let o = flash_attention_tiled(
+                        q.as_tensor(),
+                        k.as_tensor(),
+                        v.as_tensor(),
+                        Some(&fmask),
+                        KvSplits::Fixed(1),
+                        tiles,
+                    )?;
+                    o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+                })
+            })
+        };
+        let fwd = |tiles, (kk, vv): (&Tensor, &Tensor), mask: Option<&FlashMask>| {
+            time_it(dev, || flash_attention_tiled(q.as_tensor(), kk, vv, mask, KvSplits::Fixed(1), tiles).map(|_| ()))
+        };
+        let self_kv = (k.as_tensor(), v.as_tensor());
+        let short = [
+            fwd_bwd(QueryRows::Short)?,
+            fwd(QueryRows::Short, self_kv, Some(&fmask))?,
+            fwd(QueryRows::Short, (&kt, &vt), None)?,
+        ];
+        let kinds: &[(QueryRows, &str)] = if dh == 128 {
+            &[(QueryRows::Tall, "32-key"), (QueryRows::TallKeys64, "64-key")]
+        } else {
+            &[(QueryRows::Tall, "64-key")]
+        };
+        for &(tiles, keys) in kinds {
+            let tall = [fwd_bwd(tiles)?, fwd(tiles, self_kv, Some(&fmask))?, fwd(tiles, (&kt, &vt), None)?];
+            let what = [
+                format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd, deterministic dQ)"),
+                format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd)"),
+                format!("cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh} bf16 (fwd)"),
+            ];
+            for i in 0..3 {
+                rows.push(Row {
+                    what: format!("time: {}: 128-query tiles ({keys} forward) vs 64-query", what[i]),
+                    err: 0.0,
+                    tol: 1.0,
+                    fused_ms: tall[i] * 1e3,
+                    composite_ms: short[i] * 1e3,
+                });
+            }
+        }
     }
     Ok(())
 }
