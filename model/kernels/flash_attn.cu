@@ -37,6 +37,10 @@ typedef __nv_bfloat16 bf16;
 #define LN2 0.6931471805599453f
 
 // ---------------------------------------------------------------- PTX wrappers
+// (kernels/sim/warpsim.h provides them, and the dynamic shared memory, where
+// these kernels run on the CPU's warp simulator: model/tests/kernel_sim.rs)
+#ifndef NF_KERNEL_SIM
+#define NF_DYN_SMEM(name) extern __shared__ __align__(128) unsigned char name[]
 __device__ __forceinline__ uint32_t smem_addr(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
 }
@@ -62,6 +66,16 @@ __device__ __forceinline__ void mma16816(float (&c)[4], const uint32_t (&a)[4], 
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
 
+// 16 bytes global -> shared, zero-filled when !valid (src is then not read).
+__device__ __forceinline__ void cp_async16(void* dst, const void* src, bool valid) {
+  int n = valid ? 16 : 0;
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_addr(dst)), "l"(src), "r"(n));
+}
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+__device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
+#endif  // NF_KERNEL_SIM
+
 template <int N>
 __device__ __forceinline__ void zero(float (&a)[N][4]) {
 #pragma unroll
@@ -72,15 +86,6 @@ __device__ __forceinline__ uint32_t pack_bf16(float lo, float hi) {
   __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);
   return *reinterpret_cast<uint32_t*>(&v);
 }
-
-// 16 bytes global -> shared, zero-filled when !valid (src is then not read).
-__device__ __forceinline__ void cp_async16(void* dst, const void* src, bool valid) {
-  int n = valid ? 16 : 0;
-  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_addr(dst)), "l"(src), "r"(n));
-}
-__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
-template <int N>
-__device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
 
 // rows x D tile of head h from (B, L, H, D) at rows r0.. into shared memory
 // with row pitch LD elements; rows past L read as zeros.
@@ -253,7 +258,7 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
                           int splits, float* __restrict__ Opart, float* __restrict__ Lpart) {
   typedef FwdCfg<D> C;
   constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
-  extern __shared__ __align__(128) unsigned char smem[];
+  NF_DYN_SMEM(smem);
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sK = sQ + BQ * LD;      // [2][BK][LD]
   bf16* sV = sK + 2 * BK * LD;  // [2][BK][LD]
@@ -456,7 +461,7 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, LDS = C::LDS, NQ = BQ / 8, ND = D / 8;
   // dQ: (BQ / 16) row tiles x WPM warps each, every warp DW columns of D
   constexpr int MT = BQ / 16, WPM = NWARPS / MT, DW = D / WPM;
-  extern __shared__ __align__(128) unsigned char smem[];
+  NF_DYN_SMEM(smem);
   bf16* sK = reinterpret_cast<bf16*>(smem);
   bf16* sV = sK + BK * LD;
   bf16* sQ = sV + BK * LD;        // [2][BQ][LD]
@@ -642,7 +647,7 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
                              int has_mask, int window, float scale, int H, int Lq, int Lk) {
   typedef DqCfg<D> C;
   constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
-  extern __shared__ __align__(128) unsigned char smem[];
+  NF_DYN_SMEM(smem);
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sdO = sQ + BQ * LD;
   bf16* sK = sdO + BQ * LD;     // [2][BK][LD]

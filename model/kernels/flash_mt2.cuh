@@ -100,7 +100,7 @@ __device__ void flash_fwd_mt(const bf16* __restrict__ Q, const bf16* __restrict_
   typedef FwdMtCfg<D, MT, BK_> C;
   constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8, KD = D / 16;
   constexpr int QR = C::Q_IN_REGS ? KD : 1;
-  extern __shared__ __align__(128) unsigned char smem[];
+  NF_DYN_SMEM(smem);
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sK = sQ + BQ * LD;      // [2][BK][LD]
   bf16* sV = sK + 2 * BK * LD;  // [2][BK][LD]
@@ -273,7 +273,7 @@ __device__ void flash_bwd_dq_mt(const bf16* __restrict__ Q, const bf16* __restri
                                 int Lk) {
   typedef DqMtCfg<D, MT> C;
   constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
-  extern __shared__ __align__(128) unsigned char smem[];
+  NF_DYN_SMEM(smem);
   bf16* sQ = reinterpret_cast<bf16*>(smem);
   bf16* sdO = sQ + BQ * LD;
   bf16* sK = sdO + BQ * LD;     // [2][BK][LD]

@@ -1,0 +1,138 @@
+//! The CUDA kernels on the CPU: model/kernels/sim/warpsim.h runs every
+//! thread of a block as a fiber, with ldmatrix, mma.sync, cp.async and the
+//! warp collectives simulated to the PTX ISA's layouts, and a scheduler that
+//! lets one warp run ahead to its next barrier. Its harnesses hold
+//! flash_attn.cu's kernels (the 16-row ones that GPUs have run, and the
+//! 128-query ones of flash_mt2.cuh no GPU has run yet) against an f64
+//! attention, forward and backward, and optim.cu's multi-tensor AdamW against
+//! its per-part kernel bit for bit. A harness is C++, built here with the
+//! host's `c++` (scripts/test.sh installs g++ where it is missing).
+//!
+//! The simulator must be able to fail: two known bugs planted in a copy of the
+//! kernels (a missing `__syncthreads` before a shared buffer is refilled, and
+//! the wrong row tile's A fragment in an MMA) must each make the flash
+//! harness report failures.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn kernels_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels")
+}
+
+/// `c++ -O2 ... harness.cpp -o out`, with the simulator's include directory
+/// from `kernels` (the real one or a planted copy).
+fn build(kernels: &Path, harness: &str, out: &Path) {
+    let sim = kernels.join("sim");
+    let status = Command::new("c++")
+        .args(["-std=c++17", "-O2", "-U_FORTIFY_SOURCE", "-ffp-contract=off", "-fno-strict-aliasing", "-w"])
+        .arg("-I")
+        .arg(&sim)
+        .arg(sim.join(harness))
+        .arg("-o")
+        .arg(out)
+        .status()
+        .unwrap_or_else(|e| panic!("running `c++` (install g++; scripts/test.sh does): {e}"));
+    assert!(status.success(), "building {harness} for the warp simulator failed");
+}
+
+fn run(bin: &Path, args: &[&str]) -> (bool, String) {
+    let out = Command::new(bin).args(args).output().expect("running a warp-simulator harness");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.success(), text)
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("kernel_sim");
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn rows(text: &str, kind: &str) -> usize {
+    text.lines().filter(|l| l.starts_with(kind)).count()
+}
+
+#[test]
+fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
+    let bin = tmp("flash_sim");
+    build(&kernels_dir(), "flash_sim.cpp", &bin);
+    let (ok, text) = run(&bin, &[]);
+    println!("{text}");
+    assert!(ok, "flash kernels disagree with the f64 reference in the simulator:\n{text}");
+    assert_eq!(rows(&text, "FAIL"), 0);
+    // every kernel at every head width, both scheduling modes
+    for kernel in ["fwd_d", "fwd split 2_d", "fwd_mt2_d", "bwd atomic_d", "bwd (no dQ)_d", "bwd_dq_d", "bwd_dq_mt2_d"] {
+        for d in [64, 128] {
+            for late in ["", " late"] {
+                let name = format!("{kernel}{d}{late} ");
+                assert!(text.lines().any(|l| l.starts_with("ok") && l.contains(&name)), "no ok row for {name:?}");
+            }
+        }
+    }
+    assert!(text.contains("fwd_mt2k32_d128 late"), "the 32-key D = 128 forward did not run");
+    // 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes
+    assert_eq!(rows(&text, "ok "), 356, "the harness's cases give 356 rows:\n{text}");
+}
+
+#[test]
+fn multi_tensor_adamw_matches_the_per_part_kernel_in_the_warp_simulator() {
+    let bin = tmp("optim_sim");
+    build(&kernels_dir(), "optim_sim.cpp", &bin);
+    let (ok, text) = run(&bin, &[]);
+    println!("{text}");
+    assert!(ok, "the multi-tensor AdamW disagrees with the per-part kernel in the simulator:\n{text}");
+    assert_eq!(rows(&text, "ok "), 16, "every case in both scheduling modes:\n{text}");
+}
+
+/// A copy of model/kernels with `old` replaced by `new` in `file`.
+fn planted(name: &str, file: &str, old: &str, new: &str) -> PathBuf {
+    let dir = tmp(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("sim")).unwrap();
+    for sub in ["", "sim"] {
+        for e in std::fs::read_dir(kernels_dir().join(sub)).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_file() {
+                std::fs::copy(&p, dir.join(sub).join(p.file_name().unwrap())).unwrap();
+            }
+        }
+    }
+    let path = dir.join(file);
+    let src = std::fs::read_to_string(&path).unwrap();
+    assert_eq!(src.matches(old).count(), 1, "the planted bug's anchor in {file} must occur once: {old:?}");
+    std::fs::write(&path, src.replacen(old, new, 1)).unwrap();
+    dir
+}
+
+#[test]
+fn the_warp_simulator_catches_planted_kernel_bugs() {
+    let bugs = [
+        // the 128-query forward refills a K/V buffer another warp may still read
+        (
+            "missing_barrier",
+            "flash_mt2.cuh",
+            "    mma_pb_mt<D, MT, NT, LD>(o, s, cV, lane);\n    __syncthreads();",
+            "    mma_pb_mt<D, MT, NT, LD>(o, s, cV, lane);\n",
+        ),
+        // its Q·Kᵀ feeds the first row tile's A fragment to the second's MMA
+        (
+            "wrong_row_tile",
+            "flash_mt2.cuh",
+            "mma16816(acc[m][2 * jj], a[m], bb[0], bb[1]);",
+            "mma16816(acc[m][2 * jj], a[0], bb[0], bb[1]);",
+        ),
+    ];
+    for (name, file, old, new) in bugs {
+        let dir = planted(name, file, old, new);
+        let bin = dir.join("flash_sim");
+        build(&dir, "flash_sim.cpp", &bin);
+        let (ok, text) = run(&bin, &["--quick"]);
+        assert!(!ok, "{name}: the planted bug went unnoticed:\n{text}");
+        let fails: Vec<&str> = text.lines().filter(|l| l.starts_with("FAIL")).collect();
+        assert!(fails.iter().any(|l| l.contains("mt2")), "{name}: no failing row names the 128-query kernel:\n{text}");
+        assert!(
+            fails.iter().all(|l| l.contains("mt2") || l.starts_with("FAIL:")),
+            "{name}: the bug is in mt2 only:\n{text}"
+        );
+    }
+}
