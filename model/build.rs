@@ -19,7 +19,6 @@ fn main() {
     }
     // included by fused.cu and optim.cu, and by flash_attn.cu
     println!("cargo:rerun-if-changed=kernels/common.cuh");
-    println!("cargo:rerun-if-changed=kernels/flash_mt2.cuh");
     println!("cargo:rerun-if-env-changed=CUDA_COMPUTE_CAP");
     println!("cargo:rerun-if-env-changed=NVCC");
     if std::env::var_os("CARGO_FEATURE_CUDA").is_none() {

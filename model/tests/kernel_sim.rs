@@ -2,8 +2,8 @@
 //! thread of a block as a fiber, with ldmatrix, mma.sync, cp.async and the
 //! warp collectives simulated to the PTX ISA's layouts, and a scheduler that
 //! lets one warp run ahead to its next barrier. Its harnesses hold
-//! flash_attn.cu's kernels (the 16-row ones that GPUs have run, and the
-//! 128-query ones of flash_mt2.cuh no GPU has run yet) against an f64
+//! flash_attn.cu's kernels (the 64-query tiles that GPUs have run, and the
+//! 128-query `_mt2` ones no GPU has run yet) against an f64
 //! attention, forward and backward, and optim.cu's multi-tensor AdamW against
 //! its per-part kernel bit for bit. A harness is C++, built here with the
 //! host's `c++` (scripts/test.sh installs g++ where it is missing).
@@ -36,7 +36,10 @@ fn build(kernels: &Path, harness: &str, out: &Path) {
     assert!(status.success(), "building {harness} for the warp simulator failed");
 }
 
-fn run(bin: &Path, args: &[&str]) -> (bool, String) {
+/// `harness` built from `kernels` into `bin` and run with `args`: whether it
+/// exited 0, and what it printed.
+fn build_and_run(kernels: &Path, harness: &str, bin: &Path, args: &[&str]) -> (bool, String) {
+    build(kernels, harness, bin);
     let out = Command::new(bin).args(args).output().expect("running a warp-simulator harness");
     let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     (out.status.success(), text)
@@ -54,9 +57,7 @@ fn rows(text: &str, kind: &str) -> usize {
 
 #[test]
 fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
-    let bin = tmp("flash_sim");
-    build(&kernels_dir(), "flash_sim.cpp", &bin);
-    let (ok, text) = run(&bin, &[]);
+    let (ok, text) = build_and_run(&kernels_dir(), "flash_sim.cpp", &tmp("flash_sim"), &[]);
     println!("{text}");
     assert!(ok, "flash kernels disagree with the f64 reference in the simulator:\n{text}");
     assert_eq!(rows(&text, "FAIL"), 0);
@@ -76,9 +77,7 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
 
 #[test]
 fn multi_tensor_adamw_matches_the_per_part_kernel_in_the_warp_simulator() {
-    let bin = tmp("optim_sim");
-    build(&kernels_dir(), "optim_sim.cpp", &bin);
-    let (ok, text) = run(&bin, &[]);
+    let (ok, text) = build_and_run(&kernels_dir(), "optim_sim.cpp", &tmp("optim_sim"), &[]);
     println!("{text}");
     assert!(ok, "the multi-tensor AdamW disagrees with the per-part kernel in the simulator:\n{text}");
     assert_eq!(rows(&text, "ok "), 16, "every case in both scheduling modes:\n{text}");
@@ -107,32 +106,40 @@ fn planted(name: &str, file: &str, old: &str, new: &str) -> PathBuf {
 #[test]
 fn the_warp_simulator_catches_planted_kernel_bugs() {
     let bugs = [
-        // the 128-query forward refills a K/V buffer another warp may still read
+        // the forward refills a K/V buffer another warp may still read: every
+        // forward fails (64- and 128-query tiles), no backward kernel
         (
             "missing_barrier",
-            "flash_mt2.cuh",
-            "    mma_pb_mt<D, MT, NT, LD>(o, s, cV, lane);\n    __syncthreads();",
-            "    mma_pb_mt<D, MT, NT, LD>(o, s, cV, lane);\n",
+            "flash_attn.cu",
+            "    mma_pb<D, MT, NT, LD>(o, s, cV, lane);\n    __syncthreads();",
+            "    mma_pb<D, MT, NT, LD>(o, s, cV, lane);\n",
+            &["fwd_d", "fwd_mt2_d"][..],
+            "bwd",
         ),
-        // its Q·Kᵀ feeds the first row tile's A fragment to the second's MMA
+        // Q·Kᵀ feeds the first row tile's A fragment to the second's MMA: only
+        // the kernels with two row tiles a warp fail
         (
             "wrong_row_tile",
-            "flash_mt2.cuh",
+            "flash_attn.cu",
             "mma16816(acc[m][2 * jj], a[m], bb[0], bb[1]);",
             "mma16816(acc[m][2 * jj], a[0], bb[0], bb[1]);",
+            &["fwd_mt2_d", "bwd_dq_mt2_d"][..],
+            "fwd_d64 ",
         ),
     ];
-    for (name, file, old, new) in bugs {
+    for (name, file, old, new, must_fail, spared) in bugs {
         let dir = planted(name, file, old, new);
-        let bin = dir.join("flash_sim");
-        build(&dir, "flash_sim.cpp", &bin);
-        let (ok, text) = run(&bin, &["--quick"]);
+        let (ok, text) = build_and_run(&dir, "flash_sim.cpp", &dir.join("flash_sim"), &["--quick"]);
         assert!(!ok, "{name}: the planted bug went unnoticed:\n{text}");
-        let fails: Vec<&str> = text.lines().filter(|l| l.starts_with("FAIL")).collect();
-        assert!(fails.iter().any(|l| l.contains("mt2")), "{name}: no failing row names the 128-query kernel:\n{text}");
+        let fails: Vec<&str> = text.lines().filter(|l| l.starts_with("FAIL ")).collect();
+        for k in must_fail {
+            assert!(fails.iter().any(|l| l.contains(k)), "{name}: no failing row of {k}:\n{text}");
+        }
+        // rows of kernels the bug cannot reach still pass
+        let spared_ok = text.lines().filter(|l| l.starts_with("ok ") && l.contains(spared)).count();
         assert!(
-            fails.iter().all(|l| l.contains("mt2") || l.starts_with("FAIL:")),
-            "{name}: the bug is in mt2 only:\n{text}"
+            spared_ok > 0 && fails.iter().all(|l| !l.contains(spared)),
+            "{name}: {spared:?} rows failed too:\n{text}"
         );
     }
 }

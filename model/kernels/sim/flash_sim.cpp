@@ -1,7 +1,7 @@
 // flash_attn.cu's kernels run on the CPU warp simulator (warpsim.h) against
 // an f64 reference of the block-masked attention, forward and backward: the
-// 16-row kernels (run on GPUs since 2026-12-21: check-kernels) and the
-// 128-query kernels of flash_mt2.cuh, launched with the grids and dynamic
+// 64-query kernels (MT = 1, run on GPUs since 2026-12-21: check-kernels) and
+// the 128-query ones (MT = 2, the `_mt2` entries), launched with the grids and dynamic
 // shared memory nf_model::cuda::flash gives them. A kernel whose results
 // agree with the reference in both of warpsim's modes (eager copies with the
 // first warp ahead, late copies with the last warp ahead) prints `ok`; any
@@ -10,6 +10,7 @@
 //   c++ -std=c++17 -O2 -ffp-contract=off -fno-strict-aliasing -I model/kernels/sim
 //     model/kernels/sim/flash_sim.cpp -o flash_sim && ./flash_sim [--quick]
 #include "../flash_attn.cu"
+#include "harness.h"
 
 #include <string>
 
@@ -17,15 +18,7 @@ namespace {
 
 typedef __nv_bfloat16 bf;
 
-struct Rng {
-  uint64_t s;
-  explicit Rng(uint64_t seed) : s(seed * 0x9E3779B97F4A7C15ull + 1) {}
-  uint32_t next() {
-    s ^= s << 13, s ^= s >> 7, s ^= s << 17;
-    return (uint32_t)(s >> 11);
-  }
-  float uniform() { return (next() & 0xffffff) / 16777216.0f * 2.0f - 1.0f; }
-};
+using harness::Rng;
 
 std::vector<bf> random_bf(size_t n, Rng& r, float amp) {
   std::vector<bf> v(n);
@@ -215,8 +208,7 @@ void run_case(const Case& c, bool quick) {
       compare(label(k), c, "O", o.O, ref.O, tol_o);
       compare(label(k), c, "LSE", o.LSE, ref.LSE, 1e-3);
     };
-    const Out base = fwd(Kernels<D>::fwd(), 64, 64, 1);
-    check_fwd("fwd", base);
+    check_fwd("fwd", fwd(Kernels<D>::fwd(), 64, 64, 1));
     if (!quick) {
       check_fwd("fwd split 2", fwd(Kernels<D>::fwd(), 64, 64, 2));
       check_fwd("fwd split 3", fwd(Kernels<D>::fwd(), 64, 64, 3));
@@ -224,8 +216,12 @@ void run_case(const Case& c, bool quick) {
     check_fwd("fwd_mt2", fwd(Kernels<D>::fwd_mt2(), 128, 64, 1));
     if (D == 128) check_fwd("fwd_mt2k32", fwd(nf_flash_fwd_mt2k32_d128, 128, 32, 1));
 
-    // backward from the 16-row forward's O and LSE: the row dots, the key-tile
-    // kernel with atomic dQ and without, the dQ kernels
+    // backward from the reference's O (in bf16) and LSE, so that each kernel
+    // is checked on its own: the row dots, the key-tile kernel with atomic dQ
+    // and without, the dQ kernels
+    Out base{std::vector<bf>(nq), std::vector<float>(ref.LSE.size())};
+    for (size_t i = 0; i < nq; i++) base.O[i] = __float2bfloat16((float)ref.O[i]);
+    for (size_t i = 0; i < ref.LSE.size(); i++) base.LSE[i] = (float)ref.LSE[i];
     std::vector<float> Dv((size_t)B * H * Lq, NAN);
     sim::launch({(unsigned)cdiv(B * Lq * H, 4), 1, 1}, T, 0,
                 [&] { nf_flash_bwd_dot(dO.data(), base.O.data(), Dv.data(), B, H, Lq, D); });

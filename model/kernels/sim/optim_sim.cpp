@@ -8,6 +8,7 @@
 // launch's) and smaller ones (the kernel strides). `ok` / `FAIL` rows; exit 1
 // on any failure (model/tests/kernel_sim.rs).
 #include "../optim.cu"
+#include "harness.h"
 
 #include <string>
 
@@ -15,15 +16,7 @@ namespace {
 
 typedef __nv_bfloat16 bf;
 
-struct Rng {
-  uint64_t s;
-  explicit Rng(uint64_t seed) : s(seed * 0x9E3779B97F4A7C15ull + 1) {}
-  uint32_t next() {
-    s ^= s << 13, s ^= s >> 7, s ^= s << 17;
-    return (uint32_t)(s >> 11);
-  }
-  float uniform() { return (next() & 0xffffff) / 16777216.0f * 2.0f - 1.0f; }
-};
+using harness::Rng;
 
 int failures = 0;
 void report(bool ok, const std::string& what, const std::string& detail) {

@@ -81,21 +81,24 @@ struct uint4 {
 inline float2 make_float2(float x, float y) { return {x, y}; }
 inline float4 make_float4(float x, float y, float z, float w) { return {x, y, z, w}; }
 
-inline float __int_as_float(int i) {
-  float f;
-  memcpy(&f, &i, 4);
-  return f;
+namespace sim {
+inline uint32_t fbits(float f) {
+  uint32_t u;
+  memcpy(&u, &f, 4);
+  return u;
 }
-inline float __bfloat162float(__nv_bfloat16 h) {
-  uint32_t u = (uint32_t)h.x << 16;
+inline float bitsf(uint32_t u) {
   float f;
   memcpy(&f, &u, 4);
   return f;
 }
+}  // namespace sim
+
+inline float __int_as_float(int i) { return sim::bitsf((uint32_t)i); }
+inline float __bfloat162float(__nv_bfloat16 h) { return sim::bitsf((uint32_t)h.x << 16); }
 // round to nearest even, NaN kept quiet
 inline __nv_bfloat16 __float2bfloat16(float f) {
-  uint32_t u;
-  memcpy(&u, &f, 4);
+  uint32_t u = sim::fbits(f);
   if ((u & 0x7fffffffu) > 0x7f800000u) return {(uint16_t)((u >> 16) | 0x40)};
   u += 0x7fffu + ((u >> 16) & 1u);
   return {(uint16_t)(u >> 16)};
@@ -280,16 +283,6 @@ inline uint16_t ldsm_half(const unsigned char* row, int i) {
 }
 inline float bf_lo(uint32_t r) { return __bfloat162float({(uint16_t)(r & 0xffff)}); }
 inline float bf_hi(uint32_t r) { return __bfloat162float({(uint16_t)(r >> 16)}); }
-inline uint32_t fbits(float f) {
-  uint32_t u;
-  memcpy(&u, &f, 4);
-  return u;
-}
-inline float bitsf(uint32_t u) {
-  float f;
-  memcpy(&f, &u, 4);
-  return f;
-}
 
 inline void compute(Warp& w) {
   switch (w.kind) {

@@ -48,7 +48,7 @@ const NULL: u64 = 0;
 
 /// Which query tiles the forward and the deterministic dQ kernel take:
 /// 64 queries, one 16-row tile a warp, or 128, two a warp (the `_mt2`
-/// kernels, model/kernels/flash_mt2.cuh).
+/// entries: `MT` = 2 in model/kernels/flash_attn.cu).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum QueryRows {
     /// 128 with `kernels.flash_mt2` where such tiles still give every SM a
@@ -90,8 +90,8 @@ struct Tiles {
 /// The forward kernel for head width `d`: 64-query tiles, or 128 (`tall`)
 /// with 64-key tiles, but at D = 128 32-key ones (the 64-key kernel spills
 /// registers there: ptxas, ~100 bytes a thread) unless `keys64`. Its shared
-/// memory (`FwdCfg::SMEM` / `FwdMtCfg::SMEM`): the Q tile and two K/V
-/// buffers, rows padded by 16 bytes.
+/// memory (`FwdCfg<D, MT, BK>::SMEM`): the Q tile and two K/V buffers,
+/// rows padded by 16 bytes.
 fn fwd_tiles(d: usize, tall: bool, keys64: bool) -> Tiles {
     let (name, rows, keys) = match (tall, d) {
         (false, _) => (format!("nf_flash_fwd_d{d}"), BQ_FWD, 64),
@@ -102,8 +102,8 @@ fn fwd_tiles(d: usize, tall: bool, keys64: bool) -> Tiles {
 }
 
 /// The deterministic dQ kernel for head width `d`: 64-query tiles, or 128
-/// (`tall`) with 32-key tiles at D = 128. Its shared memory (`DqCfg::SMEM`
-/// / `DqMtCfg::SMEM`): Q, dO and two K/V buffers.
+/// (`tall`) with 32-key tiles at D = 128. Its shared memory
+/// (`DqCfg<D, MT>::SMEM`): Q, dO and two K/V buffers.
 fn dq_tiles(d: usize, tall: bool) -> Tiles {
     let (name, rows, keys) = if tall {
         (format!("nf_flash_bwd_dq_mt2_d{d}"), 2 * BQ_FWD, if d > 64 { 32 } else { 64 })
@@ -324,8 +324,8 @@ impl CustomOp3 for FlashAttn {
         // query tile; with splits > 1 each writes its own range of the partials
         // (sized above) and not O or LSE, with one split O and LSE and never the
         // (null) partials; only the 64-query kernel is split. The dynamic shared
-        // memory (`FwdCfg::SMEM` / `FwdMtCfg::SMEM` of the kernel `fwd_tiles`
-        // named, for its tiles) was allowed just above.
+        // memory (`FwdCfg::SMEM` of the kernel `fwd_tiles` named, for its
+        // tiles) was allowed just above.
         unsafe { bld.launch(cfg) }.w()?;
         if let Some((opart, lpart)) = &parts {
             let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
@@ -437,8 +437,7 @@ impl CustomOp3 for FlashAttn {
                 // has_mask, window, scale, H, Lq, Lk)`: the same inputs as the key-tile
                 // kernel above (shapes, tags, the forward's log-sum-exp and the row
                 // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`DqCfg::SMEM`
-                // / `DqMtCfg::SMEM` of the kernel `dq_tiles` named) was allowed just
-                // above.
+                // of the kernel `dq_tiles` named) was allowed just above.
                 unsafe { bld.launch(cfg) }.w()?;
                 wrap(dq, &dev, (b, lq, h, d))
             }
