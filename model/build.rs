@@ -19,6 +19,10 @@ fn main() {
     }
     // included by fused.cu and optim.cu, and by flash_attn.cu
     println!("cargo:rerun-if-changed=kernels/common.cuh");
+    // included by flash_attn.cu
+    for h in ["flash_common", "flash_fwd", "flash_bwd"] {
+        println!("cargo:rerun-if-changed=kernels/{h}.cuh");
+    }
     println!("cargo:rerun-if-env-changed=CUDA_COMPUTE_CAP");
     println!("cargo:rerun-if-env-changed=NVCC");
     if std::env::var_os("CARGO_FEATURE_CUDA").is_none() {

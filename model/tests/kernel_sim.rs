@@ -110,7 +110,7 @@ fn the_warp_simulator_catches_planted_kernel_bugs() {
         // forward fails (64- and 128-query tiles), no backward kernel
         (
             "missing_barrier",
-            "flash_attn.cu",
+            "flash_fwd.cuh",
             "    mma_pb<D, MT, NT, LD>(o, s, cV, lane);\n    __syncthreads();",
             "    mma_pb<D, MT, NT, LD>(o, s, cV, lane);\n",
             &["fwd_d", "fwd_mt2_d"][..],
@@ -120,7 +120,7 @@ fn the_warp_simulator_catches_planted_kernel_bugs() {
         // the kernels with two row tiles a warp fail
         (
             "wrong_row_tile",
-            "flash_attn.cu",
+            "flash_common.cuh",
             "mma16816(acc[m][2 * jj], a[m], bb[0], bb[1]);",
             "mma16816(acc[m][2 * jj], a[0], bb[0], bb[1]);",
             &["fwd_mt2_d", "bwd_dq_mt2_d"][..],

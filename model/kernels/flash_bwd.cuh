@@ -1,0 +1,328 @@
+// Flash attention (flash_attn.cu): the backward — the row dots D = dO·O, the
+// key-tile kernel (dK, dV, and dQ by atomics or not at all), and the
+// deterministic dQ kernel over query tiles.
+#pragma once
+
+// ---------------------------------------------------------------- backward
+// Dv[b, h, q] = sum_d dO * O (f32), one warp per row.
+__device__ void flash_bwd_dot(const bf16* __restrict__ dO, const bf16* __restrict__ O, float* __restrict__ Dv,
+                              int B, int H, int L, int D) {
+  int rowid = blockIdx.x * NWARPS + threadIdx.x / 32, lane = threadIdx.x % 32;
+  if (rowid >= B * L * H) return;
+  int h = rowid % H, q = (rowid / H) % L, b = rowid / (H * L);
+  const bf16* a = dO + (size_t)rowid * D;
+  const bf16* o = O + (size_t)rowid * D;
+  float s = 0.0f;
+  for (int d = lane; d < D; d += 32) s += __bfloat162float(a[d]) * __bfloat162float(o[d]);
+  for (int x = 16; x > 0; x >>= 1) s += __shfl_xor_sync(0xffffffff, s, x);
+  if (lane == 0) Dv[((size_t)b * H + h) * L + q] = s;
+}
+
+template <int D>
+struct BwdCfg {
+  // D = 128 takes 32-query tiles so dK, dV, S^T and dP^T fit in registers.
+  static constexpr int BK = 16 * NWARPS, BQ = D > 64 ? 32 : 64, LD = D + 8, LDS = BQ + 8;
+  // K, V, 2 x (Q, dO), dS^T, 2 x (lse, Dv)
+  static constexpr int SMEM = (2 * BK + 4 * BQ) * LD * 2 + BK * LDS * 2 + 4 * BQ * 4;
+};
+
+__device__ __forceinline__ void atomic_add2(float* p, float a, float b) {
+#if __CUDA_ARCH__ >= 900
+  atomicAdd(reinterpret_cast<float2*>(p), make_float2(a, b));
+#else
+  atomicAdd(p, a);
+  atomicAdd(p + 1, b);
+#endif
+}
+
+template <int D>
+__device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
+                          const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
+                          float* __restrict__ dQ, bf16* __restrict__ dK, bf16* __restrict__ dV,
+                          const int* __restrict__ qtag, const int* __restrict__ ktag, int has_mask, int window,
+                          float scale, int H, int Lq, int Lk) {
+  typedef BwdCfg<D> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, LDS = C::LDS, NQ = BQ / 8, ND = D / 8;
+  // dQ: (BQ / 16) row tiles x WPM warps each, every warp DW columns of D
+  constexpr int MT = BQ / 16, WPM = NWARPS / MT, DW = D / WPM;
+  NF_DYN_SMEM(smem);
+  bf16* sK = reinterpret_cast<bf16*>(smem);
+  bf16* sV = sK + BK * LD;
+  bf16* sQ = sV + BK * LD;        // [2][BQ][LD]
+  bf16* sdO = sQ + 2 * BQ * LD;   // [2][BQ][LD]
+  bf16* sdS = sdO + 2 * BQ * LD;  // [BK][LDS], dS^T
+  float* slse = reinterpret_cast<float*>(sdS + BK * LDS);  // [2][BQ], log2 units
+  float* sdv = slse + 2 * BQ;                              // [2][BQ]
+  const int h = blockIdx.y, b = blockIdx.z, k0 = blockIdx.x * BK;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
+  const float sl2 = scale * LOG2E;
+
+  const TileSum ks = tile_summary(ktag, k0, BK, Lk, has_mask);
+  const int ntiles = (Lq + BQ - 1) / BQ;
+  auto visits = [&](int qt) { return !has_mask || tiles_may_attend(tile_summary(qtag, qt * BQ, BQ, Lq, has_mask), ks, window); };
+  auto next_tile = [&](int qt) { while (qt < ntiles && !visits(qt)) qt++; return qt; };
+  auto load_q = [&](int qt, int buf) {
+    load_tile<D, LD, BQ>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
+    load_tile<D, LD, BQ>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
+    for (int i = threadIdx.x; i < BQ; i += NTHREADS) {
+      int q = qt * BQ + i;
+      bool in = q < Lq;
+      slse[buf * BQ + i] = in ? LSE[((size_t)b * H + h) * Lq + q] * LOG2E : NEG_INF;
+      sdv[buf * BQ + i] = in ? Dv[((size_t)b * H + h) * Lq + q] : 0.0f;
+    }
+  };
+
+  load_tile<D, LD, BK>(sK, K, b, h, k0, Lk, H);
+  load_tile<D, LD, BK>(sV, V, b, h, k0, Lk, H);
+  int cur = next_tile(0);
+  if (cur < ntiles) load_q(cur, 0);
+  cp_async_commit();
+
+  const int r0 = warp * 16 + g;  // this thread's keys r0 and r0 + 8 of the tile
+  const int kt0 = row_tag(ktag, k0 + r0, Lk, has_mask), kt1 = row_tag(ktag, k0 + r0 + 8, Lk, has_mask);
+  float dk[ND][4], dv[ND][4];
+  zero(dk);
+  zero(dv);
+
+  for (int it = 0; cur < ntiles; it++) {
+    const int nxt = next_tile(cur + 1);
+    if (nxt < ntiles) load_q(nxt, (it + 1) & 1);
+    cp_async_commit();
+    cp_async_wait<1>();
+    __syncthreads();
+    const bf16* cQ = sQ + (it & 1) * BQ * LD;
+    const bf16* cdO = sdO + (it & 1) * BQ * LD;
+    const float* clse = slse + (it & 1) * BQ;
+    const float* cdv = sdv + (it & 1) * BQ;
+    const int q0 = cur * BQ;
+
+    // S^T = K Q^T and dP^T = V dO^T (16 keys x BQ queries per warp)
+    float st[NQ][4], dp[NQ][4];
+    zero(st);
+    zero(dp);
+#pragma unroll
+    for (int kk = 0; kk < D / 16; kk++) {
+      uint32_t ka[4], va[4];
+      ldsm_x4(ka, sK + (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+      ldsm_x4(va, sV + (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+#pragma unroll
+      for (int jj = 0; jj < NQ / 2; jj++) {
+        uint32_t qb[4], ob[4];
+        const int off = (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8;
+        ldsm_x4(qb, cQ + off);
+        ldsm_x4(ob, cdO + off);
+        mma16816(st[2 * jj], ka, qb[0], qb[1]);
+        mma16816(st[2 * jj + 1], ka, qb[2], qb[3]);
+        mma16816(dp[2 * jj], va, ob[0], ob[1]);
+        mma16816(dp[2 * jj + 1], va, ob[2], ob[3]);
+      }
+    }
+    // P^T and dS^T = P^T (dP^T - D) * scale, in place of st and dp
+    const bool all = tiles_all_attend(tile_summary(qtag, q0, BQ, Lq, has_mask), ks, window, has_mask);
+#pragma unroll
+    for (int j = 0; j < NQ; j++) {
+#pragma unroll
+      for (int e = 0; e < 2; e++) {
+        const int c = j * 8 + 2 * t4 + e;
+        const float lse = clse[c], dd = cdv[c];
+        bool ok0 = lse != NEG_INF, ok1 = ok0;
+        if (!all) {
+          int qt = row_tag(qtag, q0 + c, Lq, has_mask);
+          ok0 = ok0 && pair_allowed(qt, kt0, has_mask, window);
+          ok1 = ok1 && pair_allowed(qt, kt1, has_mask, window);
+        }
+        const float p0 = ok0 ? exp2f(st[j][e] * sl2 - lse) : 0.0f;
+        const float p1 = ok1 ? exp2f(st[j][2 + e] * sl2 - lse) : 0.0f;
+        st[j][e] = p0;
+        st[j][2 + e] = p1;
+        dp[j][e] = p0 * (dp[j][e] - dd) * scale;
+        dp[j][2 + e] = p1 * (dp[j][2 + e] - dd) * scale;
+      }
+    }
+    // dV += P^T dO, dK += dS^T Q (A operands from registers); dS^T to shared memory
+#pragma unroll
+    for (int kq = 0; kq < BQ / 16; kq++) {
+      uint32_t pa[4] = {pack_bf16(st[2 * kq][0], st[2 * kq][1]), pack_bf16(st[2 * kq][2], st[2 * kq][3]),
+                        pack_bf16(st[2 * kq + 1][0], st[2 * kq + 1][1]), pack_bf16(st[2 * kq + 1][2], st[2 * kq + 1][3])};
+      uint32_t sa[4] = {pack_bf16(dp[2 * kq][0], dp[2 * kq][1]), pack_bf16(dp[2 * kq][2], dp[2 * kq][3]),
+                        pack_bf16(dp[2 * kq + 1][0], dp[2 * kq + 1][1]), pack_bf16(dp[2 * kq + 1][2], dp[2 * kq + 1][3])};
+      if (dQ != nullptr) {
+        *reinterpret_cast<uint32_t*>(sdS + r0 * LDS + kq * 16 + 2 * t4) = sa[0];
+        *reinterpret_cast<uint32_t*>(sdS + (r0 + 8) * LDS + kq * 16 + 2 * t4) = sa[1];
+        *reinterpret_cast<uint32_t*>(sdS + r0 * LDS + kq * 16 + 8 + 2 * t4) = sa[2];
+        *reinterpret_cast<uint32_t*>(sdS + (r0 + 8) * LDS + kq * 16 + 8 + 2 * t4) = sa[3];
+      }
+#pragma unroll
+      for (int dd = 0; dd < D / 16; dd++) {
+        uint32_t ob[4], qb[4];
+        const int off = (kq * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8;
+        ldsm_x4_t(ob, cdO + off);
+        ldsm_x4_t(qb, cQ + off);
+        mma16816(dv[2 * dd], pa, ob[0], ob[1]);
+        mma16816(dv[2 * dd + 1], pa, ob[2], ob[3]);
+        mma16816(dk[2 * dd], sa, qb[0], qb[1]);
+        mma16816(dk[2 * dd + 1], sa, qb[2], qb[3]);
+      }
+    }
+    // dQ (BQ x D) += dS K over this block's keys: warp -> row tile mt, columns
+    // [dw0, dw0 + DW); skipped with dQ = null (flash_bwd_dq computes it, in order)
+    if (dQ != nullptr) {
+      __syncthreads();
+      const int mt = warp % MT, dw0 = (warp / MT) * DW;
+      float dq[DW / 8][4];
+      zero(dq);
+#pragma unroll
+      for (int kk = 0; kk < BK / 16; kk++) {
+        uint32_t a[4];
+        ldsm_x4_t(a, sdS + (kk * 16 + (lane & 7) + ((lane >> 4) << 3)) * LDS + mt * 16 + ((lane >> 3) & 1) * 8);
+#pragma unroll
+        for (int dd = 0; dd < DW / 16; dd++) {
+          uint32_t kb[4];
+          ldsm_x4_t(kb, sK + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dw0 + dd * 16 + (lane >> 4) * 8);
+          mma16816(dq[2 * dd], a, kb[0], kb[1]);
+          mma16816(dq[2 * dd + 1], a, kb[2], kb[3]);
+        }
+      }
+      const int qa = q0 + mt * 16 + g, qb = qa + 8;
+#pragma unroll
+      for (int j = 0; j < DW / 8; j++) {
+        const int d = dw0 + j * 8 + 2 * t4;
+        if (qa < Lq) atomic_add2(dQ + ((size_t)(b * Lq + qa) * H + h) * D + d, dq[j][0], dq[j][1]);
+        if (qb < Lq) atomic_add2(dQ + ((size_t)(b * Lq + qb) * H + h) * D + d, dq[j][2], dq[j][3]);
+      }
+    }
+    __syncthreads();  // dS^T and this Q/dO buffer are rewritten on
+    cur = nxt;
+  }
+  cp_async_wait<0>();
+
+  const int ka = k0 + r0, kb = ka + 8;
+#pragma unroll
+  for (int j = 0; j < ND; j++) {
+    const int d = j * 8 + 2 * t4;
+    if (ka < Lk) {
+      *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + ka) * H + h) * D + d) = pack_bf16(dk[j][0], dk[j][1]);
+      *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + ka) * H + h) * D + d) = pack_bf16(dv[j][0], dv[j][1]);
+    }
+    if (kb < Lk) {
+      *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dk[j][2], dk[j][3]);
+      *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dv[j][2], dv[j][3]);
+    }
+  }
+}
+
+// dQ alone, in a fixed order (the deterministic backward): the forward's
+// structure — one block per query tile, 4 warps of MT 16-row tiles, K/V
+// tiles double-buffered — recomputing S = Q K^T and dP = dO V^T per key
+// tile, then P = exp(S - LSE), dS = P (dP - D) scale and dQ += dS K, all in
+// registers (dS's accumulator layout is the A-operand layout, as P's in the
+// forward); dQ stored once in bf16. Same formulas as flash_bwd's dQ; only the
+// order of the f32 sums differs (key tiles in order, not as blocks finish).
+template <int D, int MT>
+struct DqCfg {
+  static constexpr int BQ = 16 * MT * NWARPS, BK = MT > 1 && D > 64 ? 32 : 64, LD = D + 8;
+  static constexpr int SMEM = (2 * BQ + 4 * BK) * LD * 2;  // Q, dO, 2 x (K, V)
+};
+
+template <int D, int MT>
+__device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
+                             const bf16* __restrict__ dO, const float* __restrict__ LSE,
+                             const float* __restrict__ Dv, bf16* __restrict__ dQ, const int* __restrict__ qtag,
+                             const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq,
+                             int Lk) {
+  typedef DqCfg<D, MT> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
+  NF_DYN_SMEM(smem);
+  bf16* sQ = reinterpret_cast<bf16*>(smem);
+  bf16* sdO = sQ + BQ * LD;
+  bf16* sK = sdO + BQ * LD;     // [2][BK][LD]
+  bf16* sV = sK + 2 * BK * LD;  // [2][BK][LD]
+  const int h = blockIdx.y, b = blockIdx.z, q0 = blockIdx.x * BQ;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
+  const float sl2 = scale * LOG2E;
+
+  const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
+  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, (Lk + BK - 1) / BK, has_mask, window};
+
+  load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
+  load_tile<D, LD, BQ>(sdO, dO, b, h, q0, Lq, H);
+  int cur = walk.start(0);
+
+  const int w0 = warp * 16 * MT;
+  const size_t row = ((size_t)b * H + h) * Lq;
+  int qt[MT][2];
+  float lse[MT][2], dd[MT][2];
+#pragma unroll
+  for (int m = 0; m < MT; m++) {
+#pragma unroll
+    for (int r = 0; r < 2; r++) {
+      const int q = q0 + w0 + 16 * m + g + 8 * r;
+      qt[m][r] = row_tag(qtag, q, Lq, has_mask);
+      // the row's log-sum-exp in log2 units (-inf: the row attends nothing, P = 0) and D
+      lse[m][r] = q < Lq ? LSE[row + q] * LOG2E : NEG_INF;
+      dd[m][r] = q < Lq ? Dv[row + q] : 0.0f;
+    }
+  }
+  float dq[MT][ND][4];
+  zero_mt(dq);
+
+  for (int it = 0; cur < walk.hi; it++) {
+    const int nxt = walk.step(cur, it);
+    const bf16* cK = walk.k(it);
+    const bf16* cV = walk.v(it);
+    const int k0 = cur * BK;
+
+    // S = Q K^T and dP = dO V^T (16 x BK per row tile)
+    float s[MT][NT][4], dp[MT][NT][4];
+    zero_mt(s);
+    zero_mt(dp);
+#pragma unroll
+    for (int kk = 0; kk < D / 16; kk++) {
+      uint32_t qf[MT][4], of[MT][4];
+#pragma unroll
+      for (int m = 0; m < MT; m++) {
+        const int aoff = (w0 + 16 * m + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8;
+        ldsm_x4(qf[m], sQ + aoff);
+        ldsm_x4(of[m], sdO + aoff);
+      }
+      mma_abt<MT, NT, LD>(s, qf, cK, kk, lane);
+      mma_abt<MT, NT, LD>(dp, of, cV, kk, lane);
+    }
+    // dS = P (dP - D) scale, in place of s
+    const bool all = tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask);
+#pragma unroll
+    for (int j = 0; j < NT; j++) {
+#pragma unroll
+      for (int e = 0; e < 2; e++) {
+        const int kt = all ? 0 : row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
+#pragma unroll
+        for (int m = 0; m < MT; m++) {
+          const bool ok0 = lse[m][0] != NEG_INF && (all || pair_allowed(qt[m][0], kt, has_mask, window));
+          const bool ok1 = lse[m][1] != NEG_INF && (all || pair_allowed(qt[m][1], kt, has_mask, window));
+          const float p0 = ok0 ? exp2f(s[m][j][e] * sl2 - lse[m][0]) : 0.0f;
+          const float p1 = ok1 ? exp2f(s[m][j][2 + e] * sl2 - lse[m][1]) : 0.0f;
+          s[m][j][e] = p0 * (dp[m][j][e] - dd[m][0]) * scale;
+          s[m][j][2 + e] = p1 * (dp[m][j][2 + e] - dd[m][1]) * scale;
+        }
+      }
+    }
+    // dQ += dS K
+    mma_pb<D, MT, NT, LD>(dq, s, cK, lane);
+    __syncthreads();  // this buffer is refilled two tiles on
+    cur = nxt;
+  }
+  cp_async_wait<0>();
+
+#pragma unroll
+  for (int m = 0; m < MT; m++) {
+    const int qa = q0 + w0 + 16 * m + g, qb = qa + 8;
+#pragma unroll
+    for (int j = 0; j < ND; j++) {
+      const int d = j * 8 + 2 * t4;
+      if (qa < Lq)
+        *reinterpret_cast<uint32_t*>(dQ + ((size_t)(b * Lq + qa) * H + h) * D + d) = pack_bf16(dq[m][j][0], dq[m][j][1]);
+      if (qb < Lq)
+        *reinterpret_cast<uint32_t*>(dQ + ((size_t)(b * Lq + qb) * H + h) * D + d) = pack_bf16(dq[m][j][2], dq[m][j][3]);
+    }
+  }
+}

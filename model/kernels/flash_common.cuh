@@ -1,0 +1,261 @@
+// Flash attention (flash_attn.cu): what its kernels share — the PTX
+// wrappers, the mask from tags, the tile loads and the query tile's walk
+// over its key tiles, the row-tile MMAs of the forward and the dQ kernel.
+#pragma once
+
+// ---------------------------------------------------------------- PTX wrappers
+// (kernels/sim/warpsim.h provides them, and the dynamic shared memory, where
+// these kernels run on the CPU's warp simulator: model/tests/kernel_sim.rs)
+#ifndef NF_KERNEL_SIM
+#define NF_DYN_SMEM(name) extern __shared__ __align__(128) unsigned char name[]
+__device__ __forceinline__ uint32_t smem_addr(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+__device__ __forceinline__ void ldsm_x4(uint32_t (&r)[4], const bf16* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(smem_addr(p)));
+}
+
+__device__ __forceinline__ void ldsm_x4_t(uint32_t (&r)[4], const bf16* p) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+               : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
+               : "r"(smem_addr(p)));
+}
+
+// c += a (16x16, row) * b (16x8, col)
+__device__ __forceinline__ void mma16816(float (&c)[4], const uint32_t (&a)[4], uint32_t b0, uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, {%8,%9}, "
+      "{%0,%1,%2,%3};\n"
+      : "+f"(c[0]), "+f"(c[1]), "+f"(c[2]), "+f"(c[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
+
+// 16 bytes global -> shared, zero-filled when !valid (src is then not read).
+__device__ __forceinline__ void cp_async16(void* dst, const void* src, bool valid) {
+  int n = valid ? 16 : 0;
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(smem_addr(dst)), "l"(src), "r"(n));
+}
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+__device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
+#endif  // NF_KERNEL_SIM
+
+template <int N>
+__device__ __forceinline__ void zero(float (&a)[N][4]) {
+#pragma unroll
+  for (int j = 0; j < N; j++) a[j][0] = a[j][1] = a[j][2] = a[j][3] = 0.0f;
+}
+
+__device__ __forceinline__ uint32_t pack_bf16(float lo, float hi) {
+  __nv_bfloat162 v = __floats2bfloat162_rn(lo, hi);
+  return *reinterpret_cast<uint32_t*>(&v);
+}
+
+// rows x D tile of head h from (B, L, H, D) at rows r0.. into shared memory
+// with row pitch LD elements; rows past L read as zeros.
+template <int D, int LD, int ROWS>
+__device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
+  constexpr int VEC = D / 8;
+  for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
+    int r = i / VEC, c = i % VEC;
+    bool ok = r0 + r < L;
+    const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
+    cp_async16(dst + r * LD + c * 8, s, ok);
+  }
+}
+
+// ---------------------------------------------------------------- the mask
+__device__ __forceinline__ bool tag_allowed(int qt, int kt, int window) {
+  int qn = qt & 1, kn = kt & 1, qb = qt >> 1, kb = kt >> 1;
+  bool ok;
+  if (!qn && !kn) ok = kb <= qb;
+  else if (qn && !kn) ok = kb < qb;
+  else if (qn && kn) ok = kb == qb;
+  else ok = false;
+  int d = qb - kb;
+  d = d < 0 ? -d : d;
+  return ok && d <= window;
+}
+
+// Summary of a tile's tags: min/max block of its clean and of its noisy
+// tokens, and whether every row of the tile is in range.
+struct TileSum {
+  int cmin, cmax, nmin, nmax;
+  bool complete;
+};
+
+// Computed by every warp on its own (warp reductions, no shared memory).
+__device__ __forceinline__ TileSum tile_summary(const int* tag, int r0, int rows, int L, int has_mask) {
+  int cmin = 1 << 30, cmax = -(1 << 30), nmin = 1 << 30, nmax = -(1 << 30);
+  const int lane = threadIdx.x & 31;
+  for (int i = lane; i < rows; i += 32) {
+    if (r0 + i >= L) continue;
+    int t = has_mask ? __ldg(tag + r0 + i) : 0, blk = t >> 1;
+    if (t & 1) { nmin = min(nmin, blk); nmax = max(nmax, blk); }
+    else { cmin = min(cmin, blk); cmax = max(cmax, blk); }
+  }
+  TileSum s;
+  s.cmin = __reduce_min_sync(0xffffffff, cmin);
+  s.cmax = __reduce_max_sync(0xffffffff, cmax);
+  s.nmin = __reduce_min_sync(0xffffffff, nmin);
+  s.nmax = __reduce_max_sync(0xffffffff, nmax);
+  s.complete = r0 + rows <= L;
+  return s;
+}
+
+// Can any query of tile q attend any key of tile k? (conservative)
+__device__ __forceinline__ bool tiles_may_attend(const TileSum& q, const TileSum& k, int w) {
+  bool qc = q.cmin <= q.cmax, qn = q.nmin <= q.nmax, kc = k.cmin <= k.cmax, kn = k.nmin <= k.nmax;
+  bool cc = qc && kc && k.cmin <= q.cmax && k.cmax >= q.cmin - w;
+  bool nc = qn && kc && k.cmin < q.nmax && k.cmax >= q.nmin - w;
+  bool nn = qn && kn && k.nmin <= q.nmax && k.nmax >= q.nmin;
+  return cc || nc || nn;
+}
+
+// Does every query of tile q attend every key of tile k? (exact for the
+// cases it accepts; mixed tiles take the per-element path)
+__device__ __forceinline__ bool tiles_all_attend(const TileSum& q, const TileSum& k, int w, int has_mask) {
+  if (!q.complete || !k.complete) return false;
+  if (!has_mask) return true;
+  bool qc = q.cmin <= q.cmax, qn = q.nmin <= q.nmax, kc = k.cmin <= k.cmax, kn = k.nmin <= k.nmax;
+  if (qc && !qn && kc && !kn) return k.cmax <= q.cmin && q.cmax - k.cmin <= w;
+  if (!qc && qn && kc && !kn) return k.cmax < q.nmin && q.nmax - k.cmin <= w;
+  if (!qc && qn && !kc && kn) return q.nmin == q.nmax && k.nmin == k.nmax && q.nmin == k.nmin;
+  return false;
+}
+
+// Tag of row r (or -1 past L); 0 for every row when unmasked.
+__device__ __forceinline__ int row_tag(const int* tag, int r, int L, int has_mask) {
+  return r < L ? (has_mask ? __ldg(tag + r) : 0) : -1;
+}
+
+__device__ __forceinline__ bool pair_allowed(int qt, int kt, int has_mask, int window) {
+  return qt >= 0 && kt >= 0 && (!has_mask || tag_allowed(qt, kt, window));
+}
+
+// ---------------------------------------------------------------- a query tile's walk over its key tiles
+// The key tiles [lo, hi) one 64-query tile may attend (the mask's tile test),
+// in order, K and V double-buffered in shared memory with cp.async: the
+// forward and the deterministic dQ kernel.
+template <int D, int LD, int BK>
+struct KvWalk {
+  const bf16 *K, *V;
+  bf16 *sK, *sV;  // [2][BK][LD] each
+  const int* ktag;
+  TileSum qs;
+  int b, h, H, Lk, hi, has_mask, window;
+
+  __device__ __forceinline__ bool visits(int kt) const {
+    return !has_mask || tiles_may_attend(qs, tile_summary(ktag, kt * BK, BK, Lk, has_mask), window);
+  }
+  __device__ __forceinline__ int next(int kt) const {
+    while (kt < hi && !visits(kt)) kt++;
+    return kt;
+  }
+  __device__ __forceinline__ void load(int kt, int buf) const {
+    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
+    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+  }
+  // the first tile from lo, its load started (with the caller's own loads, one group)
+  __device__ __forceinline__ int start(int lo) const {
+    const int cur = next(lo);
+    if (cur < hi) load(cur, 0);
+    cp_async_commit();
+    return cur;
+  }
+  // iteration `it` on tile `cur`: the next tile's load started into the other
+  // buffer, this one's waited for; returns the next tile
+  __device__ __forceinline__ int step(int cur, int it) const {
+    const int nxt = next(cur + 1);
+    if (nxt < hi) load(nxt, (it + 1) & 1);
+    cp_async_commit();
+    cp_async_wait<1>();
+    __syncthreads();
+    return nxt;
+  }
+  __device__ __forceinline__ const bf16* k(int it) const { return sK + (it & 1) * BK * LD; }
+  __device__ __forceinline__ const bf16* v(int it) const { return sV + (it & 1) * BK * LD; }
+};
+
+// ---------------------------------------------------------------- row tiles
+// The forward and the deterministic dQ kernel take MT 16-row tiles a warp.
+// At MT = 1 every 16 x 16 K (or V) fragment a warp reads from shared memory
+// with ldmatrix feeds one MMA of its row tile, 256 bytes an MMA, at 128
+// bytes a clock an SM about what the tensor cores take per MMA. That these
+// reads bound the kernels is our reading of the figures, not yet a
+// measurement: at wan5b's step attention ran at about 130 TFLOP/s (65.7 ms
+// against PyTorch's 33.1, BENCHMARKS.md call [18]), and 128-query tiles of
+// 8 warps of 16 rows, which halve the global loads but not these reads,
+// were slower (call [20]). At MT = 2 (kernels.flash_mt2, 128-query tiles)
+// each fragment feeds two MMAs, as FlashAttention-2 arranges its warps;
+// check-kernels' timing rows and profile-kernels' `mt2` step measure it.
+//
+// The row tiles of one warp are independent (their own m, l, O or dQ), so
+// MT = 2 computes what MT = 1 does for each. Not always the same bits: at
+// D = 128 the MT = 2 forward takes 32-key tiles and steps the online
+// softmax twice as often. A 128-query tile's tile test is coarser, so it may
+// visit key tiles the mask rules out for every one of its rows: their scores
+// are -inf, their probabilities and dS exact zeros, which leave m, l, O and
+// dQ as they were. The dQ kernel at D = 128 walks 32-key tiles at MT = 2
+// (dQ, S and dP of 32 rows fit the 255 registers only so), summing dQ over
+// the key slices of 16 in the same order. check-kernels holds both against
+// the f32 composite and the 16-row kernels, and demands two runs' bits
+// equal. The forward scales S to log2 units inside the row max and the
+// exponent (x -> x sl2 is monotonic, so the max of the scaled scores is the
+// scaled max; no pass over S only to scale it).
+
+// acc[m] (16 x BK per row tile) += a[m] · B^T over a BK-row tile B in shared
+// memory (rows: keys), columns kk*16..+16 of the A rows: each B fragment
+// loaded once for the MT row tiles
+template <int MT, int NT, int LD>
+__device__ __forceinline__ void mma_abt(float (&acc)[MT][NT][4], const uint32_t (&a)[MT][4], const bf16* B, int kk,
+                                        int lane) {
+#pragma unroll
+  for (int jj = 0; jj < NT / 2; jj++) {
+    uint32_t bb[4];
+    ldsm_x4(bb, B + (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8);
+#pragma unroll
+    for (int m = 0; m < MT; m++) {
+      mma16816(acc[m][2 * jj], a[m], bb[0], bb[1]);
+      mma16816(acc[m][2 * jj + 1], a[m], bb[2], bb[3]);
+    }
+  }
+}
+
+// acc[m] (16 x D) += p[m] (16 x BK, accumulator layout = A-operand layout) · B
+// over a BK x D tile B in shared memory, each B fragment loaded once for the
+// MT row tiles
+template <int D, int MT, int NT, int LD>
+__device__ __forceinline__ void mma_pb(float (&acc)[MT][D / 8][4], const float (&p)[MT][NT][4], const bf16* B,
+                                       int lane) {
+#pragma unroll
+  for (int kk = 0; kk < NT / 2; kk++) {
+    uint32_t pa[MT][4];
+#pragma unroll
+    for (int m = 0; m < MT; m++) {
+      pa[m][0] = pack_bf16(p[m][2 * kk][0], p[m][2 * kk][1]);
+      pa[m][1] = pack_bf16(p[m][2 * kk][2], p[m][2 * kk][3]);
+      pa[m][2] = pack_bf16(p[m][2 * kk + 1][0], p[m][2 * kk + 1][1]);
+      pa[m][3] = pack_bf16(p[m][2 * kk + 1][2], p[m][2 * kk + 1][3]);
+    }
+#pragma unroll
+    for (int dd = 0; dd < D / 16; dd++) {
+      uint32_t bb[4];
+      ldsm_x4_t(bb, B + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8);
+#pragma unroll
+      for (int m = 0; m < MT; m++) {
+        mma16816(acc[m][2 * dd], pa[m], bb[0], bb[1]);
+        mma16816(acc[m][2 * dd + 1], pa[m], bb[2], bb[3]);
+      }
+    }
+  }
+}
+
+template <int MT, int N>
+__device__ __forceinline__ void zero_mt(float (&a)[MT][N][4]) {
+#pragma unroll
+  for (int m = 0; m < MT; m++) zero(a[m]);
+}

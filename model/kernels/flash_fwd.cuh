@@ -1,0 +1,208 @@
+// Flash attention (flash_attn.cu): the forward over query tiles of MT
+// 16-row tiles a warp, and the merge of a split-KV forward's partials.
+#pragma once
+
+template <int D, int MT, int BK_ = 64>
+struct FwdCfg {
+  static constexpr int BQ = 16 * MT * NWARPS, BK = BK_, LD = D + 8;
+  static constexpr int SMEM = (BQ + 4 * BK) * LD * 2;  // Q, 2 x (K, V)
+  // Q's fragments stay in registers where they fit beside MT row tiles of O
+  // and S (at D = 128 and MT = 2 they would take 64 more): else ldmatrix'd
+  // from shared memory for each key tile
+  static constexpr bool Q_IN_REGS = MT == 1 || D <= 64;
+};
+
+template <int D, int MT, int BK_ = 64>
+__device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
+                          bf16* __restrict__ O, float* __restrict__ LSE, const int* __restrict__ qtag,
+                          const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq, int Lk,
+                          int splits, float* __restrict__ Opart, float* __restrict__ Lpart) {
+  typedef FwdCfg<D, MT, BK_> C;
+  constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8, KD = D / 16;
+  constexpr int QR = C::Q_IN_REGS ? KD : 1;
+  NF_DYN_SMEM(smem);
+  bf16* sQ = reinterpret_cast<bf16*>(smem);
+  bf16* sK = sQ + BQ * LD;      // [2][BK][LD]
+  bf16* sV = sK + 2 * BK * LD;  // [2][BK][LD]
+  const int split = blockIdx.x % splits;
+  const int h = blockIdx.y, b = blockIdx.z, q0 = (blockIdx.x / splits) * BQ;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
+  const float sl2 = scale * LOG2E;
+
+  const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
+  const int all_tiles = (Lk + BK - 1) / BK, per = (all_tiles + splits - 1) / splits;
+  const int kt_lo = split * per;
+  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, min(all_tiles, kt_lo + per), has_mask, window};
+
+  load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
+  int cur = walk.start(kt_lo);
+
+  // row tile m of this warp: rows w0 + 16 m .. + 16; this thread's rows
+  // w0 + 16 m + g and + 8
+  const int w0 = warp * 16 * MT;
+  int qt[MT][2];
+#pragma unroll
+  for (int m = 0; m < MT; m++) {
+    qt[m][0] = row_tag(qtag, q0 + w0 + 16 * m + g, Lq, has_mask);
+    qt[m][1] = row_tag(qtag, q0 + w0 + 16 * m + g + 8, Lq, has_mask);
+  }
+  float o[MT][ND][4];
+  zero_mt(o);
+  float mx[MT][2], ls[MT][2];
+#pragma unroll
+  for (int m = 0; m < MT; m++) mx[m][0] = mx[m][1] = NEG_INF, ls[m][0] = ls[m][1] = 0.0f;
+  uint32_t qf[QR][MT][4];
+  bool qf_loaded = false;
+
+  for (int it = 0; cur < walk.hi; it++) {
+    const int nxt = walk.step(cur, it);
+    if constexpr (C::Q_IN_REGS) {
+      if (!qf_loaded) {
+#pragma unroll
+        for (int kk = 0; kk < KD; kk++)
+#pragma unroll
+          for (int m = 0; m < MT; m++)
+            ldsm_x4(qf[kk][m], sQ + (w0 + 16 * m + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+        qf_loaded = true;
+      }
+    }
+    const bf16* cK = walk.k(it);
+    const bf16* cV = walk.v(it);
+    const int k0 = cur * BK;
+
+    // S = Q K^T (16 x BK per row tile)
+    float s[MT][NT][4];
+    zero_mt(s);
+#pragma unroll
+    for (int kk = 0; kk < KD; kk++) {
+      if constexpr (C::Q_IN_REGS) {
+        mma_abt<MT, NT, LD>(s, qf[kk], cK, kk, lane);
+      } else {
+        uint32_t a[MT][4];
+#pragma unroll
+        for (int m = 0; m < MT; m++) ldsm_x4(a[m], sQ + (w0 + 16 * m + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+        mma_abt<MT, NT, LD>(s, a, cK, kk, lane);
+      }
+    }
+    // mask (the scale to log2 units is applied in the max and the exponent:
+    // x -> x sl2 is monotonic, so the row max of the scaled scores is the
+    // scaled max, and no pass over S only to scale it)
+    if (!tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask)) {
+#pragma unroll
+      for (int j = 0; j < NT; j++) {
+#pragma unroll
+        for (int e = 0; e < 2; e++) {
+          const int kt = row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
+#pragma unroll
+          for (int m = 0; m < MT; m++) {
+            if (!pair_allowed(qt[m][0], kt, has_mask, window)) s[m][j][e] = NEG_INF;
+            if (!pair_allowed(qt[m][1], kt, has_mask, window)) s[m][j][2 + e] = NEG_INF;
+          }
+        }
+      }
+    }
+    // online softmax, each row tile as the 16-row kernel's (rows g: s[.][.][0..1],
+    // g + 8: s[.][.][2..3]; 4 lanes per row)
+#pragma unroll
+    for (int m = 0; m < MT; m++) {
+      float mx0 = NEG_INF, mx1 = NEG_INF;
+#pragma unroll
+      for (int j = 0; j < NT; j++) {
+        mx0 = fmaxf(mx0, fmaxf(s[m][j][0], s[m][j][1]));
+        mx1 = fmaxf(mx1, fmaxf(s[m][j][2], s[m][j][3]));
+      }
+#pragma unroll
+      for (int x = 1; x < 4; x <<= 1) {
+        mx0 = fmaxf(mx0, __shfl_xor_sync(0xffffffff, mx0, x));
+        mx1 = fmaxf(mx1, __shfl_xor_sync(0xffffffff, mx1, x));
+      }
+      const float n0 = fmaxf(mx[m][0], mx0 * sl2), n1 = fmaxf(mx[m][1], mx1 * sl2);
+      const float u0 = n0 == NEG_INF ? 0.0f : n0, u1 = n1 == NEG_INF ? 0.0f : n1;
+      const float a0 = exp2f(mx[m][0] - u0), a1 = exp2f(mx[m][1] - u1);
+      mx[m][0] = n0;
+      mx[m][1] = n1;
+      float sum0 = 0.0f, sum1 = 0.0f;
+#pragma unroll
+      for (int j = 0; j < NT; j++) {
+        s[m][j][0] = exp2f(s[m][j][0] * sl2 - u0);
+        s[m][j][1] = exp2f(s[m][j][1] * sl2 - u0);
+        s[m][j][2] = exp2f(s[m][j][2] * sl2 - u1);
+        s[m][j][3] = exp2f(s[m][j][3] * sl2 - u1);
+        sum0 += s[m][j][0] + s[m][j][1];
+        sum1 += s[m][j][2] + s[m][j][3];
+      }
+      ls[m][0] = ls[m][0] * a0 + sum0;
+      ls[m][1] = ls[m][1] * a1 + sum1;
+#pragma unroll
+      for (int j = 0; j < ND; j++) {
+        o[m][j][0] *= a0;
+        o[m][j][1] *= a0;
+        o[m][j][2] *= a1;
+        o[m][j][3] *= a1;
+      }
+    }
+    // O += P V
+    mma_pb<D, MT, NT, LD>(o, s, cV, lane);
+    __syncthreads();  // this buffer is refilled two tiles on
+    cur = nxt;
+  }
+  cp_async_wait<0>();
+
+  const size_t ob = (size_t)split * gridDim.z * Lq * H * D;
+  float* lse_out = splits > 1 ? Lpart + (size_t)split * gridDim.z * H * Lq : LSE;
+  auto put = [&](int q, int d, float x0, float x1) {
+    if (q >= Lq) return;
+    const size_t i = ((size_t)(b * Lq + q) * H + h) * D + d;
+    if (splits > 1) *reinterpret_cast<float2*>(Opart + ob + i) = make_float2(x0, x1);
+    else *reinterpret_cast<uint32_t*>(O + i) = pack_bf16(x0, x1);
+  };
+#pragma unroll
+  for (int m = 0; m < MT; m++) {
+    float l0 = ls[m][0], l1 = ls[m][1];
+#pragma unroll
+    for (int x = 1; x < 4; x <<= 1) {
+      l0 += __shfl_xor_sync(0xffffffff, l0, x);
+      l1 += __shfl_xor_sync(0xffffffff, l1, x);
+    }
+    const float i0 = l0 > 0.0f ? 1.0f / l0 : 0.0f, i1 = l1 > 0.0f ? 1.0f / l1 : 0.0f;
+    const int qa = q0 + w0 + 16 * m + g, qb = qa + 8;
+#pragma unroll
+    for (int j = 0; j < ND; j++) {
+      const int d = j * 8 + 2 * t4;
+      put(qa, d, o[m][j][0] * i0, o[m][j][1] * i0);
+      put(qb, d, o[m][j][2] * i1, o[m][j][3] * i1);
+    }
+    if (t4 == 0) {
+      if (qa < Lq) lse_out[((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? mx[m][0] * LN2 + __logf(l0) : NEG_INF;
+      if (qb < Lq) lse_out[((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? mx[m][1] * LN2 + __logf(l1) : NEG_INF;
+    }
+  }
+}
+
+// The splits of a split-KV forward merged: one warp per (b, query, head)
+// row, lanes over D. LSE = log Σ_s e^{lse_s}; O = Σ_s e^{lse_s − LSE} O_s.
+// A row no split attended (every lse_s = −∞) is 0 with LSE −∞, as unsplit.
+__device__ void flash_fwd_combine(const float* __restrict__ Opart, const float* __restrict__ Lpart,
+                                  bf16* __restrict__ O, float* __restrict__ LSE, int splits, int B, int H, int Lq, int D) {
+  const int row = blockIdx.x * NWARPS + threadIdx.x / 32, lane = threadIdx.x % 32;
+  if (row >= B * Lq * H) return;
+  const int h = row % H, q = (row / H) % Lq, b = row / (H * Lq);
+  const size_t lrow = ((size_t)b * H + h) * Lq + q, lstride = (size_t)B * H * Lq, ostride = (size_t)B * Lq * H * D;
+  float m = NEG_INF;
+  for (int s = 0; s < splits; s++) m = fmaxf(m, Lpart[s * lstride + lrow]);
+  float sum = 0.0f;
+  for (int s = 0; s < splits; s++) {
+    const float l = Lpart[s * lstride + lrow];
+    sum += l == NEG_INF ? 0.0f : __expf(l - m);
+  }
+  const float inv = sum > 0.0f ? 1.0f / sum : 0.0f;
+  for (int d = lane; d < D; d += 32) {
+    float acc = 0.0f;
+    for (int s = 0; s < splits; s++) {
+      const float l = Lpart[s * lstride + lrow];
+      if (l != NEG_INF) acc += __expf(l - m) * Opart[s * ostride + (size_t)row * D + d];
+    }
+    O[(size_t)row * D + d] = __float2bfloat16(acc * inv);
+  }
+  if (lane == 0) LSE[lrow] = sum > 0.0f ? m + __logf(sum) : NEG_INF;
+}
