@@ -25,9 +25,11 @@
 #   (the default) and stock (NF_ELEMENTWISE_GRID=stock), no profiler;
 #   atomic: the same bench with the atomic flash dQ (NF_ATOMIC_DQ=1); mt2:
 #   with the flash kernels' 128-query tiles (NF_FLASH_MT2=1, both forwards
-#   at Dh 128) beside the default.
+#   at Dh 128) beside the default; layouts: the tiny (study-sized batch),
+#   small and wan5b 4-layer benches with candle's strided-launch layouts
+#   cached (the default) and uploaded per launch (NF_LAYOUT_PARAMS=upload).
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 layouts"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -87,6 +89,23 @@ for what in ${NF_NCU:-gen train}; do
       run "mt2-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
         --json "$S/mt2-$v.json" && grep -E "^\| wan5b" "$S/mt2-$v.txt" | sed "s/^/mt2 $v: /" >> "$S/summary.txt"
     done; unset NF_FLASH_MT2 NF_FLASH_MT2_FWD_KEYS ;;
+    # candle's strided-launch layouts (dims and strides) from its content-keyed
+    # cache (vendored candle, the default) against an upload per launch
+    # (NF_LAYOUT_PARAMS=upload, stock candle): the host-bound steps first (the
+    # tiny preset at the study's B = 8 and 16 frames of 16 x 16; small), then
+    # the GPU-bound wan5b 4 layers
+    layouts) for g in tiny small wan5b4; do
+      case $g in
+        tiny) args=(--preset tiny --batch 8 --frames 16 --height 16 --width 16) ;;
+        small) args=(--preset small) ;;
+        wan5b4) args=(--preset wan5b --layers 4 --batch 4) ;;
+      esac
+      for v in cached upload; do
+        if [ "$v" = upload ]; then export NF_LAYOUT_PARAMS=upload; else unset NF_LAYOUT_PARAMS; fi
+        run "layouts-$g-$v" 120 "$W" bench "${args[@]}" --warmup 3 --steps 10 --json "$S/layouts-$g-$v.json" &&
+          grep -E "^\| (tiny|small|wan5b)" "$S/layouts-$g-$v.txt" | sed "s/^/layouts $v: /" >> "$S/summary.txt"
+      done
+    done; unset NF_LAYOUT_PARAMS ;;
     *) log "unknown profile $what" ;;
   esac
 done
