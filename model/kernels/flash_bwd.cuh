@@ -35,6 +35,56 @@ __device__ __forceinline__ void atomic_add2(float* p, float a, float b) {
 #endif
 }
 
+// A key tile's walk over the query tiles that may attend it, in order: Q
+// and dO double-buffered in shared memory with cp.async, the rows' LSE (log2
+// units; -inf past Lq) and D beside them. The key-tile backward kernels.
+template <int D, int LD, int BQ, int THREADS>
+struct QWalk {
+  const bf16 *Q, *dO;
+  const float *LSE, *Dv;
+  bf16 *sQ, *sdO;       // [2][BQ][LD] each
+  float *slse, *sdv;    // [2][BQ] each
+  const int* qtag;
+  TileSum ks;
+  int b, h, H, Lq, ntiles, has_mask, window;
+
+  __device__ __forceinline__ int next(int qt) const {
+    while (qt < ntiles && has_mask && !tiles_may_attend(tile_summary(qtag, qt * BQ, BQ, Lq, has_mask), ks, window)) qt++;
+    return qt;
+  }
+  __device__ __forceinline__ void load(int qt, int buf) const {
+    load_tile<D, LD, BQ, THREADS>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
+    load_tile<D, LD, BQ, THREADS>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
+    for (int i = threadIdx.x; i < BQ; i += THREADS) {
+      const int q = qt * BQ + i;
+      const bool in = q < Lq;
+      slse[buf * BQ + i] = in ? LSE[((size_t)b * H + h) * Lq + q] * LOG2E : NEG_INF;
+      sdv[buf * BQ + i] = in ? Dv[((size_t)b * H + h) * Lq + q] : 0.0f;
+    }
+  }
+  // the first tile, its load started (with the caller's own loads, one group)
+  __device__ __forceinline__ int start() const {
+    const int cur = next(0);
+    if (cur < ntiles) load(cur, 0);
+    cp_async_commit();
+    return cur;
+  }
+  // iteration `it` on tile `cur`: the next tile's load started into the other
+  // buffer, this one's waited for; returns the next tile
+  __device__ __forceinline__ int step(int cur, int it) const {
+    const int nxt = next(cur + 1);
+    if (nxt < ntiles) load(nxt, (it + 1) & 1);
+    cp_async_commit();
+    cp_async_wait<1>();
+    __syncthreads();
+    return nxt;
+  }
+  __device__ __forceinline__ const bf16* q(int it) const { return sQ + (it & 1) * BQ * LD; }
+  __device__ __forceinline__ const bf16* dout(int it) const { return sdO + (it & 1) * BQ * LD; }
+  __device__ __forceinline__ const float* lse(int it) const { return slse + (it & 1) * BQ; }
+  __device__ __forceinline__ const float* dv(int it) const { return sdv + (it & 1) * BQ; }
+};
+
 template <int D>
 __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
@@ -58,25 +108,12 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   const float sl2 = scale * LOG2E;
 
   const TileSum ks = tile_summary(ktag, k0, BK, Lk, has_mask);
-  const int ntiles = (Lq + BQ - 1) / BQ;
-  auto visits = [&](int qt) { return !has_mask || tiles_may_attend(tile_summary(qtag, qt * BQ, BQ, Lq, has_mask), ks, window); };
-  auto next_tile = [&](int qt) { while (qt < ntiles && !visits(qt)) qt++; return qt; };
-  auto load_q = [&](int qt, int buf) {
-    load_tile<D, LD, BQ>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
-    load_tile<D, LD, BQ>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
-    for (int i = threadIdx.x; i < BQ; i += NTHREADS) {
-      int q = qt * BQ + i;
-      bool in = q < Lq;
-      slse[buf * BQ + i] = in ? LSE[((size_t)b * H + h) * Lq + q] * LOG2E : NEG_INF;
-      sdv[buf * BQ + i] = in ? Dv[((size_t)b * H + h) * Lq + q] : 0.0f;
-    }
-  };
+  const QWalk<D, LD, BQ, NTHREADS> walk{Q, dO, LSE, Dv, sQ, sdO, slse, sdv, qtag, ks, b, h, H, Lq,
+                                        (Lq + BQ - 1) / BQ, has_mask, window};
 
   load_tile<D, LD, BK>(sK, K, b, h, k0, Lk, H);
   load_tile<D, LD, BK>(sV, V, b, h, k0, Lk, H);
-  int cur = next_tile(0);
-  if (cur < ntiles) load_q(cur, 0);
-  cp_async_commit();
+  int cur = walk.start();
 
   const int r0 = warp * 16 + g;  // this thread's keys r0 and r0 + 8 of the tile
   const int kt0 = row_tag(ktag, k0 + r0, Lk, has_mask), kt1 = row_tag(ktag, k0 + r0 + 8, Lk, has_mask);
@@ -84,16 +121,12 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   zero(dk);
   zero(dv);
 
-  for (int it = 0; cur < ntiles; it++) {
-    const int nxt = next_tile(cur + 1);
-    if (nxt < ntiles) load_q(nxt, (it + 1) & 1);
-    cp_async_commit();
-    cp_async_wait<1>();
-    __syncthreads();
-    const bf16* cQ = sQ + (it & 1) * BQ * LD;
-    const bf16* cdO = sdO + (it & 1) * BQ * LD;
-    const float* clse = slse + (it & 1) * BQ;
-    const float* cdv = sdv + (it & 1) * BQ;
+  for (int it = 0; cur < walk.ntiles; it++) {
+    const int nxt = walk.step(cur, it);
+    const bf16* cQ = walk.q(it);
+    const bf16* cdO = walk.dout(it);
+    const float* clse = walk.lse(it);
+    const float* cdv = walk.dv(it);
     const int q0 = cur * BQ;
 
     // S^T = K Q^T and dP^T = V dO^T (16 keys x BQ queries per warp)
@@ -207,6 +240,165 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
     if (kb < Lk) {
       *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dk[j][2], dk[j][3]);
       *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dv[j][2], dv[j][3]);
+    }
+  }
+}
+
+// ---------------------------------------------------------------- the key-tile backward on 2-D warp tiles
+// dK and dV without dQ (the deterministic backward's key-tile half: what
+// flash_bwd computes with dQ = null), with FlashAttention-2's backward
+// layout: 8 warps, 128-key tiles, 64-query steps. S = Q K^T and dP = dO V^T
+// (64 x 128) on a 2 x 4 grid of warps of 32 queries x 32 keys; P and dS in
+// bf16 through shared memory; dV += P^T dO and dK += dS^T Q (128 x D) on a
+// 4 x 2 grid of warps of 32 keys x D/2 columns. Each fragment a warp reads
+// from shared memory with ldmatrix then feeds 2-4 MMAs, 112 reads to 256
+// MMAs a warp a step at D = 128, where flash_bwd's 16-key warps take 80 to
+// 128 (the reads are what we take to bound these kernels: flash_common.cuh,
+// row tiles). kernels.flash_bwd2d / NF_FLASH_BWD2D=1, D = 64 and 128; the
+// same formulas as flash_bwd, the f32 sums in another order, and a coarser
+// tile test (128 keys), whose extra pairs give exact zeros.
+template <int D>
+struct Bwd2dCfg {
+  static constexpr int WARPS = 8, THREADS = WARPS * 32, BK = 128, BQ = 64, LD = D + 8, LDP = BK + 8;
+  // K, V, 2 x (Q, dO), P, dS, 2 x (lse, Dv)
+  static constexpr int SMEM = (2 * BK + 4 * BQ) * LD * 2 + 2 * BQ * LDP * 2 + 4 * BQ * 4;
+};
+
+template <int D>
+__device__ void flash_bwd_2d(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
+                             const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
+                             bf16* __restrict__ dK, bf16* __restrict__ dV, const int* __restrict__ qtag,
+                             const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq,
+                             int Lk) {
+  typedef Bwd2dCfg<D> C;
+  constexpr int BK = C::BK, BQ = C::BQ, LD = C::LD, LDP = C::LDP, THREADS = C::THREADS;
+  constexpr int DH = D / 2, NDH = DH / 8;  // the second phase's columns a warp, and their n8 tiles
+  NF_DYN_SMEM(smem);
+  bf16* sK = reinterpret_cast<bf16*>(smem);
+  bf16* sV = sK + BK * LD;
+  bf16* sQ = sV + BK * LD;       // [2][BQ][LD]
+  bf16* sdO = sQ + 2 * BQ * LD;  // [2][BQ][LD]
+  bf16* sP = sdO + 2 * BQ * LD;  // [BQ][LDP]
+  bf16* sdS = sP + BQ * LDP;     // [BQ][LDP]
+  float* slse = reinterpret_cast<float*>(sdS + BQ * LDP);  // [2][BQ], log2 units
+  float* sdv = slse + 2 * BQ;                              // [2][BQ]
+  const int h = blockIdx.y, b = blockIdx.z, k0 = blockIdx.x * BK;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
+  const float sl2 = scale * LOG2E;
+  // S and dP: queries wq.., keys wk1.. of the tiles (32 each); dK and dV:
+  // keys wk2.. (32), columns wd.. (D / 2)
+  const int wq = (warp / 4) * 32, wk1 = (warp % 4) * 32, wk2 = (warp / 2) * 32, wd = (warp % 2) * DH;
+
+  const TileSum ks = tile_summary(ktag, k0, BK, Lk, has_mask);
+  const QWalk<D, LD, BQ, THREADS> walk{Q, dO, LSE, Dv, sQ, sdO, slse, sdv, qtag, ks, b, h, H, Lq,
+                                       (Lq + BQ - 1) / BQ, has_mask, window};
+
+  load_tile<D, LD, BK, THREADS>(sK, K, b, h, k0, Lk, H);
+  load_tile<D, LD, BK, THREADS>(sV, V, b, h, k0, Lk, H);
+  int cur = walk.start();
+
+  // the tags of this thread's keys in S: columns wk1 + 8 j + 2 t4 + e
+  int kt[4][2];
+#pragma unroll
+  for (int j = 0; j < 4; j++)
+#pragma unroll
+    for (int e = 0; e < 2; e++) kt[j][e] = row_tag(ktag, k0 + wk1 + 8 * j + 2 * t4 + e, Lk, has_mask);
+  float dk[2][NDH][4], dv[2][NDH][4];
+  zero_mt(dk);
+  zero_mt(dv);
+
+  for (int it = 0; cur < walk.ntiles; it++) {
+    const int nxt = walk.step(cur, it);
+    const bf16* cQ = walk.q(it);
+    const bf16* cdO = walk.dout(it);
+    const float* clse = walk.lse(it);
+    const float* cdv = walk.dv(it);
+    const int q0 = cur * BQ;
+
+    // S = Q K^T and dP = dO V^T, this warp's 32 x 32
+    float s[2][4][4], dp[2][4][4];
+    zero_mt(s);
+    zero_mt(dp);
+#pragma unroll
+    for (int kk = 0; kk < D / 16; kk++) {
+      uint32_t qf[2][4], of[2][4];
+#pragma unroll
+      for (int m = 0; m < 2; m++) {
+        const int aoff = (wq + 16 * m + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8;
+        ldsm_x4(qf[m], cQ + aoff);
+        ldsm_x4(of[m], cdO + aoff);
+      }
+      mma_abt<2, 4, LD>(s, qf, sK + wk1 * LD, kk, lane);
+      mma_abt<2, 4, LD>(dp, of, sV + wk1 * LD, kk, lane);
+    }
+    // P = exp(S - LSE) and dS = P (dP - D) scale, in bf16 into shared memory
+    const bool all = tiles_all_attend(tile_summary(qtag, q0, BQ, Lq, has_mask), ks, window, has_mask);
+#pragma unroll
+    for (int m = 0; m < 2; m++) {
+#pragma unroll
+      for (int r = 0; r < 2; r++) {
+        const int row = wq + 16 * m + g + 8 * r;  // this thread's query of the tile
+        const float lse = clse[row], dd = cdv[row];
+        const int qt = all ? 0 : row_tag(qtag, q0 + row, Lq, has_mask);
+#pragma unroll
+        for (int j = 0; j < 4; j++) {
+          float p[2], ds[2];
+#pragma unroll
+          for (int e = 0; e < 2; e++) {
+            const bool ok = lse != NEG_INF && (all || pair_allowed(qt, kt[j][e], has_mask, window));
+            p[e] = ok ? exp2f(s[m][j][2 * r + e] * sl2 - lse) : 0.0f;
+            ds[e] = p[e] * (dp[m][j][2 * r + e] - dd) * scale;
+          }
+          const int col = wk1 + 8 * j + 2 * t4;
+          *reinterpret_cast<uint32_t*>(sP + row * LDP + col) = pack_bf16(p[0], p[1]);
+          *reinterpret_cast<uint32_t*>(sdS + row * LDP + col) = pack_bf16(ds[0], ds[1]);
+        }
+      }
+    }
+    __syncthreads();
+    // dV += P^T dO and dK += dS^T Q, this warp's 32 keys x D / 2 (A operands
+    // transposed out of P and dS, which hold queries as rows)
+#pragma unroll
+    for (int kq = 0; kq < BQ / 16; kq++) {
+      uint32_t pa[2][4], sa[2][4];
+#pragma unroll
+      for (int m = 0; m < 2; m++) {
+        const int off = (kq * 16 + (lane & 7) + ((lane >> 4) << 3)) * LDP + wk2 + 16 * m + ((lane >> 3) & 1) * 8;
+        ldsm_x4_t(pa[m], sP + off);
+        ldsm_x4_t(sa[m], sdS + off);
+      }
+#pragma unroll
+      for (int dd = 0; dd < DH / 16; dd++) {
+        uint32_t ob[4], qb[4];
+        const int off = (kq * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + wd + dd * 16 + (lane >> 4) * 8;
+        ldsm_x4_t(ob, cdO + off);
+        ldsm_x4_t(qb, cQ + off);
+#pragma unroll
+        for (int m = 0; m < 2; m++) {
+          mma16816(dv[m][2 * dd], pa[m], ob[0], ob[1]);
+          mma16816(dv[m][2 * dd + 1], pa[m], ob[2], ob[3]);
+          mma16816(dk[m][2 * dd], sa[m], qb[0], qb[1]);
+          mma16816(dk[m][2 * dd + 1], sa[m], qb[2], qb[3]);
+        }
+      }
+    }
+    __syncthreads();  // P, dS and this Q/dO buffer are rewritten on
+    cur = nxt;
+  }
+  cp_async_wait<0>();
+
+#pragma unroll
+  for (int m = 0; m < 2; m++) {
+#pragma unroll
+    for (int r = 0; r < 2; r++) {
+      const int key = k0 + wk2 + 16 * m + g + 8 * r;
+      if (key >= Lk) continue;
+#pragma unroll
+      for (int j = 0; j < NDH; j++) {
+        const size_t i = ((size_t)(b * Lk + key) * H + h) * D + wd + 8 * j + 2 * t4;
+        *reinterpret_cast<uint32_t*>(dK + i) = pack_bf16(dk[m][j][2 * r], dk[m][j][2 * r + 1]);
+        *reinterpret_cast<uint32_t*>(dV + i) = pack_bf16(dv[m][j][2 * r], dv[m][j][2 * r + 1]);
+      }
     }
   }
 }

@@ -55,11 +55,11 @@ __device__ __forceinline__ uint32_t pack_bf16(float lo, float hi) {
 }
 
 // rows x D tile of head h from (B, L, H, D) at rows r0.. into shared memory
-// with row pitch LD elements; rows past L read as zeros.
-template <int D, int LD, int ROWS>
+// with row pitch LD elements, by a block of THREADS; rows past L read as zeros.
+template <int D, int LD, int ROWS, int THREADS = NTHREADS>
 __device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
   constexpr int VEC = D / 8;
-  for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
+  for (int i = threadIdx.x; i < ROWS * VEC; i += THREADS) {
     int r = i / VEC, c = i % VEC;
     bool ok = r0 + r < L;
     const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;

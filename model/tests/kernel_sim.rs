@@ -3,15 +3,16 @@
 //! warp collectives simulated to the PTX ISA's layouts, and a scheduler that
 //! lets one warp run ahead to its next barrier. Its harnesses hold
 //! flash_attn.cu's kernels (the 64-query tiles that GPUs have run, and the
-//! 128-query `_mt2` ones no GPU has run yet) against an f64
+//! 128-query `_mt2` ones and the 2-D-warp-tile backward no GPU has run yet) against an f64
 //! attention, forward and backward, and optim.cu's multi-tensor AdamW against
 //! its per-part kernel bit for bit. A harness is C++, built here with the
 //! host's `c++` (scripts/test.sh installs g++ where it is missing).
 //!
-//! The simulator must be able to fail: two known bugs planted in a copy of the
-//! kernels (a missing `__syncthreads` before a shared buffer is refilled, and
-//! the wrong row tile's A fragment in an MMA) must each make the flash
-//! harness report failures.
+//! The simulator must be able to fail: three known bugs planted in a copy of
+//! the kernels (a missing `__syncthreads` before a shared buffer is refilled,
+//! the wrong row tile's A fragment in an MMA, and a missing one between the
+//! 2-D backward's two phases) must each make the flash harness report
+//! failures in the kernels they reach, and only there.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -62,7 +63,9 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
     assert!(ok, "flash kernels disagree with the f64 reference in the simulator:\n{text}");
     assert_eq!(rows(&text, "FAIL"), 0);
     // every kernel at every head width, both scheduling modes
-    for kernel in ["fwd_d", "fwd split 2_d", "fwd_mt2_d", "bwd atomic_d", "bwd (no dQ)_d", "bwd_dq_d", "bwd_dq_mt2_d"] {
+    for kernel in
+        ["fwd_d", "fwd split 2_d", "fwd_mt2_d", "bwd atomic_d", "bwd (no dQ)_d", "bwd2d_d", "bwd_dq_d", "bwd_dq_mt2_d"]
+    {
         for d in [64, 128] {
             for late in ["", " late"] {
                 let name = format!("{kernel}{d}{late} ");
@@ -72,7 +75,7 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
     }
     assert!(text.contains("fwd_mt2k32_d128 late"), "the 32-key D = 128 forward did not run");
     // 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes
-    assert_eq!(rows(&text, "ok "), 356, "the harness's cases give 356 rows:\n{text}");
+    assert_eq!(rows(&text, "ok "), 396, "the harness's cases give 396 rows:\n{text}");
 }
 
 #[test]
@@ -125,6 +128,16 @@ fn the_warp_simulator_catches_planted_kernel_bugs() {
             "mma16816(acc[m][2 * jj], a[0], bb[0], bb[1]);",
             &["fwd_mt2_d", "bwd_dq_mt2_d"][..],
             "fwd_d64 ",
+        ),
+        // the 2-D-warp-tile backward reads P and dS before every warp has
+        // written its part: only that kernel fails
+        (
+            "bwd2d_phase_barrier",
+            "flash_bwd.cuh",
+            "    __syncthreads();\n    // dV += P^T dO and dK += dS^T Q",
+            "    // dV += P^T dO and dK += dS^T Q",
+            &["bwd2d_d64", "bwd2d_d128"][..],
+            "bwd atomic_d64 ",
         ),
     ];
     for (name, file, old, new, must_fail, spared) in bugs {
