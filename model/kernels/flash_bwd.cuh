@@ -79,10 +79,15 @@ struct QWalk {
     __syncthreads();
     return nxt;
   }
-  __device__ __forceinline__ const bf16* q(int it) const { return sQ + (it & 1) * BQ * LD; }
-  __device__ __forceinline__ const bf16* dout(int it) const { return sdO + (it & 1) * BQ * LD; }
-  __device__ __forceinline__ const float* lse(int it) const { return slse + (it & 1) * BQ; }
-  __device__ __forceinline__ const float* dv(int it) const { return sdv + (it & 1) * BQ; }
+  // iteration `it`'s buffers: Q, dO, the rows' LSE and D
+  struct Tile {
+    const bf16 *q, *dout;
+    const float *lse, *dv;
+  };
+  __device__ __forceinline__ Tile tile(int it) const {
+    const int o = (it & 1) * BQ;
+    return {sQ + o * LD, sdO + o * LD, slse + o, sdv + o};
+  }
 };
 
 template <int D>
@@ -123,10 +128,7 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 
   for (int it = 0; cur < walk.ntiles; it++) {
     const int nxt = walk.step(cur, it);
-    const bf16* cQ = walk.q(it);
-    const bf16* cdO = walk.dout(it);
-    const float* clse = walk.lse(it);
-    const float* cdv = walk.dv(it);
+    const auto [cQ, cdO, clse, cdv] = walk.tile(it);
     const int q0 = cur * BQ;
 
     // S^T = K Q^T and dP^T = V dO^T (16 keys x BQ queries per warp)
@@ -309,10 +311,7 @@ __device__ void flash_bwd_2d(const bf16* __restrict__ Q, const bf16* __restrict_
 
   for (int it = 0; cur < walk.ntiles; it++) {
     const int nxt = walk.step(cur, it);
-    const bf16* cQ = walk.q(it);
-    const bf16* cdO = walk.dout(it);
-    const float* clse = walk.lse(it);
-    const float* cdv = walk.dv(it);
+    const auto [cQ, cdO, clse, cdv] = walk.tile(it);
     const int q0 = cur * BQ;
 
     // S = Q K^T and dP = dO V^T, this warp's 32 x 32
