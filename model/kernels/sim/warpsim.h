@@ -11,11 +11,10 @@
 //   others move: a missing `__syncthreads` lets it overwrite or read shared
 //   memory the others have not finished with. The collectives:
 //   `__syncthreads` (every live thread of the block), or a warp collective
-//   (`__shfl_xor_sync`,
-//   `__reduce_{min,max}_sync`, `ldmatrix` x4 and x4.trans, `mma.sync`
-//   m16n8k16 bf16 -> f32), which needs all 32 lanes of the warp at the same
-//   kind of collective: a divergent or partial warp, or a deadlock, stops the
-//   run with what each thread was doing.
+//   (`__shfl_xor_sync`, `__reduce_{min,max}_sync`, `ldmatrix` x4 and
+//   x4.trans, `mma.sync` m16n8k16 bf16 -> f32), which needs all 32 lanes of
+//   the warp at the same kind of collective: a divergent or partial warp, or
+//   a deadlock, stops the run with what each thread was doing.
 // - `ldmatrix` and `mma` follow the PTX ISA's fragment layouts (lane l, group
 //   g = l / 4, thread t = l % 4): A 16x16 row-major a0 (g, 2t..), a1 (g+8,
 //   2t..), a2 (g, 2t+8..), a3 (g+8, 2t+8..); B 16x8 b0 (k = 2t.., n = g), b1
@@ -31,10 +30,10 @@
 //   that issued them, then a barrier) reads stale bytes in the late mode, one
 //   that refills a buffer another warp still reads overwrites it early in the
 //   eager one; harnesses run eager copies with the first warp ahead and late
-//   ones with the last warp ahead. Every ldmatrix and cp.async address is checked against the dynamic
-//   shared memory the launch gave (16-byte aligned, inside it), and that
-//   memory starts as 0xff bytes (NaN in bf16 and f32): a read of a row never
-//   written shows.
+//   ones with the last warp ahead. Every ldmatrix and cp.async address is
+//   checked against the dynamic shared memory the launch gave (16-byte
+//   aligned, inside it), and that memory starts as 0xff bytes (NaN in bf16
+//   and f32): a read of a row never written shows.
 // - Global memory is the host's; atomics are plain (fibers do not preempt).
 // Fast-math intrinsics are their IEEE counterparts; compile with
 // -ffp-contract=off so `__fmul_rn` and friends round as written.
