@@ -138,11 +138,13 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 #pragma unroll
     for (int kk = 0; kk < D / 16; kk++) {
       uint32_t ka[4], va[4];
-      ldsm_x4(ka, sK + (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
-      ldsm_x4(va, sV + (warp * 16 + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+      frag_a<LD>(ka, sK, warp * 16, kk * 16, lane);
+      frag_a<LD>(va, sV, warp * 16, kk * 16, lane);
 #pragma unroll
       for (int jj = 0; jj < NQ / 2; jj++) {
         uint32_t qb[4], ob[4];
+        // frag_b_t's address, computed once for both tiles: through frag_b_t
+        // nvcc 13.0 gave this kernel 234 registers at Dh 64 instead of 186
         const int off = (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8;
         ldsm_x4(qb, cQ + off);
         ldsm_x4(ob, cdO + off);
@@ -190,9 +192,8 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 #pragma unroll
       for (int dd = 0; dd < D / 16; dd++) {
         uint32_t ob[4], qb[4];
-        const int off = (kq * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8;
-        ldsm_x4_t(ob, cdO + off);
-        ldsm_x4_t(qb, cQ + off);
+        frag_b<LD>(ob, cdO, kq * 16, dd * 16, lane);
+        frag_b<LD>(qb, cQ, kq * 16, dd * 16, lane);
         mma16816(dv[2 * dd], pa, ob[0], ob[1]);
         mma16816(dv[2 * dd + 1], pa, ob[2], ob[3]);
         mma16816(dk[2 * dd], sa, qb[0], qb[1]);
@@ -209,11 +210,11 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 #pragma unroll
       for (int kk = 0; kk < BK / 16; kk++) {
         uint32_t a[4];
-        ldsm_x4_t(a, sdS + (kk * 16 + (lane & 7) + ((lane >> 4) << 3)) * LDS + mt * 16 + ((lane >> 3) & 1) * 8);
+        frag_a_t<LDS>(a, sdS, kk * 16, mt * 16, lane);
 #pragma unroll
         for (int dd = 0; dd < DW / 16; dd++) {
           uint32_t kb[4];
-          ldsm_x4_t(kb, sK + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dw0 + dd * 16 + (lane >> 4) * 8);
+          frag_b<LD>(kb, sK, kk * 16, dw0 + dd * 16, lane);
           mma16816(dq[2 * dd], a, kb[0], kb[1]);
           mma16816(dq[2 * dd + 1], a, kb[2], kb[3]);
         }
@@ -323,9 +324,8 @@ __device__ void flash_bwd_2d(const bf16* __restrict__ Q, const bf16* __restrict_
       uint32_t qf[2][4], of[2][4];
 #pragma unroll
       for (int m = 0; m < 2; m++) {
-        const int aoff = (wq + 16 * m + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8;
-        ldsm_x4(qf[m], cQ + aoff);
-        ldsm_x4(of[m], cdO + aoff);
+        frag_a<LD>(qf[m], cQ, wq + 16 * m, kk * 16, lane);
+        frag_a<LD>(of[m], cdO, wq + 16 * m, kk * 16, lane);
       }
       mma_abt<2, 4, LD>(s, qf, sK + wk1 * LD, kk, lane);
       mma_abt<2, 4, LD>(dp, of, sV + wk1 * LD, kk, lane);
@@ -362,16 +362,14 @@ __device__ void flash_bwd_2d(const bf16* __restrict__ Q, const bf16* __restrict_
       uint32_t pa[2][4], sa[2][4];
 #pragma unroll
       for (int m = 0; m < 2; m++) {
-        const int off = (kq * 16 + (lane & 7) + ((lane >> 4) << 3)) * LDP + wk2 + 16 * m + ((lane >> 3) & 1) * 8;
-        ldsm_x4_t(pa[m], sP + off);
-        ldsm_x4_t(sa[m], sdS + off);
+        frag_a_t<LDP>(pa[m], sP, kq * 16, wk2 + 16 * m, lane);
+        frag_a_t<LDP>(sa[m], sdS, kq * 16, wk2 + 16 * m, lane);
       }
 #pragma unroll
       for (int dd = 0; dd < DH / 16; dd++) {
         uint32_t ob[4], qb[4];
-        const int off = (kq * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + wd + dd * 16 + (lane >> 4) * 8;
-        ldsm_x4_t(ob, cdO + off);
-        ldsm_x4_t(qb, cQ + off);
+        frag_b<LD>(ob, cdO, kq * 16, wd + dd * 16, lane);
+        frag_b<LD>(qb, cQ, kq * 16, wd + dd * 16, lane);
 #pragma unroll
         for (int m = 0; m < 2; m++) {
           mma16816(dv[m][2 * dd], pa[m], ob[0], ob[1]);
@@ -472,9 +470,8 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       uint32_t qf[MT][4], of[MT][4];
 #pragma unroll
       for (int m = 0; m < MT; m++) {
-        const int aoff = (w0 + 16 * m + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8;
-        ldsm_x4(qf[m], sQ + aoff);
-        ldsm_x4(of[m], sdO + aoff);
+        frag_a<LD>(qf[m], sQ, w0 + 16 * m, kk * 16, lane);
+        frag_a<LD>(of[m], sdO, w0 + 16 * m, kk * 16, lane);
       }
       mma_abt<MT, NT, LD>(s, qf, cK, kk, lane);
       mma_abt<MT, NT, LD>(dp, of, cV, kk, lane);

@@ -43,6 +43,33 @@ template <int N>
 __device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
 #endif  // NF_KERNEL_SIM
 
+// The mma.sync operands of a 16 x 16 block of a bf16 tile in shared memory
+// (row pitch LD elements), read with one ldmatrix.x4; the block's first row
+// and column are r0 and c0 of the tile as stored.
+// A (16 x 16) of the block: rows of A = rows of the tile.
+template <int LD>
+__device__ __forceinline__ void frag_a(uint32_t (&r)[4], const bf16* t, int r0, int c0, int lane) {
+  ldsm_x4(r, t + (r0 + (lane & 15)) * LD + c0 + (lane >> 4) * 8);
+}
+// A (16 x 16) of the block transposed: rows of A = columns of the tile.
+template <int LD>
+__device__ __forceinline__ void frag_a_t(uint32_t (&r)[4], const bf16* t, int r0, int c0, int lane) {
+  ldsm_x4_t(r, t + (r0 + (lane & 7) + ((lane >> 4) << 3)) * LD + c0 + ((lane >> 3) & 1) * 8);
+}
+// B (k16 x n16, two n8 operands: r[0..1], r[2..3]) of the block transposed:
+// the tile's rows are B's columns (n), its columns B's rows (k), as keys x D
+// for S = Q K^T.
+template <int LD>
+__device__ __forceinline__ void frag_b_t(uint32_t (&r)[4], const bf16* t, int r0, int c0, int lane) {
+  ldsm_x4(r, t + (r0 + (lane & 7) + ((lane >> 4) << 3)) * LD + c0 + ((lane >> 3) & 1) * 8);
+}
+// B (k16 x n16, two n8 operands) of the block: the tile's rows are B's rows
+// (k), as keys x D for O = P V.
+template <int LD>
+__device__ __forceinline__ void frag_b(uint32_t (&r)[4], const bf16* t, int r0, int c0, int lane) {
+  ldsm_x4_t(r, t + (r0 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + c0 + (lane >> 4) * 8);
+}
+
 template <int N>
 __device__ __forceinline__ void zero(float (&a)[N][4]) {
 #pragma unroll
@@ -216,7 +243,7 @@ __device__ __forceinline__ void mma_abt(float (&acc)[MT][NT][4], const uint32_t 
 #pragma unroll
   for (int jj = 0; jj < NT / 2; jj++) {
     uint32_t bb[4];
-    ldsm_x4(bb, B + (jj * 16 + (lane & 7) + ((lane >> 4) << 3)) * LD + kk * 16 + ((lane >> 3) & 1) * 8);
+    frag_b_t<LD>(bb, B, jj * 16, kk * 16, lane);
 #pragma unroll
     for (int m = 0; m < MT; m++) {
       mma16816(acc[m][2 * jj], a[m], bb[0], bb[1]);
@@ -244,7 +271,7 @@ __device__ __forceinline__ void mma_pb(float (&acc)[MT][D / 8][4], const float (
 #pragma unroll
     for (int dd = 0; dd < D / 16; dd++) {
       uint32_t bb[4];
-      ldsm_x4_t(bb, B + (kk * 16 + (lane & 7) + ((lane >> 3) & 1) * 8) * LD + dd * 16 + (lane >> 4) * 8);
+      frag_b<LD>(bb, B, kk * 16, dd * 16, lane);
 #pragma unroll
       for (int m = 0; m < MT; m++) {
         mma16816(acc[m][2 * dd], pa[m], bb[0], bb[1]);

@@ -62,7 +62,7 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
         for (int kk = 0; kk < KD; kk++)
 #pragma unroll
           for (int m = 0; m < MT; m++)
-            ldsm_x4(qf[kk][m], sQ + (w0 + 16 * m + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+            frag_a<LD>(qf[kk][m], sQ, w0 + 16 * m, kk * 16, lane);
         qf_loaded = true;
       }
     }
@@ -80,7 +80,7 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
       } else {
         uint32_t a[MT][4];
 #pragma unroll
-        for (int m = 0; m < MT; m++) ldsm_x4(a[m], sQ + (w0 + 16 * m + (lane & 15)) * LD + kk * 16 + (lane >> 4) * 8);
+        for (int m = 0; m < MT; m++) frag_a<LD>(a[m], sQ, w0 + 16 * m, kk * 16, lane);
         mma_abt<MT, NT, LD>(s, a, cK, kk, lane);
       }
     }
