@@ -189,8 +189,8 @@ void run_case(const Case& c, bool quick) {
       s = std::string(k) + "_d" + std::to_string(D) + mode;
       return s.c_str();
     };
-    // forwards: the 16-row kernel (unsplit and split in 2 and 3 with the combine),
-    // the 128-query ones
+    // forwards: the 64-query kernel (unsplit and split in 2 and 3 with the
+    // combine), the 128-query ones
     auto fwd = [&](FwdFn fn, int rows, int keys, int splits) {
       Out o{std::vector<bf>(nq, __float2bfloat16(NAN)), std::vector<float>((size_t)B * H * Lq, NAN)};
       std::vector<float> Op, Lp;
