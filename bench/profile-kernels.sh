@@ -29,9 +29,11 @@
 #   small and wan5b 4-layer benches with candle's strided-launch layouts
 #   cached (the default) and uploaded per launch (NF_LAYOUT_PARAMS=upload);
 #   bwd2d: check-kernels and the wan5b 4-layer bench with the
-#   key-tile backward on 2-D warp tiles (NF_FLASH_BWD2D=1), and without.
+#   key-tile backward on 2-D warp tiles (NF_FLASH_BWD2D=1), and without;
+#   combo: that bench with both (NF_FLASH_MT2=1 NF_FLASH_BWD2D=1); mt2
+#   and bwd2d each run check-kernels with their switch first.
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 bwd2d layouts"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 bwd2d combo layouts"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -82,7 +84,10 @@ for what in ${NF_NCU:-gen train}; do
     # the same bench with the flash kernels' 128-query tiles (two 16-row tiles a
     # warp, NF_FLASH_MT2=1), the 32-key forward at Dh 128 (the default) and the
     # 64-key one (NF_FLASH_MT2_FWD_KEYS=64), beside the 64-query default
-    mt2) for v in off k32 k64; do
+    mt2) NF_FLASH_MT2=1 run check-kernels-mt2 120 "$W" check-kernels
+      { grep -E "\| NO \||stopped" "$S/check-kernels-mt2.txt"
+        echo "$(grep -cE "\| yes \|" "$S/check-kernels-mt2.txt") rows pass"; } | sed "s/^/mt2 check: /" >> "$S/summary.txt"
+      for v in off k32 k64; do
       case $v in
         off) unset NF_FLASH_MT2 NF_FLASH_MT2_FWD_KEYS ;;
         k32) export NF_FLASH_MT2=1; unset NF_FLASH_MT2_FWD_KEYS ;;
@@ -120,6 +125,9 @@ for what in ${NF_NCU:-gen train}; do
           grep -E "^\| (tiny|small|wan5b)" "$S/layouts-$g-$v.txt" | sed "s/^/layouts $v: /" >> "$S/summary.txt"
       done
     done; unset NF_LAYOUT_PARAMS ;;
+    # both opt-in tilings at once (128-query forward and dQ, 2-D-warp dK/dV)
+    combo) NF_FLASH_MT2=1 NF_FLASH_BWD2D=1 run combo 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 \
+      --steps 10 --json "$S/combo.json" && grep -E "^\| wan5b" "$S/combo.txt" | sed "s/^/mt2+bwd2d: /" >> "$S/summary.txt" ;;
     *) log "unknown profile $what" ;;
   esac
 done

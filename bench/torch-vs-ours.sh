@@ -8,6 +8,8 @@
 #
 #   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] NF_GEOMETRIES="small wan5b4 | wan5b30" bash bench/torch-vs-ours.sh
 #
+# NF_TORCH_VARIANTS (default all) picks PyTorch's variants at small and
+# wan5b4, as torch_ref.py's --variants spells them (flex:default,sdpa:default).
 # wan5b30 is the 30-layer model with activation recomputation (ours) and
 # checkpointing (PyTorch) at NF_B30 samples (default 2), on an H200.
 # NF_CHECKS=1 runs `worker check-kernels` and `worker check-device --dtype
@@ -23,8 +25,8 @@ fi
 G=(${NF_GEOMETRIES:-small wan5b4}); n=${#G[@]}; i=0
 for g in "${G[@]}"; do
   case $g in
-    small) OURS=(--preset small --batch 2); TORCH=(--preset small --batch 2 --variants all) ;;
-    wan5b4) OURS=(--preset wan5b --layers 4 --batch 4); TORCH=(--preset wan5b --layers 4 --batch 4 --variants all) ;;
+    small) OURS=(--preset small --batch 2); TORCH=(--preset small --batch 2 --variants "${NF_TORCH_VARIANTS:-all}") ;;
+    wan5b4) OURS=(--preset wan5b --layers 4 --batch 4); TORCH=(--preset wan5b --layers 4 --batch 4 --variants "${NF_TORCH_VARIANTS:-all}") ;;
     wan5b30) B=${NF_B30:-2}; OURS=(--preset wan5b --batch "$B" --recompute --warmup 2 --steps 5)
       TORCH=(--preset wan5b --layers 30 --batch "$B" --checkpoint --steps 5 --warmup 2 --phase-steps 2
         --variants "${NF_TORCH30_VARIANTS:-sdpa:default,flex:default}") ;;

@@ -29,6 +29,11 @@ pub struct StepReport {
     pub data_wait_seconds: f64,
     pub forward_seconds: f64,
     pub backward_seconds: f64,
+    /// Host seconds to issue the forward's and the backward's work, before
+    /// the first wait on the device: on CUDA, an issue time close to its
+    /// phase means the host's launches bound the step, not the GPU.
+    pub forward_issue_seconds: f64,
+    pub backward_issue_seconds: f64,
     /// Seconds in gradient collectives (with `parallel.overlap`, most of
     /// them while the backward ran).
     pub allreduce_seconds: f64,

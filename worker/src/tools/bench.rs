@@ -57,6 +57,10 @@ pub struct BenchResult {
     pub median_step_s: f64,
     pub median_forward_s: f64,
     pub median_backward_s: f64,
+    /// Host time to issue the forward's and the backward's work (see
+    /// [`StepReport::forward_issue_seconds`]).
+    pub median_forward_issue_s: f64,
+    pub median_backward_issue_s: f64,
     /// The gradient exchange (none in a world of one), clipping and AdamW.
     pub median_optimizer_s: f64,
     /// Waiting for the batch on the device (data wait as the trainer reports it).
@@ -294,6 +298,8 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> Result<BenchResult, Train
         median_step_s: med,
         median_forward_s: median(&col(|r| r.forward_seconds)),
         median_backward_s: median(&col(|r| r.backward_seconds)),
+        median_forward_issue_s: median(&col(|r| r.forward_issue_seconds)),
+        median_backward_issue_s: median(&col(|r| r.backward_issue_seconds)),
         median_optimizer_s: median(&col(|r| r.optimizer_seconds + r.allreduce_seconds)),
         median_data_wait_s: median(&col(|r| r.data_wait_seconds)),
         param_tensors: model.params.len(),
@@ -650,6 +656,9 @@ mod tests {
         assert_eq!(r.all_step_s.len(), 2);
         let phases = r.median_forward_s + r.median_backward_s + r.median_optimizer_s;
         assert!(phases > 0.0 && r.median_forward_s <= r.median_step_s, "{r:?}");
+        // issuing is part of its phase, and on the CPU (no queue) nearly all of it
+        assert!(r.median_forward_issue_s > 0.5 * r.median_forward_s, "{r:?}");
+        assert!(r.median_forward_issue_s <= r.median_forward_s && r.median_backward_issue_s <= r.median_backward_s);
         assert_eq!(r.chunk_size, 2);
         assert_eq!((r.device_name.as_str(), r.datasheet_peak_flops), ("cpu", None));
         assert_eq!(

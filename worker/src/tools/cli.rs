@@ -394,6 +394,13 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             r.median_data_wait_s * 1e3,
             r.mfu * 100.0
         );
+        println!(
+            "host issue: forward {:.1} of {:.1} ms, backward {:.1} of {:.1} ms (the host's launches bound a phase they come close to)",
+            r.median_forward_issue_s * 1e3,
+            r.median_forward_s * 1e3,
+            r.median_backward_issue_s * 1e3,
+            r.median_backward_s * 1e3
+        );
     }
     for r in &results {
         if let Some((used, held)) = r.pool_peak_gib {

@@ -39,6 +39,7 @@ struct Passes {
     dims: BatchDims,
     t_fwd: f64,
     t_bwd: f64,
+    t_fwd_issue: f64,
 }
 
 fn aborted(rank: usize, reason: String) -> CollectiveError {
@@ -136,6 +137,9 @@ impl Trainer {
             dims: p.dims,
             t_fwd: p.t_fwd,
             t_bwd: p.t_bwd,
+            t_fwd_issue: p.t_fwd_issue,
+            // the backward's gradients are reduce-scattered as they are final: no separate issue time
+            t_bwd_issue: p.t_bwd,
             comm: Some(CommTimes { busy_s: served.busy_s, wait_s, early: reduced }),
         })
     }
@@ -171,7 +175,7 @@ fn run_passes(g: &Arc<Gatherer>, inp: &PassInputs<'_>, dtype: DType) -> Result<P
     // (blocks gathered again, their gradients reduce-scattered as they are
     // final), then the rest units' gradients reduce-scattered
     let b_micro = inp.full.latents.dim(0)? / k;
-    let (mut t_fwd, mut t_bwd) = (0.0, 0.0);
+    let (mut t_fwd, mut t_bwd, mut t_fwd_issue) = (0.0, 0.0, 0.0);
     let mut local: Option<LossValues> = None;
     let mut last = None;
     for m in 0..k {
@@ -184,7 +188,10 @@ fn run_passes(g: &Arc<Gatherer>, inp: &PassInputs<'_>, dtype: DType) -> Result<P
         let losses = inp
             .objective
             .forward_train(&view, &b, &dr)
-            .and_then(|l| Ok(dev.synchronize().map(|()| l)?))
+            .and_then(|l| {
+                t_fwd_issue += t1.elapsed().as_secs_f64();
+                Ok(dev.synchronize().map(|()| l)?)
+            })
             .map_err(|e| TrainError::from(e).during(what("forward")))?;
         t_fwd += t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
@@ -203,5 +210,5 @@ fn run_passes(g: &Arc<Gatherer>, inp: &PassInputs<'_>, dtype: DType) -> Result<P
         last = Some((dr, d));
     }
     let (draws, dims) = last.expect("accumulate ≥ 1");
-    Ok(Passes { local: mean_values(local.expect("accumulate ≥ 1"), k), draws, dims, t_fwd, t_bwd })
+    Ok(Passes { local: mean_values(local.expect("accumulate ≥ 1"), k), draws, dims, t_fwd, t_bwd, t_fwd_issue })
 }

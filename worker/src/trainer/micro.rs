@@ -27,6 +27,11 @@ pub(super) struct Micro {
     pub dims: BatchDims,
     pub t_fwd: f64,
     pub t_bwd: f64,
+    /// Host seconds to issue the forward and the backward (before the
+    /// synchronisations that end `t_fwd` and `t_bwd`): on CUDA, issue close
+    /// to the phase means the host, not the GPU, bounds it.
+    pub t_fwd_issue: f64,
+    pub t_bwd_issue: f64,
     /// The overlapped reduction's times (`parallel.overlap`), if it ran.
     pub comm: Option<CommTimes>,
 }
@@ -76,6 +81,7 @@ impl Trainer {
         let (rank, world, k) = (self.par.rank, self.par.world, self.cfg.parallel.accumulate);
         let b_micro = full.latents.dim(0)? / k;
         let (mut t_fwd, mut t_bwd) = (0.0, 0.0);
+        let (mut t_fwd_issue, mut t_bwd_issue) = (0.0, 0.0);
         let mut local: Option<LossValues> = None;
         let mut gradients = None;
         let mut last = None;
@@ -97,7 +103,10 @@ impl Trainer {
             let losses = self
                 .objective
                 .forward_train(&self.model, &b, &dr)
-                .and_then(|l| Ok(dev.synchronize().map(|()| l)?))
+                .and_then(|l| {
+                    t_fwd_issue += t1.elapsed().as_secs_f64();
+                    Ok(dev.synchronize().map(|()| l)?)
+                })
                 .map_err(|e| TrainError::from(e).during(what("forward")))?;
             t_fwd += t1.elapsed().as_secs_f64();
             nf_model::memtrace(&dev, "after forward");
@@ -121,6 +130,7 @@ impl Trainer {
                     .map_err(|e| e.during(what("backward and overlapped reduction")))?;
                 drop(losses);
                 t_bwd += t2.elapsed().as_secs_f64() - r.wait_s;
+                t_bwd_issue += t2.elapsed().as_secs_f64() - r.wait_s;
                 comm = Some(CommTimes { busy_s: r.comm_s, wait_s: r.wait_s, early: r.early });
                 gradients = Some(Gradients::Reduced { buckets: r.buckets, micro_batches: m + 1 });
                 self.prefetch()?;
@@ -136,8 +146,10 @@ impl Trainer {
                               // candle's store as they are (no f32 copy of any gradient) for both
                               // the norm and the step; otherwise they go into f32 buckets, summed
                               // over the micro-batches. The store goes then, with what else it held.
+                let mut issued = None; // the norm's read waits for the device
                 gradients = Some(if world == 1 && k == 1 {
                     let parts = self.index.take_gradient_parts(&mut grads, &self.layout, &dev)?;
+                    issued = Some(t2.elapsed().as_secs_f64());
                     let s = parts.sumsq()?;
                     Gradients::Parts { parts, sumsq: s }
                 } else {
@@ -152,6 +164,7 @@ impl Trainer {
                 });
                 drop(grads);
                 t_bwd += t2.elapsed().as_secs_f64();
+                t_bwd_issue += issued.unwrap_or(t2.elapsed().as_secs_f64());
                 nf_model::memtrace(&dev, "after backward (gradients taken)");
             }
             local = Some(match local.take() {
@@ -175,6 +188,8 @@ impl Trainer {
             dims,
             t_fwd,
             t_bwd,
+            t_fwd_issue,
+            t_bwd_issue,
             comm,
         })
     }

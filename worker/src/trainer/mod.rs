@@ -503,7 +503,7 @@ impl Trainer {
 
         // 2. forward and backward of each micro-batch, gradients summed
         let k = self.cfg.parallel.accumulate;
-        let Micro { gradients, mut local, local_sumsq, draws, dims, t_fwd, t_bwd, comm } =
+        let Micro { gradients, mut local, local_sumsq, draws, dims, t_fwd, t_bwd, t_fwd_issue, t_bwd_issue, comm } =
             self.forward_backward(&full)?;
         let tokens_per_sample =
             SampleTokens::new(&self.model.cfg, dims.frames, dims.height, dims.width).seq_len() as u64;
@@ -592,6 +592,8 @@ impl Trainer {
             data_wait_seconds: t_data,
             forward_seconds: t_fwd,
             backward_seconds: t_bwd,
+            forward_issue_seconds: t_fwd_issue,
+            backward_issue_seconds: t_bwd_issue,
             allreduce_seconds: t_comm,
             comm_wait_seconds: t_comm_wait,
             optimizer_seconds: t_opt,
@@ -609,6 +611,7 @@ impl Trainer {
                 "chunk_size": draws.chunk_size, "window": draws.window, "samples": self.samples_seen,
                 "tokens": self.tokens_seen, "step_seconds": step_seconds, "data_wait_seconds": t_data,
                 "forward_seconds": t_fwd, "backward_seconds": t_bwd, "allreduce_seconds": t_comm,
+                "forward_issue_seconds": t_fwd_issue, "backward_issue_seconds": t_bwd_issue,
                 "comm_wait_seconds": t_comm_wait, "overlapped_buckets": comm.early,
                 "optimizer_seconds": t_opt, "mfu": mfu, "unix": unix_now(),
                 "rss_bytes": proc_status_bytes("VmRSS:"), "peak_rss_bytes": proc_status_bytes("VmHWM:"),
