@@ -30,8 +30,10 @@ pub struct StepReport {
     pub forward_seconds: f64,
     pub backward_seconds: f64,
     /// Host seconds to issue the forward's and the backward's work, before
-    /// the first wait on the device: on CUDA, an issue time close to its
-    /// phase means the host's launches bound the step, not the GPU.
+    /// the first wait on the device. On CUDA an issue time well under its
+    /// phase means the GPU bounds it; close to it, either the host's
+    /// launches do or the launch queue filled and blocked them (an upper
+    /// bound of the host's own work).
     pub forward_issue_seconds: f64,
     pub backward_issue_seconds: f64,
     /// Seconds in gradient collectives (with `parallel.overlap`, most of

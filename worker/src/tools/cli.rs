@@ -395,7 +395,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             r.mfu * 100.0
         );
         println!(
-            "host issue: forward {:.1} of {:.1} ms, backward {:.1} of {:.1} ms (the host's launches bound a phase they come close to)",
+            "host issue: forward {:.1} of {:.1} ms, backward {:.1} of {:.1} ms (near its phase: the host bounds it, or a full launch queue blocked the host)",
             r.median_forward_issue_s * 1e3,
             r.median_forward_s * 1e3,
             r.median_backward_issue_s * 1e3,
