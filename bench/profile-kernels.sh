@@ -28,12 +28,9 @@
 #   at Dh 128) beside the default; layouts: the tiny (study-sized batch),
 #   small and wan5b 4-layer benches with candle's strided-launch layouts
 #   cached (the default) and uploaded per launch (NF_LAYOUT_PARAMS=upload);
-#   bwd2d: check-kernels and the wan5b 4-layer bench with the
-#   key-tile backward on 2-D warp tiles (NF_FLASH_BWD2D=1), and without;
-#   combo: that bench with both (NF_FLASH_MT2=1 NF_FLASH_BWD2D=1); mt2
-#   and bwd2d each run check-kernels with their switch first.
+#   mt2 runs check-kernels with its switch first.
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 bwd2d combo layouts"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 layouts"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -96,18 +93,6 @@ for what in ${NF_NCU:-gen train}; do
       run "mt2-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
         --json "$S/mt2-$v.json" && grep -E "^\| wan5b" "$S/mt2-$v.txt" | sed "s/^/mt2 $v: /" >> "$S/summary.txt"
     done; unset NF_FLASH_MT2 NF_FLASH_MT2_FWD_KEYS ;;
-    # the key-tile backward on 2-D warp tiles (NF_FLASH_BWD2D=1): check-kernels
-    # with it (its Dh 64 and 128 attention rows' dK and dV take it), then the
-    # wan5b 4-layer bench with it beside the default
-    bwd2d) export NF_FLASH_BWD2D=1
-      run check-kernels-bwd2d 120 "$W" check-kernels
-      { grep -E "\| NO \||stopped" "$S/check-kernels-bwd2d.txt"
-        echo "$(grep -cE "\| yes \|" "$S/check-kernels-bwd2d.txt") rows pass"; } | sed "s/^/bwd2d check: /" >> "$S/summary.txt"
-      for v in on off; do
-        if [ "$v" = off ]; then unset NF_FLASH_BWD2D; else export NF_FLASH_BWD2D=1; fi
-        run "bwd2d-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
-          --json "$S/bwd2d-$v.json" && grep -E "^\| wan5b" "$S/bwd2d-$v.txt" | sed "s/^/bwd2d $v: /" >> "$S/summary.txt"
-      done; unset NF_FLASH_BWD2D ;;
     # candle's strided-launch layouts (dims and strides) from its content-keyed
     # cache (vendored candle, the default) against an upload per launch
     # (NF_LAYOUT_PARAMS=upload, stock candle): the host-bound steps first (the
@@ -125,9 +110,6 @@ for what in ${NF_NCU:-gen train}; do
           grep -E "^\| (tiny|small|wan5b)" "$S/layouts-$g-$v.txt" | sed "s/^/layouts $v: /" >> "$S/summary.txt"
       done
     done; unset NF_LAYOUT_PARAMS ;;
-    # both opt-in tilings at once (128-query forward and dQ, 2-D-warp dK/dV)
-    combo) NF_FLASH_MT2=1 NF_FLASH_BWD2D=1 run combo 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 \
-      --steps 10 --json "$S/combo.json" && grep -E "^\| wan5b" "$S/combo.txt" | sed "s/^/mt2+bwd2d: /" >> "$S/summary.txt" ;;
     *) log "unknown profile $what" ;;
   esac
 done

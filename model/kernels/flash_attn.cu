@@ -80,17 +80,6 @@ ENTRY(32)
 ENTRY(64)
 ENTRY(128)
 
-// The key-tile backward on 2-D warp tiles (8 warps, 128 keys; dQ from the
-// deterministic dQ kernel): D = 64 and 128
-#define ENTRY_BWD2D(DD)                                                                                           \
-  extern "C" __global__ void __launch_bounds__(256) nf_flash_bwd2d_d##DD(                                        \
-      const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dK,  \
-      bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) { \
-    flash_bwd_2d<DD>(Q, K, V, dO, LSE, Dv, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk);             \
-  }
-ENTRY_BWD2D(64)
-ENTRY_BWD2D(128)
-
 // D = 128 with 32-key tiles: O and S of two row tiles fit the 255 registers
 // without spilling (the 64-key kernel spills ~100 bytes a thread); each Q
 // fragment then serves 32 keys, not 64 (kernels.flash_mt2 picks by

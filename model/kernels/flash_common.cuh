@@ -211,14 +211,15 @@ struct KvWalk {
 // The forward and the deterministic dQ kernel take MT 16-row tiles a warp.
 // At MT = 1 every 16 x 16 K (or V) fragment a warp reads from shared memory
 // with ldmatrix feeds one MMA of its row tile, 256 bytes an MMA, at 128
-// bytes a clock an SM about what the tensor cores take per MMA. That these
-// reads bound the kernels is our reading of the figures, not yet a
-// measurement: at wan5b's step attention ran at about 130 TFLOP/s (65.7 ms
-// against PyTorch's 33.1, BENCHMARKS.md call [18]), and 128-query tiles of
-// 8 warps of 16 rows, which halve the global loads but not these reads,
-// were slower (call [20]). At MT = 2 (kernels.flash_mt2, 128-query tiles)
-// each fragment feeds two MMAs, as FlashAttention-2 arranges its warps;
-// check-kernels' timing rows and profile-kernels' `mt2` step measure it.
+// bytes a clock an SM about what the tensor cores take per MMA. We took
+// these reads to bound the kernels (attention at about 130 TFLOP/s in
+// wan5b's step, 65.7 ms against PyTorch's 33.1, BENCHMARKS.md call [18]);
+// the measurement says otherwise. At MT = 2 (kernels.flash_mt2, 128-query
+// tiles) each fragment feeds two MMAs, as FlashAttention-2 arranges its
+// warps, and the attention alone took 1.2-1.4x as long on an H200 (call
+// [21]); a key-tile backward on 2-D warp tiles (2-4 MMAs a read) was
+// slower too, and was removed. check-kernels' timing rows and
+// profile-kernels' `mt2` step measure MT = 2.
 //
 // The row tiles of one warp are independent (their own m, l, O or dQ), so
 // MT = 2 computes what MT = 1 does for each. Not always the same bits: at

@@ -4,17 +4,16 @@
 //! (composite candle ops, candle's matmul, per-tensor launches, the driver's
 //! default pool; `atomic_dq` the other way round: the atomic flash backward
 //! against the deterministic one; `flash_mt2` the flash kernels with two
-//! 16-row tiles a warp against one; `flash_bwd2d` the key-tile backward on
-//! 2-D warp tiles against 16-key warps). Every one is on by default but
-//! `atomic_dq` (GPU runs are bit-identical by default), `flash_mt2` and
-//! `flash_bwd2d` (not yet run on a GPU), and each run prints and records the
-//! values it ran with (`--print-config`, the bench's JSON).
+//! 16-row tiles a warp against one). Every one is on by default but
+//! `atomic_dq` (GPU runs are bit-identical by default) and `flash_mt2`
+//! (slower than one tile a warp on an H200), and each run prints and
+//! records the values it ran with (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
 //! device checks) takes [`KernelConfig::from_env`]: the defaults with
 //! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN`,
-//! `NF_ATOMIC_DQ`, `NF_FLASH_MT2` and `NF_FLASH_BWD2D` applied ("0" turns a
-//! switch off, "1" on), as the device scripts set them.
+//! `NF_ATOMIC_DQ` and `NF_FLASH_MT2` applied ("0" turns a switch off, "1"
+//! on), as the device scripts set them.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -52,34 +51,20 @@ pub struct KernelConfig {
     /// generation's few queries keep one tile a warp), so each key / value
     /// fragment read from shared memory feeds two MMAs
     /// (`model/kernels/flash_attn.cu`, "two row tiles a warp"). Off by
-    /// default until `worker check-kernels` has checked and timed it on a GPU.
+    /// default: on an H200 the attention alone took 1.2–1.4× as long and
+    /// the wan5b 4-layer step moved within noise (BENCHMARKS.md, call [21]).
     pub flash_mt2: bool,
-    /// On: the deterministic flash backward's dK and dV come from the
-    /// key-tile kernel on 2-D warp tiles (8 warps, 128 keys, FlashAttention-2's
-    /// backward layout; `model/kernels/flash_bwd.cuh`) at head widths 64 and
-    /// 128, where each fragment read from shared memory feeds 2–4 MMAs
-    /// instead of 1–2. Off by default until a GPU has timed it; checked on
-    /// the CPU warp simulator (`model/tests/kernel_sim.rs`).
-    pub flash_bwd2d: bool,
 }
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self {
-            fused: true,
-            linear_lt: true,
-            multi_tensor: true,
-            pool_retain: true,
-            atomic_dq: false,
-            flash_mt2: false,
-            flash_bwd2d: false,
-        }
+        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true, atomic_dq: false, flash_mt2: false }
     }
 }
 
 /// The environment variable of each switch, in field order.
-pub const ENV_VARS: [&str; 7] =
-    ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN", "NF_ATOMIC_DQ", "NF_FLASH_MT2", "NF_FLASH_BWD2D"];
+pub const ENV_VARS: [&str; 6] =
+    ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN", "NF_ATOMIC_DQ", "NF_FLASH_MT2"];
 
 impl KernelConfig {
     /// The defaults with [`ENV_VARS`] applied: a variable set to "0" turns
@@ -95,33 +80,17 @@ impl KernelConfig {
         Self::from_array(&v)
     }
 
-    fn as_array(&self) -> [bool; 7] {
-        [
-            self.fused,
-            self.linear_lt,
-            self.multi_tensor,
-            self.pool_retain,
-            self.atomic_dq,
-            self.flash_mt2,
-            self.flash_bwd2d,
-        ]
+    fn as_array(&self) -> [bool; 6] {
+        [self.fused, self.linear_lt, self.multi_tensor, self.pool_retain, self.atomic_dq, self.flash_mt2]
     }
 
     fn from_array(v: &[bool]) -> Self {
-        Self {
-            fused: v[0],
-            linear_lt: v[1],
-            multi_tensor: v[2],
-            pool_retain: v[3],
-            atomic_dq: v[4],
-            flash_mt2: v[5],
-            flash_bwd2d: v[6],
-        }
+        Self { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3], atomic_dq: v[4], flash_mt2: v[5] }
     }
 }
 
 /// 0: not configured; 1: off; 2: on.
-static SWITCHES: [AtomicU8; 7] = [const { AtomicU8::new(0) }; 7];
+static SWITCHES: [AtomicU8; 6] = [const { AtomicU8::new(0) }; 6];
 
 /// Sets the switches for this process (the kernels are chosen per process:
 /// every rank of a job and every op of a step use the same ones).
@@ -198,15 +167,13 @@ mod tests {
         assert_eq!(k, KernelConfig::default());
         // the switches off by default: "0" leaves one off, another value turns it on
         let d = KernelConfig::default();
-        assert!(!d.atomic_dq && !d.flash_mt2 && !d.flash_bwd2d);
+        assert!(!d.atomic_dq && !d.flash_mt2);
         let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "0".to_string()));
         assert_eq!(k, KernelConfig::default());
         let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig { atomic_dq: true, ..Default::default() });
         let k = KernelConfig::from_vars(|n| (n == "NF_FLASH_MT2").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig { flash_mt2: true, ..Default::default() });
-        let k = KernelConfig::from_vars(|n| (n == "NF_FLASH_BWD2D").then(|| "1".to_string()));
-        assert_eq!(k, KernelConfig { flash_bwd2d: true, ..Default::default() });
     }
 
     #[test]

@@ -63,9 +63,7 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
     assert!(ok, "flash kernels disagree with the f64 reference in the simulator:\n{text}");
     assert_eq!(rows(&text, "FAIL"), 0);
     // every kernel at every head width, both scheduling modes
-    for kernel in
-        ["fwd_d", "fwd split 2_d", "fwd_mt2_d", "bwd atomic_d", "bwd (no dQ)_d", "bwd2d_d", "bwd_dq_d", "bwd_dq_mt2_d"]
-    {
+    for kernel in ["fwd_d", "fwd split 2_d", "fwd_mt2_d", "bwd atomic_d", "bwd (no dQ)_d", "bwd_dq_d", "bwd_dq_mt2_d"] {
         for d in [64, 128] {
             for late in ["", " late"] {
                 let name = format!("{kernel}{d}{late} ");
@@ -75,7 +73,7 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
     }
     assert!(text.contains("fwd_mt2k32_d128 late"), "the 32-key D = 128 forward did not run");
     // 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes
-    assert_eq!(rows(&text, "ok "), 396, "the harness's cases give 396 rows:\n{text}");
+    assert_eq!(rows(&text, "ok "), 356, "the harness's cases give 356 rows:\n{text}");
 }
 
 #[test]
@@ -129,15 +127,15 @@ fn the_warp_simulator_catches_planted_kernel_bugs() {
             &["fwd_mt2_d", "bwd_dq_mt2_d"][..],
             "fwd_d64 ",
         ),
-        // the 2-D-warp-tile backward reads P and dS before every warp has
-        // written its part: only that kernel fails
+        // the key-tile backward's atomic dQ reads dS before every warp has
+        // written its part: its dQ fails, the deterministic dQ kernel does not
         (
-            "bwd2d_phase_barrier",
+            "atomic_dq_barrier",
             "flash_bwd.cuh",
-            "    __syncthreads();\n    // dV += P^T dO and dK += dS^T Q",
-            "    // dV += P^T dO and dK += dS^T Q",
-            &["bwd2d_d64", "bwd2d_d128"][..],
-            "bwd atomic_d64 ",
+            "    if (dQ != nullptr) {\n      __syncthreads();",
+            "    if (dQ != nullptr) {",
+            &["bwd atomic_d64", "bwd atomic_d128"][..],
+            "bwd_dq_d64 ",
         ),
     ];
     for (name, file, old, new, must_fail, spared) in bugs {

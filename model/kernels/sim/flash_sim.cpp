@@ -251,23 +251,6 @@ void run_case(const Case& c, bool quick) {
       compare(label("bwd (no dQ)"), c, "dK", dk, ref.dK, tol_g);
       compare(label("bwd (no dQ)"), c, "dV", dv, ref.dV, tol_g);
     }
-    if constexpr (D >= 64) {
-      // the 2-D warp tiles' key-tile kernel: 8 warps, 128-key tiles, dK and dV
-      const size_t smem2d = (size_t)(2 * 128 + 4 * 64) * (D + 8) * 2 + 2 * 64 * (128 + 8) * 2 + 4 * 64 * 4;
-      if (smem2d != (size_t)Bwd2dCfg<D>::SMEM) {
-        failures++;
-        printf("FAIL the host's 2-D backward shared memory %zu != Bwd2dCfg::SMEM %d\n", smem2d, Bwd2dCfg<D>::SMEM);
-      }
-      dk.assign(nk, __float2bfloat16(NAN));
-      dv.assign(nk, __float2bfloat16(NAN));
-      sim::launch(grid(cdiv(Lk, 128), c), 256, smem2d, [&] {
-        (D == 64 ? nf_flash_bwd2d_d64 : nf_flash_bwd2d_d128)(Q.data(), K.data(), V.data(), dO.data(),
-                                                            base.LSE.data(), Dv.data(), dk.data(), dv.data(), qt, kt,
-                                                            m, c.window, scale, H, Lq, Lk);
-      });
-      compare(label("bwd2d"), c, "dK", dk, ref.dK, tol_g);
-      compare(label("bwd2d"), c, "dV", dv, ref.dV, tol_g);
-    }
     auto dq = [&](DqFn fn, int rows, int keys) {
       std::vector<bf> out(nq, __float2bfloat16(NAN));
       sim::launch(grid(cdiv(Lq, rows), c), T, (size_t)(2 * rows + 4 * keys) * (D + 8) * 2, [&] {

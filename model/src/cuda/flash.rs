@@ -42,15 +42,6 @@ fn bwd_smem(d: usize) -> usize {
     (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4
 }
 
-/// The key-tile backward on 2-D warp tiles (`Bwd2dCfg`): 8 warps, 128 keys,
-/// 64-query steps; K, V, two Q/dO buffers, P and dS, two (lse, D) rows.
-const BK_BWD2D: usize = 128;
-const BWD2D_THREADS: u32 = 256;
-
-fn bwd2d_smem(d: usize) -> usize {
-    (2 * BK_BWD2D + 4 * 64) * (d + 8) * 2 + 2 * 64 * (BK_BWD2D + 8) * 2 + 4 * 64 * 4
-}
-
 /// A null device pointer: an argument the kernel is told not to touch (the
 /// split partials of an unsplit forward, dQ of the deterministic backward).
 const NULL: u64 = 0;
@@ -409,41 +400,23 @@ impl CustomOp3 for FlashAttn {
         let (qs, ks, vs, dos, ls) = (qs.slice(qo..), ks.slice(ko..), vs.slice(vo..), dos.slice(doo..), ls.slice(lo..));
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
         let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
-        if dq.is_none() && crate::kernels::current().flash_bwd2d && (d == 64 || d == 128) {
-            // dK and dV on 2-D warp tiles (8 warps, 128-key tiles, `kernels.flash_bwd2d`)
-            let (func, mut cfg) =
-                tiled_kernel(&dev, &format!("nf_flash_bwd2d_d{d}"), bwd2d_smem(d), (lk.div_ceil(BK_BWD2D), h, b))?;
-            cfg.block_dim = (BWD2D_THREADS, 1, 1);
-            let mut bld = func.builder();
-            bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dk).arg(&mut dv);
-            bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-            // SAFETY: `nf_flash_bwd2d_d{D}(Q, K, V, dO, LSE, Dv, dK, dV, qtag, ktag,
-            // has_mask, window, scale, H, Lq, Lk)`, D = 64 or 128 (its only entries):
-            // the key-tile kernel's inputs without dQ, launched with the 256 threads
-            // and the dynamic shared memory (`bwd2d_smem` = `Bwd2dCfg::SMEM`, allowed
-            // just above) it is written for; every block stores all D values of each
-            // row of its 128-key tile below Lk into `dk` and `dv` (B·Lk·H·D).
-            unsafe { bld.launch(cfg) }.w()?;
-        } else {
-            let (func, cfg) =
-                tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b))?;
-            let mut bld = func.builder();
-            bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
-            match &mut dq {
-                Some(dq) => bld.arg(dq),
-                None => bld.arg(&NULL),
-            };
-            bld.arg(&mut dk).arg(&mut dv);
-            bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-            // SAFETY: the arguments follow `nf_flash_bwd_d{D}`'s signature. q, k, v,
-            // dout and o are contiguous bf16 of the forward's shapes (D was checked
-            // there); `ls` is this op's own forward log-sum-exp (B, H, Lq), `dvec` the
-            // row dots above, `dq` B·Lq·H·D f32 zeros for the kernel's atomic adds
-            // (or null: the kernel then skips dQ and never touches it), `dk` and `dv`
-            // B·Lk·H·D. The tags hold as in the forward, and the dynamic shared
-            // memory (`bwd_smem` = `BwdCfg::SMEM`) was allowed just above.
-            unsafe { bld.launch(cfg) }.w()?;
-        }
+        let (func, cfg) = tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b))?;
+        let mut bld = func.builder();
+        bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
+        match &mut dq {
+            Some(dq) => bld.arg(dq),
+            None => bld.arg(&NULL),
+        };
+        bld.arg(&mut dk).arg(&mut dv);
+        bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
+        // SAFETY: the arguments follow `nf_flash_bwd_d{D}`'s signature. q, k, v,
+        // dout and o are contiguous bf16 of the forward's shapes (D was checked
+        // there); `ls` is this op's own forward log-sum-exp (B, H, Lq), `dvec` the
+        // row dots above, `dq` B·Lq·H·D f32 zeros for the kernel's atomic adds
+        // (or null: the kernel then skips dQ and never touches it), `dk` and `dv`
+        // B·Lk·H·D. The tags hold as in the forward, and the dynamic shared
+        // memory (`bwd_smem` = `BwdCfg::SMEM`) was allowed just above.
+        unsafe { bld.launch(cfg) }.w()?;
         let dq = match dq {
             Some(dq) => wrap(dq, &dev, (b, lq, h, d)).to_dtype(DType::BF16)?,
             None => {

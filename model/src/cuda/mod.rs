@@ -244,9 +244,6 @@ mod tests {
             }
         }
         want.push((FLASH_PTX, "nf_flash_fwd_mt2k32_d128".into()));
-        for d in [64, 128] {
-            want.push((FLASH_PTX, format!("nf_flash_bwd2d_d{d}")));
-        }
         want.push((FLASH_PTX, "nf_flash_fwd_combine".into()));
         want.push((FLASH_PTX, "nf_flash_bwd_dot".into()));
         want.push((RNG_PTX, "nf_philox_normal_f32".into()));
