@@ -108,7 +108,7 @@ trap 'unpublish_targets' EXIT
 
 # --- workers: one task per GPU --------------------------------------------------
 preempted=0
-# shellcheck disable=SC2317  # invoked by the trap
+# shellcheck disable=SC2317,SC2329  # invoked by the trap (SC2329: shellcheck 0.11)
 on_sigterm() {
   preempted=1
   echo "nf-train: SIGTERM (preemption or time limit): workers checkpoint and exit $EXIT_PREEMPTED"
