@@ -62,23 +62,8 @@ struct QWalk {
       sdv[buf * BQ + i] = in ? Dv[((size_t)b * H + h) * Lq + q] : 0.0f;
     }
   }
-  // the first tile, its load started (with the caller's own loads, one group)
-  __device__ __forceinline__ int start() const {
-    const int cur = next(0);
-    if (cur < ntiles) load(cur, 0);
-    cp_async_commit();
-    return cur;
-  }
-  // iteration `it` on tile `cur`: the next tile's load started into the other
-  // buffer, this one's waited for; returns the next tile
-  __device__ __forceinline__ int step(int cur, int it) const {
-    const int nxt = next(cur + 1);
-    if (nxt < ntiles) load(nxt, (it + 1) & 1);
-    cp_async_commit();
-    cp_async_wait<1>();
-    __syncthreads();
-    return nxt;
-  }
+  __device__ __forceinline__ int start() const { return walk_start(*this, 0, ntiles); }
+  __device__ __forceinline__ int step(int cur, int it) const { return walk_step(*this, cur, it, ntiles); }
   // iteration `it`'s buffers: Q, dO, the rows' LSE and D
   struct Tile {
     const bf16 *q, *dout;

@@ -163,6 +163,29 @@ __device__ __forceinline__ bool pair_allowed(int qt, int kt, int has_mask, int w
   return qt >= 0 && kt >= 0 && (!has_mask || tag_allowed(qt, kt, window));
 }
 
+// ---------------------------------------------------------------- double-buffered tile walks
+// A walk (KvWalk, QWalk) over the tiles [from, end) its `next` keeps, each
+// loaded by its `load(tile, buffer)` into one of two shared buffers. start:
+// the first tile's load started (with the caller's own loads, one group);
+// step, iteration `it` on tile `cur`: the next tile's load started into the
+// other buffer, this one's waited for; each returns the tile it moved to.
+template <class Walk>
+__device__ __forceinline__ int walk_start(const Walk& w, int from, int end) {
+  const int cur = w.next(from);
+  if (cur < end) w.load(cur, 0);
+  cp_async_commit();
+  return cur;
+}
+template <class Walk>
+__device__ __forceinline__ int walk_step(const Walk& w, int cur, int it, int end) {
+  const int nxt = w.next(cur + 1);
+  if (nxt < end) w.load(nxt, (it + 1) & 1);
+  cp_async_commit();
+  cp_async_wait<1>();
+  __syncthreads();
+  return nxt;
+}
+
 // ---------------------------------------------------------------- a query tile's walk over its key tiles
 // The key tiles [lo, hi) one 64-query tile may attend (the mask's tile test),
 // in order, K and V double-buffered in shared memory with cp.async: the
@@ -186,23 +209,8 @@ struct KvWalk {
     load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
     load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
   }
-  // the first tile from lo, its load started (with the caller's own loads, one group)
-  __device__ __forceinline__ int start(int lo) const {
-    const int cur = next(lo);
-    if (cur < hi) load(cur, 0);
-    cp_async_commit();
-    return cur;
-  }
-  // iteration `it` on tile `cur`: the next tile's load started into the other
-  // buffer, this one's waited for; returns the next tile
-  __device__ __forceinline__ int step(int cur, int it) const {
-    const int nxt = next(cur + 1);
-    if (nxt < hi) load(nxt, (it + 1) & 1);
-    cp_async_commit();
-    cp_async_wait<1>();
-    __syncthreads();
-    return nxt;
-  }
+  __device__ __forceinline__ int start(int lo) const { return walk_start(*this, lo, hi); }
+  __device__ __forceinline__ int step(int cur, int it) const { return walk_step(*this, cur, it, hi); }
   __device__ __forceinline__ const bf16* k(int it) const { return sK + (it & 1) * BK * LD; }
   __device__ __forceinline__ const bf16* v(int it) const { return sV + (it & 1) * BK * LD; }
 };
