@@ -27,9 +27,8 @@ pub(super) struct Micro {
     pub dims: BatchDims,
     pub t_fwd: f64,
     pub t_bwd: f64,
-    /// Host seconds to issue the forward and the backward (before the
-    /// synchronisations that end `t_fwd` and `t_bwd`): on CUDA, issue close
-    /// to the phase means the host, not the GPU, bounds it.
+    /// Host seconds to issue the forward and the backward, before the
+    /// first wait on the device ([`crate::metrics::StepReport::forward_issue_seconds`]).
     pub t_fwd_issue: f64,
     pub t_bwd_issue: f64,
     /// The overlapped reduction's times (`parallel.overlap`), if it ran.
@@ -129,8 +128,10 @@ impl Trainer {
                 let r = crate::overlap::backward_reduced(&losses, inp, &mut *self.coll)
                     .map_err(|e| e.during(what("backward and overlapped reduction")))?;
                 drop(losses);
-                t_bwd += t2.elapsed().as_secs_f64() - r.wait_s;
-                t_bwd_issue += t2.elapsed().as_secs_f64() - r.wait_s;
+                // the overlapped backward has no wait of its own before the reduction's
+                let issued = t2.elapsed().as_secs_f64() - r.wait_s;
+                t_bwd += issued;
+                t_bwd_issue += issued;
                 comm = Some(CommTimes { busy_s: r.comm_s, wait_s: r.wait_s, early: r.early });
                 gradients = Some(Gradients::Reduced { buckets: r.buckets, micro_batches: m + 1 });
                 self.prefetch()?;
