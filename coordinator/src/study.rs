@@ -262,21 +262,30 @@ impl StudyConfig {
 
 /// Generates (once) the training and held-out sets of one frame rate.
 fn ensure_data(c: &StudyConfig, fps: f32) -> anyhow::Result<(PathBuf, PathBuf)> {
-    let mut out = vec![];
-    for (split, seed, clips) in [("train", c.synth.seed, c.synth.clips), ("heldout", c.heldout_seed, c.rollout.clips)] {
-        let dir = c.data_dir(fps, split);
-        if !dir.join("done").exists() {
-            let mut s = c.synth.clone();
-            s.fps = c.latent_fps(fps);
-            s.seed = seed;
-            s.clips = clips;
-            let _ = std::fs::remove_dir_all(&dir);
-            nf_dataset::synth::write_synth(&dir, &s).with_context(|| format!("generating {}", dir.display()))?;
-            std::fs::write(dir.join("done"), b"")?;
-        }
-        out.push(dir);
+    Ok((ensure_split(c, fps, "train")?, ensure_split(c, fps, "heldout")?))
+}
+
+/// Generates (once) one split ("train" or "heldout") of one frame rate: the
+/// synthetic generator is deterministic, so the summary can regenerate the
+/// held-out clips its trivial references need on a machine that has only
+/// `results.jsonl` (the device's figures, summarised on the CPU).
+fn ensure_split(c: &StudyConfig, fps: f32, split: &str) -> anyhow::Result<PathBuf> {
+    let (seed, clips) = match split {
+        "train" => (c.synth.seed, c.synth.clips),
+        "heldout" => (c.heldout_seed, c.rollout.clips),
+        other => bail!("study: no data split {other:?} (train or heldout)"),
+    };
+    let dir = c.data_dir(fps, split);
+    if !dir.join("done").exists() {
+        let mut s = c.synth.clone();
+        s.fps = c.latent_fps(fps);
+        s.seed = seed;
+        s.clips = clips;
+        let _ = std::fs::remove_dir_all(&dir);
+        nf_dataset::synth::write_synth(&dir, &s).with_context(|| format!("generating {}", dir.display()))?;
+        std::fs::write(dir.join("done"), b"")?;
     }
-    Ok((out.remove(0), out.remove(0)))
+    Ok(dir)
 }
 
 /// What `results.jsonl` holds. Each arm's curve comes from one backbone:

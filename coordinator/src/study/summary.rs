@@ -101,7 +101,7 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
         "## Can this study tell the arms apart?\n\nAt the last step: does the baseline beat repeating the last context frame, and the smallest difference between two arms' mean rollout MSE that the seeds' spread lets a two-sided test at 5% detect with 80% power, relative to the baseline's mean (`min_detectable_difference`: 2.8·√(2/n)·σ).\n\n| fps | baseline rollout MSE | repeat last frame | baseline beats it | largest seed std | seeds | detectable difference | a 10% difference detectable |\n|---|---|---|---|---|---|---|---|\n",
     );
     for &fps in &c.fps {
-        let heldout = c.data_dir(fps, "heldout");
+        let heldout = super::ensure_split(c, fps, "heldout")?;
         if let Ok(cl) = nf_dataset::read_clips(&[heldout.display().to_string()], Some(c.rollout.clips)) {
             let cl: Vec<(usize, Clip)> = cl.into_iter().enumerate().collect();
             if let Ok((copy, zero)) = reference_mse(c, &cl) {
@@ -336,9 +336,32 @@ fn curve_means(c: &StudyConfig, recs: &[EvalRecord], steps: &[u64]) -> String {
     paired += "\n|---|---|";
     paired += &"---|".repeat(c.method.len());
     paired += "\n";
+    let mut power = format!(
+        "\nThe power of the curve mean, as the last step's above (2.8·√(2/n)·σ over {base}'s curve mean, σ the largest seed std of the methods with n finished arms):\n\n| fps | seeds | largest seed std | detectable difference | a 10% difference detectable |\n|---|---|---|---|---|\n"
+    );
+    let mut powered = false;
     for fps in c.fps.iter().map(|f| format!("{f}")) {
         let b = curve(&fps, base, None);
         let base_mean = (!b.is_empty()).then(|| mean_std(&b).0);
+        if let Some(bm) = base_mean {
+            let n = b.len();
+            let sd = c
+                .method
+                .iter()
+                .map(|m| curve(&fps, &m.name, None))
+                .filter(|v| v.len() == n)
+                .map(|v| mean_std(&v).1)
+                .fold(0.0, f64::max);
+            if n > 1 {
+                let mdd = min_detectable_difference(sd, n) / bm;
+                power += &format!(
+                    "| {fps} | {n} | {sd:.4} | {:.1}% | {} |\n",
+                    100.0 * mdd,
+                    if mdd <= 0.10 { "yes" } else { "**no**" }
+                );
+                powered = true;
+            }
+        }
         for m in &c.method {
             let v = curve(&fps, &m.name, None);
             if v.is_empty() {
@@ -364,6 +387,9 @@ fn curve_means(c: &StudyConfig, recs: &[EvalRecord], steps: &[u64]) -> String {
             }
             paired += "\n";
         }
+    }
+    if powered {
+        md += &power;
     }
     md + &paired
 }
