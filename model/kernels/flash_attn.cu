@@ -28,20 +28,12 @@
 // stored once.
 //
 // One PTX module, in four files: this one (the entry points), flash_common.cuh
-// (PTX wrappers, the mask, tile loads, the key-tile walk, row-tile MMAs),
-// flash_fwd.cuh (forward, split-KV merge), flash_bwd.cuh (row dots, key-tile
-// backward, deterministic dQ). kernels/sim/warpsim.h runs them on the CPU
-// (model/tests/kernel_sim.rs).
-#include <cuda_bf16.h>
-#include <stdint.h>
-typedef __nv_bfloat16 bf16;
-
-#define NWARPS 4
-#define NTHREADS (NWARPS * 32)
-#define NEG_INF (-__int_as_float(0x7f800000))
-#define LOG2E 1.4426950408889634f
-#define LN2 0.6931471805599453f
-
+// (the constants, PTX wrappers, the mask, tile loads, the key-tile walk,
+// row-tile MMAs), flash_fwd.cuh (forward, split-KV merge), flash_bwd.cuh (row
+// dots, key-tile backward, deterministic dQ). flash_wgmma.cu, a second module
+// (sm_90a), holds the forward and the deterministic backward on Hopper's
+// warpgroup MMAs, from the same pieces. kernels/sim/warpsim.h runs them on
+// the CPU (model/tests/kernel_sim.rs).
 #include "flash_common.cuh"
 #include "flash_fwd.cuh"
 #include "flash_bwd.cuh"

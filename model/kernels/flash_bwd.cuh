@@ -37,9 +37,12 @@ __device__ __forceinline__ void atomic_add2(float* p, float a, float b) {
 
 // A key tile's walk over the query tiles that may attend it, in order: Q
 // and dO double-buffered in shared memory with cp.async, the rows' LSE (log2
-// units; -inf past Lq) and D beside them. The key-tile backward kernels.
-template <int D, int LD, int BQ, int THREADS>
+// units; -inf past Lq) and D beside them. The key-tile backward kernels. CM:
+// Q and dO in the core-matrix layout of the wgmma kernels (load_tile_cm, LD
+// = D, THREADS = NTHREADS), read by wgmma.
+template <int D, int LD, int BQ, int THREADS, bool CM = false>
 struct QWalk {
+  static constexpr bool ASYNC_READS = CM;
   const bf16 *Q, *dO;
   const float *LSE, *Dv;
   bf16 *sQ, *sdO;       // [2][BQ][LD] each
@@ -53,8 +56,13 @@ struct QWalk {
     return qt;
   }
   __device__ __forceinline__ void load(int qt, int buf) const {
-    load_tile<D, LD, BQ, THREADS>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
-    load_tile<D, LD, BQ, THREADS>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
+    if constexpr (CM) {
+      load_tile_cm<D, BQ>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
+      load_tile_cm<D, BQ>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
+    } else {
+      load_tile<D, LD, BQ, THREADS>(sQ + buf * BQ * LD, Q, b, h, qt * BQ, Lq, H);
+      load_tile<D, LD, BQ, THREADS>(sdO + buf * BQ * LD, dO, b, h, qt * BQ, Lq, H);
+    }
     for (int i = threadIdx.x; i < BQ; i += THREADS) {
       const int q = qt * BQ + i;
       const bool in = q < Lq;
@@ -74,6 +82,77 @@ struct QWalk {
     return {sQ + o * LD, sdO + o * LD, slse + o, sdv + o};
   }
 };
+
+// A key tile's S^T and dP^T (16 keys x NQ 8-query tiles a warp, this
+// thread's keys of tags kt0 and kt1) against one query tile (from q0, the
+// rows' LSE in log2 units and D in shared memory): P^T and dS^T = P^T (dP^T
+// - D) scale in their place. The key-tile backward's (mma.sync and wgmma).
+template <int NQ>
+__device__ __forceinline__ void bwd_p_ds(float (&st)[NQ][4], float (&dp)[NQ][4], const float* clse, const float* cdv,
+                                         bool all, const int* __restrict__ qtag, int q0, int Lq, int kt0, int kt1,
+                                         int has_mask, int window, float sl2, float scale, int t4) {
+#pragma unroll
+  for (int j = 0; j < NQ; j++) {
+#pragma unroll
+    for (int e = 0; e < 2; e++) {
+      const int c = j * 8 + 2 * t4 + e;
+      const float lse = clse[c], dd = cdv[c];
+      bool ok0 = lse != NEG_INF, ok1 = ok0;
+      if (!all) {
+        int qt = row_tag(qtag, q0 + c, Lq, has_mask);
+        ok0 = ok0 && pair_allowed(qt, kt0, has_mask, window);
+        ok1 = ok1 && pair_allowed(qt, kt1, has_mask, window);
+      }
+      const float p0 = ok0 ? exp2f(st[j][e] * sl2 - lse) : 0.0f;
+      const float p1 = ok1 ? exp2f(st[j][2 + e] * sl2 - lse) : 0.0f;
+      st[j][e] = p0;
+      st[j][2 + e] = p1;
+      dp[j][e] = p0 * (dp[j][e] - dd) * scale;
+      dp[j][2 + e] = p1 * (dp[j][2 + e] - dd) * scale;
+    }
+  }
+}
+
+// Rows r0 + 16 m + g and + 8 of a 16-row-tile accumulator (MT tiles of ND
+// 8-column tiles, this thread's columns 2 t4, +1 of each) stored to a (B,
+// L, H, D) bf16 tensor at head h; rows past L skipped.
+template <int MT, int ND>
+__device__ __forceinline__ void store_rows_bf16(const float (&acc)[MT][ND][4], bf16* __restrict__ out, int b, int h,
+                                                int H, int L, int D, int r0, int g, int t4) {
+#pragma unroll
+  for (int m = 0; m < MT; m++) {
+    const int qa = r0 + 16 * m + g, qb = qa + 8;
+#pragma unroll
+    for (int j = 0; j < ND; j++) {
+      const int d = j * 8 + 2 * t4;
+      if (qa < L)
+        *reinterpret_cast<uint32_t*>(out + ((size_t)(b * L + qa) * H + h) * D + d) = pack_bf16(acc[m][j][0], acc[m][j][1]);
+      if (qb < L)
+        *reinterpret_cast<uint32_t*>(out + ((size_t)(b * L + qb) * H + h) * D + d) = pack_bf16(acc[m][j][2], acc[m][j][3]);
+    }
+  }
+}
+
+// dK and dV of this thread's keys r0 + g and + 8 (the key-tile kernels'
+// accumulators) stored in bf16; keys past Lk skipped.
+template <int ND>
+__device__ __forceinline__ void store_kv_grads(const float (&dk)[ND][4], const float (&dv)[ND][4],
+                                               bf16* __restrict__ dK, bf16* __restrict__ dV, int b, int h, int H,
+                                               int Lk, int D, int r0, int g, int t4) {
+  const int ka = r0 + g, kb = ka + 8;
+#pragma unroll
+  for (int j = 0; j < ND; j++) {
+    const int d = j * 8 + 2 * t4;
+    if (ka < Lk) {
+      *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + ka) * H + h) * D + d) = pack_bf16(dk[j][0], dk[j][1]);
+      *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + ka) * H + h) * D + d) = pack_bf16(dv[j][0], dv[j][1]);
+    }
+    if (kb < Lk) {
+      *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dk[j][2], dk[j][3]);
+      *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dv[j][2], dv[j][3]);
+    }
+  }
+}
 
 template <int D>
 __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
@@ -139,28 +218,8 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
         mma16816(dp[2 * jj + 1], va, ob[2], ob[3]);
       }
     }
-    // P^T and dS^T = P^T (dP^T - D) * scale, in place of st and dp
     const bool all = tiles_all_attend(tile_summary(qtag, q0, BQ, Lq, has_mask), ks, window, has_mask);
-#pragma unroll
-    for (int j = 0; j < NQ; j++) {
-#pragma unroll
-      for (int e = 0; e < 2; e++) {
-        const int c = j * 8 + 2 * t4 + e;
-        const float lse = clse[c], dd = cdv[c];
-        bool ok0 = lse != NEG_INF, ok1 = ok0;
-        if (!all) {
-          int qt = row_tag(qtag, q0 + c, Lq, has_mask);
-          ok0 = ok0 && pair_allowed(qt, kt0, has_mask, window);
-          ok1 = ok1 && pair_allowed(qt, kt1, has_mask, window);
-        }
-        const float p0 = ok0 ? exp2f(st[j][e] * sl2 - lse) : 0.0f;
-        const float p1 = ok1 ? exp2f(st[j][2 + e] * sl2 - lse) : 0.0f;
-        st[j][e] = p0;
-        st[j][2 + e] = p1;
-        dp[j][e] = p0 * (dp[j][e] - dd) * scale;
-        dp[j][2 + e] = p1 * (dp[j][2 + e] - dd) * scale;
-      }
-    }
+    bwd_p_ds<NQ>(st, dp, clse, cdv, all, qtag, q0, Lq, kt0, kt1, has_mask, window, sl2, scale, t4);
     // dV += P^T dO, dK += dS^T Q (A operands from registers); dS^T to shared memory
 #pragma unroll
     for (int kq = 0; kq < BQ / 16; kq++) {
@@ -217,19 +276,7 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   }
   cp_async_wait<0>();
 
-  const int ka = k0 + r0, kb = ka + 8;
-#pragma unroll
-  for (int j = 0; j < ND; j++) {
-    const int d = j * 8 + 2 * t4;
-    if (ka < Lk) {
-      *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + ka) * H + h) * D + d) = pack_bf16(dk[j][0], dk[j][1]);
-      *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + ka) * H + h) * D + d) = pack_bf16(dv[j][0], dv[j][1]);
-    }
-    if (kb < Lk) {
-      *reinterpret_cast<uint32_t*>(dK + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dk[j][2], dk[j][3]);
-      *reinterpret_cast<uint32_t*>(dV + ((size_t)(b * Lk + kb) * H + h) * D + d) = pack_bf16(dv[j][2], dv[j][3]);
-    }
-  }
+  store_kv_grads<ND>(dk, dv, dK, dV, b, h, H, Lk, D, k0 + warp * 16, g, t4);
 }
 
 // dQ alone, in a fixed order (the deterministic backward): the forward's
@@ -244,6 +291,53 @@ struct DqCfg {
   static constexpr int BQ = 16 * MT * NWARPS, BK = MT > 1 && D > 64 ? 32 : 64, LD = D + 8;
   static constexpr int SMEM = (2 * BQ + 4 * BK) * LD * 2;  // Q, dO, 2 x (K, V)
 };
+
+// A query tile's S and dP against one key tile (from k0; MT 16-row tiles of
+// NT 8-key tiles a warp, this thread's rows' tags, LSE in log2 units and D):
+// dS = P (dP - D) scale in place of S. The dQ kernels' (mma.sync and wgmma).
+template <int MT, int NT>
+__device__ __forceinline__ void dq_ds(float (&s)[MT][NT][4], const float (&dp)[MT][NT][4], const int (&qt)[MT][2],
+                                      const float (&lse)[MT][2], const float (&dd)[MT][2], bool all,
+                                      const int* __restrict__ ktag, int k0, int Lk, int has_mask, int window,
+                                      float sl2, float scale, int t4) {
+#pragma unroll
+  for (int j = 0; j < NT; j++) {
+#pragma unroll
+    for (int e = 0; e < 2; e++) {
+      const int kt = all ? 0 : row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
+#pragma unroll
+      for (int m = 0; m < MT; m++) {
+        const bool ok0 = lse[m][0] != NEG_INF && (all || pair_allowed(qt[m][0], kt, has_mask, window));
+        const bool ok1 = lse[m][1] != NEG_INF && (all || pair_allowed(qt[m][1], kt, has_mask, window));
+        const float p0 = ok0 ? exp2f(s[m][j][e] * sl2 - lse[m][0]) : 0.0f;
+        const float p1 = ok1 ? exp2f(s[m][j][2 + e] * sl2 - lse[m][1]) : 0.0f;
+        s[m][j][e] = p0 * (dp[m][j][e] - dd[m][0]) * scale;
+        s[m][j][2 + e] = p1 * (dp[m][j][2 + e] - dd[m][1]) * scale;
+      }
+    }
+  }
+}
+
+// The dQ kernels' row state of this thread's rows r0 + 16 m and + 8: their
+// tags, log-sum-exp in log2 units (-inf: the row attends nothing, P = 0; and
+// past Lq) and D.
+template <int MT>
+__device__ __forceinline__ void dq_rows(int (&qt)[MT][2], float (&lse)[MT][2], float (&dd)[MT][2],
+                                        const int* __restrict__ qtag, const float* __restrict__ LSE,
+                                        const float* __restrict__ Dv, int b, int h, int H, int Lq, int r0,
+                                        int has_mask) {
+  const size_t row = ((size_t)b * H + h) * Lq;
+#pragma unroll
+  for (int m = 0; m < MT; m++) {
+#pragma unroll
+    for (int r = 0; r < 2; r++) {
+      const int q = r0 + 16 * m + 8 * r;
+      qt[m][r] = row_tag(qtag, q, Lq, has_mask);
+      lse[m][r] = q < Lq ? LSE[row + q] * LOG2E : NEG_INF;
+      dd[m][r] = q < Lq ? Dv[row + q] : 0.0f;
+    }
+  }
+}
 
 template <int D, int MT>
 __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
@@ -270,20 +364,9 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
   int cur = walk.start(0);
 
   const int w0 = warp * 16 * MT;
-  const size_t row = ((size_t)b * H + h) * Lq;
   int qt[MT][2];
   float lse[MT][2], dd[MT][2];
-#pragma unroll
-  for (int m = 0; m < MT; m++) {
-#pragma unroll
-    for (int r = 0; r < 2; r++) {
-      const int q = q0 + w0 + 16 * m + g + 8 * r;
-      qt[m][r] = row_tag(qtag, q, Lq, has_mask);
-      // the row's log-sum-exp in log2 units (-inf: the row attends nothing, P = 0) and D
-      lse[m][r] = q < Lq ? LSE[row + q] * LOG2E : NEG_INF;
-      dd[m][r] = q < Lq ? Dv[row + q] : 0.0f;
-    }
-  }
+  dq_rows<MT>(qt, lse, dd, qtag, LSE, Dv, b, h, H, Lq, q0 + w0 + g, has_mask);
   float dq[MT][ND][4];
   zero_mt(dq);
 
@@ -308,24 +391,8 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       mma_abt<MT, NT, LD>(s, qf, cK, kk, lane);
       mma_abt<MT, NT, LD>(dp, of, cV, kk, lane);
     }
-    // dS = P (dP - D) scale, in place of s
     const bool all = tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask);
-#pragma unroll
-    for (int j = 0; j < NT; j++) {
-#pragma unroll
-      for (int e = 0; e < 2; e++) {
-        const int kt = all ? 0 : row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
-#pragma unroll
-        for (int m = 0; m < MT; m++) {
-          const bool ok0 = lse[m][0] != NEG_INF && (all || pair_allowed(qt[m][0], kt, has_mask, window));
-          const bool ok1 = lse[m][1] != NEG_INF && (all || pair_allowed(qt[m][1], kt, has_mask, window));
-          const float p0 = ok0 ? exp2f(s[m][j][e] * sl2 - lse[m][0]) : 0.0f;
-          const float p1 = ok1 ? exp2f(s[m][j][2 + e] * sl2 - lse[m][1]) : 0.0f;
-          s[m][j][e] = p0 * (dp[m][j][e] - dd[m][0]) * scale;
-          s[m][j][2 + e] = p1 * (dp[m][j][2 + e] - dd[m][1]) * scale;
-        }
-      }
-    }
+    dq_ds<MT, NT>(s, dp, qt, lse, dd, all, ktag, k0, Lk, has_mask, window, sl2, scale, t4);
     // dQ += dS K
     mma_pb<D, MT, NT, LD>(dq, s, cK, lane);
     __syncthreads();  // this buffer is refilled two tiles on
@@ -333,16 +400,5 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
   }
   cp_async_wait<0>();
 
-#pragma unroll
-  for (int m = 0; m < MT; m++) {
-    const int qa = q0 + w0 + 16 * m + g, qb = qa + 8;
-#pragma unroll
-    for (int j = 0; j < ND; j++) {
-      const int d = j * 8 + 2 * t4;
-      if (qa < Lq)
-        *reinterpret_cast<uint32_t*>(dQ + ((size_t)(b * Lq + qa) * H + h) * D + d) = pack_bf16(dq[m][j][0], dq[m][j][1]);
-      if (qb < Lq)
-        *reinterpret_cast<uint32_t*>(dQ + ((size_t)(b * Lq + qb) * H + h) * D + d) = pack_bf16(dq[m][j][2], dq[m][j][3]);
-    }
-  }
+  store_rows_bf16<MT, ND>(dq, dQ, b, h, H, Lq, D, q0 + w0, g, t4);
 }

@@ -2,6 +2,15 @@
 // wrappers, the mask from tags, the tile loads and the query tile's walk
 // over its key tiles, the row-tile MMAs of the forward and the dQ kernel.
 #pragma once
+#include <cuda_bf16.h>
+#include <stdint.h>
+typedef __nv_bfloat16 bf16;
+
+#define NWARPS 4
+#define NTHREADS (NWARPS * 32)
+#define NEG_INF (-__int_as_float(0x7f800000))
+#define LOG2E 1.4426950408889634f
+#define LN2 0.6931471805599453f
 
 // ---------------------------------------------------------------- PTX wrappers
 // (kernels/sim/warpsim.h provides them, and the dynamic shared memory, where
@@ -41,6 +50,9 @@ __device__ __forceinline__ void cp_async16(void* dst, const void* src, bool vali
 __device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
 template <int N>
 __device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
+// this thread's shared-memory writes made visible to the async proxy (the
+// wgmma operands' reads), before the barrier that publishes them
+__device__ __forceinline__ void wg_fence_proxy_async() { asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory"); }
 #endif  // NF_KERNEL_SIM
 
 // The mma.sync operands of a 16 x 16 block of a bf16 tile in shared memory
@@ -91,6 +103,21 @@ __device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int
     bool ok = r0 + r < L;
     const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
     cp_async16(dst + r * LD + c * 8, s, ok);
+  }
+}
+
+// The same tile in the core-matrix layout that wgmma's no-swizzle
+// descriptors read (flash_wgmma.cuh): element (r, c) at (r / 8) 8D +
+// (c / 8) 64 + (r % 8) 8 + c % 8, so 8 rows of 16 bytes (a core matrix) are
+// 128 contiguous bytes; thread i's 16 bytes land at 16 i, conflict-free.
+template <int D, int ROWS>
+__device__ __forceinline__ void load_tile_cm(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
+  constexpr int VEC = D / 8;
+  for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
+    const int r = (i / D) * 8 + i % 8, c = (i / 8) % VEC;
+    const bool ok = r0 + r < L;
+    const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
+    cp_async16(dst + 8 * i, s, ok);
   }
 }
 
@@ -176,12 +203,15 @@ __device__ __forceinline__ int walk_start(const Walk& w, int from, int end) {
   cp_async_commit();
   return cur;
 }
+// A walk whose tiles wgmma reads (Walk::ASYNC_READS) fences its copies to
+// the async proxy before the barrier.
 template <class Walk>
 __device__ __forceinline__ int walk_step(const Walk& w, int cur, int it, int end) {
   const int nxt = w.next(cur + 1);
   if (nxt < end) w.load(nxt, (it + 1) & 1);
   cp_async_commit();
   cp_async_wait<1>();
+  if constexpr (Walk::ASYNC_READS) wg_fence_proxy_async();
   __syncthreads();
   return nxt;
 }
@@ -189,9 +219,11 @@ __device__ __forceinline__ int walk_step(const Walk& w, int cur, int it, int end
 // ---------------------------------------------------------------- a query tile's walk over its key tiles
 // The key tiles [lo, hi) one 64-query tile may attend (the mask's tile test),
 // in order, K and V double-buffered in shared memory with cp.async: the
-// forward and the deterministic dQ kernel.
-template <int D, int LD, int BK>
+// forward and the deterministic dQ kernel. CM: the tiles in the core-matrix
+// layout of the wgmma kernels (load_tile_cm, LD = D), read by wgmma.
+template <int D, int LD, int BK, bool CM = false>
 struct KvWalk {
+  static constexpr bool ASYNC_READS = CM;
   const bf16 *K, *V;
   bf16 *sK, *sV;  // [2][BK][LD] each
   const int* ktag;
@@ -206,8 +238,13 @@ struct KvWalk {
     return kt;
   }
   __device__ __forceinline__ void load(int kt, int buf) const {
-    load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
-    load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+    if constexpr (CM) {
+      load_tile_cm<D, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
+      load_tile_cm<D, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+    } else {
+      load_tile<D, LD, BK>(sK + buf * BK * LD, K, b, h, kt * BK, Lk, H);
+      load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
+    }
   }
   __device__ __forceinline__ int start(int lo) const { return walk_start(*this, lo, hi); }
   __device__ __forceinline__ int step(int cur, int it) const { return walk_step(*this, cur, it, hi); }

@@ -12,6 +12,115 @@ struct FwdCfg {
   static constexpr bool Q_IN_REGS = MT == 1 || D <= 64;
 };
 
+// One key tile's scores S (MT 16-row tiles of 16 x BK, the mma.sync
+// accumulator layout) masked and folded into the online softmax: the row
+// maxima mx and sums ls (log2 units) updated, O rescaled, S replaced by
+// P = exp2(S sl2 - m); t4 = lane % 4. The forward's (mma.sync and wgmma)
+// per key tile.
+template <int MT, int NT, int ND>
+__device__ __forceinline__ void fwd_softmax(float (&s)[MT][NT][4], float (&o)[MT][ND][4], float (&mx)[MT][2],
+                                            float (&ls)[MT][2], const int (&qt)[MT][2], const TileSum& qs,
+                                            const int* __restrict__ ktag, int k0, int Lk, int has_mask, int window,
+                                            float sl2, int t4) {
+  constexpr int BK = NT * 8;
+  // mask (the scale to log2 units is applied in the max and the exponent:
+  // x -> x sl2 is monotonic, so the row max of the scaled scores is the
+  // scaled max, and no pass over S only to scale it)
+  if (!tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask)) {
+#pragma unroll
+    for (int j = 0; j < NT; j++) {
+#pragma unroll
+      for (int e = 0; e < 2; e++) {
+        const int kt = row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
+#pragma unroll
+        for (int m = 0; m < MT; m++) {
+          if (!pair_allowed(qt[m][0], kt, has_mask, window)) s[m][j][e] = NEG_INF;
+          if (!pair_allowed(qt[m][1], kt, has_mask, window)) s[m][j][2 + e] = NEG_INF;
+        }
+      }
+    }
+  }
+  // online softmax, each row tile as the 16-row kernel's (rows g: s[.][.][0..1],
+  // g + 8: s[.][.][2..3]; 4 lanes per row)
+#pragma unroll
+  for (int m = 0; m < MT; m++) {
+    float mx0 = NEG_INF, mx1 = NEG_INF;
+#pragma unroll
+    for (int j = 0; j < NT; j++) {
+      mx0 = fmaxf(mx0, fmaxf(s[m][j][0], s[m][j][1]));
+      mx1 = fmaxf(mx1, fmaxf(s[m][j][2], s[m][j][3]));
+    }
+#pragma unroll
+    for (int x = 1; x < 4; x <<= 1) {
+      mx0 = fmaxf(mx0, __shfl_xor_sync(0xffffffff, mx0, x));
+      mx1 = fmaxf(mx1, __shfl_xor_sync(0xffffffff, mx1, x));
+    }
+    const float n0 = fmaxf(mx[m][0], mx0 * sl2), n1 = fmaxf(mx[m][1], mx1 * sl2);
+    const float u0 = n0 == NEG_INF ? 0.0f : n0, u1 = n1 == NEG_INF ? 0.0f : n1;
+    const float a0 = exp2f(mx[m][0] - u0), a1 = exp2f(mx[m][1] - u1);
+    mx[m][0] = n0;
+    mx[m][1] = n1;
+    float sum0 = 0.0f, sum1 = 0.0f;
+#pragma unroll
+    for (int j = 0; j < NT; j++) {
+      s[m][j][0] = exp2f(s[m][j][0] * sl2 - u0);
+      s[m][j][1] = exp2f(s[m][j][1] * sl2 - u0);
+      s[m][j][2] = exp2f(s[m][j][2] * sl2 - u1);
+      s[m][j][3] = exp2f(s[m][j][3] * sl2 - u1);
+      sum0 += s[m][j][0] + s[m][j][1];
+      sum1 += s[m][j][2] + s[m][j][3];
+    }
+    ls[m][0] = ls[m][0] * a0 + sum0;
+    ls[m][1] = ls[m][1] * a1 + sum1;
+#pragma unroll
+    for (int j = 0; j < ND; j++) {
+      o[m][j][0] *= a0;
+      o[m][j][1] *= a0;
+      o[m][j][2] *= a1;
+      o[m][j][3] *= a1;
+    }
+  }
+}
+
+// O / l and the log-sum-exp (natural log) of this thread's rows (the row
+// tiles from row r0, 16 a tile; lane group g, thread t4 of the group) stored:
+// bf16 O, or the split's f32 partials.
+template <int MT, int ND>
+__device__ __forceinline__ void fwd_store(const float (&o)[MT][ND][4], const float (&mx)[MT][2],
+                                          const float (&ls)[MT][2], bf16* __restrict__ O, float* __restrict__ LSE,
+                                          float* __restrict__ Opart, float* __restrict__ Lpart, int b, int h, int H,
+                                          int Lq, int D, int r0, int split, int splits, int g, int t4) {
+  const size_t ob = (size_t)split * gridDim.z * Lq * H * D;
+  float* lse_out = splits > 1 ? Lpart + (size_t)split * gridDim.z * H * Lq : LSE;
+  auto put = [&](int q, int d, float x0, float x1) {
+    if (q >= Lq) return;
+    const size_t i = ((size_t)(b * Lq + q) * H + h) * D + d;
+    if (splits > 1) *reinterpret_cast<float2*>(Opart + ob + i) = make_float2(x0, x1);
+    else *reinterpret_cast<uint32_t*>(O + i) = pack_bf16(x0, x1);
+  };
+#pragma unroll
+  for (int m = 0; m < MT; m++) {
+    float l0 = ls[m][0], l1 = ls[m][1];
+#pragma unroll
+    for (int x = 1; x < 4; x <<= 1) {
+      l0 += __shfl_xor_sync(0xffffffff, l0, x);
+      l1 += __shfl_xor_sync(0xffffffff, l1, x);
+    }
+    const float i0 = l0 > 0.0f ? 1.0f / l0 : 0.0f, i1 = l1 > 0.0f ? 1.0f / l1 : 0.0f;
+    const int qa = r0 + 16 * m + g, qb = qa + 8;
+#pragma unroll
+    for (int j = 0; j < ND; j++) {
+      const int d = j * 8 + 2 * t4;
+      put(qa, d, o[m][j][0] * i0, o[m][j][1] * i0);
+      put(qb, d, o[m][j][2] * i1, o[m][j][3] * i1);
+    }
+    if (t4 == 0) {
+      if (qa < Lq) lse_out[((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? mx[m][0] * LN2 + __logf(l0) : NEG_INF;
+      if (qb < Lq) lse_out[((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? mx[m][1] * LN2 + __logf(l1) : NEG_INF;
+    }
+  }
+}
+
 template <int D, int MT, int BK_ = 64>
 __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           bf16* __restrict__ O, float* __restrict__ LSE, const int* __restrict__ qtag,
@@ -84,63 +193,7 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
         mma_abt<MT, NT, LD>(s, a, cK, kk, lane);
       }
     }
-    // mask (the scale to log2 units is applied in the max and the exponent:
-    // x -> x sl2 is monotonic, so the row max of the scaled scores is the
-    // scaled max, and no pass over S only to scale it)
-    if (!tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask)) {
-#pragma unroll
-      for (int j = 0; j < NT; j++) {
-#pragma unroll
-        for (int e = 0; e < 2; e++) {
-          const int kt = row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
-#pragma unroll
-          for (int m = 0; m < MT; m++) {
-            if (!pair_allowed(qt[m][0], kt, has_mask, window)) s[m][j][e] = NEG_INF;
-            if (!pair_allowed(qt[m][1], kt, has_mask, window)) s[m][j][2 + e] = NEG_INF;
-          }
-        }
-      }
-    }
-    // online softmax, each row tile as the 16-row kernel's (rows g: s[.][.][0..1],
-    // g + 8: s[.][.][2..3]; 4 lanes per row)
-#pragma unroll
-    for (int m = 0; m < MT; m++) {
-      float mx0 = NEG_INF, mx1 = NEG_INF;
-#pragma unroll
-      for (int j = 0; j < NT; j++) {
-        mx0 = fmaxf(mx0, fmaxf(s[m][j][0], s[m][j][1]));
-        mx1 = fmaxf(mx1, fmaxf(s[m][j][2], s[m][j][3]));
-      }
-#pragma unroll
-      for (int x = 1; x < 4; x <<= 1) {
-        mx0 = fmaxf(mx0, __shfl_xor_sync(0xffffffff, mx0, x));
-        mx1 = fmaxf(mx1, __shfl_xor_sync(0xffffffff, mx1, x));
-      }
-      const float n0 = fmaxf(mx[m][0], mx0 * sl2), n1 = fmaxf(mx[m][1], mx1 * sl2);
-      const float u0 = n0 == NEG_INF ? 0.0f : n0, u1 = n1 == NEG_INF ? 0.0f : n1;
-      const float a0 = exp2f(mx[m][0] - u0), a1 = exp2f(mx[m][1] - u1);
-      mx[m][0] = n0;
-      mx[m][1] = n1;
-      float sum0 = 0.0f, sum1 = 0.0f;
-#pragma unroll
-      for (int j = 0; j < NT; j++) {
-        s[m][j][0] = exp2f(s[m][j][0] * sl2 - u0);
-        s[m][j][1] = exp2f(s[m][j][1] * sl2 - u0);
-        s[m][j][2] = exp2f(s[m][j][2] * sl2 - u1);
-        s[m][j][3] = exp2f(s[m][j][3] * sl2 - u1);
-        sum0 += s[m][j][0] + s[m][j][1];
-        sum1 += s[m][j][2] + s[m][j][3];
-      }
-      ls[m][0] = ls[m][0] * a0 + sum0;
-      ls[m][1] = ls[m][1] * a1 + sum1;
-#pragma unroll
-      for (int j = 0; j < ND; j++) {
-        o[m][j][0] *= a0;
-        o[m][j][1] *= a0;
-        o[m][j][2] *= a1;
-        o[m][j][3] *= a1;
-      }
-    }
+    fwd_softmax<MT, NT, ND>(s, o, mx, ls, qt, qs, ktag, k0, Lk, has_mask, window, sl2, t4);
     // O += P V
     mma_pb<D, MT, NT, LD>(o, s, cV, lane);
     __syncthreads();  // this buffer is refilled two tiles on
@@ -148,35 +201,7 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   }
   cp_async_wait<0>();
 
-  const size_t ob = (size_t)split * gridDim.z * Lq * H * D;
-  float* lse_out = splits > 1 ? Lpart + (size_t)split * gridDim.z * H * Lq : LSE;
-  auto put = [&](int q, int d, float x0, float x1) {
-    if (q >= Lq) return;
-    const size_t i = ((size_t)(b * Lq + q) * H + h) * D + d;
-    if (splits > 1) *reinterpret_cast<float2*>(Opart + ob + i) = make_float2(x0, x1);
-    else *reinterpret_cast<uint32_t*>(O + i) = pack_bf16(x0, x1);
-  };
-#pragma unroll
-  for (int m = 0; m < MT; m++) {
-    float l0 = ls[m][0], l1 = ls[m][1];
-#pragma unroll
-    for (int x = 1; x < 4; x <<= 1) {
-      l0 += __shfl_xor_sync(0xffffffff, l0, x);
-      l1 += __shfl_xor_sync(0xffffffff, l1, x);
-    }
-    const float i0 = l0 > 0.0f ? 1.0f / l0 : 0.0f, i1 = l1 > 0.0f ? 1.0f / l1 : 0.0f;
-    const int qa = q0 + w0 + 16 * m + g, qb = qa + 8;
-#pragma unroll
-    for (int j = 0; j < ND; j++) {
-      const int d = j * 8 + 2 * t4;
-      put(qa, d, o[m][j][0] * i0, o[m][j][1] * i0);
-      put(qb, d, o[m][j][2] * i1, o[m][j][3] * i1);
-    }
-    if (t4 == 0) {
-      if (qa < Lq) lse_out[((size_t)b * H + h) * Lq + qa] = l0 > 0.0f ? mx[m][0] * LN2 + __logf(l0) : NEG_INF;
-      if (qb < Lq) lse_out[((size_t)b * H + h) * Lq + qb] = l1 > 0.0f ? mx[m][1] * LN2 + __logf(l1) : NEG_INF;
-    }
-  }
+  fwd_store<MT, ND>(o, mx, ls, O, LSE, Opart, Lpart, b, h, H, Lq, D, q0 + w0, split, splits, g, t4);
 }
 
 // The splits of a split-KV forward merged: one warp per (b, query, head)

@@ -132,10 +132,11 @@ namespace sim {
 
 [[noreturn]] inline void die(const char* what);
 
-enum Kind { K_NONE, K_SHFL, K_REDMIN, K_REDMAX, K_LDSM, K_LDSMT, K_MMA, K_BAR };
+enum Kind { K_NONE, K_SHFL, K_REDMIN, K_REDMAX, K_LDSM, K_LDSMT, K_MMA, K_BAR, K_WGMMA, K_WG_COMMIT, K_WG_WAIT };
 inline const char* kind_name(int k) {
   static const char* n[] = {"running", "__shfl_xor_sync", "__reduce_min_sync", "__reduce_max_sync",
-                            "ldmatrix.x4", "ldmatrix.x4.trans", "mma.sync", "__syncthreads"};
+                            "ldmatrix.x4", "ldmatrix.x4.trans", "mma.sync", "__syncthreads",
+                            "wgmma.mma_async", "wgmma.commit_group", "wgmma.wait_group"};
   return n[k];
 }
 
@@ -167,10 +168,36 @@ struct Warp {
   const unsigned char* addr[32];
 };
 
+// One wgmma.mma_async m64nNk16 (bf16 -> f32) of a warpgroup: its operands'
+// descriptors (A's unused when it comes from registers), every thread's A
+// fragment (register A) and accumulator registers.
+struct WgOp {
+  uint64_t da, db;
+  int n;
+  bool a_regs, tnsp_b, scale_d;
+  uint32_t a[128][4];
+  float* d[128];
+};
+
+// A warpgroup (4 consecutive warps, 128 threads): what its threads deposit
+// at a wgmma collective, the operations issued and not yet committed, the
+// committed groups not yet waited for, and each thread's wgmma.fence since
+// the group's last wait.
+struct WarpGroup {
+  int arrived = 0, kind = 0;
+  unsigned gen = 0;
+  WgOp dep;
+  int wait_n[128];
+  bool fenced[128];
+  std::vector<WgOp> open;
+  std::vector<std::vector<WgOp>> groups;
+};
+
 struct State {
   std::vector<Fiber> fibers;
   std::vector<std::vector<char>> stacks;
   std::vector<Warp> warps;
+  std::vector<WarpGroup> wgs;  // empty unless the block's threads are a multiple of 128
   ucontext_t sched;
   jmp_buf sched_jb;
   int cur = -1, live = 0, bar_arrived = 0;
@@ -389,6 +416,7 @@ inline void launch(dim3s grid, unsigned threads, size_t smem_bytes, std::functio
         s.fibers.assign(threads, Fiber{});
         s.warps.assign(threads / 32, Warp{});
         for (auto& w : s.warps) w.live = 32;
+        s.wgs.assign(threads % 128 == 0 ? threads / 128 : 0, WarpGroup{});
         s.live = threads;
         s.bar_arrived = 0;
         for (unsigned i = 0; i < threads; i++) {
@@ -437,6 +465,8 @@ inline void launch(dim3s grid, unsigned threads, size_t smem_bytes, std::functio
           }
           s.cur = -1;
         }
+        for (const WarpGroup& g : s.wgs)
+          if (!g.open.empty() || !g.groups.empty()) die("a warpgroup ended with wgmma operations never waited for");
       }
   s.cur = -1;
 }
@@ -520,4 +550,171 @@ inline void cp_async_wait() {
     for (const sim::Copy& c : f.groups.front()) sim::land(c);
     f.groups.erase(f.groups.begin());
   }
+}
+
+// ---------------------------------------------------------------- wgmma (sm_90a)
+// wgmma.mma_async m64nNk16 bf16 -> f32 for the 4 warps of a warpgroup, its
+// operands' shared-memory descriptors in the no-swizzle canonical layouts
+// (the PTX ISA's "matrix descriptor": start address, leading and stride
+// byte offsets >> 4 in bits 0-13, 16-29, 32-45; base offset and swizzle
+// mode 0). A core matrix is 8 rows of 16 bytes, 128 contiguous bytes:
+// - K-major (A, and B without transpose): rows along M (or N), 8 elements
+//   of K in a row; the core matrices adjacent in K are LBO bytes apart,
+//   those adjacent in M/N SBO bytes.
+// - MN-major (B transposed, imm-trans-b = 1): rows along K, 8 elements of
+//   N in a row; K-adjacent core matrices LBO apart, N-adjacent SBO.
+// The accumulator of a thread (warp w, lane l, g = l / 4, t = l % 4) is
+// d[j][0..1] at row 16w + g, columns 8j + 2t, +1 and d[j][2..3] at row +8;
+// a register A fragment is mma.sync's A of the warp's 16 rows.
+// Asynchrony: an operation issued by every thread of the warpgroup runs at
+// issue when copies are eager and only at the wgmma.wait_group that retires
+// its group when they are late, reading shared memory then: a kernel that
+// reads its accumulators before the wait, or rewrites an operand's shared
+// memory before it, computes with the wrong values in one of the two modes.
+// Every thread must have issued a wgmma.fence since its warpgroup's last
+// wait before it issues a wgmma (stricter than the ISA, which asks for it
+// only where the registers were touched in between). The generic-to-async
+// proxy fence is a no-op here.
+namespace sim {
+inline uint32_t smem_offset(const void* p) {
+  return (uint32_t)(static_cast<const unsigned char*>(p) - st().smem.data());
+}
+
+inline WarpGroup& my_wg(int& t) {
+  State& s = st();
+  me();
+  if (s.wgs.empty()) die("a wgmma instruction in a block whose thread count is not a multiple of 128");
+  t = s.cur % 128;
+  return s.wgs[s.cur / 128];
+}
+
+// one element of an operand in shared memory: `mn` its row of A (M) or
+// column of B (N), `k` along K
+inline float wg_elem(uint64_t desc, int mn, int k, bool mn_major) {
+  const size_t start = (desc & 0x3fff) << 4, lbo = ((desc >> 16) & 0x3fff) << 4, sbo = ((desc >> 32) & 0x3fff) << 4;
+  if ((desc >> 49) & 7) die("a wgmma descriptor with a base offset (only 0 is simulated)");
+  if ((desc >> 62) & 3) die("a swizzled wgmma descriptor (only the no-swizzle layout is simulated)");
+  const size_t core = start + (size_t)(mn / 8) * sbo + (size_t)(k / 8) * lbo;
+  const size_t off = core + (mn_major ? (size_t)(k % 8) * 16 + (mn % 8) * 2 : (size_t)(mn % 8) * 16 + (k % 8) * 2);
+  State& s = st();
+  if (off + 2 > s.smem_bytes) {
+    char m[160];
+    snprintf(m, sizeof m, "wgmma operand element at shared offset %zu: outside the launch's %zu bytes", off,
+             s.smem_bytes);
+    die(m);
+  }
+  uint16_t h;
+  memcpy(&h, s.smem.data() + off, 2);
+  return __bfloat162float({h});
+}
+
+inline void wg_exec(const WgOp& op) {
+  static float A[64][16], B[16][256];
+  for (int m = 0; m < 64; m++)
+    for (int k = 0; k < 16; k++) {
+      if (op.a_regs) {
+        // thread of row m: warp m / 16, group (m % 16) % 8; register by row half and k half
+        const int w = m / 16, g = m % 8, hi_row = (m % 16) / 8, kh = k / 8, t = (k % 8) / 2;
+        const uint32_t r = op.a[w * 32 + g * 4 + t][hi_row + 2 * kh];
+        A[m][k] = k % 2 ? bf_hi(r) : bf_lo(r);
+      } else {
+        A[m][k] = wg_elem(op.da, m, k, false);
+      }
+    }
+  for (int k = 0; k < 16; k++)
+    for (int n = 0; n < op.n; n++) B[k][n] = wg_elem(op.db, n, k, op.tnsp_b);
+  for (int t = 0; t < 128; t++) {
+    const int w = t / 32, l = t % 32, g = l / 4, t4 = l % 4;
+    for (int i = 0; i < op.n / 2; i++) {
+      const int j = i / 4, e = i % 4, row = 16 * w + g + 8 * (e / 2), col = 8 * j + 2 * t4 + e % 2;
+      double acc = 0.0;
+      for (int k = 0; k < 16; k++) acc += (double)A[row][k] * (double)B[k][col];
+      float* d = op.d[t] + i;
+      *d = (float)(acc + (op.scale_d ? (double)*d : 0.0));
+    }
+  }
+}
+
+// every thread of the warpgroup arrives (having deposited its operands);
+// the last one completes the instruction
+inline void wg_collective(WarpGroup& g, int kind) {
+  Fiber& f = me();
+  if (g.arrived == 0) g.kind = kind;
+  else if (g.kind != kind) die("threads of one warpgroup at different wgmma instructions");
+  g.arrived++;
+  const unsigned gen = g.gen;
+  if (g.arrived < 128) {
+    f.waiting = kind;
+    wait_for(&g.gen, gen);
+    f.waiting = K_NONE;
+    return;
+  }
+  State& s = st();
+  switch (kind) {
+    case K_WGMMA:
+      if (s.eager) wg_exec(g.dep);
+      else g.open.push_back(g.dep);
+      break;
+    case K_WG_COMMIT:
+      g.groups.push_back(std::move(g.open));
+      g.open.clear();
+      break;
+    case K_WG_WAIT:
+      for (int t = 1; t < 128; t++)
+        if (g.wait_n[t] != g.wait_n[0]) die("wgmma.wait_group with different counts in one warpgroup");
+      while (g.groups.size() > (size_t)g.wait_n[0]) {
+        for (const WgOp& op : g.groups.front()) wg_exec(op);
+        g.groups.erase(g.groups.begin());
+      }
+      for (bool& x : g.fenced) x = false;
+      break;
+  }
+  s.collectives++;
+  g.arrived = 0;
+  g.gen++;
+}
+
+inline void wgmma(float* d, int n, uint64_t da, const uint32_t* a, uint64_t db, bool tnsp_b, int scale_d) {
+  int t;
+  WarpGroup& g = my_wg(t);
+  if (!g.fenced[t]) die("wgmma.mma_async without a wgmma.fence since the warpgroup's last wait");
+  WgOp& op = g.dep;
+  if (g.arrived == 0) {
+    op.da = da, op.db = db, op.n = n, op.a_regs = a != nullptr, op.tnsp_b = tnsp_b, op.scale_d = scale_d != 0;
+  } else if (op.da != (a ? op.da : da) || op.db != db || op.n != n || op.a_regs != (a != nullptr) ||
+             op.tnsp_b != tnsp_b || op.scale_d != (scale_d != 0)) {
+    die("wgmma operands (descriptors, shape, scale-d) that differ between the threads of a warpgroup");
+  }
+  if (a) memcpy(op.a[t], a, 16);
+  op.d[t] = d;
+  wg_collective(g, K_WGMMA);
+}
+}  // namespace sim
+
+// the wrappers of flash_wgmma.cuh (which it compiles only for the GPU)
+inline uint32_t smem_addr(const void* p) { return sim::smem_offset(p); }
+inline void wg_fence() {
+  int t;
+  sim::my_wg(t).fenced[t] = true;
+}
+inline void wg_fence_proxy_async() {}
+template <int N>
+inline void wgmma_ss(float (&d)[N / 8][4], uint64_t da, uint64_t db, int scale_d) {
+  sim::wgmma(&d[0][0], N, da, nullptr, db, false, scale_d);
+}
+template <int N>
+inline void wgmma_rs_t(float (&d)[N / 8][4], const uint32_t (&a)[4], uint64_t db, int scale_d) {
+  sim::wgmma(&d[0][0], N, 0, a, db, true, scale_d);
+}
+inline void wg_commit() {
+  int t;
+  sim::WarpGroup& g = sim::my_wg(t);
+  sim::wg_collective(g, sim::K_WG_COMMIT);
+}
+template <int N>
+inline void wg_wait() {
+  int t;
+  sim::WarpGroup& g = sim::my_wg(t);
+  g.wait_n[t] = N;
+  sim::wg_collective(g, sim::K_WG_WAIT);
 }
