@@ -160,9 +160,14 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
                     .method
                     .iter()
                     .map(|m| {
-                        let pts =
-                            steps.iter().filter_map(|&s| stat(fps, &m.name, s, *f).map(|v| (s as f64, v.0))).collect();
-                        (format!("{} (mean of {} seeds)", m.name, c.seeds.len()), pts)
+                        let st: Vec<(f64, f64, usize)> = steps
+                            .iter()
+                            .filter_map(|&s| stat(fps, &m.name, s, *f).map(|v| (s as f64, v.0, v.2)))
+                            .collect();
+                        (
+                            format!("{} ({})", m.name, seeds_label(st.iter().map(|p| p.2))),
+                            st.iter().map(|p| (p.0, p.1)).collect(),
+                        )
                     })
                     .collect();
                 (format!("{fps} fps"), name.to_string(), series)
@@ -181,6 +186,18 @@ pub fn summarize(c: &StudyConfig) -> anyhow::Result<()> {
     println!("{md}");
     println!("study: wrote {}/summary.md and PNG curves", c.out_dir.display());
     Ok(())
+}
+
+/// How many seeds a curve's points average: "mean of 3 seeds", "mean of 1–3
+/// seeds" where some arms have not reached the later steps, "no runs".
+pub(super) fn seeds_label(n: impl Iterator<Item = usize>) -> String {
+    let (lo, hi) = n.fold((usize::MAX, 0), |(lo, hi), n| (lo.min(n), hi.max(n)));
+    match (lo, hi) {
+        (_, 0) => "no runs".into(),
+        (1, 1) => "1 seed".into(),
+        (lo, hi) if lo == hi => format!("mean of {hi} seeds"),
+        (lo, hi) => format!("mean of {lo}–{hi} seeds"),
+    }
 }
 
 /// Where the study's time went, per frame rate and method (means over the

@@ -423,3 +423,14 @@ fn a_summary_from_results_alone_has_its_references_and_the_curve_means_power() {
     // 2.8 · √(2/2) · 0.1414 / 1.1 = 36.0%
     assert!(md.contains("The power of the curve mean") && md.contains("| 50 | 2 | 0.1414 | 36.0% | **no** |"), "{md}");
 }
+
+/// A curve's legend names how many seeds its points average, which the
+/// config's seed list does not say while arms are unfinished.
+#[test]
+fn a_curve_legend_counts_the_seeds_it_averages() {
+    use super::summary::seeds_label;
+    assert_eq!(seeds_label([3, 3, 3].into_iter()), "mean of 3 seeds");
+    assert_eq!(seeds_label([3, 2, 1].into_iter()), "mean of 1–3 seeds");
+    assert_eq!(seeds_label([1, 1].into_iter()), "1 seed");
+    assert_eq!(seeds_label(std::iter::empty()), "no runs");
+}
