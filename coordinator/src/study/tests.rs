@@ -218,6 +218,29 @@ fn study_runs_train_on_the_device_they_name() {
     }
 }
 
+/// A 50 fps evaluation of `method`, `seed` at `step` with rollout MSE `mse`
+/// on `backbone` (the other fields fixed).
+fn eval_record(method: &str, seed: u64, step: u64, mse: f64, backbone: &str) -> EvalRecord {
+    EvalRecord {
+        fps: 50.0,
+        method: method.into(),
+        seed,
+        step,
+        val_loss: 0.1,
+        rollout_mse: mse,
+        mse_per_chunk: vec![],
+        abnormal_ratio: None,
+        gt_abnormal_ratio: None,
+        train_seconds: 1.0,
+        step_seconds: None,
+        eval_seconds: None,
+        train_video: None,
+        train_mcp: vec![],
+        backbone: Some(backbone.into()),
+        device: None,
+    }
+}
+
 /// A study resumed on a machine whose pretraining gave other bits (issue
 /// 34: GPU pretraining with atomic dQ differs run to run): an arm left
 /// unfinished under the old backbone is trained again from the new one,
@@ -230,24 +253,8 @@ fn an_arm_is_never_spliced_from_two_backbones() {
     let mut c = tiny_study(tmp.path());
     (c.steps, c.eval_every) = (2000, 500);
     std::fs::create_dir_all(&c.out_dir).unwrap();
-    let rec = |method: &str, seed: u64, step: u64, backbone: &str| EvalRecord {
-        fps: 50.0,
-        method: method.into(),
-        seed,
-        step,
-        val_loss: 0.1,
-        rollout_mse: step as f64,
-        mse_per_chunk: vec![],
-        abnormal_ratio: None,
-        gt_abnormal_ratio: None,
-        train_seconds: 1.0,
-        step_seconds: None,
-        eval_seconds: None,
-        train_video: None,
-        train_mcp: vec![],
-        backbone: Some(backbone.into()),
-        device: None,
-    };
+    let rec =
+        |method: &str, seed: u64, step: u64, backbone: &str| eval_record(method, seed, step, step as f64, backbone);
     let lines: Vec<EvalRecord> = vec![
         // baseline seed 0: finished under "old"
         rec("baseline", 0, 500, "old"),
@@ -379,24 +386,7 @@ fn a_summary_from_results_alone_has_its_references_and_the_curve_means_power() {
     let mut c = tiny_study(tmp.path());
     (c.steps, c.eval_every, c.seeds) = (2000, 1000, vec![0, 1]);
     std::fs::create_dir_all(&c.out_dir).unwrap();
-    let rec = |method: &str, seed: u64, step: u64, mse: f64| EvalRecord {
-        fps: 50.0,
-        method: method.into(),
-        seed,
-        step,
-        val_loss: 0.1,
-        rollout_mse: mse,
-        mse_per_chunk: vec![],
-        abnormal_ratio: None,
-        gt_abnormal_ratio: None,
-        train_seconds: 1.0,
-        step_seconds: None,
-        eval_seconds: None,
-        train_video: None,
-        train_mcp: vec![],
-        backbone: Some("b".into()),
-        device: None,
-    };
+    let rec = |method: &str, seed: u64, step: u64, mse: f64| eval_record(method, seed, step, mse, "b");
     // curve means: baseline 1.0 and 1.2 (mean 1.1, std 0.1414), next-forcing 0.9 and 0.9
     let lines = [
         rec("baseline", 0, 1000, 1.0),
