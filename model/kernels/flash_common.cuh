@@ -216,6 +216,15 @@ __device__ __forceinline__ int walk_step(const Walk& w, int cur, int it, int end
   return nxt;
 }
 
+// The key tiles [split_lo, split_hi) of split `split` of `splits` (the
+// forward's split-KV: each split an equal share of the BK-key tiles).
+__device__ __forceinline__ int split_lo(int Lk, int BK, int split, int splits) {
+  return split * (((Lk + BK - 1) / BK + splits - 1) / splits);
+}
+__device__ __forceinline__ int split_hi(int Lk, int BK, int split, int splits) {
+  return min((Lk + BK - 1) / BK, split_lo(Lk, BK, split + 1, splits));
+}
+
 // ---------------------------------------------------------------- a query tile's walk over its key tiles
 // The key tiles [lo, hi) one 64-query tile may attend (the mask's tile test),
 // in order, K and V double-buffered in shared memory with cp.async: the

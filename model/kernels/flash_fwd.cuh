@@ -139,9 +139,8 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   const float sl2 = scale * LOG2E;
 
   const TileSum qs = tile_summary(qtag, q0, BQ, Lq, has_mask);
-  const int all_tiles = (Lk + BK - 1) / BK, per = (all_tiles + splits - 1) / splits;
-  const int kt_lo = split * per;
-  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, min(all_tiles, kt_lo + per), has_mask, window};
+  const int kt_lo = split_lo(Lk, BK, split, splits);
+  const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, split_hi(Lk, BK, split, splits), has_mask, window};
 
   load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
   int cur = walk.start(kt_lo);
