@@ -28,9 +28,13 @@
 #   at Dh 128) beside the default; layouts: the tiny (study-sized batch),
 #   small and wan5b 4-layer benches with candle's strided-launch layouts
 #   cached (the default) and uploaded per launch (NF_LAYOUT_PARAMS=upload);
-#   mt2 runs check-kernels with its switch first.
+#   mt2 runs check-kernels with its switch first; wgmma: check-kernels with
+#   the wgmma flash kernels (NF_FLASH_WGMMA=1; its own section: the forward
+#   and deterministic backward against the composite and the mma.sync
+#   kernels, and timed), then the wan5b 4-layer bench with it beside the
+#   default, only if every row passed.
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 layouts"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 wgmma layouts"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -93,6 +97,21 @@ for what in ${NF_NCU:-gen train}; do
       run "mt2-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
         --json "$S/mt2-$v.json" && grep -E "^\| wan5b" "$S/mt2-$v.txt" | sed "s/^/mt2 $v: /" >> "$S/summary.txt"
     done; unset NF_FLASH_MT2 NF_FLASH_MT2_FWD_KEYS ;;
+    # the flash forward and backward on Hopper's warpgroup MMA (NF_FLASH_WGMMA=1, flash_wgmma.cu),
+    # checked first (every row of check-kernels, its own section's among them);
+    # the bench with it only where every row passed, beside the default
+    wgmma) NF_FLASH_WGMMA=1 run check-kernels-wgmma 150 "$W" check-kernels
+      { grep -E "wgmma|\| NO \||stopped" "$S/check-kernels-wgmma.txt"
+        echo "$(grep -cE "\| yes \|" "$S/check-kernels-wgmma.txt") rows pass"; } | sed "s/^/wgmma check: /" >> "$S/summary.txt"
+      if grep -qE "\| NO \||stopped" "$S/check-kernels-wgmma.txt" || ! grep -q ", wgmma: " "$S/check-kernels-wgmma.txt"; then
+        log "wgmma: a check failed or did not run; no bench"
+      else
+        for v in off on; do
+          if [ "$v" = on ]; then export NF_FLASH_WGMMA=1; else unset NF_FLASH_WGMMA; fi
+          run "wgmma-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
+            --json "$S/wgmma-$v.json" && grep -E "^\| wan5b" "$S/wgmma-$v.txt" | sed "s/^/wgmma $v: /" >> "$S/summary.txt"
+        done
+      fi; unset NF_FLASH_WGMMA ;;
     # candle's strided-launch layouts (dims and strides) from its content-keyed
     # cache (vendored candle, the default) against an upload per launch
     # (NF_LAYOUT_PARAMS=upload, stock candle): the host-bound steps first (the

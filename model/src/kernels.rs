@@ -4,15 +4,17 @@
 //! (composite candle ops, candle's matmul, per-tensor launches, the driver's
 //! default pool; `atomic_dq` the other way round: the atomic flash backward
 //! against the deterministic one; `flash_mt2` the flash kernels with two
-//! 16-row tiles a warp against one). Every one is on by default but
-//! `atomic_dq` (GPU runs are bit-identical by default) and `flash_mt2`
-//! (slower than one tile a warp on an H200), and each run prints and
+//! 16-row tiles a warp against one; `flash_wgmma` the forward and the
+//! deterministic backward on Hopper's warpgroup MMA against mma.sync). Every one is on by default but
+//! `atomic_dq` (GPU runs are bit-identical by default), `flash_mt2`
+//! (slower than one tile a warp on an H200) and `flash_wgmma` (not yet run
+//! on a GPU), and each run prints and
 //! records the values it ran with (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
 //! device checks) takes [`KernelConfig::from_env`]: the defaults with
 //! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN`,
-//! `NF_ATOMIC_DQ` and `NF_FLASH_MT2` applied ("0" turns a switch off, "1"
+//! `NF_ATOMIC_DQ`, `NF_FLASH_MT2` and `NF_FLASH_WGMMA` applied ("0" turns a switch off, "1"
 //! on), as the device scripts set them.
 
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -54,17 +56,33 @@ pub struct KernelConfig {
     /// default: on an H200 the attention alone took 1.2–1.4× as long and
     /// the wan5b 4-layer step moved within noise (BENCHMARKS.md, call [21]).
     pub flash_mt2: bool,
+    /// On: the flash forward and the deterministic backward (dK/dV and dQ
+    /// kernels) at head widths 64 and 128 on Hopper's warpgroup MMA
+    /// (`model/kernels/flash_wgmma.cu`, sm_90a: wgmma reads its shared-memory
+    /// operands once for the block's 4 warps), where the 64-query (64-key)
+    /// kernels would run (not with `flash_mt2`'s taller tiles, nor with
+    /// `atomic_dq`). Off by default: checked on the CPU's warp simulator
+    /// only, not yet on a GPU.
+    pub flash_wgmma: bool,
 }
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { fused: true, linear_lt: true, multi_tensor: true, pool_retain: true, atomic_dq: false, flash_mt2: false }
+        Self {
+            fused: true,
+            linear_lt: true,
+            multi_tensor: true,
+            pool_retain: true,
+            atomic_dq: false,
+            flash_mt2: false,
+            flash_wgmma: false,
+        }
     }
 }
 
 /// The environment variable of each switch, in field order.
-pub const ENV_VARS: [&str; 6] =
-    ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN", "NF_ATOMIC_DQ", "NF_FLASH_MT2"];
+pub const ENV_VARS: [&str; 7] =
+    ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN", "NF_ATOMIC_DQ", "NF_FLASH_MT2", "NF_FLASH_WGMMA"];
 
 impl KernelConfig {
     /// The defaults with [`ENV_VARS`] applied: a variable set to "0" turns
@@ -80,17 +98,33 @@ impl KernelConfig {
         Self::from_array(&v)
     }
 
-    fn as_array(&self) -> [bool; 6] {
-        [self.fused, self.linear_lt, self.multi_tensor, self.pool_retain, self.atomic_dq, self.flash_mt2]
+    fn as_array(&self) -> [bool; 7] {
+        [
+            self.fused,
+            self.linear_lt,
+            self.multi_tensor,
+            self.pool_retain,
+            self.atomic_dq,
+            self.flash_mt2,
+            self.flash_wgmma,
+        ]
     }
 
     fn from_array(v: &[bool]) -> Self {
-        Self { fused: v[0], linear_lt: v[1], multi_tensor: v[2], pool_retain: v[3], atomic_dq: v[4], flash_mt2: v[5] }
+        Self {
+            fused: v[0],
+            linear_lt: v[1],
+            multi_tensor: v[2],
+            pool_retain: v[3],
+            atomic_dq: v[4],
+            flash_mt2: v[5],
+            flash_wgmma: v[6],
+        }
     }
 }
 
 /// 0: not configured; 1: off; 2: on.
-static SWITCHES: [AtomicU8; 6] = [const { AtomicU8::new(0) }; 6];
+static SWITCHES: [AtomicU8; 7] = [const { AtomicU8::new(0) }; 7];
 
 /// Sets the switches for this process (the kernels are chosen per process:
 /// every rank of a job and every op of a step use the same ones).
@@ -167,13 +201,15 @@ mod tests {
         assert_eq!(k, KernelConfig::default());
         // the switches off by default: "0" leaves one off, another value turns it on
         let d = KernelConfig::default();
-        assert!(!d.atomic_dq && !d.flash_mt2);
+        assert!(!d.atomic_dq && !d.flash_mt2 && !d.flash_wgmma);
         let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "0".to_string()));
         assert_eq!(k, KernelConfig::default());
         let k = KernelConfig::from_vars(|n| (n == "NF_ATOMIC_DQ").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig { atomic_dq: true, ..Default::default() });
         let k = KernelConfig::from_vars(|n| (n == "NF_FLASH_MT2").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig { flash_mt2: true, ..Default::default() });
+        let k = KernelConfig::from_vars(|n| (n == "NF_FLASH_WGMMA").then(|| "1".to_string()));
+        assert_eq!(k, KernelConfig { flash_wgmma: true, ..Default::default() });
     }
 
     #[test]

@@ -1,18 +1,21 @@
 //! The CUDA kernels on the CPU: model/kernels/sim/warpsim.h runs every
-//! thread of a block as a fiber, with ldmatrix, mma.sync, cp.async and the
-//! warp collectives simulated to the PTX ISA's layouts, and a scheduler that
-//! lets one warp run ahead to its next barrier. Its harnesses hold
-//! flash_attn.cu's kernels (the 64-query tiles that GPUs have run, and the
-//! 128-query `_mt2` ones and the 2-D-warp-tile backward no GPU has run yet) against an f64
-//! attention, forward and backward, and optim.cu's multi-tensor AdamW against
-//! its per-part kernel bit for bit. A harness is C++, built here with the
-//! host's `c++` (scripts/test.sh installs g++ where it is missing).
+//! thread of a block as a fiber, with ldmatrix, mma.sync, cp.async, the
+//! warp collectives and (for 128-thread warpgroups) wgmma simulated to the
+//! PTX ISA's layouts, and a scheduler that lets one warp run ahead to its
+//! next barrier. Its harnesses hold flash_attn.cu's kernels (the 64-query
+//! tiles that GPUs have run, the 128-query `_mt2` ones) and flash_wgmma.cu's
+//! forward and backward (which no GPU has run yet) against an f64
+//! attention, forward and backward, and optim.cu's multi-tensor AdamW against its per-part kernel
+//! bit for bit. A harness is C++, built here with the host's `c++`
+//! (scripts/test.sh installs g++ where it is missing).
 //!
-//! The simulator must be able to fail: three known bugs planted in a copy of
+//! The simulator must be able to fail: five known bugs planted in a copy of
 //! the kernels (a missing `__syncthreads` before a shared buffer is refilled,
-//! the wrong row tile's A fragment in an MMA, and a missing one between the
-//! 2-D backward's two phases) must each make the flash harness report
-//! failures in the kernels they reach, and only there.
+//! the wrong row tile's A fragment in an MMA, a missing one before the
+//! atomic dQ reads dS, wgmma's scores read before its wait, and a
+//! transposed operand read as K-major) must each
+//! make the flash harness report failures in the kernels they reach, and
+//! only there.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -63,7 +66,19 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
     assert!(ok, "flash kernels disagree with the f64 reference in the simulator:\n{text}");
     assert_eq!(rows(&text, "FAIL"), 0);
     // every kernel at every head width, both scheduling modes
-    for kernel in ["fwd_d", "fwd split 2_d", "fwd_mt2_d", "bwd atomic_d", "bwd (no dQ)_d", "bwd_dq_d", "bwd_dq_mt2_d"] {
+    for kernel in [
+        "fwd_d",
+        "fwd split 2_d",
+        "fwd_mt2_d",
+        "fwd_wg_d",
+        "fwd_wg split 2_d",
+        "bwd_wg_d",
+        "bwd_dq_wg_d",
+        "bwd atomic_d",
+        "bwd (no dQ)_d",
+        "bwd_dq_d",
+        "bwd_dq_mt2_d",
+    ] {
         for d in [64, 128] {
             for late in ["", " late"] {
                 let name = format!("{kernel}{d}{late} ");
@@ -72,8 +87,9 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
         }
     }
     assert!(text.contains("fwd_mt2k32_d128 late"), "the 32-key D = 128 forward did not run");
-    // 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes
-    assert_eq!(rows(&text, "ok "), 356, "the harness's cases give 356 rows:\n{text}");
+    // 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes (the
+    // wgmma kernels at 64 and 128 only)
+    assert_eq!(rows(&text, "ok "), 496, "the harness's cases give 496 rows:\n{text}");
 }
 
 #[test]
@@ -136,6 +152,28 @@ fn the_warp_simulator_catches_planted_kernel_bugs() {
             "    if (dQ != nullptr) {",
             &["bwd atomic_d64", "bwd atomic_d128"][..],
             "bwd_dq_d64 ",
+        ),
+        // the wgmma forward reads S before waiting for its MMAs: it fails
+        // where they complete only at the wait (late), nothing else does
+        (
+            "wgmma_wait",
+            "flash_wgmma.cu",
+            "    wg_commit();\n    wg_wait<0>();\n    wg_hold(s[0]);\n    fwd_softmax",
+            "    wg_commit();\n    wg_hold(s[0]);\n    fwd_softmax",
+            &["fwd_wg_d64 late", "fwd_wg_d128 late"][..],
+            "fwd_d64 ",
+        ),
+        // the wgmma dK/dV kernel's dV reads dO (MN-major, transposed) as if
+        // K-major: its dV fails at D = 64 (at 128 the misread runs past the
+        // launch's shared memory and the simulator stops there), the wgmma
+        // dQ kernel does not
+        (
+            "wgmma_layout",
+            "flash_wgmma.cu",
+            "wgmma_rs_t<D>(dv, pa[kq], desc_mn<D>(cdO, kq), 1);",
+            "wgmma_rs_t<D>(dv, pa[kq], desc_k<D>(cdO, kq), 1);",
+            &["bwd_wg_d64", "bwd_wg_d64 late"][..],
+            "bwd_dq_wg_d64 ",
         ),
     ];
     for (name, file, old, new, must_fail, spared) in bugs {

@@ -10,6 +10,7 @@
 //   c++ -std=c++17 -O2 -ffp-contract=off -fno-strict-aliasing -I model/kernels/sim
 //     model/kernels/sim/flash_sim.cpp -o flash_sim && ./flash_sim [--quick]
 #include "../flash_attn.cu"
+#include "../flash_wgmma.cu"
 #include "harness.h"
 
 #include <string>
@@ -151,6 +152,8 @@ typedef void (*FwdFn)(const bf*, const bf*, const bf*, bf*, float*, const int*, 
                       int, int, float*, float*);
 typedef void (*DqFn)(const bf*, const bf*, const bf*, const bf*, const float*, const float*, bf*, const int*,
                      const int*, int, int, float, int, int, int);
+typedef void (*WgBwdFn)(const bf*, const bf*, const bf*, const bf*, const float*, const float*, bf*, bf*, const int*,
+                        const int*, int, int, float, int, int, int);
 typedef void (*BwdFn)(const bf*, const bf*, const bf*, const bf*, const float*, const float*, float*, bf*, bf*,
                       const int*, const int*, int, int, float, int, int, int);
 
@@ -191,11 +194,13 @@ void run_case(const Case& c, bool quick) {
     };
     // forwards: the 64-query kernel (unsplit and split in 2 and 3 with the
     // combine), the 128-query ones
-    auto fwd = [&](FwdFn fn, int rows, int keys, int splits) {
+    // (smem: the padded tiles' unless given)
+    auto fwd = [&](FwdFn fn, int rows, int keys, int splits, size_t smem = 0) {
       Out o{std::vector<bf>(nq, __float2bfloat16(NAN)), std::vector<float>((size_t)B * H * Lq, NAN)};
       std::vector<float> Op, Lp;
       if (splits > 1) Op.assign((size_t)splits * nq, NAN), Lp.assign((size_t)splits * B * H * Lq, NAN);
-      sim::launch(grid(cdiv(Lq, rows) * splits, c), T, (size_t)(rows + 4 * keys) * (D + 8) * 2, [&] {
+      if (smem == 0) smem = (size_t)(rows + 4 * keys) * (D + 8) * 2;
+      sim::launch(grid(cdiv(Lq, rows) * splits, c), T, smem, [&] {
         fn(Q.data(), K.data(), V.data(), o.O.data(), o.LSE.data(), qt, kt, m, c.window, scale, H, Lq, Lk, splits,
            Op.data(), Lp.data());
       });
@@ -215,6 +220,17 @@ void run_case(const Case& c, bool quick) {
     }
     check_fwd("fwd_mt2", fwd(Kernels<D>::fwd_mt2(), 128, 64, 1));
     if (D == 128) check_fwd("fwd_mt2k32", fwd(nf_flash_fwd_mt2k32_d128, 128, 32, 1));
+    // the wgmma forward (flash_wgmma.cu), unpadded core-matrix tiles
+    if constexpr (D == 64 || D == 128) {
+      const FwdFn wg = D == 64 ? nf_flash_fwd_wg_d64 : nf_flash_fwd_wg_d128;
+      const size_t wg_smem = (size_t)(64 + 4 * 64) * D * 2;
+      if (wg_smem != (size_t)WgFwdCfg<D>::SMEM) {
+        failures++;
+        printf("FAIL the host's wgmma forward shared memory %zu != WgFwdCfg::SMEM %d\n", wg_smem, WgFwdCfg<D>::SMEM);
+      }
+      check_fwd("fwd_wg", fwd(wg, 64, 64, 1, wg_smem));
+      if (!quick) check_fwd("fwd_wg split 2", fwd(wg, 64, 64, 2, wg_smem));
+    }
 
     // backward from the reference's O (in bf16) and LSE, so that each kernel
     // is checked on its own: the row dots, the key-tile kernel with atomic dQ
@@ -251,9 +267,11 @@ void run_case(const Case& c, bool quick) {
       compare(label("bwd (no dQ)"), c, "dK", dk, ref.dK, tol_g);
       compare(label("bwd (no dQ)"), c, "dV", dv, ref.dV, tol_g);
     }
-    auto dq = [&](DqFn fn, int rows, int keys) {
+    // (smem: the padded tiles' unless given)
+    auto dq = [&](DqFn fn, int rows, int keys, size_t smem = 0) {
       std::vector<bf> out(nq, __float2bfloat16(NAN));
-      sim::launch(grid(cdiv(Lq, rows), c), T, (size_t)(2 * rows + 4 * keys) * (D + 8) * 2, [&] {
+      if (smem == 0) smem = (size_t)(2 * rows + 4 * keys) * (D + 8) * 2;
+      sim::launch(grid(cdiv(Lq, rows), c), T, smem, [&] {
         fn(Q.data(), K.data(), V.data(), dO.data(), base.LSE.data(), Dv.data(), out.data(), qt, kt, m, c.window,
            scale, H, Lq, Lk);
       });
@@ -261,6 +279,28 @@ void run_case(const Case& c, bool quick) {
     };
     compare(label("bwd_dq"), c, "dQ", dq(Kernels<D>::dq(), 64, 64), ref.dQ, tol_g);
     compare(label("bwd_dq_mt2"), c, "dQ", dq(Kernels<D>::dq_mt2(), 128, D > 64 ? 32 : 64), ref.dQ, tol_g);
+    // the wgmma backward (flash_wgmma.cu): the key-tile kernel (dK, dV) and
+    // the dQ kernel, unpadded core-matrix tiles
+    if constexpr (D == 64 || D == 128) {
+      const size_t wgb_smem = (size_t)(2 * 64 + 4 * bq) * D * 2 + 4 * bq * 4;
+      const size_t wgq_smem = (size_t)(2 * 64 + 4 * 64) * D * 2;
+      if (wgb_smem != (size_t)WgBwdCfg<D>::SMEM || wgq_smem != (size_t)WgDqCfg<D>::SMEM) {
+        failures++;
+        printf("FAIL the host's wgmma backward shared memory %zu, %zu != WgBwdCfg::SMEM %d, WgDqCfg::SMEM %d\n",
+               wgb_smem, wgq_smem, WgBwdCfg<D>::SMEM, WgDqCfg<D>::SMEM);
+      }
+      const WgBwdFn wgb = D == 64 ? nf_flash_bwd_wg_d64 : nf_flash_bwd_wg_d128;
+      dk.assign(nk, __float2bfloat16(NAN));
+      dv.assign(nk, __float2bfloat16(NAN));
+      sim::launch(grid(cdiv(Lk, 64), c), T, wgb_smem, [&] {
+        wgb(Q.data(), K.data(), V.data(), dO.data(), base.LSE.data(), Dv.data(), dk.data(), dv.data(), qt, kt, m,
+            c.window, scale, H, Lq, Lk);
+      });
+      compare(label("bwd_wg"), c, "dK", dk, ref.dK, tol_g);
+      compare(label("bwd_wg"), c, "dV", dv, ref.dV, tol_g);
+      const DqFn wgq = D == 64 ? nf_flash_bwd_dq_wg_d64 : nf_flash_bwd_dq_wg_d128;
+      compare(label("bwd_dq_wg"), c, "dQ", dq(wgq, 64, 64, wgq_smem), ref.dQ, tol_g);
+    }
   }
 }
 

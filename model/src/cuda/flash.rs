@@ -13,7 +13,7 @@ use candle_core::cuda_backend::{CudaStorage, WrapErr};
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
 use half::bf16;
 
-use super::{cuda_device, wrap, FLASH_PTX, THREADS};
+use super::{cuda_device, wrap, FLASH_PTX, FLASH_WG_PTX, THREADS};
 
 /// Query and key tags of a masked attention, on the device (u32), and the window.
 #[derive(Clone, Debug)]
@@ -37,9 +37,19 @@ fn bq_bwd(d: usize) -> usize {
     }
 }
 
-fn bwd_smem(d: usize) -> usize {
+/// The key-tile backward for head width `d`: 64 keys, `bq_bwd` queries a
+/// step, dQ by atomics or not at all (`BwdCfg<D>::SMEM`: K, V, two Q/dO
+/// buffers and dSᵀ, rows padded by 16 bytes, and two (lse, D) rows); or,
+/// `wgmma` (D = 64 and 128, no dQ: the deterministic backward), on warpgroup
+/// MMAs (`nf_flash_bwd_wg_d{D}`, `WgBwdCfg<D>::SMEM`: unpadded, no dSᵀ).
+fn bwd_tiles(d: usize, wgmma: bool) -> Tiles {
     let bq = bq_bwd(d);
-    (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4
+    if wgmma {
+        let smem = (2 * BK_BWD + 4 * bq) * d * 2 + 4 * bq * 4;
+        return Tiles { name: format!("nf_flash_bwd_wg_d{d}"), rows: BK_BWD, smem, module: FLASH_WG_MODULE };
+    }
+    let smem = (2 * BK_BWD + 4 * bq) * (d + 8) * 2 + BK_BWD * (bq + 8) * 2 + 4 * bq * 4;
+    Tiles { name: format!("nf_flash_bwd_d{d}"), rows: BK_BWD, smem, module: FLASH_MODULE }
 }
 
 /// A null device pointer: an argument the kernel is told not to touch (the
@@ -80,37 +90,77 @@ impl QueryRows {
     }
 }
 
-/// A query-tiled kernel: its name, query rows a tile and dynamic shared memory.
+/// A query-tiled kernel: its name, query rows a tile, dynamic shared memory
+/// and module (its name and PTX).
 struct Tiles {
     name: String,
     rows: usize,
     smem: usize,
+    module: (&'static str, &'static str),
 }
+
+const FLASH_MODULE: (&str, &str) = ("nf_flash", FLASH_PTX);
+const FLASH_WG_MODULE: (&str, &str) = ("nf_flash_wg", FLASH_WG_PTX);
 
 /// The forward kernel for head width `d`: 64-query tiles, or 128 (`tall`)
 /// with 64-key tiles, but at D = 128 32-key ones (the 64-key kernel spills
 /// registers there: ptxas, ~100 bytes a thread) unless `keys64`. Its shared
 /// memory (`FwdCfg<D, MT, BK>::SMEM`): the Q tile and two K/V buffers,
-/// rows padded by 16 bytes.
-fn fwd_tiles(d: usize, tall: bool, keys64: bool) -> Tiles {
+/// rows padded by 16 bytes. `wgmma` (64-query tiles at D = 64 and 128): the
+/// same tiles on warpgroup MMAs (`WgFwdCfg<D>::SMEM`: unpadded).
+fn fwd_tiles(d: usize, tall: bool, keys64: bool, wgmma: bool) -> Tiles {
+    if wgmma && !tall && (d == 64 || d == 128) {
+        let smem = (BQ_FWD + 4 * 64) * d * 2;
+        return Tiles { name: format!("nf_flash_fwd_wg_d{d}"), rows: BQ_FWD, smem, module: FLASH_WG_MODULE };
+    }
     let (name, rows, keys) = match (tall, d) {
         (false, _) => (format!("nf_flash_fwd_d{d}"), BQ_FWD, 64),
         (true, 128) if !keys64 => ("nf_flash_fwd_mt2k32_d128".to_string(), 2 * BQ_FWD, 32),
         (true, _) => (format!("nf_flash_fwd_mt2_d{d}"), 2 * BQ_FWD, 64),
     };
-    Tiles { name, rows, smem: (rows + 4 * keys) * (d + 8) * 2 }
+    Tiles { name, rows, smem: (rows + 4 * keys) * (d + 8) * 2, module: FLASH_MODULE }
+}
+
+/// `kernels.flash_wgmma` on this card: the wgmma module is sm_90a PTX, which
+/// loads only on compute capability 9.0 (H100, H200); elsewhere the switch
+/// is an error naming the card's capability, not a failed module load.
+fn wgmma_on(dev: &candle_core::cuda_backend::CudaDevice) -> Result<bool> {
+    use candle_core::cuda_backend::cudarc::driver::sys::CUdevice_attribute as A;
+    if !crate::kernels::current().flash_wgmma {
+        return Ok(false);
+    }
+    static CAP: std::sync::OnceLock<(i32, i32)> = std::sync::OnceLock::new();
+    let stream = dev.cuda_stream();
+    let ctx = stream.context();
+    let cap = *CAP.get_or_init(|| {
+        let get = |a| ctx.attribute(a).unwrap_or(0);
+        (get(A::CU_DEVICE_ATTRIBUTE_COMPUTE_CAPABILITY_MAJOR), get(A::CU_DEVICE_ATTRIBUTE_COMPUTE_CAPABILITY_MINOR))
+    });
+    if cap != (9, 0) {
+        candle_core::bail!(
+            "kernels.flash_wgmma (NF_FLASH_WGMMA): the wgmma flash kernels need compute capability 9.0 (sm_90a: H100, H200); this card is {}.{}",
+            cap.0,
+            cap.1
+        );
+    }
+    Ok(true)
 }
 
 /// The deterministic dQ kernel for head width `d`: 64-query tiles, or 128
 /// (`tall`) with 32-key tiles at D = 128. Its shared memory
-/// (`DqCfg<D, MT>::SMEM`): Q, dO and two K/V buffers.
-fn dq_tiles(d: usize, tall: bool) -> Tiles {
+/// (`DqCfg<D, MT>::SMEM`): Q, dO and two K/V buffers. `wgmma` (64-query
+/// tiles at D = 64 and 128): on warpgroup MMAs (`WgDqCfg<D>::SMEM`: unpadded).
+fn dq_tiles(d: usize, tall: bool, wgmma: bool) -> Tiles {
+    if wgmma && !tall && (d == 64 || d == 128) {
+        let smem = (2 * BQ_FWD + 4 * 64) * d * 2;
+        return Tiles { name: format!("nf_flash_bwd_dq_wg_d{d}"), rows: BQ_FWD, smem, module: FLASH_WG_MODULE };
+    }
     let (name, rows, keys) = if tall {
         (format!("nf_flash_bwd_dq_mt2_d{d}"), 2 * BQ_FWD, if d > 64 { 32 } else { 64 })
     } else {
         (format!("nf_flash_bwd_dq_d{d}"), BQ_FWD, 64)
     };
-    Tiles { name, rows, smem: (2 * rows + 4 * keys) * (d + 8) * 2 }
+    Tiles { name, rows, smem: (2 * rows + 4 * keys) * (d + 8) * 2, module: FLASH_MODULE }
 }
 
 fn check(name: &str, l: &Layout, dt: DType) -> Result<(usize, usize, usize, usize)> {
@@ -171,15 +221,15 @@ fn sm_count(dev: &candle_core::cuda_backend::CudaDevice) -> usize {
     })
 }
 
-/// Kernel `name` of the flash module allowed `smem` bytes of dynamic shared
+/// Kernel `t.name` of its module allowed `t.smem` bytes of dynamic shared
 /// memory, and its launch over `tiles` tiles × `h` heads × `b` rows.
 fn tiled_kernel(
     dev: &candle_core::cuda_backend::CudaDevice,
-    name: &str,
-    smem: usize,
+    t: &Tiles,
     (tiles, h, b): (usize, usize, usize),
 ) -> Result<(candle_core::cuda_backend::CudaFunc, LaunchConfig)> {
-    let func = dev.get_or_load_custom_func(name, "nf_flash", FLASH_PTX)?;
+    let (name, smem) = (t.name.as_str(), t.smem);
+    let func = dev.get_or_load_custom_func(name, t.module.0, t.module.1)?;
     func.set_attribute(CUfunction_attribute::CU_FUNC_ATTRIBUTE_MAX_DYNAMIC_SHARED_SIZE_BYTES, smem as i32).w()?;
     let cfg = LaunchConfig {
         grid_dim: (tiles as u32, h as u32, b as u32),
@@ -291,7 +341,7 @@ impl CustomOp3 for FlashAttn {
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
         let sms = sm_count(&dev);
         let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sms);
-        let tiles = fwd_tiles(d, splits == 1 && self.rows.tall(lq, h, b, sms), self.rows.keys64());
+        let tiles = fwd_tiles(d, splits == 1 && self.rows.tall(lq, h, b, sms), self.rows.keys64(), wgmma_on(&dev)?);
         // SAFETY: with splits > 1 every block of the forward stores its split's D
         // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
         // splits·B·H·Lq values), which the combine kernel reads only after it. One
@@ -301,7 +351,7 @@ impl CustomOp3 for FlashAttn {
         } else {
             None
         };
-        let (func, cfg) = tiled_kernel(&dev, &tiles.name, tiles.smem, (lq.div_ceil(tiles.rows) * splits, h, b))?;
+        let (func, cfg) = tiled_kernel(&dev, &tiles, (lq.div_ceil(tiles.rows) * splits, h, b))?;
         let (hh, lqi, lki, si) = (h as i32, lq as i32, lk as i32, splits as i32);
         let mut out = out;
         let mut lse = lse;
@@ -313,7 +363,7 @@ impl CustomOp3 for FlashAttn {
             Some((opart, lpart)) => bld.arg(opart).arg(lpart),
             None => bld.arg(&NULL).arg(&NULL),
         };
-        // SAFETY: the arguments follow `nf_flash_fwd[_mt2|_mt2k32]_d{D}`'s signature (see `cuda`'s
+        // SAFETY: the arguments follow `nf_flash_fwd[_mt2|_mt2k32|_wg]_d{D}`'s signature (see `cuda`'s
         // module doc). `check` found q, k, v contiguous bf16 (B, L, H, D) with D one of
         // the compiled widths and their shapes agreeing, so each slice holds the
         // B·L·H·D values the kernel may read (it loads rows below Lq / Lk only). The
@@ -323,9 +373,9 @@ impl CustomOp3 for FlashAttn {
         // unmasked 1-value dummy is never read. The grid has `splits` blocks per
         // query tile; with splits > 1 each writes its own range of the partials
         // (sized above) and not O or LSE, with one split O and LSE and never the
-        // (null) partials; only the 64-query kernel is split. The dynamic shared
-        // memory (`FwdCfg::SMEM` of the kernel `fwd_tiles` named, for its
-        // tiles) was allowed just above.
+        // (null) partials; only the 64-query kernels are split. The dynamic shared
+        // memory (`FwdCfg::SMEM` or `WgFwdCfg::SMEM` of the kernel `fwd_tiles`
+        // named, for its tiles) was allowed just above.
         unsafe { bld.launch(cfg) }.w()?;
         if let Some((opart, lpart)) = &parts {
             let comb = dev.get_or_load_custom_func("nf_flash_fwd_combine", "nf_flash", FLASH_PTX)?;
@@ -381,6 +431,8 @@ impl CustomOp3 for FlashAttn {
         // nothing there and bf16 from the query-tile kernel after it
         let atomic = crate::kernels::current().atomic_dq;
         let mut dq = if atomic { Some(dev.alloc_zeros::<f32>(b * lq * h * d)?) } else { None };
+        // the wgmma kernels: the deterministic backward at D = 64 and 128
+        let wgmma = !atomic && (d == 64 || d == 128) && wgmma_on(&dev)?;
         // dK and dV: every in-range row is written by the kernel, in bf16
         // SAFETY: uninitialised until the backward kernel below writes it: after its
         // loop over query tiles every block stores all D values of each row of its
@@ -400,22 +452,29 @@ impl CustomOp3 for FlashAttn {
         let (qs, ks, vs, dos, ls) = (qs.slice(qo..), ks.slice(ko..), vs.slice(vo..), dos.slice(doo..), ls.slice(lo..));
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
         let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
-        let (func, cfg) = tiled_kernel(&dev, &format!("nf_flash_bwd_d{d}"), bwd_smem(d), (lk.div_ceil(BK_BWD), h, b))?;
+        let t = bwd_tiles(d, wgmma);
+        let (func, cfg) = tiled_kernel(&dev, &t, (lk.div_ceil(BK_BWD), h, b))?;
         let mut bld = func.builder();
         bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
         match &mut dq {
-            Some(dq) => bld.arg(dq),
-            None => bld.arg(&NULL),
+            Some(dq) => {
+                bld.arg(dq);
+            }
+            None if !wgmma => {
+                bld.arg(&NULL);
+            }
+            None => {}
         };
         bld.arg(&mut dk).arg(&mut dv);
         bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-        // SAFETY: the arguments follow `nf_flash_bwd_d{D}`'s signature. q, k, v,
+        // SAFETY: the arguments follow `nf_flash_bwd_d{D}`'s signature, or
+        // `nf_flash_bwd_wg_d{D}`'s (the same without dQ). q, k, v,
         // dout and o are contiguous bf16 of the forward's shapes (D was checked
         // there); `ls` is this op's own forward log-sum-exp (B, H, Lq), `dvec` the
         // row dots above, `dq` B·Lq·H·D f32 zeros for the kernel's atomic adds
         // (or null: the kernel then skips dQ and never touches it), `dk` and `dv`
         // B·Lk·H·D. The tags hold as in the forward, and the dynamic shared
-        // memory (`bwd_smem` = `BwdCfg::SMEM`) was allowed just above.
+        // memory (`bwd_tiles`: `BwdCfg::SMEM` or `WgBwdCfg::SMEM`) was allowed just above.
         unsafe { bld.launch(cfg) }.w()?;
         let dq = match dq {
             Some(dq) => wrap(dq, &dev, (b, lq, h, d)).to_dtype(DType::BF16)?,
@@ -425,15 +484,15 @@ impl CustomOp3 for FlashAttn {
                 // stores all D values of each of its rows below Lq, so all B·Lq·H·D
                 // values, before anything reads them.
                 let mut dq = unsafe { dev.alloc::<bf16>(b * lq * h * d) }?;
-                let t = dq_tiles(d, self.rows.tall(lq, h, b, sm_count(&dev)));
-                let (func, cfg) = tiled_kernel(&dev, &t.name, t.smem, (lq.div_ceil(t.rows), h, b))?;
+                let t = dq_tiles(d, self.rows.tall(lq, h, b, sm_count(&dev)), wgmma);
+                let (func, cfg) = tiled_kernel(&dev, &t, (lq.div_ceil(t.rows), h, b))?;
                 let mut bld = func.builder();
                 bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec).arg(&mut dq);
                 bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-                // SAFETY: `nf_flash_bwd_dq[_mt2]_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
+                // SAFETY: `nf_flash_bwd_dq[_mt2|_wg]_d{D}(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag,
                 // has_mask, window, scale, H, Lq, Lk)`: the same inputs as the key-tile
                 // kernel above (shapes, tags, the forward's log-sum-exp and the row
-                // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`DqCfg::SMEM`
+                // dots), `dq` B·Lq·H·D bf16; the dynamic shared memory (`DqCfg::SMEM` or `WgDqCfg::SMEM`
                 // of the kernel `dq_tiles` named) was allowed just above.
                 unsafe { bld.launch(cfg) }.w()?;
                 wrap(dq, &dev, (b, lq, h, d))

@@ -47,6 +47,9 @@ use candle_core::op::BackpropOp;
 use candle_core::{Device, Result, Shape, Storage, Tensor};
 
 pub(crate) const FLASH_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/flash_attn.ptx"));
+/// The flash forward and deterministic backward on Hopper's warpgroup MMA (`kernels/flash_wgmma.cu`,
+/// sm_90a), module `nf_flash_wg`: loaded only with `kernels.flash_wgmma`.
+pub(crate) const FLASH_WG_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/flash_wgmma.ptx"));
 pub(crate) const FUSED_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/fused.ptx"));
 /// The optimizer phase's kernels (`kernels/optim.cu`: AdamW, squared norms,
 /// the master written back), module `nf_optim`.
@@ -244,6 +247,11 @@ mod tests {
             }
         }
         want.push((FLASH_PTX, "nf_flash_fwd_mt2k32_d128".into()));
+        for d in [64, 128] {
+            for k in ["fwd_wg", "bwd_wg", "bwd_dq_wg"] {
+                want.push((FLASH_WG_PTX, format!("nf_flash_{k}_d{d}")));
+            }
+        }
         want.push((FLASH_PTX, "nf_flash_fwd_combine".into()));
         want.push((FLASH_PTX, "nf_flash_bwd_dot".into()));
         want.push((RNG_PTX, "nf_philox_normal_f32".into()));

@@ -12,6 +12,15 @@ pub(super) fn with_atomic_dq<T>(atomic: bool, f: impl FnOnce() -> candle_core::R
     out
 }
 
+/// `f` with `kernels.flash_wgmma` set to `on`, the switches restored after.
+pub(super) fn with_wgmma<T>(on: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
+    let prev = nf_model::kernels::current();
+    nf_model::kernels::configure(&nf_model::kernels::KernelConfig { flash_wgmma: on, ..prev });
+    let out = f();
+    nf_model::kernels::configure(&prev);
+    out
+}
+
 /// dq, dk, dv of `sum(flash(q, k, v) · r)`.
 fn grads3(q: &Var, k: &Var, v: &Var, r: &Tensor, mask: Option<&FlashMask>) -> candle_core::Result<[Tensor; 3]> {
     let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), mask)?;
@@ -50,19 +59,19 @@ fn det_rows(
     Ok(())
 }
 
-/// The output and dq of `sum(flash(q, k, v) · r)` (deterministic dQ, keys
-/// unsplit) with the query tiles `tiles`.
-pub(super) fn out_dq(
+/// The output, dq, dk and dv of `sum(flash(q, k, v) · r)` (deterministic
+/// dQ, keys unsplit) with the query tiles `tiles`.
+fn out_grads(
     (q, k, v): (&Var, &Var, &Var),
     r: &Tensor,
     mask: Option<&FlashMask>,
     tiles: QueryRows,
-) -> candle_core::Result<[Tensor; 2]> {
+) -> candle_core::Result<[Tensor; 4]> {
     with_atomic_dq(false, || {
         let out = flash_attention_tiled(q.as_tensor(), k.as_tensor(), v.as_tensor(), mask, KvSplits::Fixed(1), tiles)?;
         let g = (out.to_dtype(DType::F32)? * r)?.sum_all()?.backward()?;
-        let dq = g.get(q.as_tensor()).cloned().ok_or_else(|| candle_core::Error::Msg("no gradient".into()))?;
-        Ok([out, dq])
+        let get = |x: &Var| g.get(x.as_tensor()).cloned().ok_or_else(|| candle_core::Error::Msg("no gradient".into()));
+        Ok([out, get(q)?, get(k)?, get(v)?])
     })
 }
 
@@ -74,7 +83,7 @@ pub(super) fn out_dq(
 /// bits), and twice the same bits.
 fn tall_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     let (qkv, mask) = (c.qkv(), c.mask.as_ref());
-    let short = out_dq(qkv, &c.r, mask, QueryRows::Short)?;
+    let short = out_grads(qkv, &c.r, mask, QueryRows::Short)?;
     let kinds: &[(QueryRows, &str)] = if c.q.as_tensor().dim(3)? == 128 {
         &[(QueryRows::Tall, "128-query tiles, 32 keys"), (QueryRows::TallKeys64, "128-query tiles, 64 keys")]
     } else {
@@ -82,7 +91,7 @@ fn tall_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     };
     let want = [&c.want_out, &c.want[0]];
     for &(tiles, label) in kinds {
-        let (tall, again) = (out_dq(qkv, &c.r, mask, tiles)?, out_dq(qkv, &c.r, mask, tiles)?);
+        let (tall, again) = (out_grads(qkv, &c.r, mask, tiles)?, out_grads(qkv, &c.r, mask, tiles)?);
         for (i, what) in ["out", "dq"].into_iter().enumerate() {
             rows.push(Row::untimed(format!("{}, {label}: {what}", c.name), rel(&tall[i], want[i])?, 2e-2));
             rows.push(Row::untimed(
@@ -107,6 +116,38 @@ pub(super) fn tall_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> 
     }
     tall_rows(&Case::cross_attn(rng, dev)?, rows)?;
     super::timings::tall_rows(rng, dev, rows)
+}
+
+/// Rows of the wgmma kernels (`kernels.flash_wgmma`: the forward, the
+/// dK/dV and the dQ kernels, 64-query tiles, D = 64 and 128) on case `c`:
+/// the output, dq, dk and dv against the f32 composite's and against the
+/// mma.sync kernels' (the same formulas and order of sums, so within
+/// rounding of the products), and twice the same bits.
+fn wgmma_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    if ![64, 128].contains(&c.q.as_tensor().dim(3)?) {
+        return Ok(());
+    }
+    let (qkv, mask) = (c.qkv(), c.mask.as_ref());
+    let run = |on| with_wgmma(on, || out_grads(qkv, &c.r, mask, QueryRows::Short));
+    let (mma, wg, again) = (run(false)?, run(true)?, run(true)?);
+    let want = [&c.want_out, &c.want[0], &c.want[1], &c.want[2]];
+    for (i, what) in ["out", "dq", "dk", "dv"].into_iter().enumerate() {
+        rows.push(Row::untimed(format!("{}, wgmma: {what}", c.name), rel(&wg[i], want[i])?, 2e-2));
+        rows.push(Row::untimed(format!("{}, wgmma: {what} against mma.sync", c.name), rel(&wg[i], &mma[i])?, 1e-2));
+    }
+    rows.push(Row::untimed(format!("{}, wgmma: twice, max |diff|", c.name), max_abs_diff(&wg, &again)?, 0.0));
+    Ok(())
+}
+
+/// The wgmma flash kernels (`kernels.flash_wgmma`, sm_90a), in a section of
+/// its own at the end of the report, as the 128-query tiles: the cases of
+/// [`rows`] at D = 64 and 128 (drawn again), then the timings.
+pub(super) fn wgmma_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    for shape in SELF_CASES {
+        wgmma_rows(&Case::self_attn(rng, dev, shape)?, rows)?;
+    }
+    wgmma_rows(&Case::cross_attn(rng, dev)?, rows)?;
+    super::timings::wgmma_rows(rng, dev, rows)
 }
 
 /// An attention case: bf16 inputs, the output's weights `r` of the loss

@@ -103,13 +103,14 @@ mod timings;
 type Section = fn(&mut Rng, &Device, &mut Vec<Row>) -> candle_core::Result<()>;
 
 /// The sections, in report order (they draw from one generator in this order).
-const SECTIONS: [(&str, Section); 6] = [
+const SECTIONS: [(&str, Section); 7] = [
     ("flash attention", attention::rows),
     ("fused norms, modulation, linear, recompute, multi-tensor optimizer, bf16", norms::rows),
     ("timings at the small preset's shapes", timings::rows),
     ("memory pool", optim::pool_section),
     ("multi-tensor optimizer timings", optim::multi_timing_rows),
     ("128-query flash tiles (kernels.flash_mt2)", attention::tall_section),
+    ("wgmma flash kernels (kernels.flash_wgmma)", attention::wgmma_section),
 ];
 
 /// The multi-tensor optimizer's bit-equality rows (check-kernels' own: the

@@ -255,13 +255,17 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
     Ok(())
 }
 
-/// The 128-query flash tiles (two 16-row tiles a warp, kernels.flash_mt2)
-/// against the 64-query ones at the small preset's sequence (B = 2, L =
-/// 2176, window 64), deterministic dQ, keys unsplit: the masked
-/// self-attention's forward + backward and its forward alone, and an
-/// unmasked cross-attention forward (L queries against 512 text keys); at
-/// Dh = 128 both 128-query forwards (32- and 64-key tiles).
-pub(super) fn tall_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+/// The flash kernels timed at the small preset's sequence (B = 2, L = 2176,
+/// window 64), deterministic dQ, keys unsplit, at Dh 64 (16 heads) and 128
+/// (8): `f(dh, time)` where `time(tiles)` gives the masked
+/// self-attention's forward + backward, its forward alone, and an unmasked
+/// cross-attention forward (L queries against 512 text keys), in seconds,
+/// with the query tiles `tiles` and the switches in effect at the call.
+fn attention_timings(
+    rng: &mut Rng,
+    dev: &Device,
+    mut f: impl FnMut(usize, &dyn Fn(QueryRows) -> candle_core::Result<[f64; 3]>) -> candle_core::Result<()>,
+) -> candle_core::Result<()> {
     let layout = SequenceLayout { frames: 8, video_per_frame: 120, actions_per_frame: 16 };
     let (b, l) = (2usize, layout.len());
     let codes: Vec<u32> = layout.tags(2).iter().map(|t| t.code()).collect();
@@ -291,27 +295,44 @@ pub(super) fn tall_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> can
         let fwd = |tiles, (kk, vv): (&Tensor, &Tensor), mask: Option<&FlashMask>| {
             time_it(dev, || flash_attention_tiled(q.as_tensor(), kk, vv, mask, KvSplits::Fixed(1), tiles).map(|_| ()))
         };
-        let self_kv = (k.as_tensor(), v.as_tensor());
-        let short = [
-            fwd_bwd(QueryRows::Short)?,
-            fwd(QueryRows::Short, self_kv, Some(&fmask))?,
-            fwd(QueryRows::Short, (&kt, &vt), None)?,
-        ];
+        let time = |tiles| -> candle_core::Result<[f64; 3]> {
+            Ok([
+                fwd_bwd(tiles)?,
+                fwd(tiles, (k.as_tensor(), v.as_tensor()), Some(&fmask))?,
+                fwd(tiles, (&kt, &vt), None)?,
+            ])
+        };
+        f(dh, &time)?;
+    }
+    Ok(())
+}
+
+/// What [`attention_timings`]' three timings are, at head width `dh`.
+fn attention_timing_names(dh: usize) -> [String; 3] {
+    let (hh, l) = (1024 / dh, 2176);
+    [
+        format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd, deterministic dQ)"),
+        format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd)"),
+        format!("cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh} bf16 (fwd)"),
+    ]
+}
+
+/// The 128-query flash tiles (two 16-row tiles a warp, kernels.flash_mt2)
+/// against the 64-query ones ([`attention_timings`]); at Dh = 128 both
+/// 128-query forwards (32- and 64-key tiles).
+pub(super) fn tall_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    attention_timings(rng, dev, |dh, time| {
+        let short = time(QueryRows::Short)?;
         let kinds: &[(QueryRows, &str)] = if dh == 128 {
             &[(QueryRows::Tall, "32-key"), (QueryRows::TallKeys64, "64-key")]
         } else {
             &[(QueryRows::Tall, "64-key")]
         };
         for &(tiles, keys) in kinds {
-            let tall = [fwd_bwd(tiles)?, fwd(tiles, self_kv, Some(&fmask))?, fwd(tiles, (&kt, &vt), None)?];
-            let what = [
-                format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd, deterministic dQ)"),
-                format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd)"),
-                format!("cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh} bf16 (fwd)"),
-            ];
-            for i in 0..3 {
+            let tall = time(tiles)?;
+            for (i, what) in attention_timing_names(dh).iter().enumerate() {
                 rows.push(Row {
-                    what: format!("time: {}: 128-query tiles ({keys} forward) vs 64-query", what[i]),
+                    what: format!("time: {what}: 128-query tiles ({keys} forward) vs 64-query"),
                     err: 0.0,
                     tol: 1.0,
                     fused_ms: tall[i] * 1e3,
@@ -319,6 +340,26 @@ pub(super) fn tall_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> can
                 });
             }
         }
-    }
-    Ok(())
+        Ok(())
+    })
+}
+
+/// The wgmma flash kernels (kernels.flash_wgmma: the forward and the
+/// deterministic backward) against the mma.sync ones, 64-query tiles both
+/// ([`attention_timings`]).
+pub(super) fn wgmma_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    attention_timings(rng, dev, |dh, time| {
+        let mma = super::attention::with_wgmma(false, || time(QueryRows::Short))?;
+        let wg = super::attention::with_wgmma(true, || time(QueryRows::Short))?;
+        for (i, what) in attention_timing_names(dh).iter().enumerate() {
+            rows.push(Row {
+                what: format!("time: {what}: wgmma vs mma.sync"),
+                err: 0.0,
+                tol: 1.0,
+                fused_ms: wg[i] * 1e3,
+                composite_ms: mma[i] * 1e3,
+            });
+        }
+        Ok(())
+    })
 }
