@@ -14,7 +14,9 @@
 //
 // Descriptors (PTX ISA, "matrix descriptor"): start address, leading byte
 // offset (LBO: core matrices adjacent in K) and stride byte offset (SBO:
-// adjacent in M or N), each >> 4; no swizzle, base offset 0. A tile of
+// adjacent in M or N), each >> 4; no swizzle, base offset 0: the ISA's
+// canonical layouts K-major ((8,m),(T,2k)):((1T,SBO),(1,LBO)) and MN-major
+// ((T,1,m),(8,k)):((1,T,SBO),(1T,LBO)), T = 8 bf16 elements. A tile of
 // load_tile_cm with D columns has its core matrices of 8 rows x 8 columns
 // 128 bytes apart along the columns and 16 D bytes apart along the rows:
 // - K-major (rows M or N, columns K: Q and K for S = Q K^T): LBO 128, SBO
