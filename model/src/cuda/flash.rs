@@ -109,7 +109,7 @@ const FLASH_WG_MODULE: (&str, &str) = ("nf_flash_wg", FLASH_WG_PTX);
 /// rows padded by 16 bytes. `wgmma` (64-query tiles at D = 64 and 128): the
 /// same tiles on warpgroup MMAs (`WgFwdCfg<D>::SMEM`: unpadded).
 fn fwd_tiles(d: usize, tall: bool, keys64: bool, wgmma: bool) -> Tiles {
-    if wgmma && !tall && (d == 64 || d == 128) {
+    if wgmma && !tall {
         let smem = (BQ_FWD + 4 * 64) * d * 2;
         return Tiles { name: format!("nf_flash_fwd_wg_d{d}"), rows: BQ_FWD, smem, module: FLASH_WG_MODULE };
     }
@@ -121,12 +121,14 @@ fn fwd_tiles(d: usize, tall: bool, keys64: bool, wgmma: bool) -> Tiles {
     Tiles { name, rows, smem: (rows + 4 * keys) * (d + 8) * 2, module: FLASH_MODULE }
 }
 
-/// `kernels.flash_wgmma` on this card: the wgmma module is sm_90a PTX, which
-/// loads only on compute capability 9.0 (H100, H200); elsewhere the switch
-/// is an error naming the card's capability, not a failed module load.
-fn wgmma_on(dev: &candle_core::cuda_backend::CudaDevice) -> Result<bool> {
+/// Whether head width `d` takes the wgmma kernels: `kernels.flash_wgmma`
+/// on, and D = 64 or 128 (their only instances). The wgmma module is sm_90a
+/// PTX, which loads only on compute capability 9.0 (H100, H200); elsewhere
+/// the switch is an error naming the card's capability, not a failed module
+/// load.
+fn wgmma_on(dev: &candle_core::cuda_backend::CudaDevice, d: usize) -> Result<bool> {
     use candle_core::cuda_backend::cudarc::driver::sys::CUdevice_attribute as A;
-    if !crate::kernels::current().flash_wgmma {
+    if !crate::kernels::current().flash_wgmma || !(d == 64 || d == 128) {
         return Ok(false);
     }
     static CAP: std::sync::OnceLock<(i32, i32)> = std::sync::OnceLock::new();
@@ -151,7 +153,7 @@ fn wgmma_on(dev: &candle_core::cuda_backend::CudaDevice) -> Result<bool> {
 /// (`DqCfg<D, MT>::SMEM`): Q, dO and two K/V buffers. `wgmma` (64-query
 /// tiles at D = 64 and 128): on warpgroup MMAs (`WgDqCfg<D>::SMEM`: unpadded).
 fn dq_tiles(d: usize, tall: bool, wgmma: bool) -> Tiles {
-    if wgmma && !tall && (d == 64 || d == 128) {
+    if wgmma && !tall {
         let smem = (2 * BQ_FWD + 4 * 64) * d * 2;
         return Tiles { name: format!("nf_flash_bwd_dq_wg_d{d}"), rows: BQ_FWD, smem, module: FLASH_WG_MODULE };
     }
@@ -341,7 +343,7 @@ impl CustomOp3 for FlashAttn {
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
         let sms = sm_count(&dev);
         let splits = self.splits.count(lq.div_ceil(BQ_FWD) * h * b, lk.div_ceil(64), sms);
-        let tiles = fwd_tiles(d, splits == 1 && self.rows.tall(lq, h, b, sms), self.rows.keys64(), wgmma_on(&dev)?);
+        let tiles = fwd_tiles(d, splits == 1 && self.rows.tall(lq, h, b, sms), self.rows.keys64(), wgmma_on(&dev, d)?);
         // SAFETY: with splits > 1 every block of the forward stores its split's D
         // partial values and log-sum-exp of each row below Lq (splits·B·Lq·H·D and
         // splits·B·H·Lq values), which the combine kernel reads only after it. One
@@ -432,7 +434,7 @@ impl CustomOp3 for FlashAttn {
         let atomic = crate::kernels::current().atomic_dq;
         let mut dq = if atomic { Some(dev.alloc_zeros::<f32>(b * lq * h * d)?) } else { None };
         // the wgmma kernels: the deterministic backward at D = 64 and 128
-        let wgmma = !atomic && (d == 64 || d == 128) && wgmma_on(&dev)?;
+        let wgmma = !atomic && wgmma_on(&dev, d)?;
         // dK and dV: every in-range row is written by the kernel, in bf16
         // SAFETY: uninitialised until the backward kernel below writes it: after its
         // loop over query tiles every block stores all D values of each row of its
