@@ -307,14 +307,24 @@ fn attention_timings(
     Ok(())
 }
 
-/// What [`attention_timings`]' three timings are, at head width `dh`.
-fn attention_timing_names(dh: usize) -> [String; 3] {
+/// Timing rows of [`attention_timings`]' three timings at head width `dh`:
+/// `new` (s) against `base` (s), the comparison named by `vs`.
+fn timing_rows(rows: &mut Vec<Row>, dh: usize, vs: &str, new: [f64; 3], base: [f64; 3]) {
     let (hh, l) = (1024 / dh, 2176);
-    [
+    let names = [
         format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd+bwd, deterministic dQ)"),
         format!("masked attention B=2 L={l} H={hh} Dh={dh} bf16 (fwd)"),
         format!("cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh} bf16 (fwd)"),
-    ]
+    ];
+    for (i, what) in names.iter().enumerate() {
+        rows.push(Row {
+            what: format!("time: {what}: {vs}"),
+            err: 0.0,
+            tol: 1.0,
+            fused_ms: new[i] * 1e3,
+            composite_ms: base[i] * 1e3,
+        });
+    }
 }
 
 /// The 128-query flash tiles (two 16-row tiles a warp, kernels.flash_mt2)
@@ -329,16 +339,7 @@ pub(super) fn tall_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> can
             &[(QueryRows::Tall, "64-key")]
         };
         for &(tiles, keys) in kinds {
-            let tall = time(tiles)?;
-            for (i, what) in attention_timing_names(dh).iter().enumerate() {
-                rows.push(Row {
-                    what: format!("time: {what}: 128-query tiles ({keys} forward) vs 64-query"),
-                    err: 0.0,
-                    tol: 1.0,
-                    fused_ms: tall[i] * 1e3,
-                    composite_ms: short[i] * 1e3,
-                });
-            }
+            timing_rows(rows, dh, &format!("128-query tiles ({keys} forward) vs 64-query"), time(tiles)?, short);
         }
         Ok(())
     })
@@ -351,15 +352,7 @@ pub(super) fn wgmma_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> ca
     attention_timings(rng, dev, |dh, time| {
         let mma = super::attention::with_wgmma(false, || time(QueryRows::Short))?;
         let wg = super::attention::with_wgmma(true, || time(QueryRows::Short))?;
-        for (i, what) in attention_timing_names(dh).iter().enumerate() {
-            rows.push(Row {
-                what: format!("time: {what}: wgmma vs mma.sync"),
-                err: 0.0,
-                tol: 1.0,
-                fused_ms: wg[i] * 1e3,
-                composite_ms: mma[i] * 1e3,
-            });
-        }
+        timing_rows(rows, dh, "wgmma vs mma.sync", wg, mma);
         Ok(())
     })
 }
