@@ -75,6 +75,31 @@ fn out_grads(
     })
 }
 
+/// Rows of other kernels than the defaults on case `c`, named `label`:
+/// their results `got` (out, dq, dk, dv; the first `n` of them) against the
+/// f32 composite's and against the default kernels' `base` (named `base_of`),
+/// and a second run `again` against `got`, bit for bit.
+fn variant_rows(
+    c: &Case,
+    label: &str,
+    n: usize,
+    [got, again, base]: [&[Tensor; 4]; 3],
+    base_of: &str,
+    rows: &mut Vec<Row>,
+) -> candle_core::Result<()> {
+    let want = [&c.want_out, &c.want[0], &c.want[1], &c.want[2]];
+    for (i, what) in ["out", "dq", "dk", "dv"].into_iter().enumerate().take(n) {
+        rows.push(Row::untimed(format!("{}, {label}: {what}", c.name), rel(&got[i], want[i])?, 2e-2));
+        rows.push(Row::untimed(
+            format!("{}, {label}: {what} against {base_of}", c.name),
+            rel(&got[i], &base[i])?,
+            1e-2,
+        ));
+    }
+    rows.push(Row::untimed(format!("{}, {label}: twice, max |diff|", c.name), max_abs_diff(got, again)?, 0.0));
+    Ok(())
+}
+
 /// Rows of the 128-query tiles (two 16-row tiles a warp, whatever
 /// `kernels.flash_mt2` says; at D = 128 both forwards, 32- and 64-key
 /// tiles) with the deterministic dQ on case `c`: the output and dq against
@@ -89,33 +114,11 @@ fn tall_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     } else {
         &[(QueryRows::Tall, "128-query tiles")]
     };
-    let want = [&c.want_out, &c.want[0]];
     for &(tiles, label) in kinds {
         let (tall, again) = (out_grads(qkv, &c.r, mask, tiles)?, out_grads(qkv, &c.r, mask, tiles)?);
-        for (i, what) in ["out", "dq"].into_iter().enumerate() {
-            rows.push(Row::untimed(format!("{}, {label}: {what}", c.name), rel(&tall[i], want[i])?, 2e-2));
-            rows.push(Row::untimed(
-                format!("{}, {label}: {what} against 64-query tiles", c.name),
-                rel(&tall[i], &short[i])?,
-                1e-2,
-            ));
-        }
-        rows.push(Row::untimed(format!("{}, {label}: twice, max |diff|", c.name), max_abs_diff(&tall, &again)?, 0.0));
+        variant_rows(c, label, 2, [&tall, &again, &short], "64-query tiles", rows)?;
     }
     Ok(())
-}
-
-/// The 128-query flash tiles (`kernels.flash_mt2`), in a section of their
-/// own at the end of the report: kernels not yet run on a GPU, so a fault
-/// in them must not cost the rows before them. The cases of [`rows`]
-/// (drawn again) against the composite and the 64-query kernels, then the
-/// timings.
-pub(super) fn tall_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
-    for shape in SELF_CASES {
-        tall_rows(&Case::self_attn(rng, dev, shape)?, rows)?;
-    }
-    tall_rows(&Case::cross_attn(rng, dev)?, rows)?;
-    super::timings::tall_rows(rng, dev, rows)
 }
 
 /// Rows of the wgmma kernels (`kernels.flash_wgmma`: the forward, the
@@ -130,24 +133,37 @@ fn wgmma_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     let (qkv, mask) = (c.qkv(), c.mask.as_ref());
     let run = |on| with_wgmma(on, || out_grads(qkv, &c.r, mask, QueryRows::Short));
     let (mma, wg, again) = (run(false)?, run(true)?, run(true)?);
-    let want = [&c.want_out, &c.want[0], &c.want[1], &c.want[2]];
-    for (i, what) in ["out", "dq", "dk", "dv"].into_iter().enumerate() {
-        rows.push(Row::untimed(format!("{}, wgmma: {what}", c.name), rel(&wg[i], want[i])?, 2e-2));
-        rows.push(Row::untimed(format!("{}, wgmma: {what} against mma.sync", c.name), rel(&wg[i], &mma[i])?, 1e-2));
-    }
-    rows.push(Row::untimed(format!("{}, wgmma: twice, max |diff|", c.name), max_abs_diff(&wg, &again)?, 0.0));
-    Ok(())
+    variant_rows(c, "wgmma", 4, [&wg, &again, &mma], "mma.sync", rows)
 }
 
-/// The wgmma flash kernels (`kernels.flash_wgmma`, sm_90a), in a section of
-/// its own at the end of the report, as the 128-query tiles: the cases of
-/// [`rows`] at D = 64 and 128 (drawn again), then the timings.
-pub(super) fn wgmma_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+/// A section of its own at the end of the report for kernels not yet run
+/// on a GPU, so that a fault in them does not cost the rows before them:
+/// `case_rows` on the cases of [`rows`] (drawn again), then `timings`.
+fn variant_section(
+    rng: &mut Rng,
+    dev: &Device,
+    rows: &mut Vec<Row>,
+    case_rows: fn(&Case, &mut Vec<Row>) -> candle_core::Result<()>,
+    timings: fn(&mut Rng, &Device, &mut Vec<Row>) -> candle_core::Result<()>,
+) -> candle_core::Result<()> {
     for shape in SELF_CASES {
-        wgmma_rows(&Case::self_attn(rng, dev, shape)?, rows)?;
+        case_rows(&Case::self_attn(rng, dev, shape)?, rows)?;
     }
-    wgmma_rows(&Case::cross_attn(rng, dev)?, rows)?;
-    super::timings::wgmma_rows(rng, dev, rows)
+    case_rows(&Case::cross_attn(rng, dev)?, rows)?;
+    timings(rng, dev, rows)
+}
+
+/// The 128-query flash tiles (`kernels.flash_mt2`) against the composite
+/// and the 64-query kernels, then timed ([`variant_section`]).
+pub(super) fn tall_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    variant_section(rng, dev, rows, tall_rows, super::timings::tall_rows)
+}
+
+/// The wgmma flash kernels (`kernels.flash_wgmma`, sm_90a) against the
+/// composite and the mma.sync kernels at D = 64 and 128, then timed
+/// ([`variant_section`]).
+pub(super) fn wgmma_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    variant_section(rng, dev, rows, wgmma_rows, super::timings::wgmma_rows)
 }
 
 /// An attention case: bf16 inputs, the output's weights `r` of the loss
