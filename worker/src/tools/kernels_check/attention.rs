@@ -3,22 +3,28 @@
 
 use super::*;
 
-/// `f` with `kernels.atomic_dq` set to `atomic`, the switches restored after.
-pub(super) fn with_atomic_dq<T>(atomic: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
+/// `f` with the kernel switches as `set` changes them, restored after.
+fn with_switches<T>(
+    set: impl FnOnce(&mut nf_model::kernels::KernelConfig),
+    f: impl FnOnce() -> candle_core::Result<T>,
+) -> candle_core::Result<T> {
     let prev = nf_model::kernels::current();
-    nf_model::kernels::configure(&nf_model::kernels::KernelConfig { atomic_dq: atomic, ..prev });
+    let mut k = prev;
+    set(&mut k);
+    nf_model::kernels::configure(&k);
     let out = f();
     nf_model::kernels::configure(&prev);
     out
 }
 
+/// `f` with `kernels.atomic_dq` set to `atomic`, the switches restored after.
+pub(super) fn with_atomic_dq<T>(atomic: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
+    with_switches(|k| k.atomic_dq = atomic, f)
+}
+
 /// `f` with `kernels.flash_wgmma` set to `on`, the switches restored after.
 pub(super) fn with_wgmma<T>(on: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
-    let prev = nf_model::kernels::current();
-    nf_model::kernels::configure(&nf_model::kernels::KernelConfig { flash_wgmma: on, ..prev });
-    let out = f();
-    nf_model::kernels::configure(&prev);
-    out
+    with_switches(|k| k.flash_wgmma = on, f)
 }
 
 /// dq, dk, dv of `sum(flash(q, k, v) · r)`.
