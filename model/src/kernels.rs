@@ -5,17 +5,17 @@
 //! default pool; `atomic_dq` the other way round: the atomic flash backward
 //! against the deterministic one; `flash_mt2` the flash kernels with two
 //! 16-row tiles a warp against one; `flash_wgmma` the forward and the
-//! deterministic backward on Hopper's warpgroup MMA against mma.sync). Every one is on by default but
-//! `atomic_dq` (GPU runs are bit-identical by default), `flash_mt2`
-//! (slower than one tile a warp on an H200) and `flash_wgmma` (not yet run
-//! on a GPU), and each run prints and
-//! records the values it ran with (`--print-config`, the bench's JSON).
+//! deterministic backward on Hopper's warpgroup MMA against mma.sync).
+//! Every one is on by default but `atomic_dq` (GPU runs are bit-identical
+//! by default), `flash_mt2` (slower than one tile a warp on an H200) and
+//! `flash_wgmma` (not yet run on a GPU), and each run prints and records
+//! the values it ran with (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
 //! device checks) takes [`KernelConfig::from_env`]: the defaults with
 //! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN`,
-//! `NF_ATOMIC_DQ`, `NF_FLASH_MT2` and `NF_FLASH_WGMMA` applied ("0" turns a switch off, "1"
-//! on), as the device scripts set them.
+//! `NF_ATOMIC_DQ`, `NF_FLASH_MT2` and `NF_FLASH_WGMMA` applied ("0" turns a
+//! switch off, "1" on), as the device scripts set them.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
