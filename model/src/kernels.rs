@@ -54,7 +54,7 @@ pub struct KernelConfig {
     /// fragment read from shared memory feeds two MMAs
     /// (`model/kernels/flash_attn.cu`, "two row tiles a warp"). Off by
     /// default: on an H200 the attention alone took 1.2–1.4× as long and
-    /// the wan5b 4-layer step moved within noise (BENCHMARKS.md, call [21]).
+    /// the wan5b 4-layer step moved within noise (BENCHMARKS.md, call \[21\]).
     pub flash_mt2: bool,
     /// On: the flash forward and the deterministic backward (dK/dV and dQ
     /// kernels) at head widths 64 and 128 on Hopper's warpgroup MMA
