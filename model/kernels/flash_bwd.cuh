@@ -51,8 +51,19 @@ struct QWalk {
   TileSum ks;
   int b, h, H, Lq, ntiles, has_mask, window;
 
-  __device__ __forceinline__ int next(int qt) const {
-    while (qt < ntiles && has_mask && !tiles_may_attend(tile_summary(qtag, qt * BQ, BQ, Lq, has_mask), ks, window)) qt++;
+  __device__ __forceinline__ int next(int qt, bool& all) const {
+    for (; qt < ntiles; qt++) {
+      if (!has_mask) {
+        all = ks.complete && (qt + 1) * BQ <= Lq;
+        return qt;
+      }
+      const TileSum qs = tile_summary(qtag, qt * BQ, BQ, Lq, has_mask);
+      if (tiles_may_attend(qs, ks, window)) {
+        all = tiles_all_attend(qs, ks, window, has_mask);
+        return qt;
+      }
+    }
+    all = false;
     return qt;
   }
   __device__ __forceinline__ void load(int qt, int buf) const {
@@ -70,8 +81,8 @@ struct QWalk {
       sdv[buf * BQ + i] = in ? Dv[((size_t)b * H + h) * Lq + q] : 0.0f;
     }
   }
-  __device__ __forceinline__ int start() const { return walk_start(*this, 0, ntiles); }
-  __device__ __forceinline__ int step(int cur, int it) const { return walk_step(*this, cur, it, ntiles); }
+  __device__ __forceinline__ int start(bool& all) const { return walk_start(*this, 0, ntiles, all); }
+  __device__ __forceinline__ int step(int cur, int it, bool& all) const { return walk_step(*this, cur, it, ntiles, all); }
   // iteration `it`'s buffers: Q, dO, the rows' LSE and D
   struct Tile {
     const bf16 *q, *dout;
@@ -91,6 +102,7 @@ template <int NQ>
 __device__ __forceinline__ void bwd_p_ds(float (&st)[NQ][4], float (&dp)[NQ][4], const float* clse, const float* cdv,
                                          bool all, const int* __restrict__ qtag, int q0, int Lq, int kt0, int kt1,
                                          int has_mask, int window, float sl2, float scale, int t4) {
+  const ColRange c0 = col_range(kt0, has_mask, window), c1 = col_range(kt1, has_mask, window);
 #pragma unroll
   for (int j = 0; j < NQ; j++) {
 #pragma unroll
@@ -99,12 +111,12 @@ __device__ __forceinline__ void bwd_p_ds(float (&st)[NQ][4], float (&dp)[NQ][4],
       const float lse = clse[c], dd = cdv[c];
       bool ok0 = lse != NEG_INF, ok1 = ok0;
       if (!all) {
-        int qt = row_tag(qtag, q0 + c, Lq, has_mask);
-        ok0 = ok0 && pair_allowed(qt, kt0, has_mask, window);
-        ok1 = ok1 && pair_allowed(qt, kt1, has_mask, window);
+        const int qt = row_tag(qtag, q0 + c, Lq, has_mask);
+        ok0 = ok0 & col_allows(c0, qt);
+        ok1 = ok1 & col_allows(c1, qt);
       }
-      const float p0 = ok0 ? exp2f(st[j][e] * sl2 - lse) : 0.0f;
-      const float p1 = ok1 ? exp2f(st[j][2 + e] * sl2 - lse) : 0.0f;
+      const float p0 = ok0 ? ex2(st[j][e] * sl2 - lse) : 0.0f;
+      const float p1 = ok1 ? ex2(st[j][2 + e] * sl2 - lse) : 0.0f;
       st[j][e] = p0;
       st[j][2 + e] = p1;
       dp[j][e] = p0 * (dp[j][e] - dd) * scale;
@@ -182,7 +194,8 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 
   load_tile<D, LD, BK>(sK, K, b, h, k0, Lk, H);
   load_tile<D, LD, BK>(sV, V, b, h, k0, Lk, H);
-  int cur = walk.start();
+  bool all;
+  int cur = walk.start(all);
 
   const int r0 = warp * 16 + g;  // this thread's keys r0 and r0 + 8 of the tile
   const int kt0 = row_tag(ktag, k0 + r0, Lk, has_mask), kt1 = row_tag(ktag, k0 + r0 + 8, Lk, has_mask);
@@ -191,7 +204,8 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   zero(dv);
 
   for (int it = 0; cur < walk.ntiles; it++) {
-    const int nxt = walk.step(cur, it);
+    bool nxt_all;
+    const int nxt = walk.step(cur, it, nxt_all);
     const auto [cQ, cdO, clse, cdv] = walk.tile(it);
     const int q0 = cur * BQ;
 
@@ -218,7 +232,6 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
         mma16816(dp[2 * jj + 1], va, ob[2], ob[3]);
       }
     }
-    const bool all = tiles_all_attend(tile_summary(qtag, q0, BQ, Lq, has_mask), ks, window, has_mask);
     bwd_p_ds<NQ>(st, dp, clse, cdv, all, qtag, q0, Lq, kt0, kt1, has_mask, window, sl2, scale, t4);
     // dV += P^T dO, dK += dS^T Q (A operands from registers); dS^T to shared memory
 #pragma unroll
@@ -273,6 +286,7 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
     }
     __syncthreads();  // dS^T and this Q/dO buffer are rewritten on
     cur = nxt;
+    all = nxt_all;
   }
   cp_async_wait<0>();
 
@@ -296,10 +310,10 @@ struct DqCfg {
 // NT 8-key tiles a warp, this thread's rows' tags, LSE in log2 units and D):
 // dS = P (dP - D) scale in place of S. The dQ kernels' (mma.sync and wgmma).
 template <int MT, int NT>
-__device__ __forceinline__ void dq_ds(float (&s)[MT][NT][4], const float (&dp)[MT][NT][4], const int (&qt)[MT][2],
+__device__ __forceinline__ void dq_ds(float (&s)[MT][NT][4], const float (&dp)[MT][NT][4], const RowRange (&qr)[MT][2],
                                       const float (&lse)[MT][2], const float (&dd)[MT][2], bool all,
-                                      const int* __restrict__ ktag, int k0, int Lk, int has_mask, int window,
-                                      float sl2, float scale, int t4) {
+                                      const int* __restrict__ ktag, int k0, int Lk, int has_mask, float sl2,
+                                      float scale, int t4) {
 #pragma unroll
   for (int j = 0; j < NT; j++) {
 #pragma unroll
@@ -307,10 +321,10 @@ __device__ __forceinline__ void dq_ds(float (&s)[MT][NT][4], const float (&dp)[M
       const int kt = all ? 0 : row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
 #pragma unroll
       for (int m = 0; m < MT; m++) {
-        const bool ok0 = lse[m][0] != NEG_INF && (all || pair_allowed(qt[m][0], kt, has_mask, window));
-        const bool ok1 = lse[m][1] != NEG_INF && (all || pair_allowed(qt[m][1], kt, has_mask, window));
-        const float p0 = ok0 ? exp2f(s[m][j][e] * sl2 - lse[m][0]) : 0.0f;
-        const float p1 = ok1 ? exp2f(s[m][j][2 + e] * sl2 - lse[m][1]) : 0.0f;
+        const bool ok0 = (lse[m][0] != NEG_INF) & (all | row_allows(qr[m][0], kt));
+        const bool ok1 = (lse[m][1] != NEG_INF) & (all | row_allows(qr[m][1], kt));
+        const float p0 = ok0 ? ex2(s[m][j][e] * sl2 - lse[m][0]) : 0.0f;
+        const float p1 = ok1 ? ex2(s[m][j][2 + e] * sl2 - lse[m][1]) : 0.0f;
         s[m][j][e] = p0 * (dp[m][j][e] - dd[m][0]) * scale;
         s[m][j][2 + e] = p1 * (dp[m][j][2 + e] - dd[m][1]) * scale;
       }
@@ -322,17 +336,17 @@ __device__ __forceinline__ void dq_ds(float (&s)[MT][NT][4], const float (&dp)[M
 // tags, log-sum-exp in log2 units (-inf: the row attends nothing, P = 0; and
 // past Lq) and D.
 template <int MT>
-__device__ __forceinline__ void dq_rows(int (&qt)[MT][2], float (&lse)[MT][2], float (&dd)[MT][2],
+__device__ __forceinline__ void dq_rows(RowRange (&qr)[MT][2], float (&lse)[MT][2], float (&dd)[MT][2],
                                         const int* __restrict__ qtag, const float* __restrict__ LSE,
                                         const float* __restrict__ Dv, int b, int h, int H, int Lq, int r0,
-                                        int has_mask) {
+                                        int has_mask, int window) {
   const size_t row = ((size_t)b * H + h) * Lq;
 #pragma unroll
   for (int m = 0; m < MT; m++) {
 #pragma unroll
     for (int r = 0; r < 2; r++) {
       const int q = r0 + 16 * m + 8 * r;
-      qt[m][r] = row_tag(qtag, q, Lq, has_mask);
+      qr[m][r] = row_range(row_tag(qtag, q, Lq, has_mask), has_mask, window);
       lse[m][r] = q < Lq ? LSE[row + q] * LOG2E : NEG_INF;
       dd[m][r] = q < Lq ? Dv[row + q] : 0.0f;
     }
@@ -361,17 +375,19 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
 
   load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
   load_tile<D, LD, BQ>(sdO, dO, b, h, q0, Lq, H);
-  int cur = walk.start(0);
+  bool all;
+  int cur = walk.start(0, all);
 
   const int w0 = warp * 16 * MT;
-  int qt[MT][2];
+  RowRange qr[MT][2];
   float lse[MT][2], dd[MT][2];
-  dq_rows<MT>(qt, lse, dd, qtag, LSE, Dv, b, h, H, Lq, q0 + w0 + g, has_mask);
+  dq_rows<MT>(qr, lse, dd, qtag, LSE, Dv, b, h, H, Lq, q0 + w0 + g, has_mask, window);
   float dq[MT][ND][4];
   zero_mt(dq);
 
   for (int it = 0; cur < walk.hi; it++) {
-    const int nxt = walk.step(cur, it);
+    bool nxt_all;
+    const int nxt = walk.step(cur, it, nxt_all);
     const bf16* cK = walk.k(it);
     const bf16* cV = walk.v(it);
     const int k0 = cur * BK;
@@ -391,12 +407,12 @@ __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict_
       mma_abt<MT, NT, LD>(s, qf, cK, kk, lane);
       mma_abt<MT, NT, LD>(dp, of, cV, kk, lane);
     }
-    const bool all = tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask);
-    dq_ds<MT, NT>(s, dp, qt, lse, dd, all, ktag, k0, Lk, has_mask, window, sl2, scale, t4);
+    dq_ds<MT, NT>(s, dp, qr, lse, dd, all, ktag, k0, Lk, has_mask, sl2, scale, t4);
     // dQ += dS K
     mma_pb<D, MT, NT, LD>(dq, s, cK, lane);
     __syncthreads();  // this buffer is refilled two tiles on
     cur = nxt;
+    all = nxt_all;
   }
   cp_async_wait<0>();
 

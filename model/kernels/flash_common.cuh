@@ -53,6 +53,15 @@ __device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_gr
 // this thread's shared-memory writes made visible to the async proxy (the
 // wgmma operands' reads), before the barrier that publishes them
 __device__ __forceinline__ void wg_fence_proxy_async() { asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory"); }
+// 2^x, one MUFU.EX2, subnormal results flushed to zero: exp2f's handling of
+// them (a compare and two multiplies an element) was 96 of the forward's
+// ~830 instructions a key tile (call [23]); a probability under 2^-126 of
+// the row maximum's adds nothing to the f32 sums or to bf16 P
+__device__ __forceinline__ float ex2(float x) {
+  float y;
+  asm("ex2.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
+  return y;
+}
 #endif  // NF_KERNEL_SIM
 
 // The mma.sync operands of a 16 x 16 block of a bf16 tile in shared memory
@@ -95,14 +104,32 @@ __device__ __forceinline__ uint32_t pack_bf16(float lo, float hi) {
 
 // rows x D tile of head h from (B, L, H, D) at rows r0.. into shared memory
 // with row pitch LD elements, by a block of THREADS; rows past L read as zeros.
+// Thread t copies the 16 bytes of column chunk t % (D / 8) of rows t / (D / 8)
+// + k THREADS / (D / 8): one pointer and one row test per thread, then a
+// fixed stride per copy (a loop over flat indices with their divisions and
+// 64-bit offsets was 400 of the forward's 1 230 instructions a key tile,
+// call [23]).
 template <int D, int LD, int ROWS, int THREADS = NTHREADS>
 __device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
   constexpr int VEC = D / 8;
-  for (int i = threadIdx.x; i < ROWS * VEC; i += THREADS) {
-    int r = i / VEC, c = i % VEC;
-    bool ok = r0 + r < L;
-    const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
-    cp_async16(dst + r * LD + c * 8, s, ok);
+  if constexpr (THREADS % VEC == 0 && (ROWS * VEC) % THREADS == 0) {
+    constexpr int STEP = THREADS / VEC, PASSES = ROWS * VEC / THREADS;
+    const int r = threadIdx.x / VEC, c = threadIdx.x % VEC;
+    const size_t pitch = (size_t)H * D;
+    const bf16* s = src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8;
+    bf16* d = dst + r * LD + c * 8;
+#pragma unroll
+    for (int p = 0; p < PASSES; p++) {
+      const bool ok = r0 + r + p * STEP < L;
+      cp_async16(d + p * STEP * LD, ok ? s + p * STEP * pitch : src, ok);
+    }
+  } else {
+    for (int i = threadIdx.x; i < ROWS * VEC; i += THREADS) {
+      int r = i / VEC, c = i % VEC;
+      bool ok = r0 + r < L;
+      const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
+      cp_async16(dst + r * LD + c * 8, s, ok);
+    }
   }
 }
 
@@ -110,28 +137,69 @@ __device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int
 // descriptors read (flash_wgmma.cuh): element (r, c) at (r / 8) 8D +
 // (c / 8) 64 + (r % 8) 8 + c % 8, so 8 rows of 16 bytes (a core matrix) are
 // 128 contiguous bytes; thread i's 16 bytes land at 16 i, conflict-free.
+// Copy p of thread t is chunk i = t + p NTHREADS: row (i / D) 8 + i % 8 =
+// p (8 NTHREADS / D) + (t / D) 8 + t % 8 and column chunk (t / 8) % (D / 8)
+// when NTHREADS is a multiple of D, so again one pointer and a fixed stride.
 template <int D, int ROWS>
 __device__ __forceinline__ void load_tile_cm(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
   constexpr int VEC = D / 8;
-  for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
-    const int r = (i / D) * 8 + i % 8, c = (i / 8) % VEC;
-    const bool ok = r0 + r < L;
-    const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
-    cp_async16(dst + 8 * i, s, ok);
+  if constexpr (NTHREADS % D == 0 && (ROWS * VEC) % NTHREADS == 0) {
+    constexpr int STEP = 8 * NTHREADS / D, PASSES = ROWS * VEC / NTHREADS;
+    const int t = threadIdx.x, r = (t / D) * 8 + t % 8, c = (t / 8) % VEC;
+    const size_t pitch = (size_t)H * D;
+    const bf16* s = src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8;
+#pragma unroll
+    for (int p = 0; p < PASSES; p++) {
+      const bool ok = r0 + r + p * STEP < L;
+      cp_async16(dst + 8 * (t + p * NTHREADS), ok ? s + p * STEP * pitch : src, ok);
+    }
+  } else {
+    for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
+      const int r = (i / D) * 8 + i % 8, c = (i / 8) % VEC;
+      const bool ok = r0 + r < L;
+      const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
+      cp_async16(dst + 8 * i, s, ok);
+    }
   }
 }
 
 // ---------------------------------------------------------------- the mask
-__device__ __forceinline__ bool tag_allowed(int qt, int kt, int window) {
-  int qn = qt & 1, kn = kt & 1, qb = qt >> 1, kb = kt >> 1;
-  bool ok;
-  if (!qn && !kn) ok = kb <= qb;
-  else if (qn && !kn) ok = kb < qb;
-  else if (qn && kn) ok = kb == qb;
-  else ok = false;
-  int d = qb - kb;
-  d = d < 0 ? -d : d;
-  return ok && d <= window;
+// A token's tag is 2 block + noisy (mask.rs), -1 past L, 0 for every token
+// when unmasked. A clean query of block b attends the clean keys of blocks
+// b - w .. b; a noisy one those of b - w .. b - 1 and the noisy keys of its
+// own block. Per element the kernels test ranges of tags (a branchy
+// evaluation of these rules was 960 of the forward's instructions on a key
+// tile the mask cuts, call [23]):
+// - a query row's: the clean keys (even tags) in [lo, hi], and the noisy tag sp;
+// - a key column's (the key-tile backward's): the queries in [lo, hi] but ex.
+struct RowRange {
+  int lo, hi, sp;
+};
+__device__ __forceinline__ RowRange row_range(int qt, int has_mask, int window) {
+  if (qt < 0 || (has_mask && window < 0)) return {1, 0, -2};
+  if (!has_mask) return {0, 0, -2};
+  const int qb = qt >> 1, qn = qt & 1;
+  return {qb > window ? 2 * (qb - window) : 0, 2 * qb - 2 * qn, qn ? qt : -2};
+}
+// noisy key tags and -1 (past Lk) fall outside every [lo, hi] as INT_MIN
+__device__ __forceinline__ bool row_allows(const RowRange& r, int kt) {
+  const int kc = (kt & 1) ? (-2147483647 - 1) : kt;
+  return ((kc >= r.lo) & (kc <= r.hi)) | (kt == r.sp);
+}
+struct ColRange {
+  int lo, hi, ex;
+};
+// a clean key of block b: clean queries of blocks b .. b + w (tags 2b, 2b + 2, ..,
+// 2b + 2w) and noisy ones of b + 1 .. b + w (2b + 3, .., 2b + 2w + 1): every tag
+// in [2b, 2b + 2w + 1] but 2b + 1; a noisy key: the noisy queries of its block
+__device__ __forceinline__ ColRange col_range(int kt, int has_mask, int window) {
+  if (kt < 0 || (has_mask && window < 0)) return {1, 0, -2};
+  if (!has_mask) return {0, 0, -2};
+  if (kt & 1) return {kt, kt, -2};
+  return {kt, window > (2147483647 - 1 - kt) / 2 ? 2147483647 : kt + 2 * window + 1, kt + 1};
+}
+__device__ __forceinline__ bool col_allows(const ColRange& c, int qt) {
+  return (qt >= c.lo) & (qt <= c.hi) & (qt != c.ex);
 }
 
 // Summary of a tile's tags: min/max block of its clean and of its noisy
@@ -186,19 +254,18 @@ __device__ __forceinline__ int row_tag(const int* tag, int r, int L, int has_mas
   return r < L ? (has_mask ? __ldg(tag + r) : 0) : -1;
 }
 
-__device__ __forceinline__ bool pair_allowed(int qt, int kt, int has_mask, int window) {
-  return qt >= 0 && kt >= 0 && (!has_mask || tag_allowed(qt, kt, window));
-}
-
 // ---------------------------------------------------------------- double-buffered tile walks
 // A walk (KvWalk, QWalk) over the tiles [from, end) its `next` keeps, each
 // loaded by its `load(tile, buffer)` into one of two shared buffers. start:
 // the first tile's load started (with the caller's own loads, one group);
 // step, iteration `it` on tile `cur`: the next tile's load started into the
-// other buffer, this one's waited for; each returns the tile it moved to.
+// other buffer, this one's waited for; each returns the tile it moved to,
+// and in `all` whether every row of the walk's own tile attends every row of
+// that one (the tile test's summary taken once a tile: the element mask is
+// skipped where it holds).
 template <class Walk>
-__device__ __forceinline__ int walk_start(const Walk& w, int from, int end) {
-  const int cur = w.next(from);
+__device__ __forceinline__ int walk_start(const Walk& w, int from, int end, bool& all) {
+  const int cur = w.next(from, all);
   if (cur < end) w.load(cur, 0);
   cp_async_commit();
   return cur;
@@ -206,8 +273,8 @@ __device__ __forceinline__ int walk_start(const Walk& w, int from, int end) {
 // A walk whose tiles wgmma reads (Walk::ASYNC_READS) fences its copies to
 // the async proxy before the barrier.
 template <class Walk>
-__device__ __forceinline__ int walk_step(const Walk& w, int cur, int it, int end) {
-  const int nxt = w.next(cur + 1);
+__device__ __forceinline__ int walk_step(const Walk& w, int cur, int it, int end, bool& all) {
+  const int nxt = w.next(cur + 1, all);
   if (nxt < end) w.load(nxt, (it + 1) & 1);
   cp_async_commit();
   cp_async_wait<1>();
@@ -239,11 +306,19 @@ struct KvWalk {
   TileSum qs;
   int b, h, H, Lk, hi, has_mask, window;
 
-  __device__ __forceinline__ bool visits(int kt) const {
-    return !has_mask || tiles_may_attend(qs, tile_summary(ktag, kt * BK, BK, Lk, has_mask), window);
-  }
-  __device__ __forceinline__ int next(int kt) const {
-    while (kt < hi && !visits(kt)) kt++;
+  __device__ __forceinline__ int next(int kt, bool& all) const {
+    for (; kt < hi; kt++) {
+      if (!has_mask) {
+        all = qs.complete && (kt + 1) * BK <= Lk;
+        return kt;
+      }
+      const TileSum ks = tile_summary(ktag, kt * BK, BK, Lk, has_mask);
+      if (tiles_may_attend(qs, ks, window)) {
+        all = tiles_all_attend(qs, ks, window, has_mask);
+        return kt;
+      }
+    }
+    all = false;
     return kt;
   }
   __device__ __forceinline__ void load(int kt, int buf) const {
@@ -255,8 +330,8 @@ struct KvWalk {
       load_tile<D, LD, BK>(sV + buf * BK * LD, V, b, h, kt * BK, Lk, H);
     }
   }
-  __device__ __forceinline__ int start(int lo) const { return walk_start(*this, lo, hi); }
-  __device__ __forceinline__ int step(int cur, int it) const { return walk_step(*this, cur, it, hi); }
+  __device__ __forceinline__ int start(int lo, bool& all) const { return walk_start(*this, lo, hi, all); }
+  __device__ __forceinline__ int step(int cur, int it, bool& all) const { return walk_step(*this, cur, it, hi, all); }
   __device__ __forceinline__ const bf16* k(int it) const { return sK + (it & 1) * BK * LD; }
   __device__ __forceinline__ const bf16* v(int it) const { return sV + (it & 1) * BK * LD; }
 };

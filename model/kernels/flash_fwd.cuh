@@ -19,14 +19,13 @@ struct FwdCfg {
 // per key tile.
 template <int MT, int NT, int ND>
 __device__ __forceinline__ void fwd_softmax(float (&s)[MT][NT][4], float (&o)[MT][ND][4], float (&mx)[MT][2],
-                                            float (&ls)[MT][2], const int (&qt)[MT][2], const TileSum& qs,
-                                            const int* __restrict__ ktag, int k0, int Lk, int has_mask, int window,
-                                            float sl2, int t4) {
-  constexpr int BK = NT * 8;
-  // mask (the scale to log2 units is applied in the max and the exponent:
-  // x -> x sl2 is monotonic, so the row max of the scaled scores is the
-  // scaled max, and no pass over S only to scale it)
-  if (!tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask)) {
+                                            float (&ls)[MT][2], const RowRange (&qr)[MT][2], bool all,
+                                            const int* __restrict__ ktag, int k0, int Lk, int has_mask, float sl2,
+                                            int t4) {
+  // mask, unless every pair attends (the scale to log2 units is applied in
+  // the max and the exponent: x -> x sl2 is monotonic, so the row max of the
+  // scaled scores is the scaled max, and no pass over S only to scale it)
+  if (!all) {
 #pragma unroll
     for (int j = 0; j < NT; j++) {
 #pragma unroll
@@ -34,8 +33,8 @@ __device__ __forceinline__ void fwd_softmax(float (&s)[MT][NT][4], float (&o)[MT
         const int kt = row_tag(ktag, k0 + j * 8 + 2 * t4 + e, Lk, has_mask);
 #pragma unroll
         for (int m = 0; m < MT; m++) {
-          if (!pair_allowed(qt[m][0], kt, has_mask, window)) s[m][j][e] = NEG_INF;
-          if (!pair_allowed(qt[m][1], kt, has_mask, window)) s[m][j][2 + e] = NEG_INF;
+          s[m][j][e] = row_allows(qr[m][0], kt) ? s[m][j][e] : NEG_INF;
+          s[m][j][2 + e] = row_allows(qr[m][1], kt) ? s[m][j][2 + e] : NEG_INF;
         }
       }
     }
@@ -57,16 +56,16 @@ __device__ __forceinline__ void fwd_softmax(float (&s)[MT][NT][4], float (&o)[MT
     }
     const float n0 = fmaxf(mx[m][0], mx0 * sl2), n1 = fmaxf(mx[m][1], mx1 * sl2);
     const float u0 = n0 == NEG_INF ? 0.0f : n0, u1 = n1 == NEG_INF ? 0.0f : n1;
-    const float a0 = exp2f(mx[m][0] - u0), a1 = exp2f(mx[m][1] - u1);
+    const float a0 = ex2(mx[m][0] - u0), a1 = ex2(mx[m][1] - u1);
     mx[m][0] = n0;
     mx[m][1] = n1;
     float sum0 = 0.0f, sum1 = 0.0f;
 #pragma unroll
     for (int j = 0; j < NT; j++) {
-      s[m][j][0] = exp2f(s[m][j][0] * sl2 - u0);
-      s[m][j][1] = exp2f(s[m][j][1] * sl2 - u0);
-      s[m][j][2] = exp2f(s[m][j][2] * sl2 - u1);
-      s[m][j][3] = exp2f(s[m][j][3] * sl2 - u1);
+      s[m][j][0] = ex2(s[m][j][0] * sl2 - u0);
+      s[m][j][1] = ex2(s[m][j][1] * sl2 - u0);
+      s[m][j][2] = ex2(s[m][j][2] * sl2 - u1);
+      s[m][j][3] = ex2(s[m][j][3] * sl2 - u1);
       sum0 += s[m][j][0] + s[m][j][1];
       sum1 += s[m][j][2] + s[m][j][3];
     }
@@ -143,16 +142,17 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   const KvWalk<D, LD, BK> walk{K, V, sK, sV, ktag, qs, b, h, H, Lk, split_hi(Lk, BK, split, splits), has_mask, window};
 
   load_tile<D, LD, BQ>(sQ, Q, b, h, q0, Lq, H);
-  int cur = walk.start(kt_lo);
+  bool all;
+  int cur = walk.start(kt_lo, all);
 
   // row tile m of this warp: rows w0 + 16 m .. + 16; this thread's rows
   // w0 + 16 m + g and + 8
   const int w0 = warp * 16 * MT;
-  int qt[MT][2];
+  RowRange qr[MT][2];
 #pragma unroll
   for (int m = 0; m < MT; m++) {
-    qt[m][0] = row_tag(qtag, q0 + w0 + 16 * m + g, Lq, has_mask);
-    qt[m][1] = row_tag(qtag, q0 + w0 + 16 * m + g + 8, Lq, has_mask);
+    qr[m][0] = row_range(row_tag(qtag, q0 + w0 + 16 * m + g, Lq, has_mask), has_mask, window);
+    qr[m][1] = row_range(row_tag(qtag, q0 + w0 + 16 * m + g + 8, Lq, has_mask), has_mask, window);
   }
   float o[MT][ND][4];
   zero_mt(o);
@@ -163,7 +163,8 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   bool qf_loaded = false;
 
   for (int it = 0; cur < walk.hi; it++) {
-    const int nxt = walk.step(cur, it);
+    bool nxt_all;
+    const int nxt = walk.step(cur, it, nxt_all);
     if constexpr (C::Q_IN_REGS) {
       if (!qf_loaded) {
 #pragma unroll
@@ -192,11 +193,12 @@ __device__ void flash_fwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
         mma_abt<MT, NT, LD>(s, a, cK, kk, lane);
       }
     }
-    fwd_softmax<MT, NT, ND>(s, o, mx, ls, qt, qs, ktag, k0, Lk, has_mask, window, sl2, t4);
+    fwd_softmax<MT, NT, ND>(s, o, mx, ls, qr, all, ktag, k0, Lk, has_mask, sl2, t4);
     // O += P V
     mma_pb<D, MT, NT, LD>(o, s, cV, lane);
     __syncthreads();  // this buffer is refilled two tiles on
     cur = nxt;
+    all = nxt_all;
   }
   cp_async_wait<0>();
 

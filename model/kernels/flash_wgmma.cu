@@ -57,16 +57,19 @@ __device__ void flash_fwd_wg(const bf16* __restrict__ Q, const bf16* __restrict_
                                     window};
 
   load_tile_cm<D, BQ>(sQ, Q, b, h, q0, Lq, H);
-  int cur = walk.start(kt_lo);
+  bool all;
+  int cur = walk.start(kt_lo, all);
 
   const int w0 = warp * 16;
-  const int qt[1][2] = {{row_tag(qtag, q0 + w0 + g, Lq, has_mask), row_tag(qtag, q0 + w0 + g + 8, Lq, has_mask)}};
+  const RowRange qr[1][2] = {{row_range(row_tag(qtag, q0 + w0 + g, Lq, has_mask), has_mask, window),
+                              row_range(row_tag(qtag, q0 + w0 + g + 8, Lq, has_mask), has_mask, window)}};
   float o[1][ND][4];
   zero_mt(o);
   float mx[1][2] = {{NEG_INF, NEG_INF}}, ls[1][2] = {{0.0f, 0.0f}};
 
   for (int it = 0; cur < walk.hi; it++) {
-    const int nxt = walk.step(cur, it);
+    bool nxt_all;
+    const int nxt = walk.step(cur, it, nxt_all);
     const bf16* cK = walk.k(it);
     const bf16* cV = walk.v(it);
 
@@ -78,7 +81,7 @@ __device__ void flash_fwd_wg(const bf16* __restrict__ Q, const bf16* __restrict_
     wg_commit();
     wg_wait<0>();
     wg_hold(s[0]);
-    fwd_softmax<1, NT, ND>(s, o, mx, ls, qt, qs, ktag, cur * BK, Lk, has_mask, window, sl2, t4);
+    fwd_softmax<1, NT, ND>(s, o, mx, ls, qr, all, ktag, cur * BK, Lk, has_mask, sl2, t4);
     // O += P V
     uint32_t pa[NT / 2][4];
     pack_p<NT>(pa, s[0]);
@@ -91,6 +94,7 @@ __device__ void flash_fwd_wg(const bf16* __restrict__ Q, const bf16* __restrict_
     wg_hold(o[0]);
     __syncthreads();  // this buffer is refilled two tiles on
     cur = nxt;
+    all = nxt_all;
   }
   cp_async_wait<0>();
 
@@ -128,7 +132,8 @@ __device__ void flash_bwd_wg(const bf16* __restrict__ Q, const bf16* __restrict_
 
   load_tile_cm<D, BK>(sK, K, b, h, k0, Lk, H);
   load_tile_cm<D, BK>(sV, V, b, h, k0, Lk, H);
-  int cur = walk.start();
+  bool all;
+  int cur = walk.start(all);
 
   const int r0 = warp * 16 + g;  // this thread's keys r0 and r0 + 8 of the tile
   const int kt0 = row_tag(ktag, k0 + r0, Lk, has_mask), kt1 = row_tag(ktag, k0 + r0 + 8, Lk, has_mask);
@@ -137,7 +142,8 @@ __device__ void flash_bwd_wg(const bf16* __restrict__ Q, const bf16* __restrict_
   zero(dv);
 
   for (int it = 0; cur < walk.ntiles; it++) {
-    const int nxt = walk.step(cur, it);
+    bool nxt_all;
+    const int nxt = walk.step(cur, it, nxt_all);
     const auto [cQ, cdO, clse, cdv] = walk.tile(it);
     const int q0 = cur * BQ;
 
@@ -153,7 +159,6 @@ __device__ void flash_bwd_wg(const bf16* __restrict__ Q, const bf16* __restrict_
     wg_wait<0>();
     wg_hold(st);
     wg_hold(dp);
-    const bool all = tiles_all_attend(tile_summary(qtag, q0, BQ, Lq, has_mask), ks, window, has_mask);
     bwd_p_ds<NQ>(st, dp, clse, cdv, all, qtag, q0, Lq, kt0, kt1, has_mask, window, sl2, scale, t4);
     // dV += P^T dO, dK += dS^T Q
     uint32_t pa[NQ / 2][4], sa[NQ / 2][4];
@@ -173,6 +178,7 @@ __device__ void flash_bwd_wg(const bf16* __restrict__ Q, const bf16* __restrict_
     wg_hold(dk);
     __syncthreads();  // this Q/dO buffer is refilled two tiles on
     cur = nxt;
+    all = nxt_all;
   }
   cp_async_wait<0>();
 
@@ -207,17 +213,19 @@ __device__ void flash_bwd_dq_wg(const bf16* __restrict__ Q, const bf16* __restri
 
   load_tile_cm<D, BQ>(sQ, Q, b, h, q0, Lq, H);
   load_tile_cm<D, BQ>(sdO, dO, b, h, q0, Lq, H);
-  int cur = walk.start(0);
+  bool all;
+  int cur = walk.start(0, all);
 
   const int w0 = warp * 16;
-  int qt[1][2];
+  RowRange qr[1][2];
   float lse[1][2], dd[1][2];
-  dq_rows<1>(qt, lse, dd, qtag, LSE, Dv, b, h, H, Lq, q0 + w0 + g, has_mask);
+  dq_rows<1>(qr, lse, dd, qtag, LSE, Dv, b, h, H, Lq, q0 + w0 + g, has_mask, window);
   float dq[1][ND][4];
   zero_mt(dq);
 
   for (int it = 0; cur < walk.hi; it++) {
-    const int nxt = walk.step(cur, it);
+    bool nxt_all;
+    const int nxt = walk.step(cur, it, nxt_all);
     const bf16* cK = walk.k(it);
     const bf16* cV = walk.v(it);
     const int k0 = cur * BK;
@@ -234,8 +242,7 @@ __device__ void flash_bwd_dq_wg(const bf16* __restrict__ Q, const bf16* __restri
     wg_wait<0>();
     wg_hold(s[0]);
     wg_hold(dp[0]);
-    const bool all = tiles_all_attend(qs, tile_summary(ktag, k0, BK, Lk, has_mask), window, has_mask);
-    dq_ds<1, NT>(s, dp, qt, lse, dd, all, ktag, k0, Lk, has_mask, window, sl2, scale, t4);
+    dq_ds<1, NT>(s, dp, qr, lse, dd, all, ktag, k0, Lk, has_mask, sl2, scale, t4);
     // dQ += dS K
     uint32_t sa[NT / 2][4];
     pack_p<NT>(sa, s[0]);
@@ -248,6 +255,7 @@ __device__ void flash_bwd_dq_wg(const bf16* __restrict__ Q, const bf16* __restri
     wg_hold(dq[0]);
     __syncthreads();  // this buffer is refilled two tiles on
     cur = nxt;
+    all = nxt_all;
   }
   cp_async_wait<0>();
 

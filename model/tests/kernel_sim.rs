@@ -9,11 +9,12 @@
 //! bit for bit. A harness is C++, built here with the host's `c++`
 //! (scripts/test.sh installs g++ where it is missing).
 //!
-//! The simulator must be able to fail: five known bugs planted in a copy of
+//! The simulator must be able to fail: six known bugs planted in a copy of
 //! the kernels (a missing `__syncthreads` before a shared buffer is refilled,
 //! the wrong row tile's A fragment in an MMA, a missing one before the
-//! atomic dQ reads dS, wgmma's scores read before its wait, and a
-//! transposed operand read as K-major) must each
+//! atomic dQ reads dS, wgmma's scores read before its wait, a
+//! transposed operand read as K-major, and a key's mask range one tag too
+//! wide) must each
 //! make the flash harness report failures in the kernels they reach, and
 //! only there.
 
@@ -87,9 +88,11 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
         }
     }
     assert!(text.contains("fwd_mt2k32_d128 late"), "the 32-key D = 128 forward did not run");
-    // 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes (the
+    // the element mask's tag ranges against the rule, every pair of tags
+    assert!(text.lines().any(|l| l.starts_with("ok mask ranges: 14824 pairs")), "no mask-range row:\n{text}");
+    // and 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes (the
     // wgmma kernels at 64 and 128 only)
-    assert_eq!(rows(&text, "ok "), 496, "the harness's cases give 496 rows:\n{text}");
+    assert_eq!(rows(&text, "ok "), 497, "the harness's cases give 497 rows:\n{text}");
 }
 
 #[test]
@@ -174,6 +177,17 @@ fn the_warp_simulator_catches_planted_kernel_bugs() {
             "wgmma_rs_t<D>(dv, pa[kq], desc_k<D>(cdO, kq), 1);",
             &["bwd_wg_d64", "bwd_wg_d64 late"][..],
             "bwd_dq_wg_d64 ",
+        ),
+        // a noisy key's column range admits the clean query of its own block:
+        // the exhaustive mask check and the key-tile backward fail, the
+        // forward (row ranges) does not
+        (
+            "noisy_key_range",
+            "flash_common.cuh",
+            "if (kt & 1) return {kt, kt, -2};",
+            "if (kt & 1) return {kt - 1, kt, -2};",
+            &["mask ranges", "bwd atomic_d16"][..],
+            "fwd_d64 ",
         ),
     ];
     for (name, file, old, new, must_fail, spared) in bugs {

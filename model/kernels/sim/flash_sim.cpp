@@ -339,8 +339,34 @@ void cases(bool quick) {
 
 }  // namespace
 
+// The kernels' per-element mask (row_range / row_allows for a query row,
+// col_range / col_allows for a key column) against the rule above for every
+// pair of tags from -1 (past L) to 41 at windows from -1 to past every block
+// distance; unmasked, where row_tag gives every token tag 0 (-1 past L), for
+// those two
+void mask_ranges() {
+  int bad = 0, pairs = 0;
+  for (int has_mask = 0; has_mask < 2; has_mask++)
+    for (int w : {-1, 0, 1, 2, 3, 7, 20, 2147483647})
+      for (int qt = -1; qt < (has_mask ? 42 : 1); qt++)
+        for (int kt = -1; kt < (has_mask ? 42 : 1); kt++) {
+          const bool want = qt >= 0 && kt >= 0 && (!has_mask || (w >= 0 && allowed(qt, kt, w)));
+          const bool by_row = row_allows(row_range(qt, has_mask, w), kt);
+          const bool by_col = col_allows(col_range(kt, has_mask, w), qt);
+          if (by_row != want || by_col != want) {
+            if (bad++ < 5)
+              printf("mask mismatch: qt %d kt %d w %d has_mask %d: rule %d, row range %d, column range %d\n", qt, kt,
+                     w, has_mask, want, by_row, by_col);
+          }
+          pairs++;
+        }
+  printf("%s mask ranges: %d pairs, %d mismatches\n", bad ? "FAIL" : "ok", pairs, bad);
+  if (bad) failures++;
+}
+
 int main(int argc, char** argv) {
   const bool quick = argc > 1 && std::string(argv[1]) == "--quick";
+  mask_ranges();
   // every case at the head widths the presets run (small and the study 64,
   // wan5b 128), the first at 16 and 32
   cases<16>(true);

@@ -698,6 +698,11 @@ inline void wg_fence() {
   sim::my_wg(t).fenced[t] = true;
 }
 inline void wg_fence_proxy_async() {}
+// ex2.approx.ftz.f32: subnormal inputs and results flushed to zero
+inline float ex2(float x) {
+  const float y = exp2f(std::fpclassify(x) == FP_SUBNORMAL ? 0.0f : x);
+  return std::fpclassify(y) == FP_SUBNORMAL ? 0.0f : y;
+}
 template <int N>
 inline void wgmma_ss(float (&d)[N / 8][4], uint64_t da, uint64_t db, int scale_d) {
   sim::wgmma(&d[0][0], N, da, nullptr, db, false, scale_d);
