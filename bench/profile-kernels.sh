@@ -34,7 +34,7 @@
 #   kernels, and timed), then the wan5b 4-layer bench with it beside the
 #   default, only if every row passed.
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 wgmma layouts"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 wgmma flash stalls layouts"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -112,6 +112,26 @@ for what in ${NF_NCU:-gen train}; do
             --json "$S/wgmma-$v.json" && grep -E "^\| wan5b" "$S/wgmma-$v.txt" | sed "s/^/wgmma $v: /" >> "$S/summary.txt"
         done
       fi; unset NF_FLASH_WGMMA ;;
+    # every flash kernel of one wan5b 4-layer step (B = 4), by name: what the
+    # attention costs in the step, without the rest of the step's kernels
+    flash) run ncu-flash 150 "${PROF[@]}" -k regex:nf_flash -o "$REP/flash" "$W" bench --preset wan5b --layers 4 \
+      --batch 4 --warmup 0 --steps 1 && export_raw flash 1 ;;
+    # why the flash kernels run at half flex attention's speed in the wan5b 4-layer
+    # step (call [23]: the wgmma ones no faster than mma.sync): Nsight Compute's
+    # full set (throughputs, occupancy, warp stall reasons, source counters) on
+    # the step's first 2 forward and first 8 backward flash launches, mma.sync
+    # and wgmma; the details page (text) per variant
+    stalls) for v in ${NF_STALLS_VARIANTS:-mma wgmma}; do
+      if [ "$v" = wgmma ]; then export NF_FLASH_WGMMA=1; else unset NF_FLASH_WGMMA; fi
+      for k in fwd:2 bwd:8; do
+        run "stalls-$v-${k%:*}" 150 "$NCU" --set full --import-source no -k "regex:nf_flash_${k%:*}" \
+          --launch-count "${k#*:}" -f -o "$REP/stalls-$v-${k%:*}" "$W" bench --preset wan5b --layers 4 --batch 4 \
+          --warmup 0 --steps 1 &&
+          "$NCU" --import "$REP/stalls-$v-${k%:*}.ncu-rep" --page details > "$S/stalls-$v-${k%:*}-details.txt" 2>&1
+        grep -E "^  nf_flash|Duration|Compute \(SM\) Throughput|Memory Throughput|Achieved Occupancy|Registers Per|Issue Slots Busy|No Eligible" \
+          "$S/stalls-$v-${k%:*}-details.txt" | head -60 >> "$S/summary.txt"; save
+      done
+    done; unset NF_FLASH_WGMMA ;;
     # candle's strided-launch layouts (dims and strides) from its content-keyed
     # cache (vendored candle, the default) against an upload per launch
     # (NF_LAYOUT_PARAMS=upload, stock candle): the host-bound steps first (the
