@@ -8,7 +8,7 @@
 //! deterministic backward on Hopper's warpgroup MMA against mma.sync).
 //! Every one is on by default but `atomic_dq` (GPU runs are bit-identical
 //! by default), `flash_mt2` (slower than one tile a warp on an H200) and
-//! `flash_wgmma` (not yet run on a GPU), and each run prints and records
+//! `flash_wgmma` (correct on the card, no faster), and each run prints and records
 //! the values it ran with (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
@@ -61,8 +61,10 @@ pub struct KernelConfig {
     /// (`model/kernels/flash_wgmma.cu`, sm_90a: wgmma reads its shared-memory
     /// operands once for the block's 4 warps), where the 64-query (64-key)
     /// kernels would run (not with `flash_mt2`'s taller tiles, nor with
-    /// `atomic_dq`). Off by default: checked on the CPU's warp simulator
-    /// only, not yet on a GPU.
+    /// `atomic_dq`). Off by default: on the card its bits equal the mma.sync
+    /// kernels' and its step is no faster (wan5b 4 layers: 281.0 against
+    /// 282.9 ms on an H200, call \[23\]; 287.7 against 280.8 on an H100
+    /// once the kernels' shared code was cut, call \[26\]).
     pub flash_wgmma: bool,
 }
 
