@@ -12,6 +12,24 @@ struct FwdCfg {
   static constexpr bool Q_IN_REGS = MT == 1 || D <= 64;
 };
 
+// The max (MAX) or sum of this thread's 2 NT values of one row of a
+// 16 x 8 NT accumulator tile (e = 0: row g, elements 0 and 1 of each 8-key
+// tile; e = 2: row g + 8) as a pairwise tree, log2(2 NT) deep: the loop's
+// running max and sum were chains of 16 dependent adds or maxima a row a
+// key tile, in kernels that wait on such latencies (call [26]).
+template <bool MAX, int NT>
+__device__ __forceinline__ float row_reduce(const float (&s)[NT][4], int e) {
+  static_assert((NT & (NT - 1)) == 0, "a power-of-two number of 8-key tiles");
+  float v[NT];
+#pragma unroll
+  for (int j = 0; j < NT; j++) v[j] = MAX ? fmaxf(s[j][e], s[j][e + 1]) : s[j][e] + s[j][e + 1];
+#pragma unroll
+  for (int w = NT / 2; w > 0; w /= 2)
+#pragma unroll
+    for (int j = 0; j < w; j++) v[j] = MAX ? fmaxf(v[j], v[j + w]) : v[j] + v[j + w];
+  return v[0];
+}
+
 // One key tile's scores S (MT 16-row tiles of 16 x BK, the mma.sync
 // accumulator layout) masked and folded into the online softmax: the row
 // maxima mx and sums ls (log2 units) updated, O rescaled, S replaced by
@@ -43,12 +61,7 @@ __device__ __forceinline__ void fwd_softmax(float (&s)[MT][NT][4], float (&o)[MT
   // g + 8: s[.][.][2..3]; 4 lanes per row)
 #pragma unroll
   for (int m = 0; m < MT; m++) {
-    float mx0 = NEG_INF, mx1 = NEG_INF;
-#pragma unroll
-    for (int j = 0; j < NT; j++) {
-      mx0 = fmaxf(mx0, fmaxf(s[m][j][0], s[m][j][1]));
-      mx1 = fmaxf(mx1, fmaxf(s[m][j][2], s[m][j][3]));
-    }
+    float mx0 = row_reduce<true, NT>(s[m], 0), mx1 = row_reduce<true, NT>(s[m], 2);
 #pragma unroll
     for (int x = 1; x < 4; x <<= 1) {
       mx0 = fmaxf(mx0, __shfl_xor_sync(0xffffffff, mx0, x));
@@ -59,18 +72,15 @@ __device__ __forceinline__ void fwd_softmax(float (&s)[MT][NT][4], float (&o)[MT
     const float a0 = ex2(mx[m][0] - u0), a1 = ex2(mx[m][1] - u1);
     mx[m][0] = n0;
     mx[m][1] = n1;
-    float sum0 = 0.0f, sum1 = 0.0f;
 #pragma unroll
     for (int j = 0; j < NT; j++) {
       s[m][j][0] = ex2(s[m][j][0] * sl2 - u0);
       s[m][j][1] = ex2(s[m][j][1] * sl2 - u0);
       s[m][j][2] = ex2(s[m][j][2] * sl2 - u1);
       s[m][j][3] = ex2(s[m][j][3] * sl2 - u1);
-      sum0 += s[m][j][0] + s[m][j][1];
-      sum1 += s[m][j][2] + s[m][j][3];
     }
-    ls[m][0] = ls[m][0] * a0 + sum0;
-    ls[m][1] = ls[m][1] * a1 + sum1;
+    ls[m][0] = ls[m][0] * a0 + row_reduce<false, NT>(s[m], 0);
+    ls[m][1] = ls[m][1] * a1 + row_reduce<false, NT>(s[m], 2);
 #pragma unroll
     for (int j = 0; j < ND; j++) {
       o[m][j][0] *= a0;
