@@ -14,6 +14,15 @@
 # at its deadline keeps every evaluation it finished. $OUT gets results.jsonl,
 # the summary and the logs, packed after each arm.
 #
+# An arm's checkpoints stay on the machine (an arm's state, ~455 MB, cannot
+# come back through the device tool's 64 MiB): an arm finishes only within
+# one lease, calls chained on the one warm machine (each call within its
+# 30 s idle release of the last, 30 minutes held at most). A call on a
+# fresh machine retrains every unfinished arm from step 0 (call [25]
+# added one evaluation in 545 s). So give the study a session's whole
+# device budget as one chain, the first call on a fresh machine, with
+# NF_STUDY_MAX_JOBS=4 (five arms at once were too slow to finish one).
+#
 #   bench/pack-gpu.sh; device run (carry .gpu): OUT=DIR NF_DEADLINE=540 bash bench/study-gpu.sh
 set -u
 R=${OUT:?set OUT}
