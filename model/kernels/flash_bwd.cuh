@@ -52,19 +52,7 @@ struct QWalk {
   int b, h, H, Lq, ntiles, has_mask, window;
 
   __device__ __forceinline__ int next(int qt, bool& all) const {
-    for (; qt < ntiles; qt++) {
-      if (!has_mask) {
-        all = ks.complete && (qt + 1) * BQ <= Lq;
-        return qt;
-      }
-      const TileSum qs = tile_summary(qtag, qt * BQ, BQ, Lq, has_mask);
-      if (tiles_may_attend(qs, ks, window)) {
-        all = tiles_all_attend(qs, ks, window, has_mask);
-        return qt;
-      }
-    }
-    all = false;
-    return qt;
+    return walk_next<false>(qt, ntiles, ks, qtag, BQ, Lq, has_mask, window, all);
   }
   __device__ __forceinline__ void load(int qt, int buf) const {
     if constexpr (CM) {

@@ -263,6 +263,28 @@ __device__ __forceinline__ int row_tag(const int* tag, int r, int L, int has_mas
 // and in `all` whether every row of the walk's own tile attends every row of
 // that one (the tile test's summary taken once a tile: the element mask is
 // skipped where it holds).
+// The first tile from t on (of `rows` rows each, up to end) that may attend
+// or be attended by the walk's own tile (`own`: the query tile when
+// OWN_IS_QUERY, else the key tile), with `all` set: the walks' `next`.
+template <bool OWN_IS_QUERY>
+__device__ __forceinline__ int walk_next(int t, int end, const TileSum& own, const int* __restrict__ tag, int rows,
+                                         int L, int has_mask, int window, bool& all) {
+  for (; t < end; t++) {
+    if (!has_mask) {
+      all = own.complete && (t + 1) * rows <= L;
+      return t;
+    }
+    const TileSum other = tile_summary(tag, t * rows, rows, L, has_mask);
+    const TileSum& q = OWN_IS_QUERY ? own : other;
+    const TileSum& k = OWN_IS_QUERY ? other : own;
+    if (tiles_may_attend(q, k, window)) {
+      all = tiles_all_attend(q, k, window, has_mask);
+      return t;
+    }
+  }
+  all = false;
+  return t;
+}
 template <class Walk>
 __device__ __forceinline__ int walk_start(const Walk& w, int from, int end, bool& all) {
   const int cur = w.next(from, all);
@@ -307,19 +329,7 @@ struct KvWalk {
   int b, h, H, Lk, hi, has_mask, window;
 
   __device__ __forceinline__ int next(int kt, bool& all) const {
-    for (; kt < hi; kt++) {
-      if (!has_mask) {
-        all = qs.complete && (kt + 1) * BK <= Lk;
-        return kt;
-      }
-      const TileSum ks = tile_summary(ktag, kt * BK, BK, Lk, has_mask);
-      if (tiles_may_attend(qs, ks, window)) {
-        all = tiles_all_attend(qs, ks, window, has_mask);
-        return kt;
-      }
-    }
-    all = false;
-    return kt;
+    return walk_next<true>(kt, hi, qs, ktag, BK, Lk, has_mask, window, all);
   }
   __device__ __forceinline__ void load(int kt, int buf) const {
     if constexpr (CM) {
