@@ -55,7 +55,7 @@ __device__ __forceinline__ void cp_async_wait() { asm volatile("cp.async.wait_gr
 __device__ __forceinline__ void wg_fence_proxy_async() { asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory"); }
 // 2^x, one MUFU.EX2, subnormal results flushed to zero: exp2f's handling of
 // them (a compare and two multiplies an element) was 96 of the forward's
-// ~830 instructions a key tile (call [23]); a probability under 2^-126 of
+// ~830 instructions a key tile (call [24]); a probability under 2^-126 of
 // the row maximum's adds nothing to the f32 sums or to bf16 P
 __device__ __forceinline__ float ex2(float x) {
   float y;
@@ -108,28 +108,20 @@ __device__ __forceinline__ uint32_t pack_bf16(float lo, float hi) {
 // + k THREADS / (D / 8): one pointer and one row test per thread, then a
 // fixed stride per copy (a loop over flat indices with their divisions and
 // 64-bit offsets was 400 of the forward's 1 230 instructions a key tile,
-// call [23]).
+// call [24]).
 template <int D, int LD, int ROWS, int THREADS = NTHREADS>
 __device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
   constexpr int VEC = D / 8;
-  if constexpr (THREADS % VEC == 0 && (ROWS * VEC) % THREADS == 0) {
-    constexpr int STEP = THREADS / VEC, PASSES = ROWS * VEC / THREADS;
-    const int r = threadIdx.x / VEC, c = threadIdx.x % VEC;
-    const size_t pitch = (size_t)H * D;
-    const bf16* s = src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8;
-    bf16* d = dst + r * LD + c * 8;
+  static_assert(THREADS % VEC == 0 && (ROWS * VEC) % THREADS == 0, "whole passes of the block over the tile");
+  constexpr int STEP = THREADS / VEC, PASSES = ROWS * VEC / THREADS;
+  const int r = threadIdx.x / VEC, c = threadIdx.x % VEC;
+  const size_t pitch = (size_t)H * D;
+  const bf16* s = src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8;
+  bf16* d = dst + r * LD + c * 8;
 #pragma unroll
-    for (int p = 0; p < PASSES; p++) {
-      const bool ok = r0 + r + p * STEP < L;
-      cp_async16(d + p * STEP * LD, ok ? s + p * STEP * pitch : src, ok);
-    }
-  } else {
-    for (int i = threadIdx.x; i < ROWS * VEC; i += THREADS) {
-      int r = i / VEC, c = i % VEC;
-      bool ok = r0 + r < L;
-      const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
-      cp_async16(dst + r * LD + c * 8, s, ok);
-    }
+  for (int p = 0; p < PASSES; p++) {
+    const bool ok = r0 + r + p * STEP < L;
+    cp_async16(d + p * STEP * LD, ok ? s + p * STEP * pitch : src, ok);
   }
 }
 
@@ -143,23 +135,15 @@ __device__ __forceinline__ void load_tile(bf16* dst, const bf16* src, int b, int
 template <int D, int ROWS>
 __device__ __forceinline__ void load_tile_cm(bf16* dst, const bf16* src, int b, int h, int r0, int L, int H) {
   constexpr int VEC = D / 8;
-  if constexpr (NTHREADS % D == 0 && (ROWS * VEC) % NTHREADS == 0) {
-    constexpr int STEP = 8 * NTHREADS / D, PASSES = ROWS * VEC / NTHREADS;
-    const int t = threadIdx.x, r = (t / D) * 8 + t % 8, c = (t / 8) % VEC;
-    const size_t pitch = (size_t)H * D;
-    const bf16* s = src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8;
+  static_assert(NTHREADS % D == 0 && (ROWS * VEC) % NTHREADS == 0, "whole passes of the block over the tile");
+  constexpr int STEP = 8 * NTHREADS / D, PASSES = ROWS * VEC / NTHREADS;
+  const int t = threadIdx.x, r = (t / D) * 8 + t % 8, c = (t / 8) % VEC;
+  const size_t pitch = (size_t)H * D;
+  const bf16* s = src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8;
 #pragma unroll
-    for (int p = 0; p < PASSES; p++) {
-      const bool ok = r0 + r + p * STEP < L;
-      cp_async16(dst + 8 * (t + p * NTHREADS), ok ? s + p * STEP * pitch : src, ok);
-    }
-  } else {
-    for (int i = threadIdx.x; i < ROWS * VEC; i += NTHREADS) {
-      const int r = (i / D) * 8 + i % 8, c = (i / 8) % VEC;
-      const bool ok = r0 + r < L;
-      const bf16* s = ok ? src + ((size_t)(b * L + r0 + r) * H + h) * D + c * 8 : src;
-      cp_async16(dst + 8 * i, s, ok);
-    }
+  for (int p = 0; p < PASSES; p++) {
+    const bool ok = r0 + r + p * STEP < L;
+    cp_async16(dst + 8 * (t + p * NTHREADS), ok ? s + p * STEP * pitch : src, ok);
   }
 }
 
@@ -169,7 +153,7 @@ __device__ __forceinline__ void load_tile_cm(bf16* dst, const bf16* src, int b, 
 // b - w .. b; a noisy one those of b - w .. b - 1 and the noisy keys of its
 // own block. Per element the kernels test ranges of tags (a branchy
 // evaluation of these rules was 960 of the forward's instructions on a key
-// tile the mask cuts, call [23]):
+// tile the mask cuts, call [24]):
 // - a query row's: the clean keys (even tags) in [lo, hi], and the noisy tag sp;
 // - a key column's (the key-tile backward's): the queries in [lo, hi] but ex.
 struct RowRange {
@@ -255,14 +239,6 @@ __device__ __forceinline__ int row_tag(const int* tag, int r, int L, int has_mas
 }
 
 // ---------------------------------------------------------------- double-buffered tile walks
-// A walk (KvWalk, QWalk) over the tiles [from, end) its `next` keeps, each
-// loaded by its `load(tile, buffer)` into one of two shared buffers. start:
-// the first tile's load started (with the caller's own loads, one group);
-// step, iteration `it` on tile `cur`: the next tile's load started into the
-// other buffer, this one's waited for; each returns the tile it moved to,
-// and in `all` whether every row of the walk's own tile attends every row of
-// that one (the tile test's summary taken once a tile: the element mask is
-// skipped where it holds).
 // The first tile from t on (of `rows` rows each, up to end) that may attend
 // or be attended by the walk's own tile (`own`: the query tile when
 // OWN_IS_QUERY, else the key tile), with `all` set: the walks' `next`.
@@ -285,6 +261,14 @@ __device__ __forceinline__ int walk_next(int t, int end, const TileSum& own, con
   all = false;
   return t;
 }
+// A walk (KvWalk, QWalk) over the tiles [from, end) its `next` keeps, each
+// loaded by its `load(tile, buffer)` into one of two shared buffers. start:
+// the first tile's load started (with the caller's own loads, one group);
+// step, iteration `it` on tile `cur`: the next tile's load started into the
+// other buffer, this one's waited for; each returns the tile it moved to,
+// and in `all` whether every row of the walk's own tile attends every row of
+// that one (the tile test's summary taken once a tile: the element mask is
+// skipped where it holds).
 template <class Walk>
 __device__ __forceinline__ int walk_start(const Walk& w, int from, int end, bool& all) {
   const int cur = w.next(from, all);
