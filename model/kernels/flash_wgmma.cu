@@ -35,6 +35,23 @@ struct WgFwdCfg {
   static constexpr int SMEM = (BQ + 4 * BK) * D * 2;  // Q, 2 x (K, V), unpadded
 };
 
+// acc (the warpgroup's 64 x D) += P B: P this warp's 16 rows of NT 8-column
+// tiles in the accumulator layout (the scores, or dS), packed to bf16 A
+// fragments in registers; B a 8 NT x D tile in shared memory read MN-major;
+// one batch, waited for. The forward's O += P V and the dQ kernel's dQ += dS K.
+template <int NT, int D>
+__device__ __forceinline__ void wg_acc_pb(float (&acc)[D / 8][4], const float (&p)[NT][4], const bf16* B) {
+  uint32_t pa[NT / 2][4];
+  pack_p<NT>(pa, p);
+  wg_hold(acc);
+  wg_fence();
+#pragma unroll
+  for (int kk = 0; kk < NT / 2; kk++) wgmma_rs_t<D>(acc, pa[kk], desc_mn<D>(B, kk), 1);
+  wg_commit();
+  wg_wait<0>();
+  wg_hold(acc);
+}
+
 template <int D>
 __device__ void flash_fwd_wg(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                              bf16* __restrict__ O, float* __restrict__ LSE, const int* __restrict__ qtag,
@@ -82,16 +99,7 @@ __device__ void flash_fwd_wg(const bf16* __restrict__ Q, const bf16* __restrict_
     wg_wait<0>();
     wg_hold(s[0]);
     fwd_softmax<1, NT, ND>(s, o, mx, ls, qr, all, ktag, cur * BK, Lk, has_mask, sl2, t4);
-    // O += P V
-    uint32_t pa[NT / 2][4];
-    pack_p<NT>(pa, s[0]);
-    wg_hold(o[0]);
-    wg_fence();
-#pragma unroll
-    for (int kk = 0; kk < NT / 2; kk++) wgmma_rs_t<D>(o[0], pa[kk], desc_mn<D>(cV, kk), 1);
-    wg_commit();
-    wg_wait<0>();
-    wg_hold(o[0]);
+    wg_acc_pb<NT, D>(o[0], s[0], cV);  // O += P V
     __syncthreads();  // this buffer is refilled two tiles on
     cur = nxt;
     all = nxt_all;
@@ -243,16 +251,7 @@ __device__ void flash_bwd_dq_wg(const bf16* __restrict__ Q, const bf16* __restri
     wg_hold(s[0]);
     wg_hold(dp[0]);
     dq_ds<1, NT>(s, dp, qr, lse, dd, all, ktag, k0, Lk, has_mask, sl2, scale, t4);
-    // dQ += dS K
-    uint32_t sa[NT / 2][4];
-    pack_p<NT>(sa, s[0]);
-    wg_hold(dq[0]);
-    wg_fence();
-#pragma unroll
-    for (int kk = 0; kk < NT / 2; kk++) wgmma_rs_t<D>(dq[0], sa[kk], desc_mn<D>(cK, kk), 1);
-    wg_commit();
-    wg_wait<0>();
-    wg_hold(dq[0]);
+    wg_acc_pb<NT, D>(dq[0], s[0], cK);  // dQ += dS K
     __syncthreads();  // this buffer is refilled two tiles on
     cur = nxt;
     all = nxt_all;
