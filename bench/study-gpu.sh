@@ -22,6 +22,13 @@
 # added one evaluation in 545 s). So give the study a session's whole
 # device budget as one chain, the first call on a fresh machine, with
 # NF_STUDY_MAX_JOBS=4 (five arms at once were too slow to finish one).
+# At the deadline `timeout` sends SIGTERM: the arm in progress checkpoints
+# at the step it reached and exits 6 (rc 6 below; SIGKILL 30 s later if it
+# has not), so the next call of the chain resumes it there. An arm whose
+# first evaluations came from a lost machine trains through them in the
+# same 500-step segments, checkpointing at each (until 2026-12-25 it
+# trained to its first missing evaluation in one segment, checkpointing at
+# its end only: three next-forcing-3 arms lost 1 460 s each that way).
 #
 #   bench/pack-gpu.sh; device run (carry .gpu): OUT=DIR NF_DEADLINE=540 bash bench/study-gpu.sh
 set -u
@@ -69,7 +76,7 @@ echo "MPS: $MPS" | tee -a "$R/summary.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader -l 10 > "$R/logs/gpu.csv" 2>&1 &
 SMI=$!
 t0=$SECONDS
-timeout $((END - SECONDS)) "$C" study --config "$CFG" --prepare > "$R/logs/prepare.txt" 2>&1
+timeout --preserve-status -k 30 $((END - SECONDS)) "$C" study --config "$CFG" --prepare > "$R/logs/prepare.txt" 2>&1
 rc=$?
 echo "prepare: rc $rc after $((SECONDS - t0)) s" | tee -a "$R/summary.txt"
 tail -3 "$R/logs/prepare.txt" >> "$R/summary.txt"
@@ -102,7 +109,7 @@ worker() { # [id]: a worker with an id stops taking arms once $DIR/retire.ID exi
   while [ ! -f "$DIR/retire.${1:-x}" ] && i=$(take) && [ "$i" -lt "${#ARMS[@]}" ] && [ $((END - SECONDS)) -gt 20 ]; do
     read -r f m s <<< "${ARMS[$i]}"
     local t=$SECONDS
-    timeout $((END - SECONDS)) "$C" study --config "$CFG" --fps "$f" --method "$m" --seed "$s" \
+    timeout --preserve-status -k 30 $((END - SECONDS)) "$C" study --config "$CFG" --fps "$f" --method "$m" --seed "$s" \
       > "$R/logs/arm-$f-$m-$s.txt" 2>&1
     echo "arm fps $f $m seed $s: rc $? after $((SECONDS - t)) s" >> "$R/summary.txt"
     save

@@ -68,7 +68,8 @@
 //!   rendezvous address that cannot be bound (the port is taken: the
 //!   message names the address and `--rdzv-port`);
 //! - 6 — the coordinator got SIGTERM/SIGINT: workers were told to checkpoint
-//!   and stop (requeue to resume);
+//!   and stop (requeue to resume); `study` too: its run in progress
+//!   checkpoints at its next step, and the next `study` resumes it there;
 //! - 1 — the coordinator itself failed (e.g. `/dev/urandom` is unreadable).
 
 use std::path::PathBuf;
@@ -255,13 +256,17 @@ fn main() -> ExitCode {
             Cmd::Launch(a) => launch(a).await,
             Cmd::Serve(a) => serve(a).await,
             Cmd::Study { config, summarize, fps, methods, seeds, prepare } => {
+                // SIGTERM (a device call's deadline, `timeout`): the run in
+                // progress checkpoints where it is, and the study exits 6
+                let stop = std::sync::Arc::new(nf_worker::StopFlag::default());
+                nf_coordinator::threads::spawn_preempt_on_signal(stop.clone());
                 tokio::task::spawn_blocking(move || -> anyhow::Result<i32> {
                     let c = nf_coordinator::study::StudyConfig::load(&config)?;
                     if summarize {
                         nf_coordinator::study::summarize(&c)?;
                     } else {
                         let only = nf_coordinator::study::Selection { fps, methods, seeds, prepare };
-                        nf_coordinator::study::run(&c, &only)?;
+                        nf_coordinator::study::run_until(&c, &only, stop)?;
                     }
                     Ok(0)
                 })
@@ -285,6 +290,8 @@ fn main() -> ExitCode {
             eprintln!("coordinator: {e:#}");
             if e.downcast_ref::<Usage>().is_some() {
                 Exit::Usage.code()
+            } else if let Some(t) = e.downcast_ref::<nf_worker::TrainError>() {
+                t.exit().code()
             } else {
                 Exit::Failure.code()
             }

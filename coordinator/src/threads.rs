@@ -30,7 +30,10 @@ pub async fn run(cfg: RunConfig, world: usize) -> i32 {
     }
 }
 
-fn spawn_preempt_on_signal(stop: Arc<StopFlag>) {
+/// SIGTERM / SIGINT → `stop.preempt`: a run checkpoints at its next step
+/// boundary and stops (`launch --cpu`'s rank threads, `coordinator study`).
+/// Needs a tokio runtime.
+pub fn spawn_preempt_on_signal(stop: Arc<StopFlag>) {
     use tokio::signal::unix::{signal, SignalKind};
     for (kind, name) in [(SignalKind::terminate(), "SIGTERM"), (SignalKind::interrupt(), "SIGINT")] {
         let stop = stop.clone();

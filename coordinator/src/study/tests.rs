@@ -322,9 +322,9 @@ fn arms_of(file: &str) -> (StudyConfig, Vec<RunConfig>) {
         .method
         .iter()
         .map(|m| {
-            let mut set = c.set.clone();
-            set.extend(m.set.iter().cloned());
-            RunConfig::load(Some(&c.base), &set).unwrap()
+            let (fps, seed) = (c.fps[0], c.seeds[0]);
+            let (dir, train) = (c.run_dir(fps, &m.name, seed), c.data_dir(fps, "train"));
+            c.arm_run(m, seed, c.steps, &dir, &train, None).unwrap()
         })
         .collect();
     for (m, run) in c.method.iter().zip(&runs) {
@@ -423,4 +423,24 @@ fn a_curve_legend_counts_the_seeds_it_averages() {
     assert_eq!(seeds_label([3, 2, 1].into_iter()), "mean of 1–3 seeds");
     assert_eq!(seeds_label([1, 1].into_iter()), "1 seed");
     assert_eq!(seeds_label(std::iter::empty()), "no runs");
+}
+
+/// The segments of an arm: a fresh arm's, one whose first evaluations were
+/// recorded elsewhere (trained through, not evaluated again), one cut after
+/// a checkpoint, one killed during an evaluation, and a checkpoint past a
+/// step that has no evaluation (an error that says what to remove).
+#[test]
+fn an_arm_trains_in_the_same_segments_whatever_was_recorded() {
+    let steps = [500, 1000, 1500, 2000];
+    let plan = |done: &[u64], at: Option<u64>| arm_plan(&steps, done, at).unwrap();
+    let fresh = vec![(500, true), (1000, true), (1500, true), (2000, true)];
+    assert_eq!(plan(&[], None), fresh);
+    assert_eq!(plan(&[500, 1000, 1500], None), [(500, false), (1000, false), (1500, false), (2000, true)]);
+    assert_eq!(plan(&[500, 1000, 1500], Some(1000)), [(1500, false), (2000, true)]);
+    assert_eq!(plan(&[500], Some(1000)), [(1000, true), (1500, true), (2000, true)]);
+    assert_eq!(plan(&[500, 1000, 1500, 2000], None), []);
+    assert_eq!(plan(&[500, 1000, 1500, 2000], Some(1000)), []);
+    assert_eq!(plan(&[2000], None), [(500, true), (1000, true), (1500, true)], "up to the last missing step only");
+    let e = arm_plan(&steps, &[500], Some(1500)).unwrap_err().to_string();
+    assert!(e.contains("step 1500, is past step 1000, which has no evaluation"), "{e}");
 }

@@ -309,6 +309,13 @@ pub fn latest(root: &Path) -> Option<PathBuf> {
     complete(root).pop().map(|(_, p)| p)
 }
 
+/// The step of [`latest`]: where a resume of `root` starts (a kill between
+/// a checkpoint's rename and the pointer's update leaves it on the one
+/// before).
+pub fn latest_step(root: &Path) -> Option<u64> {
+    parse_step_name(latest(root)?.file_name()?.to_str()?)
+}
+
 /// What `root/latest` says, trimmed, if it is readable.
 pub fn pointer(root: &Path) -> Option<String> {
     fs::read_to_string(root.join("latest")).ok().map(|s| s.trim().to_string())
