@@ -68,26 +68,57 @@ fn steps_of(metrics: &Path) -> Vec<u64> {
         .collect()
 }
 
+/// A study directory with its config and data sets made (as study-gpu.sh's
+/// `--prepare`, so a signal lands in training), its one arm, and the command
+/// that runs that arm.
+struct Study {
+    _tmp: tempfile::TempDir,
+    cfg: std::path::PathBuf,
+    out: std::path::PathBuf,
+    arm: std::path::PathBuf,
+}
+
+impl Study {
+    /// `recorded`: the evaluation steps another machine already recorded.
+    fn prepared(recorded_steps: &[u64]) -> Self {
+        let tmp = tempfile::tempdir().unwrap();
+        let cfg = tmp.path().join("study.toml");
+        std::fs::write(&cfg, study_toml(tmp.path())).unwrap();
+        let out = tmp.path().join("study");
+        std::fs::create_dir_all(&out).unwrap();
+        let lines: String = recorded_steps.iter().map(|&s| recorded(s) + "\n").collect();
+        std::fs::write(out.join("results.jsonl"), lines).unwrap();
+        let arm = out.join("fps50").join("baseline").join("seed0");
+        let s = Study { _tmp: tmp, cfg, out, arm };
+        let prep = s.arm_cmd().arg("--prepare").output().unwrap();
+        assert!(prep.status.success(), "--prepare: {}", String::from_utf8_lossy(&prep.stderr));
+        s
+    }
+
+    fn arm_cmd(&self) -> Command {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_coordinator"));
+        cmd.args(["study", "--config"]).arg(&self.cfg).args(["--fps", "50", "--method", "baseline", "--seed", "0"]);
+        cmd
+    }
+
+    /// The evaluation steps in results.jsonl, sorted.
+    fn evaluated(&self) -> Vec<u64> {
+        let text = std::fs::read_to_string(self.out.join("results.jsonl")).unwrap();
+        let mut steps: Vec<u64> = text
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap())
+            .collect();
+        steps.sort();
+        steps
+    }
+}
+
 #[test]
 fn an_arm_killed_after_its_recorded_evaluations_resumes_from_a_checkpoint() {
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg = tmp.path().join("study.toml");
-    std::fs::write(&cfg, study_toml(tmp.path())).unwrap();
-    let out = tmp.path().join("study");
-    std::fs::create_dir_all(&out).unwrap();
     // every evaluation but the last came from a machine that is gone
-    let lines: String = (1..STEPS / EVERY).map(|i| recorded(i * EVERY) + "\n").collect();
-    std::fs::write(out.join("results.jsonl"), lines).unwrap();
-    let bin = env!("CARGO_BIN_EXE_coordinator");
-    let study = || {
-        let mut cmd = Command::new(bin);
-        cmd.args(["study", "--config"]).arg(&cfg).args(["--fps", "50", "--method", "baseline", "--seed", "0"]);
-        cmd
-    };
-    // the data sets first (as study-gpu.sh's --prepare), so the kill lands in training
-    let prep = study().arg("--prepare").output().unwrap();
-    assert!(prep.status.success(), "--prepare: {}", String::from_utf8_lossy(&prep.stderr));
-    let arm = out.join("fps50").join("baseline").join("seed0");
+    let recorded_steps: Vec<u64> = (1..STEPS / EVERY).map(|i| i * EVERY).collect();
+    let s = Study::prepared(&recorded_steps);
+    let (arm, study) = (&s.arm, || s.arm_cmd());
     let checkpoints = arm.join("checkpoints");
     // the cut: killed once the checkpoint of the second recorded step is written
     let mut child = study().stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
@@ -121,11 +152,8 @@ fn an_arm_killed_after_its_recorded_evaluations_resumes_from_a_checkpoint() {
     );
     assert_eq!(resumed.last(), Some(&STEPS), "{after:?}");
     // and only the missing evaluation was made
-    let text = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
-    let steps: Vec<u64> =
-        text.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap()).collect();
     let want: Vec<u64> = (1..=STEPS / EVERY).map(|i| i * EVERY).collect();
-    assert_eq!(steps, want, "{text}");
+    assert_eq!(s.evaluated(), want);
 }
 
 /// SIGTERM (what `timeout` sends at a device call's deadline): the arm in
@@ -134,19 +162,8 @@ fn an_arm_killed_after_its_recorded_evaluations_resumes_from_a_checkpoint() {
 /// evaluation is lost.
 #[test]
 fn a_study_told_to_stop_checkpoints_where_it_is_and_resumes_there() {
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg = tmp.path().join("study.toml");
-    std::fs::write(&cfg, study_toml(tmp.path())).unwrap();
-    let out = tmp.path().join("study");
-    let bin = env!("CARGO_BIN_EXE_coordinator");
-    let study = || {
-        let mut cmd = Command::new(bin);
-        cmd.args(["study", "--config"]).arg(&cfg).args(["--fps", "50", "--method", "baseline", "--seed", "0"]);
-        cmd
-    };
-    let prep = study().arg("--prepare").output().unwrap();
-    assert!(prep.status.success(), "--prepare: {}", String::from_utf8_lossy(&prep.stderr));
-    let arm = out.join("fps50").join("baseline").join("seed0");
+    let s = Study::prepared(&[]);
+    let (arm, study) = (&s.arm, || s.arm_cmd());
     let mut child = study().stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let t0 = Instant::now();
     // once it has trained past its first evaluation
@@ -171,10 +188,6 @@ fn a_study_told_to_stop_checkpoints_where_it_is_and_resumes_there() {
     assert!(again.status.success(), "resume: {}", String::from_utf8_lossy(&again.stderr));
     let after = steps_of(&arm.join("metrics.jsonl"));
     assert_eq!(after.get(before.len()), Some(&(stopped + 1)), "{after:?}");
-    let text = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
-    let mut steps: Vec<u64> =
-        text.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap()).collect();
-    steps.sort();
     let want: Vec<u64> = (1..=STEPS / EVERY).map(|i| i * EVERY).collect();
-    assert_eq!(steps, want, "{text}");
+    assert_eq!(s.evaluated(), want);
 }
