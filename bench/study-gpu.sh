@@ -8,8 +8,11 @@
 # NF_STUDY_JOBS processes at once
 # on the one GPU (3, then one more while the last one added raised the arms'
 # measured throughput by 7%, up to NF_STUDY_MAX_JOBS = 9), taking whole (fps, method, seed) arms from one queue —
-# frame rates in NF_STUDY_FPS order, so the first calls finish one rate's
-# arms before the next. Results already in bench/results/study-gpu/
+# the methods of NF_STUDY_FIRST (default: the baseline and next-forcing-1,
+# the paper's main comparison) at every frame rate before the others
+# (next-forcing-3, the ablation), frame rates in NF_STUDY_FPS order, so the
+# calls finish the comparison across frame rates first, one rate's arms
+# before the next. Results already in bench/results/study-gpu/
 # results.jsonl are skipped (the study resumes per evaluation); a call cut
 # at its deadline keeps every evaluation it finished. $OUT gets results.jsonl,
 # the summary and the logs, packed after each arm.
@@ -92,11 +95,15 @@ sha256sum "$DIR"/pretrain/backbone.safetensors >> "$R/summary.txt" 2>&1
 mapfile -t ARMS < <(python3 - "$CFG" <<'EOF'
 import sys, tomllib
 c = tomllib.load(open(sys.argv[1], "rb"))
-fps = [float(f) for f in __import__("os").environ.get("NF_STUDY_FPS", "50 12 25").split()]
-for f in [f for f in fps if f in c["fps"]]:
-    for s in c["seeds"]:
-        for m in c["method"]:
-            print(f, m["name"], s)
+env = __import__("os").environ
+fps = [float(f) for f in env.get("NF_STUDY_FPS", "50 12 25").split()]
+first = env.get("NF_STUDY_FIRST", "baseline next-forcing-1").split()
+names = [m["name"] for m in c["method"]]
+for group in ([n for n in names if n in first], [n for n in names if n not in first]):
+    for f in [f for f in fps if f in c["fps"]]:
+        for s in c["seeds"]:
+            for m in group:
+                print(f, m, s)
 EOF
 )
 # one queue of arms for JOBS workers: a free worker takes the next arm, so
