@@ -33,7 +33,8 @@
 # trained to its first missing evaluation in one segment, checkpointing at
 # its end only: three next-forcing-3 arms lost 1 460 s each that way).
 #
-#   bench/pack-gpu.sh; device run (carry .gpu): OUT=DIR NF_DEADLINE=540 bash bench/study-gpu.sh
+#   bench/pack-study-gpu.sh (the kernels of the backbone's build); device run (carry .gpu):
+#   OUT=DIR NF_DEADLINE=555 NF_STUDY_MAX_JOBS=4 bash bench/study-gpu.sh, chained on one warm machine
 set -u
 R=${OUT:?set OUT}
 SP=${NF_TORCH_SITE_PACKAGES:-/opt/torch/.venv/lib/python3.12/site-packages}
