@@ -32,9 +32,10 @@
 #   the wgmma flash kernels (NF_FLASH_WGMMA=1; its own section: the forward
 #   and deterministic backward against the composite and the mma.sync
 #   kernels, and timed), then the wan5b 4-layer bench with it beside the
-#   default, only if every row passed.
+#   default, only if every row passed; k32: the same for the forward and
+#   dQ kernels at Dh 128 with 32-key tiles (NF_FLASH_K32=1).
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 wgmma flash stalls layouts"] bash bench/profile-kernels.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_NCU="device check splits gen train train5b grid atomic mt2 wgmma k32 flash stalls layouts"] bash bench/profile-kernels.sh
 NF_SCRATCH_NAME=ncu; NF_MIN_STEP_S=30
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -46,6 +47,26 @@ export_raw() { # name per
   "$NCU" --import "$REP/$1.ncu-rep" --csv --page raw > "$S/$1-raw.csv" 2> "$S/$1-import.txt"
   python3 bench/summarize_ncu.py "$S/$1-raw.csv" --per "$2" > "$S/$1-table.txt" 2>&1
   head -40 "$S/$1-table.txt" >> "$S/summary.txt"; save
+}
+# A kernel switch ($2=1) checked first (every row of check-kernels, its own
+# section's among them: their labels contain $3), then the wan5b 4-layer
+# bench with it beside the default, only where every row passed. $1: the
+# step's name.
+switch_step() {
+  local v
+  run "check-kernels-$1" 150 env "$2=1" "$W" check-kernels
+  { grep -E "$1|${3%: }|\| NO \||stopped" "$S/check-kernels-$1.txt"
+    echo "$(grep -cE "\| yes \|" "$S/check-kernels-$1.txt") rows pass"; } | sed "s/^/$1 check: /" >> "$S/summary.txt"
+  if grep -qE "\| NO \||stopped" "$S/check-kernels-$1.txt" || ! grep -q "$3" "$S/check-kernels-$1.txt"; then
+    log "$1: a check failed or did not run; no bench"
+    return
+  fi
+  for v in off on; do
+    if [ "$v" = on ]; then export "$2=1"; else unset "$2"; fi
+    run "$1-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
+      --json "$S/$1-$v.json" && grep -E "^\| wan5b" "$S/$1-$v.txt" | sed "s/^/$1 $v: /" >> "$S/summary.txt"
+  done
+  unset "$2"
 }
 for what in ${NF_NCU:-gen train}; do
   case $what in
@@ -97,21 +118,10 @@ for what in ${NF_NCU:-gen train}; do
       run "mt2-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
         --json "$S/mt2-$v.json" && grep -E "^\| wan5b" "$S/mt2-$v.txt" | sed "s/^/mt2 $v: /" >> "$S/summary.txt"
     done; unset NF_FLASH_MT2 NF_FLASH_MT2_FWD_KEYS ;;
-    # the flash forward and backward on Hopper's warpgroup MMA (NF_FLASH_WGMMA=1, flash_wgmma.cu),
-    # checked first (every row of check-kernels, its own section's among them);
-    # the bench with it only where every row passed, beside the default
-    wgmma) NF_FLASH_WGMMA=1 run check-kernels-wgmma 150 "$W" check-kernels
-      { grep -E "wgmma|\| NO \||stopped" "$S/check-kernels-wgmma.txt"
-        echo "$(grep -cE "\| yes \|" "$S/check-kernels-wgmma.txt") rows pass"; } | sed "s/^/wgmma check: /" >> "$S/summary.txt"
-      if grep -qE "\| NO \||stopped" "$S/check-kernels-wgmma.txt" || ! grep -q ", wgmma: " "$S/check-kernels-wgmma.txt"; then
-        log "wgmma: a check failed or did not run; no bench"
-      else
-        for v in off on; do
-          if [ "$v" = on ]; then export NF_FLASH_WGMMA=1; else unset NF_FLASH_WGMMA; fi
-          run "wgmma-$v" 120 "$W" bench --preset wan5b --layers 4 --batch 4 --warmup 3 --steps 10 \
-            --json "$S/wgmma-$v.json" && grep -E "^\| wan5b" "$S/wgmma-$v.txt" | sed "s/^/wgmma $v: /" >> "$S/summary.txt"
-        done
-      fi; unset NF_FLASH_WGMMA ;;
+    # the flash forward and backward on Hopper's warpgroup MMA (NF_FLASH_WGMMA=1, flash_wgmma.cu)
+    wgmma) switch_step wgmma NF_FLASH_WGMMA ", wgmma: " ;;
+    # the forward and dQ kernels at Dh 128 with 32-key tiles, 3 blocks an SM (NF_FLASH_K32=1)
+    k32) switch_step k32 NF_FLASH_K32 ", 32-key tiles: " ;;
     # every flash kernel of one wan5b 4-layer step (B = 4), by name: what the
     # attention costs in the step, without the rest of the step's kernels
     flash) run ncu-flash 150 "${PROF[@]}" -k regex:nf_flash -o "$REP/flash" "$W" bench --preset wan5b --layers 4 \

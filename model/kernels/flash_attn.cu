@@ -82,6 +82,22 @@ extern "C" __global__ void __launch_bounds__(NTHREADS, 2) nf_flash_fwd_mt2k32_d1
   flash_fwd<128, 2, 32>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart, Lpart);
 }
 
+// D = 128, one row tile a warp, 32-key tiles (kernels.flash_k32): 168
+// registers and 51 KB (forward) / 68 KB (dQ) of shared memory, so 3 blocks
+// (12 warps) share an SM where the 64-key kernels' 85 / 104 KB allow 2 —
+// for kernels bound by latency at 8 warps an SM (call [26]: 0.29
+// instructions issued a cycle a scheduler)
+extern "C" __global__ void __launch_bounds__(NTHREADS, 3) nf_flash_fwd_k32_d128(
+    const bf16* Q, const bf16* K, const bf16* V, bf16* O, float* LSE, const int* qtag, const int* ktag, int has_mask,
+    int window, float scale, int H, int Lq, int Lk, int splits, float* Opart, float* Lpart) {
+  flash_fwd<128, 1, 32>(Q, K, V, O, LSE, qtag, ktag, has_mask, window, scale, H, Lq, Lk, splits, Opart, Lpart);
+}
+extern "C" __global__ void __launch_bounds__(NTHREADS, 3) nf_flash_bwd_dq_k32_d128(
+    const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,
+    const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {
+  flash_bwd_dq<128, 1, 32>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);
+}
+
 extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dot(const bf16* dO, const bf16* O, float* Dv,
                                                                         int B, int H, int L, int D) {
   flash_bwd_dot(dO, O, Dv, B, H, L, D);

@@ -288,9 +288,9 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
 // registers (dS's accumulator layout is the A-operand layout, as P's in the
 // forward); dQ stored once in bf16. Same formulas as flash_bwd's dQ; only the
 // order of the f32 sums differs (key tiles in order, not as blocks finish).
-template <int D, int MT>
+template <int D, int MT, int BK_ = (MT > 1 && D > 64 ? 32 : 64)>
 struct DqCfg {
-  static constexpr int BQ = 16 * MT * NWARPS, BK = MT > 1 && D > 64 ? 32 : 64, LD = D + 8;
+  static constexpr int BQ = 16 * MT * NWARPS, BK = BK_, LD = D + 8;
   static constexpr int SMEM = (2 * BQ + 4 * BK) * LD * 2;  // Q, dO, 2 x (K, V)
 };
 
@@ -341,13 +341,13 @@ __device__ __forceinline__ void dq_rows(RowRange (&qr)[MT][2], float (&lse)[MT][
   }
 }
 
-template <int D, int MT>
+template <int D, int MT, int BK_ = DqCfg<D, MT>::BK>
 __device__ void flash_bwd_dq(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                              const bf16* __restrict__ dO, const float* __restrict__ LSE,
                              const float* __restrict__ Dv, bf16* __restrict__ dQ, const int* __restrict__ qtag,
                              const int* __restrict__ ktag, int has_mask, int window, float scale, int H, int Lq,
                              int Lk) {
-  typedef DqCfg<D, MT> C;
+  typedef DqCfg<D, MT, BK_> C;
   constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, NT = BK / 8, ND = D / 8;
   NF_DYN_SMEM(smem);
   bf16* sQ = reinterpret_cast<bf16*>(smem);

@@ -5,16 +5,19 @@
 //! default pool; `atomic_dq` the other way round: the atomic flash backward
 //! against the deterministic one; `flash_mt2` the flash kernels with two
 //! 16-row tiles a warp against one; `flash_wgmma` the forward and the
-//! deterministic backward on Hopper's warpgroup MMA against mma.sync).
+//! deterministic backward on Hopper's warpgroup MMA against mma.sync;
+//! `flash_k32` the forward and dQ kernels at head width 128 with 32-key
+//! tiles, 3 blocks an SM, against 64-key tiles at 2).
 //! Every one is on by default but `atomic_dq` (GPU runs are bit-identical
-//! by default), `flash_mt2` (slower than one tile a warp on an H200) and
-//! `flash_wgmma` (correct on the card, no faster), and each run prints and records
+//! by default), `flash_mt2` (slower than one tile a warp on an H200),
+//! `flash_wgmma` (correct on the card, no faster) and `flash_k32` (not yet
+//! run on a GPU), and each run prints and records
 //! the values it ran with (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
 //! device checks) takes [`KernelConfig::from_env`]: the defaults with
 //! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN`,
-//! `NF_ATOMIC_DQ`, `NF_FLASH_MT2` and `NF_FLASH_WGMMA` applied ("0" turns a
+//! `NF_ATOMIC_DQ`, `NF_FLASH_MT2`, `NF_FLASH_WGMMA` and `NF_FLASH_K32` applied ("0" turns a
 //! switch off, "1" on), as the device scripts set them.
 
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -66,6 +69,15 @@ pub struct KernelConfig {
     /// 282.9 ms on an H200, call \[23\]; 287.7 against 280.8 on an H100
     /// once the kernels' shared code was cut, call \[26\]).
     pub flash_wgmma: bool,
+    /// On: at head width 128, the flash forward and the deterministic dQ
+    /// kernel with one 16-row tile a warp take 32-key tiles, not 64
+    /// (`nf_flash_fwd_k32_d128`, `nf_flash_bwd_dq_k32_d128`): 168 registers
+    /// and 51 / 68 KB of shared memory, so 3 blocks (12 warps) share an SM
+    /// where the 64-key kernels' 85 / 104 KB allow 2, for kernels bound by
+    /// latency at 8 warps an SM (call \[26\]). Not with `flash_mt2`'s taller
+    /// tiles nor `flash_wgmma`. Off by default: checked on the CPU's warp
+    /// simulator only, not yet timed on a GPU.
+    pub flash_k32: bool,
 }
 
 impl Default for KernelConfig {
@@ -78,13 +90,22 @@ impl Default for KernelConfig {
             atomic_dq: false,
             flash_mt2: false,
             flash_wgmma: false,
+            flash_k32: false,
         }
     }
 }
 
 /// The environment variable of each switch, in field order.
-pub const ENV_VARS: [&str; 7] =
-    ["NF_FUSED", "NF_LINEAR_LT", "NF_MULTI_TENSOR", "NF_POOL_RETAIN", "NF_ATOMIC_DQ", "NF_FLASH_MT2", "NF_FLASH_WGMMA"];
+pub const ENV_VARS: [&str; 8] = [
+    "NF_FUSED",
+    "NF_LINEAR_LT",
+    "NF_MULTI_TENSOR",
+    "NF_POOL_RETAIN",
+    "NF_ATOMIC_DQ",
+    "NF_FLASH_MT2",
+    "NF_FLASH_WGMMA",
+    "NF_FLASH_K32",
+];
 
 impl KernelConfig {
     /// The defaults with [`ENV_VARS`] applied: a variable set to "0" turns
@@ -100,7 +121,7 @@ impl KernelConfig {
         Self::from_array(&v)
     }
 
-    fn as_array(&self) -> [bool; 7] {
+    fn as_array(&self) -> [bool; 8] {
         [
             self.fused,
             self.linear_lt,
@@ -109,6 +130,7 @@ impl KernelConfig {
             self.atomic_dq,
             self.flash_mt2,
             self.flash_wgmma,
+            self.flash_k32,
         ]
     }
 
@@ -121,12 +143,13 @@ impl KernelConfig {
             atomic_dq: v[4],
             flash_mt2: v[5],
             flash_wgmma: v[6],
+            flash_k32: v[7],
         }
     }
 }
 
 /// 0: not configured; 1: off; 2: on.
-static SWITCHES: [AtomicU8; 7] = [const { AtomicU8::new(0) }; 7];
+static SWITCHES: [AtomicU8; 8] = [const { AtomicU8::new(0) }; 8];
 
 /// Sets the switches for this process (the kernels are chosen per process:
 /// every rank of a job and every op of a step use the same ones).

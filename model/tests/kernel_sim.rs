@@ -88,11 +88,17 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
         }
     }
     assert!(text.contains("fwd_mt2k32_d128 late"), "the 32-key D = 128 forward did not run");
+    for name in ["fwd_k32_d128 late ", "fwd_k32 split 2_d128 ", "bwd_dq_k32_d128 late "] {
+        assert!(
+            text.lines().any(|l| l.starts_with("ok") && l.contains(name)),
+            "no ok row for {name:?} (kernels.flash_k32)"
+        );
+    }
     // the element mask's tag ranges against the rule, every pair of tags
     assert!(text.lines().any(|l| l.starts_with("ok mask ranges: 14824 pairs")), "no mask-range row:\n{text}");
     // and 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes (the
     // wgmma kernels at 64 and 128 only)
-    assert_eq!(rows(&text, "ok "), 497, "the harness's cases give 497 rows:\n{text}");
+    assert_eq!(rows(&text, "ok "), 547, "the harness's cases give 547 rows:\n{text}");
 }
 
 #[test]

@@ -220,6 +220,11 @@ void run_case(const Case& c, bool quick) {
     }
     check_fwd("fwd_mt2", fwd(Kernels<D>::fwd_mt2(), 128, 64, 1));
     if (D == 128) check_fwd("fwd_mt2k32", fwd(nf_flash_fwd_mt2k32_d128, 128, 32, 1));
+    // one row tile a warp, 32-key tiles (kernels.flash_k32), split too (generation)
+    if (D == 128) {
+      check_fwd("fwd_k32", fwd(nf_flash_fwd_k32_d128, 64, 32, 1));
+      if (!quick) check_fwd("fwd_k32 split 2", fwd(nf_flash_fwd_k32_d128, 64, 32, 2));
+    }
     // the wgmma forward (flash_wgmma.cu), unpadded core-matrix tiles
     if constexpr (D == 64 || D == 128) {
       const FwdFn wg = D == 64 ? nf_flash_fwd_wg_d64 : nf_flash_fwd_wg_d128;
@@ -279,6 +284,7 @@ void run_case(const Case& c, bool quick) {
     };
     compare(label("bwd_dq"), c, "dQ", dq(Kernels<D>::dq(), 64, 64), ref.dQ, tol_g);
     compare(label("bwd_dq_mt2"), c, "dQ", dq(Kernels<D>::dq_mt2(), 128, D > 64 ? 32 : 64), ref.dQ, tol_g);
+    if (D == 128) compare(label("bwd_dq_k32"), c, "dQ", dq(nf_flash_bwd_dq_k32_d128, 64, 32), ref.dQ, tol_g);
     // the wgmma backward (flash_wgmma.cu): the key-tile kernel (dK, dV) and
     // the dQ kernel, unpadded core-matrix tiles
     if constexpr (D == 64 || D == 128) {

@@ -102,7 +102,8 @@ struct Tiles {
 const FLASH_MODULE: (&str, &str) = ("nf_flash", FLASH_PTX);
 const FLASH_WG_MODULE: (&str, &str) = ("nf_flash_wg", FLASH_WG_PTX);
 
-/// The forward kernel for head width `d`: 64-query tiles, or 128 (`tall`)
+/// The forward kernel for head width `d`: 64-query tiles (at D = 128 with
+/// 32-key tiles under `kernels.flash_k32`), or 128 (`tall`)
 /// with 64-key tiles, but at D = 128 32-key ones (the 64-key kernel spills
 /// registers there: ptxas, ~100 bytes a thread) unless `keys64`. Its shared
 /// memory (`FwdCfg<D, MT, BK>::SMEM`): the Q tile and two K/V buffers,
@@ -114,11 +115,18 @@ fn fwd_tiles(d: usize, tall: bool, keys64: bool, wgmma: bool) -> Tiles {
         return Tiles { name: format!("nf_flash_fwd_wg_d{d}"), rows: BQ_FWD, smem, module: FLASH_WG_MODULE };
     }
     let (name, rows, keys) = match (tall, d) {
+        (false, 128) if k32() => ("nf_flash_fwd_k32_d128".to_string(), BQ_FWD, 32),
         (false, _) => (format!("nf_flash_fwd_d{d}"), BQ_FWD, 64),
         (true, 128) if !keys64 => ("nf_flash_fwd_mt2k32_d128".to_string(), 2 * BQ_FWD, 32),
         (true, _) => (format!("nf_flash_fwd_mt2_d{d}"), 2 * BQ_FWD, 64),
     };
     Tiles { name, rows, smem: (rows + 4 * keys) * (d + 8) * 2, module: FLASH_MODULE }
+}
+
+/// `kernels.flash_k32`: 32-key tiles for the one-tile-a-warp forward and
+/// dQ kernels at D = 128 (3 blocks an SM).
+fn k32() -> bool {
+    crate::kernels::current().flash_k32
 }
 
 /// Whether head width `d` takes the wgmma kernels: `kernels.flash_wgmma`
@@ -148,8 +156,9 @@ fn wgmma_on(dev: &candle_core::cuda_backend::CudaDevice, d: usize) -> Result<boo
     Ok(true)
 }
 
-/// The deterministic dQ kernel for head width `d`: 64-query tiles, or 128
-/// (`tall`) with 32-key tiles at D = 128. Its shared memory
+/// The deterministic dQ kernel for head width `d`: 64-query tiles (at D =
+/// 128 with 32-key tiles under `kernels.flash_k32`), or 128 (`tall`) with
+/// 32-key tiles at D = 128. Its shared memory
 /// (`DqCfg<D, MT>::SMEM`): Q, dO and two K/V buffers. `wgmma` (64-query
 /// tiles at D = 64 and 128): on warpgroup MMAs (`WgDqCfg<D>::SMEM`: unpadded).
 fn dq_tiles(d: usize, tall: bool, wgmma: bool) -> Tiles {
@@ -159,6 +168,8 @@ fn dq_tiles(d: usize, tall: bool, wgmma: bool) -> Tiles {
     }
     let (name, rows, keys) = if tall {
         (format!("nf_flash_bwd_dq_mt2_d{d}"), 2 * BQ_FWD, if d > 64 { 32 } else { 64 })
+    } else if d == 128 && k32() {
+        ("nf_flash_bwd_dq_k32_d128".to_string(), BQ_FWD, 32)
     } else {
         (format!("nf_flash_bwd_dq_d{d}"), BQ_FWD, 64)
     };

@@ -246,7 +246,9 @@ mod tests {
                 want.push((FLASH_PTX, format!("nf_flash_{k}_d{d}")));
             }
         }
-        want.push((FLASH_PTX, "nf_flash_fwd_mt2k32_d128".into()));
+        for name in ["nf_flash_fwd_mt2k32_d128", "nf_flash_fwd_k32_d128", "nf_flash_bwd_dq_k32_d128"] {
+            want.push((FLASH_PTX, name.into()));
+        }
         for d in [64, 128] {
             for k in ["fwd_wg", "bwd_wg", "bwd_dq_wg"] {
                 want.push((FLASH_WG_PTX, format!("nf_flash_{k}_d{d}")));

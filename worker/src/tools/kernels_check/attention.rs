@@ -27,6 +27,11 @@ pub(super) fn with_wgmma<T>(on: bool, f: impl FnOnce() -> candle_core::Result<T>
     with_switches(|k| k.flash_wgmma = on, f)
 }
 
+/// `f` with `kernels.flash_k32` set to `on`, the switches restored after.
+pub(super) fn with_k32<T>(on: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
+    with_switches(|k| k.flash_k32 = on, f)
+}
+
 /// dq, dk, dv of `sum(flash(q, k, v) · r)`.
 fn grads3(q: &Var, k: &Var, v: &Var, r: &Tensor, mask: Option<&FlashMask>) -> candle_core::Result<[Tensor; 3]> {
     let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), mask)?;
@@ -142,6 +147,20 @@ fn wgmma_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     variant_rows(c, "wgmma", 4, [&wg, &again, &mma], "mma.sync", rows)
 }
 
+/// Rows of the 32-key forward and dQ kernels (`kernels.flash_k32`, D = 128,
+/// 64-query tiles) on case `c`: the output and dq, dk, dv against the f32
+/// composite's and against the 64-key kernels' (the same formulas, the sums
+/// over keys in other groupings), and twice the same bits.
+fn k32_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    if c.q.as_tensor().dim(3)? != 128 {
+        return Ok(());
+    }
+    let (qkv, mask) = (c.qkv(), c.mask.as_ref());
+    let run = |on| with_k32(on, || out_grads(qkv, &c.r, mask, QueryRows::Short));
+    let (k64, k32, again) = (run(false)?, run(true)?, run(true)?);
+    variant_rows(c, "32-key tiles", 4, [&k32, &again, &k64], "64-key tiles", rows)
+}
+
 /// A section of its own at the end of the report for kernels not yet run
 /// on a GPU, so that a fault in them does not cost the rows before them:
 /// `case_rows` on the cases of [`rows`] (drawn again), then `timings`.
@@ -170,6 +189,13 @@ pub(super) fn tall_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> 
 /// ([`variant_section`]).
 pub(super) fn wgmma_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     variant_section(rng, dev, rows, wgmma_rows, super::timings::wgmma_rows)
+}
+
+/// The 32-key forward and dQ kernels at D = 128 (`kernels.flash_k32`)
+/// against the composite and the 64-key kernels, then timed
+/// ([`variant_section`]).
+pub(super) fn k32_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    variant_section(rng, dev, rows, k32_rows, super::timings::k32_rows)
 }
 
 /// An attention case: bf16 inputs, the output's weights `r` of the loss

@@ -356,3 +356,17 @@ pub(super) fn wgmma_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> ca
         Ok(())
     })
 }
+
+/// The 32-key forward and dQ kernels (kernels.flash_k32, D = 128) against
+/// the 64-key ones, 64-query tiles both ([`attention_timings`]).
+pub(super) fn k32_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    attention_timings(rng, dev, |dh, time| {
+        if dh != 128 {
+            return Ok(());
+        }
+        let k64 = super::attention::with_k32(false, || time(QueryRows::Short))?;
+        let k32 = super::attention::with_k32(true, || time(QueryRows::Short))?;
+        timing_rows(rows, dh, "32-key vs 64-key tiles", k32, k64);
+        Ok(())
+    })
+}
