@@ -6,7 +6,8 @@
 Also: the tag-built mask equals torch_ref.block_mask; with --flex, flex_attention with the BlockMask
 gives the same losses (forward only on the CPU, where flex_attention has no backward; on the tiny
 config only: torch 2.16's CPU flex template fails to build for the no-action one); with --compile, the
-compiled (and checkpointed) block gives the same losses and gradients.
+compiled (and checkpointed) block gives the same losses and gradients; checkpointing every block and
+every second one (`--checkpoint-every 2`) gives them too.
 """
 import argparse
 import sys
@@ -14,7 +15,7 @@ import sys
 import torch
 
 from torch_ref import PRESETS, Cfg, Obj, Model, block_mask, forward_train, schedules
-from torch_bench import Static, allowed, flex_fn, forward_fast, make_block, token_tags
+from torch_bench import Static, allowed, flex_fn, forward_fast, make_block, mark_checkpointed, token_tags
 
 
 def draws_for(c, st, m, window, history, gen):
@@ -120,6 +121,11 @@ def main():
                     if m == 2 and window == 64:
                         new_out = forward_fast(model, obj, st, batch, d_dev, make_block(st, None, True))
                         compare(tag + " checkpoint", ref, (new_out, grads(model, new_out)), 1e-6)
+                        # every second block of each stack (--checkpoint-every 2), then the marks cleared
+                        mark_checkpointed(model, 2)
+                        new_out = forward_fast(model, obj, st, batch, d_dev, make_block(st, None, 2))
+                        compare(tag + " checkpoint every 2", ref, (new_out, grads(model, new_out)), 1e-6)
+                        mark_checkpointed(model, 1)
                     if flex and m == 2:
                         # flex_attention has no backward on the CPU: the losses only there
                         stf = Static(c, obj, B, F_, H, W, m, window, dev, "flex", torch.float32)

@@ -11,7 +11,9 @@
 # NF_TORCH_VARIANTS (default all) picks PyTorch's variants at small and
 # wan5b4, as torch_ref.py's --variants spells them (flex:default,sdpa:default).
 # wan5b30 is the 30-layer model with activation recomputation (ours) and
-# checkpointing (PyTorch) at NF_B30 samples (default 2), on an H200.
+# checkpointing (PyTorch) at NF_B30 samples (default 2), on an H200;
+# NF_RC30=N recomputes / checkpoints only every N-th block of each stack
+# (ours `--recompute-every N`, PyTorch `--checkpoint-every N`).
 # NF_CHECKS=1 runs `worker check-kernels` and `worker check-device --dtype
 # bf16` first (the kernels against their references on this card).
 NF_MIN_STEP_S=20; NF_SCRATCH_NAME=tvo
@@ -27,8 +29,9 @@ for g in "${G[@]}"; do
   case $g in
     small) OURS=(--preset small --batch 2); TORCH=(--preset small --batch 2 --variants "${NF_TORCH_VARIANTS:-all}") ;;
     wan5b4) OURS=(--preset wan5b --layers 4 --batch 4); TORCH=(--preset wan5b --layers 4 --batch 4 --variants "${NF_TORCH_VARIANTS:-all}") ;;
-    wan5b30) B=${NF_B30:-2}; OURS=(--preset wan5b --batch "$B" --recompute --warmup 2 --steps 5)
-      TORCH=(--preset wan5b --layers 30 --batch "$B" --checkpoint --steps 5 --warmup 2 --phase-steps 2
+    wan5b30) B=${NF_B30:-2}; N=${NF_RC30:-1}
+      OURS=(--preset wan5b --batch "$B" --recompute-every "$N" --warmup 2 --steps 5)
+      TORCH=(--preset wan5b --layers 30 --batch "$B" --checkpoint-every "$N" --steps 5 --warmup 2 --phase-steps 2
         --variants "${NF_TORCH30_VARIANTS:-sdpa:default,flex:default}") ;;
     *) log "unknown geometry $g"; continue ;;
   esac

@@ -23,7 +23,9 @@ uses and this module leaves alone), written as a PyTorch expert would time it:
     max-autotune-no-cudagraphs.
   * activation checkpointing of every block (`--checkpoint`,
     torch.utils.checkpoint, use_reentrant=False; inside the compiled region
-    when compiled per block, as torchtitan does).
+    when compiled per block, as torchtitan does), or of every n-th block of
+    each stack (`--checkpoint-every n`, torchtitan's selective layer
+    checkpointing; ours: `objective.recompute_every`).
   * precision `autocast` (fp32 parameters, bf16 autocast: the default) or
     `bf16-master` (bf16 parameters under autocast, fp32 master weights and
     gradients in the optimizer); fused AdamW with fp32 state either way.
@@ -143,7 +145,9 @@ def attention(a, x, ctx, cos, sin, mask, flex):
 
 def make_block(st: Static, flex, checkpoint):
     """torch_ref.Block.forward with per-frame modulation: `mf` is (B, frames, 6, D) for the frames
-    [noisy video | clean video | noisy action | clean action], broadcast over each frame's tokens."""
+    [noisy video | clean video | noisy action | clean action], broadcast over each frame's tokens.
+    `checkpoint`: falsy, none; else the blocks whose `nf_checkpoint` is set (mark_checkpointed: every
+    n-th of each stack), and every block where it was never set."""
     fv, nvt, hw, apf = 2 * st.F, 2 * st.nv, st.hw, st.apf
 
     def seg(fn, xs, es):  # fn over (B, frames, tokens per frame, D) views, per segment
@@ -168,7 +172,16 @@ def make_block(st: Static, flex, checkpoint):
 
     if not checkpoint:
         return block
-    return lambda *args: _checkpoint(block, *args, use_reentrant=False, preserve_rng_state=False)
+    return lambda blk, *args: (_checkpoint(block, blk, *args, use_reentrant=False, preserve_rng_state=False)
+                               if getattr(blk, "nf_checkpoint", True) else block(blk, *args))
+
+
+def mark_checkpointed(model, every):
+    """Blocks 0, n, 2n, ... of the backbone and of each MCP depth are checkpointed (every = n; 0: none),
+    as objective.recompute_every picks them."""
+    for stack in [model.blocks] + list(getattr(model, "mcp_blocks", [])):
+        for i, blk in enumerate(stack):
+            blk.nf_checkpoint = every > 0 and i % every == 0
 
 
 def time_emb(ce, s):  # s: (N, freq_dim) sinusoids -> temb (N, D), proj (N, 6, D); torch_ref.CondEmb.time
@@ -373,6 +386,7 @@ def run_variant(a, v, device):
     compiled = mode != "none"
     kw = {} if mode == "default" else {"mode": mode}
     # flex_attention is compiled on its own in eager variants, inside the compiled region otherwise
+    mark_checkpointed(model, ckpt)
     block = make_block(st, flex_fn(not compiled) if attn == "flex" else None, ckpt)
     fwd = forward_fast
     if compiled and scope == "block":
@@ -495,7 +509,8 @@ def sync_check(step):
 def parse_variants(a):
     """--variants: 'all' or a comma list of ATTN:COMPILE[:OPT...] with OPT in ckpt, nockpt,
     autocast, bf16-master, block, model; the flags give what an item leaves out."""
-    base = {"attn": a.attn, "compile": a.compile, "checkpoint": a.checkpoint, "precision": a.precision,
+    base = {"attn": a.attn, "compile": a.compile, "checkpoint": a.checkpoint_every or int(a.checkpoint),
+            "precision": a.precision,
             "scope": a.compile_scope}
     if not a.variants:
         return [base]
@@ -510,7 +525,9 @@ def parse_variants(a):
         v["attn"], v["compile"] = parts[0], parts[1]
         for o in parts[2:]:
             if o in ("ckpt", "nockpt"):
-                v["checkpoint"] = o == "ckpt"
+                v["checkpoint"] = int(o == "ckpt")
+            elif o.startswith("ckpt") and o[4:].isdigit() and int(o[4:]) > 0:
+                v["checkpoint"] = int(o[4:])
             elif o in PRECISIONS:
                 v["precision"] = o
             elif o in SCOPES:
@@ -526,7 +543,7 @@ def vname(v):
     if v["compile"] != "none" and v["scope"] != "block":
         s += ":" + v["scope"]
     if v["checkpoint"]:
-        s += ":ckpt"
+        s += ":ckpt" if v["checkpoint"] == 1 else f":ckpt{v['checkpoint']}"
     if v["precision"] != "autocast":
         s += ":" + v["precision"]
     return s

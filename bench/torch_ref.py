@@ -455,10 +455,12 @@ def main():
     b.add_argument("--compile-scope", default="block", choices=["block", "model"],
                    help="compile each block (one graph shared by all blocks) or the whole forward")
     b.add_argument("--checkpoint", action="store_true", help="activation checkpointing of every block")
+    b.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+                   help="checkpoint only every N-th block of each stack (implies --checkpoint)")
     b.add_argument("--precision", default="autocast", choices=["autocast", "bf16-master"])
     b.add_argument("--variants", default="",
                    help="'all' (sdpa/flex x none/default/max-autotune-no-cudagraphs) or a comma list of "
-                        "ATTN:COMPILE[:ckpt|nockpt|autocast|bf16-master|block|model...]: one JSON line each, "
+                        "ATTN:COMPILE[:ckpt|ckptN|nockpt|autocast|bf16-master|block|model...]: one JSON line each, "
                         "then one naming the fastest")
     b.add_argument("--deadline-s", type=float, default=0, help="skip the variants that would end past it")
     b.add_argument("--device", default="auto", help="auto: cuda if available, else cpu")

@@ -280,6 +280,12 @@ pub struct ObjectiveConfig {
     /// the rest in backward (main and MCP blocks; ~1/3 more block compute,
     /// activation memory ~1 tensor per block instead of a dozen).
     pub recompute: Recompute,
+    /// With `recompute = "blocks"`: every n-th block of each stack (the main
+    /// blocks, each MCP depth's) is recomputed, blocks 0, n, 2n, …; the
+    /// others keep their activations (torchtitan's selective layer
+    /// checkpointing, `selective_ac_option = "n"`). 1 (the default): every
+    /// block. Memory and backward time fall between "none" and every block.
+    pub recompute_every: usize,
     /// Probability that a sample's text embedding is replaced by the null
     /// text embedding (classifier-free guidance training), drawn per sample
     /// from the keyed generator (`draws::text_dropped`). 0 = off (the
@@ -325,6 +331,7 @@ impl Default for ObjectiveConfig {
             window_min: 4,
             window_max: 64,
             recompute: Recompute::None,
+            recompute_every: 1,
             text_dropout: 0.0,
             null_text: String::new(),
             action_channels: vec![],
@@ -337,6 +344,15 @@ impl ObjectiveConfig {
         let bad = |m: String| Err(ModelError::Config(m));
         if self.num_train_timesteps < 2 {
             return bad(format!("num_train_timesteps {} must be at least 2", self.num_train_timesteps));
+        }
+        if self.recompute_every == 0 {
+            return bad("recompute_every must be at least 1 (1: every block recomputed)".into());
+        }
+        if self.recompute_every != 1 && self.recompute == Recompute::None {
+            return bad(format!(
+                "recompute_every = {} needs recompute = \"blocks\" (with \"none\" no block is recomputed)",
+                self.recompute_every
+            ));
         }
         for (name, s) in
             [("shift_video", self.shift_video), ("shift_action", self.shift_action), ("shift_mcp", self.shift_mcp)]

@@ -267,7 +267,16 @@ impl Objective {
                 self.cfg.recompute
             )));
         }
-        let recomputed = blocks.then(|| crate::recompute::RecomputeGrads::with_gather(model.gather.clone()));
+        if model.gather.is_some() && self.cfg.recompute_every != 1 {
+            return Err(crate::ModelError::Config(format!(
+                "a model with gathered (sharded) blocks recomputes every block: objective.recompute_every = {} \
+                 would keep a gathered block's activations, and with them its dropped parameters",
+                self.cfg.recompute_every
+            )));
+        }
+        let recomputed = blocks.then(|| {
+            crate::recompute::RecomputeGrads::with_gather(model.gather.clone()).every(self.cfg.recompute_every)
+        });
 
         // the main pass, under the teacher-forcing mask
         let collect: Vec<usize> = model.mcp.as_ref().map(|c| c.fusion_layers.clone()).unwrap_or_default();

@@ -50,8 +50,14 @@ use crate::mask::AttnMask;
 /// its op, holding `x` and `dy` of every Linear until the optimizer took
 /// it. Vendored candle now detaches stored gradients
 /// (`model/tests/leaf_gradients.rs`); not yet measured on a GPU.
-#[derive(Clone, Default)]
-pub struct RecomputeGrads(Arc<Mutex<HashMap<TensorId, Tensor>>>, Option<Arc<dyn BlockGather>>);
+#[derive(Clone)]
+pub struct RecomputeGrads(Arc<Mutex<HashMap<TensorId, Tensor>>>, Option<Arc<dyn BlockGather>>, usize);
+
+impl Default for RecomputeGrads {
+    fn default() -> Self {
+        Self::with_gather(None)
+    }
+}
 
 impl std::fmt::Debug for RecomputeGrads {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -86,7 +92,20 @@ impl RecomputeGrads {
     /// A store for a model whose blocks are gathered by `gather` (`None`:
     /// the blocks hold their parameters).
     pub fn with_gather(gather: Option<Arc<dyn BlockGather>>) -> Self {
-        Self(Default::default(), gather)
+        Self(Default::default(), gather, 1)
+    }
+
+    /// Only every `n`-th block of a stack recomputed (blocks 0, n, 2n, …;
+    /// `objective.recompute_every`), the others run with their activations
+    /// stored. Gathered (sharded) blocks are all recomputed: `n` must be 1.
+    pub fn every(mut self, n: usize) -> Self {
+        self.2 = n.max(1);
+        self
+    }
+
+    /// Whether block `i` of a stack is recomputed.
+    pub fn recomputes(&self, i: usize) -> bool {
+        i.is_multiple_of(self.2)
     }
 
     /// The gatherer of sharded blocks, if any.

@@ -153,4 +153,9 @@ fn a_gathered_view_without_block_recompute_is_an_error_naming_the_setting() {
     let d = draws(&view, &obj, &b.dims(&cfg).unwrap(), 0, 1, false);
     let e = obj.forward_train(&view, &b, &d).unwrap_err().to_string();
     assert!(e.contains("objective.recompute = \"blocks\""), "{e}");
+    // and with only every second block recomputed
+    let mut oc = obj.cfg.clone();
+    (oc.recompute, oc.recompute_every) = (nf_model::Recompute::Blocks, 2);
+    let e = nf_model::Objective::new(&oc).forward_train(&view, &b, &d).unwrap_err().to_string();
+    assert!(e.contains("recomputes every block: objective.recompute_every = 2"), "{e}");
 }

@@ -234,17 +234,21 @@ fn overfitting_one_tiny_batch_lowers_every_loss_term() {
     assert!(last.total < 0.7 * first.total);
 }
 
+/// Every block recomputed, and every second and third one
+/// (`objective.recompute_every`): the same losses, the same gradients
+/// within float tolerance, and none missing.
 #[test]
 fn recomputed_blocks_give_the_stored_activation_losses_and_gradients() {
     let cfg = ModelConfig::tiny(); // text and actions on, 3 MCP depths
     let m = model(&cfg, 4);
     let plain = objective(&cfg);
-    let mut oc = plain.cfg.clone();
-    oc.recompute = nf_model::Recompute::Blocks;
-    let ckpt = nf_model::Objective::new(&oc);
     let b = batch(&cfg, 2, 5, 4, 4, 9);
     let dims = b.dims(&cfg).unwrap();
-    for history in [false, true] {
+    for (every, history) in [(1, false), (1, true), (2, true), (3, false)] {
+        let mut oc = plain.cfg.clone();
+        oc.recompute = nf_model::Recompute::Blocks;
+        oc.recompute_every = every;
+        let ckpt = nf_model::Objective::new(&oc);
         let d = draws(&m, &plain, &dims, 3, 1, history);
         let (lp, lc) = (plain.forward_train(&m, &b, &d).unwrap(), ckpt.forward_train(&m, &b, &d).unwrap());
         assert_eq!(lp.values().unwrap(), lc.values().unwrap(), "the forward is the same computation");
@@ -261,7 +265,47 @@ fn recomputed_blocks_give_the_stored_activation_losses_and_gradients() {
                 worst = (d / s, name);
             }
         }
-        assert!(worst.0 < 1e-5, "history={history}: worst relative gradient gap {:.2e} at {}", worst.0, worst.1);
+        assert!(
+            worst.0 < 1e-5,
+            "every {every}, history={history}: worst relative gradient gap {:.2e} at {}",
+            worst.0,
+            worst.1
+        );
+    }
+}
+
+/// `recompute_every = n` recomputes blocks 0, n, 2n, … of each stack: the
+/// recompute store holds the gradients of fewer blocks' parameters than
+/// with every block, and more than none; without `recompute = "blocks"`, or
+/// at 0, the config is refused naming the field.
+#[test]
+fn recompute_every_recomputes_only_every_nth_block() {
+    let cfg = ModelConfig::tiny();
+    let m = model(&cfg, 4);
+    let b = batch(&cfg, 2, 5, 4, 4, 9);
+    let dims = b.dims(&cfg).unwrap();
+    let kept = |every: usize| {
+        let mut oc = objective(&cfg).cfg.clone();
+        oc.recompute = nf_model::Recompute::Blocks;
+        oc.recompute_every = every;
+        let o = nf_model::Objective::new(&oc);
+        let d = draws(&m, &o, &dims, 3, 1, false);
+        let l = o.forward_train(&m, &b, &d).unwrap();
+        let _outer = l.total.backward_release().unwrap();
+        l.recomputed.as_ref().expect("recompute on").len()
+    };
+    let (all, half) = (kept(1), kept(2));
+    assert!(half > 0 && half < all, "every 2nd block: {half} gradients held, every block: {all}");
+    let huge = kept(1000); // only block 0 of each stack
+    assert!(huge > 0 && huge < half, "only the first blocks: {huge}, every 2nd: {half}");
+    for (recompute, every, want) in [
+        (nf_model::Recompute::None, 2, "recompute_every = 2 needs recompute = \"blocks\""),
+        (nf_model::Recompute::Blocks, 0, "recompute_every must be at least 1"),
+    ] {
+        let mut oc = objective(&cfg).cfg.clone();
+        (oc.recompute, oc.recompute_every) = (recompute, every);
+        let e = oc.validate(&cfg).unwrap_err().to_string();
+        assert!(e.contains(want), "{e}");
     }
 }
 

@@ -464,14 +464,15 @@ impl RunConfig {
 
     /// SHA-256 over what must not change across a resume: model, objective,
     /// data order and seed (not `[init]`: a resumed run ignores it). The
-    /// post-training objective fields count only when set, so checkpoints
-    /// written before they existed still resume.
+    /// post-training objective fields and `recompute_every` count only when
+    /// set, so checkpoints written before they existed still resume.
     pub fn resume_hash(&self) -> String {
         let obj = &self.objective;
         let unset = [
             ("text_dropout", obj.text_dropout == 0.0),
             ("null_text", obj.null_text.is_empty()),
             ("action_channels", obj.action_channels.is_empty()),
+            ("recompute_every", obj.recompute_every == 1),
         ];
         // serde_json's map is sorted (no preserve_order): removing the keys
         // gives exactly the map of the objective before these fields existed
@@ -490,6 +491,21 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Fields added to the objective after checkpoints were written count
+    /// in the resume hash only when set: the default config's hash is the
+    /// one it had before `recompute_every` existed (the value printed by the
+    /// build before it), and setting the field changes it.
+    #[test]
+    fn a_new_objective_field_at_its_default_keeps_the_resume_hash() {
+        let d = RunConfig::default();
+        assert_eq!(d.resume_hash(), "92cbb2ccb62789ccba2d60dfb8f4f440d9fdf214fd83e86332d1ee45a9013d93");
+        let mut c = d.clone();
+        c.objective.recompute = nf_model::Recompute::Blocks;
+        let blocks = c.resume_hash();
+        c.objective.recompute_every = 2;
+        assert_ne!(c.resume_hash(), blocks, "recompute_every changes what a resume must match");
+    }
 
     #[test]
     fn preset_then_file_then_overrides() {

@@ -143,7 +143,7 @@ pub fn run_blocks(blocks: &[WanBlock], x: &Tensor, inp: &BlockInputs<'_>, run: &
     let mut collected: Vec<Option<Tensor>> = vec![None; run.collect.len()];
     for (i, block) in blocks.iter().enumerate() {
         let text = inp.text.block(i);
-        h = match run.recompute {
+        h = match run.recompute.filter(|g| g.recomputes(i)) {
             Some(g) => {
                 let raw = match text {
                     Some(CrossText::Raw(t)) => Some(t),

@@ -42,6 +42,8 @@ pub struct BenchOptions {
     pub profile_ops: bool,
     /// Activation recomputation per block (`objective.recompute = "blocks"`).
     pub recompute: bool,
+    /// With `recompute`: every n-th block recomputed (`objective.recompute_every`).
+    pub recompute_every: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -49,6 +51,7 @@ pub struct BenchResult {
     pub preset_layers: usize,
     pub mcp: bool,
     pub recompute: bool,
+    pub recompute_every: usize,
     pub batch: usize,
     pub chunk_size: usize,
     pub seq_len: usize,
@@ -188,6 +191,7 @@ pub fn bench_run_config(o: &BenchOptions, device: &Device) -> RunConfig {
     (cfg.objective.window_min, cfg.objective.window_max) = (BENCH_WINDOW, BENCH_WINDOW);
     if o.recompute {
         cfg.objective.recompute = nf_model::Recompute::Blocks;
+        cfg.objective.recompute_every = o.recompute_every.max(1);
     }
     cfg.parallel.batch_size = o.batch;
     cfg.job.seed = 0;
@@ -291,6 +295,7 @@ pub fn run_bench(o: &BenchOptions, device: &Device) -> Result<BenchResult, Train
         preset_layers: cfg.layers,
         mcp: cfg.mcp_enabled(),
         recompute: o.recompute,
+        recompute_every: if o.recompute { o.recompute_every.max(1) } else { 0 },
         batch: o.batch,
         chunk_size: o.chunk_size,
         seq_len: tok.seq_len(),
@@ -642,6 +647,7 @@ mod tests {
             dtype: DType::F32,
             profile_ops: true,
             recompute: false,
+            recompute_every: 1,
         };
         let r = run_bench(&o, &Device::Cpu).unwrap();
         let names = |p: &[(String, u64, f64)]| p.iter().map(|(n, _, _)| n.clone()).collect::<Vec<_>>();

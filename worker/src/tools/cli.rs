@@ -119,6 +119,9 @@ pub struct BenchArgs {
     /// Recompute each block's activations in backward (objective.recompute = "blocks").
     #[arg(long)]
     recompute: bool,
+    /// Recompute only every N-th block of each stack (objective.recompute_every; implies --recompute).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    recompute_every: Option<u64>,
     /// Also time each primitive of one forward pass (device-synchronised).
     #[arg(long)]
     profile_ops: bool,
@@ -342,7 +345,8 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         steps: a.steps.max(1),
         dtype: parse_dtype(&a.target.dtype)?,
         profile_ops: a.profile_ops,
-        recompute: a.recompute,
+        recompute: a.recompute || a.recompute_every.is_some(),
+        recompute_every: a.recompute_every.unwrap_or(1) as usize,
     };
     let mut results = vec![run_bench(&opts, &device)?];
     if a.compare_mcp && opts.model.mcp_enabled() {
@@ -357,7 +361,16 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             "| {} | {} | {} | {} | {} | {:.1}M | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.1}% | {} |",
             a.target.preset,
             r.preset_layers,
-            [if r.mcp { "on" } else { "off" }, if r.recompute { ", recompute" } else { "" }].concat(),
+            [
+                if r.mcp { "on" } else { "off" },
+                match r.recompute_every {
+                    0 => "".to_string(),
+                    1 => ", recompute".to_string(),
+                    n => format!(", recompute every {n}"),
+                }
+                .as_str()
+            ]
+            .concat(),
             r.batch,
             r.seq_len,
             r.params as f64 / 1e6,
