@@ -179,7 +179,7 @@ pub(crate) mod tests {
     /// MCP depth, one forward of 2 samples × 5 frames with chunk size 1 (so
     /// every depth has valid frames and every parameter a gradient), and
     /// the parameter names in the order `backward_with` reports them.
-    pub(crate) fn reported_order(layers: usize, per_depth: usize, recompute: Recompute) -> Vec<String> {
+    pub(crate) fn reported_order(layers: usize, per_depth: usize, recompute: (Recompute, usize)) -> Vec<String> {
         let (model, losses) = tiny_losses(layers, per_depth, recompute);
         let names: std::collections::HashMap<_, _> =
             model.params.vars().into_iter().map(|(n, v)| (v.as_tensor().id(), n)).collect();
@@ -193,8 +193,13 @@ pub(crate) mod tests {
         order
     }
 
-    /// See [`reported_order`]: the model and its losses, before the backward.
-    pub(crate) fn tiny_losses(layers: usize, per_depth: usize, recompute: Recompute) -> (WanModel, nf_model::Losses) {
+    /// See [`reported_order`]: the model and its losses, before the backward
+    /// (`recompute`: `objective.recompute` and `recompute_every`).
+    pub(crate) fn tiny_losses(
+        layers: usize,
+        per_depth: usize,
+        recompute: (Recompute, usize),
+    ) -> (WanModel, nf_model::Losses) {
         let mut cfg = ModelConfig::tiny();
         cfg.layers = layers;
         cfg.mcp.blocks_per_depth = per_depth;
@@ -211,7 +216,7 @@ pub(crate) mod tests {
         };
         let mut oc = ObjectiveConfig::default();
         oc.mcp_loss_weights.truncate(cfg.mcp.depths);
-        oc.recompute = recompute;
+        (oc.recompute, oc.recompute_every) = recompute;
         let obj = Objective::new(&oc);
         let dims = batch.dims(&cfg).unwrap();
         let mut draws = obj.sample_draws(&model, &dims, 7, 0, 0).unwrap();
@@ -225,10 +230,11 @@ pub(crate) mod tests {
     /// their keys: the static order is the backward's, unit by unit. (With
     /// stored activations the text projection's gradient is final within
     /// `blocks.0`'s backward, between its parameters; it still starts after
-    /// `blocks.0` does.)
+    /// `blocks.0` does.) The same with every block recomputed and with
+    /// every second one (`objective.recompute_every = 2`).
     #[test]
     fn the_static_order_is_the_order_the_backward_reports() {
-        for recompute in [Recompute::None, Recompute::Blocks] {
+        for recompute in [(Recompute::None, 1), (Recompute::Blocks, 1), (Recompute::Blocks, 2)] {
             let reported = reported_order(12, 2, recompute);
             let mut units = vec![];
             for n in &reported {

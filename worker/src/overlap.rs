@@ -241,7 +241,7 @@ mod tests {
         buckets: usize,
         recompute: Recompute,
     ) -> (Vec<(usize, usize)>, usize, usize) {
-        let (model, losses) = crate::order::tests::tiny_losses(layers, 1, recompute);
+        let (model, losses) = crate::order::tests::tiny_losses(layers, 1, (recompute, 1));
         let index = ParamIndex::with_order(&model.params, order);
         let layout = FlatLayout::new(index.numel, index.numel.div_ceil(buckets), 1).unwrap();
         let plan = BucketPlan::new(&index, &layout);
