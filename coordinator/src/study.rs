@@ -187,10 +187,15 @@ pub struct EvalRecord {
     /// The wall time of the training segment that ended at `step` (its
     /// run's start, resume and checkpoint included).
     pub train_seconds: f64,
-    /// The segment's steps alone (their `step_seconds` summed; None in
-    /// records from before this field).
+    /// The steps this segment's run trained, alone (their `step_seconds`
+    /// summed; None in records from before this field).
     #[serde(default)]
     pub step_seconds: Option<f64>,
+    /// How many steps the segment's run trained: from the checkpoint it
+    /// resumed (`eval_every` for a whole segment; fewer after a run stopped
+    /// by SIGTERM mid-segment; None in records from before this field).
+    #[serde(default)]
+    pub trained_steps: Option<u64>,
     /// Loading the checkpoint and evaluating it (validation loss, rollouts).
     #[serde(default)]
     pub eval_seconds: Option<f64>,
@@ -444,6 +449,7 @@ pub fn run_until(c: &StudyConfig, only: &Selection, stop: std::sync::Arc<nf_work
                     .with_context(|| format!("{} fps {fps} seed {seed} ({})", method.name, checkpoints.display()))?;
                 for (step, evaluate) in plan {
                     let run = c.arm_run(method, seed, step, &dir, &train, backbone.as_deref())?;
+                    let from = nf_worker::checkpoint::latest_step(&checkpoints).unwrap_or(0);
                     let t0 = std::time::Instant::now();
                     train_run(&run, c.world, stop.clone())
                         .map_err(|e| run_error(e, format!("{} fps {fps} seed {seed} to step {step}", method.name)))?;
@@ -473,7 +479,9 @@ pub fn run_until(c: &StudyConfig, only: &Selection, stop: std::sync::Arc<nf_work
                         ..Default::default()
                     };
                     let rep = rollout_eval(&model, &clips, &opts)?;
+                    // the losses over the evaluation's interval; the time over this run's own steps
                     let seg = segment(&dir.join("metrics.jsonl"), step - c.eval_every, step);
+                    let own = segment(&dir.join("metrics.jsonl"), from.min(step), step);
                     let rec = EvalRecord {
                         fps,
                         method: method.name.clone(),
@@ -485,7 +493,8 @@ pub fn run_until(c: &StudyConfig, only: &Selection, stop: std::sync::Arc<nf_work
                         abnormal_ratio: rep.physics.abnormal_ratio,
                         gt_abnormal_ratio: rep.physics.gt_abnormal_ratio,
                         train_seconds,
-                        step_seconds: seg.step_seconds,
+                        step_seconds: own.step_seconds,
+                        trained_steps: Some(step - from.min(step)),
                         eval_seconds: Some(t_eval.elapsed().as_secs_f64()),
                         train_video: seg.video,
                         train_mcp: seg.mcp,

@@ -190,4 +190,15 @@ fn a_study_told_to_stop_checkpoints_where_it_is_and_resumes_there() {
     assert_eq!(after.get(before.len()), Some(&(stopped + 1)), "{after:?}");
     let want: Vec<u64> = (1..=STEPS / EVERY).map(|i| i * EVERY).collect();
     assert_eq!(s.evaluated(), want);
+    // each record times the steps its own run trained: the segment the stop
+    // cut, only the steps after it (none where it stopped on the evaluation's step)
+    let cut = want.iter().copied().find(|&e| e >= stopped).unwrap();
+    let text = std::fs::read_to_string(s.out.join("results.jsonl")).unwrap();
+    for line in text.lines() {
+        let r: serde_json::Value = serde_json::from_str(line).unwrap();
+        let step = r["step"].as_u64().unwrap();
+        let trained = r["trained_steps"].as_u64();
+        let want = if step == cut { cut - stopped } else { EVERY };
+        assert_eq!(trained, Some(want), "step {step} (stopped at {stopped}): {line}");
+    }
 }

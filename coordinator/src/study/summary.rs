@@ -205,7 +205,7 @@ pub(super) fn seeds_label(n: impl Iterator<Item = usize>) -> String {
 /// (starting, resuming, saving), the evaluation, and the totals.
 fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
     let mut md = String::from(
-        "\n## Time\n\nMeans per segment of `eval_every` steps (each segment is a run resumed from the last checkpoint, then evaluated); arms that shared the card at once each ran slower than one alone.\n\n| fps | method | segments | segment s | steps s (ms a step) | start, resume, save s | evaluation s |\n|---|---|---|---|---|---|---|\n",
+        "\n## Time\n\nMeans per segment of `eval_every` steps (each segment is a run resumed from the last checkpoint, then evaluated; after a run stopped mid-segment, the rest of it): its wall time, the steps it trained (and their mean time a step), the rest of its run (start, resume, save) and the evaluation; arms that shared the card at once each ran slower than one alone.\n\n| fps | method | segments | segment s | steps s (ms a step) | start, resume, save s | evaluation s |\n|---|---|---|---|---|---|---|\n",
     );
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
     let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "–".into());
@@ -219,6 +219,10 @@ fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
             let train: Vec<f64> = rs.iter().map(|r| r.train_seconds).collect();
             let eval: Vec<f64> = rs.iter().filter_map(|r| r.eval_seconds).collect();
             let steps: Vec<f64> = rs.iter().filter_map(|r| r.step_seconds).collect();
+            // ms a step over the steps each run trained (a whole segment's where
+            // a record predates `trained_steps`)
+            let trained: u64 =
+                rs.iter().filter(|r| r.step_seconds.is_some()).map(|r| r.trained_steps.unwrap_or(c.eval_every)).sum();
             let rest: Vec<f64> = rs.iter().filter_map(|r| r.step_seconds.map(|s| r.train_seconds - s)).collect();
             all_train += train.iter().sum::<f64>();
             all_eval += eval.iter().sum::<f64>();
@@ -228,7 +232,7 @@ fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
                 rs.len(),
                 fmt(mean(&train)),
                 mean(&steps)
-                    .map(|s| format!("{s:.1} ({:.1})", 1e3 * s / c.eval_every as f64))
+                    .map(|s| format!("{s:.1} ({:.1})", 1e3 * s * steps.len() as f64 / trained.max(1) as f64))
                     .unwrap_or_else(|| "–".into()),
                 fmt(mean(&rest)),
                 fmt(mean(&eval))

@@ -233,6 +233,7 @@ fn eval_record(method: &str, seed: u64, step: u64, mse: f64, backbone: &str) -> 
         gt_abnormal_ratio: None,
         train_seconds: 1.0,
         step_seconds: None,
+        trained_steps: None,
         eval_seconds: None,
         train_video: None,
         train_mcp: vec![],
