@@ -3,7 +3,7 @@
 # calls: `coordinator study --prepare` (data sets and the pretrained
 # backbone; kept in runs/study-gpu between calls on a warm machine, made
 # again on a fresh one: bit for bit on the same kind of card with the
-# deterministic flash backward, the default since 2026-12-24; the atomic
+# deterministic flash backward, the default; the atomic
 # one, kernels.atomic_dq = true, gave two calls two backbones), then
 # NF_STUDY_JOBS processes at once
 # on the one GPU (3, then one more while the last one added raised the arms'
@@ -29,9 +29,9 @@
 # at the step it reached and exits 6 (rc 6 below; SIGKILL 30 s later if it
 # has not), so the next call of the chain resumes it there. An arm whose
 # first evaluations came from a lost machine trains through them in the
-# same 500-step segments, checkpointing at each (until 2026-12-25 it
-# trained to its first missing evaluation in one segment, checkpointing at
-# its end only: three next-forcing-3 arms lost 1 460 s each that way).
+# same 500-step segments, checkpointing at each, so a deadline never loses
+# more than the steps since the last one (trained in one run to its first
+# missing evaluation, such an arm would checkpoint only at that run's end).
 #
 #   bench/pack-study-gpu.sh (the kernels of the backbone's build); device run (carry .gpu):
 #   OUT=DIR NF_DEADLINE=555 NF_STUDY_MAX_JOBS=4 bash bench/study-gpu.sh, chained on one warm machine

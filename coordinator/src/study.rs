@@ -517,10 +517,10 @@ pub fn run_until(c: &StudyConfig, only: &Selection, stop: std::sync::Arc<nf_work
 /// The training segments an arm still needs, as (end step, evaluate): one
 /// per evaluation step up to the last one not recorded. A recorded step is
 /// trained to but not evaluated again, so the run checkpoints there as a
-/// fresh arm's does (an arm whose evaluations came from a lost machine used
-/// to train in one segment to its first missing step, checkpointing only at
-/// its end: a device call's deadline then lost all of it, three arms of
-/// 1 460 s each on 2026-12-25). A segment ending at or before the arm's
+/// fresh arm's does: an arm whose evaluations came from a lost machine,
+/// trained to its first missing step in one run, would checkpoint only at
+/// that run's end, and a device call's deadline would lose all of it. A
+/// segment ending at or before the arm's
 /// latest checkpoint (`checkpoint`) is done; one ending there that is not
 /// evaluated yet resumes with nothing to train and is evaluated.
 fn arm_plan(eval_steps: &[u64], done: &[u64], checkpoint: Option<u64>) -> anyhow::Result<Vec<(u64, bool)>> {
