@@ -232,7 +232,7 @@ fn device_time(c: &StudyConfig, recs: &[EvalRecord]) -> String {
                 rs.len(),
                 fmt(mean(&train)),
                 mean(&steps)
-                    .map(|s| format!("{s:.1} ({:.1})", 1e3 * s * steps.len() as f64 / trained.max(1) as f64))
+                    .map(|s| format!("{s:.1} ({:.1})", 1e3 * steps.iter().sum::<f64>() / trained.max(1) as f64))
                     .unwrap_or_else(|| "–".into()),
                 fmt(mean(&rest)),
                 fmt(mean(&eval))

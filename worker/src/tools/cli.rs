@@ -357,20 +357,16 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     println!("| preset | layers | MCP | batch | L | params | step (ms) | fwd | bwd | opt | tokens/s | MFU | peak mem (GiB) |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &results {
+        let recompute = match r.recompute_every {
+            0 => String::new(),
+            1 => ", recompute".into(),
+            n => format!(", recompute every {n}"),
+        };
         println!(
-            "| {} | {} | {} | {} | {} | {:.1}M | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.1}% | {} |",
+            "| {} | {} | {}{recompute} | {} | {} | {:.1}M | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.1}% | {} |",
             a.target.preset,
             r.preset_layers,
-            [
-                if r.mcp { "on" } else { "off" },
-                match r.recompute_every {
-                    0 => "".to_string(),
-                    1 => ", recompute".to_string(),
-                    n => format!(", recompute every {n}"),
-                }
-                .as_str()
-            ]
-            .concat(),
+            if r.mcp { "on" } else { "off" },
             r.batch,
             r.seq_len,
             r.params as f64 / 1e6,
