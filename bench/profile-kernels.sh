@@ -43,10 +43,11 @@ NCU=${NF_NCU_BIN:-$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev
 [ -x "$NCU" ] || { log "no ncu"; save; cat "$S/summary.txt"; exit 1; }
 REP=/tmp/nf-ncu-rep; mkdir -p "$REP"  # the reports themselves stay on the machine
 PROF=("$NCU" --cache-control none --clock-control none --metrics gpu__time_duration.sum -f)
-export_raw() { # name per
-  "$NCU" --import "$REP/$1.ncu-rep" --csv --page raw > "$S/$1-raw.csv" 2> "$S/$1-import.txt"
-  python3 bench/summarize_ncu.py "$S/$1-raw.csv" --per "$2" > "$S/$1-table.txt" 2>&1
-  head -40 "$S/$1-table.txt" >> "$S/summary.txt"; save
+export_raw() { # name per [summarize_ncu.py args...]
+  local n=$1 per=$2; shift 2
+  "$NCU" --import "$REP/$n.ncu-rep" --csv --page raw > "$S/$n-raw.csv" 2> "$S/$n-import.txt"
+  python3 bench/summarize_ncu.py "$S/$n-raw.csv" --per "$per" "$@" > "$S/$n-table.txt" 2>&1
+  head -40 "$S/$n-table.txt" >> "$S/summary.txt"; save
 }
 # A kernel switch ($2=1) checked first (every row of check-kernels, its own
 # section's among them: their labels contain $3), then the wan5b 4-layer
@@ -86,11 +87,12 @@ for what in ${NF_NCU:-gen train}; do
     # on an H200 and the deadline cut the export)
     gen) run ncu-gen 150 "${PROF[@]}" -o "$REP/gen" "$W" bench-generate --preset small --modes standard \
       --cfg off --cuda-graphs off --chunks 1 --steps 5 --repeats 1 && export_raw gen 10 ;;
+    # the timed step alone (the set-up's self-checks and the warm-up step's one-off casts left out)
     train) run ncu-train 240 "${PROF[@]}" -o "$REP/train" "$W" bench --preset small --warmup 1 --steps 1 &&
-      export_raw train 2 ;;
+      export_raw train 1 --last-step nf_adamw_multi_w ;;
     # the GPU-bound training step of issue 30's targets (wan5b width, 4 layers, B = 4)
     train5b) run ncu-train5b 240 "${PROF[@]}" -o "$REP/train5b" "$W" bench --preset wan5b --layers 4 --batch 4 \
-      --warmup 1 --steps 1 && export_raw train5b 2 ;;
+      --warmup 1 --steps 1 && export_raw train5b 1 --last-step nf_adamw_multi_w ;;
     # candle's element-wise launches capped at 4 blocks an SM (vendored candle, the
     # default) against the stock grid (NF_ELEMENTWISE_GRID=stock), the timed bench of
     # issue 30's GPU-bound step, capped first

@@ -5,7 +5,7 @@ passes or steps in the profile), calls, mean microseconds and share of the
 profiled GPU time; the longest first.
 
     python3 bench/summarize_ncu.py gen-raw.csv --per 25 [--top 40]
-    python3 bench/summarize_ncu.py train5b-raw.csv --after nf_adamw   # the timed step alone
+    python3 bench/summarize_ncu.py train5b-raw.csv --last-step nf_adamw_multi_w   # the timed step alone
 """
 import argparse
 import csv
@@ -54,6 +54,13 @@ def main():
         help="only the kernels after the first one whose name matches (the warm-up step's optimizer"
         " kernel: a timed step without the warm-up's one-off casts)",
     )
+    ap.add_argument(
+        "--last-step",
+        metavar="REGEX",
+        help="only the kernels after the second-to-last one whose name matches, through the last (the"
+        " step's optimizer kernel: the profile's last step alone, without the set-up's self-checks"
+        " and the warm-up step)",
+    )
     a = ap.parse_args()
     rows = list(csv.reader(open(a.raw, newline="")))
     head = next((i for i, r in enumerate(rows) if "Kernel Name" in r and "gpu__time_duration.sum" in r), None)
@@ -72,6 +79,11 @@ def main():
         if cut is None:
             sys.exit(f"{a.raw}: no kernel matches --after {a.after!r}")
         body = body[cut + 1 :]
+    if a.last_step:
+        hits = [i for i, r in enumerate(body) if len(r) > name_i and re.search(a.last_step, r[name_i])]
+        if len(hits) < 2:
+            sys.exit(f"{a.raw}: {len(hits)} kernel(s) match --last-step {a.last_step!r}; two steps are needed")
+        body = body[hits[-2] + 1 : hits[-1] + 1]
     total, calls = defaultdict(float), defaultdict(int)
     for r in body:
         if len(r) <= max(name_i, dur_i):
