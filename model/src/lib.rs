@@ -63,7 +63,7 @@ pub use draws::{Batch, BatchDims, NoiseDraw, StepDraws};
 pub use error::{ModelError, Result};
 pub use kernels::KernelConfig;
 pub use model::WanModel;
-pub use objective::{LossValues, Losses, Objective};
+pub use objective::{LossValues, Losses, Objective, PendingValues};
 pub use params::{Init, ParamBuilder, ParamStore};
 pub use rng::Rng;
 

@@ -100,19 +100,51 @@ pub struct LossValues {
     pub mcp_active: Vec<bool>,
 }
 
-fn scalar(t: &Tensor) -> CResult<f64> {
-    t.to_dtype(DType::F64)?.to_scalar::<f64>()
-}
-
 impl Losses {
     pub fn values(&self) -> CResult<LossValues> {
-        Ok(LossValues {
-            video: scalar(&self.video)?,
-            action: self.action.as_ref().map(scalar).transpose()?,
-            mcp: self.mcp.iter().map(scalar).collect::<CResult<_>>()?,
-            total: scalar(&self.total)?,
+        self.pending_values().read()
+    }
+
+    /// The loss scalars detached from the graph, to read later: the trainer
+    /// issues the backward first and reads them once the device has run it
+    /// (no wait between the forward and the backward).
+    pub fn pending_values(&self) -> PendingValues {
+        PendingValues {
+            video: self.video.detach(),
+            action: self.action.as_ref().map(Tensor::detach),
+            mcp: self.mcp.iter().map(Tensor::detach).collect(),
+            total: self.total.detach(),
             mcp_active: self.mcp_active.clone(),
-        })
+        }
+    }
+}
+
+/// [`Losses`]' scalars without their graph ([`Losses::pending_values`]).
+#[derive(Clone, Debug)]
+pub struct PendingValues {
+    video: Tensor,
+    action: Option<Tensor>,
+    mcp: Vec<Tensor>,
+    total: Tensor,
+    mcp_active: Vec<bool>,
+}
+
+impl PendingValues {
+    /// The values as numbers: one transfer from the device (f64, exact for
+    /// the f32 and bf16 scalars the objective makes).
+    pub fn read(&self) -> CResult<LossValues> {
+        let mut all: Vec<&Tensor> = vec![&self.video, &self.total];
+        all.extend(self.action.as_ref());
+        all.extend(self.mcp.iter());
+        let flat = all.iter().map(|t| t.to_dtype(DType::F64)?.reshape(1)).collect::<CResult<Vec<_>>>()?;
+        let v = Tensor::cat(&flat, 0)?.to_vec1::<f64>()?;
+        let (video, total) = (v[0], v[1]);
+        let rest = &v[2..];
+        let (action, mcp) = match self.action {
+            Some(_) => (Some(rest[0]), rest[1..].to_vec()),
+            None => (None, rest.to_vec()),
+        };
+        Ok(LossValues { video, action, mcp, total, mcp_active: self.mcp_active.clone() })
     }
 }
 

@@ -214,6 +214,14 @@ pub fn apply(
     Ok(Applied { grad_norm, full_params, comm_s, opt_s: t1.elapsed().as_secs_f64() - gather_s })
 }
 
+/// Whether the step ends without waiting for its optimizer: a world of one
+/// with unsharded state (the next step's kernels follow on the same
+/// stream), unless `NF_SYNC_STEP_END=1`. Sharded and multi-rank steps keep
+/// the wait: their gathers and reductions run on other streams.
+pub fn defers_step_end(par: &Parallelism) -> bool {
+    par.world == 1 && par.shard == ShardMode::None && !crate::trainer::clock::sync_step_end()
+}
+
 /// Whether a sharded rank keeps the joined f32 master after each update
 /// (`Trainer::full_params`, what `model.safetensors` holds): f32 parameters
 /// are the master values exactly; others (bf16 on a GPU) need the copy, on
@@ -262,6 +270,8 @@ fn finish(
         // nothing to gather: the next step's per-unit gathers read the new master chunks
         ShardMode::Full => None,
     };
-    opt.master.device().synchronize()?;
+    if !defers_step_end(par) {
+        opt.master.device().synchronize()?;
+    }
     Ok((full_params, gather_s))
 }

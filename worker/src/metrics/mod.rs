@@ -27,6 +27,9 @@ pub struct StepReport {
     pub tokens: u64,
     pub step_seconds: f64,
     pub data_wait_seconds: f64,
+    /// The forward's and the backward's time: on CUDA the device's, between
+    /// events on the compute stream (the host does not wait between the
+    /// phases); on the CPU the host's.
     pub forward_seconds: f64,
     pub backward_seconds: f64,
     /// Host seconds to issue the forward's and the backward's work, before
@@ -42,6 +45,10 @@ pub struct StepReport {
     /// Seconds the step waited for communication: what of it the backward
     /// did not hide (all of it without overlap).
     pub comm_wait_seconds: f64,
+    /// The optimizer's time. On CUDA with a world of one the step does not
+    /// wait for it, so this is the device's time of the *previous* step's
+    /// optimizer (its events complete during this step; the first step's
+    /// is the host's time to issue its own); otherwise this step's.
     pub optimizer_seconds: f64,
     pub grad_norm: f64,
     pub learning_rate: f64,

@@ -12,6 +12,7 @@ use std::time::Instant;
 use nf_model::flops::{step_flops, SampleTokens};
 use nf_model::{BatchDims, LossValues, StepDraws};
 
+use super::clock::{self, Mark};
 use super::{TrainError, Trainer};
 use crate::update::Gradients;
 
@@ -79,9 +80,11 @@ impl Trainer {
         let dev = self.device.clone();
         let (rank, world, k) = (self.par.rank, self.par.world, self.cfg.parallel.accumulate);
         let b_micro = full.latents.dim(0)? / k;
-        let (mut t_fwd, mut t_bwd) = (0.0, 0.0);
         let (mut t_fwd_issue, mut t_bwd_issue) = (0.0, 0.0);
-        let mut local: Option<LossValues> = None;
+        // each micro-batch's start, forward end and backward end, timed and its
+        // loss values read once the device has run them (the norm's read below)
+        let mut marks: Vec<[Mark; 3]> = Vec::with_capacity(k);
+        let mut pending = Vec::with_capacity(k);
         let mut gradients = None;
         let mut last = None;
         let mut comm = None;
@@ -98,19 +101,23 @@ impl Trainer {
                 let tokens = SampleTokens::new(&self.model.cfg, d.frames, d.height, d.width).seq_len();
                 format!("step {}, {phase} of micro-batch {m} ({} samples × {tokens} tokens)", self.step + 1, d.batch)
             };
+            let m0 = Mark::now(&dev);
             let t1 = Instant::now();
             let losses = self
                 .objective
                 .forward_train(&self.model, &b, &dr)
                 .and_then(|l| {
                     t_fwd_issue += t1.elapsed().as_secs_f64();
-                    Ok(dev.synchronize().map(|()| l)?)
+                    if clock::sync_forward() {
+                        dev.synchronize()?;
+                    }
+                    Ok(l)
                 })
                 .map_err(|e| TrainError::from(e).during(what("forward")))?;
-            t_fwd += t1.elapsed().as_secs_f64();
+            let m1 = Mark::now(&dev);
             nf_model::memtrace(&dev, "after forward");
             let t2 = Instant::now();
-            let values = losses.values()?;
+            pending.push(losses.pending_values());
             if m + 1 == k && world > 1 && self.cfg.parallel.overlap && crate::overlap::can_overlap(&mut *self.coll) {
                 // the last micro-batch's buckets reduced while its backward runs
                 let earlier = match gradients.take() {
@@ -129,9 +136,7 @@ impl Trainer {
                     .map_err(|e| e.during(what("backward and overlapped reduction")))?;
                 drop(losses);
                 // the overlapped backward has no wait of its own before the reduction's
-                let issued = t2.elapsed().as_secs_f64() - r.wait_s;
-                t_bwd += issued;
-                t_bwd_issue += issued;
+                t_bwd_issue += t2.elapsed().as_secs_f64() - r.wait_s;
                 comm = Some(CommTimes { busy_s: r.comm_s, wait_s: r.wait_s, early: r.early });
                 gradients = Some(Gradients::Reduced { buckets: r.buckets, micro_batches: m + 1 });
                 self.prefetch()?;
@@ -164,14 +169,10 @@ impl Trainer {
                     Gradients::Buckets { sums, micro_batches: m + 1 }
                 });
                 drop(grads);
-                t_bwd += t2.elapsed().as_secs_f64();
                 t_bwd_issue += issued.unwrap_or(t2.elapsed().as_secs_f64());
                 nf_model::memtrace(&dev, "after backward (gradients taken)");
             }
-            local = Some(match local.take() {
-                None => values,
-                Some(acc) => sum_values(acc, &values),
-            });
+            marks.push([m0, m1, Mark::now(&dev)]);
             last = Some((dr, d));
         }
         let (gradients, (draws, dims)) = (gradients.expect("accumulate ≥ 1"), last.expect("accumulate ≥ 1"));
@@ -181,6 +182,17 @@ impl Trainer {
             // already summed over ranks: finite exactly when every rank's was
             Gradients::Reduced { buckets, .. } => crate::flat::sumsq_parts(buckets)?,
         };
+        // the norm's read waited for every micro-batch's backward
+        let t_fwd = marks.iter().map(|[a, b, _]| a.seconds_to(b)).sum();
+        let t_bwd = marks.iter().map(|[_, b, c]| b.seconds_to(c)).sum();
+        let mut local: Option<LossValues> = None;
+        for p in &pending {
+            let values = p.read()?;
+            local = Some(match local.take() {
+                None => values,
+                Some(acc) => sum_values(acc, &values),
+            });
+        }
         Ok(Micro {
             gradients,
             local: mean_values(local.expect("accumulate ≥ 1"), k),

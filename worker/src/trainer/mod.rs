@@ -24,6 +24,7 @@ use crate::parallel::{FlatLayout, Parallelism, ShardMode};
 use crate::progress::Progress;
 use crate::synth::ensure_synthetic;
 
+pub(crate) mod clock;
 mod error;
 mod full;
 mod micro;
@@ -166,6 +167,10 @@ pub struct Trainer {
     peak_flops: f64,
     step_counter: Arc<AtomicU64>,
     stop: Arc<StopFlag>,
+    /// The last step's optimizer, from its start to its end on the device,
+    /// where the step did not wait for it (`update::defers_step_end`): read
+    /// once this step's norm has waited for it.
+    last_optimizer: Option<[clock::Mark; 2]>,
 }
 
 impl Trainer {
@@ -435,6 +440,7 @@ impl Trainer {
             peak_flops,
             step_counter,
             stop,
+            last_optimizer: None,
         })
     }
 
@@ -563,6 +569,9 @@ impl Trainer {
             layout: &self.layout,
             index: &self.index,
         };
+        // the last step's optimizer ran before this step's norm was read
+        let last_opt_s = self.last_optimizer.take().map(|[a, b]| a.seconds_to(&b));
+        let o0 = clock::Mark::now(&self.device);
         let up = crate::update::apply(&mut ctx, &mut self.opt, gradients, self.cfg.optimizer.grad_clip, lr)
             .map_err(|e| e.during(format!("step {}, gradient exchange and optimizer", self.step + 1)))?;
         nf_model::memtrace(&self.device, "after the optimizer");
@@ -570,7 +579,13 @@ impl Trainer {
         // communication: the collectives' time (the overlapped ones ran
         // during the backward), and what the step waited for it
         let comm = comm.unwrap_or_default();
-        let (grad_norm, t_opt) = (up.grad_norm, up.opt_s);
+        let grad_norm = up.grad_norm;
+        let t_opt = if crate::update::defers_step_end(&self.par) && !self.device.is_cpu() {
+            self.last_optimizer = Some([o0, clock::Mark::now(&self.device)]);
+            last_opt_s.unwrap_or(up.opt_s)
+        } else {
+            up.opt_s
+        };
         let t_comm = agree_s + up.comm_s + comm.busy_s;
         let t_comm_wait = agree_s + up.comm_s + comm.wait_s;
 
