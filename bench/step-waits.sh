@@ -13,8 +13,8 @@ NF_SCRATCH_NAME=waits
 . "$(dirname "$0")/device-lib.sh"
 for g in ${NF_GEOMETRIES:-small wan5b4}; do
   case $g in
-    small) A=(--preset small --batch 2) ;;
-    wan5b4) A=(--preset wan5b --layers 4 --batch 4) ;;
+    small) A=(--preset small --batch 2); row=small ;;
+    wan5b4) A=(--preset wan5b --layers 4 --batch 4); row=wan5b ;;
     *) log "unknown geometry $g"; continue ;;
   esac
   for rep in 1 2; do
@@ -23,7 +23,7 @@ for g in ${NF_GEOMETRIES:-small wan5b4}; do
   done
   # and the 32-key flash tiles (kernels.flash_k32) without the waits
   [ "$g" = wan5b4 ] && run "$g-k32-1" 90 env NF_FLASH_K32=1 "$W" bench "${A[@]}" --json "$S/$g-k32-1.json"
-  grep -hE "^\| $g|host issue" "$S/$g"-*.txt >> "$S/summary.txt"
+  grep -hE "^\| $row |host issue|pool peaks" "$S/$g"-*.txt >> "$S/summary.txt"
 done
 if [ "${NF_TORCH:-1}" = 1 ]; then
   run torch-wan5b4 150 "$PY" bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4 --variants flex:default \
@@ -33,7 +33,7 @@ python3 - "$S" >> "$S/summary.txt" 2>&1 <<'EOF'
 import glob, json, os, statistics, sys
 s = sys.argv[1]
 def med(g, kind):
-    v = [json.load(open(f))["median_step_s"] * 1e3 for f in sorted(glob.glob(f"{s}/{g}-{kind}-*.json"))]
+    v = [json.load(open(f))[0]["median_step_s"] * 1e3 for f in sorted(glob.glob(f"{s}/{g}-{kind}-*.json"))]
     return v
 torch = None
 if os.path.exists(f"{s}/torch-wan5b4.jsonl"):
