@@ -18,6 +18,17 @@ if [ "${NF_SKIP_PTX_CHECK:-0}" != 1 ]; then
     cargo test --release --features cuda -p nf-model --lib every_kernel_the_host_loads_is_in_its_ptx -q
   rm -rf "$STUB"
 fi
+# the binaries embed the PTX of this working tree's kernels (model/build.rs's
+# digest): a build of other kernel sources into the same target directory can
+# leave older PTX behind that cargo takes for up to date
+want=$(python3 bench/kernels_digest.py)
+for b in worker coordinator; do
+  if ! grep -aq "$want" "${NF_CUDA_TARGET_DIR:-target-cuda}/release/$b"; then
+    echo "pack-gpu: ${NF_CUDA_TARGET_DIR:-target-cuda}/release/$b was not built from these kernels ($want):" \
+      "touch model/kernels/* and rebuild" >&2
+    exit 3
+  fi
+done
 strip -o .gpu/worker "${NF_CUDA_TARGET_DIR:-target-cuda}/release/worker"
 # the CUDA build's coordinator: `coordinator study` trains and evaluates in-process
 # (CARGO_TARGET_DIR=target-cuda cargo build --release --features cuda -p nf-coordinator)

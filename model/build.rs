@@ -29,11 +29,14 @@ fn main() {
     for h in ["flash_common", "flash_fwd", "flash_bwd", "flash_wgmma"] {
         println!("cargo:rerun-if-changed=kernels/{h}.cuh");
     }
+    println!("cargo:rerun-if-changed=kernels_digest.rs");
     println!("cargo:rerun-if-env-changed=CUDA_COMPUTE_CAP");
     println!("cargo:rerun-if-env-changed=NVCC");
     if std::env::var_os("CARGO_FEATURE_CUDA").is_none() {
+        println!("cargo:rustc-env=NF_KERNELS_DIGEST=none");
         return;
     }
+    println!("cargo:rustc-env=NF_KERNELS_DIGEST={}", kernels_digest());
     let out = PathBuf::from(std::env::var("OUT_DIR").unwrap());
     let nvcc = std::env::var("NVCC")
         .ok()
@@ -58,3 +61,5 @@ fn main() {
         assert!(status.success(), "nvcc failed on {src}");
     }
 }
+
+include!("kernels_digest.rs");

@@ -46,6 +46,11 @@ use candle_core::cuda_backend::{CudaDevice, CudaStorage};
 use candle_core::op::BackpropOp;
 use candle_core::{Device, Result, Shape, Storage, Tensor};
 
+/// Which kernel sources the embedded PTX was compiled from (build.rs's
+/// `kernels_digest`), as `worker check-kernels` prints it and
+/// `bench/pack-gpu.sh` looks for it in the binary.
+pub const KERNELS_DIGEST: &str = concat!("nf-kernels-digest:", env!("NF_KERNELS_DIGEST"));
+
 pub(crate) const FLASH_PTX: &str = include_str!(concat!(env!("OUT_DIR"), "/flash_attn.ptx"));
 /// The flash forward and deterministic backward on Hopper's warpgroup MMA (`kernels/flash_wgmma.cu`,
 /// sm_90a), module `nf_flash_wg`: loaded only with `kernels.flash_wgmma`.

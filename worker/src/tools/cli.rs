@@ -481,6 +481,7 @@ fn check_kernels() -> anyhow::Result<bool> {
     // the rows gathered before an error are printed too: one failing section must not hide the others' results
     let mut rows = vec![];
     let res = super::kernels_check::run(&dev, &mut rows).and_then(|()| super::rng_check::run(&dev, &mut rows));
+    println!("kernels: {}", nf_model::cuda::KERNELS_DIGEST);
     println!("| kernel check | rel. error | tol | ok | fused ms | composite ms | speed-up |");
     println!("|---|---|---|---|---|---|---|");
     let mut ok = true;

@@ -197,6 +197,11 @@ impl Trainer {
         // a kernel path the step is about to take on every parameter, checked bit
         // for bit against the per-tensor kernels first (a broken build fails here,
         // not as a silently wrong run)
+        // which kernel sources this binary's PTX came from (bench/pack-gpu.sh checks it)
+        #[cfg(feature = "cuda")]
+        if !device.is_cpu() {
+            tracing::info!("{}", nf_model::cuda::KERNELS_DIGEST);
+        }
         #[cfg(feature = "cuda")]
         if !device.is_cpu() && nf_model::kernels::current().multi_tensor {
             let t0 = Instant::now();
