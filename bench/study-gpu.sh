@@ -92,6 +92,22 @@ fi
 # the backbone every arm of this call starts from (a fresh machine makes it
 # again; its hash shows whether calls on other cards started from the same bits)
 sha256sum "$DIR"/pretrain/backbone.safetensors >> "$R/summary.txt" 2>&1
+# The frame rates this card trains. The backbone's bits depend on the kind
+# of card (an H100 pretrained other bits than the H200s' 5e667ef7…, which
+# three H200s reproduced), and the arms of one frame rate must start from
+# one backbone to be compared. H200s are scarce, so each kind takes its own
+# rates: an H200 50 and 12 fps (their arms so far are from 5e667ef7…), an
+# H100 25 fps (none begun), each rate's arms from its card's backbone; the
+# summary pairs arms per backbone. NF_STUDY_FPS overrides (a CPU dry run
+# gets every rate).
+card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
+case $card in
+  *H200*) FPS_OF_CARD="50 12" ;;
+  *H100*) FPS_OF_CARD="25" ;;
+  *) FPS_OF_CARD="50 12 25" ;;
+esac
+export NF_STUDY_FPS=${NF_STUDY_FPS:-$FPS_OF_CARD}
+echo "card: ${card:-none}; frame rates: $NF_STUDY_FPS" | tee -a "$R/summary.txt"
 # every (fps, method, seed), in the order the calls should finish them
 mapfile -t ARMS < <(python3 - "$CFG" <<'EOF'
 import sys, tomllib
