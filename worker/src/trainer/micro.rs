@@ -81,9 +81,11 @@ impl Trainer {
         let (rank, world, k) = (self.par.rank, self.par.world, self.cfg.parallel.accumulate);
         let b_micro = full.latents.dim(0)? / k;
         let (mut t_fwd_issue, mut t_bwd_issue) = (0.0, 0.0);
-        // each micro-batch's start, forward end and backward end, timed and its
-        // loss values read once the device has run them (the norm's read below)
-        let mut marks: Vec<[Mark; 3]> = Vec::with_capacity(k);
+        // each micro-batch's start, forward end and backward end (and the host's
+        // wait for an overlapped reduction before that end, not the backward's),
+        // timed and its loss values read once the device has run them (the
+        // norm's read below)
+        let mut marks: Vec<([Mark; 3], f64)> = Vec::with_capacity(k);
         let mut pending = Vec::with_capacity(k);
         let mut gradients = None;
         let mut last = None;
@@ -117,6 +119,7 @@ impl Trainer {
             let m1 = Mark::now(&dev);
             nf_model::memtrace(&dev, "after forward");
             let t2 = Instant::now();
+            let mut reduction_wait = 0.0;
             pending.push(losses.pending_values());
             if m + 1 == k && world > 1 && self.cfg.parallel.overlap && crate::overlap::can_overlap(&mut *self.coll) {
                 // the last micro-batch's buckets reduced while its backward runs
@@ -137,6 +140,7 @@ impl Trainer {
                 drop(losses);
                 // the overlapped backward has no wait of its own before the reduction's
                 t_bwd_issue += t2.elapsed().as_secs_f64() - r.wait_s;
+                reduction_wait = r.wait_s;
                 comm = Some(CommTimes { busy_s: r.comm_s, wait_s: r.wait_s, early: r.early });
                 gradients = Some(Gradients::Reduced { buckets: r.buckets, micro_batches: m + 1 });
                 self.prefetch()?;
@@ -172,7 +176,7 @@ impl Trainer {
                 t_bwd_issue += issued.unwrap_or(t2.elapsed().as_secs_f64());
                 nf_model::memtrace(&dev, "after backward (gradients taken)");
             }
-            marks.push([m0, m1, Mark::now(&dev)]);
+            marks.push(([m0, m1, Mark::now(&dev)], reduction_wait));
             last = Some((dr, d));
         }
         let (gradients, (draws, dims)) = (gradients.expect("accumulate ≥ 1"), last.expect("accumulate ≥ 1"));
@@ -183,8 +187,8 @@ impl Trainer {
             Gradients::Reduced { buckets, .. } => crate::flat::sumsq_parts(buckets)?,
         };
         // the norm's read waited for every micro-batch's backward
-        let t_fwd = marks.iter().map(|[a, b, _]| a.seconds_to(b)).sum();
-        let t_bwd = marks.iter().map(|[_, b, c]| b.seconds_to(c)).sum();
+        let t_fwd = marks.iter().map(|([a, b, _], _)| a.seconds_to(b)).sum();
+        let t_bwd = marks.iter().map(|([_, b, c], wait)| (b.seconds_to(c) - wait).max(0.0)).sum();
         let mut local: Option<LossValues> = None;
         for p in &pending {
             let values = p.read()?;

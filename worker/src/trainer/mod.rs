@@ -194,14 +194,14 @@ impl Trainer {
         // built directly (the bench, tests) gets them here
         nf_model::kernels::configure(&cfg.kernels);
         coll.set_reduce_dtype(cfg.parallel.reduce_dtype).map_err(|e| TrainError::Config(e.to_string()))?;
-        // a kernel path the step is about to take on every parameter, checked bit
-        // for bit against the per-tensor kernels first (a broken build fails here,
-        // not as a silently wrong run)
         // which kernel sources this binary's PTX came from (bench/pack-gpu.sh checks it)
         #[cfg(feature = "cuda")]
         if !device.is_cpu() {
             tracing::info!("{}", nf_model::cuda::KERNELS_DIGEST);
         }
+        // a kernel path the step is about to take on every parameter, checked bit
+        // for bit against the per-tensor kernels first (a broken build fails here,
+        // not as a silently wrong run)
         #[cfg(feature = "cuda")]
         if !device.is_cpu() && nf_model::kernels::current().multi_tensor {
             let t0 = Instant::now();
