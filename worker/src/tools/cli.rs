@@ -57,7 +57,13 @@ pub enum ToolCmd {
     /// generate` in standard and parallel mode, CFG off and on (random weights).
     BenchGenerate(GenBenchArgs),
     /// Each fused CUDA kernel vs the composite ops (errors, fwd+bwd times); needs `--features cuda`.
-    CheckKernels,
+    CheckKernels {
+        /// Only the sections whose name contains this (repeatable; for
+        /// example `--only ordered`): a device call that checks one new
+        /// kernel need not pay for every section. Default: all.
+        #[arg(long)]
+        only: Vec<String>,
+    },
     /// Loss terms and gradients on the device vs the CPU f32 path (tiny preset).
     CheckDevice {
         /// f32 or bf16 on the device.
@@ -188,7 +194,7 @@ pub fn run(cmd: ToolCmd) -> Result<Done, Failed> {
         ToolCmd::BenchGenerate(a) => bench_generate(&a)
             .map(|()| Done::Quiet(ExitCode::SUCCESS))
             .map_err(|e| Failed::new("worker bench-generate", Exit::Failure)(format!("{e:#}"))),
-        ToolCmd::CheckKernels => check_kernels()
+        ToolCmd::CheckKernels { only } => check_kernels(&only)
             .map(checked)
             .map_err(|e| Failed::new("worker check-kernels", Exit::Failure)(format!("{e:#}"))),
         ToolCmd::CheckDevice { dtype, tol } => check_device(&dtype, tol)
@@ -476,11 +482,11 @@ fn check_device(dtype: &str, tol: Option<f64>) -> anyhow::Result<bool> {
 }
 
 #[cfg(feature = "cuda")]
-fn check_kernels() -> anyhow::Result<bool> {
+fn check_kernels(only: &[String]) -> anyhow::Result<bool> {
     let dev = nf_model::cuda_device(0)?;
     // the rows gathered before an error are printed too: one failing section must not hide the others' results
     let mut rows = vec![];
-    let res = super::kernels_check::run(&dev, &mut rows).and_then(|()| super::rng_check::run(&dev, &mut rows));
+    let res = super::kernels_check::run(&dev, &mut rows, only).and_then(|()| super::rng_check::run(&dev, &mut rows));
     println!("kernels: {}", nf_model::cuda::KERNELS_DIGEST);
     println!("| kernel check | rel. error | tol | ok | fused ms | composite ms | speed-up |");
     println!("|---|---|---|---|---|---|---|");
@@ -517,6 +523,6 @@ fn check_kernels() -> anyhow::Result<bool> {
 }
 
 #[cfg(not(feature = "cuda"))]
-fn check_kernels() -> anyhow::Result<bool> {
+fn check_kernels(_: &[String]) -> anyhow::Result<bool> {
     anyhow::bail!("the fused kernels exist only in a build with --features cuda")
 }

@@ -103,7 +103,7 @@ mod timings;
 type Section = fn(&mut Rng, &Device, &mut Vec<Row>) -> candle_core::Result<()>;
 
 /// The sections, in report order (they draw from one generator in this order).
-const SECTIONS: [(&str, Section); 8] = [
+const SECTIONS: [(&str, Section); 9] = [
     ("flash attention", attention::rows),
     ("fused norms, modulation, linear, recompute, multi-tensor optimizer, bf16", norms::rows),
     ("timings at the small preset's shapes", timings::rows),
@@ -112,6 +112,7 @@ const SECTIONS: [(&str, Section); 8] = [
     ("128-query flash tiles (kernels.flash_mt2)", attention::tall_section),
     ("wgmma flash kernels (kernels.flash_wgmma)", attention::wgmma_section),
     ("32-key flash tiles at D = 128 (kernels.flash_k32)", attention::k32_section),
+    ("ordered flash dQ (kernels.ordered_dq)", attention::ordered_section),
 ];
 
 /// The multi-tensor optimizer's bit-equality rows (check-kernels' own: the
@@ -133,10 +134,17 @@ pub fn multi_tensor_self_check(dev: &Device) -> candle_core::Result<usize> {
     Ok(rows.len())
 }
 
-/// Every check and timing, in order, into `rows` (kept when a later one fails).
-pub fn run(dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+/// Every check and timing, in order, into `rows` (kept when a later one
+/// fails); with `only` non-empty, the sections whose name contains one of
+/// its strings (an unknown one is an error naming the sections).
+pub fn run(dev: &Device, rows: &mut Vec<Row>, only: &[String]) -> candle_core::Result<()> {
+    let picked = |name: &str| only.is_empty() || only.iter().any(|o| name.contains(o.as_str()));
+    if let Some(o) = only.iter().find(|o| !SECTIONS.iter().any(|(name, _)| name.contains(o.as_str()))) {
+        let names: Vec<&str> = SECTIONS.iter().map(|(name, _)| *name).collect();
+        candle_core::bail!("check-kernels --only {o:?}: no section's name contains it; the sections: {names:?}");
+    }
     let mut rng = Rng::new(2026);
-    for (name, section) in SECTIONS {
+    for (name, section) in SECTIONS.into_iter().filter(|(name, _)| picked(name)) {
         section(&mut rng, dev, rows).map_err(|e| candle_core::Error::Msg(format!("check-kernels, {name}: {e}")))?;
     }
     Ok(())

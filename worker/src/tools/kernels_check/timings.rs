@@ -370,3 +370,47 @@ pub(super) fn k32_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> cand
         Ok(())
     })
 }
+
+/// The ordered dQ (kernels.ordered_dq) against the two-pass deterministic
+/// backward and against the atomic one: the masked attention's forward +
+/// backward at the small preset's shapes (B = 2, L = 2176, training's tags,
+/// window 64), Dh = 64 and 128 (wan5b's), and the cross-attention's
+/// (2176 queries against 512 unmasked keys).
+pub(super) fn ordered_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
+    let layout = SequenceLayout { frames: 8, video_per_frame: 120, actions_per_frame: 16 };
+    let (b, l) = (2usize, layout.len());
+    let codes: Vec<u32> = layout.tags(2).iter().map(|t| t.code()).collect();
+    let tq = Tensor::from_vec(codes, l, dev)?;
+    let fmask = FlashMask { q_tags: tq.clone(), k_tags: tq, window: 64 };
+    let [q, k, v] = [(); 3].map(|_| randn(rng, &[b, l, 1024], dev, DType::BF16));
+    let (q, k, v) = (q?, k?, v?);
+    for (hh, dh) in [(16usize, 64usize), (8, 128)] {
+        let (q, k, v) = (q.reshape((b, l, hh, dh))?, k.reshape((b, l, hh, dh))?, v.reshape((b, l, hh, dh))?);
+        let q = Var::from_tensor(&q)?;
+        let (kt, vt) = (k.narrow(1, 0, 512)?.contiguous()?, v.narrow(1, 0, 512)?.contiguous()?);
+        let (k, v) = (Var::from_tensor(&k)?, Var::from_tensor(&v)?);
+        let (kt, vt) = (Var::from_tensor(&kt)?, Var::from_tensor(&vt)?);
+        for (what, (kk, vv), mask) in [
+            (format!("masked attention B=2 L={l} H={hh} Dh={dh}"), (&k, &v), Some(&fmask)),
+            (format!("cross-attention B=2 Lq={l} Lk=512 H={hh} Dh={dh}"), (&kt, &vt), None),
+        ] {
+            let step = || {
+                let o = flash_attention(q.as_tensor(), kk.as_tensor(), vv.as_tensor(), mask)?;
+                o.to_dtype(DType::F32)?.sum_all()?.backward().map(|_| ())
+            };
+            let two = super::attention::with_ordered_dq(false, || time_it(dev, step))?;
+            let ord = super::attention::with_ordered_dq(true, || time_it(dev, step))?;
+            let atomic = super::attention::with_atomic_dq(true, || time_it(dev, step))?;
+            for (vs, base) in [("two-pass", two), ("atomic", atomic)] {
+                rows.push(Row {
+                    what: format!("time: {what} bf16 (fwd+bwd): ordered dQ vs {vs} dQ"),
+                    err: 0.0,
+                    tol: 1.0,
+                    fused_ms: ord * 1e3,
+                    composite_ms: base * 1e3,
+                });
+            }
+        }
+    }
+    Ok(())
+}
