@@ -230,6 +230,8 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
     const int nxt = walk.step(cur, it, nxt_all);
     const auto [cQ, cdO, clse, cdv] = walk.tile(it);
     const int q0 = cur * BQ;
+    // ORD: whose adds this tile's wait for (loaded here, under the MMAs)
+    const int want = ORD && threadIdx.x == 0 ? order[(size_t)cur * nk + kt] : 0;
 
     // S^T = K Q^T and dP^T = V dO^T (16 keys x BQ queries per warp)
     float st[NQ][4], dp[NQ][4];
@@ -301,7 +303,7 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
       // ORD: this tile's turn (the adds of the key tiles before it done), so
       // each dQ element's f32 sum runs over the key tiles in order
       if constexpr (ORD) {
-        if (threadIdx.x == 0) ord_wait(qlock + cur, order[(size_t)cur * nk + kt]);
+        if (threadIdx.x == 0) ord_wait(qlock + cur, want);
         __syncthreads();
       }
       const int qa = q0 + mt * 16 + g, qb = qa + 8;
