@@ -9,7 +9,7 @@
 # ratio in the same call if the deadline leaves room. Prints each median
 # step and the ratios.
 #
-#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_TORCH=0] bash bench/ordered-dq.sh
+#   bench/pack-gpu.sh; OUT=DIR [NF_DEADLINE=S] [NF_K32=0] [NF_TORCH=0] bash bench/ordered-dq.sh
 NF_SCRATCH_NAME=ordered
 # shellcheck source=bench/device-lib.sh
 . "$(dirname "$0")/device-lib.sh"
@@ -19,7 +19,7 @@ for rep in 1 2; do
   run "two-$rep" 90 "$W" bench "${A[@]}" --json "$S/two-$rep.json"
   run "ord-$rep" 90 env NF_ORDERED_DQ=1 "$W" bench "${A[@]}" --json "$S/ord-$rep.json"
 done
-run "ordk32-1" 90 env NF_ORDERED_DQ=1 NF_FLASH_K32=1 "$W" bench "${A[@]}" --json "$S/ordk32-1.json"
+[ "${NF_K32:-1}" = 1 ] && run "ordk32-1" 90 env NF_ORDERED_DQ=1 NF_FLASH_K32=1 "$W" bench "${A[@]}" --json "$S/ordk32-1.json"
 grep -hE "^\| wan5b |pool peaks" "$S"/two-*.txt "$S"/ord*.txt >> "$S/summary.txt"
 if [ "${NF_TORCH:-1}" = 1 ]; then
   run torch-wan5b4 150 "$PY" bench/torch_ref.py bench --preset wan5b --layers 4 --batch 4 --variants flex:default \
