@@ -255,6 +255,19 @@ pub(super) fn rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_c
     Ok(())
 }
 
+/// The attention timings' inputs at the small preset's shapes: training's
+/// tags of 8 frames of 120 video and 16 action tokens in chunks of 2 (L =
+/// 2176) as a window-64 mask, and bf16 q, k, v of B = 2, width 1024.
+fn timing_inputs(rng: &mut Rng, dev: &Device) -> candle_core::Result<(FlashMask, [Tensor; 3])> {
+    let layout = SequenceLayout { frames: 8, video_per_frame: 120, actions_per_frame: 16 };
+    let l = layout.len();
+    let codes: Vec<u32> = layout.tags(2).iter().map(|t| t.code()).collect();
+    let tq = Tensor::from_vec(codes, l, dev)?;
+    let fmask = FlashMask { q_tags: tq.clone(), k_tags: tq, window: 64 };
+    let [q, k, v] = [(); 3].map(|_| randn(rng, &[2, l, 1024], dev, DType::BF16));
+    Ok((fmask, [q?, k?, v?]))
+}
+
 /// The flash kernels timed at the small preset's sequence (B = 2, L = 2176,
 /// window 64), deterministic dQ, keys unsplit, at Dh 64 (16 heads) and 128
 /// (8): `f(dh, time)` where `time(tiles)` gives the masked
@@ -266,13 +279,8 @@ fn attention_timings(
     dev: &Device,
     mut f: impl FnMut(usize, &dyn Fn(QueryRows) -> candle_core::Result<[f64; 3]>) -> candle_core::Result<()>,
 ) -> candle_core::Result<()> {
-    let layout = SequenceLayout { frames: 8, video_per_frame: 120, actions_per_frame: 16 };
-    let (b, l) = (2usize, layout.len());
-    let codes: Vec<u32> = layout.tags(2).iter().map(|t| t.code()).collect();
-    let tq = Tensor::from_vec(codes, l, dev)?;
-    let fmask = FlashMask { q_tags: tq.clone(), k_tags: tq, window: 64 };
-    let [q, k, v] = [(); 3].map(|_| randn(rng, &[b, l, 1024], dev, DType::BF16));
-    let (q, k, v) = (q?, k?, v?);
+    let (fmask, [q, k, v]) = timing_inputs(rng, dev)?;
+    let (b, l) = (q.dim(0)?, q.dim(1)?);
     for (hh, dh) in [(16usize, 64usize), (8, 128)] {
         let (q, k, v) = (q.reshape((b, l, hh, dh))?, k.reshape((b, l, hh, dh))?, v.reshape((b, l, hh, dh))?);
         let (q, k, v) = (Var::from_tensor(&q)?, Var::from_tensor(&k)?, Var::from_tensor(&v)?);
@@ -377,13 +385,8 @@ pub(super) fn k32_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> cand
 /// window 64), Dh = 64 and 128 (wan5b's), and the cross-attention's
 /// (2176 queries against 512 unmasked keys).
 pub(super) fn ordered_rows(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
-    let layout = SequenceLayout { frames: 8, video_per_frame: 120, actions_per_frame: 16 };
-    let (b, l) = (2usize, layout.len());
-    let codes: Vec<u32> = layout.tags(2).iter().map(|t| t.code()).collect();
-    let tq = Tensor::from_vec(codes, l, dev)?;
-    let fmask = FlashMask { q_tags: tq.clone(), k_tags: tq, window: 64 };
-    let [q, k, v] = [(); 3].map(|_| randn(rng, &[b, l, 1024], dev, DType::BF16));
-    let (q, k, v) = (q?, k?, v?);
+    let (fmask, [q, k, v]) = timing_inputs(rng, dev)?;
+    let (b, l) = (q.dim(0)?, q.dim(1)?);
     for (hh, dh) in [(16usize, 64usize), (8, 128)] {
         let (q, k, v) = (q.reshape((b, l, hh, dh))?, k.reshape((b, l, hh, dh))?, v.reshape((b, l, hh, dh))?);
         let q = Var::from_tensor(&q)?;
