@@ -25,10 +25,7 @@
 // in every run). Deterministic instead: the key-tile kernel without dQ, and
 // flash_bwd_dq, one block per query tile (as the forward's) walking its key
 // tiles in order (S and dP computed again), dQ summed in registers and
-// stored once. Deterministic and one pass (kernels.ordered_dq): the
-// key-tile kernel's atomic adds taken in a fixed order, each query tile's
-// key tiles ascending (a lock per query tile; flash_bwd_order's table says
-// whose turn follows whose).
+// stored once.
 //
 // One PTX module, in four files: this one (the entry points), flash_common.cuh
 // (the constants, PTX wrappers, the mask, tile loads, the key-tile walk,
@@ -54,13 +51,6 @@
       bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
       int Lq, int Lk) {                                                                                          \
     flash_bwd<DD>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk);             \
-  }                                                                                                              \
-  extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_ord_d##DD(                                 \
-      const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, float* dQ, \
-      bf16* dK, bf16* dV, const int* qtag, const int* ktag, int has_mask, int window, float scale, int H,        \
-      int Lq, int Lk, const int* order, int* lock) {                                                             \
-    flash_bwd<DD, true>(Q, K, V, dO, LSE, Dv, dQ, dK, dV, qtag, ktag, has_mask, window, scale, H, Lq, Lk, order, \
-                        lock);                                                                                   \
   }                                                                                                              \
   extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dq_d##DD(                                  \
       const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,  \
@@ -106,19 +96,6 @@ extern "C" __global__ void __launch_bounds__(NTHREADS, 3) nf_flash_bwd_dq_k32_d1
     const bf16* Q, const bf16* K, const bf16* V, const bf16* dO, const float* LSE, const float* Dv, bf16* dQ,
     const int* qtag, const int* ktag, int has_mask, int window, float scale, int H, int Lq, int Lk) {
   flash_bwd_dq<128, 1, 32>(Q, K, V, dO, LSE, Dv, dQ, qtag, ktag, has_mask, window, scale, H, Lq, Lk);
-}
-
-// the ordered dQ's order tables, for the key-tile kernel's 32-query (D =
-// 128) and 64-query steps: one block per query tile
-extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_order_q32(const int* qtag, const int* ktag,
-                                                                              int has_mask, int window, int Lq,
-                                                                              int Lk, int* order) {
-  flash_bwd_order<32, 64>(qtag, ktag, has_mask, window, Lq, Lk, order);
-}
-extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_order_q64(const int* qtag, const int* ktag,
-                                                                              int has_mask, int window, int Lq,
-                                                                              int Lk, int* order) {
-  flash_bwd_order<64, 64>(qtag, ktag, has_mask, window, Lq, Lk, order);
 }
 
 extern "C" __global__ void __launch_bounds__(NTHREADS) nf_flash_bwd_dot(const bf16* dO, const bf16* O, float* Dv,

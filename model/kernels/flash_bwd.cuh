@@ -154,40 +154,12 @@ __device__ __forceinline__ void store_kv_grads(const float (&dk)[ND][4], const f
   }
 }
 
-// The ordered dQ (kernels.ordered_dq): the order in which the key tiles add
-// into each query tile's dQ, fixed: ascending key tile. order[qt · nk + kt]
-// is the last key tile before kt whose block adds into query tile qt (the
-// key-tile walk's own tile test, so exactly the blocks that will), plus one
-// (0: none). One block per query tile of the key-tile kernel's BQ rows, at
-// most ORDER_MAX_TILES key tiles (the host falls back to the second dQ
-// pass past them): every warp tests its share of the key tiles, thread kt
-// scans down.
-#define ORDER_MAX_TILES 1024
-template <int BQ, int BK>
-__device__ void flash_bwd_order(const int* __restrict__ qtag, const int* __restrict__ ktag, int has_mask, int window,
-                                int Lq, int Lk, int* __restrict__ order) {
-  __shared__ unsigned char live[ORDER_MAX_TILES];
-  const int nk = (Lk + BK - 1) / BK, qt = blockIdx.x, warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
-  const TileSum qs = tile_summary(qtag, qt * BQ, BQ, Lq, has_mask);
-  for (int j = warp; j < nk; j += NWARPS) {
-    const TileSum ks = tile_summary(ktag, j * BK, BK, Lk, has_mask);
-    if (lane == 0) live[j] = !has_mask || tiles_may_attend(qs, ks, window);
-  }
-  __syncthreads();
-  for (int j = threadIdx.x; j < nk; j += NTHREADS) {
-    int i = j - 1;
-    while (i >= 0 && !live[i]) i--;
-    order[(size_t)qt * nk + j] = i + 1;
-  }
-}
-
-template <int D, bool ORD = false>
+template <int D>
 __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K, const bf16* __restrict__ V,
                           const bf16* __restrict__ dO, const float* __restrict__ LSE, const float* __restrict__ Dv,
                           float* __restrict__ dQ, bf16* __restrict__ dK, bf16* __restrict__ dV,
                           const int* __restrict__ qtag, const int* __restrict__ ktag, int has_mask, int window,
-                          float scale, int H, int Lq, int Lk, const int* __restrict__ order = nullptr,
-                          int* __restrict__ lock = nullptr) {
+                          float scale, int H, int Lq, int Lk) {
   typedef BwdCfg<D> C;
   constexpr int BQ = C::BQ, BK = C::BK, LD = C::LD, LDS = C::LDS, NQ = BQ / 8, ND = D / 8;
   // dQ: (BQ / 16) row tiles x WPM warps each, every warp DW columns of D
@@ -200,15 +172,9 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
   bf16* sdS = sdO + 2 * BQ * LD;  // [BK][LDS], dS^T
   float* slse = reinterpret_cast<float*>(sdS + BK * LDS);  // [2][BQ], log2 units
   float* sdv = slse + 2 * BQ;                              // [2][BQ]
-  // ORD: the grid is (H · B, key tiles), so the blocks start key tile by key
-  // tile (a block waits only for blocks of lower key tiles, which started
-  // before it: no deadlock) and the tiles that add first start first
-  const int kt = ORD ? blockIdx.y : blockIdx.x, h = ORD ? blockIdx.x % H : blockIdx.y,
-            b = ORD ? blockIdx.x / H : blockIdx.z, k0 = kt * BK;
+  const int h = blockIdx.y, b = blockIdx.z, k0 = blockIdx.x * BK;
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, t4 = lane & 3;
   const float sl2 = scale * LOG2E;
-  const int nk = (Lk + BK - 1) / BK;
-  int* const qlock = ORD ? lock + ((size_t)b * H + h) * ((Lq + BQ - 1) / BQ) : nullptr;
 
   const TileSum ks = tile_summary(ktag, k0, BK, Lk, has_mask);
   const QWalk<D, LD, BQ, NTHREADS> walk{Q, dO, LSE, Dv, sQ, sdO, slse, sdv, qtag, ks, b, h, H, Lq,
@@ -230,8 +196,6 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
     const int nxt = walk.step(cur, it, nxt_all);
     const auto [cQ, cdO, clse, cdv] = walk.tile(it);
     const int q0 = cur * BQ;
-    // ORD: whose adds this tile's wait for (loaded here, under the MMAs)
-    const int want = ORD && threadIdx.x == 0 ? order[(size_t)cur * nk + kt] : 0;
 
     // S^T = K Q^T and dP^T = V dO^T (16 keys x BQ queries per warp)
     float st[NQ][4], dp[NQ][4];
@@ -300,12 +264,6 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
           mma16816(dq[2 * dd + 1], a, kb[2], kb[3]);
         }
       }
-      // ORD: this tile's turn (the adds of the key tiles before it done), so
-      // each dQ element's f32 sum runs over the key tiles in order
-      if constexpr (ORD) {
-        if (threadIdx.x == 0) ord_wait(qlock + cur, want);
-        __syncthreads();
-      }
       const int qa = q0 + mt * 16 + g, qb = qa + 8;
 #pragma unroll
       for (int j = 0; j < DW / 8; j++) {
@@ -315,9 +273,6 @@ __device__ void flash_bwd(const bf16* __restrict__ Q, const bf16* __restrict__ K
       }
     }
     __syncthreads();  // dS^T and this Q/dO buffer are rewritten on
-    if constexpr (ORD) {
-      if (threadIdx.x == 0) ord_release(qlock + cur, kt + 1);  // the next key tile's turn
-    }
     cur = nxt;
     all = nxt_all;
   }

@@ -62,29 +62,6 @@ __device__ __forceinline__ float ex2(float x) {
   asm("ex2.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
   return y;
 }
-// The ordered dQ's turn (kernels.ordered_dq): thread 0 of a key tile's block
-// waits until the query tile's lock holds `want` (the last key tile that
-// adds to this query tile before this one, plus one; 0: none), read with
-// acquire semantics so that tile's adds are seen before this block's; a
-// lock never reached (a wrong order table) traps after ~8 s instead of
-// hanging the card.
-__device__ __forceinline__ void ord_wait(const int* p, int want) {
-  unsigned ns = 32;
-  for (long long spins = 0;; spins++) {
-    int v;
-    asm volatile("ld.acquire.gpu.global.b32 %0, [%1];" : "=r"(v) : "l"(p) : "memory");
-    if (v == want) return;
-    if (spins > (1ll << 25)) __trap();
-    __nanosleep(ns);
-    if (ns < 256) ns *= 2;
-  }
-}
-// ... and passes the turn on once every thread's adds are issued (after a
-// barrier): a release store, cumulative over the block's adds.
-__device__ __forceinline__ void ord_release(int* p, int v) {
-  __threadfence();
-  asm volatile("st.release.gpu.global.b32 [%0], %1;" ::"l"(p), "r"(v) : "memory");
-}
 #endif  // NF_KERNEL_SIM
 
 // The mma.sync operands of a 16 x 16 block of a bf16 tile in shared memory

@@ -7,19 +7,17 @@
 //! 16-row tiles a warp against one; `flash_wgmma` the forward and the
 //! deterministic backward on Hopper's warpgroup MMA against mma.sync;
 //! `flash_k32` the forward and dQ kernels at head width 128 with 32-key
-//! tiles, 3 blocks an SM, against 64-key tiles at 2; `ordered_dq` the
-//! key-tile kernel's dQ adds in a fixed order, one pass, against the second
-//! dQ pass).
+//! tiles, 3 blocks an SM, against 64-key tiles at 2).
 //! Every one is on by default but `atomic_dq` (GPU runs are bit-identical
 //! by default), `flash_mt2` (slower than one tile a warp on an H200),
-//! `flash_wgmma` (correct on the card, no faster), `flash_k32` (1% on an
-//! H100, call \[31\]) and `ordered_dq` (not yet run on a GPU), and each run prints and records
+//! `flash_wgmma` (correct on the card, no faster) and `flash_k32` (not yet
+//! run on a GPU), and each run prints and records
 //! the values it ran with (`--print-config`, the bench's JSON).
 //!
 //! A process that configures nothing (the examples, `worker bench`, the
 //! device checks) takes [`KernelConfig::from_env`]: the defaults with
 //! `NF_FUSED`, `NF_LINEAR_LT`, `NF_MULTI_TENSOR`, `NF_POOL_RETAIN`,
-//! `NF_ATOMIC_DQ`, `NF_FLASH_MT2`, `NF_FLASH_WGMMA`, `NF_FLASH_K32` and `NF_ORDERED_DQ` applied ("0" turns a
+//! `NF_ATOMIC_DQ`, `NF_FLASH_MT2`, `NF_FLASH_WGMMA` and `NF_FLASH_K32` applied ("0" turns a
 //! switch off, "1" on), as the device scripts set them.
 
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -80,15 +78,6 @@ pub struct KernelConfig {
     /// tiles nor `flash_wgmma`. Off by default: checked on the CPU's warp
     /// simulator only, not yet timed on a GPU.
     pub flash_k32: bool,
-    /// On: the deterministic backward in one pass — the key-tile kernel adds
-    /// its dQ into an f32 buffer as the atomic backward does, but each query
-    /// tile's adds wait their turn, key tiles ascending (a lock per query
-    /// tile, the order from the mask's tile test: `nf_flash_bwd_order_*`),
-    /// so every run sums in the same order and gives the same bits, without
-    /// the second pass's S and dP. Not the two-pass backward's bits (another
-    /// order of the f32 sums). Ignored with `atomic_dq`. Off by default:
-    /// checked on the CPU's warp simulator only, not yet run on a GPU.
-    pub ordered_dq: bool,
 }
 
 impl Default for KernelConfig {
@@ -102,13 +91,12 @@ impl Default for KernelConfig {
             flash_mt2: false,
             flash_wgmma: false,
             flash_k32: false,
-            ordered_dq: false,
         }
     }
 }
 
 /// The environment variable of each switch, in field order.
-pub const ENV_VARS: [&str; 9] = [
+pub const ENV_VARS: [&str; 8] = [
     "NF_FUSED",
     "NF_LINEAR_LT",
     "NF_MULTI_TENSOR",
@@ -117,7 +105,6 @@ pub const ENV_VARS: [&str; 9] = [
     "NF_FLASH_MT2",
     "NF_FLASH_WGMMA",
     "NF_FLASH_K32",
-    "NF_ORDERED_DQ",
 ];
 
 impl KernelConfig {
@@ -134,7 +121,7 @@ impl KernelConfig {
         Self::from_array(&v)
     }
 
-    fn as_array(&self) -> [bool; 9] {
+    fn as_array(&self) -> [bool; 8] {
         [
             self.fused,
             self.linear_lt,
@@ -144,7 +131,6 @@ impl KernelConfig {
             self.flash_mt2,
             self.flash_wgmma,
             self.flash_k32,
-            self.ordered_dq,
         ]
     }
 
@@ -158,13 +144,12 @@ impl KernelConfig {
             flash_mt2: v[5],
             flash_wgmma: v[6],
             flash_k32: v[7],
-            ordered_dq: v[8],
         }
     }
 }
 
 /// 0: not configured; 1: off; 2: on.
-static SWITCHES: [AtomicU8; 9] = [const { AtomicU8::new(0) }; 9];
+static SWITCHES: [AtomicU8; 8] = [const { AtomicU8::new(0) }; 8];
 
 /// Sets the switches for this process (the kernels are chosen per process:
 /// every rank of a job and every op of a step use the same ones).
@@ -250,9 +235,6 @@ mod tests {
         assert_eq!(k, KernelConfig { flash_mt2: true, ..Default::default() });
         let k = KernelConfig::from_vars(|n| (n == "NF_FLASH_WGMMA").then(|| "1".to_string()));
         assert_eq!(k, KernelConfig { flash_wgmma: true, ..Default::default() });
-        assert!(!d.ordered_dq);
-        let k = KernelConfig::from_vars(|n| (n == "NF_ORDERED_DQ").then(|| "1".to_string()));
-        assert_eq!(k, KernelConfig { ordered_dq: true, ..Default::default() });
     }
 
     #[test]

@@ -79,7 +79,6 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
         "bwd (no dQ)_d",
         "bwd_dq_d",
         "bwd_dq_mt2_d",
-        "bwd ordered_d",
     ] {
         for d in [64, 128] {
             for late in ["", " late"] {
@@ -97,15 +96,9 @@ fn flash_kernels_match_f64_attention_in_the_warp_simulator() {
     }
     // the element mask's tag ranges against the rule, every pair of tags
     assert!(text.lines().any(|l| l.starts_with("ok mask ranges: 14824 pairs")), "no mask-range row:\n{text}");
-    // the ordered dQ: each case's dQ, and its bits equal to the atomic kernel's
-    // (both add in key-tile order when blocks run one after another)
-    let same = text
-        .lines()
-        .filter(|l| l.starts_with("ok") && l.contains("bwd ordered") && l.contains("the atomic kernel's bits"));
-    assert_eq!(same.count(), 24, "12 cases in both modes:\n{text}");
     // and 5 cases at Dh 64 and 128, 1 at 16 and 32, each in both modes (the
     // wgmma kernels at 64 and 128 only)
-    assert_eq!(rows(&text, "ok "), 595, "the harness's cases give 595 rows:\n{text}");
+    assert_eq!(rows(&text, "ok "), 547, "the harness's cases give 547 rows:\n{text}");
 }
 
 #[test]

@@ -157,9 +157,6 @@ typedef void (*WgBwdFn)(const bf*, const bf*, const bf*, const bf*, const float*
 typedef void (*BwdFn)(const bf*, const bf*, const bf*, const bf*, const float*, const float*, float*, bf*, bf*,
                       const int*, const int*, int, int, float, int, int, int);
 
-typedef void (*OrdFn)(const bf*, const bf*, const bf*, const bf*, const float*, const float*, float*, bf*, bf*,
-                      const int*, const int*, int, int, float, int, int, int, const int*, int*);
-
 template <int D>
 struct Kernels {
   static FwdFn fwd() { return D == 16 ? nf_flash_fwd_d16 : D == 32 ? nf_flash_fwd_d32 : D == 64 ? nf_flash_fwd_d64 : nf_flash_fwd_d128; }
@@ -171,7 +168,6 @@ struct Kernels {
     return D == 16 ? nf_flash_bwd_dq_mt2_d16 : D == 32 ? nf_flash_bwd_dq_mt2_d32 : D == 64 ? nf_flash_bwd_dq_mt2_d64 : nf_flash_bwd_dq_mt2_d128;
   }
   static BwdFn bwd() { return D == 16 ? nf_flash_bwd_d16 : D == 32 ? nf_flash_bwd_d32 : D == 64 ? nf_flash_bwd_d64 : nf_flash_bwd_d128; }
-  static OrdFn ord() { return D == 16 ? nf_flash_bwd_ord_d16 : D == 32 ? nf_flash_bwd_ord_d32 : D == 64 ? nf_flash_bwd_ord_d64 : nf_flash_bwd_ord_d128; }
 };
 
 template <int D>
@@ -271,34 +267,6 @@ void run_case(const Case& c, bool quick) {
     compare(label("bwd atomic"), c, "dQ", dq32, ref.dQ, tol_g);
     compare(label("bwd atomic"), c, "dK", dk, ref.dK, tol_g);
     compare(label("bwd atomic"), c, "dV", dv, ref.dV, tol_g);
-    // the ordered dQ (kernels.ordered_dq): the order table, then the
-    // key-tile kernel on its (H · B, key tiles) grid, whose lock waits check
-    // the table (a block whose turn has not come fails the run). Blocks run
-    // one after another here, each (b, h)'s key tiles ascending in both
-    // grids, so its dQ must equal the atomic kernel's bit for bit.
-    {
-      const int ntq = cdiv(Lq, bq), ntk = cdiv(Lk, 64);
-      std::vector<int> order((size_t)ntq * ntk, -7), lock((size_t)B * H * ntq, 0);
-      sim::launch({(unsigned)ntq, 1, 1}, T, 0, [&] {
-        (bq == 32 ? nf_flash_bwd_order_q32 : nf_flash_bwd_order_q64)(qt, kt, m, c.window, Lq, Lk, order.data());
-      });
-      std::vector<float> oq(nq, 0.0f);
-      std::vector<bf> ok(nk, __float2bfloat16(NAN)), ov(nk, __float2bfloat16(NAN));
-      sim::launch({(unsigned)(H * B), (unsigned)ntk, 1}, T, bwd_smem, [&] {
-        Kernels<D>::ord()(Q.data(), K.data(), V.data(), dO.data(), base.LSE.data(), Dv.data(), oq.data(), ok.data(),
-                          ov.data(), qt, kt, m, c.window, scale, H, Lq, Lk, order.data(), lock.data());
-      });
-      compare(label("bwd ordered"), c, "dQ", oq, ref.dQ, tol_g);
-      const bool same = memcmp(oq.data(), dq32.data(), nq * 4) == 0 && memcmp(ok.data(), dk.data(), nk * 2) == 0 &&
-                        memcmp(ov.data(), dv.data(), nk * 2) == 0;
-      if (!same) {
-        failures++;
-        printf("FAIL %s %s: dQ, dK, dV differ from the atomic kernel's (in order here)\n", label("bwd ordered"),
-               c.name.c_str());
-      } else {
-        printf("ok   %-24s %-28s the atomic kernel's bits\n", label("bwd ordered"), c.name.c_str());
-      }
-    }
     if (!quick) {
       bwd(false, dq32, dk, dv);
       compare(label("bwd (no dQ)"), c, "dK", dk, ref.dK, tol_g);

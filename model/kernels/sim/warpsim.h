@@ -698,17 +698,6 @@ inline void wg_fence() {
   sim::my_wg(t).fenced[t] = true;
 }
 inline void wg_fence_proxy_async() {}
-// the ordered dQ's turn (flash_common.cuh): blocks run one after another in
-// launch order, so a block's turn has come when it starts or never will — a
-// lock not holding `want` is a wrong order table, which would hang the card
-inline void ord_wait(const int* p, int want) {
-  if (*p != want) {
-    char m[128];
-    snprintf(m, sizeof m, "ordered dQ: the lock holds %d where this block waits for %d", *p, want);
-    sim::die(m);
-  }
-}
-inline void ord_release(int* p, int v) { *p = v; }
 // ex2.approx.ftz.f32: subnormal inputs and results flushed to zero
 inline float ex2(float x) {
   const float y = exp2f(std::fpclassify(x) == FP_SUBNORMAL ? 0.0f : x);

@@ -52,44 +52,6 @@ fn bwd_tiles(d: usize, wgmma: bool) -> Tiles {
     Tiles { name: format!("nf_flash_bwd_d{d}"), rows: BK_BWD, smem, module: FLASH_MODULE }
 }
 
-/// The most key tiles the ordered dQ's order kernel takes (`ORDER_MAX_TILES`
-/// in flash_bwd.cuh: its shared-memory row); longer keys take the two-pass
-/// backward.
-const ORDER_MAX_TILES: usize = 1024;
-
-/// The ordered dQ's order table (`nf_flash_bwd_order_q{BQ}`): for each of
-/// the key-tile kernel's query tiles and each key tile, the last key tile
-/// before it that adds into that query tile, plus one (0: none), from the
-/// mask's tile test, the one the key-tile walk takes.
-fn dq_order(
-    dev: &candle_core::cuda_backend::CudaDevice,
-    d: usize,
-    (qtags, ktags): (
-        &candle_core::cuda_backend::cudarc::driver::CudaView<'_, u32>,
-        &candle_core::cuda_backend::cudarc::driver::CudaView<'_, u32>,
-    ),
-    has_mask: i32,
-    window: i32,
-    (lq, lk): (i32, i32),
-) -> Result<candle_core::cuda_backend::cudarc::driver::CudaSlice<i32>> {
-    let bq = bq_bwd(d);
-    let (ntq, ntk) = ((lq as usize).div_ceil(bq), (lk as usize).div_ceil(BK_BWD));
-    // SAFETY: uninitialised until the kernel below writes it: one block per
-    // query tile writes all ntk entries of its row (threads kt = 0..ntk, ntk ≤
-    // ORDER_MAX_TILES, checked by the caller), before anything reads them.
-    let mut order = unsafe { dev.alloc::<i32>(ntq * ntk) }?;
-    let func = dev.get_or_load_custom_func(&format!("nf_flash_bwd_order_q{bq}"), "nf_flash", FLASH_PTX)?;
-    let cfg = LaunchConfig { grid_dim: (ntq as u32, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 };
-    let mut bld = func.builder();
-    bld.arg(qtags).arg(ktags).arg(&has_mask).arg(&window).arg(&lq).arg(&lk).arg(&mut order);
-    // SAFETY: `nf_flash_bwd_order_q{BQ}(qtag, ktag, has_mask, window, Lq, Lk,
-    // order)`: the tags of the backward that uses it (Lq and Lk entries, or a
-    // dummy the kernel does not read unmasked), `order` ⌈Lq/BQ⌉·⌈Lk/64⌉ i32,
-    // one block per query tile (its live row in static shared memory).
-    unsafe { bld.launch(cfg) }.w()?;
-    Ok(order)
-}
-
 /// A null device pointer: an argument the kernel is told not to touch (the
 /// split partials of an unsplit forward, dQ of the deterministic backward).
 const NULL: u64 = 0;
@@ -478,15 +440,12 @@ impl CustomOp3 for FlashAttn {
             // holds B·H·Lq f32.
             unsafe { bld.launch(cfg) }.w()?;
         }
-        // dQ: f32 zeros for the key-tile kernel's adds (atomic, or ordered:
-        // kernels.ordered_dq), or (deterministic, two passes) nothing there
-        // and bf16 from the query-tile kernel after it
-        let switches = crate::kernels::current();
-        let atomic = switches.atomic_dq;
-        let ordered = !atomic && switches.ordered_dq && lk.div_ceil(BK_BWD) <= ORDER_MAX_TILES;
-        let mut dq = if atomic || ordered { Some(dev.alloc_zeros::<f32>(b * lq * h * d)?) } else { None };
+        // dQ: f32 zeros for the key-tile kernel's atomic adds, or (deterministic)
+        // nothing there and bf16 from the query-tile kernel after it
+        let atomic = crate::kernels::current().atomic_dq;
+        let mut dq = if atomic { Some(dev.alloc_zeros::<f32>(b * lq * h * d)?) } else { None };
         // the wgmma kernels: the deterministic backward at D = 64 and 128
-        let wgmma = !atomic && !ordered && wgmma_on(&dev, d)?;
+        let wgmma = !atomic && wgmma_on(&dev, d)?;
         // dK and dV: every in-range row is written by the kernel, in bf16
         // SAFETY: uninitialised until the backward kernel below writes it: after its
         // loop over query tiles every block stores all D values of each row of its
@@ -506,18 +465,8 @@ impl CustomOp3 for FlashAttn {
         let (qs, ks, vs, dos, ls) = (qs.slice(qo..), ks.slice(ko..), vs.slice(vo..), dos.slice(doo..), ls.slice(lo..));
         let (qts, kts) = (qts.slice(qto..), kts.slice(kto..));
         let (hh, lqi, lki) = (h as i32, lq as i32, lk as i32);
-        // the ordered dQ: each query tile's order of key tiles and its lock
-        // (zeros: no key tile has added yet)
-        let order = if ordered { Some(dq_order(&dev, d, (&qts, &kts), has_mask, window, (lqi, lki))?) } else { None };
-        let mut lock = if ordered { Some(dev.alloc_zeros::<i32>(b * h * lq.div_ceil(bq_bwd(d)))?) } else { None };
-        let mut t = bwd_tiles(d, wgmma);
-        if ordered {
-            t.name = format!("nf_flash_bwd_ord_d{d}");
-        }
-        // the ordered kernel's grid is (H · B, key tiles): blocks start key
-        // tile by key tile, so each waits only for blocks already started
-        let grid = if ordered { (h * b, lk.div_ceil(BK_BWD), 1) } else { (lk.div_ceil(BK_BWD), h, b) };
-        let (func, cfg) = tiled_kernel(&dev, &t, grid)?;
+        let t = bwd_tiles(d, wgmma);
+        let (func, cfg) = tiled_kernel(&dev, &t, (lk.div_ceil(BK_BWD), h, b))?;
         let mut bld = func.builder();
         bld.arg(&qs).arg(&ks).arg(&vs).arg(&dos).arg(&ls).arg(&dvec);
         match &mut dq {
@@ -531,14 +480,8 @@ impl CustomOp3 for FlashAttn {
         };
         bld.arg(&mut dk).arg(&mut dv);
         bld.arg(&qts).arg(&kts).arg(&has_mask).arg(&window).arg(&self.scale).arg(&hh).arg(&lqi).arg(&lki);
-        if let (Some(order), Some(lock)) = (&order, &mut lock) {
-            bld.arg(order).arg(lock);
-        }
         // SAFETY: the arguments follow `nf_flash_bwd_d{D}`'s signature, or
-        // `nf_flash_bwd_wg_d{D}`'s (the same without dQ), or
-        // `nf_flash_bwd_ord_d{D}`'s (the same with the order table of
-        // `dq_order`, ⌈Lq/BQ⌉·⌈Lk/64⌉ i32, and the lock, B·H·⌈Lq/BQ⌉ i32
-        // zeros, on the (H·B, key tiles) grid the kernel decodes). q, k, v,
+        // `nf_flash_bwd_wg_d{D}`'s (the same without dQ). q, k, v,
         // dout and o are contiguous bf16 of the forward's shapes (D was checked
         // there); `ls` is this op's own forward log-sum-exp (B, H, Lq), `dvec` the
         // row dots above, `dq` B·Lq·H·D f32 zeros for the kernel's atomic adds

@@ -32,17 +32,6 @@ pub(super) fn with_k32<T>(on: bool, f: impl FnOnce() -> candle_core::Result<T>) 
     with_switches(|k| k.flash_k32 = on, f)
 }
 
-/// `f` with `kernels.ordered_dq` set to `on` (the atomic dQ off), the switches restored after.
-pub(super) fn with_ordered_dq<T>(on: bool, f: impl FnOnce() -> candle_core::Result<T>) -> candle_core::Result<T> {
-    with_switches(
-        |k| {
-            k.ordered_dq = on;
-            k.atomic_dq = false;
-        },
-        f,
-    )
-}
-
 /// dq, dk, dv of `sum(flash(q, k, v) · r)`.
 fn grads3(q: &Var, k: &Var, v: &Var, r: &Tensor, mask: Option<&FlashMask>) -> candle_core::Result<[Tensor; 3]> {
     let out = flash_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), mask)?;
@@ -172,18 +161,6 @@ fn k32_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     variant_rows(c, "32-key tiles", 4, [&k32, &again, &k64], "64-key tiles", rows)
 }
 
-/// Rows of the ordered dQ (`kernels.ordered_dq`: the key-tile kernel's adds
-/// in a fixed order, one pass) on case `c`: dq, dk, dv against the f32
-/// composite's and against the two-pass backward's (the same products, the
-/// f32 sums of dQ in another grouping), and twice the same bits — the
-/// point of the order, which the atomic adds do not give.
-fn ordered_rows(c: &Case, rows: &mut Vec<Row>) -> candle_core::Result<()> {
-    let (qkv, mask) = (c.qkv(), c.mask.as_ref());
-    let run = |on| with_ordered_dq(on, || out_grads(qkv, &c.r, mask, QueryRows::Short));
-    let (two, ord, again) = (run(false)?, run(true)?, run(true)?);
-    variant_rows(c, "ordered dQ", 4, [&ord, &again, &two], "two-pass dQ", rows)
-}
-
 /// A section of its own at the end of the report for kernels not yet run
 /// on a GPU, so that a fault in them does not cost the rows before them:
 /// `case_rows` on the cases of [`rows`] (drawn again), then `timings`.
@@ -219,13 +196,6 @@ pub(super) fn wgmma_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) ->
 /// ([`variant_section`]).
 pub(super) fn k32_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
     variant_section(rng, dev, rows, k32_rows, super::timings::k32_rows)
-}
-
-/// The ordered dQ (`kernels.ordered_dq`) against the composite and the
-/// two-pass deterministic backward, then timed against it and the atomic
-/// one ([`variant_section`]).
-pub(super) fn ordered_section(rng: &mut Rng, dev: &Device, rows: &mut Vec<Row>) -> candle_core::Result<()> {
-    variant_section(rng, dev, rows, ordered_rows, super::timings::ordered_rows)
 }
 
 /// An attention case: bf16 inputs, the output's weights `r` of the loss

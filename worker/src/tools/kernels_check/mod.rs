@@ -103,7 +103,7 @@ mod timings;
 type Section = fn(&mut Rng, &Device, &mut Vec<Row>) -> candle_core::Result<()>;
 
 /// The sections, in report order (they draw from one generator in this order).
-const SECTIONS: [(&str, Section); 9] = [
+const SECTIONS: [(&str, Section); 8] = [
     ("flash attention", attention::rows),
     ("fused norms, modulation, linear, recompute, multi-tensor optimizer, bf16", norms::rows),
     ("timings at the small preset's shapes", timings::rows),
@@ -112,7 +112,6 @@ const SECTIONS: [(&str, Section); 9] = [
     ("128-query flash tiles (kernels.flash_mt2)", attention::tall_section),
     ("wgmma flash kernels (kernels.flash_wgmma)", attention::wgmma_section),
     ("32-key flash tiles at D = 128 (kernels.flash_k32)", attention::k32_section),
-    ("ordered flash dQ (kernels.ordered_dq)", attention::ordered_section),
 ];
 
 /// The multi-tensor optimizer's bit-equality rows (check-kernels' own: the
