@@ -33,7 +33,7 @@
 # more than the steps since the last one (trained in one run to its first
 # missing evaluation, such an arm would checkpoint only at that run's end).
 #
-#   bench/pack-study-gpu.sh (the kernels of the backbone's build); device run (carry .gpu):
+#   bench/pack-study-gpu.sh (the kernels of the backbone's build); device run (carry .gpu-study):
 #   OUT=DIR NF_DEADLINE=555 NF_STUDY_MAX_JOBS=4 bash bench/study-gpu.sh, chained on one warm machine
 set -u
 R=${OUT:?set OUT}
@@ -42,7 +42,12 @@ export LD_LIBRARY_PATH=$SP/nvidia/cu13/lib:$SP/nvidia/nccl/lib:${NF_CUDA_LIB:-/u
 # the evaluation's rollouts batch 64 clips (thousands of tokens a pass, not
 # launch-bound) in a process that trained first (several streams): no CUDA graphs
 export NF_NO_CUDA_GRAPHS=${NF_NO_CUDA_GRAPHS:-1}
-[ -n "${NF_COORDINATOR:-}" ] || { gunzip -kf .gpu/coordinator.gz && chmod +x .gpu/coordinator; }
+# the study's build (bench/pack-study-gpu.sh: .gpu-study/), else .gpu/'s
+if [ -z "${NF_COORDINATOR:-}" ]; then
+  for d in .gpu-study .gpu; do
+    [ -f "$d/coordinator.gz" ] && { gunzip -kf "$d/coordinator.gz" && chmod +x "$d/coordinator"; NF_COORDINATOR=$d/coordinator; break; }
+  done
+fi
 C=${NF_COORDINATOR:-.gpu/coordinator}; CFG=${NF_STUDY_CONFIG:-configs/study-gpu.toml}
 DIR=$(python3 -c 'import sys,tomllib; print(tomllib.load(open(sys.argv[1],"rb"))["out_dir"])' "$CFG")
 END=$((SECONDS + ${NF_DEADLINE:-540}))
