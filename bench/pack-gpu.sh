@@ -5,6 +5,10 @@
 # NF_CPU_TARGET_DIR: the CPU build's (default target), for the dataset tool.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# the CUDA toolkit's environment (README "GPU build"): without it the PTX
+# check's cargo test fails in candle's build script ("NvccNotFound")
+# shellcheck source=/dev/null
+[ -f /opt/nf-cuda/env.sh ] && source /opt/nf-cuda/env.sh
 mkdir -p .gpu
 EXCLUDE=$(git rev-parse --git-path info/exclude)  # also right in a worktree, where .git is a file
 mkdir -p "$(dirname "$EXCLUDE")"
