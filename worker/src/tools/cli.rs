@@ -59,7 +59,7 @@ pub enum ToolCmd {
     /// Each fused CUDA kernel vs the composite ops (errors, fwd+bwd times); needs `--features cuda`.
     CheckKernels {
         /// Only the sections whose name contains this (repeatable; for
-        /// example `--only ordered`): a device call that checks one new
+        /// example `--only k32`): a device call that checks one new
         /// kernel need not pay for every section. Default: all.
         #[arg(long)]
         only: Vec<String>,
