@@ -9,6 +9,7 @@ cd "$(dirname "$0")/.."
 # check's cargo test fails in candle's build script ("NvccNotFound")
 # shellcheck source=/dev/null
 [ -f /opt/nf-cuda/env.sh ] && source /opt/nf-cuda/env.sh
+T=${NF_CUDA_TARGET_DIR:-target-cuda}  # the CUDA build's target directory
 mkdir -p .gpu
 EXCLUDE=$(git rev-parse --git-path info/exclude)  # also right in a worktree, where .git is a file
 mkdir -p "$(dirname "$EXCLUDE")"
@@ -18,7 +19,7 @@ grep -qx '/.gpu/' "$EXCLUDE" 2>/dev/null || echo /.gpu/ >> "$EXCLUDE"
 # toolkit's stub libcuda (no driver here); NF_SKIP_PTX_CHECK=1 skips it
 if [ "${NF_SKIP_PTX_CHECK:-0}" != 1 ]; then
   STUB=$(mktemp -d); ln -s "${CUDA_HOME:-/opt/nf-cuda/nvidia/cu13}/lib/libcuda.so" "$STUB/libcuda.so.1"
-  LD_LIBRARY_PATH=$STUB:${CUDA_HOME:-/opt/nf-cuda/nvidia/cu13}/lib CARGO_TARGET_DIR=${NF_CUDA_TARGET_DIR:-target-cuda} \
+  LD_LIBRARY_PATH=$STUB:${CUDA_HOME:-/opt/nf-cuda/nvidia/cu13}/lib CARGO_TARGET_DIR=$T \
     cargo test --release --features cuda -p nf-model --lib every_kernel_the_host_loads_is_in_its_ptx -q
   rm -rf "$STUB"
 fi
@@ -27,16 +28,16 @@ fi
 # leave older PTX behind that cargo takes for up to date
 want=$(python3 bench/kernels_digest.py)
 for b in worker coordinator; do
-  if ! grep -aq "$want" "${NF_CUDA_TARGET_DIR:-target-cuda}/release/$b"; then
-    echo "pack-gpu: ${NF_CUDA_TARGET_DIR:-target-cuda}/release/$b was not built from these kernels ($want):" \
+  if ! grep -aq "$want" "$T/release/$b"; then
+    echo "pack-gpu: $T/release/$b was not built from these kernels ($want):" \
       "touch model/kernels/* and rebuild" >&2
     exit 3
   fi
 done
-strip -o .gpu/worker "${NF_CUDA_TARGET_DIR:-target-cuda}/release/worker"
+strip -o .gpu/worker "$T/release/worker"
 # the CUDA build's coordinator: `coordinator study` trains and evaluates in-process
 # (CARGO_TARGET_DIR=target-cuda cargo build --release --features cuda -p nf-coordinator)
-strip -o .gpu/coordinator "${NF_CUDA_TARGET_DIR:-target-cuda}/release/coordinator"
+strip -o .gpu/coordinator "$T/release/coordinator"
 strip -o .gpu/dataset "${NF_CPU_TARGET_DIR:-target}/debug/dataset"
 gzip -f .gpu/worker .gpu/coordinator .gpu/dataset
 ls -la .gpu
